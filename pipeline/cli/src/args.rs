@@ -1,0 +1,64 @@
+//! Splits the command line into run-control keys and config overrides.
+
+use rhpipe_engine::overrides::{parse_override, Override};
+use rhpipe_engine::ShardSpec;
+use std::path::PathBuf;
+
+/// The keys that steer a command rather than configure stages.
+#[derive(Debug, Default)]
+pub struct Control {
+    pub manifest: Option<PathBuf>,
+    pub stage: Option<String>,
+    pub only: bool,
+    pub shard: Option<ShardSpec>,
+    pub force: bool,
+    pub dry_run: bool,
+    pub strict: bool,
+    pub limit: Option<usize>,
+    pub table: Option<String>,
+}
+
+impl Control {
+    /// ` manifest=PATH` when one was given, to complete printed commands.
+    pub fn manifest_arg(&self) -> String {
+        self.manifest.as_ref().map(|m| format!(" manifest={}", m.display())).unwrap_or_default()
+    }
+}
+
+pub struct CommandArgs {
+    pub control: Control,
+    pub overrides: Vec<Override>,
+}
+
+impl CommandArgs {
+    pub fn parse(args: &[String]) -> anyhow::Result<CommandArgs> {
+        let mut control = Control::default();
+        let mut overrides = Vec::new();
+        for arg in args {
+            let (key, value) = arg.split_once('=').unwrap_or((arg.as_str(), ""));
+            let flag = || -> anyhow::Result<bool> {
+                match value {
+                    "true" | "True" | "" => Ok(true),
+                    "false" | "False" => Ok(false),
+                    other => anyhow::bail!("{key}={other}: expected true or false"),
+                }
+            };
+            match key {
+                "manifest" => control.manifest = Some(PathBuf::from(value)),
+                "stage" => control.stage = Some(value.to_string()),
+                "only" => control.only = flag()?,
+                "force" => control.force = flag()?,
+                "dry_run" => control.dry_run = flag()?,
+                "strict" => control.strict = flag()?,
+                "shard" => control.shard = Some(ShardSpec::parse(value)?),
+                "limit" => control.limit = Some(value.parse().map_err(|_| anyhow::anyhow!("limit={value}: expected a number of rows"))?),
+                "table" => control.table = Some(value.to_string()),
+                _ => overrides.push(parse_override(arg)?),
+            }
+        }
+        if control.only && control.stage.is_none() {
+            anyhow::bail!("only=true needs stage=NAME");
+        }
+        Ok(CommandArgs { control, overrides })
+    }
+}

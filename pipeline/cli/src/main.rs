@@ -1,0 +1,269 @@
+//! `rhpipe`: the command line. Arguments are Hydra-style `key=value` words; a few keys
+//! steer the command (`manifest`, `stage`, `only`, `shard`, `force`, `dry_run`, `strict`,
+//! `limit`, `table`), every other one overrides the config.
+
+mod bench;
+mod args;
+
+use anyhow::Context;
+use args::{CommandArgs, Control};
+use clap::{Parser, Subcommand};
+use rhpipe_engine::{ConfigError, ConfigTree, Engine, EngineError, Freshness, RunOptions, StageOutcome};
+use std::io::IsTerminal;
+use std::process::ExitCode;
+
+/// Exit codes (documented in the README).
+const EXIT_FAILURE: u8 = 1;
+const EXIT_USAGE: u8 = 2;
+const EXIT_REJECTED_STRICT: u8 = 3;
+const EXIT_INTERRUPTED: u8 = 130;
+
+#[derive(Parser)]
+#[command(name = "rhpipe", version, about = "RegHead blendshape dataset pipeline", disable_help_subcommand = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run stages: `rhpipe run [manifest=PATH] [stage=NAME] [only=true] [shard=I/N] [force=true] [dry_run=true] [strict=true] [key=value ...]`
+    Run { args: Vec<String> },
+    /// Stages, edges and freshness (fresh / partial / stale with the cause / missing)
+    Dag { args: Vec<String> },
+    /// Per stage: shards done, rows, rejections
+    Status { args: Vec<String> },
+    /// Print a stage's output table: `rhpipe show stage=NAME [limit=N] [table=rejections]`
+    Show { args: Vec<String> },
+    /// Delete cached outputs: `rhpipe clean [stage=NAME]`
+    Clean { args: Vec<String> },
+    /// Benchmarks that print a table: `rhpipe bench ingest [images=N]`
+    Bench { what: String, args: Vec<String> },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    init_logging();
+    let (name, raw) = match &cli.command {
+        Command::Run { args } => ("run", args),
+        Command::Dag { args } => ("dag", args),
+        Command::Status { args } => ("status", args),
+        Command::Show { args } => ("show", args),
+        Command::Clean { args } => ("clean", args),
+        Command::Bench { what, args } => {
+            return match bench::run(what, args) {
+                Ok(()) => ExitCode::SUCCESS,
+                Err(e) => fail(&e, EXIT_FAILURE),
+            }
+        }
+    };
+    let parsed = match CommandArgs::parse(raw) {
+        Ok(parsed) => parsed,
+        Err(e) => return fail(&e, EXIT_USAGE),
+    };
+    let engine = match build_engine(&parsed) {
+        Ok(engine) => engine,
+        Err(e) => {
+            report_config_error(name, raw, &e);
+            return ExitCode::from(EXIT_USAGE);
+        }
+    };
+    let result = match cli.command {
+        Command::Run { .. } => run(&engine, &parsed.control, name, raw),
+        Command::Dag { .. } => dag(&engine).map(|_| ExitCode::SUCCESS),
+        Command::Status { .. } => status(&engine).map(|_| ExitCode::SUCCESS),
+        Command::Show { .. } => show(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
+        Command::Clean { .. } => clean(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
+        Command::Bench { .. } => unreachable!("handled above"),
+    };
+    result.unwrap_or_else(|e| {
+        let code = match e.downcast_ref::<EngineError>() {
+            Some(EngineError::Interrupted) => EXIT_INTERRUPTED,
+            Some(EngineError::UnknownStage { .. } | EngineError::BadShardSelector { .. } | EngineError::Config(_)) => EXIT_USAGE,
+            _ => EXIT_FAILURE,
+        };
+        fail(&e, code)
+    })
+}
+
+fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_env("RHPIPE_LOG").unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let ansi = std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none();
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi).with_target(false).init();
+}
+
+fn fail(error: &anyhow::Error, code: u8) -> ExitCode {
+    eprintln!("error: {error:#}");
+    ExitCode::from(code)
+}
+
+/// Defaults, then the manifest, then the overrides, then a validated engine.
+fn build_engine(parsed: &CommandArgs) -> Result<Engine, EngineError> {
+    let registry = rhpipe_stages::registry();
+    let mut tree = ConfigTree::new(registry.default_config());
+    if let Some(manifest) = &parsed.control.manifest {
+        tree.merge_manifest_file(manifest)?;
+    }
+    for ov in &parsed.overrides {
+        tree.apply(ov)?;
+    }
+    let texts = parsed.overrides.iter().map(|o| o.text.clone()).collect();
+    Engine::new(registry, tree, texts)
+}
+
+/// Prints a config error and, for a misspelt key, the corrected command.
+fn report_config_error(command: &str, raw: &[String], error: &EngineError) {
+    eprintln!("error: {error}");
+    if let EngineError::Config(ConfigError::UnknownKey { key, suggestion: Some(suggestion), origin }) = error {
+        if origin == "command line" {
+            let fixed: Vec<String> = raw
+                .iter()
+                .map(|arg| {
+                    let bare = arg.trim_start_matches(['+', '~']);
+                    match bare.split_once('=') {
+                        Some((k, v)) if k == key => format!("{}{suggestion}={v}", &arg[..arg.len() - bare.len()]),
+                        None if bare == key => format!("{}{suggestion}", &arg[..arg.len() - bare.len()]),
+                        _ => arg.clone(),
+                    }
+                })
+                .collect();
+            eprintln!("hint: rhpipe {command} {}", fixed.join(" "));
+        }
+    }
+}
+
+fn run(engine: &Engine, control: &Control, command: &str, raw: &[String]) -> anyhow::Result<ExitCode> {
+    let cancel = engine.cancel_flag();
+    let _ = ctrlc::set_handler(move || {
+        if cancel.swap(true, std::sync::atomic::Ordering::SeqCst) {
+            std::process::exit(i32::from(EXIT_INTERRUPTED));
+        }
+        eprintln!("interrupt: finishing the shards in flight (Ctrl-C again to abort now)");
+    });
+    let options = RunOptions {
+        target: control.stage.clone(),
+        only: control.only,
+        shard: control.shard,
+        force: control.force,
+        dry_run: control.dry_run,
+    };
+    let reports = engine.run(&options).inspect_err(|e| {
+        if !matches!(e, EngineError::UpstreamNotCached { .. }) {
+            eprintln!("hint: to resume, run the same command again: rhpipe {command} {}", raw.join(" "));
+        }
+    })?;
+    let mut total_rejected = 0;
+    for report in &reports {
+        let rejected: usize = report.rejected_by_code.values().sum();
+        total_rejected += rejected;
+        let what = match &report.outcome {
+            StageOutcome::Fresh => "fresh: nothing to do".to_string(),
+            StageOutcome::WouldRun(why) => format!("would run ({why})"),
+            StageOutcome::Ran { shards_run, shards_cached } => format!("ran {shards_run} shard(s), {shards_cached} cached"),
+        };
+        println!("{:<10} {:<40} {:>7} rows {:>5} rejected  key {}", report.name, what, report.rows, rejected, report.key);
+    }
+    if total_rejected > 0 {
+        println!("rejections by reason:");
+        for report in &reports {
+            for (code, n) in &report.rejected_by_code {
+                println!("  {:<10} {:<22} {n}", report.name, code);
+            }
+        }
+        let stage = reports.iter().rev().find(|r| !r.rejected_by_code.is_empty()).map(|r| r.name).unwrap_or("ingest");
+        println!("details: rhpipe show stage={stage} table=rejections{}", control.manifest_arg());
+        if control.strict {
+            eprintln!("error: {total_rejected} item(s) rejected and strict=true");
+            return Ok(ExitCode::from(EXIT_REJECTED_STRICT));
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn dag(engine: &Engine) -> anyhow::Result<()> {
+    let plans = engine.plan()?;
+    println!("{:<10} {:<14} {:<34} status", "stage", "upstream", "key");
+    for plan in &plans {
+        let upstream = if plan.upstream.is_empty() { "-".to_string() } else { plan.upstream.join(",") };
+        println!("{:<10} {:<14} {:<34} {}", plan.name, upstream, plan.key, plan.freshness);
+    }
+    let edges: Vec<String> = plans.iter().flat_map(|p| p.upstream.iter().map(move |u| format!("{u} -> {}", p.name))).collect();
+    if !edges.is_empty() {
+        println!("edges: {}", edges.join(", "));
+    }
+    Ok(())
+}
+
+fn status(engine: &Engine) -> anyhow::Result<()> {
+    let plans = engine.plan()?;
+    let store = engine.store();
+    println!("cache: {}", store.root().display());
+    for plan in &plans {
+        let layouts = store.completed_layouts(plan.name, &plan.key);
+        let (mut rows, mut rejected) = (0, 0);
+        let done = layouts.iter().max_by_key(|(_, s)| s.len());
+        let shards = match done {
+            Some((count, shards)) => {
+                for shard in shards {
+                    if let Some(record) = store.read_record(plan.name, &plan.key, *shard) {
+                        rows += record.rows;
+                        rejected += record.rejected;
+                    }
+                }
+                format!("{}/{count} shards", shards.len())
+            }
+            None => "0 shards".to_string(),
+        };
+        let state = match &plan.freshness {
+            Freshness::Fresh => "done".to_string(),
+            other => other.to_string(),
+        };
+        println!("{:<10} {:<12} {:>7} rows {:>5} rejected  {state}", plan.name, shards, rows, rejected);
+    }
+    Ok(())
+}
+
+fn show(engine: &Engine, control: &Control) -> anyhow::Result<()> {
+    use polars::prelude::*;
+    let stage = control.stage.as_deref().context("show needs stage=NAME")?;
+    engine.check_stage(stage)?;
+    let rejections = match control.table.as_deref() {
+        None | Some("output") => false,
+        Some("rejections") => true,
+        Some(other) => anyhow::bail!("table={other}: expected `output` or `rejections`"),
+    };
+    let parts = engine.output_parts(stage, rejections)?;
+    let mut frame: Option<DataFrame> = None;
+    for part in &parts {
+        let file = std::fs::File::open(part).with_context(|| part.display().to_string())?;
+        let df = ParquetReader::new(file).finish().map_err(|e| anyhow::anyhow!("{}: {e}", part.display()))?;
+        frame = Some(match frame {
+            None => df,
+            Some(mut acc) => {
+                acc.vstack_mut(&df)?;
+                acc
+            }
+        });
+    }
+    let frame = frame.unwrap_or_default();
+    let limit = control.limit.unwrap_or(20);
+    // SAFETY of the environment: only affects polars' table formatting in this process.
+    unsafe {
+        std::env::set_var("POLARS_FMT_MAX_ROWS", limit.to_string());
+        std::env::set_var("POLARS_FMT_STR_LEN", "60");
+    }
+    println!("{}", frame.head(Some(limit)));
+    println!("{} rows in {} part file(s) under {}", frame.height(), parts.len(), parts.first().and_then(|p| p.parent()).map(|p| p.display().to_string()).unwrap_or_default());
+    Ok(())
+}
+
+fn clean(engine: &Engine, control: &Control) -> anyhow::Result<()> {
+    let removed = engine.clean(control.stage.as_deref())?;
+    if removed.is_empty() {
+        println!("nothing to clean");
+    }
+    for dir in removed {
+        println!("removed {}", dir.display());
+    }
+    Ok(())
+}

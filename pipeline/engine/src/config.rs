@@ -1,0 +1,223 @@
+//! The resolved config tree: built-in defaults, then the manifest, then command-line
+//! overrides, each layer allowed to set only keys that already exist (a typo is an error
+//! with a suggestion, never a silently ignored key), except `+key=value` which adds.
+
+use crate::cache_key::yaml_key_string;
+use crate::error::{did_you_mean, ConfigError};
+use crate::overrides::{Override, OverrideOp};
+use serde::de::DeserializeOwned;
+use serde_yaml::{Mapping, Value};
+use std::path::Path;
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct ConfigTree {
+    root: Value,
+}
+
+impl ConfigTree {
+    /// `defaults` must be a mapping.
+    pub fn new(defaults: Value) -> Self {
+        let root = if defaults.is_mapping() { defaults } else { Value::Mapping(Mapping::new()) };
+        ConfigTree { root }
+    }
+
+    pub fn as_value(&self) -> &Value {
+        &self.root
+    }
+
+    pub fn to_yaml(&self) -> String {
+        serde_yaml::to_string(&self.root).unwrap_or_default()
+    }
+
+    /// Merges a manifest file over the tree.
+    pub fn merge_manifest_file(&mut self, path: &Path) -> Result<(), ConfigError> {
+        let manifest_error = |message: String| ConfigError::Manifest { path: path.to_path_buf(), message };
+        let text = std::fs::read_to_string(path).map_err(|e| manifest_error(e.to_string()))?;
+        let value: Value = serde_yaml::from_str(&text).map_err(|e| manifest_error(e.to_string()))?;
+        match value {
+            Value::Null => Ok(()),
+            Value::Mapping(_) => self.merge(&value, &path.display().to_string()),
+            _ => Err(manifest_error("the top level must be a mapping of config keys".to_string())),
+        }
+    }
+
+    /// Merges `layer` over the tree: mappings merge key by key, anything else replaces.
+    pub fn merge(&mut self, layer: &Value, origin: &str) -> Result<(), ConfigError> {
+        let known = self.dotted_keys();
+        merge_into(&mut self.root, layer, &mut Vec::new(), origin, &known)
+    }
+
+    pub fn apply(&mut self, ov: &Override) -> Result<(), ConfigError> {
+        let origin = "command line";
+        let key = ov.dotted();
+        let exists = self.get(&ov.path).is_some();
+        let unknown = || ConfigError::UnknownKey {
+            key: key.clone(),
+            origin: origin.to_string(),
+            suggestion: did_you_mean(&key, self.dotted_keys().iter().map(String::as_str)),
+        };
+        match ov.op {
+            OverrideOp::Set if !exists => Err(unknown()),
+            OverrideOp::Add if exists => Err(ConfigError::KeyExists { key, origin: origin.to_string() }),
+            OverrideOp::Delete => {
+                let Some(current) = self.get(&ov.path) else { return Err(unknown()) };
+                if let Some(expected) = &ov.value {
+                    if current != expected {
+                        return Err(ConfigError::DeleteMismatch {
+                            key,
+                            expected: inline_yaml(expected),
+                            actual: inline_yaml(current),
+                        });
+                    }
+                }
+                let (last, parents) = ov.path.split_last().expect("a parsed override has a key");
+                if let Some(Value::Mapping(map)) = self.get_mut(parents) {
+                    map.remove(last.as_str());
+                }
+                Ok(())
+            }
+            _ => {
+                let value = ov.value.clone().unwrap_or(Value::Null);
+                self.set(&ov.path, value, origin)
+            }
+        }
+    }
+
+    pub fn get(&self, path: &[String]) -> Option<&Value> {
+        path.iter().try_fold(&self.root, |node, part| node.as_mapping()?.get(part.as_str()))
+    }
+
+    fn get_mut(&mut self, path: &[String]) -> Option<&mut Value> {
+        path.iter().try_fold(&mut self.root, |node, part| node.as_mapping_mut()?.get_mut(part.as_str()))
+    }
+
+    fn set(&mut self, path: &[String], value: Value, origin: &str) -> Result<(), ConfigError> {
+        let mut node = &mut self.root;
+        for (depth, part) in path.iter().enumerate() {
+            if node.is_null() {
+                *node = Value::Mapping(Mapping::new());
+            }
+            let Some(map) = node.as_mapping_mut() else {
+                return Err(ConfigError::Invalid {
+                    section: path[..depth].join("."),
+                    message: format!("is not a mapping, so it has no key `{part}` ({origin})"),
+                });
+            };
+            if depth + 1 == path.len() {
+                map.insert(Value::String(part.clone()), value);
+                return Ok(());
+            }
+            node = map.entry(Value::String(part.clone())).or_insert(Value::Null);
+        }
+        Ok(())
+    }
+
+    /// Every key path in the tree, dotted (interior keys too).
+    pub fn dotted_keys(&self) -> Vec<String> {
+        let mut out = Vec::new();
+        collect_keys(&self.root, "", &mut out);
+        out
+    }
+
+    /// Deserializes one top-level section into its typed config. The typed config rejects
+    /// unknown keys and wrong types; the error names the section.
+    pub fn section<T: DeserializeOwned>(&self, name: &str) -> Result<T, ConfigError> {
+        let value = self.get(&[name.to_string()]).cloned().unwrap_or(Value::Null);
+        typed(name, value)
+    }
+
+    /// The root deserialized into a typed struct (which should ignore stage sections).
+    pub fn typed_root<T: DeserializeOwned>(&self) -> Result<T, ConfigError> {
+        typed("<top level>", self.root.clone())
+    }
+}
+
+fn typed<T: DeserializeOwned>(section: &str, value: Value) -> Result<T, ConfigError> {
+    serde_yaml::from_value(value).map_err(|e| ConfigError::Invalid { section: section.to_string(), message: e.to_string() })
+}
+
+fn inline_yaml(value: &Value) -> String {
+    serde_yaml::to_string(value).unwrap_or_default().trim().to_string()
+}
+
+fn collect_keys(node: &Value, prefix: &str, out: &mut Vec<String>) {
+    if let Value::Mapping(map) = node {
+        for (key, value) in map {
+            let dotted = if prefix.is_empty() { yaml_key_string(key) } else { format!("{prefix}.{}", yaml_key_string(key)) };
+            collect_keys(value, &dotted, out);
+            out.push(dotted);
+        }
+    }
+}
+
+fn merge_into(base: &mut Value, layer: &Value, path: &mut Vec<String>, origin: &str, known: &[String]) -> Result<(), ConfigError> {
+    match (base, layer) {
+        (Value::Mapping(base_map), Value::Mapping(layer_map)) => {
+            for (key, value) in layer_map {
+                let name = yaml_key_string(key);
+                path.push(name.clone());
+                match base_map.get_mut(name.as_str()) {
+                    Some(existing) => merge_into(existing, value, path, origin, known)?,
+                    None => {
+                        let dotted = path.join(".");
+                        return Err(ConfigError::UnknownKey {
+                            suggestion: did_you_mean(&dotted, known.iter().map(String::as_str)),
+                            key: dotted,
+                            origin: origin.to_string(),
+                        });
+                    }
+                }
+                path.pop();
+            }
+            Ok(())
+        }
+        (base, layer) => {
+            *base = layer.clone();
+            Ok(())
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::overrides::parse_override;
+
+    fn tree() -> ConfigTree {
+        ConfigTree::new(serde_yaml::from_str("{cache: .rhpipe/cache, ingest: {root: x, decode: true, exts: [jpg]}}").unwrap())
+    }
+
+    #[test]
+    fn overrides_set_add_delete() {
+        let mut t = tree();
+        t.apply(&parse_override("ingest.decode=false").unwrap()).unwrap();
+        t.apply(&parse_override("+ingest.extra=1").unwrap()).unwrap();
+        t.apply(&parse_override("~ingest.exts").unwrap()).unwrap();
+        let expected: Value = serde_yaml::from_str("{cache: .rhpipe/cache, ingest: {root: x, decode: false, extra: 1}}").unwrap();
+        assert_eq!(t.as_value(), &expected);
+    }
+
+    #[test]
+    fn unknown_key_suggests_the_nearest() {
+        let mut t = tree();
+        let err = t.apply(&parse_override("ingest.decod=false").unwrap()).unwrap_err();
+        match err {
+            ConfigError::UnknownKey { key, suggestion, .. } => {
+                assert_eq!(key, "ingest.decod");
+                assert_eq!(suggestion.as_deref(), Some("ingest.decode"));
+            }
+            other => panic!("{other}"),
+        }
+        assert!(matches!(t.apply(&parse_override("+ingest.root=y").unwrap()), Err(ConfigError::KeyExists { .. })));
+        assert!(matches!(t.apply(&parse_override("~ingest.root=z").unwrap()), Err(ConfigError::DeleteMismatch { .. })));
+        assert!(matches!(t.apply(&parse_override("~nothing").unwrap()), Err(ConfigError::UnknownKey { .. })));
+    }
+
+    #[test]
+    fn manifest_layers_reject_unknown_keys() {
+        let mut t = tree();
+        let layer: Value = serde_yaml::from_str("{ingest: {rooot: y}}").unwrap();
+        let err = t.merge(&layer, "m.yaml").unwrap_err().to_string();
+        assert!(err.contains("ingest.rooot") && err.contains("ingest.root") && err.contains("m.yaml"), "{err}");
+    }
+}

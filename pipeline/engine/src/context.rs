@@ -1,0 +1,110 @@
+//! What a stage can see while it runs.
+
+use arrow::record_batch::RecordBatch;
+use indicatif::ProgressBar;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use crate::shard::ShardSpec;
+
+/// `vocabulary:` — the expression names of the dataset and which one is the neutral.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Vocabulary {
+    /// Every identity must have all of these (order is the order of output rows).
+    pub expressions: Vec<String>,
+    /// The expression every other one is registered from.
+    pub neutral: String,
+}
+
+impl Default for Vocabulary {
+    /// The 10-expression vocabulary of the RegHead release, whose neutral reference is
+    /// `open_m_open_e`.
+    fn default() -> Self {
+        let expressions = [
+            "open_m_open_e",
+            "halfo_m_o_e",
+            "close_m_o_e",
+            "close_m_halfo_e",
+            "close_m_0_25o_e",
+            "close_m_0_75o_e",
+            "close_m_close_e",
+            "close_m_smile",
+            "raise_eyebrows",
+            "frown",
+        ];
+        Vocabulary { expressions: expressions.iter().map(|s| s.to_string()).collect(), neutral: "open_m_open_e".to_string() }
+    }
+}
+
+impl Vocabulary {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.expressions.is_empty() {
+            return Err("vocabulary.expressions is empty".to_string());
+        }
+        let mut seen = std::collections::BTreeSet::new();
+        for name in &self.expressions {
+            if name.is_empty() || name.contains(['.', '/']) {
+                return Err(format!("expression name `{name}` must be non-empty and contain no '.' or '/'"));
+            }
+            if !seen.insert(name) {
+                return Err(format!("expression `{name}` is listed twice in vocabulary.expressions"));
+            }
+        }
+        if !seen.contains(&self.neutral) {
+            return Err(format!("vocabulary.neutral `{}` is not one of vocabulary.expressions", self.neutral));
+        }
+        Ok(())
+    }
+
+    pub fn contains(&self, expression: &str) -> bool {
+        self.expressions.iter().any(|e| e == expression)
+    }
+
+    /// Position in the vocabulary, for ordering rows.
+    pub fn position(&self, expression: &str) -> usize {
+        self.expressions.iter().position(|e| e == expression).unwrap_or(usize::MAX)
+    }
+}
+
+/// Run-wide facts, the same for every shard.
+#[derive(Debug)]
+pub struct RunContext {
+    pub vocabulary: Vocabulary,
+    /// SHA-256 of every input file the stage declared, by the path it declared.
+    pub(crate) input_hashes: BTreeMap<PathBuf, String>,
+}
+
+impl RunContext {
+    pub fn new(vocabulary: Vocabulary) -> Self {
+        RunContext { vocabulary, input_hashes: BTreeMap::new() }
+    }
+
+    /// The SHA-256 (lowercase hex) the engine computed for a declared input file, so a
+    /// stage that verifies checksums does not hash the same bytes twice.
+    pub fn input_sha256(&self, path: &Path) -> Option<&str> {
+        self.input_hashes.get(path).map(String::as_str)
+    }
+}
+
+/// One shard's view: its selector, the upstream rows of its identities, a progress ticker.
+pub struct ShardContext<'a> {
+    pub run: &'a RunContext,
+    pub shard: ShardSpec,
+    pub(crate) upstream: BTreeMap<String, Vec<RecordBatch>>,
+    pub(crate) progress: &'a ProgressBar,
+}
+
+impl ShardContext<'_> {
+    /// The accepted rows of an upstream stage for this shard's identities (all identities
+    /// for a global stage).
+    pub fn upstream(&self, stage: &str) -> &[RecordBatch] {
+        self.upstream.get(stage).map(Vec::as_slice).unwrap_or(&[])
+    }
+
+    /// Call once per finished item (identity) to feed the progress bar.
+    pub fn tick(&self, items: u64) {
+        self.progress.inc(items);
+    }
+}

@@ -1,0 +1,446 @@
+//! The engine: plans a run from the cache, executes what is missing on a local rayon pool.
+
+use crate::cache_key::KEY_ALGORITHM_VERSION;
+use crate::config::ConfigTree;
+use crate::context::{RunContext, ShardContext};
+use crate::error::{ConfigError, EngineError};
+use crate::fingerprint::FingerprintMemo;
+use crate::plan::{compute_key, stale_causes, Freshness};
+use crate::registry::{DynStage, EngineConfig, Registry};
+use crate::rejections::{drop_rejected_rows, rejections_table, summarize};
+use crate::shard::ShardSpec;
+use crate::stage::{Item, StageKind, EXPRESSION_COLUMN, IDENTITY_COLUMN};
+use crate::store::{check_schema, write_atomic, CacheStore, CompletionRecord, KeyInfo};
+use arrow::array::{Array, StringArray};
+use arrow::record_batch::RecordBatch;
+use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// How one stage stands for the current config.
+#[derive(Debug, Clone)]
+pub struct StagePlan {
+    pub name: &'static str,
+    pub upstream: &'static [&'static str],
+    pub kind: StageKind,
+    pub key: String,
+    pub info: KeyInfo,
+    pub freshness: Freshness,
+}
+
+/// What `run` should do (the run-control keys of the command line).
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Run this stage and whatever upstream of it is not fresh; `None`: every stage.
+    pub target: Option<String>,
+    /// Run only the target (its upstream must be cached).
+    pub only: bool,
+    /// Run one shard of each selected sharded stage (the cluster primitive).
+    pub shard: Option<ShardSpec>,
+    /// Recompute the target (every stage when there is no target) even if cached.
+    pub force: bool,
+    /// Print what would run and why; run nothing.
+    pub dry_run: bool,
+}
+
+#[derive(Debug, Clone)]
+pub enum StageOutcome {
+    /// Already cached; nothing done.
+    Fresh,
+    /// `dry_run`: would run, because of this freshness.
+    WouldRun(Freshness),
+    Ran { shards_run: usize, shards_cached: usize },
+}
+
+#[derive(Debug, Clone)]
+pub struct StageReport {
+    pub name: &'static str,
+    pub key: String,
+    pub outcome: StageOutcome,
+    /// Over every complete shard of the key (also those cached from before).
+    pub rows: usize,
+    pub rejected_by_code: BTreeMap<String, usize>,
+}
+
+pub struct Engine {
+    registry: Registry,
+    tree: ConfigTree,
+    overrides: Vec<String>,
+    config: EngineConfig,
+    store: CacheStore,
+    memo: FingerprintMemo,
+    cancel: Arc<AtomicBool>,
+    progress: MultiProgress,
+}
+
+impl Engine {
+    /// Validates the whole config (top level and every stage section) before anything runs.
+    pub fn new(registry: Registry, tree: ConfigTree, overrides: Vec<String>) -> Result<Self, EngineError> {
+        let config: EngineConfig = tree.typed_root()?;
+        config.vocabulary.validate().map_err(|message| ConfigError::Invalid { section: "vocabulary".into(), message })?;
+        if config.shards == 0 {
+            return Err(ConfigError::Invalid { section: "shards".into(), message: "must be at least 1".into() }.into());
+        }
+        for stage in &registry.stages {
+            stage.params(&tree)?;
+        }
+        let store = CacheStore::new(&config.cache);
+        let memo = FingerprintMemo::open(store.root());
+        Ok(Engine { registry, tree, overrides, config, store, memo, cancel: Arc::new(AtomicBool::new(false)), progress: MultiProgress::new() })
+    }
+
+    pub fn store(&self) -> &CacheStore {
+        &self.store
+    }
+    pub fn config(&self) -> &EngineConfig {
+        &self.config
+    }
+    pub fn tree(&self) -> &ConfigTree {
+        &self.tree
+    }
+    /// Set it (e.g. from a Ctrl-C handler) to stop after the shards in flight.
+    pub fn cancel_flag(&self) -> Arc<AtomicBool> {
+        self.cancel.clone()
+    }
+    pub fn stage_names(&self) -> Vec<&'static str> {
+        self.registry.names()
+    }
+    pub fn check_stage(&self, name: &str) -> Result<(), EngineError> {
+        self.registry.index_of(name).map(|_| ())
+    }
+
+    fn shard_count(&self, stage: &dyn DynStage) -> u32 {
+        match stage.kind() {
+            StageKind::Sharded => self.config.shards,
+            StageKind::Global => 1,
+        }
+    }
+
+    fn run_context(&self, info: &KeyInfo) -> RunContext {
+        let mut ctx = RunContext::new(self.config.vocabulary.clone());
+        ctx.input_hashes = info.inputs.iter().map(|(p, h)| (p.into(), h.clone())).collect();
+        ctx
+    }
+
+    /// Keys and freshness of every stage, in topological order. Runs nothing (it does hash
+    /// input files it has not seen before).
+    pub fn plan(&self) -> Result<Vec<StagePlan>, EngineError> {
+        let mut plans: Vec<StagePlan> = Vec::new();
+        for stage in &self.registry.stages {
+            let name = stage.name();
+            let params = stage.params(&self.tree)?;
+            let bare = RunContext::new(self.config.vocabulary.clone());
+            let files = stage
+                .input_files(&self.tree, &bare)
+                .map_err(|e| EngineError::StageFailed { stage: name.into(), shard: "-".into(), message: format!("listing inputs: {e}") })?;
+            let hashes: Result<Vec<(String, String)>, EngineError> =
+                files.par_iter().map(|f| Ok((f.display().to_string(), self.memo.sha256(f)?))).collect();
+            let upstream = stage
+                .upstream()
+                .iter()
+                .map(|up| {
+                    let key = plans.iter().find(|p| p.name == *up).map(|p| p.key.clone()).unwrap_or_default();
+                    (up.to_string(), key)
+                })
+                .collect();
+            let info = KeyInfo {
+                stage: name.to_string(),
+                code_version: stage.code_version(),
+                params: serde_json::to_value(&params).unwrap_or_default(),
+                upstream,
+                inputs: hashes?.into_iter().collect(),
+                key_algorithm: KEY_ALGORITHM_VERSION,
+            };
+            let key = compute_key(&info, &params);
+            let freshness = self.freshness(stage.as_ref(), &key, &info);
+            plans.push(StagePlan { name, upstream: stage.upstream(), kind: stage.kind(), key, info, freshness });
+        }
+        self.memo.save()?;
+        Ok(plans)
+    }
+
+    fn freshness(&self, stage: &dyn DynStage, key: &str, info: &KeyInfo) -> Freshness {
+        let name = stage.name();
+        let wanted = self.shard_count(stage);
+        if self.store.complete_count(name, key, wanted).is_some() {
+            return Freshness::Fresh;
+        }
+        let done = self.store.completed_layouts(name, key).remove(&wanted).map(|s| s.len()).unwrap_or(0);
+        if done > 0 {
+            return Freshness::Partial { done, total: wanted as usize };
+        }
+        match self.store.latest(name).filter(|latest| latest != key).and_then(|latest| self.store.read_key_info(name, &latest)) {
+            Some(cached) => Freshness::Stale(stale_causes(&cached, info)),
+            None => Freshness::Missing,
+        }
+    }
+
+    /// Runs what `options` selects; returns a report per selected stage.
+    pub fn run(&self, options: &RunOptions) -> Result<Vec<StageReport>, EngineError> {
+        let plans = self.plan()?;
+        let selected: Vec<usize> = match &options.target {
+            Some(target) if options.only => vec![self.registry.index_of(target)?],
+            Some(target) => self.registry.with_ancestors(target)?,
+            None => (0..plans.len()).collect(),
+        };
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(self.config.threads)
+            .build()
+            .map_err(|e| EngineError::StageFailed { stage: "-".into(), shard: "-".into(), message: format!("thread pool: {e}") })?;
+        let mut reports = Vec::new();
+        for index in selected {
+            let plan = &plans[index];
+            let stage = self.registry.stages[index].as_ref();
+            let forced = options.force && options.target.as_deref().is_none_or(|t| t == plan.name);
+            let shard_selected = |s: &ShardSpec| options.shard.is_none_or(|want| stage.kind() == StageKind::Global || *s == want);
+            let count = self.shard_count(stage);
+            let pending: Vec<ShardSpec> = ShardSpec::all(count)
+                .filter(shard_selected)
+                .filter(|s| forced || !(plan.freshness.is_fresh() || self.store.is_complete(plan.name, &plan.key, *s)))
+                .collect();
+            if options.only || options.shard.is_some() {
+                for up in plan.upstream {
+                    self.check_upstream_ready(&plans, plan.name, up, &pending)?;
+                }
+            }
+            let outcome = if pending.is_empty() {
+                tracing::info!(stage = plan.name, key = %plan.key, "fresh: nothing to do");
+                StageOutcome::Fresh
+            } else if options.dry_run {
+                StageOutcome::WouldRun(if forced { Freshness::Missing } else { plan.freshness.clone() })
+            } else {
+                let cached = count as usize - pending.len();
+                pool.install(|| self.execute(stage, plan, &plans, &pending))?;
+                StageOutcome::Ran { shards_run: pending.len(), shards_cached: cached }
+            };
+            let (rows, rejected_by_code) = self.totals(plan);
+            reports.push(StageReport { name: plan.name, key: plan.key.clone(), outcome, rows, rejected_by_code });
+        }
+        Ok(reports)
+    }
+
+    fn check_upstream_ready(&self, plans: &[StagePlan], stage: &str, upstream: &str, pending: &[ShardSpec]) -> Result<(), EngineError> {
+        let up = plans.iter().find(|p| p.name == upstream).expect("registered upstream has a plan");
+        let ready = up.freshness.is_fresh() || pending.iter().all(|s| self.store.is_complete(up.name, &up.key, *s));
+        if ready {
+            Ok(())
+        } else {
+            Err(EngineError::UpstreamNotCached { stage: stage.into(), upstream: upstream.into(), status: up.freshness.to_string() })
+        }
+    }
+
+    /// Rows and rejections over every complete shard of the plan's key.
+    fn totals(&self, plan: &StagePlan) -> (usize, BTreeMap<String, usize>) {
+        let mut rows = 0;
+        let mut by_code = BTreeMap::new();
+        let layouts = self.store.completed_layouts(plan.name, &plan.key);
+        let Some(shards) = layouts.values().max_by_key(|s| s.len()) else { return (0, by_code) };
+        for shard in shards {
+            if let Some(record) = self.store.read_record(plan.name, &plan.key, *shard) {
+                rows += record.rows;
+                for (code, n) in record.rejected_by_code {
+                    *by_code.entry(code).or_insert(0) += n;
+                }
+            }
+        }
+        (rows, by_code)
+    }
+
+    /// Stage outputs currently cached for the config: (shard layout, paths of output tables).
+    pub fn output_parts(&self, stage: &str, rejections: bool) -> Result<Vec<std::path::PathBuf>, EngineError> {
+        let plans = self.plan()?;
+        let plan = &plans[self.registry.index_of(stage)?];
+        let wanted = self.shard_count(self.registry.stages[self.registry.index_of(stage)?].as_ref());
+        let Some(count) = self.store.complete_count(stage, &plan.key, wanted) else {
+            return Err(EngineError::UpstreamNotCached { stage: "show".into(), upstream: stage.into(), status: plan.freshness.to_string() });
+        };
+        Ok(ShardSpec::all(count)
+            .map(|s| if rejections { self.store.rejections_path(stage, &plan.key, s) } else { self.store.part_path(stage, &plan.key, s) })
+            .collect())
+    }
+
+    fn execute(&self, stage: &dyn DynStage, plan: &StagePlan, plans: &[StagePlan], pending: &[ShardSpec]) -> Result<(), EngineError> {
+        let name = plan.name;
+        self.store.write_key_info(&plan.key, &plan.info)?;
+        let key_dir = self.store.key_dir(name, &plan.key);
+        write_atomic(&key_dir.join("config.yaml"), self.tree.to_yaml().as_bytes())?;
+        write_atomic(&key_dir.join("overrides.yaml"), serde_yaml::to_string(&self.overrides).unwrap_or_default().as_bytes())?;
+
+        let ctx = self.run_context(&plan.info);
+        let discovery = stage
+            .discover(&self.tree, &ctx)
+            .map_err(|e| EngineError::StageFailed { stage: name.into(), shard: "-".into(), message: format!("discovering items: {e}") })?;
+        let schema = stage.output_schema();
+        let bar = self.progress.add(ProgressBar::new(0));
+        bar.set_style(
+            ProgressStyle::with_template("{prefix:>10} [{bar:30}] {pos}/{len} identities {per_sec} ETA {eta} {msg}")
+                .unwrap_or_else(|_| ProgressStyle::default_bar())
+                .progress_chars("=> "),
+        );
+        bar.set_prefix(name);
+        tracing::info!(stage = name, key = %plan.key, shards = pending.len(), "running");
+
+        let failures: Vec<EngineError> = pending
+            .par_iter()
+            .filter_map(|&shard| {
+                if self.cancel.load(Ordering::SeqCst) {
+                    return None;
+                }
+                self.run_one_shard(stage, plan, plans, &ctx, discovery.as_ref(), &schema, shard, &bar).err()
+            })
+            .collect();
+        bar.finish_and_clear();
+        if let Some(first) = failures.into_iter().next() {
+            return Err(first);
+        }
+        if self.cancel.load(Ordering::SeqCst) {
+            return Err(EngineError::Interrupted);
+        }
+        if self.store.complete_count(name, &plan.key, self.shard_count(stage)).is_some() {
+            self.store.set_latest(name, &plan.key)?;
+        }
+        Ok(())
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn run_one_shard(
+        &self,
+        stage: &dyn DynStage,
+        plan: &StagePlan,
+        plans: &[StagePlan],
+        ctx: &RunContext,
+        discovery: Option<&crate::stage::Discovery>,
+        schema: &arrow::datatypes::SchemaRef,
+        shard: ShardSpec,
+        bar: &ProgressBar,
+    ) -> Result<(), EngineError> {
+        let started = Instant::now();
+        let name = plan.name;
+        let failed = |message: String| EngineError::StageFailed { stage: name.into(), shard: shard.to_string(), message };
+        self.store.discard_incomplete(name, &plan.key, shard)?;
+
+        let mut upstream = BTreeMap::new();
+        for up in plan.upstream {
+            let up_plan = plans.iter().find(|p| p.name == *up).expect("upstream planned");
+            upstream.insert(up.to_string(), self.read_upstream_for(up_plan, shard)?);
+        }
+        let (items, mut rejections) = match discovery {
+            Some(found) => (
+                found.items.iter().filter(|i| shard.contains(&i.identity)).cloned().collect::<Vec<_>>(),
+                found.rejections.iter().filter(|r| shard.contains(&r.identity)).cloned().collect::<Vec<_>>(),
+            ),
+            None => {
+                let first = plan.upstream.first().map(|u| upstream.get(*u).map(Vec::as_slice).unwrap_or(&[])).unwrap_or(&[]);
+                (items_of(first, &ctx.vocabulary), Vec::new())
+            }
+        };
+        let mut items = items;
+        items.sort();
+        bar.inc_length(items.len() as u64);
+
+        let shard_ctx = ShardContext { run: ctx, shard, upstream, progress: bar };
+        let output = stage.run_shard(&self.tree, &shard_ctx, &items).map_err(|e| failed(e.to_string()))?;
+        check_schema(schema, &output.table).map_err(|message| EngineError::SchemaMismatch { stage: name.into(), message })?;
+        rejections.extend(output.rejections);
+        rejections.sort();
+        rejections.dedup();
+        let table = drop_rejected_rows(&output.table, &rejections).map_err(failed)?;
+        let rejected = rejections_table(name, &rejections).map_err(failed)?;
+
+        let record = CompletionRecord {
+            format: crate::store::FORMAT_VERSION,
+            stage: name.to_string(),
+            key: plan.key.clone(),
+            shard: shard.to_string(),
+            config: plan.info.params.clone(),
+            upstream: plan.info.upstream.clone(),
+            input_files: plan.info.inputs.len(),
+            inputs_digest: crate::cache_key::cache_digest(&plan.info.inputs.iter().collect::<Vec<_>>()),
+            rows: table.num_rows(),
+            rejected: rejections.len(),
+            rejected_by_code: summarize(&rejections),
+            wall_time_s: started.elapsed().as_secs_f64(),
+            rhpipe_version: env!("CARGO_PKG_VERSION").to_string(),
+        };
+        self.store.write_shard(name, &plan.key, shard, &table, &rejected, &record)?;
+        tracing::info!(stage = name, shard = %shard, rows = record.rows, rejected = record.rejected, seconds = format!("{:.2}", record.wall_time_s), "shard done");
+        Ok(())
+    }
+
+    /// The upstream rows of the identities in `shard` (all rows for a global shard).
+    fn read_upstream_for(&self, up: &StagePlan, shard: ShardSpec) -> Result<Vec<RecordBatch>, EngineError> {
+        // Same shard count: shard i needs exactly upstream part i (same partition rule).
+        if shard.count > 1 && self.store.is_complete(up.name, &up.key, shard) {
+            return self.store.read_parts(up.name, &up.key, &[shard], false);
+        }
+        let count = self
+            .store
+            .complete_count(up.name, &up.key, shard.count)
+            .ok_or_else(|| EngineError::UpstreamNotCached { stage: "-".into(), upstream: up.name.into(), status: up.freshness.to_string() })?;
+        let all: Vec<ShardSpec> = ShardSpec::all(count).collect();
+        let batches = self.store.read_parts(up.name, &up.key, &all, false)?;
+        if shard.count == 1 {
+            return Ok(batches);
+        }
+        batches.iter().map(|b| filter_to_shard(b, shard)).collect()
+    }
+
+    /// Deletes the cache of one stage (or all).
+    pub fn clean(&self, stage: Option<&str>) -> Result<Vec<std::path::PathBuf>, EngineError> {
+        let names: Vec<&str> = match stage {
+            Some(name) => {
+                self.registry.index_of(name)?;
+                vec![name]
+            }
+            None => self.registry.names(),
+        };
+        let mut removed = Vec::new();
+        for name in names {
+            let dir = self.store.stage_dir(name);
+            if dir.exists() {
+                std::fs::remove_dir_all(&dir).map_err(|e| EngineError::io(&dir, e))?;
+                removed.push(dir);
+            }
+        }
+        Ok(removed)
+    }
+}
+
+fn string_column<'a>(batch: &'a RecordBatch, name: &str) -> Option<&'a StringArray> {
+    batch.column_by_name(name)?.as_any().downcast_ref::<StringArray>()
+}
+
+fn filter_to_shard(batch: &RecordBatch, shard: ShardSpec) -> Result<RecordBatch, EngineError> {
+    let Some(ids) = string_column(batch, IDENTITY_COLUMN) else { return Ok(batch.clone()) };
+    let mask: arrow::array::BooleanArray = (0..ids.len()).map(|i| Some(shard.contains(ids.value(i)))).collect();
+    arrow::compute::filter_record_batch(batch, &mask)
+        .map_err(|e| EngineError::StageFailed { stage: "-".into(), shard: shard.to_string(), message: e.to_string() })
+}
+
+/// The items (identity with its expressions, in vocabulary order) present in `batches`.
+fn items_of(batches: &[RecordBatch], vocabulary: &crate::context::Vocabulary) -> Vec<Item> {
+    let mut by_identity: BTreeMap<String, Vec<String>> = BTreeMap::new();
+    for batch in batches {
+        let Some(ids) = string_column(batch, IDENTITY_COLUMN) else { continue };
+        let exprs = string_column(batch, EXPRESSION_COLUMN);
+        for row in 0..batch.num_rows() {
+            let entry = by_identity.entry(ids.value(row).to_string()).or_default();
+            if let Some(e) = exprs.filter(|e| e.is_valid(row)) {
+                let expression = e.value(row).to_string();
+                if !entry.contains(&expression) {
+                    entry.push(expression);
+                }
+            }
+        }
+    }
+    by_identity
+        .into_iter()
+        .map(|(identity, mut expressions)| {
+            expressions.sort_by_key(|e| vocabulary.position(e));
+            Item { identity, expressions }
+        })
+        .collect()
+}

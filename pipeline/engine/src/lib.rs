@@ -1,0 +1,43 @@
+//! rhpipe's generic engine. It knows stages, items (identities with their expressions),
+//! config, cache keys, Parquet shards and a local executor — nothing about meshes or
+//! images, which live in the `rhpipe-stages` and `rhpipe-eval` crates.
+//!
+//! | module        | job                                                         |
+//! |---------------|-------------------------------------------------------------|
+//! | `stage`       | the [`Stage`] trait a stage implements                      |
+//! | `cache_key`   | stable hashing ([`CacheKey`]) for keys                      |
+//! | `config`      | the layered config tree (defaults, manifest, overrides)     |
+//! | `overrides`   | the Hydra override grammar                                  |
+//! | `shard`       | the identity -> shard partition rule                        |
+//! | `store`       | the on-disk cache layout and atomic Parquet writes          |
+//! | `fingerprint` | memoized SHA-256 of input files                             |
+//! | `plan`        | keys, freshness and stale causes                            |
+//! | `engine`      | running a plan on a rayon pool                              |
+//! | `rejections`  | the `rejections` table                                      |
+
+pub mod cache_key;
+pub mod config;
+pub mod context;
+pub mod engine;
+pub mod error;
+pub mod fingerprint;
+pub mod overrides;
+pub mod plan;
+pub mod registry;
+pub mod rejections;
+pub mod shard;
+pub mod stage;
+pub mod store;
+
+pub use cache_key::{cache_digest, CacheKey, KeyHasher};
+pub use config::ConfigTree;
+pub use context::{RunContext, ShardContext, Vocabulary};
+pub use engine::{Engine, RunOptions, StageOutcome, StagePlan, StageReport};
+pub use error::{ConfigError, EngineError, StageError};
+pub use plan::{Freshness, StaleCause};
+pub use registry::{EngineConfig, Registry};
+pub use shard::{shard_of, ShardSpec};
+pub use stage::{Discovery, Item, Rejection, ShardOutput, Stage, StageKind, EXPRESSION_COLUMN, IDENTITY_COLUMN};
+
+/// Re-exported so stages build tables with the same arrow version as the engine.
+pub use arrow;

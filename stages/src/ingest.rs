@@ -1,0 +1,282 @@
+//! Stage `ingest`: expression images of the release, referenced (never copied).
+//!
+//! Reads either the official WebDataset layout (`data/*.tar` with members
+//! `<key>.<expression>.jpg` and `<key>.json`, `metadata/webdataset_samples.jsonl`,
+//! `metadata/release_manifest.json`, `checksums/SHA256SUMS`) or a plain folder tree
+//! `<root>/<identity>/<expression>.{jpg,png}`. Tar members are read by offset, streaming;
+//! nothing is unpacked to disk.
+//!
+//! Output schema (one row per identity x expression, vocabulary order):
+//!
+//! | column   | type        | meaning                                                    |
+//! |----------|-------------|------------------------------------------------------------|
+//! | identity | utf8        | identity name (the per-sample JSON's `identity`, or the folder) |
+//! | expression | utf8      | vocabulary expression                                      |
+//! | source   | utf8        | the tar shard, or the image file                           |
+//! | member   | utf8, null  | tar member name (null for the folder layout)               |
+//! | offset   | uint64      | byte offset of the image inside `source` (0 for files)     |
+//! | length   | uint64      | image size in bytes                                        |
+//! | sha256   | utf8        | SHA-256 of the image bytes                                 |
+//! | format   | utf8        | `jpeg` or `png`, from the bytes (not the file name)        |
+//! | width, height | uint32, null | pixels (null when `ingest.decode=false`)             |
+//! | channels | uint8, null | colour channels of the decoded image                       |
+
+use crate::release::{self, ReleaseIndex};
+use rhpipe_engine::arrow::array::{ArrayRef, StringArray, UInt32Array, UInt64Array, UInt8Array};
+use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rhpipe_engine::arrow::record_batch::RecordBatch;
+use rhpipe_engine::{Discovery, Item, Rejection, RunContext, ShardContext, ShardOutput, Stage, StageError};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::io::{Read, Seek, SeekFrom};
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+
+/// `ingest:` config section.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IngestConfig {
+    /// Dataset root: a WebDataset release folder (holding `data/*.tar`) or a folder tree
+    /// `<root>/<identity>/<expression>.<ext>`. Relative to the working directory.
+    pub root: PathBuf,
+    /// `webdataset`, `folder`, or `auto` (webdataset when `<root>/data` holds `.tar` files).
+    pub layout: Layout,
+    /// Check each tar against `checksums/SHA256SUMS` (and `release_manifest.json`) when
+    /// present; a mismatch rejects every identity of that tar.
+    pub verify_checksums: bool,
+    /// Decode every image: proves it is valid and records width/height/channels. Off, only
+    /// the bytes are hashed and the format sniffed from the header.
+    pub decode: bool,
+    /// Image file extensions of the folder layout.
+    pub extensions: Vec<String>,
+}
+
+impl Default for IngestConfig {
+    fn default() -> Self {
+        IngestConfig {
+            root: PathBuf::from("data"),
+            layout: Layout::Auto,
+            verify_checksums: true,
+            decode: true,
+            extensions: vec!["jpg".into(), "jpeg".into(), "png".into()],
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Layout {
+    Auto,
+    Webdataset,
+    Folder,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum IngestError {
+    #[error("dataset root {0} does not exist (set ingest.root=...)")]
+    MissingRoot(PathBuf),
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("cannot build the output table: {0}")]
+    Table(String),
+}
+
+/// Where one expression image is.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ImageRef {
+    pub expression: String,
+    pub source: PathBuf,
+    pub member: Option<String>,
+    pub offset: u64,
+    pub length: u64,
+}
+
+#[derive(Default)]
+pub struct Ingest {
+    /// The layout is scanned once per process (in `discover`) and reused by every shard.
+    index: Mutex<Option<(IngestConfig, Arc<ReleaseIndex>)>>,
+}
+
+impl Ingest {
+    fn index(&self, ctx: &RunContext, config: &IngestConfig) -> Result<Arc<ReleaseIndex>, StageError> {
+        let mut cached = self.index.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some((cfg, index)) = cached.as_ref() {
+            if cfg == config {
+                return Ok(index.clone());
+            }
+        }
+        if !config.root.exists() {
+            return Err(IngestError::MissingRoot(config.root.clone()).into());
+        }
+        let index = Arc::new(match resolve_layout(config) {
+            Layout::Folder => release::scan_folder(&config.root, &config.extensions, &ctx.vocabulary)?,
+            _ => release::scan_release(&config.root, config.verify_checksums, &ctx.vocabulary, |p| ctx.input_sha256(p).map(str::to_string))?,
+        });
+        *cached = Some((config.clone(), index.clone()));
+        Ok(index)
+    }
+}
+
+fn resolve_layout(config: &IngestConfig) -> Layout {
+    match config.layout {
+        Layout::Auto if release::tar_shards(&config.root).is_ok_and(|t| !t.is_empty()) => Layout::Webdataset,
+        Layout::Auto => Layout::Folder,
+        other => other,
+    }
+}
+
+pub fn output_schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        Field::new("identity", DataType::Utf8, false),
+        Field::new("expression", DataType::Utf8, false),
+        Field::new("source", DataType::Utf8, false),
+        Field::new("member", DataType::Utf8, true),
+        Field::new("offset", DataType::UInt64, false),
+        Field::new("length", DataType::UInt64, false),
+        Field::new("sha256", DataType::Utf8, false),
+        Field::new("format", DataType::Utf8, false),
+        Field::new("width", DataType::UInt32, true),
+        Field::new("height", DataType::UInt32, true),
+        Field::new("channels", DataType::UInt8, true),
+    ]))
+}
+
+impl Stage for Ingest {
+    type Config = IngestConfig;
+    const NAME: &'static str = "ingest";
+    const CODE_VERSION: u32 = 1;
+    const UPSTREAM: &'static [&'static str] = &[];
+    const GLOBAL_PARAMS: &'static [&'static str] = &["vocabulary"];
+
+    fn output_schema(&self) -> SchemaRef {
+        output_schema()
+    }
+
+    fn input_files(&self, _ctx: &RunContext, config: &IngestConfig) -> Result<Vec<PathBuf>, StageError> {
+        if !config.root.exists() {
+            return Err(IngestError::MissingRoot(config.root.clone()).into());
+        }
+        Ok(match resolve_layout(config) {
+            Layout::Folder => release::folder_images(&config.root, &config.extensions),
+            _ => release::release_files(&config.root)?,
+        })
+    }
+
+    fn discover(&self, ctx: &RunContext, config: &IngestConfig) -> Result<Option<Discovery>, StageError> {
+        let index = self.index(ctx, config)?;
+        let items = index.images.iter().map(|(identity, refs)| Item {
+            identity: identity.clone(),
+            expressions: refs.iter().map(|r| r.expression.clone()).collect(),
+        });
+        Ok(Some(Discovery { items: items.collect(), rejections: index.rejections.clone() }))
+    }
+
+    fn run_shard(&self, ctx: &ShardContext, config: &IngestConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
+        let index = self.index(ctx.run, config)?;
+        let per_identity: Vec<(Vec<Row>, Vec<Rejection>)> = items
+            .par_iter()
+            .map(|item| {
+                let refs = index.images.get(&item.identity).map(Vec::as_slice).unwrap_or(&[]);
+                let result = ingest_identity(&item.identity, refs, config.decode);
+                ctx.tick(1);
+                result
+            })
+            .collect();
+        let mut rows = Vec::new();
+        let mut rejections = Vec::new();
+        for (r, j) in per_identity {
+            rows.extend(r);
+            rejections.extend(j);
+        }
+        Ok(ShardOutput { table: rows_table(&rows)?, rejections })
+    }
+}
+
+struct Row {
+    identity: String,
+    image: ImageRef,
+    sha256: String,
+    format: &'static str,
+    size: Option<(u32, u32, u8)>,
+}
+
+fn ingest_identity(identity: &str, refs: &[ImageRef], decode: bool) -> (Vec<Row>, Vec<Rejection>) {
+    let mut rows = Vec::new();
+    let mut rejections = Vec::new();
+    for image in refs {
+        let where_ = describe(image);
+        let reject = |code: &str, what: String| {
+            Rejection::expression(identity, &image.expression, code, format!("{where_}: identity {identity}, expression {}: {what}", image.expression))
+                .with_source(where_.clone())
+                .whole_identity()
+        };
+        let bytes = match read_image_bytes(image) {
+            Ok(bytes) => bytes,
+            Err(e) => {
+                rejections.push(reject("unreadable_image", e.to_string()));
+                continue;
+            }
+        };
+        let format = match image::guess_format(&bytes) {
+            Ok(image::ImageFormat::Jpeg) => "jpeg",
+            Ok(image::ImageFormat::Png) => "png",
+            Ok(other) => {
+                rejections.push(reject("unsupported_image", format!("{other:?} images are not supported (JPEG or PNG)")));
+                continue;
+            }
+            Err(_) => {
+                rejections.push(reject("corrupt_image", "not a JPEG or PNG file (unrecognised header)".to_string()));
+                continue;
+            }
+        };
+        let size = if decode {
+            match image::load_from_memory(&bytes) {
+                Ok(img) => Some((img.width(), img.height(), img.color().channel_count())),
+                Err(e) => {
+                    rejections.push(reject("corrupt_image", format!("cannot decode: {e}")));
+                    continue;
+                }
+            }
+        } else {
+            None
+        };
+        rows.push(Row { identity: identity.to_string(), image: image.clone(), sha256: hex::encode(Sha256::digest(&bytes)), format, size });
+    }
+    (rows, rejections)
+}
+
+/// `shard.tar!member`, or the file path.
+pub fn describe(image: &ImageRef) -> String {
+    match &image.member {
+        Some(member) => format!("{}!{member}", image.source.display()),
+        None => image.source.display().to_string(),
+    }
+}
+
+fn read_image_bytes(image: &ImageRef) -> std::io::Result<Vec<u8>> {
+    let mut file = std::fs::File::open(&image.source)?;
+    file.seek(SeekFrom::Start(image.offset))?;
+    let mut bytes = vec![0u8; usize::try_from(image.length).map_err(std::io::Error::other)?];
+    file.read_exact(&mut bytes).map_err(|e| std::io::Error::new(e.kind(), format!("{e} (the tar is truncated)")))?;
+    Ok(bytes)
+}
+
+fn rows_table(rows: &[Row]) -> Result<RecordBatch, IngestError> {
+    let text = |f: &dyn Fn(&Row) -> Option<String>| -> ArrayRef { Arc::new(rows.iter().map(f).collect::<StringArray>()) };
+    let source = |p: &Path| p.display().to_string();
+    let columns: Vec<ArrayRef> = vec![
+        text(&|r| Some(r.identity.clone())),
+        text(&|r| Some(r.image.expression.clone())),
+        text(&|r| Some(source(&r.image.source))),
+        text(&|r| r.image.member.clone()),
+        Arc::new(rows.iter().map(|r| r.image.offset).collect::<UInt64Array>()),
+        Arc::new(rows.iter().map(|r| r.image.length).collect::<UInt64Array>()),
+        text(&|r| Some(r.sha256.clone())),
+        text(&|r| Some(r.format.to_string())),
+        Arc::new(rows.iter().map(|r| r.size.map(|s| s.0)).collect::<UInt32Array>()),
+        Arc::new(rows.iter().map(|r| r.size.map(|s| s.1)).collect::<UInt32Array>()),
+        Arc::new(rows.iter().map(|r| r.size.map(|s| s.2)).collect::<UInt8Array>()),
+    ];
+    RecordBatch::try_new(output_schema(), columns).map_err(|e| IngestError::Table(e.to_string()))
+}

@@ -1,0 +1,19 @@
+//! The stages of the RegHead DAG, one file each, in DAG order.
+//!
+//! | stage    | file        | reads                 | writes                              |
+//! |----------|-------------|-----------------------|-------------------------------------|
+//! | `ingest` | `ingest.rs` | the release (tar/folder) | one row per identity x expression |
+//!
+//! `release.rs` knows the release's on-disk layouts (WebDataset shards, folders).
+
+pub mod ingest;
+pub mod release;
+
+use rhpipe_engine::Registry;
+
+/// Every stage, in dependency order.
+pub fn registry() -> Registry {
+    let mut registry = Registry::new();
+    registry.register(ingest::Ingest::default());
+    registry
+}
