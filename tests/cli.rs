@@ -1,1 +1,161 @@
+//! The `rhpipe` command line end to end on the committed samples: caching, stale causes,
+//! resume, determinism, errors.
 
+mod support;
+
+use support::*;
+use std::path::Path;
+
+const MANIFEST: &str = "manifest=manifests/reghead-samples.yaml";
+
+fn cache_arg(dir: &Path) -> String {
+    format!("cache={}", dir.join("cache").display())
+}
+
+#[test]
+fn second_run_does_no_work_and_a_param_change_reruns_with_a_cause() {
+    let work = tempfile::tempdir().unwrap();
+    let cache = cache_arg(work.path());
+    let first = rhpipe_ok(&["run", MANIFEST, "stage=ingest", &cache]);
+    assert!(first.contains("ran 2 shard(s), 0 cached") && first.contains("170 rows"), "{first}");
+    let second = rhpipe_ok(&["run", MANIFEST, "stage=ingest", &cache]);
+    assert!(second.contains("fresh: nothing to do"), "{second}");
+
+    let dag = rhpipe_ok(&["dag", MANIFEST, &cache]);
+    assert!(dag.lines().any(|l| l.starts_with("ingest") && l.ends_with("fresh")), "{dag}");
+    let dag = rhpipe_ok(&["dag", MANIFEST, &cache, "ingest.decode=false"]);
+    assert!(dag.contains("stale (params: ingest.decode (true -> false))"), "{dag}");
+    let dry = rhpipe_ok(&["run", MANIFEST, &cache, "ingest.decode=false", "dry_run=true"]);
+    assert!(dry.contains("would run (stale (params: ingest.decode"), "{dry}");
+    let third = rhpipe_ok(&["run", MANIFEST, "stage=ingest", &cache, "ingest.decode=false"]);
+    assert!(third.contains("ran 2 shard(s)"), "{third}");
+    // The vocabulary is a declared global param of ingest.
+    let dag = rhpipe_ok(&["dag", MANIFEST, &cache, "vocabulary.neutral=frown"]);
+    assert!(dag.contains("vocabulary.neutral (\"open_m_open_e\" -> \"frown\")"), "{dag}");
+    // Both configs stay cached side by side (content-addressed).
+    let back = rhpipe_ok(&["run", MANIFEST, "stage=ingest", &cache]);
+    assert!(back.contains("fresh: nothing to do"), "{back}");
+}
+
+#[test]
+fn input_change_is_reported_as_the_cause() {
+    let work = tempfile::tempdir().unwrap();
+    let root = work.path().join("release");
+    write_release(&root, &two_tars());
+    let cache = cache_arg(work.path());
+    let root_arg = format!("ingest.root={}", root.display());
+    rhpipe_ok(&["run", MANIFEST, &cache, &root_arg]);
+    let listing = root.join("metadata/webdataset_samples.jsonl");
+    let text = std::fs::read_to_string(&listing).unwrap();
+    std::fs::write(&listing, format!("{text}\n")).unwrap();
+    let dag = rhpipe_ok(&["dag", MANIFEST, &cache, &root_arg]);
+    assert!(dag.contains("stale (input: changed") && dag.contains("webdataset_samples.jsonl"), "{dag}");
+}
+
+#[test]
+fn a_killed_shard_is_redone_and_completed_shards_are_kept() {
+    let work = tempfile::tempdir().unwrap();
+    let cache = cache_arg(work.path());
+    let only_first = rhpipe_ok(&["run", MANIFEST, "stage=ingest", "only=true", "shard=0/2", &cache]);
+    assert!(only_first.contains("ran 1 shard(s), 1 cached"), "{only_first}");
+    let dag = rhpipe_ok(&["dag", MANIFEST, &cache]);
+    assert!(dag.contains("partial (1/2 shards)"), "{dag}");
+
+    let key = dag.lines().find(|l| l.starts_with("ingest")).unwrap().split_whitespace().nth(2).unwrap().to_string();
+    let key_dir = work.path().join("cache/ingest-v1").join(&key);
+    let record0 = std::fs::read(key_dir.join("part-0-of-2.done.json")).unwrap();
+    let part0 = std::fs::read(key_dir.join("part-0-of-2.parquet")).unwrap();
+    // A run killed while writing shard 1: a temp file and a table, but no completion record.
+    std::fs::write(key_dir.join(".tmp-part-1-of-2.parquet.4242"), b"half a parquet").unwrap();
+    std::fs::write(key_dir.join("part-1-of-2.parquet"), b"torn").unwrap();
+
+    let resumed = rhpipe_ok(&["run", MANIFEST, "stage=ingest", &cache]);
+    assert!(resumed.contains("ran 1 shard(s), 1 cached") && resumed.contains("170 rows"), "{resumed}");
+    assert_eq!(std::fs::read(key_dir.join("part-0-of-2.done.json")).unwrap(), record0, "completed shard untouched");
+    assert_eq!(std::fs::read(key_dir.join("part-0-of-2.parquet")).unwrap(), part0);
+    assert!(!key_dir.join(".tmp-part-1-of-2.parquet.4242").exists(), "leftover temp file removed");
+    assert_eq!(ingested_identities(&work.path().join("cache")).len(), 17);
+    assert!(key_dir.join("config.yaml").is_file() && key_dir.join("overrides.yaml").is_file());
+    let record: serde_json::Value = serde_json::from_slice(&std::fs::read(key_dir.join("part-1-of-2.done.json")).unwrap()).unwrap();
+    for field in ["config", "upstream", "inputs_digest", "rows", "rejected", "wall_time_s", "rhpipe_version"] {
+        assert!(record.get(field).is_some(), "record lacks {field}: {record}");
+    }
+}
+
+#[test]
+fn outputs_are_bit_identical_whatever_the_thread_count() {
+    let work = tempfile::tempdir().unwrap();
+    let a = work.path().join("a");
+    let b = work.path().join("b");
+    rhpipe_ok(&["run", MANIFEST, &cache_arg(&a), "threads=1"]);
+    rhpipe_ok(&["run", MANIFEST, &cache_arg(&b), "threads=2"]);
+    let files = |root: &Path| -> Vec<(String, Vec<u8>)> {
+        let mut out: Vec<(String, Vec<u8>)> = walkdir::WalkDir::new(root.join("cache"))
+            .into_iter()
+            .flatten()
+            .filter(|e| e.path().extension().is_some_and(|x| x == "parquet"))
+            .map(|e| (e.path().strip_prefix(root).unwrap().display().to_string(), std::fs::read(e.path()).unwrap()))
+            .collect();
+        out.sort();
+        out
+    };
+    let (fa, fb) = (files(&a), files(&b));
+    assert_eq!(fa.len(), 4);
+    assert_eq!(fa, fb);
+}
+
+#[test]
+fn a_misspelt_key_gets_a_suggestion_and_the_corrected_command() {
+    let out = rhpipe(&["run", MANIFEST, "stage=ingest", "ingest.decod=false"]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = stderr(&out);
+    assert!(err.contains("unknown config key `ingest.decod`") && err.contains("did you mean `ingest.decode`?"), "{err}");
+    assert!(err.contains("hint: rhpipe run manifest=manifests/reghead-samples.yaml stage=ingest ingest.decode=false"), "{err}");
+
+    let out = rhpipe(&["run", MANIFEST, "stage=ingst"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("did you mean `ingest`"), "{}", stderr(&out));
+    let out = rhpipe(&["run", MANIFEST, "shards=many"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("shards"), "{}", stderr(&out));
+    let out = rhpipe(&["run", MANIFEST, "ingest.root=a,b"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("sweep"), "{}", stderr(&out));
+}
+
+#[test]
+fn strict_fails_on_rejections_default_finishes() {
+    let work = tempfile::tempdir().unwrap();
+    let root = work.path().join("release");
+    let mut groups = two_tars();
+    groups[0][0].members.retain(|(m, _)| !m.ends_with(".frown.jpg"));
+    resync_json(&mut groups[0][0]);
+    write_release(&root, &groups);
+    let root_arg = format!("ingest.root={}", root.display());
+    let cache = cache_arg(work.path());
+    let out = rhpipe(&["run", MANIFEST, &cache, &root_arg]);
+    assert!(out.status.success());
+    let text = stdout(&out);
+    assert!(text.contains("rejections by reason:") && text.contains("missing_expression") && text.contains("160 rows"), "{text}");
+    let strict = rhpipe(&["run", MANIFEST, &cache, &root_arg, "strict=true"]);
+    assert_eq!(strict.status.code(), Some(3));
+    let shown = rhpipe_ok(&["show", MANIFEST, &cache, &root_arg, "stage=ingest", "table=rejections"]);
+    assert!(shown.contains("missing_expression") && shown.contains("1 rows"), "{shown}");
+}
+
+#[test]
+fn show_status_and_clean() {
+    let work = tempfile::tempdir().unwrap();
+    let cache = cache_arg(work.path());
+    let out = rhpipe(&["show", MANIFEST, &cache, "stage=ingest"]);
+    assert!(!out.status.success() && stderr(&out).contains("missing"), "{}", stderr(&out));
+    rhpipe_ok(&["run", MANIFEST, &cache]);
+    let shown = rhpipe_ok(&["show", MANIFEST, &cache, "stage=ingest", "limit=5"]);
+    assert!(shown.contains("170 rows") && shown.contains("sha256") && shown.contains("id0"), "{shown}");
+    let status = rhpipe_ok(&["status", MANIFEST, &cache]);
+    assert!(status.contains("2/2 shards") && status.contains("170 rows") && status.contains("done"), "{status}");
+    let cleaned = rhpipe_ok(&["clean", MANIFEST, &cache, "stage=ingest"]);
+    assert!(cleaned.contains("removed"), "{cleaned}");
+    let dag = rhpipe_ok(&["dag", MANIFEST, &cache]);
+    assert!(dag.contains("missing"), "{dag}");
+}

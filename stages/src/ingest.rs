@@ -230,6 +230,10 @@ fn ingest_identity(identity: &str, refs: &[ImageRef], decode: bool) -> (Vec<Row>
                 continue;
             }
         };
+        if format == "jpeg" && !jpeg_is_complete(&bytes) {
+            rejections.push(reject("corrupt_image", "JPEG data ends before its end-of-image marker (truncated file)".to_string()));
+            continue;
+        }
         let size = if decode {
             match image::load_from_memory(&bytes) {
                 Ok(img) => Some((img.width(), img.height(), img.color().channel_count())),
@@ -244,6 +248,15 @@ fn ingest_identity(identity: &str, refs: &[ImageRef], decode: bool) -> (Vec<Row>
         rows.push(Row { identity: identity.to_string(), image: image.clone(), sha256: hex::encode(Sha256::digest(&bytes)), format, size });
     }
     (rows, rejections)
+}
+
+/// Decoders fill a truncated JPEG with grey and report success, so completeness is checked
+/// on the markers: after the last start-of-scan (`FF DA`) there must be an end-of-image
+/// (`FF D9`). Inside entropy-coded data `FF` is always followed by `00` or a restart
+/// marker, so `FF D9` there can only be the real end.
+fn jpeg_is_complete(bytes: &[u8]) -> bool {
+    let Some(last_scan) = bytes.windows(2).rposition(|w| w == [0xFF, 0xDA]) else { return false };
+    bytes[last_scan..].windows(2).any(|w| w == [0xFF, 0xD9])
 }
 
 /// `shard.tar!member`, or the file path.

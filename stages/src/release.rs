@@ -301,16 +301,14 @@ pub fn scan_release(
                 ).with_source(&shown));
                 continue;
             }
-            // The last sample of a shard whose scan stopped on an error may be cut short.
-            if scan_error.is_some() && position + 1 == sample_count {
-                let error = scan_error.as_deref().unwrap_or_default();
-                index.rejections.push(
-                    Rejection::identity(&identity_hint, "truncated_tar", format!("{shown}: identity {identity_hint} (sample {}): {error}", sample.key))
-                        .with_source(&shown),
-                );
-                continue;
+            let (identity, images, mut rejections) =
+                check_sample(&tar, &shard_name, &sample, samples_rows.get(&sample.key), !samples_rows.is_empty(), vocabulary);
+            // The last sample before a scan error may be cut short: if it is incomplete, the
+            // break in the tar is the reason, not the member that happens to be missing.
+            if let Some(error) = scan_error.as_deref().filter(|_| position + 1 == sample_count && !rejections.is_empty()) {
+                rejections = vec![Rejection::identity(&identity, "truncated_tar", format!("{shown}: identity {identity} (sample {}): {error}", sample.key))
+                    .with_source(&shown)];
             }
-            let (identity, images, rejections) = check_sample(&tar, &shard_name, &sample, samples_rows.get(&sample.key), !samples_rows.is_empty(), vocabulary);
             if let Some(first_key) = seen_identities.get(&identity) {
                 index.rejections.push(Rejection::identity(
                     &identity,

@@ -251,6 +251,8 @@ fn show(engine: &Engine, control: &Control) -> anyhow::Result<()> {
     unsafe {
         std::env::set_var("POLARS_FMT_MAX_ROWS", limit.to_string());
         std::env::set_var("POLARS_FMT_STR_LEN", "60");
+        std::env::set_var("POLARS_FMT_MAX_COLS", "64");
+        std::env::set_var("POLARS_TABLE_WIDTH", "400");
     }
     println!("{}", frame.head(Some(limit)));
     println!("{} rows in {} part file(s) under {}", frame.height(), parts.len(), parts.first().and_then(|p| p.parent()).map(|p| p.display().to_string()).unwrap_or_default());

@@ -123,17 +123,8 @@ impl ConfigTree {
     /// unknown keys and wrong types; the error names the section.
     pub fn section<T: DeserializeOwned>(&self, name: &str) -> Result<T, ConfigError> {
         let value = self.get(&[name.to_string()]).cloned().unwrap_or(Value::Null);
-        typed(name, value)
+        serde_yaml::from_value(value).map_err(|e| ConfigError::Invalid { section: name.to_string(), message: e.to_string() })
     }
-
-    /// The root deserialized into a typed struct (which should ignore stage sections).
-    pub fn typed_root<T: DeserializeOwned>(&self) -> Result<T, ConfigError> {
-        typed("<top level>", self.root.clone())
-    }
-}
-
-fn typed<T: DeserializeOwned>(section: &str, value: Value) -> Result<T, ConfigError> {
-    serde_yaml::from_value(value).map_err(|e| ConfigError::Invalid { section: section.to_string(), message: e.to_string() })
 }
 
 fn inline_yaml(value: &Value) -> String {

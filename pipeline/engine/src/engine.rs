@@ -79,7 +79,12 @@ pub struct Engine {
 impl Engine {
     /// Validates the whole config (top level and every stage section) before anything runs.
     pub fn new(registry: Registry, tree: ConfigTree, overrides: Vec<String>) -> Result<Self, EngineError> {
-        let config: EngineConfig = tree.typed_root()?;
+        let config = EngineConfig {
+            cache: tree.section("cache")?,
+            shards: tree.section("shards")?,
+            threads: tree.section("threads")?,
+            vocabulary: tree.section("vocabulary")?,
+        };
         config.vocabulary.validate().map_err(|message| ConfigError::Invalid { section: "vocabulary".into(), message })?;
         if config.shards == 0 {
             return Err(ConfigError::Invalid { section: "shards".into(), message: "must be at least 1".into() }.into());
