@@ -159,3 +159,22 @@ fn show_status_and_clean() {
     let dag = rhpipe_ok(&["dag", MANIFEST, &cache]);
     assert!(dag.contains("missing"), "{dag}");
 }
+
+#[test]
+fn outputs_open_in_pyarrow_polars_and_duckdb_unchanged() {
+    let python = std::env::var("RHPIPE_PYTHON").map(std::path::PathBuf::from).unwrap_or_else(|_| repo_root().join(".venv/bin/python"));
+    assert!(python.exists(), "{} not found: run `bash scripts/setup.sh` (or set RHPIPE_PYTHON) for the interoperability test", python.display());
+    let work = tempfile::tempdir().unwrap();
+    let cache = cache_arg(work.path());
+    rhpipe_ok(&["run", MANIFEST, &cache]);
+    let stage_dir = work.path().join("cache/ingest-v1");
+    let key = std::fs::read_to_string(stage_dir.join("LATEST")).unwrap();
+    let out = std::process::Command::new(python)
+        .arg(repo_root().join("tests/python/check_outputs.py"))
+        .arg(stage_dir.join(key.trim()))
+        .arg("170")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}\n{}", stdout(&out), stderr(&out));
+    assert!(stdout(&out).trim_end().ends_with("ok"));
+}

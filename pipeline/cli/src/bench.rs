@@ -1,7 +1,7 @@
 //! `rhpipe bench ingest`: ingestion throughput on the real sample images, repeated into a
 //! release of at least `images=N` images (default 2,000), with JPEG decoding on and off,
 //! through the whole engine (scan, hash, decode, Parquet write). With `python=true` (the
-//! default when `python3` with Pillow is on PATH) it also times `bench/ingest_reference.py`,
+//! default; the Python of `.venv`, which `scripts/setup.sh` fills) it also times `bench/ingest_reference.py`,
 //! the tarfile + hashlib + Pillow loop people write instead.
 
 use anyhow::{bail, Context};
@@ -121,7 +121,9 @@ fn time_python(release: &Path, decode: bool) -> anyhow::Result<f64> {
     if !script.is_file() {
         bail!("{} not found (run from the repository root)", script.display());
     }
-    let output = std::process::Command::new("python3")
+    // The project's venv (scripts/setup.sh installs Pillow there), else `python3`.
+    let python = std::env::var("RHPIPE_PYTHON").ok().or_else(|| Path::new(".venv/bin/python").is_file().then(|| ".venv/bin/python".to_string()));
+    let output = std::process::Command::new(python.as_deref().unwrap_or("python3"))
         .arg(script)
         .arg(release.join("data/bench-000000.tar"))
         .arg(if decode { "--decode" } else { "--no-decode" })

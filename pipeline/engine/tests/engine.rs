@@ -1,0 +1,265 @@
+//! The engine on a toy three-stage DAG (source -> double -> total): upstream resolution,
+//! accepted-only downstream items, global stages, stale causes through the DAG, `only`,
+//! shard selectors and determinism across shard counts.
+
+use rhpipe_engine::arrow::array::{Array, ArrayRef, StringArray, UInt64Array};
+use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rhpipe_engine::arrow::record_batch::RecordBatch;
+use rhpipe_engine::*;
+use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+
+fn schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        Field::new("identity", DataType::Utf8, false),
+        Field::new("expression", DataType::Utf8, false),
+        Field::new("value", DataType::UInt64, false),
+    ]))
+}
+
+fn table(rows: &[(String, String, u64)]) -> RecordBatch {
+    let ids: ArrayRef = Arc::new(rows.iter().map(|r| Some(r.0.as_str())).collect::<StringArray>());
+    let exprs: ArrayRef = Arc::new(rows.iter().map(|r| Some(r.1.as_str())).collect::<StringArray>());
+    let values: ArrayRef = Arc::new(rows.iter().map(|r| r.2).collect::<UInt64Array>());
+    RecordBatch::try_new(schema(), vec![ids, exprs, values]).unwrap()
+}
+
+fn rows_of(batches: &[RecordBatch]) -> Vec<(String, String, u64)> {
+    let mut rows = Vec::new();
+    for b in batches {
+        let ids = b.column(0).as_any().downcast_ref::<StringArray>().unwrap();
+        let exprs = b.column(1).as_any().downcast_ref::<StringArray>().unwrap();
+        let values = b.column(2).as_any().downcast_ref::<UInt64Array>().unwrap();
+        rows.extend((0..b.num_rows()).map(|i| (ids.value(i).to_string(), exprs.value(i).to_string(), values.value(i))));
+    }
+    rows
+}
+
+#[derive(Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+struct SourceConfig {
+    identities: u32,
+    /// Identities to reject at discovery.
+    reject: Vec<String>,
+    salt: u64,
+}
+
+struct Source;
+impl Stage for Source {
+    type Config = SourceConfig;
+    const NAME: &'static str = "source";
+    const CODE_VERSION: u32 = 1;
+    const UPSTREAM: &'static [&'static str] = &[];
+    const GLOBAL_PARAMS: &'static [&'static str] = &["vocabulary"];
+    fn output_schema(&self) -> SchemaRef {
+        schema()
+    }
+    fn discover(&self, ctx: &RunContext, config: &SourceConfig) -> Result<Option<Discovery>, StageError> {
+        let mut found = Discovery::default();
+        for n in 0..config.identities {
+            let identity = format!("id{n:03}");
+            if config.reject.contains(&identity) {
+                found.rejections.push(Rejection::identity(&identity, "planted", format!("{identity} rejected on purpose")));
+            } else {
+                found.items.push(Item { identity, expressions: ctx.vocabulary.expressions.clone() });
+            }
+        }
+        Ok(Some(found))
+    }
+    fn run_shard(&self, ctx: &ShardContext, config: &SourceConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
+        let mut rows = Vec::new();
+        for item in items {
+            for (k, e) in item.expressions.iter().enumerate() {
+                let n: u64 = item.identity[2..].parse().unwrap_or(0);
+                rows.push((item.identity.clone(), e.clone(), n * 10 + k as u64 + config.salt));
+            }
+            ctx.tick(1);
+        }
+        Ok(ShardOutput { table: table(&rows), rejections: Vec::new() })
+    }
+}
+
+#[derive(Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+struct DoubleConfig {
+    /// `identity/expression` to reject.
+    reject: Vec<String>,
+}
+
+struct Double;
+impl Stage for Double {
+    type Config = DoubleConfig;
+    const NAME: &'static str = "double";
+    const CODE_VERSION: u32 = 1;
+    const UPSTREAM: &'static [&'static str] = &["source"];
+    fn output_schema(&self) -> SchemaRef {
+        schema()
+    }
+    fn run_shard(&self, ctx: &ShardContext, config: &DoubleConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
+        let upstream = rows_of(ctx.upstream("source"));
+        let identities: Vec<&str> = items.iter().map(|i| i.identity.as_str()).collect();
+        let mut rows = Vec::new();
+        let mut rejections = Vec::new();
+        for (identity, expression, value) in upstream {
+            assert!(identities.contains(&identity.as_str()), "upstream rows are this shard's items");
+            assert!(ctx.shard.contains(&identity));
+            if config.reject.contains(&format!("{identity}/{expression}")) {
+                rejections.push(Rejection::expression(&identity, &expression, "planted", "on purpose"));
+            }
+            rows.push((identity, expression, value * 2));
+        }
+        Ok(ShardOutput { table: table(&rows), rejections })
+    }
+}
+
+struct Total;
+impl Stage for Total {
+    type Config = DoubleConfig;
+    const NAME: &'static str = "total";
+    const CODE_VERSION: u32 = 1;
+    const UPSTREAM: &'static [&'static str] = &["double"];
+    const KIND: StageKind = StageKind::Global;
+    fn output_schema(&self) -> SchemaRef {
+        schema()
+    }
+    fn run_shard(&self, ctx: &ShardContext, _config: &DoubleConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
+        let mut rows = rows_of(ctx.upstream("double"));
+        rows.sort();
+        let sum: u64 = rows.iter().map(|r| r.2).sum();
+        let count = rows.len() as u64;
+        Ok(ShardOutput {
+            table: table(&[("all".into(), format!("{} identities", items.len()), sum), ("all".into(), "rows".into(), count)]),
+            rejections: Vec::new(),
+        })
+    }
+}
+
+fn engine(cache: &std::path::Path, overrides: &[&str]) -> Engine {
+    let mut registry = Registry::new();
+    registry.register(Source).register(Double).register(Total);
+    let mut tree = ConfigTree::new(registry.default_config());
+    let base: serde_yaml::Value = serde_yaml::from_str(&format!(
+        "{{cache: '{}', shards: 3, vocabulary: {{expressions: [a, b, c], neutral: a}}, source: {{identities: 20, reject: [id004]}}, double: {{reject: [id007/b]}}}}",
+        cache.display()
+    ))
+    .unwrap();
+    tree.merge(&base, "test").unwrap();
+    for text in overrides {
+        tree.apply(&overrides::parse_override(text).unwrap()).unwrap();
+    }
+    Engine::new(registry, tree, overrides.iter().map(|s| s.to_string()).collect()).unwrap()
+}
+
+fn output(engine: &Engine, stage: &str) -> Vec<(String, String, u64)> {
+    let parts = engine.output_parts(stage, false).unwrap();
+    let mut rows: Vec<_> = parts.iter().flat_map(|p| rows_of(&store::read_parquet(p).unwrap())).collect();
+    rows.sort();
+    rows
+}
+
+fn freshness(engine: &Engine) -> Vec<(String, Freshness)> {
+    engine.plan().unwrap().into_iter().map(|p| (p.name.to_string(), p.freshness)).collect()
+}
+
+#[test]
+fn downstream_sees_accepted_items_and_global_stage_reads_everything() {
+    let dir = tempfile::tempdir().unwrap();
+    let e = engine(dir.path(), &[]);
+    let reports = e.run(&RunOptions::default()).unwrap();
+    assert_eq!(reports.len(), 3);
+    let source = output(&e, "source");
+    assert_eq!(source.len(), 19 * 3, "id004 rejected at discovery");
+    let double = output(&e, "double");
+    assert_eq!(double.len(), 19 * 3 - 1, "id007/b rejected, id007's other rows kept");
+    assert!(!double.iter().any(|r| r.0 == "id007" && r.1 == "b"));
+    let total = output(&e, "total");
+    let expected_sum: u64 = double.iter().map(|r| r.2).sum();
+    assert_eq!(total, vec![("all".into(), "19 identities".into(), expected_sum), ("all".into(), "rows".into(), 56)]);
+    assert_eq!(e.output_parts("total", false).unwrap().len(), 1);
+    assert_eq!(reports[1].rejected_by_code.get("planted"), Some(&1));
+}
+
+#[test]
+fn a_param_change_upstream_makes_everything_below_stale_with_the_cause() {
+    let dir = tempfile::tempdir().unwrap();
+    engine(dir.path(), &[]).run(&RunOptions::default()).unwrap();
+    let changed = engine(dir.path(), &["source.salt=1"]);
+    let states = freshness(&changed);
+    assert_eq!(states[0].1, Freshness::Stale(vec![StaleCause::Params(vec!["source.salt (0 -> 1)".into()])]));
+    assert_eq!(states[1].1, Freshness::Stale(vec![StaleCause::Upstream(vec!["source".into()])]));
+    assert_eq!(states[2].1, Freshness::Stale(vec![StaleCause::Upstream(vec!["double".into()])]));
+    // A param of the last stage leaves the others fresh.
+    let states = freshness(&engine(dir.path(), &["double.reject=[]"]));
+    assert!(states[0].1.is_fresh());
+    assert!(matches!(states[1].1, Freshness::Stale(_)));
+    assert!(matches!(states[2].1, Freshness::Stale(_)));
+}
+
+#[test]
+fn stage_target_runs_missing_upstream_and_only_refuses_without_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let e = engine(dir.path(), &[]);
+    let err = e.run(&RunOptions { target: Some("total".into()), only: true, ..Default::default() }).unwrap_err();
+    assert!(matches!(err, EngineError::UpstreamNotCached { ref upstream, .. } if upstream == "double"), "{err}");
+    let reports = e.run(&RunOptions { target: Some("double".into()), ..Default::default() }).unwrap();
+    assert_eq!(reports.iter().map(|r| r.name).collect::<Vec<_>>(), vec!["source", "double"]);
+    let e = engine(dir.path(), &[]);
+    let states = freshness(&e);
+    assert!(states[0].1.is_fresh() && states[1].1.is_fresh());
+    assert_eq!(states[2].1, Freshness::Missing);
+    let reports = e.run(&RunOptions { target: Some("total".into()), only: true, ..Default::default() }).unwrap();
+    assert_eq!(reports.len(), 1);
+    assert!(matches!(reports[0].outcome, StageOutcome::Ran { shards_run: 1, .. }));
+    // Forcing reruns only the target.
+    let reports = e.run(&RunOptions { target: Some("double".into()), force: true, ..Default::default() }).unwrap();
+    assert!(matches!(reports[0].outcome, StageOutcome::Fresh));
+    assert!(matches!(reports[1].outcome, StageOutcome::Ran { shards_run: 3, shards_cached: 0 }));
+}
+
+#[test]
+fn shard_selector_runs_one_shard_per_stage_like_a_cluster_task() {
+    let dir = tempfile::tempdir().unwrap();
+    let e = engine(dir.path(), &[]);
+    let one = |stage: &str, i: u32| RunOptions { target: Some(stage.into()), only: true, shard: Some(ShardSpec { index: i, count: 3 }), ..Default::default() };
+    // Downstream shard 1 before upstream shard 1: refused.
+    e.run(&one("source", 0)).unwrap();
+    assert!(e.run(&one("double", 1)).is_err());
+    e.run(&one("double", 0)).unwrap();
+    assert_eq!(freshness(&engine(dir.path(), &[]))[1].1, Freshness::Partial { done: 1, total: 3 });
+    for i in 1..3 {
+        e.run(&one("source", i)).unwrap();
+        e.run(&one("double", i)).unwrap();
+    }
+    let e = engine(dir.path(), &[]);
+    assert!(freshness(&e)[..2].iter().all(|(_, f)| f.is_fresh()));
+    e.run(&RunOptions::default()).unwrap();
+    // Same result as an all-at-once run.
+    let fresh = tempfile::tempdir().unwrap();
+    let all = engine(fresh.path(), &[]);
+    all.run(&RunOptions::default()).unwrap();
+    assert_eq!(output(&e, "double"), output(&all, "double"));
+}
+
+#[test]
+fn the_global_output_is_bit_identical_for_any_shard_count_and_thread_count() {
+    let mut files = Vec::new();
+    for (shards, threads) in [(1, 1), (3, 2), (7, 1), (16, 2)] {
+        let dir = tempfile::tempdir().unwrap();
+        let e = engine(dir.path(), &[&format!("shards={shards}"), &format!("threads={threads}")]);
+        e.run(&RunOptions::default()).unwrap();
+        files.push(std::fs::read(&e.output_parts("total", false).unwrap()[0]).unwrap());
+    }
+    assert!(files.windows(2).all(|w| w[0] == w[1]));
+}
+
+#[test]
+fn unknown_config_in_a_typed_section_is_rejected() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut registry = Registry::new();
+    registry.register(Source);
+    let mut tree = ConfigTree::new(registry.default_config());
+    tree.apply(&overrides::parse_override(&format!("cache={}", dir.path().display())).unwrap()).unwrap();
+    tree.apply(&overrides::parse_override("+source.extra=1").unwrap()).unwrap();
+    let err = Engine::new(registry, tree, Vec::new()).err().expect("must fail").to_string();
+    assert!(err.contains("source") && err.contains("extra"), "{err}");
+}
