@@ -371,6 +371,7 @@ impl Engine {
             rhpipe_version: env!("CARGO_PKG_VERSION").to_string(),
         };
         self.store.write_shard(name, &plan.key, shard, &table, &rejected, &record)?;
+        bar.set_message(format!("shard {shard} done"));
         tracing::info!(stage = name, shard = %shard, rows = record.rows, rejected = record.rejected, seconds = format!("{:.2}", record.wall_time_s), "shard done");
         Ok(())
     }

@@ -263,3 +263,13 @@ fn unknown_config_in_a_typed_section_is_rejected() {
     let err = Engine::new(registry, tree, Vec::new()).err().expect("must fail").to_string();
     assert!(err.contains("source") && err.contains("extra"), "{err}");
 }
+
+#[test]
+fn a_cancelled_run_starts_no_new_shard_and_says_interrupted() {
+    let dir = tempfile::tempdir().unwrap();
+    let e = engine(dir.path(), &[]);
+    e.cancel_flag().store(true, std::sync::atomic::Ordering::SeqCst);
+    let err = e.run(&RunOptions::default()).unwrap_err();
+    assert!(matches!(err, EngineError::Interrupted), "{err}");
+    assert_eq!(freshness(&engine(dir.path(), &[]))[0].1, Freshness::Missing);
+}
