@@ -57,7 +57,7 @@ fn a_killed_shard_is_redone_and_completed_shards_are_kept() {
     let work = tempfile::tempdir().unwrap();
     let cache = cache_arg(work.path());
     let only_first = rhpipe_ok(&["run", MANIFEST, "stage=ingest", "only=true", "shard=0/2", &cache]);
-    assert!(only_first.contains("ran 1 shard(s), 1 cached"), "{only_first}");
+    assert!(only_first.contains("ran 1 shard(s), 0 cached"), "{only_first}");
     let dag = rhpipe_ok(&["dag", MANIFEST, &cache]);
     assert!(dag.contains("partial (1/2 shards)"), "{dag}");
 
@@ -71,6 +71,8 @@ fn a_killed_shard_is_redone_and_completed_shards_are_kept() {
 
     let resumed = rhpipe_ok(&["run", MANIFEST, "stage=ingest", &cache]);
     assert!(resumed.contains("ran 1 shard(s), 1 cached") && resumed.contains("170 rows"), "{resumed}");
+    let again = rhpipe_ok(&["run", MANIFEST, "stage=ingest", "only=true", "shard=1/2", &cache]);
+    assert!(again.contains("fresh: nothing to do"), "{again}");
     assert_eq!(std::fs::read(key_dir.join("part-0-of-2.done.json")).unwrap(), record0, "completed shard untouched");
     assert_eq!(std::fs::read(key_dir.join("part-0-of-2.parquet")).unwrap(), part0);
     assert!(!key_dir.join(".tmp-part-1-of-2.parquet.4242").exists(), "leftover temp file removed");
@@ -100,7 +102,7 @@ fn outputs_are_bit_identical_whatever_the_thread_count() {
         out
     };
     let (fa, fb) = (files(&a), files(&b));
-    assert_eq!(fa.len(), 4);
+    assert_eq!(fa.len(), 6, "ingest: 2 parts + 2 rejection parts; catalog: 1 + 1");
     assert_eq!(fa, fb);
 }
 

@@ -4,10 +4,23 @@ use rhpipe_engine::overrides::{parse_override, Override};
 use rhpipe_engine::ShardSpec;
 use std::path::PathBuf;
 
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub enum Backend {
+    #[default]
+    Local,
+    Slurm,
+}
+
 /// The keys that steer a command rather than configure stages.
 #[derive(Debug, Default)]
 pub struct Control {
     pub manifest: Option<PathBuf>,
+    /// A resolved config (a run folder's `config.yaml`): used as it is, without defaults
+    /// or manifest layering, so cluster tasks see exactly what was submitted.
+    pub config: Option<PathBuf>,
+    pub backend: Backend,
+    /// Slurm backend: wait for the jobs (default when stdout is a terminal).
+    pub wait: Option<bool>,
     pub stage: Option<String>,
     pub only: bool,
     pub shard: Option<ShardSpec>,
@@ -45,6 +58,15 @@ impl CommandArgs {
             };
             match key {
                 "manifest" => control.manifest = Some(PathBuf::from(value)),
+                "config" => control.config = Some(PathBuf::from(value)),
+                "wait" => control.wait = Some(flag()?),
+                "backend" => {
+                    control.backend = match value {
+                        "local" => Backend::Local,
+                        "slurm" => Backend::Slurm,
+                        other => anyhow::bail!("backend={other}: expected local or slurm"),
+                    }
+                }
                 "stage" => control.stage = Some(value.to_string()),
                 "only" => control.only = flag()?,
                 "force" => control.force = flag()?,
@@ -55,6 +77,9 @@ impl CommandArgs {
                 "table" => control.table = Some(value.to_string()),
                 _ => overrides.push(parse_override(arg)?),
             }
+        }
+        if control.config.is_some() && control.manifest.is_some() {
+            anyhow::bail!("config=PATH is a resolved config; it cannot be combined with manifest=PATH");
         }
         if control.only && control.stage.is_none() {
             anyhow::bail!("only=true needs stage=NAME");

@@ -6,7 +6,8 @@ mod bench;
 mod args;
 
 use anyhow::Context;
-use args::{CommandArgs, Control};
+use args::{Backend, CommandArgs, Control};
+use rhpipe_slurm::{ShardState, SlurmProfile};
 use clap::{Parser, Subcommand};
 use rhpipe_engine::{ConfigError, ConfigTree, Engine, EngineError, Freshness, RunOptions, StageOutcome};
 use std::io::IsTerminal;
@@ -37,6 +38,8 @@ enum Command {
     Show { args: Vec<String> },
     /// Delete cached outputs: `rhpipe clean [stage=NAME]`
     Clean { args: Vec<String> },
+    /// Cancel the jobs of the newest Slurm run
+    Cancel { args: Vec<String> },
     /// Benchmarks that print a table: `rhpipe bench ingest [images=N]`
     Bench { what: String, args: Vec<String> },
 }
@@ -50,6 +53,7 @@ fn main() -> ExitCode {
         Command::Status { args } => ("status", args),
         Command::Show { args } => ("show", args),
         Command::Clean { args } => ("clean", args),
+        Command::Cancel { args } => ("cancel", args),
         Command::Bench { what, args } => {
             return match bench::run(what, args) {
                 Ok(()) => ExitCode::SUCCESS,
@@ -69,9 +73,11 @@ fn main() -> ExitCode {
         }
     };
     let result = match cli.command {
+        Command::Run { .. } if parsed.control.backend == Backend::Slurm => run_slurm(&engine, &parsed.control, raw),
         Command::Run { .. } => run(&engine, &parsed.control, name, raw),
         Command::Dag { .. } => dag(&engine).map(|_| ExitCode::SUCCESS),
         Command::Status { .. } => status(&engine).map(|_| ExitCode::SUCCESS),
+        Command::Cancel { .. } => cancel(&engine).map(|_| ExitCode::SUCCESS),
         Command::Show { .. } => show(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
         Command::Clean { .. } => clean(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
         Command::Bench { .. } => unreachable!("handled above"),
@@ -100,7 +106,16 @@ fn fail(error: &anyhow::Error, code: u8) -> ExitCode {
 /// Defaults, then the manifest, then the overrides, then a validated engine.
 fn build_engine(parsed: &CommandArgs) -> Result<Engine, EngineError> {
     let registry = rhpipe_stages::registry();
-    let mut tree = ConfigTree::new(registry.default_config());
+    let mut tree = match &parsed.control.config {
+        Some(resolved) => ConfigTree::from_file(resolved)?,
+        None => {
+            let mut defaults = registry.default_config();
+            if let serde_yaml::Value::Mapping(map) = &mut defaults {
+                map.insert("slurm".into(), SlurmProfile::default_section(&registry.names()));
+            }
+            ConfigTree::new(defaults)
+        }
+    };
     if let Some(manifest) = &parsed.control.manifest {
         tree.merge_manifest_file(manifest)?;
     }
@@ -219,6 +234,78 @@ fn status(engine: &Engine) -> anyhow::Result<()> {
             other => other.to_string(),
         };
         println!("{:<10} {:<12} {:>7} rows {:>5} rejected  {state}", plan.name, shards, rows, rejected);
+    }
+    let profile = slurm_profile(engine)?;
+    if let Some((record, stages)) = rhpipe_slurm::latest_status(&profile.run_dir)? {
+        println!("slurm run {} ({}):", record.run_id, record.folder.display());
+        print_slurm_states(&stages);
+    }
+    Ok(())
+}
+
+fn slurm_profile(engine: &Engine) -> anyhow::Result<SlurmProfile> {
+    Ok(engine.tree().section::<Option<SlurmProfile>>("slurm")?.unwrap_or_default())
+}
+
+/// Per stage: done / queued / running / failed shards, then each failure with its log.
+fn print_slurm_states(stages: &[rhpipe_slurm::StageState]) -> usize {
+    let mut failed = 0;
+    for stage in stages {
+        println!(
+            "  {:<10} job {:<8} {} done, {} queued, {} running, {} failed",
+            stage.stage,
+            stage.job_id,
+            stage.count(|s| *s == ShardState::Done),
+            stage.count(|s| matches!(s, ShardState::Queued(_))),
+            stage.count(|s| *s == ShardState::Running),
+            stage.count(|s| matches!(s, ShardState::Failed { .. })),
+        );
+        for (shard, state) in &stage.shards {
+            if let ShardState::Failed { state, reason, log } = state {
+                failed += 1;
+                println!("    shard {shard} {state} ({reason}); log: {}", log.display());
+            }
+        }
+    }
+    failed
+}
+
+fn run_slurm(engine: &Engine, control: &Control, raw: &[String]) -> anyhow::Result<ExitCode> {
+    if !rhpipe_slurm::commands::available() {
+        anyhow::bail!("backend=slurm: `sbatch` is not on PATH (is this a Slurm login node?)");
+    }
+    let profile = slurm_profile(engine)?;
+    let options = RunOptions { target: control.stage.clone(), only: control.only, shard: None, force: control.force, dry_run: false };
+    let Some(record) = rhpipe_slurm::submit(engine, &options, &profile)? else {
+        println!("every selected stage is fresh: nothing submitted");
+        return Ok(ExitCode::SUCCESS);
+    };
+    for stage in &record.stages {
+        let after = if stage.depends_on.is_empty() { String::new() } else { format!(" after {}", stage.depends_on.join(",")) };
+        println!("submitted {:<10} job {} ({} shard(s){after})", stage.stage, stage.job_id, stage.shards.len());
+    }
+    println!("run folder: {}", record.folder.display());
+    if !control.wait.unwrap_or_else(|| std::io::stdout().is_terminal()) {
+        println!("not waiting; follow with `rhpipe status`, stop with `rhpipe cancel`");
+        return Ok(ExitCode::SUCCESS);
+    }
+    let stages = rhpipe_slurm::wait_for(&record, &profile)?;
+    let failed = print_slurm_states(&stages);
+    if failed > 0 {
+        eprintln!("error: {failed} shard(s) did not complete");
+        eprintln!("hint: fix the cause, then resubmit the missing shards: rhpipe run {}", raw.join(" "));
+        return Ok(ExitCode::from(EXIT_FAILURE));
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn cancel(engine: &Engine) -> anyhow::Result<()> {
+    let profile = slurm_profile(engine)?;
+    let ids = rhpipe_slurm::cancel_latest(&profile.run_dir)?;
+    if ids.is_empty() {
+        println!("no Slurm run to cancel");
+    } else {
+        println!("cancelled jobs {}", ids.join(" "));
     }
     Ok(())
 }

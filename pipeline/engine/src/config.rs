@@ -21,6 +21,17 @@ impl ConfigTree {
         ConfigTree { root }
     }
 
+    /// A resolved config written by an earlier run, used as it is (no defaults layered in).
+    pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
+        let manifest_error = |message: String| ConfigError::Manifest { path: path.to_path_buf(), message };
+        let text = std::fs::read_to_string(path).map_err(|e| manifest_error(e.to_string()))?;
+        let value: Value = serde_yaml::from_str(&text).map_err(|e| manifest_error(e.to_string()))?;
+        if !value.is_mapping() {
+            return Err(manifest_error("the top level must be a mapping of config keys".to_string()));
+        }
+        Ok(ConfigTree { root: value })
+    }
+
     pub fn as_value(&self) -> &Value {
         &self.root
     }

@@ -46,6 +46,19 @@ pub struct RunOptions {
     pub dry_run: bool,
 }
 
+/// One selected stage and the shards it lacks (empty: nothing to do).
+#[derive(Debug, Clone)]
+pub struct PendingStage {
+    pub(crate) index: usize,
+    pub name: &'static str,
+    pub key: String,
+    pub shard_count: u32,
+    pub pending: Vec<ShardSpec>,
+    /// Selected shards already complete.
+    pub cached: usize,
+    pub forced: bool,
+}
+
 #[derive(Debug, Clone)]
 pub enum StageOutcome {
     /// Already cached; nothing done.
@@ -112,6 +125,10 @@ impl Engine {
     }
     pub fn stage_names(&self) -> Vec<&'static str> {
         self.registry.names()
+    }
+    /// The upstream stages of a registered stage (empty for an unknown name).
+    pub fn upstream_of(&self, name: &str) -> &'static [&'static str] {
+        self.registry.index_of(name).map(|i| self.registry.stages[i].upstream()).unwrap_or(&[])
     }
     pub fn check_stage(&self, name: &str) -> Result<(), EngineError> {
         self.registry.index_of(name).map(|_| ())
@@ -183,27 +200,26 @@ impl Engine {
         }
     }
 
-    /// Runs what `options` selects; returns a report per selected stage.
-    pub fn run(&self, options: &RunOptions) -> Result<Vec<StageReport>, EngineError> {
+    /// What `options` selects, in topological order, with the shards each stage lacks.
+    /// Shared by the local executor and the cluster backends.
+    pub fn pending_work(&self, options: &RunOptions) -> Result<(Vec<StagePlan>, Vec<PendingStage>), EngineError> {
         let plans = self.plan()?;
         let selected: Vec<usize> = match &options.target {
             Some(target) if options.only => vec![self.registry.index_of(target)?],
             Some(target) => self.registry.with_ancestors(target)?,
             None => (0..plans.len()).collect(),
         };
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(self.config.threads)
-            .build()
-            .map_err(|e| EngineError::StageFailed { stage: "-".into(), shard: "-".into(), message: format!("thread pool: {e}") })?;
-        let mut reports = Vec::new();
+        let mut work = Vec::new();
         for index in selected {
             let plan = &plans[index];
             let stage = self.registry.stages[index].as_ref();
             let forced = options.force && options.target.as_deref().is_none_or(|t| t == plan.name);
             let shard_selected = |s: &ShardSpec| options.shard.is_none_or(|want| stage.kind() == StageKind::Global || *s == want);
-            let count = self.shard_count(stage);
-            let pending: Vec<ShardSpec> = ShardSpec::all(count)
-                .filter(shard_selected)
+            let shard_count = self.shard_count(stage);
+            let selected: Vec<ShardSpec> = ShardSpec::all(shard_count).filter(shard_selected).collect();
+            let pending: Vec<ShardSpec> = selected
+                .iter()
+                .copied()
                 .filter(|s| forced || !(plan.freshness.is_fresh() || self.store.is_complete(plan.name, &plan.key, *s)))
                 .collect();
             if options.only || options.shard.is_some() {
@@ -211,15 +227,32 @@ impl Engine {
                     self.check_upstream_ready(&plans, plan.name, up, &pending)?;
                 }
             }
+            let cached = selected.len() - pending.len();
+            work.push(PendingStage { index, name: plan.name, key: plan.key.clone(), shard_count, pending, cached, forced });
+        }
+        Ok((plans, work))
+    }
+
+    /// Runs what `options` selects on the local pool; returns a report per selected stage.
+    pub fn run(&self, options: &RunOptions) -> Result<Vec<StageReport>, EngineError> {
+        let (plans, work) = self.pending_work(options)?;
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(self.config.threads)
+            .build()
+            .map_err(|e| EngineError::StageFailed { stage: "-".into(), shard: "-".into(), message: format!("thread pool: {e}") })?;
+        let mut reports = Vec::new();
+        for stage_work in work {
+            let plan = &plans[stage_work.index];
+            let pending = &stage_work.pending;
             let outcome = if pending.is_empty() {
                 tracing::info!(stage = plan.name, key = %plan.key, "fresh: nothing to do");
                 StageOutcome::Fresh
             } else if options.dry_run {
-                StageOutcome::WouldRun(if forced { Freshness::Missing } else { plan.freshness.clone() })
+                StageOutcome::WouldRun(if stage_work.forced { Freshness::Missing } else { plan.freshness.clone() })
             } else {
-                let cached = count as usize - pending.len();
-                pool.install(|| self.execute(stage, plan, &plans, &pending))?;
-                StageOutcome::Ran { shards_run: pending.len(), shards_cached: cached }
+                let stage = self.registry.stages[stage_work.index].as_ref();
+                pool.install(|| self.execute(stage, plan, &plans, pending))?;
+                StageOutcome::Ran { shards_run: pending.len(), shards_cached: stage_work.cached }
             };
             let (rows, rejected_by_code) = self.totals(plan);
             reports.push(StageReport { name: plan.name, key: plan.key.clone(), outcome, rows, rejected_by_code });
@@ -238,7 +271,7 @@ impl Engine {
     }
 
     /// Rows and rejections over every complete shard of the plan's key.
-    fn totals(&self, plan: &StagePlan) -> (usize, BTreeMap<String, usize>) {
+    pub fn totals(&self, plan: &StagePlan) -> (usize, BTreeMap<String, usize>) {
         let mut rows = 0;
         let mut by_code = BTreeMap::new();
         let layouts = self.store.completed_layouts(plan.name, &plan.key);

@@ -211,7 +211,12 @@ fn temp_beside(path: &Path) -> Result<(PathBuf, std::fs::File), EngineError> {
     let dir = path.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).map_err(|e| EngineError::io(dir, e))?;
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let tmp = dir.join(format!(".tmp-{name}.{}", std::process::id()));
+    // Unique per process *and* call: cluster tasks on different nodes may share a pid and
+    // write the same metadata file (key.json, the fingerprint memo) at the same moment.
+    static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let nonce = COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.subsec_nanos()).unwrap_or(0);
+    let tmp = dir.join(format!(".tmp-{name}.{}.{nanos}.{nonce}", std::process::id()));
     let file = std::fs::File::create(&tmp).map_err(|e| EngineError::io(&tmp, e))?;
     Ok((tmp, file))
 }
