@@ -4,8 +4,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# System packages (none beyond the toolchain yet: later stages add the Embree renderer).
-APT_PACKAGES=()
+# System packages: Embree 3 for the renderer (Debian 12 ships 3.13.5).
+APT_PACKAGES=(libembree-dev)
 missing=()
 for pkg in "${APT_PACKAGES[@]}"; do
   dpkg -s "$pkg" >/dev/null 2>&1 || missing+=("$pkg")

@@ -1,0 +1,81 @@
+//! A rendered view: per-pixel buffers, row-major from the top-left pixel.
+
+use crate::embree::INVALID_ID;
+use rhpipe_geometry::Vec3;
+use std::path::Path;
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    pub width: u32,
+    pub height: u32,
+    pub hit: Vec<bool>,
+    /// z-buffer depth (along the camera's viewing axis, not ray length); `inf` for a miss.
+    pub depth: Vec<f32>,
+    /// World-space first-hit point (zero for a miss).
+    pub position: Vec<Vec3>,
+    /// Interpolated shading normal (from the mesh's computed vertex normals), unit length.
+    pub normal: Vec<Vec3>,
+    /// Unit geometric normal of the hit triangle.
+    pub geometric_normal: Vec<Vec3>,
+    /// Triangle id; [`INVALID_ID`] for a miss.
+    pub triangle: Vec<u32>,
+    pub barycentric: Vec<[f32; 2]>,
+    /// Unlit albedo composited on white, in [0, 1].
+    pub rgb: Vec<Vec3>,
+    /// Semantic label of the hit (0 for a miss or unlabelled mesh).
+    pub label: Vec<u8>,
+}
+
+impl Frame {
+    pub fn empty(width: u32, height: u32) -> Frame {
+        let n = (width * height) as usize;
+        Frame {
+            width,
+            height,
+            hit: vec![false; n],
+            depth: vec![f32::INFINITY; n],
+            position: vec![[0.0; 3]; n],
+            normal: vec![[0.0; 3]; n],
+            geometric_normal: vec![[0.0; 3]; n],
+            triangle: vec![INVALID_ID; n],
+            barycentric: vec![[0.0; 2]; n],
+            rgb: vec![[1.0; 3]; n],
+            label: vec![0; n],
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn set(&mut self, pixel: usize, position: Vec3, depth: f32, normal: Vec3, geometric_normal: Vec3, triangle: u32, barycentric: [f32; 2], rgb: Vec3, label: u8) {
+        self.hit[pixel] = true;
+        self.depth[pixel] = depth;
+        self.position[pixel] = position;
+        self.normal[pixel] = normal;
+        self.geometric_normal[pixel] = geometric_normal;
+        self.triangle[pixel] = triangle;
+        self.barycentric[pixel] = barycentric;
+        self.rgb[pixel] = rgb;
+        self.label[pixel] = label;
+    }
+
+    pub fn index(&self, x: u32, y: u32) -> usize {
+        (y * self.width + x) as usize
+    }
+
+    /// Writes `<stem>_rgb.png` (8-bit sRGB-coded as given), `<stem>_depth.png` (16-bit:
+    /// depth in units of `depth_scale` metres-per-count, 0 for a miss), `<stem>_normal.png`
+    /// ((n + 1) / 2 as 8-bit RGB), `<stem>_mask.png` (8-bit, 255 = hit).
+    pub fn save_pngs(&self, dir: &Path, stem: &str, depth_scale: f32) -> Result<(), image::ImageError> {
+        std::fs::create_dir_all(dir).map_err(image::ImageError::IoError)?;
+        let (w, h) = (self.width, self.height);
+        let to8 = |v: f32| (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+        let rgb: Vec<u8> = self.rgb.iter().flat_map(|c| c.map(to8)).collect();
+        image::save_buffer(dir.join(format!("{stem}_rgb.png")), &rgb, w, h, image::ColorType::Rgb8)?;
+        let normal: Vec<u8> = self.normal.iter().zip(&self.hit).flat_map(|(n, hit)| if *hit { n.map(|c| to8((c + 1.0) / 2.0)) } else { [255; 3] }).collect();
+        image::save_buffer(dir.join(format!("{stem}_normal.png")), &normal, w, h, image::ColorType::Rgb8)?;
+        let mask: Vec<u8> = self.hit.iter().map(|&h| if h { 255 } else { 0 }).collect();
+        image::save_buffer(dir.join(format!("{stem}_mask.png")), &mask, w, h, image::ColorType::L8)?;
+        let depth: Vec<u16> = self.depth.iter().map(|&d| if d.is_finite() { (d / depth_scale).round().clamp(0.0, 65535.0) as u16 } else { 0 }).collect();
+        let depth_image = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(w, h, depth).expect("buffer sized to the frame");
+        depth_image.save(dir.join(format!("{stem}_depth.png")))
+    }
+}

@@ -1,0 +1,216 @@
+//! Batched ray casts and per-camera renders.
+
+use crate::embree::{set_flush_denormals, RtcRayHit, RtcRayHit16, Scene, Valid16, INVALID_ID};
+use crate::frame::Frame;
+use rayon::prelude::*;
+use rhpipe_geometry::mesh::normalize;
+use rhpipe_geometry::{Camera, Mesh, Vec3};
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Ray {
+    pub origin: Vec3,
+    pub direction: Vec3,
+}
+
+/// One ray's first hit, in Open3D's terms.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RayHit {
+    /// Ray parameter of the hit (in units of the direction's length); `inf` for a miss.
+    pub t_hit: f32,
+    /// Triangle index, [`INVALID_ID`] for a miss.
+    pub primitive: u32,
+    /// Barycentrics (u, v): hit = (1-u-v) p0 + u p1 + v p2.
+    pub uv: [f32; 2],
+    /// Unit geometric normal (from the triangle's winding); zero for a miss.
+    pub normal: Vec3,
+}
+
+const MISS: RayHit = RayHit { t_hit: f32::INFINITY, primitive: INVALID_ID, uv: [0.0; 2], normal: [0.0; 3] };
+
+/// Casts a batch with 16-ray packets, in parallel. `coherent`: the rays of each packet are
+/// neighbours (primary rays of a pixel block), which lets Embree traverse them together.
+pub fn cast_rays_packets(scene: &Scene, rays: &[Ray], coherent: bool) -> Vec<RayHit> {
+    let mut hits = vec![MISS; rays.len()];
+    hits.par_chunks_mut(16).zip(rays.par_chunks(16)).for_each(|(out, batch)| {
+        set_flush_denormals();
+        let mut packet = empty_packet();
+        let mut valid = Valid16([0; 16]);
+        for (i, ray) in batch.iter().enumerate() {
+            valid.0[i] = -1;
+            packet.org_x[i] = ray.origin[0];
+            packet.org_y[i] = ray.origin[1];
+            packet.org_z[i] = ray.origin[2];
+            packet.dir_x[i] = ray.direction[0];
+            packet.dir_y[i] = ray.direction[1];
+            packet.dir_z[i] = ray.direction[2];
+        }
+        scene.intersect16(&valid, &mut packet, coherent);
+        for (i, hit) in out.iter_mut().enumerate() {
+            if packet.geom_id[i] != INVALID_ID {
+                *hit = RayHit {
+                    t_hit: packet.tfar[i],
+                    primitive: packet.prim_id[i],
+                    uv: [packet.u[i], packet.v[i]],
+                    normal: normalize([packet.ng_x[i], packet.ng_y[i], packet.ng_z[i]]),
+                };
+            }
+        }
+    });
+    hits
+}
+
+/// Casts a batch of arbitrary (incoherent) rays.
+pub fn cast_rays(scene: &Scene, rays: &[Ray]) -> Vec<RayHit> {
+    cast_rays_packets(scene, rays, false)
+}
+
+/// The same with one `rtcIntersect1` call per ray (the reference for packet results, and
+/// the baseline of the benchmark).
+pub fn cast_rays_single(scene: &Scene, rays: &[Ray]) -> Vec<RayHit> {
+    rays.par_iter()
+        .map(|ray| {
+            set_flush_denormals();
+            let mut r = RtcRayHit {
+                org: ray.origin,
+                tnear: 0.0,
+                dir: ray.direction,
+                time: 0.0,
+                tfar: f32::INFINITY,
+                mask: u32::MAX,
+                id: 0,
+                flags: 0,
+                ng: [0.0; 3],
+                u: 0.0,
+                v: 0.0,
+                prim_id: INVALID_ID,
+                geom_id: INVALID_ID,
+                inst_id: INVALID_ID,
+            };
+            scene.intersect1(&mut r);
+            if r.geom_id == INVALID_ID {
+                MISS
+            } else {
+                RayHit { t_hit: r.tfar, primitive: r.prim_id, uv: [r.u, r.v], normal: normalize(r.ng) }
+            }
+        })
+        .collect()
+}
+
+fn empty_packet() -> RtcRayHit16 {
+    RtcRayHit16 {
+        org_x: [0.0; 16],
+        org_y: [0.0; 16],
+        org_z: [0.0; 16],
+        tnear: [0.0; 16],
+        dir_x: [0.0; 16],
+        dir_y: [0.0; 16],
+        dir_z: [1.0; 16],
+        time: [0.0; 16],
+        tfar: [f32::INFINITY; 16],
+        mask: [u32::MAX; 16],
+        id: [0; 16],
+        flags: [0; 16],
+        ng_x: [0.0; 16],
+        ng_y: [0.0; 16],
+        ng_z: [0.0; 16],
+        u: [0.0; 16],
+        v: [0.0; 16],
+        prim_id: [INVALID_ID; 16],
+        geom_id: [INVALID_ID; 16],
+        inst_id: [INVALID_ID; 16],
+    }
+}
+
+/// Albedo of a mesh with neither texture nor vertex colours (light grey, so it stands out
+/// from the white background).
+pub const UNTEXTURED_ALBEDO: [f32; 3] = [0.7, 0.7, 0.7];
+
+/// Renders one camera: one ray per pixel centre, first hit, 4x4 pixel blocks as coherent
+/// 16-ray packets, block rows in parallel.
+pub fn render(scene: &Scene, mesh: &Mesh, camera: &Camera) -> Frame {
+    let (w, h) = (camera.width as usize, camera.height as usize);
+    let mut frame = Frame::empty(camera.width, camera.height);
+    // Rays in block order: each group of 16 is a 4x4 block (clipped at the borders).
+    let mut rays = Vec::with_capacity(w * h + 16);
+    let mut pixel_of = Vec::with_capacity(w * h + 16);
+    for by in (0..h).step_by(4) {
+        for bx in (0..w).step_by(4) {
+            let start = rays.len();
+            for y in by..(by + 4).min(h) {
+                for x in bx..(bx + 4).min(w) {
+                    rays.push(Ray { origin: camera.position, direction: camera.ray_direction(x as u32, y as u32) });
+                    pixel_of.push(y * w + x);
+                }
+            }
+            // Pad to a whole packet so packets stay aligned with blocks.
+            while (rays.len() - start) % 16 != 0 {
+                rays.push(Ray { origin: camera.position, direction: camera.ray_direction(0, 0) });
+                pixel_of.push(usize::MAX);
+            }
+        }
+    }
+    let hits = cast_rays_packets(scene, &rays, true);
+    let shaded: Vec<(usize, Sample)> = hits
+        .par_iter()
+        .zip(rays.par_iter())
+        .zip(pixel_of.par_iter())
+        .filter(|((hit, _), pixel)| **pixel != usize::MAX && hit.primitive != INVALID_ID)
+        .map(|((hit, ray), pixel)| (*pixel, shade(mesh, ray, hit)))
+        .collect();
+    for (pixel, s) in shaded {
+        frame.set(pixel, s.position, s.depth, s.normal, s.geometric_normal, s.triangle, s.barycentric, s.rgb, s.label);
+    }
+    frame
+}
+
+struct Sample {
+    position: Vec3,
+    depth: f32,
+    normal: Vec3,
+    geometric_normal: Vec3,
+    triangle: u32,
+    barycentric: [f32; 2],
+    rgb: Vec3,
+    label: u8,
+}
+
+fn shade(mesh: &Mesh, ray: &Ray, hit: &RayHit) -> Sample {
+    let t = hit.t_hit;
+    let position = [ray.origin[0] + t * ray.direction[0], ray.origin[1] + t * ray.direction[1], ray.origin[2] + t * ray.direction[2]];
+    let tri = mesh.triangles[hit.primitive as usize];
+    let [u, v] = hit.uv;
+    let weights = [1.0 - u - v, u, v];
+    let blend3 = |values: &[Vec3]| -> Vec3 {
+        let mut out = [0.0; 3];
+        for (k, &vertex) in tri.iter().enumerate() {
+            for c in 0..3 {
+                out[c] += weights[k] * values[vertex as usize][c];
+            }
+        }
+        out
+    };
+    let normal = normalize(blend3(&mesh.normals));
+    let rgb = match (&mesh.texture, &mesh.uvs, &mesh.colors) {
+        (Some(texture), Some(uvs), _) => {
+            let mut uv = [0.0; 2];
+            for (k, &vertex) in tri.iter().enumerate() {
+                uv[0] += weights[k] * uvs[vertex as usize][0];
+                uv[1] += weights[k] * uvs[vertex as usize][1];
+            }
+            texture.sample(uv)
+        }
+        (_, _, Some(colors)) => blend3(colors),
+        _ => UNTEXTURED_ALBEDO,
+    };
+    // Labels are categorical: the face's label, else the label of the nearest vertex.
+    let label = match (&mesh.face_labels, &mesh.vertex_labels) {
+        (Some(faces), _) => faces[hit.primitive as usize],
+        (None, Some(vertices)) => {
+            let nearest = (0..3).max_by(|&a, &b| weights[a].total_cmp(&weights[b])).unwrap_or(0);
+            vertices[tri[nearest] as usize]
+        }
+        _ => 0,
+    };
+    // The camera's ray directions have unit camera depth, so t is the z-buffer depth.
+    Sample { position, depth: t, normal, geometric_normal: hit.normal, triangle: hit.primitive, barycentric: hit.uv, rgb: rgb.map(|c| c.clamp(0.0, 1.0)), label }
+}

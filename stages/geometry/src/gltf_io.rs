@@ -1,0 +1,211 @@
+//! glTF 2.0 / GLB (what TRELLIS and Hunyuan3D write): every triangle primitive of the
+//! default scene with its node transforms applied, `TEXCOORD_0` + the base-colour texture,
+//! `COLOR_0`, and rhpipe's per-vertex semantic labels in the custom attribute `_LABEL`
+//! (unsigned byte). Embedded and external buffers and images (via `gltf::import`).
+
+use crate::mesh::{Mesh, MeshError, MeshReport, Texture};
+use std::path::Path;
+
+type Mat4 = [[f32; 4]; 4];
+
+fn mul(a: &Mat4, b: &Mat4) -> Mat4 {
+    // Column-major, as glTF stores them: m[column][row].
+    let mut out = [[0.0f32; 4]; 4];
+    for c in 0..4 {
+        for r in 0..4 {
+            out[c][r] = (0..4).map(|k| a[k][r] * b[c][k]).sum();
+        }
+    }
+    out
+}
+
+fn transform_point(m: &Mat4, p: [f32; 3]) -> [f32; 3] {
+    let mut out = [0.0; 3];
+    for (r, o) in out.iter_mut().enumerate() {
+        *o = m[0][r] * p[0] + m[1][r] * p[1] + m[2][r] * p[2] + m[3][r];
+    }
+    out
+}
+
+fn determinant3(m: &Mat4) -> f32 {
+    m[0][0] * (m[1][1] * m[2][2] - m[2][1] * m[1][2]) - m[1][0] * (m[0][1] * m[2][2] - m[2][1] * m[0][2]) + m[2][0] * (m[0][1] * m[1][2] - m[1][1] * m[0][2])
+}
+
+fn to_texture(data: &gltf::image::Data) -> Option<Texture> {
+    use gltf::image::Format;
+    let rgba = match data.format {
+        Format::R8G8B8A8 => data.pixels.clone(),
+        Format::R8G8B8 => data.pixels.chunks_exact(3).flat_map(|p| [p[0], p[1], p[2], 255]).collect(),
+        Format::R8 => data.pixels.iter().flat_map(|&g| [g, g, g, 255]).collect(),
+        Format::R8G8 => data.pixels.chunks_exact(2).flat_map(|p| [p[0], p[0], p[0], p[1]]).collect(),
+        _ => return None,
+    };
+    Some(Texture { width: data.width, height: data.height, rgba })
+}
+
+pub fn read_gltf(path: &Path) -> Result<(Mesh, MeshReport), MeshError> {
+    let (document, buffers, images) = gltf::import(path).map_err(|e| match e {
+        gltf::Error::Io(io) if io.kind() == std::io::ErrorKind::NotFound && path.exists() => {
+            MeshError::Read { path: path.to_path_buf(), message: format!("a buffer or image it refers to is missing ({io})") }
+        }
+        other => MeshError::Read { path: path.to_path_buf(), message: other.to_string() },
+    })?;
+    let mut warnings = Vec::new();
+    let mut mesh = Mesh::default();
+    let scene = document.default_scene().or_else(|| document.scenes().next());
+    let Some(scene) = scene else {
+        return Err(MeshError::Empty { path: path.to_path_buf(), vertices: 0, triangles: 0 });
+    };
+    let identity: Mat4 = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
+    let mut stack: Vec<(gltf::Node, Mat4)> = scene.nodes().map(|n| (n, identity)).collect();
+    let mut texture_source: Option<usize> = None;
+    while let Some((node, parent)) = stack.pop() {
+        let world = mul(&parent, &node.transform().matrix());
+        stack.extend(node.children().map(|c| (c, world)));
+        let Some(gmesh) = node.mesh() else { continue };
+        for primitive in gmesh.primitives() {
+            if primitive.mode() != gltf::mesh::Mode::Triangles {
+                warnings.push(format!("{}: skipped a {:?} primitive of mesh {}", path.display(), primitive.mode(), gmesh.index()));
+                continue;
+            }
+            let reader = primitive.reader(|b| buffers.get(b.index()).map(|d| &d.0[..]));
+            let Some(positions) = reader.read_positions() else { continue };
+            let positions: Vec<[f32; 3]> = positions.map(|p| transform_point(&world, p)).collect();
+            let n = positions.len() as u32;
+            let mut triangles: Vec<[u32; 3]> = match reader.read_indices() {
+                Some(indices) => indices.into_u32().collect::<Vec<_>>().chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+                None => (0..n / 3).map(|i| [3 * i, 3 * i + 1, 3 * i + 2]).collect(),
+            };
+            if determinant3(&world) < 0.0 {
+                // A mirroring transform flips the winding; keep the faces pointing outwards.
+                triangles.iter_mut().for_each(|t| t.swap(1, 2));
+            }
+            let labels = primitive.attributes().find_map(|(semantic, accessor)| match semantic {
+                gltf::Semantic::Extras(name) if name.trim_start_matches('_') == "LABEL" => Some(accessor),
+                _ => None,
+            });
+            let vertex_labels = labels.and_then(|accessor| {
+                if accessor.data_type() != gltf::accessor::DataType::U8 {
+                    warnings.push(format!("{}: _LABEL must be unsigned bytes; ignored", path.display()));
+                    return None;
+                }
+                gltf::accessor::Iter::<u8>::new(accessor, |b: gltf::Buffer| buffers.get(b.index()).map(|d| &d.0[..])).map(|it| it.collect())
+            });
+            if let Some(source) = primitive.material().pbr_metallic_roughness().base_color_texture().map(|t| t.texture().source().index()) {
+                match texture_source {
+                    None => texture_source = Some(source),
+                    Some(s) if s != source => warnings.push(format!("{}: more than one base-colour texture; only image {s} is used", path.display())),
+                    _ => {}
+                }
+            }
+            mesh.append(Mesh {
+                positions,
+                triangles,
+                uvs: reader.read_tex_coords(0).map(|t| t.into_f32().collect()),
+                colors: reader.read_colors(0).map(|c| c.into_rgb_f32().collect()),
+                vertex_labels,
+                ..Mesh::default()
+            });
+        }
+    }
+    if let Some(source) = texture_source {
+        match images.get(source).and_then(to_texture) {
+            Some(texture) => mesh.texture = Some(texture),
+            None => warnings.push(format!("{}: base-colour image {source} has an unsupported pixel format; no texture", path.display())),
+        }
+    }
+    let (mesh, mut report) = mesh.validated(path)?;
+    report.warnings.extend(warnings);
+    Ok((mesh, report))
+}
+
+/// Writes a GLB: POSITION, NORMAL, TEXCOORD_0, COLOR_0 and `_LABEL` when present, u32
+/// indices, and the texture as an embedded PNG.
+pub fn write_glb(mesh: &Mesh, path: &Path) -> Result<(), MeshError> {
+    let write_error = |message: String| MeshError::Write { path: path.to_path_buf(), message };
+    let mut bin: Vec<u8> = Vec::new();
+    let mut views = Vec::new();
+    let mut accessors = Vec::new();
+    let mut attributes = serde_json::Map::new();
+    let mut push_view = |bin: &mut Vec<u8>, bytes: &[u8], target: Option<u32>| -> usize {
+        while bin.len() % 4 != 0 {
+            bin.push(0);
+        }
+        let mut view = serde_json::json!({"buffer": 0, "byteOffset": bin.len(), "byteLength": bytes.len()});
+        if let Some(t) = target {
+            view["target"] = t.into();
+        }
+        bin.extend_from_slice(bytes);
+        views.push(view);
+        views.len() - 1
+    };
+    let f32_bytes = |values: &mut dyn Iterator<Item = f32>| -> Vec<u8> { values.flat_map(f32::to_le_bytes).collect() };
+    let n = mesh.positions.len();
+    let (lo, hi) = mesh.bounds();
+    let v = push_view(&mut bin, &f32_bytes(&mut mesh.positions.iter().flatten().copied()), Some(34962));
+    accessors.push(serde_json::json!({"bufferView": v, "componentType": 5126, "count": n, "type": "VEC3", "min": lo, "max": hi}));
+    attributes.insert("POSITION".into(), (accessors.len() - 1).into());
+    let v = push_view(&mut bin, &f32_bytes(&mut mesh.normals.iter().flatten().copied()), Some(34962));
+    accessors.push(serde_json::json!({"bufferView": v, "componentType": 5126, "count": n, "type": "VEC3"}));
+    attributes.insert("NORMAL".into(), (accessors.len() - 1).into());
+    if let Some(uvs) = &mesh.uvs {
+        let v = push_view(&mut bin, &f32_bytes(&mut uvs.iter().flatten().copied()), Some(34962));
+        accessors.push(serde_json::json!({"bufferView": v, "componentType": 5126, "count": n, "type": "VEC2"}));
+        attributes.insert("TEXCOORD_0".into(), (accessors.len() - 1).into());
+    }
+    if let Some(colors) = &mesh.colors {
+        let v = push_view(&mut bin, &f32_bytes(&mut colors.iter().flatten().copied()), Some(34962));
+        accessors.push(serde_json::json!({"bufferView": v, "componentType": 5126, "count": n, "type": "VEC3"}));
+        attributes.insert("COLOR_0".into(), (accessors.len() - 1).into());
+    }
+    if let Some(labels) = &mesh.vertex_labels {
+        let v = push_view(&mut bin, labels, None);
+        accessors.push(serde_json::json!({"bufferView": v, "componentType": 5121, "count": n, "type": "SCALAR"}));
+        attributes.insert("_LABEL".into(), (accessors.len() - 1).into());
+    }
+    let index_bytes: Vec<u8> = mesh.triangles.iter().flatten().flat_map(|i| i.to_le_bytes()).collect();
+    let v = push_view(&mut bin, &index_bytes, Some(34963));
+    accessors.push(serde_json::json!({"bufferView": v, "componentType": 5125, "count": mesh.triangles.len() * 3, "type": "SCALAR"}));
+    let indices = accessors.len() - 1;
+    let mut primitive = serde_json::json!({"attributes": attributes, "indices": indices, "mode": 4});
+    let mut root = serde_json::json!({
+        "asset": {"version": "2.0", "generator": "rhpipe"},
+        "scene": 0,
+        "scenes": [{"nodes": [0]}],
+        "nodes": [{"mesh": 0}],
+    });
+    if let Some(texture) = &mesh.texture {
+        let mut png = Vec::new();
+        image::write_buffer_with_format(&mut std::io::Cursor::new(&mut png), &texture.rgba, texture.width, texture.height, image::ColorType::Rgba8, image::ImageFormat::Png)
+            .map_err(|e| write_error(e.to_string()))?;
+        let v = push_view(&mut bin, &png, None);
+        root["images"] = serde_json::json!([{"bufferView": v, "mimeType": "image/png"}]);
+        root["samplers"] = serde_json::json!([{"magFilter": 9729, "minFilter": 9729}]);
+        root["textures"] = serde_json::json!([{"source": 0, "sampler": 0}]);
+        root["materials"] = serde_json::json!([{"pbrMetallicRoughness": {"baseColorTexture": {"index": 0}, "metallicFactor": 0.0}}]);
+        primitive["material"] = 0.into();
+    }
+    while bin.len() % 4 != 0 {
+        bin.push(0);
+    }
+    root["meshes"] = serde_json::json!([{"primitives": [primitive]}]);
+    root["bufferViews"] = views.into();
+    root["accessors"] = accessors.into();
+    root["buffers"] = serde_json::json!([{"byteLength": bin.len()}]);
+    let mut json = serde_json::to_vec(&root).map_err(|e| write_error(e.to_string()))?;
+    while json.len() % 4 != 0 {
+        json.push(b' ');
+    }
+    let total = 12 + 8 + json.len() + 8 + bin.len();
+    let mut glb = Vec::with_capacity(total);
+    glb.extend_from_slice(b"glTF");
+    glb.extend_from_slice(&2u32.to_le_bytes());
+    glb.extend_from_slice(&(total as u32).to_le_bytes());
+    glb.extend_from_slice(&(json.len() as u32).to_le_bytes());
+    glb.extend_from_slice(b"JSON");
+    glb.extend_from_slice(&json);
+    glb.extend_from_slice(&(bin.len() as u32).to_le_bytes());
+    glb.extend_from_slice(b"BIN\0");
+    glb.extend_from_slice(&bin);
+    std::fs::write(path, glb).map_err(|e| write_error(e.to_string()))
+}
