@@ -89,8 +89,8 @@ fn outputs_are_bit_identical_whatever_the_thread_count() {
     let work = tempfile::tempdir().unwrap();
     let a = work.path().join("a");
     let b = work.path().join("b");
-    rhpipe_ok(&["run", MANIFEST, &cache_arg(&a), "threads=1"]);
-    rhpipe_ok(&["run", MANIFEST, &cache_arg(&b), "threads=2"]);
+    rhpipe_ok(&["run", MANIFEST, "stage=catalog", &cache_arg(&a), "threads=1"]);
+    rhpipe_ok(&["run", MANIFEST, "stage=catalog", &cache_arg(&b), "threads=2"]);
     let files = |root: &Path| -> Vec<(String, Vec<u8>)> {
         let mut out: Vec<(String, Vec<u8>)> = walkdir::WalkDir::new(root.join("cache"))
             .into_iter()
@@ -151,7 +151,7 @@ fn show_status_and_clean() {
     let cache = cache_arg(work.path());
     let out = rhpipe(&["show", MANIFEST, &cache, "stage=ingest"]);
     assert!(!out.status.success() && stderr(&out).contains("missing"), "{}", stderr(&out));
-    rhpipe_ok(&["run", MANIFEST, &cache]);
+    rhpipe_ok(&["run", MANIFEST, "stage=catalog", &cache]);
     let shown = rhpipe_ok(&["show", MANIFEST, &cache, "stage=ingest", "limit=5"]);
     assert!(shown.contains("170 rows") && shown.contains("sha256") && shown.contains("id0"), "{shown}");
     let status = rhpipe_ok(&["status", MANIFEST, &cache]);

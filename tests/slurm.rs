@@ -22,6 +22,7 @@ fn slurm_here() -> bool {
 fn slurm_args(work: &Path) -> Vec<String> {
     vec![
         "manifest=manifests/reghead-samples.yaml".into(),
+        "stage=catalog".into(),
         format!("cache={}", work.join("cache").display()),
         format!("slurm.run_dir={}", work.join("runs").display()),
         "shards=4".into(),
@@ -49,7 +50,7 @@ fn slurm_run_gives_the_bytes_of_a_local_run() {
     }
     let work = tempfile::tempdir().unwrap();
     let local = work.path().join("local");
-    rhpipe_ok(&["run", "manifest=manifests/reghead-samples.yaml", "shards=4", &format!("cache={}", local.join("cache").display())]);
+    rhpipe_ok(&["run", "manifest=manifests/reghead-samples.yaml", "stage=catalog", "shards=4", &format!("cache={}", local.join("cache").display())]);
     let base = slurm_args(&work.path().join("slurm"));
     let mut args = vec!["run".to_string(), "backend=slurm".into(), "wait=true".into()];
     args.extend(base.clone());

@@ -13,7 +13,7 @@
 
 use rhpipe_engine::arrow::array::{Array, ArrayRef, StringArray, UInt32Array, UInt64Array};
 use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
-use rhpipe_engine::arrow::record_batch::RecordBatch;
+use crate::table::{self, column};
 use rhpipe_engine::{Item, ShardContext, ShardOutput, Stage, StageError, StageKind};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet};
@@ -23,14 +23,6 @@ use std::sync::Arc;
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CatalogConfig {}
-
-#[derive(Debug, thiserror::Error)]
-pub enum CatalogError {
-    #[error("ingest output lacks column `{0}` of the expected type")]
-    MissingColumn(&'static str),
-    #[error("cannot build the catalog table: {0}")]
-    Table(String),
-}
 
 pub struct Catalog;
 
@@ -54,10 +46,6 @@ struct Summary {
     heights: BTreeSet<Option<u32>>,
     formats: BTreeSet<String>,
     sources: BTreeSet<String>,
-}
-
-fn column<'a, T: 'static>(batch: &'a RecordBatch, name: &'static str) -> Result<&'a T, CatalogError> {
-    batch.column_by_name(name).and_then(|c| c.as_any().downcast_ref::<T>()).ok_or(CatalogError::MissingColumn(name))
 }
 
 impl Stage for Catalog {
@@ -102,7 +90,6 @@ impl Stage for Catalog {
             Arc::new(rows.iter().map(|(_, s)| Some(s.formats.iter().cloned().collect::<Vec<_>>().join(","))).collect::<StringArray>()),
             Arc::new(rows.iter().map(|(_, s)| s.sources.len() as u32).collect::<UInt32Array>()),
         ];
-        let table = RecordBatch::try_new(output_schema(), columns).map_err(|e| CatalogError::Table(e.to_string()))?;
-        Ok(ShardOutput { table, rejections: Vec::new() })
+        Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections: Vec::new() })
     }
 }

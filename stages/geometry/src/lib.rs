@@ -7,6 +7,7 @@
 //! registration and evaluation — and none of them should depend on another's code.
 
 pub mod camera;
+pub mod encode;
 pub mod gltf_io;
 pub mod mesh;
 pub mod obj;

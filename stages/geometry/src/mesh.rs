@@ -275,3 +275,90 @@ mod tests {
         assert!((mid[0] - 0.5).abs() < 1e-6);
     }
 }
+
+/// Topology facts the import stage reports (reconstructions are often non-manifold, with
+/// holes and floating parts).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Topology {
+    /// Edges shared by more than two triangles.
+    pub non_manifold_edges: usize,
+    /// Edges of exactly one triangle.
+    pub boundary_edges: usize,
+    /// Closed loops of boundary edges (holes, counting an open mesh's rim as one).
+    pub holes: usize,
+    /// Connected parts (triangles sharing a vertex are connected).
+    pub components: usize,
+}
+
+struct UnionFind(Vec<u32>);
+
+impl UnionFind {
+    fn new(n: usize) -> Self {
+        UnionFind((0..n as u32).collect())
+    }
+    fn find(&mut self, mut x: u32) -> u32 {
+        while self.0[x as usize] != x {
+            self.0[x as usize] = self.0[self.0[x as usize] as usize];
+            x = self.0[x as usize];
+        }
+        x
+    }
+    fn union(&mut self, a: u32, b: u32) {
+        let (ra, rb) = (self.find(a), self.find(b));
+        if ra != rb {
+            self.0[ra.max(rb) as usize] = ra.min(rb);
+        }
+    }
+}
+
+impl Mesh {
+    pub fn topology(&self) -> Topology {
+        let mut edges: Vec<(u32, u32)> = self.triangles.iter().flat_map(|&[a, b, c]| [(a, b), (b, c), (c, a)]).map(|(x, y)| (x.min(y), x.max(y))).collect();
+        edges.sort_unstable();
+        let mut topology = Topology::default();
+        let mut boundary_vertices = UnionFind::new(self.positions.len());
+        let mut on_boundary = vec![false; self.positions.len()];
+        let mut i = 0;
+        while i < edges.len() {
+            let mut j = i;
+            while j < edges.len() && edges[j] == edges[i] {
+                j += 1;
+            }
+            match j - i {
+                1 => {
+                    topology.boundary_edges += 1;
+                    let (a, b) = edges[i];
+                    boundary_vertices.union(a, b);
+                    on_boundary[a as usize] = true;
+                    on_boundary[b as usize] = true;
+                }
+                2 => {}
+                _ => topology.non_manifold_edges += 1,
+            }
+            i = j;
+        }
+        topology.holes = (0..self.positions.len() as u32).filter(|&v| on_boundary[v as usize] && boundary_vertices.find(v) == v).count();
+        let mut parts = UnionFind::new(self.positions.len());
+        for &[a, b, c] in &self.triangles {
+            parts.union(a, b);
+            parts.union(b, c);
+        }
+        let mut used = vec![false; self.positions.len()];
+        self.triangles.iter().flatten().for_each(|&v| used[v as usize] = true);
+        topology.components = (0..self.positions.len() as u32).filter(|&v| used[v as usize] && parts.find(v) == v).count();
+        topology
+    }
+}
+
+#[cfg(test)]
+mod topology_tests {
+    #[test]
+    fn sphere_is_closed_quad_has_one_hole_two_parts_count() {
+        let sphere = crate::shapes::icosphere([0.0; 3], 1.0, 2);
+        assert_eq!(sphere.topology(), super::Topology { non_manifold_edges: 0, boundary_edges: 0, holes: 0, components: 1 });
+        let mut two = crate::shapes::quad(0.0, 1.0, 0.0, 1.0, 0.0);
+        two.append(crate::shapes::quad(2.0, 3.0, 0.0, 1.0, 0.0));
+        let t = two.topology();
+        assert_eq!((t.boundary_edges, t.holes, t.components), (8, 2, 2));
+    }
+}

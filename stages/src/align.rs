@@ -1,0 +1,326 @@
+//! Stage `align`: the canonical frame of `../shared/PROTOCOL.md`. Per identity, the neutral
+//! is scaled so its bounding box's largest extent is 1 and centred at the origin (TRELLIS's
+//! `normalize_scene`); every expression gets the same transform, after a rigid ICP
+//! alignment to the neutral that removes the reconstruction's inter-expression drift.
+//!
+//! Guarding the expression's own motion: ICP must not rotate an open jaw shut. It is
+//! initialised at the identity (generations share the frame roughly), estimates a *rigid*
+//! transform only, and is *trimmed*: each iteration keeps the `trim_fraction` of
+//! correspondences with the smallest distances, so the regions that moved (jaw, eyelids,
+//! brows) — which have the largest residuals — do not pull the fit. Tested with a large
+//! local deformation plus a known drift (`tests/align.rs`).
+//!
+//! Output schema (one row per identity x expression):
+//!
+//! | column | type | meaning |
+//! |---|---|---|
+//! | identity, expression | utf8 | the item |
+//! | scale | float64 | the identity's normalisation scale (1 / largest extent of the neutral) |
+//! | transform | list<float64> | 16 values, column-major 4x4: input mesh -> canonical frame |
+//! | drift_rotation_deg | float64 | rotation of the ICP part (0 for the neutral) |
+//! | drift_translation | float64 | length of the ICP translation, canonical units |
+//! | residual_rms | float32 | RMS distance of the kept correspondences after alignment |
+//! | kept_pairs | uint32 | correspondences kept by the trimming in the last iteration |
+//! | iterations | uint32 | ICP iterations run |
+//! | mesh | binary | the aligned mesh, `RHM1` encoding |
+
+use crate::table;
+use rayon::prelude::*;
+use rhpipe_engine::arrow::array::{ArrayRef, Float32Array, Float64Array, ListBuilder, Float64Builder, UInt32Array};
+use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rhpipe_engine::{Item, Rejection, ShardContext, ShardOutput, Stage, StageError};
+use rhpipe_geometry::mesh::norm;
+use rhpipe_geometry::{encode, Mesh, Similarity, Vec3};
+use rhpipe_render::{Device, Scene};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+/// `align:` config section.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AlignConfig {
+    /// ICP iterations at most.
+    pub iterations: u32,
+    /// Expression vertices used as ICP samples (evenly strided, deterministic).
+    pub samples: u32,
+    /// Fraction of correspondences kept each iteration (smallest distances).
+    pub trim_fraction: f64,
+    /// Correspondences farther than this (canonical units) are never used.
+    pub max_distance: f32,
+    /// Stop when an iteration's step (rotation in radians + translation length) is below this.
+    pub tolerance: f64,
+}
+
+impl Default for AlignConfig {
+    fn default() -> Self {
+        AlignConfig { iterations: 30, samples: 4000, trim_fraction: 0.6, max_distance: 0.2, tolerance: 1e-8 }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum AlignError {
+    #[error("Embree: {0}")]
+    Embree(#[from] rhpipe_render::EmbreeError),
+}
+
+pub struct Align;
+
+pub fn output_schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        Field::new("identity", DataType::Utf8, false),
+        Field::new("expression", DataType::Utf8, false),
+        Field::new("scale", DataType::Float64, false),
+        Field::new("transform", DataType::List(Arc::new(Field::new("item", DataType::Float64, true))), false),
+        Field::new("drift_rotation_deg", DataType::Float64, false),
+        Field::new("drift_translation", DataType::Float64, false),
+        Field::new("residual_rms", DataType::Float32, false),
+        Field::new("kept_pairs", DataType::UInt32, false),
+        Field::new("iterations", DataType::UInt32, false),
+        Field::new("mesh", DataType::Binary, false),
+    ]))
+}
+
+/// Scale-and-centre of the neutral: largest bbox extent -> 1, bbox centre -> origin.
+pub fn normalization(neutral: &Mesh) -> Similarity {
+    let (lo, hi) = neutral.bounds();
+    let extent = (0..3).map(|k| f64::from(hi[k] - lo[k])).fold(0.0, f64::max);
+    let scale = if extent > 0.0 { 1.0 / extent } else { 1.0 };
+    let centre: [f64; 3] = std::array::from_fn(|k| (f64::from(lo[k]) + f64::from(hi[k])) / 2.0);
+    Similarity { scale, translation: centre.map(|c| -scale * c), ..Similarity::IDENTITY }
+}
+
+pub fn transformed(mesh: &Mesh, t: &Similarity) -> Mesh {
+    let mut out = mesh.clone();
+    out.positions = mesh.positions.iter().map(|p| t.apply(*p)).collect();
+    out.compute_normals();
+    out
+}
+
+/// Result of aligning one expression to the neutral.
+#[derive(Debug, Clone)]
+pub struct IcpResult {
+    pub transform: Similarity,
+    pub residual_rms: f32,
+    pub kept_pairs: usize,
+    pub iterations: u32,
+}
+
+/// Trimmed rigid point-to-plane ICP of `moving` onto the surface of `fixed` (both in the
+/// canonical frame; `fixed_scene` is the BVH of `fixed_mesh`). Point-to-plane converges in a
+/// few iterations where point-to-point crawls along smooth surfaces.
+pub fn icp(fixed_scene: &Scene, fixed_mesh: &Mesh, moving: &Mesh, config: &AlignConfig) -> IcpResult {
+    let n = moving.positions.len();
+    let count = (config.samples as usize).clamp(1, n.max(1));
+    let samples: Vec<Vec3> = (0..count).map(|i| moving.positions[i * n / count]).collect();
+    let face_normal = |t: u32| {
+        let [a, b, c] = fixed_mesh.triangles[t as usize].map(|v| fixed_mesh.positions[v as usize]);
+        rhpipe_geometry::mesh::normalize(rhpipe_geometry::mesh::cross(rhpipe_geometry::mesh::sub(b, a), rhpipe_geometry::mesh::sub(c, a)))
+    };
+    // Kept correspondences for a transform: (distance, sample, moved point, closest point, normal).
+    let correspond = |current: &Similarity| {
+        let mut pairs: Vec<(f32, usize, Vec3, Vec3, Vec3)> = samples
+            .par_iter()
+            .enumerate()
+            .filter_map(|(i, p)| {
+                let moved = current.apply(*p);
+                fixed_scene.closest_point(moved, config.max_distance).map(|(q, t, d)| (d, i, moved, q, face_normal(t)))
+            })
+            .collect();
+        // Deterministic trimming: by distance, ties by sample index.
+        pairs.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        pairs.truncate(((pairs.len() as f64) * config.trim_fraction).ceil() as usize);
+        pairs
+    };
+    let rms = |pairs: &[(f32, usize, Vec3, Vec3, Vec3)]| (pairs.iter().map(|p| f64::from(p.0).powi(2)).sum::<f64>() / pairs.len().max(1) as f64).sqrt() as f32;
+    let mut current = Similarity::IDENTITY;
+    let mut iterations = 0;
+    for iteration in 1..=config.iterations {
+        iterations = iteration;
+        let pairs = correspond(&current);
+        let Some(step) = point_to_plane_step(&pairs) else { break };
+        current = step.after(&current);
+        let change = step.rotation_angle_deg().to_radians() + step.translation.iter().map(|t| t * t).sum::<f64>().sqrt();
+        if change < config.tolerance {
+            break;
+        }
+    }
+    let pairs = correspond(&current);
+    IcpResult { transform: current, residual_rms: rms(&pairs), kept_pairs: pairs.len(), iterations }
+}
+
+/// One Gauss-Newton step of point-to-plane ICP: the small rotation w and translation t
+/// minimising sum ((p + w x p + t - q) . n)^2, as a rigid transform.
+fn point_to_plane_step(pairs: &[(f32, usize, Vec3, Vec3, Vec3)]) -> Option<Similarity> {
+    if pairs.len() < 6 {
+        return None;
+    }
+    let mut ata = [[0.0f64; 6]; 6];
+    let mut atb = [0.0f64; 6];
+    for &(_, _, p, q, nrm) in pairs {
+        let (p, q, nrm) = (p.map(f64::from), q.map(f64::from), nrm.map(f64::from));
+        let c = [p[1] * nrm[2] - p[2] * nrm[1], p[2] * nrm[0] - p[0] * nrm[2], p[0] * nrm[1] - p[1] * nrm[0]];
+        let row = [c[0], c[1], c[2], nrm[0], nrm[1], nrm[2]];
+        let r = (q[0] - p[0]) * nrm[0] + (q[1] - p[1]) * nrm[1] + (q[2] - p[2]) * nrm[2];
+        for i in 0..6 {
+            atb[i] += row[i] * r;
+            for j in 0..6 {
+                ata[i][j] += row[i] * row[j];
+            }
+        }
+    }
+    let x = solve6(ata, atb)?;
+    let w = [x[0], x[1], x[2]];
+    let angle = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt();
+    let rotation = if angle < 1e-15 {
+        Similarity::IDENTITY.rotation
+    } else {
+        let [ax, ay, az] = w.map(|c| c / angle);
+        let (s, c) = angle.sin_cos();
+        let t = 1.0 - c;
+        [
+            [t * ax * ax + c, t * ax * ay - s * az, t * ax * az + s * ay],
+            [t * ax * ay + s * az, t * ay * ay + c, t * ay * az - s * ax],
+            [t * ax * az - s * ay, t * ay * az + s * ax, t * az * az + c],
+        ]
+    };
+    Some(Similarity { scale: 1.0, rotation, translation: [x[3], x[4], x[5]] })
+}
+
+/// Solves a 6x6 system by Gaussian elimination with partial pivoting; `None` if singular
+/// (e.g. correspondences all on one plane, where the fit is under-determined).
+fn solve6(mut a: [[f64; 6]; 6], mut b: [f64; 6]) -> Option<[f64; 6]> {
+    let scale = a.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs())).max(1e-300);
+    for col in 0..6 {
+        let pivot = (col..6).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
+        if a[pivot][col].abs() < 1e-12 * scale {
+            return None;
+        }
+        a.swap(col, pivot);
+        b.swap(col, pivot);
+        for row in (col + 1)..6 {
+            let f = a[row][col] / a[col][col];
+            for k in col..6 {
+                a[row][k] -= f * a[col][k];
+            }
+            b[row] -= f * b[col];
+        }
+    }
+    let mut x = [0.0; 6];
+    for row in (0..6).rev() {
+        let sum: f64 = ((row + 1)..6).map(|k| a[row][k] * x[k]).sum();
+        x[row] = (b[row] - sum) / a[row][row];
+    }
+    Some(x)
+}
+
+struct Row {
+    identity: String,
+    expression: String,
+    scale: f64,
+    transform: [f64; 16],
+    rotation_deg: f64,
+    translation: f64,
+    residual: f32,
+    kept: u32,
+    iterations: u32,
+    mesh: Vec<u8>,
+}
+
+fn align_identity(device: &Device, config: &AlignConfig, neutral_name: &str, identity: &str, meshes: &BTreeMap<String, Vec<u8>>, order: &[String]) -> Result<Vec<Row>, Rejection> {
+    let decode = |expression: &str, bytes: &[u8]| {
+        encode::decode(bytes).map_err(|e| Rejection::expression(identity, expression, "corrupt_mesh_row", format!("identity {identity}, expression {expression}: {e}")).whole_identity())
+    };
+    let Some(neutral_bytes) = meshes.get(neutral_name) else {
+        return Err(Rejection::expression(identity, neutral_name, "missing_neutral", format!("identity {identity}: no imported mesh for the neutral expression {neutral_name}")).whole_identity());
+    };
+    let neutral = decode(neutral_name, neutral_bytes)?;
+    let normalize = normalization(&neutral);
+    let canonical_neutral = transformed(&neutral, &normalize);
+    let scene = device
+        .scene(&canonical_neutral)
+        .map_err(|e| Rejection::expression(identity, neutral_name, "render_error", format!("identity {identity}: {e}")).whole_identity())?;
+    let mut rows = Vec::new();
+    for expression in order.iter().filter(|e| meshes.contains_key(*e)) {
+        let mesh = decode(expression, &meshes[expression])?;
+        let canonical = transformed(&mesh, &normalize);
+        let (drift, residual, kept, iterations) = if expression == neutral_name {
+            (Similarity::IDENTITY, 0.0, canonical.positions.len(), 0)
+        } else {
+            let r = icp(&scene, &canonical_neutral, &canonical, config);
+            (r.transform, r.residual_rms, r.kept_pairs, r.iterations)
+        };
+        let total = drift.after(&normalize);
+        let aligned = transformed(&mesh, &total);
+        rows.push(Row {
+            identity: identity.to_string(),
+            expression: expression.clone(),
+            scale: normalize.scale,
+            transform: total.to_matrix(),
+            rotation_deg: drift.rotation_angle_deg(),
+            translation: norm(drift.translation.map(|t| t as f32)) as f64,
+            residual,
+            kept: kept as u32,
+            iterations,
+            mesh: encode::encode(&aligned),
+        });
+    }
+    Ok(rows)
+}
+
+impl Stage for Align {
+    type Config = AlignConfig;
+    const NAME: &'static str = "align";
+    const CODE_VERSION: u32 = 1;
+    const UPSTREAM: &'static [&'static str] = &["import"];
+    const GLOBAL_PARAMS: &'static [&'static str] = &["vocabulary.neutral"];
+
+    fn output_schema(&self) -> SchemaRef {
+        output_schema()
+    }
+
+    fn run_shard(&self, ctx: &ShardContext, config: &AlignConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
+        let device = Device::new("verbose=0").map_err(AlignError::from)?;
+        let mut by_identity: BTreeMap<String, BTreeMap<String, Vec<u8>>> = BTreeMap::new();
+        for (identity, expression, mesh) in table::mesh_rows(ctx.upstream("import"))? {
+            by_identity.entry(identity).or_default().insert(expression, mesh);
+        }
+        let neutral = &ctx.run.vocabulary.neutral;
+        let results: Vec<Result<Vec<Row>, Rejection>> = items
+            .par_iter()
+            .map(|item| {
+                let empty = BTreeMap::new();
+                let meshes = by_identity.get(&item.identity).unwrap_or(&empty);
+                let out = align_identity(&device, config, neutral, &item.identity, meshes, &item.expressions);
+                ctx.tick(1);
+                out
+            })
+            .collect();
+        let mut rows = Vec::new();
+        let mut rejections = Vec::new();
+        for r in results {
+            match r {
+                Ok(r) => rows.extend(r),
+                Err(j) => rejections.push(j),
+            }
+        }
+        let mut transform = ListBuilder::new(Float64Builder::new());
+        for r in &rows {
+            transform.values().append_slice(&r.transform);
+            transform.append(true);
+        }
+        let columns: Vec<ArrayRef> = vec![
+            table::strings(rows.iter().map(|r| Some(r.identity.as_str()))),
+            table::strings(rows.iter().map(|r| Some(r.expression.as_str()))),
+            Arc::new(rows.iter().map(|r| r.scale).collect::<Float64Array>()),
+            Arc::new(transform.finish()),
+            Arc::new(rows.iter().map(|r| r.rotation_deg).collect::<Float64Array>()),
+            Arc::new(rows.iter().map(|r| r.translation).collect::<Float64Array>()),
+            Arc::new(rows.iter().map(|r| r.residual).collect::<Float32Array>()),
+            Arc::new(rows.iter().map(|r| r.kept).collect::<UInt32Array>()),
+            Arc::new(rows.iter().map(|r| r.iterations).collect::<UInt32Array>()),
+            table::binaries(rows.iter().map(|r| Some(r.mesh.as_slice()))),
+        ];
+        Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections })
+    }
+}

@@ -1,0 +1,216 @@
+//! Stage `import`: the reconstructed mesh of every ingested (identity, expression), read
+//! once from OBJ / glTF / GLB, validated, described, and stored in canonical binary form
+//! (`rhpipe_geometry::encode`) so no later stage re-parses a file.
+//!
+//! Mesh files are found at `<import.root>/<import.pattern>.<ext>` with `{identity}` and
+//! `{expression}` substituted, trying `import.extensions` in order.
+//!
+//! Output schema (one row per accepted identity x expression):
+//!
+//! | column | type | meaning |
+//! |---|---|---|
+//! | identity, expression | utf8 | the item |
+//! | source | utf8 | the mesh file read |
+//! | sha256 | utf8 | SHA-256 of that file |
+//! | adapter | utf8 | the source adapter and the transform it applied |
+//! | vertices, triangles | uint32 | counts after validation |
+//! | degenerate_dropped | uint32 | degenerate triangles removed |
+//! | non_manifold_edges, boundary_edges, holes, components | uint32 | topology |
+//! | bbox_min_x .. bbox_max_z | float32 | bounds as read (before alignment) |
+//! | has_uv, has_colour, has_texture, has_labels | bool | attributes present |
+//! | warnings | utf8 | what was fixed or ignored, `; `-separated (empty if none) |
+//! | mesh | binary | the mesh, `RHM1` encoding |
+
+use crate::table;
+use rayon::prelude::*;
+use rhpipe_engine::arrow::array::{ArrayRef, BooleanArray, Float32Array, UInt32Array};
+use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rhpipe_engine::{Item, Rejection, RunContext, ShardContext, ShardOutput, Stage, StageError};
+use rhpipe_geometry::{encode, read_mesh, Mesh};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::path::PathBuf;
+use std::sync::Arc;
+
+/// `import:` config section.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ImportConfig {
+    /// Folder of the reconstructions (relative to the working directory).
+    pub root: PathBuf,
+    /// Path of one mesh under `root`, without extension; `{identity}`, `{expression}`.
+    pub pattern: String,
+    /// Extensions tried in order.
+    pub extensions: Vec<String>,
+    /// Which generator wrote the meshes: `generic` (as is), `trellis` (GLB export is
+    /// already Y-up: as is), `hunyuan3d` (faces reversed on export: winding flipped back).
+    pub source: SourceAdapter,
+}
+
+impl Default for ImportConfig {
+    fn default() -> Self {
+        ImportConfig {
+            root: PathBuf::from("meshes"),
+            pattern: "{identity}/{expression}".into(),
+            extensions: vec!["glb".into(), "gltf".into(), "obj".into()],
+            source: SourceAdapter::Generic,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SourceAdapter {
+    Generic,
+    Trellis,
+    Hunyuan3d,
+}
+
+impl SourceAdapter {
+    /// Applies the adapter; returns what it did, recorded per row.
+    fn apply(self, mesh: &mut Mesh) -> &'static str {
+        match self {
+            SourceAdapter::Generic => "generic: none",
+            SourceAdapter::Trellis => "trellis: none (GLB export is Y-up already)",
+            SourceAdapter::Hunyuan3d => {
+                mesh.triangles.iter_mut().for_each(|t| t.swap(1, 2));
+                mesh.compute_normals();
+                "hunyuan3d: face winding flipped back"
+            }
+        }
+    }
+}
+
+pub struct Import;
+
+pub fn output_schema() -> SchemaRef {
+    let mut fields = vec![
+        Field::new("identity", DataType::Utf8, false),
+        Field::new("expression", DataType::Utf8, false),
+        Field::new("source", DataType::Utf8, false),
+        Field::new("sha256", DataType::Utf8, false),
+        Field::new("adapter", DataType::Utf8, false),
+    ];
+    for name in ["vertices", "triangles", "degenerate_dropped", "non_manifold_edges", "boundary_edges", "holes", "components"] {
+        fields.push(Field::new(name, DataType::UInt32, false));
+    }
+    for name in ["bbox_min_x", "bbox_min_y", "bbox_min_z", "bbox_max_x", "bbox_max_y", "bbox_max_z"] {
+        fields.push(Field::new(name, DataType::Float32, false));
+    }
+    for name in ["has_uv", "has_colour", "has_texture", "has_labels"] {
+        fields.push(Field::new(name, DataType::Boolean, false));
+    }
+    fields.push(Field::new("warnings", DataType::Utf8, false));
+    fields.push(Field::new("mesh", DataType::Binary, false));
+    Arc::new(Schema::new(fields))
+}
+
+struct Row {
+    identity: String,
+    expression: String,
+    source: String,
+    sha256: String,
+    adapter: &'static str,
+    counts: [u32; 7],
+    bounds: [f32; 6],
+    flags: [bool; 4],
+    warnings: String,
+    mesh: Vec<u8>,
+}
+
+impl ImportConfig {
+    fn candidates(&self, identity: &str, expression: &str) -> Vec<PathBuf> {
+        let stem = self.pattern.replace("{identity}", identity).replace("{expression}", expression);
+        self.extensions.iter().map(|ext| self.root.join(format!("{stem}.{ext}"))).collect()
+    }
+}
+
+fn import_one(config: &ImportConfig, identity: &str, expression: &str) -> Result<Row, Rejection> {
+    let candidates = config.candidates(identity, expression);
+    let Some(path) = candidates.iter().find(|p| p.is_file()) else {
+        let tried: Vec<String> = candidates.iter().map(|p| p.display().to_string()).collect();
+        return Err(Rejection::expression(identity, expression, "missing_mesh", format!("identity {identity}, expression {expression}: no mesh at {}", tried.join(" or "))).whole_identity());
+    };
+    let shown = path.display().to_string();
+    let bytes = std::fs::read(path).map_err(|e| Rejection::expression(identity, expression, "unreadable_mesh", format!("{shown}: identity {identity}, expression {expression}: {e}")).with_source(&shown).whole_identity())?;
+    let (mut mesh, report) = read_mesh(path).map_err(|e| {
+        Rejection::expression(identity, expression, "invalid_mesh", format!("identity {identity}, expression {expression}: {e}")).with_source(&shown).whole_identity()
+    })?;
+    let adapter = config.source.apply(&mut mesh);
+    let topology = mesh.topology();
+    let (lo, hi) = mesh.bounds();
+    Ok(Row {
+        identity: identity.to_string(),
+        expression: expression.to_string(),
+        source: shown,
+        sha256: hex::encode(Sha256::digest(&bytes)),
+        adapter,
+        counts: [
+            mesh.positions.len() as u32,
+            mesh.triangles.len() as u32,
+            report.degenerate_dropped as u32,
+            topology.non_manifold_edges as u32,
+            topology.boundary_edges as u32,
+            topology.holes as u32,
+            topology.components as u32,
+        ],
+        bounds: [lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]],
+        flags: [mesh.uvs.is_some(), mesh.colors.is_some(), mesh.texture.is_some(), mesh.vertex_labels.is_some() || mesh.face_labels.is_some()],
+        warnings: report.warnings.join("; "),
+        mesh: encode::encode(&mesh),
+    })
+}
+
+impl Stage for Import {
+    type Config = ImportConfig;
+    const NAME: &'static str = "import";
+    const CODE_VERSION: u32 = 1;
+    const UPSTREAM: &'static [&'static str] = &["ingest"];
+
+    fn output_schema(&self) -> SchemaRef {
+        output_schema()
+    }
+
+    fn input_files(&self, _ctx: &RunContext, config: &ImportConfig) -> Result<Vec<PathBuf>, StageError> {
+        // Every file under the root: meshes and what they refer to (MTL, textures, buffers).
+        Ok(walkdir::WalkDir::new(&config.root).sort_by_file_name().into_iter().flatten().filter(|e| e.file_type().is_file()).map(|e| e.into_path()).collect())
+    }
+
+    fn run_shard(&self, ctx: &ShardContext, config: &ImportConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
+        let results: Vec<Vec<Result<Row, Rejection>>> = items
+            .par_iter()
+            .map(|item| {
+                let out = item.expressions.iter().map(|e| import_one(config, &item.identity, e)).collect();
+                ctx.tick(1);
+                out
+            })
+            .collect();
+        let mut rows = Vec::new();
+        let mut rejections = Vec::new();
+        for result in results.into_iter().flatten() {
+            match result {
+                Ok(row) => rows.push(row),
+                Err(rejection) => rejections.push(rejection),
+            }
+        }
+        let mut columns: Vec<ArrayRef> = vec![
+            table::strings(rows.iter().map(|r| Some(r.identity.as_str()))),
+            table::strings(rows.iter().map(|r| Some(r.expression.as_str()))),
+            table::strings(rows.iter().map(|r| Some(r.source.as_str()))),
+            table::strings(rows.iter().map(|r| Some(r.sha256.as_str()))),
+            table::strings(rows.iter().map(|r| Some(r.adapter))),
+        ];
+        for k in 0..7 {
+            columns.push(Arc::new(rows.iter().map(|r| r.counts[k]).collect::<UInt32Array>()));
+        }
+        for k in 0..6 {
+            columns.push(Arc::new(rows.iter().map(|r| r.bounds[k]).collect::<Float32Array>()));
+        }
+        for k in 0..4 {
+            columns.push(Arc::new(rows.iter().map(|r| Some(r.flags[k])).collect::<BooleanArray>()));
+        }
+        columns.push(table::strings(rows.iter().map(|r| Some(r.warnings.as_str()))));
+        columns.push(table::binaries(rows.iter().map(|r| Some(r.mesh.as_slice()))));
+        Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections })
+    }
+}

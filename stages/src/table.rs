@@ -1,0 +1,47 @@
+//! Small helpers for reading upstream columns and building output columns.
+
+use rhpipe_engine::arrow::array::{Array, ArrayRef, BinaryArray, StringArray};
+use rhpipe_engine::arrow::record_batch::RecordBatch;
+use std::sync::Arc;
+
+#[derive(Debug, thiserror::Error)]
+pub enum TableError {
+    #[error("upstream table lacks column `{0}` of the expected type")]
+    MissingColumn(String),
+    #[error("cannot build the output table: {0}")]
+    Build(String),
+}
+
+/// A typed column of an upstream batch.
+pub fn column<'a, T: 'static>(batch: &'a RecordBatch, name: &str) -> Result<&'a T, TableError> {
+    batch.column_by_name(name).and_then(|c| c.as_any().downcast_ref::<T>()).ok_or_else(|| TableError::MissingColumn(name.to_string()))
+}
+
+pub fn strings<'a>(values: impl Iterator<Item = Option<&'a str>>) -> ArrayRef {
+    Arc::new(values.collect::<StringArray>())
+}
+
+pub fn binaries<'a>(values: impl Iterator<Item = Option<&'a [u8]>>) -> ArrayRef {
+    Arc::new(values.collect::<BinaryArray>())
+}
+
+/// `RecordBatch::try_new` with the stage's error type.
+pub fn batch(schema: rhpipe_engine::arrow::datatypes::SchemaRef, columns: Vec<ArrayRef>) -> Result<RecordBatch, TableError> {
+    RecordBatch::try_new(schema, columns).map_err(|e| TableError::Build(e.to_string()))
+}
+
+/// Rows of (identity, expression, mesh bytes) from upstream batches with those columns.
+pub fn mesh_rows(batches: &[RecordBatch]) -> Result<Vec<(String, String, Vec<u8>)>, TableError> {
+    let mut rows = Vec::new();
+    for b in batches {
+        let ids = column::<StringArray>(b, "identity")?;
+        let exprs = column::<StringArray>(b, "expression")?;
+        let meshes = column::<BinaryArray>(b, "mesh")?;
+        for i in 0..b.num_rows() {
+            if meshes.is_valid(i) {
+                rows.push((ids.value(i).to_string(), exprs.value(i).to_string(), meshes.value(i).to_vec()));
+            }
+        }
+    }
+    Ok(rows)
+}
