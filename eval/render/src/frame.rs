@@ -44,17 +44,53 @@ impl Frame {
         }
     }
 
-    #[allow(clippy::too_many_arguments)]
-    pub(crate) fn set(&mut self, pixel: usize, position: Vec3, depth: f32, normal: Vec3, geometric_normal: Vec3, triangle: u32, barycentric: [f32; 2], rgb: Vec3, label: u8) {
-        self.hit[pixel] = true;
-        self.depth[pixel] = depth;
-        self.position[pixel] = position;
-        self.normal[pixel] = normal;
-        self.geometric_normal[pixel] = geometric_normal;
-        self.triangle[pixel] = triangle;
-        self.barycentric[pixel] = barycentric;
-        self.rgb[pixel] = rgb;
-        self.label[pixel] = label;
+    /// All buffers zeroed (calloc'd lazily by the allocator, so the renderer's parallel bands
+    /// do the first touch); the renderer then writes every pixel, misses included.
+    pub(crate) fn zeroed(width: u32, height: u32) -> Frame {
+        let n = (width * height) as usize;
+        Frame {
+            width,
+            height,
+            hit: vec![false; n],
+            depth: vec![0.0; n],
+            position: vec![[0.0; 3]; n],
+            normal: vec![[0.0; 3]; n],
+            geometric_normal: vec![[0.0; 3]; n],
+            triangle: vec![0; n],
+            barycentric: vec![[0.0; 2]; n],
+            rgb: vec![[0.0; 3]; n],
+            label: vec![0; n],
+        }
+    }
+
+    /// The frame cut into bands of `rows` pixel rows, each with mutable views of every
+    /// buffer, so bands can be rendered in parallel straight into the frame.
+    pub(crate) fn bands(&mut self, rows: usize) -> Vec<Band<'_>> {
+        let n = rows * self.width as usize;
+        let mut hit = self.hit.chunks_mut(n);
+        let mut depth = self.depth.chunks_mut(n);
+        let mut position = self.position.chunks_mut(n);
+        let mut normal = self.normal.chunks_mut(n);
+        let mut geometric_normal = self.geometric_normal.chunks_mut(n);
+        let mut triangle = self.triangle.chunks_mut(n);
+        let mut barycentric = self.barycentric.chunks_mut(n);
+        let mut rgb = self.rgb.chunks_mut(n);
+        let mut label = self.label.chunks_mut(n);
+        let mut bands = Vec::new();
+        while let Some(h) = hit.next() {
+            bands.push(Band {
+                hit: h,
+                depth: depth.next().expect("same length"),
+                position: position.next().expect("same length"),
+                normal: normal.next().expect("same length"),
+                geometric_normal: geometric_normal.next().expect("same length"),
+                triangle: triangle.next().expect("same length"),
+                barycentric: barycentric.next().expect("same length"),
+                rgb: rgb.next().expect("same length"),
+                label: label.next().expect("same length"),
+            });
+        }
+        bands
     }
 
     pub fn index(&self, x: u32, y: u32) -> usize {
@@ -78,4 +114,17 @@ impl Frame {
         let depth_image = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(w, h, depth).expect("buffer sized to the frame");
         depth_image.save(dir.join(format!("{stem}_depth.png")))
     }
+}
+
+/// Mutable views of a band of rows of every buffer of a [`Frame`].
+pub(crate) struct Band<'a> {
+    pub hit: &'a mut [bool],
+    pub depth: &'a mut [f32],
+    pub position: &'a mut [Vec3],
+    pub normal: &'a mut [Vec3],
+    pub geometric_normal: &'a mut [Vec3],
+    pub triangle: &'a mut [u32],
+    pub barycentric: &'a mut [[f32; 2]],
+    pub rgb: &'a mut [Vec3],
+    pub label: &'a mut [u8],
 }

@@ -125,12 +125,11 @@ fn empty_packet() -> RtcRayHit16 {
 /// from the white background).
 pub const UNTEXTURED_ALBEDO: [f32; 3] = [0.7, 0.7, 0.7];
 
-/// Renders one camera: one ray per pixel centre, first hit, 4x4 pixel blocks as coherent
-/// 16-ray packets, block rows in parallel.
-pub fn render(scene: &Scene, mesh: &Mesh, camera: &Camera) -> Frame {
+/// A camera's primary rays in packet order: each group of 16 is a 4x4 pixel block
+/// (clipped at the borders and padded), with the pixel index of each ray (`usize::MAX` for
+/// padding), so neighbouring rays travel together through the BVH.
+pub fn camera_rays(camera: &Camera) -> (Vec<Ray>, Vec<usize>) {
     let (w, h) = (camera.width as usize, camera.height as usize);
-    let mut frame = Frame::empty(camera.width, camera.height);
-    // Rays in block order: each group of 16 is a 4x4 block (clipped at the borders).
     let mut rays = Vec::with_capacity(w * h + 16);
     let mut pixel_of = Vec::with_capacity(w * h + 16);
     for by in (0..h).step_by(4) {
@@ -142,25 +141,89 @@ pub fn render(scene: &Scene, mesh: &Mesh, camera: &Camera) -> Frame {
                     pixel_of.push(y * w + x);
                 }
             }
-            // Pad to a whole packet so packets stay aligned with blocks.
             while (rays.len() - start) % 16 != 0 {
                 rays.push(Ray { origin: camera.position, direction: camera.ray_direction(0, 0) });
                 pixel_of.push(usize::MAX);
             }
         }
     }
-    let hits = cast_rays_packets(scene, &rays, true);
-    let shaded: Vec<(usize, Sample)> = hits
-        .par_iter()
-        .zip(rays.par_iter())
-        .zip(pixel_of.par_iter())
-        .filter(|((hit, _), pixel)| **pixel != usize::MAX && hit.primitive != INVALID_ID)
-        .map(|((hit, ray), pixel)| (*pixel, shade(mesh, ray, hit)))
-        .collect();
-    for (pixel, s) in shaded {
-        frame.set(pixel, s.position, s.depth, s.normal, s.geometric_normal, s.triangle, s.barycentric, s.rgb, s.label);
-    }
+    (rays, pixel_of)
+}
+
+/// Renders one camera: one ray per pixel centre, first hit. Each 4x4 pixel block is one
+/// coherent 16-ray packet; bands of 4 rows are rendered in parallel, each writing straight
+/// into its rows of the frame (no intermediate ray or hit arrays).
+pub fn render(scene: &Scene, mesh: &Mesh, camera: &Camera) -> Frame {
+    let mut frame = Frame::zeroed(camera.width, camera.height);
+    render_into(scene, mesh, camera, &mut frame);
     frame
+}
+
+/// [`render`] into an existing frame (every pixel is overwritten), so rendering many views
+/// reuses the buffers instead of faulting in ~70 bytes per pixel of fresh memory each time.
+pub fn render_into(scene: &Scene, mesh: &Mesh, camera: &Camera, frame: &mut Frame) {
+    let (w, h) = (camera.width as usize, camera.height as usize);
+    if (frame.width, frame.height) != (camera.width, camera.height) {
+        *frame = Frame::zeroed(camera.width, camera.height);
+    }
+    frame.bands(4).into_par_iter().enumerate().for_each(|(band_index, band)| {
+        set_flush_denormals();
+        let y0 = band_index * 4;
+        for x0 in (0..w).step_by(4) {
+            let mut packet = empty_packet();
+            let mut valid = Valid16([0; 16]);
+            for lane in 0..16 {
+                let (x, y) = (x0 + lane % 4, y0 + lane / 4);
+                if x < w && y < h {
+                    let d = camera.ray_direction(x as u32, y as u32);
+                    valid.0[lane] = -1;
+                    packet.org_x[lane] = camera.position[0];
+                    packet.org_y[lane] = camera.position[1];
+                    packet.org_z[lane] = camera.position[2];
+                    packet.dir_x[lane] = d[0];
+                    packet.dir_y[lane] = d[1];
+                    packet.dir_z[lane] = d[2];
+                }
+            }
+            scene.intersect16(&valid, &mut packet, true);
+            for lane in 0..16 {
+                if valid.0[lane] == 0 {
+                    continue;
+                }
+                let i = (lane / 4) * w + x0 + lane % 4;
+                if packet.geom_id[lane] == INVALID_ID {
+                    // What `Frame::empty` holds for a miss.
+                    band.hit[i] = false;
+                    band.depth[i] = f32::INFINITY;
+                    band.position[i] = [0.0; 3];
+                    band.normal[i] = [0.0; 3];
+                    band.geometric_normal[i] = [0.0; 3];
+                    band.triangle[i] = INVALID_ID;
+                    band.barycentric[i] = [0.0; 2];
+                    band.rgb[i] = [1.0; 3];
+                    band.label[i] = 0;
+                    continue;
+                }
+                let ray = Ray { origin: camera.position, direction: [packet.dir_x[lane], packet.dir_y[lane], packet.dir_z[lane]] };
+                let hit = RayHit {
+                    t_hit: packet.tfar[lane],
+                    primitive: packet.prim_id[lane],
+                    uv: [packet.u[lane], packet.v[lane]],
+                    normal: normalize([packet.ng_x[lane], packet.ng_y[lane], packet.ng_z[lane]]),
+                };
+                let s = shade(mesh, &ray, &hit);
+                band.hit[i] = true;
+                band.depth[i] = s.depth;
+                band.position[i] = s.position;
+                band.normal[i] = s.normal;
+                band.geometric_normal[i] = s.geometric_normal;
+                band.triangle[i] = s.triangle;
+                band.barycentric[i] = s.barycentric;
+                band.rgb[i] = s.rgb;
+                band.label[i] = s.label;
+            }
+        }
+    });
 }
 
 struct Sample {

@@ -9,10 +9,15 @@ use rhpipe_engine::{ConfigTree, Engine, RunOptions};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+#[path = "render_bench.rs"]
+mod render_bench;
+
 pub fn run(what: &str, args: &[String]) -> anyhow::Result<()> {
     match what {
         "ingest" => bench_ingest(args),
-        other => bail!("unknown benchmark `{other}`; benchmarks: ingest"),
+        "render" => render_bench::bench_render(args),
+        "import" => render_bench::bench_import(args),
+        other => bail!("unknown benchmark `{other}`; benchmarks: ingest, render, import"),
     }
 }
 
