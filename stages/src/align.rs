@@ -272,7 +272,8 @@ impl Stage for Align {
     type Config = AlignConfig;
     const NAME: &'static str = "align";
     const CODE_VERSION: u32 = 1;
-    const UPSTREAM: &'static [&'static str] = &["import"];
+    /// Items from `filter` (what annotators accepted), meshes from `import`.
+    const UPSTREAM: &'static [&'static str] = &["filter", "import"];
     const GLOBAL_PARAMS: &'static [&'static str] = &["vocabulary.neutral"];
 
     fn output_schema(&self) -> SchemaRef {

@@ -5,13 +5,15 @@
 //! | `ingest` | `ingest.rs` | the release (tar/folder) | one row per identity x expression |
 //! | `catalog` (global) | `catalog.rs` | every `ingest` shard | one row per identity |
 //! | `import` | `import.rs` | `ingest` items + mesh files | one row per identity x expression, with the mesh |
-//! | `align`  | `align.rs`  | `import` meshes | canonical-frame meshes and their transforms |
+//! | `filter` | `filter.rs` | `import` items + annotation files | the items annotators accept |
+//! | `align`  | `align.rs`  | `filter` items, `import` meshes | canonical-frame meshes and their transforms |
 //!
 //! `release.rs` knows the release's on-disk layouts (WebDataset shards, folders);
 //! `table.rs` has the column helpers the stages share.
 
 pub mod align;
 pub mod catalog;
+pub mod filter;
 pub mod import;
 pub mod ingest;
 pub mod release;
@@ -22,6 +24,6 @@ use rhpipe_engine::Registry;
 /// Every stage, in dependency order.
 pub fn registry() -> Registry {
     let mut registry = Registry::new();
-    registry.register(ingest::Ingest::default()).register(catalog::Catalog).register(import::Import).register(align::Align);
+    registry.register(ingest::Ingest::default()).register(catalog::Catalog).register(import::Import).register(filter::Filter).register(align::Align);
     registry
 }

@@ -13,6 +13,9 @@ use rhpipe_engine::{ConfigError, ConfigTree, Engine, EngineError, Freshness, Run
 use std::io::IsTerminal;
 use std::process::ExitCode;
 
+/// The manifest used when the command line names none (the fixture DAG).
+const DEFAULT_MANIFEST: &str = "manifests/fixture.yaml";
+
 /// Exit codes (documented in the README).
 const EXIT_FAILURE: u8 = 1;
 const EXIT_USAGE: u8 = 2;
@@ -40,8 +43,10 @@ enum Command {
     Clean { args: Vec<String> },
     /// Cancel the jobs of the newest Slurm run
     Cancel { args: Vec<String> },
-    /// Benchmarks that print a table: `rhpipe bench ingest [images=N]`
+    /// Benchmarks that print a table: `rhpipe bench ingest|render|import|fixture [...]`
     Bench { what: String, args: Vec<String> },
+    /// Write the built-in fixture: `rhpipe fixture [out=DIR] [identities=N] [seed=S] [resolution=R] [image_size=P]`
+    Fixture { args: Vec<String> },
 }
 
 fn main() -> ExitCode {
@@ -54,6 +59,7 @@ fn main() -> ExitCode {
         Command::Show { args } => ("show", args),
         Command::Clean { args } => ("clean", args),
         Command::Cancel { args } => ("cancel", args),
+        Command::Fixture { args } => ("fixture", args),
         Command::Bench { what, args } => {
             return match bench::run(what, args) {
                 Ok(()) => ExitCode::SUCCESS,
@@ -78,6 +84,7 @@ fn main() -> ExitCode {
         Command::Dag { .. } => dag(&engine).map(|_| ExitCode::SUCCESS),
         Command::Status { .. } => status(&engine).map(|_| ExitCode::SUCCESS),
         Command::Cancel { .. } => cancel(&engine).map(|_| ExitCode::SUCCESS),
+        Command::Fixture { .. } => fixture(&engine, true).map(|_| ExitCode::SUCCESS),
         Command::Show { .. } => show(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
         Command::Clean { .. } => clean(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
         Command::Bench { .. } => unreachable!("handled above"),
@@ -112,11 +119,21 @@ fn build_engine(parsed: &CommandArgs) -> Result<Engine, EngineError> {
             let mut defaults = registry.default_config();
             if let serde_yaml::Value::Mapping(map) = &mut defaults {
                 map.insert("slurm".into(), SlurmProfile::default_section(&registry.names()));
+                map.insert("fixture".into(), serde_yaml::to_value(rhpipe_fixture::FixtureConfig::default()).unwrap_or_default());
             }
             ConfigTree::new(defaults)
         }
     };
-    if let Some(manifest) = &parsed.control.manifest {
+    let default_manifest = std::path::Path::new(DEFAULT_MANIFEST);
+    let manifest = match &parsed.control.manifest {
+        Some(m) => Some(m.as_path()),
+        None if parsed.control.config.is_none() && default_manifest.is_file() => {
+            tracing::debug!("no manifest= given: using {DEFAULT_MANIFEST}");
+            Some(default_manifest)
+        }
+        None => None,
+    };
+    if let Some(manifest) = manifest {
         tree.merge_manifest_file(manifest)?;
     }
     for ov in &parsed.overrides {
@@ -147,7 +164,29 @@ fn report_config_error(command: &str, raw: &[String], error: &EngineError) {
     }
 }
 
+/// Writes the fixture of the config's `fixture:` section (always with `rhpipe fixture`; for a
+/// run only when `fixture.generate=true` and it is missing or was made differently).
+fn fixture(engine: &Engine, always: bool) -> anyhow::Result<()> {
+    let config: rhpipe_fixture::FixtureConfig = engine.tree().section("fixture")?;
+    if !always && !config.generate {
+        return Ok(());
+    }
+    let vocabulary = &engine.config().vocabulary;
+    let started = std::time::Instant::now();
+    let generated = if always {
+        rhpipe_fixture::generate(&config, &vocabulary.expressions, &vocabulary.neutral)?;
+        true
+    } else {
+        rhpipe_fixture::ensure(&config, &vocabulary.expressions, &vocabulary.neutral)?
+    };
+    if generated {
+        tracing::info!(out = %config.out.display(), identities = config.identities, seconds = format!("{:.1}", started.elapsed().as_secs_f64()), "fixture written");
+    }
+    Ok(())
+}
+
 fn run(engine: &Engine, control: &Control, command: &str, raw: &[String]) -> anyhow::Result<ExitCode> {
+    fixture(engine, false)?;
     let cancel = engine.cancel_flag();
     let _ = ctrlc::set_handler(move || {
         if cancel.swap(true, std::sync::atomic::Ordering::SeqCst) {
@@ -271,6 +310,7 @@ fn print_slurm_states(stages: &[rhpipe_slurm::StageState]) -> usize {
 }
 
 fn run_slurm(engine: &Engine, control: &Control, raw: &[String]) -> anyhow::Result<ExitCode> {
+    fixture(engine, false)?;
     if !rhpipe_slurm::commands::available() {
         anyhow::bail!("backend=slurm: `sbatch` is not on PATH (is this a Slurm login node?)");
     }

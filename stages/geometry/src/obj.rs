@@ -45,13 +45,43 @@ pub fn read_obj(path: &Path) -> Result<(Mesh, MeshReport), MeshError> {
             Err(_) => warnings.push(MeshError::MissingTexture { path: path.to_path_buf(), texture: texture_path }.to_string()),
         }
     }
+    let labels_path = path.with_extension("labels");
+    if labels_path.is_file() {
+        let text = std::fs::read_to_string(&labels_path).map_err(|e| read_error(format!("{}: {e}", labels_path.display())))?;
+        let labels: Result<Vec<u8>, _> = text.split_whitespace().map(str::parse::<u8>).collect();
+        match labels {
+            Ok(labels) if labels.len() == mesh.triangles.len() => mesh.face_labels = Some(labels),
+            Ok(labels) => warnings.push(format!("{}: {} labels for {} triangles; ignored", labels_path.display(), labels.len(), mesh.triangles.len())),
+            Err(e) => warnings.push(format!("{}: not a list of 0-255 labels ({e}); ignored", labels_path.display())),
+        }
+    }
     let (mesh, mut report) = mesh.validated(path)?;
     report.warnings.extend(warnings);
     Ok((mesh, report))
 }
 
+/// Per-face labels for the OBJ side-car: the face labels, or the majority of each face's
+/// vertex labels (OBJ has no per-vertex attribute slot, and readers may reorder vertices,
+/// but never faces).
+fn face_labels(mesh: &Mesh) -> Option<Vec<u8>> {
+    if let Some(labels) = &mesh.face_labels {
+        return Some(labels.clone());
+    }
+    let vertex = mesh.vertex_labels.as_ref()?;
+    Some(
+        mesh.triangles
+            .iter()
+            .map(|t| {
+                let [a, b, c] = t.map(|v| vertex[v as usize]);
+                if b == c { b } else { a }
+            })
+            .collect(),
+    )
+}
+
 /// Writes `path` (.obj), and when the mesh has a texture `<stem>.mtl` and `<stem>.png`.
-/// Vertex colours go on the `v` lines (the common `v x y z r g b` extension).
+/// Vertex colours go on the `v` lines (the common `v x y z r g b` extension); semantic
+/// labels go to the side-car `<stem>.labels` (one label per face, in face order).
 pub fn write_obj(mesh: &Mesh, path: &Path) -> Result<(), MeshError> {
     let write_error = |e: std::io::Error| MeshError::Write { path: path.to_path_buf(), message: e.to_string() };
     let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "mesh".into());
@@ -78,6 +108,10 @@ pub fn write_obj(mesh: &Mesh, path: &Path) -> Result<(), MeshError> {
     }
     if mesh.texture.is_some() {
         writeln!(out, "usemtl material0").map_err(write_error)?;
+    }
+    if let Some(labels) = face_labels(mesh) {
+        let text: Vec<String> = labels.iter().map(u8::to_string).collect();
+        std::fs::write(path.with_extension("labels"), text.join("\n") + "\n").map_err(write_error)?;
     }
     for t in &mesh.triangles {
         let [a, b, c] = t.map(|i| i + 1);

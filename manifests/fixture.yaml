@@ -1,0 +1,25 @@
+# The whole DAG on the built-in fixture: procedural heads with known correspondence,
+# generated (deterministically, from the seed) into .rhpipe/fixture when missing. This is
+# the manifest `rhpipe run` uses when given none. Run from the repository root.
+#
+#   cargo run --bin rhpipe -- run
+
+fixture:
+  generate: true
+  out: .rhpipe/fixture
+  identities: 8
+  seed: 7
+
+shards: 2
+
+ingest:
+  root: .rhpipe/fixture/release
+  layout: webdataset
+
+import:
+  root: .rhpipe/fixture/meshes
+
+filter:
+  annotations: [.rhpipe/fixture/annotations.csv]
+  policy: majority
+  require_complete: true

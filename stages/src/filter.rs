@@ -1,0 +1,408 @@
+//! Stage `filter`: applies annotators' verdicts to the imported items.
+//!
+//! Annotation files (CSV with a header, JSONL, or Parquet) have the columns `identity`,
+//! `expression` (empty: the whole identity), `target` (`image` or `mesh`), `annotator`,
+//! `verdict` (`accept`, `reject`, `unsure`), `reason`, `time` (any sortable integer, e.g.
+//! Unix seconds). A repeated vote of one annotator on the same item and target is resolved
+//! by the latest `time` and reported in `conflicts`. `unsure` votes are counted but never
+//! decide. Per target, the policy decides from the accept/reject counts; an item is accepted
+//! when every annotated target accepts it; items nobody voted on get `unannotated`.
+//!
+//! Output schema (one row per accepted identity x expression; rejected ones are in the
+//! `rejections` table with the rule that rejected them):
+//!
+//! | column | type | meaning |
+//! |---|---|---|
+//! | identity, expression | utf8 | the item |
+//! | decision | utf8 | `accept` |
+//! | rule | utf8 | what decided, e.g. `image: majority 3-0; mesh: no votes` |
+//! | image_accept, image_reject, image_unsure | uint32 | votes on the image |
+//! | mesh_accept, mesh_reject, mesh_unsure | uint32 | votes on the mesh |
+//! | annotators | utf8 | who voted, sorted, comma-separated |
+//! | conflicts | utf8 | repeat votes resolved by time (`ann_b: reject -> accept`), `; `-separated |
+
+use crate::table;
+use rhpipe_engine::arrow::array::{Array, ArrayRef, Int64Array, StringArray, UInt32Array};
+use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rhpipe_engine::{Item, Rejection, RunContext, ShardContext, ShardOutput, Stage, StageError};
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// `filter:` config section.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FilterConfig {
+    /// Annotation files (`.csv`, `.jsonl`, `.parquet`).
+    pub annotations: Vec<PathBuf>,
+    pub policy: Policy,
+    /// `majority`: the decision when accepts and rejects tie.
+    pub tie: Decision,
+    /// `min_votes`: accept with at least this many accept votes (and no reject).
+    pub min_votes: u32,
+    /// The decision for an item nobody voted on.
+    pub unannotated: Decision,
+    /// Drop an identity that lost any vocabulary expression (the neutral is always required).
+    pub require_complete: bool,
+}
+
+impl Default for FilterConfig {
+    fn default() -> Self {
+        FilterConfig { annotations: Vec::new(), policy: Policy::Majority, tie: Decision::Reject, min_votes: 2, unannotated: Decision::Accept, require_complete: true }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Policy {
+    /// More accepts than rejects (ties: `tie`).
+    Majority,
+    /// Every non-unsure vote accepts.
+    Unanimous,
+    /// Any reject rejects.
+    AnyReject,
+    /// At least `min_votes` accepts and no reject.
+    MinVotes,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Decision {
+    Accept,
+    Reject,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum FilterError {
+    #[error("{path}: {message}")]
+    Annotations { path: PathBuf, message: String },
+}
+
+/// One vote as read.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Vote {
+    pub identity: String,
+    pub expression: String,
+    pub target: String,
+    pub annotator: String,
+    pub verdict: String,
+    pub reason: String,
+    pub time: i64,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Counts {
+    pub accept: u32,
+    pub reject: u32,
+    pub unsure: u32,
+}
+
+/// The decision of `policy` on one target's counts; `None` when nobody voted.
+pub fn decide(config: &FilterConfig, counts: Counts) -> Option<(Decision, String)> {
+    let Counts { accept, reject, unsure } = counts;
+    if accept + reject + unsure == 0 {
+        return None;
+    }
+    let (decision, rule) = match config.policy {
+        Policy::Majority if accept > reject => (Decision::Accept, format!("majority {accept}-{reject}")),
+        Policy::Majority if reject > accept => (Decision::Reject, format!("majority {reject}-{accept} reject")),
+        Policy::Majority => (config.tie, format!("majority tie {accept}-{reject} -> {:?}", config.tie).to_lowercase()),
+        Policy::Unanimous if reject == 0 && accept > 0 => (Decision::Accept, format!("unanimous {accept} accept")),
+        Policy::Unanimous => (Decision::Reject, format!("not unanimous ({accept} accept, {reject} reject)")),
+        Policy::AnyReject if reject > 0 => (Decision::Reject, format!("{reject} reject(s)")),
+        Policy::AnyReject => (Decision::Accept, "no reject".to_string()),
+        Policy::MinVotes if accept >= config.min_votes && reject == 0 => (Decision::Accept, format!("{accept} >= {} accepts", config.min_votes)),
+        Policy::MinVotes => (Decision::Reject, format!("{accept} accepts, {reject} rejects (need {} and none)", config.min_votes)),
+    };
+    Some((decision, if unsure > 0 { format!("{rule}, {unsure} unsure") } else { rule }))
+}
+
+pub struct Filter;
+
+fn read_csv(path: &Path) -> Result<Vec<Vote>, FilterError> {
+    let bad = |message: String| FilterError::Annotations { path: path.to_path_buf(), message };
+    let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
+    let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
+    let (_, header) = lines.next().ok_or_else(|| bad("empty file".into()))?;
+    let names: Vec<&str> = header.split(',').map(str::trim).collect();
+    let index = |name: &str| names.iter().position(|n| *n == name);
+    let required = ["identity", "expression", "target", "annotator", "verdict"];
+    for name in required {
+        if index(name).is_none() {
+            return Err(bad(format!("missing column `{name}` (header: {header})")));
+        }
+    }
+    let mut votes = Vec::new();
+    for (line_no, line) in lines {
+        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
+        let get = |name: &str| index(name).and_then(|i| fields.get(i)).map(|s| s.trim_matches('"').to_string()).unwrap_or_default();
+        let time = get("time");
+        votes.push(Vote {
+            identity: get("identity"),
+            expression: get("expression"),
+            target: get("target"),
+            annotator: get("annotator"),
+            verdict: get("verdict"),
+            reason: get("reason"),
+            time: if time.is_empty() { 0 } else { time.parse().map_err(|_| bad(format!("line {}: time `{time}` is not an integer", line_no + 1)))? },
+        });
+    }
+    Ok(votes)
+}
+
+fn read_jsonl(path: &Path) -> Result<Vec<Vote>, FilterError> {
+    let bad = |message: String| FilterError::Annotations { path: path.to_path_buf(), message };
+    let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
+    let mut votes = Vec::new();
+    for (n, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+        let v: serde_json::Value = serde_json::from_str(line).map_err(|e| bad(format!("line {}: {e}", n + 1)))?;
+        let s = |k: &str| v.get(k).and_then(|x| x.as_str()).unwrap_or_default().to_string();
+        votes.push(Vote { identity: s("identity"), expression: s("expression"), target: s("target"), annotator: s("annotator"), verdict: s("verdict"), reason: s("reason"), time: v.get("time").and_then(|t| t.as_i64()).unwrap_or(0) });
+    }
+    Ok(votes)
+}
+
+fn read_parquet(path: &Path) -> Result<Vec<Vote>, FilterError> {
+    let bad = |message: String| FilterError::Annotations { path: path.to_path_buf(), message };
+    let batches = rhpipe_engine::store::read_parquet(path).map_err(|e| bad(e.to_string()))?;
+    let mut votes = Vec::new();
+    for b in &batches {
+        let text = |name: &str| b.column_by_name(name).and_then(|c| c.as_any().downcast_ref::<StringArray>().cloned());
+        let cols: Vec<Option<StringArray>> = ["identity", "expression", "target", "annotator", "verdict", "reason"].iter().map(|n| text(n)).collect();
+        if cols[..5].iter().any(Option::is_none) {
+            return Err(bad("needs utf8 columns identity, expression, target, annotator, verdict".into()));
+        }
+        let times = b.column_by_name("time").and_then(|c| c.as_any().downcast_ref::<Int64Array>().cloned());
+        let value = |c: &Option<StringArray>, i: usize| c.as_ref().filter(|a| a.is_valid(i)).map(|a| a.value(i).to_string()).unwrap_or_default();
+        for i in 0..b.num_rows() {
+            votes.push(Vote {
+                identity: value(&cols[0], i),
+                expression: value(&cols[1], i),
+                target: value(&cols[2], i),
+                annotator: value(&cols[3], i),
+                verdict: value(&cols[4], i),
+                reason: value(&cols[5], i),
+                time: times.as_ref().map(|t| t.value(i)).unwrap_or(0),
+            });
+        }
+    }
+    Ok(votes)
+}
+
+pub fn read_annotations(path: &Path) -> Result<Vec<Vote>, FilterError> {
+    match path.extension().and_then(|e| e.to_str()) {
+        Some("csv") => read_csv(path),
+        Some("jsonl") => read_jsonl(path),
+        Some("parquet") => read_parquet(path),
+        _ => Err(FilterError::Annotations { path: path.to_path_buf(), message: "expected a .csv, .jsonl or .parquet file".into() }),
+    }
+}
+
+/// The outcome for one item.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ItemDecision {
+    pub decision: Decision,
+    pub rule: String,
+    pub image: Counts,
+    pub mesh: Counts,
+    pub annotators: Vec<String>,
+    pub conflicts: Vec<String>,
+}
+
+/// Applies the votes (already resolved per annotator) of one item.
+pub fn decide_item(config: &FilterConfig, votes: &[&Vote]) -> ItemDecision {
+    // Latest vote per (target, annotator); earlier differing ones are conflicts.
+    let mut latest: BTreeMap<(String, String), &Vote> = BTreeMap::new();
+    let mut conflicts = Vec::new();
+    let mut sorted: Vec<&&Vote> = votes.iter().collect();
+    sorted.sort_by_key(|v| (v.time, v.annotator.clone()));
+    for vote in sorted {
+        if let Some(previous) = latest.insert((vote.target.clone(), vote.annotator.clone()), vote) {
+            if previous.verdict != vote.verdict {
+                conflicts.push(format!("{} ({}): {} -> {}", vote.annotator, vote.target, previous.verdict, vote.verdict));
+            }
+        }
+    }
+    let mut counts: BTreeMap<&str, Counts> = BTreeMap::new();
+    for ((target, _), vote) in &latest {
+        let c = counts.entry(target.as_str()).or_default();
+        match vote.verdict.as_str() {
+            "accept" => c.accept += 1,
+            "reject" => c.reject += 1,
+            _ => c.unsure += 1,
+        }
+    }
+    let mut rules = Vec::new();
+    let mut decision = Decision::Accept;
+    let mut any_vote = false;
+    for target in ["image", "mesh"] {
+        match decide(config, counts.get(target).copied().unwrap_or_default()) {
+            Some((d, rule)) => {
+                any_vote = true;
+                if d == Decision::Reject {
+                    decision = Decision::Reject;
+                }
+                rules.push(format!("{target}: {rule}"));
+            }
+            None => rules.push(format!("{target}: no votes")),
+        }
+    }
+    if !any_vote {
+        decision = config.unannotated;
+        rules = vec![format!("unannotated -> {:?}", config.unannotated).to_lowercase()];
+    }
+    let annotators: BTreeSet<String> = latest.keys().map(|(_, a)| a.clone()).collect();
+    ItemDecision {
+        decision,
+        rule: rules.join("; "),
+        image: counts.get("image").copied().unwrap_or_default(),
+        mesh: counts.get("mesh").copied().unwrap_or_default(),
+        annotators: annotators.into_iter().collect(),
+        conflicts,
+    }
+}
+
+pub fn output_schema() -> SchemaRef {
+    let mut fields = vec![
+        Field::new("identity", DataType::Utf8, false),
+        Field::new("expression", DataType::Utf8, false),
+        Field::new("decision", DataType::Utf8, false),
+        Field::new("rule", DataType::Utf8, false),
+    ];
+    for name in ["image_accept", "image_reject", "image_unsure", "mesh_accept", "mesh_reject", "mesh_unsure"] {
+        fields.push(Field::new(name, DataType::UInt32, false));
+    }
+    fields.push(Field::new("annotators", DataType::Utf8, false));
+    fields.push(Field::new("conflicts", DataType::Utf8, false));
+    Arc::new(Schema::new(fields))
+}
+
+impl Stage for Filter {
+    type Config = FilterConfig;
+    const NAME: &'static str = "filter";
+    const CODE_VERSION: u32 = 1;
+    const UPSTREAM: &'static [&'static str] = &["import"];
+    const GLOBAL_PARAMS: &'static [&'static str] = &["vocabulary"];
+
+    fn output_schema(&self) -> SchemaRef {
+        output_schema()
+    }
+
+    fn input_files(&self, _ctx: &RunContext, config: &FilterConfig) -> Result<Vec<PathBuf>, StageError> {
+        Ok(config.annotations.clone())
+    }
+
+    fn run_shard(&self, ctx: &ShardContext, config: &FilterConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
+        let mut votes = Vec::new();
+        for path in &config.annotations {
+            votes.extend(read_annotations(path)?);
+        }
+        let shard_ids: BTreeSet<&str> = items.iter().map(|i| i.identity.as_str()).collect();
+        let mut by_identity: BTreeMap<&str, Vec<&Vote>> = BTreeMap::new();
+        for v in votes.iter().filter(|v| shard_ids.contains(v.identity.as_str())) {
+            by_identity.entry(v.identity.as_str()).or_default().push(v);
+        }
+        let vocabulary = &ctx.run.vocabulary;
+        let mut rows: Vec<(String, String, ItemDecision)> = Vec::new();
+        let mut rejections = Vec::new();
+        for item in items {
+            let identity_votes = by_identity.get(item.identity.as_str()).map(Vec::as_slice).unwrap_or(&[]);
+            let mut kept = Vec::new();
+            for expression in &item.expressions {
+                let votes: Vec<&Vote> = identity_votes.iter().filter(|v| v.expression.is_empty() || v.expression == *expression).copied().collect();
+                let d = decide_item(config, &votes);
+                if d.decision == Decision::Accept {
+                    kept.push(expression.clone());
+                    rows.push((item.identity.clone(), expression.clone(), d));
+                } else {
+                    let reasons: BTreeSet<&str> = votes.iter().filter(|v| v.verdict == "reject" && !v.reason.is_empty()).map(|v| v.reason.as_str()).collect();
+                    rejections.push(Rejection::expression(
+                        &item.identity,
+                        expression,
+                        "annotator_reject",
+                        format!("identity {}, expression {expression}: rejected by annotators ({}){}", item.identity, d.rule, if reasons.is_empty() { String::new() } else { format!(": {}", reasons.into_iter().collect::<Vec<_>>().join(", ")) }),
+                    ));
+                }
+            }
+            let lost: Vec<&String> = vocabulary.expressions.iter().filter(|e| !kept.contains(e)).collect();
+            let lost_neutral = lost.iter().any(|e| **e == vocabulary.neutral);
+            if !lost.is_empty() && !kept.is_empty() && (config.require_complete || lost_neutral) {
+                let why = if lost_neutral { "the neutral is always required" } else { "filter.require_complete=true" };
+                rejections.push(Rejection::identity(
+                    &item.identity,
+                    "incomplete_identity",
+                    format!("identity {} lost {} ({why})", item.identity, lost.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", ")),
+                ));
+            }
+            ctx.tick(1);
+        }
+        let count = |f: &dyn Fn(&ItemDecision) -> u32| -> ArrayRef { Arc::new(rows.iter().map(|(_, _, d)| f(d)).collect::<UInt32Array>()) };
+        let annotators: Vec<String> = rows.iter().map(|(_, _, d)| d.annotators.join(",")).collect();
+        let conflicts: Vec<String> = rows.iter().map(|(_, _, d)| d.conflicts.join("; ")).collect();
+        let columns: Vec<ArrayRef> = vec![
+            table::strings(rows.iter().map(|r| Some(r.0.as_str()))),
+            table::strings(rows.iter().map(|r| Some(r.1.as_str()))),
+            table::strings(rows.iter().map(|_| Some("accept"))),
+            table::strings(rows.iter().map(|r| Some(r.2.rule.as_str()))),
+            count(&|d| d.image.accept),
+            count(&|d| d.image.reject),
+            count(&|d| d.image.unsure),
+            count(&|d| d.mesh.accept),
+            count(&|d| d.mesh.reject),
+            count(&|d| d.mesh.unsure),
+            table::strings(annotators.iter().map(|s| Some(s.as_str()))),
+            table::strings(conflicts.iter().map(|s| Some(s.as_str()))),
+        ];
+        Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn vote(annotator: &str, verdict: &str, time: i64) -> Vote {
+        Vote { identity: "id".into(), expression: "e".into(), target: "image".into(), annotator: annotator.into(), verdict: verdict.into(), reason: String::new(), time }
+    }
+
+    #[test]
+    fn policies_on_a_table_of_vote_cases() {
+        use Decision::*;
+        // (votes as (annotator, verdict)), then the decision for majority (tie=reject),
+        // unanimous, any_reject, min_votes(2).
+        let cases: &[(&[(&str, &str)], [Decision; 4])] = &[
+            (&[("a", "accept"), ("b", "accept"), ("c", "accept")], [Accept, Accept, Accept, Accept]),
+            (&[("a", "accept"), ("b", "accept"), ("c", "reject")], [Accept, Reject, Reject, Reject]),
+            (&[("a", "accept"), ("b", "reject")], [Reject, Reject, Reject, Reject]),
+            (&[("a", "accept"), ("b", "unsure"), ("c", "unsure")], [Accept, Accept, Accept, Reject]),
+            (&[("a", "reject"), ("b", "reject"), ("c", "accept")], [Reject, Reject, Reject, Reject]),
+            (&[("a", "unsure")], [Reject, Reject, Accept, Reject]),
+            (&[], [Accept, Accept, Accept, Accept]),
+        ];
+        for (votes, expected) in cases {
+            for (policy, want) in [Policy::Majority, Policy::Unanimous, Policy::AnyReject, Policy::MinVotes].iter().zip(expected) {
+                let config = FilterConfig { policy: *policy, ..FilterConfig::default() };
+                let owned: Vec<Vote> = votes.iter().enumerate().map(|(i, (a, v))| vote(a, v, i as i64)).collect();
+                let refs: Vec<&Vote> = owned.iter().collect();
+                let got = decide_item(&config, &refs);
+                assert_eq!(got.decision, *want, "{policy:?} on {votes:?}: {}", got.rule);
+            }
+        }
+        // Majority ties follow `tie`; unannotated items follow `unannotated`.
+        let owned = [vote("a", "accept", 0), vote("b", "reject", 1)];
+        let refs: Vec<&Vote> = owned.iter().collect();
+        assert_eq!(decide_item(&FilterConfig { tie: Decision::Accept, ..FilterConfig::default() }, &refs).decision, Decision::Accept);
+        assert_eq!(decide_item(&FilterConfig { unannotated: Decision::Reject, ..FilterConfig::default() }, &[]).decision, Decision::Reject);
+    }
+
+    #[test]
+    fn a_repeat_vote_is_resolved_by_the_latest_and_reported() {
+        let owned = [vote("a", "reject", 5), vote("a", "accept", 9), vote("b", "accept", 1)];
+        let refs: Vec<&Vote> = owned.iter().collect();
+        let d = decide_item(&FilterConfig::default(), &refs);
+        assert_eq!(d.decision, Decision::Accept);
+        assert_eq!(d.image, Counts { accept: 2, reject: 0, unsure: 0 });
+        assert_eq!(d.conflicts, vec!["a (image): reject -> accept".to_string()]);
+    }
+}
