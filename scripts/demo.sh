@@ -1,9 +1,12 @@
 #!/usr/bin/env bash
-# The main job end to end on the committed sample release: ingest, then show the table.
+# The main job end to end: generate the built-in fixture (if missing) and run the whole DAG
+# on it (manifests/fixture.yaml, the default manifest), then show the DAG, where the outputs
+# are, and the first aligned meshes. A second run does no work.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 cargo build --locked --bin rhpipe
-./target/debug/rhpipe run manifest=manifests/reghead-samples.yaml stage=catalog "$@"
-./target/debug/rhpipe dag manifest=manifests/reghead-samples.yaml "$@"
-./target/debug/rhpipe show manifest=manifests/reghead-samples.yaml stage=ingest limit=5 "$@"
+./target/debug/rhpipe run "$@"
+./target/debug/rhpipe dag "$@"
+./target/debug/rhpipe status "$@"
+./target/debug/rhpipe show stage=align limit=5 "$@"

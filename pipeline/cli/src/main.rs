@@ -207,6 +207,9 @@ fn run(engine: &Engine, control: &Control, command: &str, raw: &[String]) -> any
         }
     })?;
     let mut total_rejected = 0;
+    if !options.dry_run {
+        println!("outputs: {}/<stage>-v1/<key>/part-*.parquet (rhpipe show stage=NAME)", engine.store().root().display());
+    }
     for report in &reports {
         let rejected: usize = report.rejected_by_code.values().sum();
         total_rejected += rejected;
