@@ -287,13 +287,13 @@ impl Engine {
         (rows, by_code)
     }
 
-    /// Stage outputs currently cached for the config: (shard layout, paths of output tables).
+    /// Paths of a stage's complete output (or rejection) tables for the current config.
     pub fn output_parts(&self, stage: &str, rejections: bool) -> Result<Vec<std::path::PathBuf>, EngineError> {
         let plans = self.plan()?;
         let plan = &plans[self.registry.index_of(stage)?];
         let wanted = self.shard_count(self.registry.stages[self.registry.index_of(stage)?].as_ref());
         let Some(count) = self.store.complete_count(stage, &plan.key, wanted) else {
-            return Err(EngineError::UpstreamNotCached { stage: "show".into(), upstream: stage.into(), status: plan.freshness.to_string() });
+            return Err(EngineError::NotCached { stage: stage.into(), status: plan.freshness.to_string() });
         };
         Ok(ShardSpec::all(count)
             .map(|s| if rejections { self.store.rejections_path(stage, &plan.key, s) } else { self.store.part_path(stage, &plan.key, s) })
@@ -363,7 +363,7 @@ impl Engine {
         let mut upstream = BTreeMap::new();
         for up in plan.upstream {
             let up_plan = plans.iter().find(|p| p.name == *up).expect("upstream planned");
-            upstream.insert(up.to_string(), self.read_upstream_for(up_plan, shard)?);
+            upstream.insert(up.to_string(), self.read_upstream_for(name, up_plan, shard)?);
         }
         let (items, mut rejections) = match discovery {
             Some(found) => (
@@ -410,7 +410,7 @@ impl Engine {
     }
 
     /// The upstream rows of the identities in `shard` (all rows for a global shard).
-    fn read_upstream_for(&self, up: &StagePlan, shard: ShardSpec) -> Result<Vec<RecordBatch>, EngineError> {
+    fn read_upstream_for(&self, stage: &str, up: &StagePlan, shard: ShardSpec) -> Result<Vec<RecordBatch>, EngineError> {
         // Same shard count: shard i needs exactly upstream part i (same partition rule).
         if shard.count > 1 && self.store.is_complete(up.name, &up.key, shard) {
             return self.store.read_parts(up.name, &up.key, &[shard], false);
@@ -418,7 +418,7 @@ impl Engine {
         let count = self
             .store
             .complete_count(up.name, &up.key, shard.count)
-            .ok_or_else(|| EngineError::UpstreamNotCached { stage: "-".into(), upstream: up.name.into(), status: up.freshness.to_string() })?;
+            .ok_or_else(|| EngineError::UpstreamNotCached { stage: stage.into(), upstream: up.name.into(), status: up.freshness.to_string() })?;
         let all: Vec<ShardSpec> = ShardSpec::all(count).collect();
         let batches = self.store.read_parts(up.name, &up.key, &all, false)?;
         if shard.count == 1 {

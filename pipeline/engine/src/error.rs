@@ -34,6 +34,8 @@ pub enum EngineError {
     UnknownStage { name: String, suggestion: Option<String>, known: String },
     #[error("stage `{stage}` needs `{upstream}`, which is not cached for this config ({status})\nhint: drop `only=true` to compute it, or run `rhpipe run stage={upstream} ...` first")]
     UpstreamNotCached { stage: String, upstream: String, status: String },
+    #[error("stage `{stage}` has no complete output for this config ({status})\nhint: run `rhpipe run stage={stage} ...` first")]
+    NotCached { stage: String, status: String },
     #[error("stage `{stage}`, shard {shard}: {message}")]
     StageFailed { stage: String, shard: String, message: String },
     #[error("stage `{stage}` returned a table whose schema differs from the one it declares: {message}")]
