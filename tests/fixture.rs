@@ -111,7 +111,7 @@ fn default_fixture_dag_end_to_end_rejects_the_planted_mesh_and_reruns_nothing() 
     };
     let first = args(&[]);
     let out = rhpipe_ok(&first.iter().map(String::as_str).collect::<Vec<_>>());
-    for stage in ["ingest", "catalog", "import", "filter", "align"] {
+    for stage in ["ingest", "catalog", "import", "filter", "align", "segment", "voxelize"] {
         assert!(out.lines().any(|l| l.starts_with(stage) && l.contains("ran")), "{stage} ran: {out}");
     }
     let cache = work.path().join("cache");
@@ -132,7 +132,7 @@ fn default_fixture_dag_end_to_end_rejects_the_planted_mesh_and_reruns_nothing() 
     assert_eq!(ingested_identities_of(&cache, "align"), filtered);
     // A second run does no work.
     let again = rhpipe_ok(&first.iter().map(String::as_str).collect::<Vec<_>>());
-    assert_eq!(again.matches("fresh: nothing to do").count(), 5, "{again}");
+    assert_eq!(again.matches("fresh: nothing to do").count(), 7, "{again}");
     // Without require_complete, id005 keeps its other expressions.
     let lenient = args(&["filter.require_complete=false"]);
     rhpipe_ok(&lenient.iter().map(String::as_str).collect::<Vec<_>>());

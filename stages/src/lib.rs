@@ -7,6 +7,8 @@
 //! | `import` | `import.rs` | `ingest` items + mesh files | one row per identity x expression, with the mesh |
 //! | `filter` | `filter.rs` | `import` items + annotation files | the items annotators accept |
 //! | `align`  | `align.rs`  | `filter` items, `import` meshes | canonical-frame meshes and their transforms |
+//! | `segment` | `segment.rs` | `align` meshes | eye/mouth masks from the 15 near-frontal views |
+//! | `voxelize` | `voxelize.rs` | `segment` masks, `align` meshes | 64^3 voxel tokens: features + unprojected segmentation |
 //!
 //! `release.rs` knows the release's on-disk layouts (WebDataset shards, folders);
 //! `table.rs` has the column helpers the stages share.
@@ -17,13 +19,15 @@ pub mod filter;
 pub mod import;
 pub mod ingest;
 pub mod release;
+pub mod segment;
 pub mod table;
+pub mod voxelize;
 
 use rhpipe_engine::Registry;
 
 /// Every stage, in dependency order.
 pub fn registry() -> Registry {
     let mut registry = Registry::new();
-    registry.register(ingest::Ingest::default()).register(catalog::Catalog).register(import::Import).register(filter::Filter).register(align::Align);
+    registry.register(ingest::Ingest::default()).register(catalog::Catalog).register(import::Import).register(filter::Filter).register(align::Align).register(segment::Segment).register(voxelize::Voxelize);
     registry
 }

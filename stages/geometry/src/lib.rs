@@ -13,6 +13,7 @@ pub mod mesh;
 pub mod obj;
 pub mod shapes;
 pub mod transform;
+pub mod voxel;
 
 pub use camera::{Camera, ViewSet};
 pub use mesh::{Mesh, MeshError, MeshReport, Texture};

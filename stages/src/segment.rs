@@ -1,0 +1,285 @@
+//! Stage `segment`: 2D semantic masks (eye, mouth) of every aligned mesh from the 15
+//! near-frontal views of the protocol, for `voxelize` to unproject.
+//!
+//! Mask providers (`segment.provider`):
+//! - `labels`: render the mesh's own semantic labels (exact; the fixture's path);
+//! - `files`: PNG masks a 2D segmenter (the paper used SAM3) wrote at
+//!   `<segment.masks>/<identity>/<expression>/<view>_<region>.png` (non-zero = inside);
+//! - `command`: write the renders to `<work>/<identity>/<expression>/<view>.png`, run
+//!   `segment.command` (with `{input}` and `{output}` replaced by those folders) under a
+//!   timeout, then read the masks it wrote under `{output}` as for `files`.
+//!
+//! Output schema (one row per identity x expression x view x region):
+//!
+//! | column | type | meaning |
+//! |---|---|---|
+//! | identity, expression | utf8 | the item |
+//! | view | utf8 | view name, `yaw+20_pitch-15` |
+//! | region | utf8 | `eye` or `mouth` |
+//! | yaw_deg, pitch_deg | float32 | the orbit camera (radius 2, vertical fov 40 degrees) |
+//! | width, height | uint32 | mask size |
+//! | mask | binary | bit-packed, row-major from the top-left pixel, least significant bit first, `ceil(w*h/8)` bytes |
+//! | pixels | uint32 | pixels inside the mask |
+
+use crate::table;
+use rayon::prelude::*;
+use rhpipe_engine::arrow::array::{ArrayRef, Float32Array, UInt32Array};
+use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rhpipe_engine::{Item, Rejection, ShardContext, ShardOutput, Stage, StageError};
+use rhpipe_geometry::{encode, Camera, ViewSet};
+use rhpipe_render::Device;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// The regions and the mesh label each stands for (the fixture's convention).
+pub const REGIONS: [(&str, u8); 2] = [("eye", 1), ("mouth", 2)];
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Provider {
+    Labels,
+    Files,
+    Command,
+}
+
+/// `segment:` config section.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SegmentConfig {
+    pub provider: Provider,
+    /// Side of the renders and masks, pixels.
+    pub image_size: u32,
+    /// `files`: root of the mask PNGs.
+    pub masks: PathBuf,
+    /// `command`: the command line (run by `sh -c`), with `{input}` and `{output}`.
+    pub command: String,
+    /// `command`: seconds before the command is killed.
+    pub timeout_s: f64,
+    /// `command`: where renders and masks go (a folder per run under it).
+    pub work_dir: PathBuf,
+}
+
+impl Default for SegmentConfig {
+    fn default() -> Self {
+        SegmentConfig {
+            provider: Provider::Labels,
+            image_size: 256,
+            masks: PathBuf::from("masks"),
+            command: String::new(),
+            timeout_s: 600.0,
+            work_dir: PathBuf::from(".rhpipe/segment-work"),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum SegmentError {
+    #[error("Embree: {0}")]
+    Embree(#[from] rhpipe_render::EmbreeError),
+}
+
+pub struct Segment;
+
+pub fn output_schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        Field::new("identity", DataType::Utf8, false),
+        Field::new("expression", DataType::Utf8, false),
+        Field::new("view", DataType::Utf8, false),
+        Field::new("region", DataType::Utf8, false),
+        Field::new("yaw_deg", DataType::Float32, false),
+        Field::new("pitch_deg", DataType::Float32, false),
+        Field::new("width", DataType::UInt32, false),
+        Field::new("height", DataType::UInt32, false),
+        Field::new("mask", DataType::Binary, false),
+        Field::new("pixels", DataType::UInt32, false),
+    ]))
+}
+
+pub fn pack_bits(mask: &[bool]) -> Vec<u8> {
+    let mut out = vec![0u8; mask.len().div_ceil(8)];
+    for (i, &m) in mask.iter().enumerate() {
+        if m {
+            out[i / 8] |= 1 << (i % 8);
+        }
+    }
+    out
+}
+
+pub fn unpack_bits(bytes: &[u8], n: usize) -> Vec<bool> {
+    (0..n).map(|i| bytes.get(i / 8).is_some_and(|b| b >> (i % 8) & 1 == 1)).collect()
+}
+
+struct Row {
+    identity: String,
+    expression: String,
+    camera: (String, f32, f32),
+    region: &'static str,
+    size: u32,
+    mask: Vec<bool>,
+}
+
+fn read_mask(path: &Path, size: u32) -> Result<Vec<bool>, String> {
+    let img = image::open(path).map_err(|e| format!("{}: {e}", path.display()))?.to_luma8();
+    if img.dimensions() != (size, size) {
+        return Err(format!("{}: {}x{} but the views are {size}x{size}", path.display(), img.width(), img.height()));
+    }
+    Ok(img.pixels().map(|p| p.0[0] > 0).collect())
+}
+
+/// Runs the external segmenter with a timeout.
+fn run_command(config: &SegmentConfig, input: &Path, output: &Path) -> Result<(), String> {
+    let line = config.command.replace("{input}", &input.display().to_string()).replace("{output}", &output.display().to_string());
+    if line.trim().is_empty() {
+        return Err("segment.provider=command but segment.command is empty".into());
+    }
+    let mut child = std::process::Command::new("sh")
+        .arg("-c")
+        .arg(&line)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .map_err(|e| format!("cannot start `{line}`: {e}"))?;
+    let deadline = Instant::now() + Duration::from_secs_f64(config.timeout_s.max(0.01));
+    loop {
+        match child.try_wait() {
+            Ok(Some(status)) if status.success() => return Ok(()),
+            Ok(Some(status)) => {
+                let mut stderr = String::new();
+                if let Some(mut pipe) = child.stderr.take() {
+                    let _ = std::io::Read::read_to_string(&mut pipe, &mut stderr);
+                }
+                let tail: String = stderr.lines().rev().take(5).collect::<Vec<_>>().into_iter().rev().collect::<Vec<_>>().join(" | ");
+                return Err(format!("`{line}` failed ({status}): {tail}"));
+            }
+            Ok(None) if Instant::now() > deadline => {
+                let _ = child.kill();
+                let _ = child.wait();
+                return Err(format!("`{line}` did not finish within segment.timeout_s={}s; killed", config.timeout_s));
+            }
+            Ok(None) => std::thread::sleep(Duration::from_millis(20)),
+            Err(e) => return Err(format!("waiting for `{line}`: {e}")),
+        }
+    }
+}
+
+fn segment_expression(config: &SegmentConfig, device: &Device, cameras: &[(Camera, f32, f32)], identity: &str, expression: &str, bytes: &[u8]) -> Result<Vec<Row>, Rejection> {
+    let reject = |code: &str, message: String| Rejection::expression(identity, expression, code, format!("identity {identity}, expression {expression}: {message}")).whole_identity();
+    let mesh = encode::decode(bytes).map_err(|e| reject("corrupt_mesh_row", e.to_string()))?;
+    let scene = device.scene(&mesh).map_err(|e| reject("render_error", e.to_string()))?;
+    let mut rows = Vec::new();
+    let mut push = |camera: &(Camera, f32, f32), region: &'static str, mask: Vec<bool>| {
+        rows.push(Row { identity: identity.into(), expression: expression.into(), camera: (camera.0.name.clone(), camera.1, camera.2), region, size: config.image_size, mask });
+    };
+    match config.provider {
+        Provider::Labels => {
+            for camera in cameras {
+                let frame = rhpipe_render::render(&scene, &mesh, &camera.0);
+                for (region, label) in REGIONS {
+                    push(camera, region, frame.hit.iter().zip(&frame.label).map(|(h, l)| *h && *l == label).collect());
+                }
+            }
+        }
+        Provider::Files | Provider::Command => {
+            let root = if config.provider == Provider::Files {
+                config.masks.clone()
+            } else {
+                let run = config.work_dir.join(format!("{identity}-{expression}-{}", std::process::id()));
+                let (input, output) = (run.join("renders"), run.join("masks"));
+                let folder = input.join(identity).join(expression);
+                std::fs::create_dir_all(&folder).and_then(|_| std::fs::create_dir_all(&output)).map_err(|e| reject("segmenter_failed", format!("{}: {e}", run.display())))?;
+                for camera in cameras {
+                    let frame = rhpipe_render::render(&scene, &mesh, &camera.0);
+                    let path = folder.join(format!("{}.png", camera.0.name));
+                    let rgb: Vec<u8> = frame.rgb.iter().flat_map(|c| c.map(|x| (x * 255.0).round() as u8)).collect();
+                    image::save_buffer(&path, &rgb, frame.width, frame.height, image::ColorType::Rgb8).map_err(|e| reject("segmenter_failed", format!("{}: {e}", path.display())))?;
+                }
+                run_command(config, &input, &output).map_err(|e| reject("segmenter_failed", e))?;
+                output
+            };
+            for camera in cameras {
+                for (region, _) in REGIONS {
+                    let path = root.join(identity).join(expression).join(format!("{}_{region}.png", camera.0.name));
+                    if !path.is_file() {
+                        let code = if config.provider == Provider::Command { "segmenter_wrote_nothing" } else { "missing_mask" };
+                        return Err(reject(code, format!("no mask at {}", path.display())).with_source(path.display().to_string()));
+                    }
+                    let mask = read_mask(&path, config.image_size).map_err(|e| reject("bad_mask", e).with_source(path.display().to_string()))?;
+                    push(camera, region, mask);
+                }
+            }
+        }
+    }
+    Ok(rows)
+}
+
+impl Stage for Segment {
+    type Config = SegmentConfig;
+    const NAME: &'static str = "segment";
+    const CODE_VERSION: u32 = 1;
+    const UPSTREAM: &'static [&'static str] = &["align"];
+
+    fn output_schema(&self) -> SchemaRef {
+        output_schema()
+    }
+
+    fn input_files(&self, _ctx: &rhpipe_engine::RunContext, config: &SegmentConfig) -> Result<Vec<PathBuf>, StageError> {
+        Ok(match config.provider {
+            Provider::Files => walkdir::WalkDir::new(&config.masks).sort_by_file_name().into_iter().flatten().filter(|e| e.file_type().is_file()).map(|e| e.into_path()).collect(),
+            _ => Vec::new(),
+        })
+    }
+
+    fn run_shard(&self, ctx: &ShardContext, config: &SegmentConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
+        let device = Device::new("verbose=0").map_err(SegmentError::from)?;
+        let cameras: Vec<(Camera, f32, f32)> = ViewSet::Segmentation
+            .angles()
+            .into_iter()
+            .zip(ViewSet::Segmentation.cameras(config.image_size, config.image_size))
+            .map(|((yaw, pitch), camera)| (camera, yaw, pitch))
+            .collect();
+        let mut meshes: BTreeMap<(String, String), Vec<u8>> = BTreeMap::new();
+        for (identity, expression, bytes) in table::mesh_rows(ctx.upstream("align"))? {
+            meshes.insert((identity, expression), bytes);
+        }
+        let results: Vec<Vec<Result<Vec<Row>, Rejection>>> = items
+            .par_iter()
+            .map(|item| {
+                let out = item
+                    .expressions
+                    .iter()
+                    .map(|e| match meshes.get(&(item.identity.clone(), e.clone())) {
+                        Some(bytes) => segment_expression(config, &device, &cameras, &item.identity, e, bytes),
+                        None => Err(Rejection::expression(&item.identity, e, "missing_mesh", format!("identity {}, expression {e}: no aligned mesh", item.identity)).whole_identity()),
+                    })
+                    .collect();
+                ctx.tick(1);
+                out
+            })
+            .collect();
+        let mut rows = Vec::new();
+        let mut rejections = Vec::new();
+        for r in results.into_iter().flatten() {
+            match r {
+                Ok(r) => rows.extend(r),
+                Err(j) => rejections.push(j),
+            }
+        }
+        let packed: Vec<Vec<u8>> = rows.iter().map(|r| pack_bits(&r.mask)).collect();
+        let columns: Vec<ArrayRef> = vec![
+            table::strings(rows.iter().map(|r| Some(r.identity.as_str()))),
+            table::strings(rows.iter().map(|r| Some(r.expression.as_str()))),
+            table::strings(rows.iter().map(|r| Some(r.camera.0.as_str()))),
+            table::strings(rows.iter().map(|r| Some(r.region))),
+            Arc::new(rows.iter().map(|r| r.camera.1).collect::<Float32Array>()),
+            Arc::new(rows.iter().map(|r| r.camera.2).collect::<Float32Array>()),
+            Arc::new(rows.iter().map(|r| r.size).collect::<UInt32Array>()),
+            Arc::new(rows.iter().map(|r| r.size).collect::<UInt32Array>()),
+            table::binaries(packed.iter().map(|p| Some(p.as_slice()))),
+            Arc::new(rows.iter().map(|r| r.mask.iter().filter(|m| **m).count() as u32).collect::<UInt32Array>()),
+        ];
+        Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections })
+    }
+}

@@ -1,0 +1,410 @@
+//! Stage `voxelize`: every aligned mesh as TRELLIS-style voxel tokens — the occupied voxels
+//! of the 64^3 grid over [-0.5, 0.5]^3 (exact triangle/box test, `rhpipe_geometry::voxel`),
+//! an 8-channel feature per voxel, and one segmentation channel per region (eye, then
+//! mouth) unprojected from the `segment` masks.
+//!
+//! Features (`voxelize.features`):
+//! - `geometry` (built in): from the (voxel, triangle) pairs of the exact test, each
+//!   triangle weighted by its area shared equally among the voxels it touches:
+//!   0 `density` surface area in the voxel / voxel face area; 1-3 `normal_x/y/z` the
+//!   area-weighted mean normal (unit); 4-6 `albedo_r/g/b` the mean base colour (vertex
+//!   colours, or the texture at the triangle centroid); 7 `offset` the signed distance of
+//!   the surface from the voxel centre along that normal, in voxels. Together they say how
+//!   much surface there is, which way it faces, what it looks like and where in the voxel
+//!   it sits — what a matcher needs and the TRELLIS latent is not available to give.
+//! - `latent`: a TRELLIS sparse-structure latent per mesh the user computed, read from
+//!   `<voxelize.latent_root>/<identity>/<expression>.npy`: float32, C order, shape
+//!   (8, 16, 16, 16) (TRELLIS's `ss_latent`, sampled trilinearly at the voxel centres) or
+//!   (8, 64, 64, 64); anything else is rejected with the shape and dtype found.
+//!
+//! Segmentation: each occupied voxel centre is projected into each view; where it is
+//! visible (its depth is at most one voxel behind the rendered first-hit depth) it takes
+//! the mask value, and the channel is the mean over those views (0 if none).
+//! `unproject_visibility=false` averages over every view the centre projects into, as
+//! TRELLIS's feature unprojection does.
+//!
+//! Output schema (one row per identity x expression):
+//!
+//! | column | type | meaning |
+//! |---|---|---|
+//! | identity, expression | utf8 | the item |
+//! | feature_source | utf8 | `geometry` or `latent` |
+//! | channels | utf8 | the feature channel names, comma-separated |
+//! | count | uint32 | occupied voxels N |
+//! | voxels | list<uint32> | their linear indices `i + 64 j + 4096 k`, ascending (centre `(idx + 0.5)/64 - 0.5`) |
+//! | features | list<float32> | N x 8, row-major (voxel by voxel) |
+//! | seg | list<float32> | N x 2, row-major: eye, mouth |
+//!
+//! `rhpipe_geometry::voxel::VoxelField` samples `features` (or `seg`) trilinearly anywhere.
+
+use crate::segment::unpack_bits;
+use crate::table::{self, column};
+use rayon::prelude::*;
+use rhpipe_engine::arrow::array::{ArrayRef, BinaryArray, Float32Array, Float32Builder, ListBuilder, StringArray, UInt32Array, UInt32Builder};
+use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rhpipe_engine::{Item, Rejection, ShardContext, ShardOutput, Stage, StageError};
+use rhpipe_geometry::mesh::{cross, dot, normalize, sub};
+use rhpipe_geometry::voxel::{centre, voxelize, VOXEL};
+use rhpipe_geometry::{encode, Camera, Mesh};
+use rhpipe_render::Device;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+pub const GEOMETRY_CHANNELS: [&str; 8] = ["density", "normal_x", "normal_y", "normal_z", "albedo_r", "albedo_g", "albedo_b", "offset"];
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Features {
+    Geometry,
+    Latent,
+}
+
+/// `voxelize:` config section.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VoxelizeConfig {
+    pub features: Features,
+    /// `latent`: root of the `.npy` latents.
+    pub latent_root: PathBuf,
+    /// Occlusion-tested unprojection (off: TRELLIS's all-view mean).
+    pub unproject_visibility: bool,
+}
+
+impl Default for VoxelizeConfig {
+    fn default() -> Self {
+        VoxelizeConfig { features: Features::Geometry, latent_root: PathBuf::from("latents"), unproject_visibility: true }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum VoxelizeError {
+    #[error("Embree: {0}")]
+    Embree(#[from] rhpipe_render::EmbreeError),
+}
+
+pub struct Voxelize;
+
+fn list(item: DataType) -> DataType {
+    DataType::List(Arc::new(Field::new("item", item, true)))
+}
+
+pub fn output_schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        Field::new("identity", DataType::Utf8, false),
+        Field::new("expression", DataType::Utf8, false),
+        Field::new("feature_source", DataType::Utf8, false),
+        Field::new("channels", DataType::Utf8, false),
+        Field::new("count", DataType::UInt32, false),
+        Field::new("voxels", list(DataType::UInt32), false),
+        Field::new("features", list(DataType::Float32), false),
+        Field::new("seg", list(DataType::Float32), false),
+    ]))
+}
+
+/// Occupied voxels and their 8 geometry features.
+pub fn geometry_features(mesh: &Mesh) -> (Vec<u32>, Vec<f32>) {
+    let pairs = voxelize(&mesh.positions, &mesh.triangles);
+    let mut touches = vec![0u32; mesh.triangles.len()];
+    pairs.iter().for_each(|(_, t)| touches[*t as usize] += 1);
+    let face: Vec<(f64, [f32; 3], [f32; 3], [f32; 3])> = mesh
+        .triangles
+        .iter()
+        .map(|tri| {
+            let [a, b, c] = tri.map(|v| mesh.positions[v as usize]);
+            let n = cross(sub(b, a), sub(c, a));
+            let centroid = [(a[0] + b[0] + c[0]) / 3.0, (a[1] + b[1] + c[1]) / 3.0, (a[2] + b[2] + c[2]) / 3.0];
+            let albedo = match (&mesh.texture, &mesh.uvs, &mesh.colors) {
+                (Some(t), Some(uv), _) => {
+                    let u = tri.map(|v| uv[v as usize]);
+                    t.sample([(u[0][0] + u[1][0] + u[2][0]) / 3.0, (u[0][1] + u[1][1] + u[2][1]) / 3.0])
+                }
+                (_, _, Some(col)) => {
+                    let k = tri.map(|v| col[v as usize]);
+                    [0, 1, 2].map(|i| (k[0][i] + k[1][i] + k[2][i]) / 3.0)
+                }
+                _ => rhpipe_render::UNTEXTURED_ALBEDO,
+            };
+            (0.5 * f64::from(dot(n, n).sqrt()), normalize(n), centroid, albedo)
+        })
+        .collect();
+    let mut voxels = Vec::new();
+    let mut features = Vec::new();
+    let mut i = 0;
+    while i < pairs.len() {
+        let voxel = pairs[i].0;
+        let c = centre(voxel);
+        let (mut area, mut n, mut rgb, mut off) = (0.0f64, [0.0f64; 3], [0.0f64; 3], 0.0f64);
+        while i < pairs.len() && pairs[i].0 == voxel {
+            let t = pairs[i].1 as usize;
+            let (a, normal, centroid, albedo) = face[t];
+            let w = a / f64::from(touches[t].max(1));
+            area += w;
+            for k in 0..3 {
+                n[k] += w * f64::from(normal[k]);
+                rgb[k] += w * f64::from(albedo[k]);
+            }
+            off += w * f64::from(dot(normal, sub(centroid, c)));
+            i += 1;
+        }
+        let norm_n = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt().max(1e-30);
+        let area_safe = area.max(1e-30);
+        voxels.push(voxel);
+        features.extend([
+            (area / (VOXEL * VOXEL)) as f32,
+            (n[0] / norm_n) as f32,
+            (n[1] / norm_n) as f32,
+            (n[2] / norm_n) as f32,
+            (rgb[0] / area_safe) as f32,
+            (rgb[1] / area_safe) as f32,
+            (rgb[2] / area_safe) as f32,
+            (off / area_safe / VOXEL) as f32,
+        ]);
+    }
+    (voxels, features)
+}
+
+/// Reads a float32 C-order `.npy`; returns (shape, values).
+pub fn read_npy_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>), String> {
+    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
+        return Err(format!("{}: not a .npy file", path.display()));
+    }
+    let (header_len, start) = if bytes[6] == 1 { (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10) } else { (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12) };
+    let header = std::str::from_utf8(bytes.get(start..start + header_len).ok_or("truncated header")?).map_err(|e| e.to_string())?;
+    let field = |key: &str| header.split(&format!("'{key}':")).nth(1).map(str::trim).unwrap_or_default().to_string();
+    let descr = field("descr");
+    if !descr.starts_with("'<f4'") {
+        return Err(format!("{}: dtype {} (expected float32 '<f4')", path.display(), descr.split(',').next().unwrap_or_default()));
+    }
+    if field("fortran_order").starts_with("True") {
+        return Err(format!("{}: Fortran order (expected C order)", path.display()));
+    }
+    let shape_text = field("shape");
+    let inner = shape_text.trim_start_matches('(').split(')').next().unwrap_or_default();
+    let shape: Vec<usize> = inner.split(',').filter(|s| !s.trim().is_empty()).map(|s| s.trim().parse().unwrap_or(0)).collect();
+    let data = &bytes[start + header_len..];
+    let n: usize = shape.iter().product();
+    if data.len() != n * 4 {
+        return Err(format!("{}: {} data bytes for shape {shape:?}", path.display(), data.len()));
+    }
+    Ok((shape, data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()))
+}
+
+/// Samples an (8, R, R, R) latent at the voxel centres (trilinear for R = 16).
+fn latent_features(path: &Path, voxels: &[u32]) -> Result<Vec<f32>, String> {
+    let (shape, values) = read_npy_f32(path)?;
+    let r = match shape.as_slice() {
+        [8, 16, 16, 16] => 16usize,
+        [8, 64, 64, 64] => 64,
+        other => return Err(format!("{}: shape {other:?} (expected (8, 16, 16, 16) or (8, 64, 64, 64))", path.display())),
+    };
+    let at = |c: usize, x: usize, y: usize, z: usize| values[((c * r + x) * r + y) * r + z];
+    let mut out = Vec::with_capacity(voxels.len() * 8);
+    for &v in voxels {
+        let idx = rhpipe_geometry::voxel::unlinear(v);
+        // TRELLIS indexes its grids [c, x, y, z]; a latent cell spans 64/r voxels.
+        let g = idx.map(|i| ((i as f64 + 0.5) * r as f64 / 64.0 - 0.5).clamp(0.0, (r - 1) as f64));
+        let b = g.map(|x| x.floor() as usize);
+        let f = [g[0] - b[0] as f64, g[1] - b[1] as f64, g[2] - b[2] as f64];
+        for c in 0..8 {
+            let mut s = 0.0f64;
+            for corner in 0..8usize {
+                let o = [corner & 1, (corner >> 1) & 1, (corner >> 2) & 1];
+                let p = [(b[0] + o[0]).min(r - 1), (b[1] + o[1]).min(r - 1), (b[2] + o[2]).min(r - 1)];
+                let w: f64 = (0..3).map(|k| if o[k] == 1 { f[k] } else { 1.0 - f[k] }).product();
+                s += w * f64::from(at(c, p[0], p[1], p[2]));
+            }
+            out.push(s as f32);
+        }
+    }
+    Ok(out)
+}
+
+/// One segmentation view: its camera and, per region (eye, mouth), the mask.
+pub struct View {
+    pub camera: Camera,
+    pub masks: Vec<Vec<bool>>,
+}
+
+/// Unprojects the masks of every view into the voxels: per region the mean mask value over
+/// the views where the voxel centre is visible (or, without visibility, projects).
+pub fn unproject(device: &Device, mesh: &Mesh, voxels: &[u32], views: &[View], visibility: bool) -> Result<Vec<f32>, rhpipe_render::EmbreeError> {
+    let scene = device.scene(mesh)?;
+    let regions = views.first().map(|v| v.masks.len()).unwrap_or(0);
+    let mut sums = vec![0.0f32; voxels.len() * regions];
+    let mut seen = vec![0u32; voxels.len()];
+    for view in views {
+        let depth = if visibility { Some(rhpipe_render::render(&scene, mesh, &view.camera).depth) } else { None };
+        let (w, h) = (view.camera.width as usize, view.camera.height as usize);
+        for (row, &v) in voxels.iter().enumerate() {
+            let Some((px, d)) = view.camera.project(centre(v)) else { continue };
+            let (x, y) = (px[0].floor(), px[1].floor());
+            if x < 0.0 || y < 0.0 || x as usize >= w || y as usize >= h {
+                continue;
+            }
+            let pixel = y as usize * w + x as usize;
+            if let Some(depth) = &depth {
+                if !(depth[pixel].is_finite() && d <= depth[pixel] + VOXEL as f32) {
+                    continue;
+                }
+            }
+            seen[row] += 1;
+            for r in 0..regions {
+                if view.masks[r][pixel] {
+                    sums[row * regions + r] += 1.0;
+                }
+            }
+        }
+    }
+    for (row, s) in seen.iter().enumerate() {
+        for r in 0..regions {
+            sums[row * regions + r] = if *s > 0 { sums[row * regions + r] / *s as f32 } else { 0.0 };
+        }
+    }
+    Ok(sums)
+}
+
+struct Row {
+    identity: String,
+    expression: String,
+    voxels: Vec<u32>,
+    features: Vec<f32>,
+    seg: Vec<f32>,
+}
+
+fn views_of(batches: &[rhpipe_engine::arrow::record_batch::RecordBatch]) -> Result<BTreeMap<(String, String), Vec<View>>, crate::table::TableError> {
+    // (identity, expression) -> view name -> (camera, region masks in REGIONS order).
+    let mut by_item: BTreeMap<(String, String), BTreeMap<String, (Camera, [Option<Vec<bool>>; 2])>> = BTreeMap::new();
+    for b in batches {
+        let ids = column::<StringArray>(b, "identity")?;
+        let exprs = column::<StringArray>(b, "expression")?;
+        let views = column::<StringArray>(b, "view")?;
+        let regions = column::<StringArray>(b, "region")?;
+        let yaws = column::<Float32Array>(b, "yaw_deg")?;
+        let pitches = column::<Float32Array>(b, "pitch_deg")?;
+        let widths = column::<UInt32Array>(b, "width")?;
+        let heights = column::<UInt32Array>(b, "height")?;
+        let masks = column::<BinaryArray>(b, "mask")?;
+        for i in 0..b.num_rows() {
+            let (w, h) = (widths.value(i), heights.value(i));
+            let entry = by_item.entry((ids.value(i).to_string(), exprs.value(i).to_string())).or_default();
+            let (_, slots) = entry.entry(views.value(i).to_string()).or_insert_with(|| {
+                (Camera::orbit(yaws.value(i), pitches.value(i), rhpipe_geometry::camera::CAMERA_RADIUS, rhpipe_geometry::camera::CAMERA_VFOV_DEG, w, h), [None, None])
+            });
+            if let Some(slot) = crate::segment::REGIONS.iter().position(|(name, _)| *name == regions.value(i)) {
+                slots[slot] = Some(unpack_bits(masks.value(i), (w * h) as usize));
+            }
+        }
+    }
+    Ok(by_item
+        .into_iter()
+        .map(|(key, views)| {
+            let views = views
+                .into_values()
+                .filter_map(|(camera, slots)| {
+                    let n = (camera.width * camera.height) as usize;
+                    Some(View { camera, masks: slots.into_iter().map(|m| m.unwrap_or_else(|| vec![false; n])).collect() }).filter(|v| !v.masks.is_empty())
+                })
+                .collect();
+            (key, views)
+        })
+        .collect())
+}
+
+impl Stage for Voxelize {
+    type Config = VoxelizeConfig;
+    const NAME: &'static str = "voxelize";
+    const CODE_VERSION: u32 = 1;
+    /// Items and masks from `segment`, meshes from `align`.
+    const UPSTREAM: &'static [&'static str] = &["segment", "align"];
+
+    fn output_schema(&self) -> SchemaRef {
+        output_schema()
+    }
+
+    fn input_files(&self, _ctx: &rhpipe_engine::RunContext, config: &VoxelizeConfig) -> Result<Vec<PathBuf>, StageError> {
+        Ok(match config.features {
+            Features::Latent => walkdir::WalkDir::new(&config.latent_root).sort_by_file_name().into_iter().flatten().filter(|e| e.file_type().is_file()).map(|e| e.into_path()).collect(),
+            Features::Geometry => Vec::new(),
+        })
+    }
+
+    fn run_shard(&self, ctx: &ShardContext, config: &VoxelizeConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
+        let device = Device::new("verbose=0").map_err(VoxelizeError::from)?;
+        let mut meshes: BTreeMap<(String, String), Vec<u8>> = BTreeMap::new();
+        for (identity, expression, bytes) in table::mesh_rows(ctx.upstream("align"))? {
+            meshes.insert((identity, expression), bytes);
+        }
+        let views = views_of(ctx.upstream("segment"))?;
+        let results: Vec<Vec<Result<Row, Rejection>>> = items
+            .par_iter()
+            .map(|item| {
+                let out = item
+                    .expressions
+                    .iter()
+                    .map(|e| {
+                        let key = (item.identity.clone(), e.clone());
+                        let reject = |code: &str, message: String| Rejection::expression(&item.identity, e, code, format!("identity {}, expression {e}: {message}", item.identity)).whole_identity();
+                        let bytes = meshes.get(&key).ok_or_else(|| reject("missing_mesh", "no aligned mesh".into()))?;
+                        let mesh = encode::decode(bytes).map_err(|err| reject("corrupt_mesh_row", err.to_string()))?;
+                        let (voxels, geometry) = geometry_features(&mesh);
+                        if voxels.is_empty() {
+                            return Err(reject("empty_voxels", "the mesh occupies no voxel of [-0.5, 0.5]^3".into()));
+                        }
+                        let features = match config.features {
+                            Features::Geometry => geometry,
+                            Features::Latent => {
+                                let path = config.latent_root.join(&item.identity).join(format!("{e}.npy"));
+                                if !path.is_file() {
+                                    return Err(reject("missing_latent", format!("no TRELLIS latent at {} (voxelize.features=latent)", path.display())));
+                                }
+                                latent_features(&path, &voxels).map_err(|m| reject("bad_latent", m))?
+                            }
+                        };
+                        let item_views = views.get(&key).map(Vec::as_slice).unwrap_or(&[]);
+                        let seg = unproject(&device, &mesh, &voxels, item_views, config.unproject_visibility).map_err(|err| reject("render_error", err.to_string()))?;
+                        Ok(Row { identity: item.identity.clone(), expression: e.clone(), voxels, features, seg })
+                    })
+                    .collect();
+                ctx.tick(1);
+                out
+            })
+            .collect();
+        let mut rows = Vec::new();
+        let mut rejections = Vec::new();
+        for r in results.into_iter().flatten() {
+            match r {
+                Ok(r) => rows.push(r),
+                Err(j) => rejections.push(j),
+            }
+        }
+        let mut voxels = ListBuilder::new(UInt32Builder::new());
+        let mut features = ListBuilder::new(Float32Builder::new());
+        let mut seg = ListBuilder::new(Float32Builder::new());
+        for r in &rows {
+            voxels.values().append_slice(&r.voxels);
+            voxels.append(true);
+            features.values().append_slice(&r.features);
+            features.append(true);
+            seg.values().append_slice(&r.seg);
+            seg.append(true);
+        }
+        let (source, channels) = match config.features {
+            Features::Geometry => ("geometry", GEOMETRY_CHANNELS.join(",")),
+            Features::Latent => ("latent", (0..8).map(|c| format!("latent_{c}")).collect::<Vec<_>>().join(",")),
+        };
+        let columns: Vec<ArrayRef> = vec![
+            table::strings(rows.iter().map(|r| Some(r.identity.as_str()))),
+            table::strings(rows.iter().map(|r| Some(r.expression.as_str()))),
+            table::strings(rows.iter().map(|_| Some(source))),
+            table::strings(rows.iter().map(|_| Some(channels.as_str()))),
+            Arc::new(rows.iter().map(|r| r.voxels.len() as u32).collect::<UInt32Array>()),
+            Arc::new(voxels.finish()),
+            Arc::new(features.finish()),
+            Arc::new(seg.finish()),
+        ];
+        Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections })
+    }
+}

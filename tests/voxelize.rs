@@ -1,0 +1,211 @@
+//! `segment` + `voxelize` on the fixture: unprojected eye voxels against the voxels of
+//! eye-labelled triangles, TRELLIS latent import and its checks, and the mask providers'
+//! failures.
+
+mod support;
+
+use rhpipe_engine::arrow::array::{Array, Float32Array, ListArray, StringArray, UInt32Array};
+use rhpipe_geometry::voxel::voxelize;
+use std::collections::BTreeSet;
+use std::path::Path;
+use support::*;
+
+fn base_args(work: &Path, stage: &str, extra: &[&str]) -> Vec<String> {
+    let fixture = work.join("fx");
+    let mut a = vec![
+        "run".to_string(),
+        format!("stage={stage}"),
+        format!("cache={}", work.join("cache").display()),
+        format!("fixture.out={}", fixture.display()),
+        format!("ingest.root={}", fixture.join("release").display()),
+        format!("import.root={}", fixture.join("meshes").display()),
+        format!("filter.annotations=[{}]", fixture.join("annotations.csv").display()),
+        "fixture.identities=4".into(),
+        "fixture.resolution=44".into(),
+        "fixture.image_size=64".into(),
+        "segment.image_size=160".into(),
+    ];
+    a.extend(extra.iter().map(|s| s.to_string()));
+    a
+}
+
+fn run(args: &[String]) -> String {
+    rhpipe_ok(&args.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
+fn list_u32(a: &ListArray, i: usize) -> Vec<u32> {
+    a.value(i).as_any().downcast_ref::<UInt32Array>().unwrap().values().to_vec()
+}
+fn list_f32(a: &ListArray, i: usize) -> Vec<f32> {
+    a.value(i).as_any().downcast_ref::<Float32Array>().unwrap().values().to_vec()
+}
+
+#[test]
+fn unprojected_eye_voxels_match_the_eye_labelled_triangles() {
+    // Truth: voxels where most of the surface is on eye-labelled triangles, among those at
+    // least one of the 15 views sees (unprojection cannot know the others).
+    let work = tempfile::tempdir().unwrap();
+    let out = run(&base_args(work.path(), "voxelize", &[]));
+    assert!(out.lines().any(|l| l.starts_with("voxelize") && l.contains("ran")), "{out}");
+    let cache = work.path().join("cache");
+    let voxels = read_output(&cache, "voxelize", false);
+    let meshes = rhpipe_stages::table::mesh_rows(&read_output(&cache, "align", false)).unwrap();
+    let (mut tp, mut fp, mut fn_) = (0usize, 0usize, 0usize);
+    let mut checked = 0;
+    let mut unobservable = 0usize;
+    let device = rhpipe_render::Device::new("verbose=0").unwrap();
+    for batch in &voxels {
+        let ids = batch.column_by_name("identity").unwrap().as_any().downcast_ref::<StringArray>().unwrap();
+        let exprs = batch.column_by_name("expression").unwrap().as_any().downcast_ref::<StringArray>().unwrap();
+        let vox = batch.column_by_name("voxels").unwrap().as_any().downcast_ref::<ListArray>().unwrap();
+        let feats = batch.column_by_name("features").unwrap().as_any().downcast_ref::<ListArray>().unwrap();
+        let seg = batch.column_by_name("seg").unwrap().as_any().downcast_ref::<ListArray>().unwrap();
+        for i in 0..batch.num_rows() {
+            let (identity, expression) = (ids.value(i), exprs.value(i));
+            let v = list_u32(vox, i);
+            let f = list_f32(feats, i);
+            let s = list_f32(seg, i);
+            assert_eq!(f.len(), v.len() * 8);
+            assert_eq!(s.len(), v.len() * 2);
+            assert!(v.windows(2).all(|w| w[0] < w[1]), "sorted, distinct");
+            // Unit normals in channels 1-3.
+            for row in 0..v.len() {
+                let n = &f[row * 8 + 1..row * 8 + 4];
+                assert!(((n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt() - 1.0).abs() < 1e-3);
+            }
+            let (_, _, bytes) = meshes.iter().find(|(a, b, _)| a == identity && b == expression).unwrap();
+            let mesh = rhpipe_geometry::encode::decode(bytes).unwrap();
+            // Eye triangles: face label eye (OBJ side-car), or most vertices eye (GLB; the
+            // renderer labels a pixel by the nearest vertex).
+            let eye_tris: Vec<[u32; 3]> = match (&mesh.face_labels, &mesh.vertex_labels) {
+                (Some(faces), _) => mesh.triangles.iter().zip(faces).filter(|(_, l)| **l == 1).map(|(t, _)| *t).collect(),
+                (None, Some(labels)) => mesh.triangles.iter().copied().filter(|t| t.iter().filter(|&&x| labels[x as usize] == 1).count() >= 2).collect(),
+                _ => panic!("fixture meshes are labelled"),
+            };
+            // Only voxels some segmentation view can see can be found by unprojection.
+            let views: Vec<rhpipe_stages::voxelize::View> = rhpipe_geometry::ViewSet::Segmentation
+                .cameras(160, 160)
+                .into_iter()
+                .map(|camera| rhpipe_stages::voxelize::View { masks: vec![vec![true; 160 * 160]; 2], camera })
+                .collect();
+            let seen = rhpipe_stages::voxelize::unproject(&device, &mesh, &v, &views, true).unwrap();
+            let observable: BTreeSet<u32> = v.iter().enumerate().filter(|(row, _)| seen[row * 2] > 0.0).map(|(_, v)| *v).collect();
+            // A voxel is an eye voxel when most of the surface inside it is eye-labelled (its
+            // triangles' areas shared among the voxels each touches, as in the features).
+            let eye_set: BTreeSet<[u32; 3]> = eye_tris.iter().copied().collect();
+            let pairs = voxelize(&mesh.positions, &mesh.triangles);
+            let mut touches = vec![0u32; mesh.triangles.len()];
+            pairs.iter().for_each(|(_, t)| touches[*t as usize] += 1);
+            let mut share: std::collections::BTreeMap<u32, (f64, f64)> = Default::default();
+            for (voxel, t) in &pairs {
+                let tri = mesh.triangles[*t as usize];
+                let w = f64::from(mesh.triangle_area(tri)) / f64::from(touches[*t as usize]);
+                let e = share.entry(*voxel).or_default();
+                e.1 += w;
+                if eye_set.contains(&tri) {
+                    e.0 += w;
+                }
+            }
+            let all_truth: BTreeSet<u32> = share.iter().filter(|(_, (eye, all))| *eye > 0.5 * *all).map(|(v, _)| *v).collect();
+            unobservable += all_truth.difference(&observable).count();
+            let truth: BTreeSet<u32> = all_truth.intersection(&observable).copied().collect();
+
+            let found: BTreeSet<u32> = v.iter().enumerate().filter(|(row, _)| s[row * 2] > 0.5).map(|(_, v)| *v).collect();
+            tp += truth.intersection(&found).count();
+            fp += found.difference(&truth).count();
+            fn_ += truth.difference(&found).count();
+            checked += 1;
+        }
+    }
+    let precision = tp as f64 / (tp + fp).max(1) as f64;
+    let recall = tp as f64 / (tp + fn_).max(1) as f64;
+    println!("eye voxels over {checked} meshes (seg > 0.5, visibility on): precision {precision:.3}, recall {recall:.3} (tp {tp}, fp {fp}, fn {fn_}; {unobservable} eye voxels no view sees left out)");
+    assert!(checked >= 10, "{checked}");
+    assert!(precision >= 0.9 && recall >= 0.9, "precision {precision:.3}, recall {recall:.3}");
+}
+
+fn write_npy(path: &Path, shape: &[usize], values: &[f32], descr: &str) {
+    let shape_text = format!("({},)", shape.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(", ")).replace(",,", ",").replace(",)", if shape.len() == 1 { ",)" } else { ")" });
+    let mut header = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape_text}, }}");
+    while (10 + header.len() + 1) % 64 != 0 {
+        header.push(' ');
+    }
+    header.push('\n');
+    let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+    bytes.extend((header.len() as u16).to_le_bytes());
+    bytes.extend(header.as_bytes());
+    bytes.extend(values.iter().flat_map(|v| v.to_le_bytes()));
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    std::fs::write(path, bytes).unwrap();
+}
+
+#[test]
+fn trellis_latents_are_imported_and_checked() {
+    let work = tempfile::tempdir().unwrap();
+    run(&base_args(work.path(), "segment", &[]));
+    let cache = work.path().join("cache");
+    let items: Vec<(String, String)> = {
+        let b = read_output(&cache, "align", false);
+        column(&b, "identity").into_iter().zip(column(&b, "expression")).map(|(i, e)| (i.unwrap(), e.unwrap())).collect()
+    };
+    let latents = work.path().join("latents");
+    // Channel c of cell (x, y, z) = c + x: constant along y and z, so a voxel's sampled value
+    // is c + its (clamped, trilinear) x in latent cells.
+    let mut values = Vec::new();
+    for c in 0..8 {
+        for x in 0..16 {
+            for _ in 0..16 * 16 {
+                values.push((c + x) as f32);
+            }
+        }
+    }
+    for (identity, expression) in &items {
+        write_npy(&latents.join(identity).join(format!("{expression}.npy")), &[8, 16, 16, 16], &values, "<f4");
+    }
+    let (bad_identity, bad_expression) = items[0].clone();
+    write_npy(&latents.join(&bad_identity).join(format!("{bad_expression}.npy")), &[8, 16, 16], &values[..8 * 256], "<f4");
+    let out = run(&base_args(work.path(), "voxelize", &["voxelize.features=latent", &format!("voxelize.latent_root={}", latents.display())]));
+    assert!(out.contains("bad_latent"), "{out}");
+    let rejected = read_output(&cache, "voxelize", true);
+    let message = column(&rejected, "message").into_iter().flatten().find(|m| m.contains(&bad_expression)).unwrap();
+    assert!(message.contains("[8, 16, 16]") && message.contains("expected (8, 16, 16, 16)"), "{message}");
+    let batches = read_output(&cache, "voxelize", false);
+    let b = &batches[0];
+    let vox = b.column_by_name("voxels").unwrap().as_any().downcast_ref::<ListArray>().unwrap();
+    let feats = b.column_by_name("features").unwrap().as_any().downcast_ref::<ListArray>().unwrap();
+    let v = list_u32(vox, 0);
+    let f = list_f32(feats, 0);
+    for (row, index) in v.iter().enumerate().take(200) {
+        let x = rhpipe_geometry::voxel::unlinear(*index)[0] as f32;
+        let latent_x = ((x + 0.5) * 16.0 / 64.0 - 0.5).clamp(0.0, 15.0);
+        for c in 0..8 {
+            assert!((f[row * 8 + c] - (c as f32 + latent_x)).abs() < 1e-4, "voxel {index} channel {c}: {}", f[row * 8 + c]);
+        }
+    }
+    assert_eq!(column(&batches, "feature_source")[0].as_deref(), Some("latent"));
+}
+
+#[test]
+fn mask_providers_report_their_failures() {
+    let work = tempfile::tempdir().unwrap();
+    run(&base_args(work.path(), "align", &[]));
+    let cache = work.path().join("cache");
+    let codes = |extra: &[&str]| -> Vec<String> {
+        run(&base_args(work.path(), "segment", extra));
+        let mut c: Vec<String> = column(&read_output(&cache, "segment", true), "code").into_iter().flatten().collect();
+        c.sort();
+        c.dedup();
+        c
+    };
+    let empty_masks = work.path().join("no-masks");
+    std::fs::create_dir_all(&empty_masks).unwrap();
+    assert_eq!(codes(&["segment.provider=files", &format!("segment.masks={}", empty_masks.display())]), vec!["missing_mask"]);
+    let work_dir = format!("segment.work_dir={}", work.path().join("seg-work").display());
+    assert_eq!(codes(&["segment.provider=command", "segment.command='echo broken >&2; exit 3'", &work_dir]), vec!["segmenter_failed"]);
+    let messages = column(&read_output(&cache, "segment", true), "message");
+    assert!(messages.iter().flatten().any(|m| m.contains("broken") && m.contains("exit status: 3")), "{messages:?}");
+    assert_eq!(codes(&["segment.provider=command", "segment.command='true'", &work_dir]), vec!["segmenter_wrote_nothing"]);
+    assert_eq!(codes(&["segment.provider=command", "segment.command='sleep 5'", "segment.timeout_s=0.2", &work_dir]), vec!["segmenter_failed"]);
+    let messages = column(&read_output(&cache, "segment", true), "message");
+    assert!(messages.iter().flatten().any(|m| m.contains("did not finish within")), "{messages:?}");
+}
