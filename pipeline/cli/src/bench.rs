@@ -17,7 +17,8 @@ pub fn run(what: &str, args: &[String]) -> anyhow::Result<()> {
         "ingest" => bench_ingest(args),
         "render" => render_bench::bench_render(args),
         "import" => render_bench::bench_import(args),
-        other => bail!("unknown benchmark `{other}`; benchmarks: ingest, render, import"),
+        "voxelize" => render_bench::bench_voxelize(args),
+        other => bail!("unknown benchmark `{other}`; benchmarks: ingest, render, import, voxelize"),
     }
 }
 

@@ -8,6 +8,12 @@
 //! Open3D `RaycastingScene.cast_rays` and trimesh + embreex, and their triangle-id agreement.
 //!
 //! import: reading an OBJ and a GLB of 81,920 triangles (with vertex colours), meshes/s.
+//!
+//! voxelize: the 64^3 exact voxelization + geometry features of an 81,920-triangle mesh,
+//! and the per-identity work of `segment` + `voxelize` (10 expressions x 15 label renders at
+//! 256^2, voxelization, visibility-tested unprojection); with `python=true`,
+//! `bench/voxel_reference.py` runs Open3D's `create_from_triangle_mesh_within_bounds` on the
+//! same mesh and reports its time and its agreement with rhpipe's voxel set.
 
 use anyhow::{bail, Context};
 use rhpipe_geometry::shapes::icosphere;
@@ -127,6 +133,59 @@ pub fn bench_import(_args: &[String]) -> anyhow::Result<()> {
         });
         let mb = std::fs::metadata(path)?.len() as f64 / 1e6;
         println!("{:<8} {mb:>10.1} {seconds:>10.4} {:>10.1}", path.extension().unwrap_or_default().to_string_lossy(), 1.0 / seconds);
+    }
+    Ok(())
+}
+
+pub fn bench_voxelize(args: &[String]) -> anyhow::Result<()> {
+    let mut python = Path::new(".venv-bench/bin/python").is_file();
+    for arg in args {
+        match arg.split_once('=') {
+            Some(("python", v)) => python = v == "true",
+            _ => bail!("unknown argument `{arg}`; expected python=true|false"),
+        }
+    }
+    // A bumpy sphere so that many triangles cut voxels at every angle.
+    let mut mesh = icosphere([0.0; 3], 0.42, 6);
+    for p in &mut mesh.positions {
+        let f = 1.0 + 0.08 * (7.0 * p[0]).sin() * (5.0 * p[1]).cos() * (3.0 * p[2] + 1.0).sin();
+        *p = p.map(|c| c * f);
+    }
+    mesh.compute_normals();
+    mesh.vertex_labels = Some(mesh.positions.iter().map(|p| u8::from(p[2] > 0.3 && p[1] > 0.0)).collect());
+    let voxelize_time = best_of(3, || drop(rhpipe_stages::voxelize::geometry_features(&mesh)));
+    let (voxels, _) = rhpipe_stages::voxelize::geometry_features(&mesh);
+    println!("voxelize benchmark: {} triangles, {} occupied voxels of 64^3, best of 3", mesh.triangles.len(), voxels.len());
+    println!("{:<58} {:>10}", "what", "seconds");
+    println!("{:<58} {voxelize_time:>10.4}", "rhpipe exact voxelization + 8 geometry features");
+    let device = Device::new("verbose=0")?;
+    let cameras = ViewSet::Segmentation.cameras(256, 256);
+    let per_identity = best_of(2, || {
+        for _ in 0..10 {
+            let scene = device.scene(&mesh).expect("scene");
+            let views: Vec<rhpipe_stages::voxelize::View> = cameras
+                .iter()
+                .map(|c| {
+                    let frame = render(&scene, &mesh, c);
+                    let eye: Vec<bool> = frame.hit.iter().zip(&frame.label).map(|(h, l)| *h && *l == 1).collect();
+                    rhpipe_stages::voxelize::View { camera: c.clone(), masks: vec![eye, vec![false; 256 * 256]] }
+                })
+                .collect();
+            let (voxels, _) = rhpipe_stages::voxelize::geometry_features(&mesh);
+            drop(rhpipe_stages::voxelize::unproject(&device, &mesh, &voxels, &views, true).expect("unproject"));
+        }
+    });
+    println!("{:<58} {per_identity:>10.4}", "segment + voxelize work of one identity (10 meshes)");
+    if python {
+        let work = tempfile::tempdir()?;
+        rhpipe_geometry::obj::write_obj(&Mesh { vertex_labels: None, ..mesh.clone() }, &work.path().join("mesh.obj"))?;
+        let bytes: Vec<u8> = voxels.iter().flat_map(|v| (*v as i32).to_le_bytes()).collect();
+        write_npy(&work.path().join("rhpipe_voxels.npy"), "<i4", &[voxels.len()], &bytes)?;
+        let out = std::process::Command::new(".venv-bench/bin/python").arg("bench/voxel_reference.py").arg(work.path()).output().context("python")?;
+        if !out.status.success() {
+            println!("python reference failed: {}", String::from_utf8_lossy(&out.stderr).trim());
+        }
+        print!("{}", String::from_utf8_lossy(&out.stdout));
     }
     Ok(())
 }
