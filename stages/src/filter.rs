@@ -397,6 +397,43 @@ mod tests {
     }
 
     #[test]
+    fn csv_jsonl_and_parquet_annotations_read_the_same() {
+        use rhpipe_engine::arrow::array::{ArrayRef, Int64Array};
+        use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema};
+        use rhpipe_engine::arrow::record_batch::RecordBatch;
+        let dir = tempfile::tempdir().unwrap();
+        let csv = dir.path().join("a.csv");
+        std::fs::write(&csv, "identity,expression,target,annotator,verdict,reason,time\nid1,,image,ann_a,reject,blurry,5\nid1,frown,mesh,ann_b,accept,,6\n").unwrap();
+        let jsonl = dir.path().join("a.jsonl");
+        std::fs::write(&jsonl, "{\"identity\":\"id1\",\"expression\":\"\",\"target\":\"image\",\"annotator\":\"ann_a\",\"verdict\":\"reject\",\"reason\":\"blurry\",\"time\":5}\n{\"identity\":\"id1\",\"expression\":\"frown\",\"target\":\"mesh\",\"annotator\":\"ann_b\",\"verdict\":\"accept\",\"reason\":\"\",\"time\":6}\n").unwrap();
+        let parquet = dir.path().join("a.parquet");
+        let text = |v: [&str; 2]| -> ArrayRef { Arc::new(StringArray::from(v.to_vec())) };
+        let names = ["identity", "expression", "target", "annotator", "verdict", "reason"];
+        let mut fields: Vec<Field> = names.iter().map(|n| Field::new(*n, DataType::Utf8, false)).collect();
+        fields.push(Field::new("time", DataType::Int64, false));
+        let columns: Vec<ArrayRef> = vec![
+            text(["id1", "id1"]),
+            text(["", "frown"]),
+            text(["image", "mesh"]),
+            text(["ann_a", "ann_b"]),
+            text(["reject", "accept"]),
+            text(["blurry", ""]),
+            Arc::new(Int64Array::from(vec![5, 6])),
+        ];
+        let batch = RecordBatch::try_new(Arc::new(Schema::new(fields)), columns).unwrap();
+        rhpipe_engine::store::write_parquet_atomic(&parquet, &batch).unwrap();
+        let a = read_annotations(&csv).unwrap();
+        assert_eq!(a.len(), 2);
+        assert_eq!(a, read_annotations(&jsonl).unwrap());
+        assert_eq!(a, read_annotations(&parquet).unwrap());
+        assert_eq!(a[0].expression, "");
+        let bad = dir.path().join("b.csv");
+        std::fs::write(&bad, "identity,verdict\nid1,accept\n").unwrap();
+        assert!(read_annotations(&bad).unwrap_err().to_string().contains("missing column `expression`"));
+        assert!(read_annotations(&dir.path().join("x.txt")).is_err());
+    }
+
+    #[test]
     fn a_repeat_vote_is_resolved_by_the_latest_and_reported() {
         let owned = [vote("a", "reject", 5), vote("a", "accept", 9), vote("b", "accept", 1)];
         let refs: Vec<&Vote> = owned.iter().collect();

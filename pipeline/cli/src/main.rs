@@ -45,7 +45,7 @@ enum Command {
     Cancel { args: Vec<String> },
     /// Benchmarks that print a table: `rhpipe bench ingest|render|import|fixture [...]`
     Bench { what: String, args: Vec<String> },
-    /// Write the built-in fixture: `rhpipe fixture [out=DIR] [identities=N] [seed=S] [resolution=R] [image_size=P]`
+    /// Write the built-in fixture: `rhpipe fixture [out=DIR] [identities=N] [seed=S] [resolution=R] [image_size=P] [texture_size=T]` (the `fixture.*` keys)
     Fixture { args: Vec<String> },
 }
 
@@ -66,6 +66,21 @@ fn main() -> ExitCode {
                 Err(e) => fail(&e, EXIT_FAILURE),
             }
         }
+    };
+    // `rhpipe fixture out=DIR identities=N ...`: bare keys are the `fixture:` section's.
+    let aliased: Vec<String>;
+    let raw = if name == "fixture" {
+        const FIXTURE_KEYS: [&str; 6] = ["out", "identities", "seed", "resolution", "image_size", "texture_size"];
+        aliased = raw
+            .iter()
+            .map(|a| match a.split_once('=') {
+                Some((k, v)) if FIXTURE_KEYS.contains(&k) => format!("fixture.{k}={v}"),
+                _ => a.clone(),
+            })
+            .collect();
+        &aliased
+    } else {
+        raw
     };
     let parsed = match CommandArgs::parse(raw) {
         Ok(parsed) => parsed,
