@@ -44,23 +44,43 @@ fn parquet_files(cache: &Path) -> Vec<(String, Vec<u8>)> {
 }
 
 #[test]
-fn slurm_run_gives_the_bytes_of_a_local_run() {
+fn slurm_run_of_the_fixture_dag_gives_the_bytes_of_a_local_run() {
     if !slurm_here() {
         return;
     }
     let work = tempfile::tempdir().unwrap();
+    let fixture = work.path().join("fx");
+    rhpipe_ok(&["fixture", &format!("out={}", fixture.display()), "identities=4", "resolution=40", "image_size=64"]);
+    // The whole default (fixture) DAG, 4 shards, with the fixture made above.
+    let dag = |cache: &Path| -> Vec<String> {
+        vec![
+            format!("cache={}", cache.display()),
+            "fixture.generate=false".into(),
+            format!("ingest.root={}", fixture.join("release").display()),
+            format!("import.root={}", fixture.join("meshes").display()),
+            format!("filter.annotations=[{}]", fixture.join("annotations.csv").display()),
+            "segment.image_size=96".into(),
+            "shards=4".into(),
+        ]
+    };
     let local = work.path().join("local");
-    rhpipe_ok(&["run", "manifest=manifests/reghead-samples.yaml", "stage=catalog", "shards=4", &format!("cache={}", local.join("cache").display())]);
-    let base = slurm_args(&work.path().join("slurm"));
-    let mut args = vec!["run".to_string(), "backend=slurm".into(), "wait=true".into()];
-    args.extend(base.clone());
+    let mut args = vec!["run".to_string()];
+    args.extend(dag(&local));
+    rhpipe_ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let slurm = work.path().join("slurm");
+    let mut args = vec!["run".to_string(), "backend=slurm".into(), "wait=true".into(), format!("slurm.run_dir={}", slurm.join("runs").display())];
+    args.extend(["slurm.cpus_per_task=1", "slurm.mem=300M", "slurm.poll_interval_s=0.3"].map(String::from));
+    args.extend(dag(&slurm.join("cache")));
     let out = rhpipe(&args.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(out.status.success(), "{}\n{}", stdout(&out), stderr(&out));
     let text = stdout(&out);
-    assert!(text.contains("submitted ingest") && text.contains("submitted catalog") && text.contains("4 done, 0 queued, 0 running, 0 failed"), "{text}");
-    let (a, b) = (parquet_files(&local.join("cache")), parquet_files(&work.path().join("slurm/cache")));
-    assert_eq!(a.len(), 10, "4 + 4 rejection parts of ingest, 1 + 1 of catalog");
-    assert_eq!(a, b);
+    for stage in ["ingest", "catalog", "import", "filter", "align", "segment", "voxelize"] {
+        assert!(text.contains(&format!("submitted {stage}")), "{stage}: {text}");
+    }
+    assert!(!text.contains(" failed,") || text.matches(" 0 failed").count() == 7, "{text}");
+    let (a, b) = (parquet_files(&local), parquet_files(&slurm.join("cache")));
+    assert_eq!(a.len(), 2 * (6 * 4 + 1), "6 sharded stages x 4 parts + catalog, each with its rejections");
+    assert_eq!(a, b, "every Parquet output and rejection table bit-identical");
     // Nothing left to do: nothing submitted.
     let again = rhpipe(&args.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(stdout(&again).contains("nothing submitted"), "{}", stdout(&again));
