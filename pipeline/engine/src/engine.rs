@@ -20,6 +20,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 
+/// The fingerprint of a declared input file that does not exist.
+pub const MISSING_INPUT: &str = "missing";
+
 /// How one stage stands for the current config.
 #[derive(Debug, Clone)]
 pub struct StagePlan {
@@ -158,8 +161,16 @@ impl Engine {
             let files = stage
                 .input_files(&self.tree, &bare)
                 .map_err(|e| EngineError::StageFailed { stage: name.into(), shard: "-".into(), message: format!("listing inputs: {e}") })?;
-            let hashes: Result<Vec<(String, String)>, EngineError> =
-                files.par_iter().map(|f| Ok((f.display().to_string(), self.memo.sha256(f)?))).collect();
+            // A declared input that does not exist (yet) keys as `missing`: planning (and
+            // `dag`) still works, and the stage that reads it fails naming the file.
+            let hashes: Result<Vec<(String, String)>, EngineError> = files
+                .par_iter()
+                .map(|f| match self.memo.sha256(f) {
+                    Ok(hash) => Ok((f.display().to_string(), hash)),
+                    Err(EngineError::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => Ok((f.display().to_string(), MISSING_INPUT.to_string())),
+                    Err(e) => Err(e),
+                })
+                .collect();
             let upstream = stage
                 .upstream()
                 .iter()

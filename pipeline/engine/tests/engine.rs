@@ -273,3 +273,50 @@ fn a_cancelled_run_starts_no_new_shard_and_says_interrupted() {
     assert!(matches!(err, EngineError::Interrupted), "{err}");
     assert_eq!(freshness(&engine(dir.path(), &[]))[0].1, Freshness::Missing);
 }
+
+#[derive(Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+struct ReaderConfig {
+    file: String,
+}
+
+/// A stage whose declared input may be missing.
+struct Reader;
+impl Stage for Reader {
+    type Config = ReaderConfig;
+    const NAME: &'static str = "reader";
+    const CODE_VERSION: u32 = 1;
+    const UPSTREAM: &'static [&'static str] = &["source"];
+    fn output_schema(&self) -> SchemaRef {
+        schema()
+    }
+    fn input_files(&self, _ctx: &RunContext, config: &ReaderConfig) -> Result<Vec<std::path::PathBuf>, StageError> {
+        Ok(vec![config.file.clone().into()])
+    }
+    fn run_shard(&self, _ctx: &ShardContext, config: &ReaderConfig, _items: &[Item]) -> Result<ShardOutput, StageError> {
+        std::fs::read(&config.file).map_err(|e| format!("{}: {e}", config.file))?;
+        Ok(ShardOutput { table: table(&[]), rejections: Vec::new() })
+    }
+}
+
+#[test]
+fn a_missing_input_of_one_stage_does_not_stop_planning_or_other_stages() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut registry = Registry::new();
+    registry.register(Source).register(Reader);
+    let mut tree = ConfigTree::new(registry.default_config());
+    let file = dir.path().join("later.csv");
+    let base: serde_yaml::Value = serde_yaml::from_str(&format!("{{cache: '{}', source: {{identities: 3}}, reader: {{file: '{}'}}}}", dir.path().join("c").display(), file.display())).unwrap();
+    tree.merge(&base, "test").unwrap();
+    let e = Engine::new(registry, tree, Vec::new()).unwrap();
+    let plans = e.plan().unwrap();
+    assert_eq!(plans[1].info.inputs.values().next().map(String::as_str), Some(engine::MISSING_INPUT));
+    e.run(&RunOptions { target: Some("source".into()), ..Default::default() }).unwrap();
+    let err = e.run(&RunOptions::default()).unwrap_err().to_string();
+    assert!(err.contains("later.csv"), "{err}");
+    // Once the file exists, the key changes (input added) and the stage runs.
+    std::fs::write(&file, "x").unwrap();
+    let states = freshness(&e);
+    assert!(states[0].1.is_fresh());
+    e.run(&RunOptions::default()).unwrap();
+}
