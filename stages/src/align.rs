@@ -297,14 +297,7 @@ impl Stage for Align {
                 out
             })
             .collect();
-        let mut rows = Vec::new();
-        let mut rejections = Vec::new();
-        for r in results {
-            match r {
-                Ok(r) => rows.extend(r),
-                Err(j) => rejections.push(j),
-            }
-        }
+        let (rows, rejections) = table::split_outcomes(results);
         let mut transform = ListBuilder::new(Float64Builder::new());
         for r in &rows {
             transform.values().append_slice(&r.transform);

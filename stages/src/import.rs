@@ -185,14 +185,7 @@ impl Stage for Import {
                 out
             })
             .collect();
-        let mut rows = Vec::new();
-        let mut rejections = Vec::new();
-        for result in results.into_iter().flatten() {
-            match result {
-                Ok(row) => rows.push(row),
-                Err(rejection) => rejections.push(rejection),
-            }
-        }
+        let (rows, rejections) = table::split_outcomes(results.into_iter().flatten().map(|r| r.map(std::iter::once)));
         let mut columns: Vec<ArrayRef> = vec![
             table::strings(rows.iter().map(|r| Some(r.identity.as_str()))),
             table::strings(rows.iter().map(|r| Some(r.expression.as_str()))),

@@ -259,14 +259,7 @@ impl Stage for Segment {
                 out
             })
             .collect();
-        let mut rows = Vec::new();
-        let mut rejections = Vec::new();
-        for r in results.into_iter().flatten() {
-            match r {
-                Ok(r) => rows.extend(r),
-                Err(j) => rejections.push(j),
-            }
-        }
+        let (rows, rejections) = table::split_outcomes(results.into_iter().flatten());
         let packed: Vec<Vec<u8>> = rows.iter().map(|r| pack_bits(&r.mask)).collect();
         let columns: Vec<ArrayRef> = vec![
             table::strings(rows.iter().map(|r| Some(r.identity.as_str()))),

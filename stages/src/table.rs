@@ -25,6 +25,20 @@ pub fn binaries<'a>(values: impl Iterator<Item = Option<&'a [u8]>>) -> ArrayRef 
     Arc::new(values.collect::<BinaryArray>())
 }
 
+/// Splits per-item outcomes into the accepted rows (each outcome may hold several, e.g. a
+/// `Vec` of rows or a single row) and the rejections, keeping their order.
+pub fn split_outcomes<R: IntoIterator>(outcomes: impl IntoIterator<Item = Result<R, rhpipe_engine::Rejection>>) -> (Vec<R::Item>, Vec<rhpipe_engine::Rejection>) {
+    let mut rows = Vec::new();
+    let mut rejections = Vec::new();
+    for outcome in outcomes {
+        match outcome {
+            Ok(r) => rows.extend(r),
+            Err(rejection) => rejections.push(rejection),
+        }
+    }
+    (rows, rejections)
+}
+
 /// `RecordBatch::try_new` with the stage's error type.
 pub fn batch(schema: rhpipe_engine::arrow::datatypes::SchemaRef, columns: Vec<ArrayRef>) -> Result<RecordBatch, TableError> {
     RecordBatch::try_new(schema, columns).map_err(|e| TableError::Build(e.to_string()))

@@ -372,14 +372,7 @@ impl Stage for Voxelize {
                 out
             })
             .collect();
-        let mut rows = Vec::new();
-        let mut rejections = Vec::new();
-        for r in results.into_iter().flatten() {
-            match r {
-                Ok(r) => rows.push(r),
-                Err(j) => rejections.push(j),
-            }
-        }
+        let (rows, rejections) = table::split_outcomes(results.into_iter().flatten().map(|r| r.map(std::iter::once)));
         let mut voxels = ListBuilder::new(UInt32Builder::new());
         let mut features = ListBuilder::new(Float32Builder::new());
         let mut seg = ListBuilder::new(Float32Builder::new());
