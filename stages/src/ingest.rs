@@ -29,7 +29,6 @@ use rhpipe_engine::{Discovery, Item, Rejection, RunContext, ShardContext, ShardO
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
-use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
@@ -268,11 +267,10 @@ pub fn describe(image: &ImageRef) -> String {
 }
 
 fn read_image_bytes(image: &ImageRef) -> std::io::Result<Vec<u8>> {
-    let mut file = std::fs::File::open(&image.source)?;
-    file.seek(SeekFrom::Start(image.offset))?;
-    let mut bytes = vec![0u8; usize::try_from(image.length).map_err(std::io::Error::other)?];
-    file.read_exact(&mut bytes).map_err(|e| std::io::Error::new(e.kind(), format!("{e} (the tar is truncated)")))?;
-    Ok(bytes)
+    release::read_range(&image.source, image.offset, image.length).map_err(|e| match e.kind() {
+        std::io::ErrorKind::UnexpectedEof => std::io::Error::new(e.kind(), format!("{e} (the file is truncated)")),
+        _ => e,
+    })
 }
 
 fn rows_table(rows: &[Row]) -> Result<RecordBatch, IngestError> {

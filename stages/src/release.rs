@@ -495,9 +495,14 @@ fn check_sample(
 }
 
 fn read_member(tar: &Path, member: &Member) -> std::io::Result<Vec<u8>> {
-    let mut file = std::fs::File::open(tar)?;
-    file.seek(SeekFrom::Start(member.offset))?;
-    let mut bytes = vec![0u8; member.size as usize];
+    read_range(tar, member.offset, member.size)
+}
+
+/// `length` bytes of `path` from `offset` (a tar member, or a whole image file).
+pub fn read_range(path: &Path, offset: u64, length: u64) -> std::io::Result<Vec<u8>> {
+    let mut file = std::fs::File::open(path)?;
+    file.seek(SeekFrom::Start(offset))?;
+    let mut bytes = vec![0u8; usize::try_from(length).map_err(std::io::Error::other)?];
     file.read_exact(&mut bytes)?;
     Ok(bytes)
 }

@@ -116,6 +116,22 @@ impl Frame {
     }
 }
 
+impl Band<'_> {
+    /// Writes every buffer of pixel `i` of the band (a hit when `depth` is finite).
+    #[allow(clippy::too_many_arguments)]
+    pub fn set(&mut self, i: usize, position: Vec3, depth: f32, normal: Vec3, geometric_normal: Vec3, triangle: u32, barycentric: [f32; 2], rgb: Vec3, label: u8) {
+        self.hit[i] = depth.is_finite();
+        self.depth[i] = depth;
+        self.position[i] = position;
+        self.normal[i] = normal;
+        self.geometric_normal[i] = geometric_normal;
+        self.triangle[i] = triangle;
+        self.barycentric[i] = barycentric;
+        self.rgb[i] = rgb;
+        self.label[i] = label;
+    }
+}
+
 /// Mutable views of a band of rows of every buffer of a [`Frame`].
 pub(crate) struct Band<'a> {
     pub hit: &'a mut [bool],

@@ -35,25 +35,12 @@ pub fn cast_rays_packets(scene: &Scene, rays: &[Ray], coherent: bool) -> Vec<Ray
         set_flush_denormals();
         let mut packet = empty_packet();
         let mut valid = Valid16([0; 16]);
-        for (i, ray) in batch.iter().enumerate() {
-            valid.0[i] = -1;
-            packet.org_x[i] = ray.origin[0];
-            packet.org_y[i] = ray.origin[1];
-            packet.org_z[i] = ray.origin[2];
-            packet.dir_x[i] = ray.direction[0];
-            packet.dir_y[i] = ray.direction[1];
-            packet.dir_z[i] = ray.direction[2];
+        for (lane, ray) in batch.iter().enumerate() {
+            set_lane(&mut packet, &mut valid, lane, ray);
         }
         scene.intersect16(&valid, &mut packet, coherent);
-        for (i, hit) in out.iter_mut().enumerate() {
-            if packet.geom_id[i] != INVALID_ID {
-                *hit = RayHit {
-                    t_hit: packet.tfar[i],
-                    primitive: packet.prim_id[i],
-                    uv: [packet.u[i], packet.v[i]],
-                    normal: normalize([packet.ng_x[i], packet.ng_y[i], packet.ng_z[i]]),
-                };
-            }
+        for (lane, hit) in out.iter_mut().enumerate() {
+            *hit = lane_hit(&packet, lane).unwrap_or(MISS);
         }
     });
     hits
@@ -94,6 +81,27 @@ pub fn cast_rays_single(scene: &Scene, rays: &[Ray]) -> Vec<RayHit> {
             }
         })
         .collect()
+}
+
+/// Puts `ray` in a packet lane and marks the lane valid.
+fn set_lane(packet: &mut RtcRayHit16, valid: &mut Valid16, lane: usize, ray: &Ray) {
+    valid.0[lane] = -1;
+    packet.org_x[lane] = ray.origin[0];
+    packet.org_y[lane] = ray.origin[1];
+    packet.org_z[lane] = ray.origin[2];
+    packet.dir_x[lane] = ray.direction[0];
+    packet.dir_y[lane] = ray.direction[1];
+    packet.dir_z[lane] = ray.direction[2];
+}
+
+/// A traced lane's hit, `None` for a miss.
+fn lane_hit(packet: &RtcRayHit16, lane: usize) -> Option<RayHit> {
+    (packet.geom_id[lane] != INVALID_ID).then(|| RayHit {
+        t_hit: packet.tfar[lane],
+        primitive: packet.prim_id[lane],
+        uv: [packet.u[lane], packet.v[lane]],
+        normal: normalize([packet.ng_x[lane], packet.ng_y[lane], packet.ng_z[lane]]),
+    })
 }
 
 fn empty_packet() -> RtcRayHit16 {
@@ -166,7 +174,7 @@ pub fn render_into(scene: &Scene, mesh: &Mesh, camera: &Camera, frame: &mut Fram
     if (frame.width, frame.height) != (camera.width, camera.height) {
         *frame = Frame::zeroed(camera.width, camera.height);
     }
-    frame.bands(4).into_par_iter().enumerate().for_each(|(band_index, band)| {
+    frame.bands(4).into_par_iter().enumerate().for_each(|(band_index, mut band)| {
         set_flush_denormals();
         let y0 = band_index * 4;
         for x0 in (0..w).step_by(4) {
@@ -175,14 +183,7 @@ pub fn render_into(scene: &Scene, mesh: &Mesh, camera: &Camera, frame: &mut Fram
             for lane in 0..16 {
                 let (x, y) = (x0 + lane % 4, y0 + lane / 4);
                 if x < w && y < h {
-                    let d = camera.ray_direction(x as u32, y as u32);
-                    valid.0[lane] = -1;
-                    packet.org_x[lane] = camera.position[0];
-                    packet.org_y[lane] = camera.position[1];
-                    packet.org_z[lane] = camera.position[2];
-                    packet.dir_x[lane] = d[0];
-                    packet.dir_y[lane] = d[1];
-                    packet.dir_z[lane] = d[2];
+                    set_lane(&mut packet, &mut valid, lane, &Ray { origin: camera.position, direction: camera.ray_direction(x as u32, y as u32) });
                 }
             }
             scene.intersect16(&valid, &mut packet, true);
@@ -191,36 +192,12 @@ pub fn render_into(scene: &Scene, mesh: &Mesh, camera: &Camera, frame: &mut Fram
                     continue;
                 }
                 let i = (lane / 4) * w + x0 + lane % 4;
-                if packet.geom_id[lane] == INVALID_ID {
-                    // What `Frame::empty` holds for a miss.
-                    band.hit[i] = false;
-                    band.depth[i] = f32::INFINITY;
-                    band.position[i] = [0.0; 3];
-                    band.normal[i] = [0.0; 3];
-                    band.geometric_normal[i] = [0.0; 3];
-                    band.triangle[i] = INVALID_ID;
-                    band.barycentric[i] = [0.0; 2];
-                    band.rgb[i] = [1.0; 3];
-                    band.label[i] = 0;
-                    continue;
-                }
                 let ray = Ray { origin: camera.position, direction: [packet.dir_x[lane], packet.dir_y[lane], packet.dir_z[lane]] };
-                let hit = RayHit {
-                    t_hit: packet.tfar[lane],
-                    primitive: packet.prim_id[lane],
-                    uv: [packet.u[lane], packet.v[lane]],
-                    normal: normalize([packet.ng_x[lane], packet.ng_y[lane], packet.ng_z[lane]]),
-                };
-                let s = shade(mesh, &ray, &hit);
-                band.hit[i] = true;
-                band.depth[i] = s.depth;
-                band.position[i] = s.position;
-                band.normal[i] = s.normal;
-                band.geometric_normal[i] = s.geometric_normal;
-                band.triangle[i] = s.triangle;
-                band.barycentric[i] = s.barycentric;
-                band.rgb[i] = s.rgb;
-                band.label[i] = s.label;
+                match lane_hit(&packet, lane).map(|hit| shade(mesh, &ray, &hit)) {
+                    Some(s) => band.set(i, s.position, s.depth, s.normal, s.geometric_normal, s.triangle, s.barycentric, s.rgb, s.label),
+                    // What `Frame::empty` holds for a miss.
+                    None => band.set(i, [0.0; 3], f32::INFINITY, [0.0; 3], [0.0; 3], INVALID_ID, [0.0; 2], [1.0; 3], 0),
+                }
             }
         }
     });

@@ -300,9 +300,10 @@ impl Engine {
 
     /// Paths of a stage's complete output (or rejection) tables for the current config.
     pub fn output_parts(&self, stage: &str, rejections: bool) -> Result<Vec<std::path::PathBuf>, EngineError> {
+        let index = self.registry.index_of(stage)?;
         let plans = self.plan()?;
-        let plan = &plans[self.registry.index_of(stage)?];
-        let wanted = self.shard_count(self.registry.stages[self.registry.index_of(stage)?].as_ref());
+        let plan = &plans[index];
+        let wanted = self.shard_count(self.registry.stages[index].as_ref());
         let Some(count) = self.store.complete_count(stage, &plan.key, wanted) else {
             return Err(EngineError::NotCached { stage: stage.into(), status: plan.freshness.to_string() });
         };
