@@ -9,8 +9,10 @@
 pub mod camera;
 pub mod encode;
 pub mod gltf_io;
+pub mod kdtree;
 pub mod mesh;
 pub mod obj;
+pub mod rng;
 pub mod shapes;
 pub mod transform;
 pub mod voxel;

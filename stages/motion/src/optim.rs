@@ -1,0 +1,331 @@
+//! `optim`: a non-learned coarse-to-fine registration in the anchor representation — the
+//! baseline that needs no trained weights. Per target expression:
+//!
+//! 1. **Global stage** (large support, the paper's global matcher; it catches the jaw):
+//!    every anchor's similarity is fitted to the correspondences of all coarse queries
+//!    within `coarse_radius` of it, weighted by a smooth falloff (rigid fits).
+//! 2. **Local stage** (the paper's local matcher): a residual similarity per anchor, pivoted
+//!    about the coarsely moved anchor, fitted to the correspondences of the queries that
+//!    anchor drives (weighted by their skinning weights), composed with the coarse one
+//!    (`T = dT ∘ T0`).
+//!
+//! Each iteration: deform the queries by LBS, find a correspondence for each on the
+//! target, fit every anchor's transform in closed form (weighted Procrustes, Horn's
+//! quaternion method, with scale), then smooth: an embedded-deformation / as-rigid-as-
+//! possible term (Sumner et al. 2007) pulls each anchor's displacement towards where its
+//! graph neighbours' transforms put it, `t_k <- (1 - l) t_k + l mean_m (phi_m(a_k) - a_k)`.
+//!
+//! Correspondences: among the `candidates` nearest target points (Euclidean, to the
+//! deformed query), the one minimising `|x - y|^2 + feature_weight^2 |f_q - f_y|^2`, where
+//! the features are the voxel tokens sampled at both points (segmentation eye/mouth and
+//! albedo): an eyelid point prefers the eyelid, not the eyeball right under it. The match
+//! is projected onto the target's tangent plane there (point-to-plane), and it is dropped
+//! beyond `max_distance`. Everything is deterministic: fixed iteration counts, per-anchor
+//! work in parallel but each anchor's sums in a fixed order.
+
+use crate::{PivotedSimilarity, Skinning};
+use rayon::prelude::*;
+use rhpipe_geometry::kdtree::KdTree;
+use rhpipe_geometry::{Similarity, Vec3};
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OptimConfig {
+    /// Support radius of the global stage, canonical units (the head is 1 across).
+    pub coarse_radius: f32,
+    /// Every `coarse_stride`-th query takes part in the global stage.
+    pub coarse_stride: usize,
+    pub coarse_iterations: usize,
+    pub fine_iterations: usize,
+    /// Correspondences farther than this are dropped, per stage.
+    pub coarse_max_distance: f32,
+    pub fine_max_distance: f32,
+    /// Length per unit of feature difference in the matching cost.
+    pub feature_weight: f32,
+    /// Nearest target points considered per query.
+    pub candidates: usize,
+    /// Smoothness weight l of each smoothing round, and rounds per iteration.
+    pub smoothness: f64,
+    pub smoothing_rounds: usize,
+    /// Anchors in each anchor's smoothness neighbourhood.
+    pub graph_neighbours: usize,
+}
+
+impl Default for OptimConfig {
+    fn default() -> Self {
+        OptimConfig {
+            coarse_radius: 0.15,
+            coarse_stride: 8,
+            coarse_iterations: 6,
+            fine_iterations: 8,
+            coarse_max_distance: 0.15,
+            fine_max_distance: 0.05,
+            feature_weight: 0.05,
+            candidates: 8,
+            smoothness: 0.5,
+            smoothing_rounds: 2,
+            graph_neighbours: 8,
+        }
+    }
+}
+
+/// The neutral side: anchors, dense queries with their features and skinning.
+pub struct Source<'a> {
+    pub anchors: &'a [Vec3],
+    pub queries: &'a [Vec3],
+    /// `features_per_point` values per query.
+    pub query_features: &'a [f32],
+    pub skinning: &'a Skinning,
+}
+
+/// The target expression: surface points with normals and the same features.
+pub struct Target<'a> {
+    pub points: &'a [Vec3],
+    pub normals: &'a [Vec3],
+    pub features: &'a [f32],
+}
+
+/// What a registration found: the per-anchor transforms, and the coarse ones they refine.
+pub struct Registration {
+    pub transforms: Vec<PivotedSimilarity>,
+    pub coarse: Vec<PivotedSimilarity>,
+}
+
+struct Matcher<'a> {
+    tree: KdTree,
+    target: &'a Target<'a>,
+    features: usize,
+    config: OptimConfig,
+}
+
+impl Matcher<'_> {
+    /// For each (deformed query, feature row): the matched target position and a weight
+    /// (0 = no match).
+    fn correspond(&self, deformed: &[Vec3], feature_rows: &[&[f32]], max_distance: f32, to_plane: bool) -> Vec<(Vec3, f64)> {
+        let fw2 = self.config.feature_weight * self.config.feature_weight;
+        deformed
+            .par_iter()
+            .zip(feature_rows.par_iter())
+            .map_init(Vec::new, |candidates, (x, f)| {
+                self.tree.k_nearest(*x, self.config.candidates, candidates);
+                let mut best: Option<(u32, f32)> = None;
+                for &(i, d2) in candidates.iter() {
+                    let g = &self.target.features[i as usize * self.features..(i as usize + 1) * self.features];
+                    let cost = d2 + fw2 * f.iter().zip(g).map(|(a, b)| (a - b) * (a - b)).sum::<f32>();
+                    if best.is_none_or(|(_, c)| cost < c) {
+                        best = Some((i, cost));
+                    }
+                }
+                let Some((i, _)) = best else { return ([0.0; 3], 0.0) };
+                let (y, n) = (self.target.points[i as usize], self.target.normals[i as usize]);
+                let along = (x[0] - y[0]) * n[0] + (x[1] - y[1]) * n[1] + (x[2] - y[2]) * n[2];
+                let projected = if to_plane { [x[0] - along * n[0], x[1] - along * n[1], x[2] - along * n[2]] } else { y };
+                let d = rhpipe_geometry::mesh::norm(rhpipe_geometry::mesh::sub(projected, *x));
+                if d > max_distance {
+                    ([0.0; 3], 0.0)
+                } else {
+                    // Geman-McClure-like falloff: far matches count less.
+                    let s = max_distance / 3.0;
+                    (projected, f64::from(1.0 / (1.0 + (d * d) / (s * s))))
+                }
+            })
+            .collect()
+    }
+}
+
+/// Fits `target ≈ S(source)` and returns it pivoted about `pivot`; `None` when degenerate.
+/// The global stage fits rigid motions (over a large patch a slide along a smooth surface
+/// and a scale are hard to tell apart); the local residuals are similarities.
+fn fit_pivoted(source: &[Vec3], target: &[Vec3], weights: &[f64], pivot: Vec3, with_scale: bool) -> Option<PivotedSimilarity> {
+    let mut s = Similarity::fit(source, target, Some(weights), with_scale)?;
+    if !(0.7..=1.4).contains(&s.scale) {
+        // A patch this small or one-sided cannot tell scale: fall back to rigid.
+        s = Similarity::fit(source, target, Some(weights), false)?;
+    }
+    Some(PivotedSimilarity::from_global(&s, pivot))
+}
+
+/// The anchor graph: each anchor's `k` nearest other anchors.
+fn anchor_graph(anchors: &[Vec3], k: usize) -> Vec<Vec<u32>> {
+    let tree = KdTree::new(anchors);
+    anchors
+        .par_iter()
+        .map_init(Vec::new, |out, a| {
+            tree.k_nearest(*a, k + 1, out);
+            out.iter().skip(1).map(|(i, _)| *i).collect()
+        })
+        .collect()
+}
+
+/// The embedded-deformation smoothness rounds on the translations.
+fn smooth(transforms: &mut [PivotedSimilarity], anchors: &[Vec3], graph: &[Vec<u32>], config: &OptimConfig) {
+    for _ in 0..config.smoothing_rounds {
+        let updated: Vec<[f64; 3]> = (0..transforms.len())
+            .into_par_iter()
+            .map(|k| {
+                let neighbours = &graph[k];
+                if neighbours.is_empty() {
+                    return transforms[k].translation;
+                }
+                let mut mean = [0.0f64; 3];
+                for &m in neighbours {
+                    let d = transforms[m as usize].displacement(anchors[m as usize], anchors[k]);
+                    for c in 0..3 {
+                        mean[c] += d[c] / neighbours.len() as f64;
+                    }
+                }
+                std::array::from_fn(|c| (1.0 - config.smoothness) * transforms[k].translation[c] + config.smoothness * mean[c])
+            })
+            .collect();
+        for (t, u) in transforms.iter_mut().zip(updated) {
+            t.translation = u;
+        }
+    }
+}
+
+/// LBS of the queries `subset` (indices into the source's queries) by `transforms`.
+fn deform_subset(source: &Source, subset: &[u32], transforms: &[PivotedSimilarity]) -> Vec<Vec3> {
+    subset
+        .par_iter()
+        .map(|&j| {
+            let q = source.queries[j as usize];
+            let mut d = [0.0f64; 3];
+            for (k, w) in source.skinning.of(j as usize) {
+                let dk = transforms[k].displacement(source.anchors[k], q);
+                for c in 0..3 {
+                    d[c] += f64::from(w) * dk[c];
+                }
+            }
+            std::array::from_fn(|c| (f64::from(q[c]) + d[c]) as f32)
+        })
+        .collect()
+}
+
+/// Registers the source to the target; deterministic for given inputs.
+pub fn register(source: &Source, target: &Target, config: &OptimConfig) -> Registration {
+    let features = if target.points.is_empty() { 0 } else { target.features.len() / target.points.len() };
+    let matcher = Matcher { tree: KdTree::new(target.points), target, features, config: *config };
+    let anchors = source.anchors;
+    let row = |j: u32| &source.query_features[j as usize * features..(j as usize + 1) * features];
+    let graph = anchor_graph(anchors, config.graph_neighbours);
+    let mut transforms = vec![PivotedSimilarity::IDENTITY; anchors.len()];
+
+    // Global stage: large support around each anchor, from the neutral queries directly.
+    let coarse: Vec<u32> = (0..source.queries.len() as u32).step_by(config.coarse_stride.max(1)).collect();
+    let coarse_points: Vec<Vec3> = coarse.iter().map(|&j| source.queries[j as usize]).collect();
+    let coarse_tree = KdTree::new(&coarse_points);
+    let support: Vec<Vec<(u32, f64)>> = anchors
+        .par_iter()
+        .map_init(Vec::new, |out, a| {
+            coarse_tree.within(*a, config.coarse_radius, out);
+            out.sort_unstable();
+            out.iter()
+                .map(|&i| {
+                    let d = rhpipe_geometry::mesh::norm(rhpipe_geometry::mesh::sub(coarse_points[i as usize], *a)) / config.coarse_radius;
+                    (i, f64::from((1.0 - d * d).max(0.0).powi(2)))
+                })
+                .collect()
+        })
+        .collect();
+    let coarse_rows: Vec<&[f32]> = coarse.iter().map(|&j| row(j)).collect();
+    for _ in 0..config.coarse_iterations {
+        let deformed = deform_subset(source, &coarse, &transforms);
+        let matches = matcher.correspond(&deformed, &coarse_rows, config.coarse_max_distance, false);
+        transforms = (0..anchors.len())
+            .into_par_iter()
+            .map(|k| {
+                let (mut src, mut dst, mut w) = (Vec::new(), Vec::new(), Vec::new());
+                for &(i, falloff) in &support[k] {
+                    let (y, c) = matches[i as usize];
+                    if c > 0.0 {
+                        src.push(coarse_points[i as usize]);
+                        dst.push(y);
+                        w.push(c * falloff);
+                    }
+                }
+                fit_pivoted(&src, &dst, &w, anchors[k], false).unwrap_or(transforms[k])
+            })
+            .collect();
+        smooth(&mut transforms, anchors, &graph, config);
+    }
+    let coarse_transforms = transforms.clone();
+
+    // Local stage: residuals about the coarsely moved anchors, from the coarse positions.
+    let all: Vec<u32> = (0..source.queries.len() as u32).collect();
+    let base = deform_subset(source, &all, &coarse_transforms);
+    let driven = source.skinning.driven_by_anchor(anchors.len());
+    let rows: Vec<&[f32]> = all.iter().map(|&j| row(j)).collect();
+    for _ in 0..config.fine_iterations {
+        let deformed = deform_subset(source, &all, &transforms);
+        let matches = matcher.correspond(&deformed, &rows, config.fine_max_distance, true);
+        transforms = (0..anchors.len())
+            .into_par_iter()
+            .map(|k| {
+                let (mut src, mut dst, mut w) = (Vec::new(), Vec::new(), Vec::new());
+                for &(j, skin) in &driven[k] {
+                    let (y, c) = matches[j as usize];
+                    if c > 0.0 {
+                        src.push(base[j as usize]);
+                        dst.push(y);
+                        w.push(c * f64::from(skin));
+                    }
+                }
+                let c0 = coarse_transforms[k];
+                let pivot: Vec3 = std::array::from_fn(|i| (f64::from(anchors[k][i]) + c0.translation[i]) as f32);
+                fit_pivoted(&src, &dst, &w, pivot, true).map(|residual| c0.then(&residual)).unwrap_or(transforms[k])
+            })
+            .collect();
+        smooth(&mut transforms, anchors, &graph, config);
+    }
+    Registration { transforms, coarse: coarse_transforms }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::skinning::SkinningConfig;
+    use crate::{deform, SurfaceSampler};
+    use rhpipe_geometry::{rng::Rng, shapes};
+
+    /// A known local motion: a bump pushed out on one side.
+    fn motion(p: Vec3) -> Vec3 {
+        let bump = 0.04 * (-((p[0] - 0.4).powi(2) + p[1].powi(2) + p[2].powi(2)) / 0.03).exp();
+        [p[0] + bump, p[1], p[2]]
+    }
+
+    /// A sphere with lumps (a sphere alone cannot tell a tangential slide from no motion).
+    fn lumpy() -> rhpipe_geometry::Mesh {
+        let mut mesh = shapes::icosphere([0.0; 3], 0.4, 5);
+        for p in &mut mesh.positions {
+            let f = 1.0 + 0.06 * (14.0 * p[0]).sin() * (11.0 * p[1] + 1.0).cos() + 0.05 * (13.0 * p[2]).sin();
+            *p = p.map(|c| c * f);
+        }
+        mesh.compute_normals();
+        mesh
+    }
+
+    #[test]
+    fn recovers_a_known_motion_far_better_than_no_motion() {
+        let neutral = lumpy();
+        let sampler = SurfaceSampler::new(&neutral);
+        let mut rng = Rng::new(5, 0);
+        let anchors: Vec<_> = sampler.sample(600, &mut rng);
+        let queries: Vec<Vec3> = sampler.sample(6000, &mut rng).iter().map(|s| s.position).collect();
+        let skinning = Skinning::new(&anchors, &queries, SkinningConfig::default());
+        let mut target = lumpy();
+        target.positions = target.positions.iter().map(|p| motion(*p)).collect();
+        target.compute_normals();
+        let positions: Vec<Vec3> = anchors.iter().map(|a| a.position).collect();
+        let source = Source { anchors: &positions, queries: &queries, query_features: &[], skinning: &skinning };
+        let target_side = Target { points: &target.positions, normals: &target.normals, features: &[] };
+        let vertex_skin = Skinning::new(&anchors, &neutral.positions, SkinningConfig::default());
+        // Mean error over the vertices that move (> 5e-3).
+        let moving: Vec<usize> = (0..neutral.positions.len()).filter(|&i| rhpipe_geometry::mesh::norm(rhpipe_geometry::mesh::sub(motion(neutral.positions[i]), neutral.positions[i])) > 5e-3).collect();
+        let error = |a: &[Vec3]| moving.iter().map(|&i| rhpipe_geometry::mesh::norm(rhpipe_geometry::mesh::sub(a[i], motion(neutral.positions[i])))).sum::<f32>() / moving.len() as f32;
+        let result = register(&source, &target_side, &OptimConfig::default());
+        let moved = deform(&neutral.positions, &vertex_skin, &positions, &result.transforms);
+        let (before, after) = (error(&neutral.positions), error(&moved));
+        assert!(after < 0.4 * before, "mean error {before} -> {after}");
+        // Deterministic.
+        assert_eq!(register(&source, &target_side, &OptimConfig::default()).transforms, result.transforms);
+    }
+}
