@@ -23,3 +23,8 @@ filter:
   annotations: [.rhpipe/fixture/annotations.csv]
   policy: majority
   require_complete: true
+
+register:
+  methods: [identity, optim]
+  # The fixture knows the true correspondence: score every method against it.
+  ground_truth: .rhpipe/fixture/ground_truth

@@ -9,6 +9,7 @@
 //! | `align`  | `align.rs`  | `filter` items, `import` meshes | canonical-frame meshes and their transforms |
 //! | `segment` | `segment.rs` | `align` meshes | eye/mouth masks from the 15 near-frontal views |
 //! | `voxelize` | `voxelize.rs` | `segment` masks, `align` meshes | 64^3 voxel tokens: features + unprojected segmentation |
+//! | `register` | `register.rs` | `voxelize` tokens, `align` meshes | per method, every expression as the neutral deformed (blendshapes) |
 //!
 //! `release.rs` knows the release's on-disk layouts (WebDataset shards, folders);
 //! `table.rs` has the column helpers the stages share.
@@ -18,6 +19,7 @@ pub mod catalog;
 pub mod filter;
 pub mod import;
 pub mod ingest;
+pub mod register;
 pub mod release;
 pub mod segment;
 pub mod table;
@@ -28,6 +30,6 @@ use rhpipe_engine::Registry;
 /// Every stage, in dependency order.
 pub fn registry() -> Registry {
     let mut registry = Registry::new();
-    registry.register(ingest::Ingest::default()).register(catalog::Catalog).register(import::Import).register(filter::Filter).register(align::Align).register(segment::Segment).register(voxelize::Voxelize);
+    registry.register(ingest::Ingest::default()).register(catalog::Catalog).register(import::Import).register(filter::Filter).register(align::Align).register(segment::Segment).register(voxelize::Voxelize).register(register::Register);
     registry
 }

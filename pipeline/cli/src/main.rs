@@ -244,10 +244,17 @@ fn run(engine: &Engine, control: &Control, command: &str, raw: &[String]) -> any
         }
         let stage = reports.iter().rev().find(|r| !r.rejected_by_code.is_empty()).map(|r| r.name).unwrap_or("ingest");
         println!("details: rhpipe show stage={stage} table=rejections{}", control.manifest_arg());
-        if control.strict {
-            eprintln!("error: {total_rejected} item(s) rejected and strict=true");
-            return Ok(ExitCode::from(EXIT_REJECTED_STRICT));
+    }
+    if !options.dry_run {
+        for report in &reports {
+            if let Some(summary) = engine.summary(report.name)? {
+                println!("\n{}:\n{summary}", report.name);
+            }
         }
+    }
+    if total_rejected > 0 && control.strict {
+        eprintln!("error: {total_rejected} item(s) rejected and strict=true");
+        return Ok(ExitCode::from(EXIT_REJECTED_STRICT));
     }
     Ok(ExitCode::SUCCESS)
 }

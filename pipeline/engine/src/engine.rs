@@ -312,6 +312,16 @@ impl Engine {
             .collect())
     }
 
+    /// The stage's own summary of its complete output (see [`crate::Stage::summary`]).
+    pub fn summary(&self, stage: &str) -> Result<Option<String>, EngineError> {
+        let index = self.registry.index_of(stage)?;
+        let mut batches = Vec::new();
+        for part in self.output_parts(stage, false)? {
+            batches.extend(crate::store::read_parquet(&part)?);
+        }
+        Ok(self.registry.stages[index].summary(&self.tree, &batches))
+    }
+
     fn execute(&self, stage: &dyn DynStage, plan: &StagePlan, plans: &[StagePlan], pending: &[ShardSpec]) -> Result<(), EngineError> {
         let name = plan.name;
         self.store.write_key_info(&plan.key, &plan.info)?;

@@ -41,6 +41,7 @@ pub(crate) trait DynStage: Send + Sync {
     fn input_files(&self, tree: &ConfigTree, ctx: &RunContext) -> Result<Vec<PathBuf>, StageError>;
     fn discover(&self, tree: &ConfigTree, ctx: &RunContext) -> Result<Option<Discovery>, StageError>;
     fn run_shard(&self, tree: &ConfigTree, ctx: &ShardContext, items: &[Item]) -> Result<ShardOutput, StageError>;
+    fn summary(&self, tree: &ConfigTree, output: &[arrow::record_batch::RecordBatch]) -> Option<String>;
 }
 
 impl<S: Stage> DynStage for S {
@@ -81,6 +82,9 @@ impl<S: Stage> DynStage for S {
     }
     fn run_shard(&self, tree: &ConfigTree, ctx: &ShardContext, items: &[Item]) -> Result<ShardOutput, StageError> {
         Stage::run_shard(self, ctx, &tree.section(S::NAME)?, items)
+    }
+    fn summary(&self, tree: &ConfigTree, output: &[arrow::record_batch::RecordBatch]) -> Option<String> {
+        Stage::summary(self, &tree.section(S::NAME).ok()?, output)
     }
 }
 

@@ -44,6 +44,12 @@ pub trait Stage: Send + Sync + 'static {
     /// Turns one shard of items (sorted by identity) into output rows and rejections.
     /// Per-item failures are rejections; an `Err` fails the whole shard (nothing written).
     fn run_shard(&self, ctx: &ShardContext, config: &Self::Config, items: &[Item]) -> Result<ShardOutput, StageError>;
+
+    /// A few lines for the user after a run, computed from the whole output (every shard);
+    /// `None` (the default) prints nothing beyond the row counts.
+    fn summary(&self, _config: &Self::Config, _output: &[RecordBatch]) -> Option<String> {
+        None
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

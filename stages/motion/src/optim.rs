@@ -15,12 +15,17 @@
 //! possible term (Sumner et al. 2007) pulls each anchor's displacement towards where its
 //! graph neighbours' transforms put it, `t_k <- (1 - l) t_k + l mean_m (phi_m(a_k) - a_k)`.
 //!
-//! Correspondences: among the `candidates` nearest target points (Euclidean, to the
-//! deformed query), the one minimising `|x - y|^2 + feature_weight^2 |f_q - f_y|^2`, where
-//! the features are the voxel tokens sampled at both points (segmentation eye/mouth and
-//! albedo): an eyelid point prefers the eyelid, not the eyeball right under it. The match
-//! is projected onto the target's tangent plane there (point-to-plane), and it is dropped
-//! beyond `max_distance`. Everything is deterministic: fixed iteration counts, per-anchor
+//! Correspondences: among the dense target samples within the stage's search radius of
+//! the deformed query, the one minimising `|x - y|^2 + feature_weight^2 |f_q - f_y|^2`,
+//! where the features are the voxel tokens sampled at both points (segmentation eye/mouth
+//! and albedo): an eyelid point prefers the lid, not the eyeball right under it, and a
+//! textured patch follows its pattern along the surface. The global stage uses the match
+//! itself (point-to-point: it may move along the surface); the local stage projects onto
+//! the target's tangent plane there (point-to-plane), so it only corrects the distance to
+//! the surface and does not drift along it, where a surface alone says nothing. The
+//! weight of a match falls off with its cost.
+//!
+//! Everything is deterministic: fixed iteration counts, per-anchor
 //! work in parallel but each anchor's sums in a fixed order.
 
 use crate::{PivotedSimilarity, Skinning};
@@ -28,7 +33,9 @@ use rayon::prelude::*;
 use rhpipe_geometry::kdtree::KdTree;
 use rhpipe_geometry::{Similarity, Vec3};
 
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// `register.optim:` config section.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct OptimConfig {
     /// Support radius of the global stage, canonical units (the head is 1 across).
     pub coarse_radius: f32,
@@ -36,18 +43,21 @@ pub struct OptimConfig {
     pub coarse_stride: usize,
     pub coarse_iterations: usize,
     pub fine_iterations: usize,
-    /// Correspondences farther than this are dropped, per stage.
-    pub coarse_max_distance: f32,
-    pub fine_max_distance: f32,
+    /// Matches are searched within this radius of the deformed query, per stage.
+    pub coarse_search_radius: f32,
+    pub fine_search_radius: f32,
     /// Length per unit of feature difference in the matching cost.
     pub feature_weight: f32,
-    /// Nearest target points considered per query.
-    pub candidates: usize,
     /// Smoothness weight l of each smoothing round, and rounds per iteration.
     pub smoothness: f64,
     pub smoothing_rounds: usize,
     /// Anchors in each anchor's smoothness neighbourhood.
     pub graph_neighbours: usize,
+    /// Local residuals with scale (similarities) or rigid.
+    pub fine_scale: bool,
+    /// Local matches projected onto the target's tangent plane (point-to-plane): the local
+    /// stage then corrects the distance to the surface only and cannot drift along it.
+    pub fine_to_plane: bool,
 }
 
 impl Default for OptimConfig {
@@ -55,15 +65,16 @@ impl Default for OptimConfig {
         OptimConfig {
             coarse_radius: 0.15,
             coarse_stride: 8,
-            coarse_iterations: 6,
-            fine_iterations: 8,
-            coarse_max_distance: 0.15,
-            fine_max_distance: 0.05,
+            coarse_iterations: 2,
+            fine_iterations: 3,
+            coarse_search_radius: 0.06,
+            fine_search_radius: 0.02,
             feature_weight: 0.05,
-            candidates: 8,
             smoothness: 0.5,
             smoothing_rounds: 2,
             graph_neighbours: 8,
+            fine_scale: true,
+            fine_to_plane: true,
         }
     }
 }
@@ -77,7 +88,7 @@ pub struct Source<'a> {
     pub skinning: &'a Skinning,
 }
 
-/// The target expression: surface points with normals and the same features.
+/// The target expression: dense surface points with their normals, and the same features.
 pub struct Target<'a> {
     pub points: &'a [Vec3],
     pub normals: &'a [Vec3],
@@ -98,34 +109,40 @@ struct Matcher<'a> {
 }
 
 impl Matcher<'_> {
-    /// For each (deformed query, feature row): the matched target position and a weight
-    /// (0 = no match).
-    fn correspond(&self, deformed: &[Vec3], feature_rows: &[&[f32]], max_distance: f32, to_plane: bool) -> Vec<(Vec3, f64)> {
+    /// For each (deformed query, feature row): the matched target point and a weight
+    /// (0 = no match within `radius`).
+    fn correspond(&self, deformed: &[Vec3], feature_rows: &[&[f32]], radius: f32, to_plane: bool) -> Vec<(Vec3, f64)> {
         let fw2 = self.config.feature_weight * self.config.feature_weight;
+        let sigma2 = (radius / 2.0) * (radius / 2.0);
         deformed
             .par_iter()
             .zip(feature_rows.par_iter())
             .map_init(Vec::new, |candidates, (x, f)| {
-                self.tree.k_nearest(*x, self.config.candidates, candidates);
-                let mut best: Option<(u32, f32)> = None;
-                for &(i, d2) in candidates.iter() {
+                self.tree.within(*x, radius, candidates);
+                // The lowest cost, ties to the lower index (the tree returns no fixed order).
+                let mut best: Option<(f32, u32)> = None;
+                for &i in candidates.iter() {
+                    let y = self.target.points[i as usize];
+                    let d = rhpipe_geometry::mesh::sub(y, *x);
                     let g = &self.target.features[i as usize * self.features..(i as usize + 1) * self.features];
-                    let cost = d2 + fw2 * f.iter().zip(g).map(|(a, b)| (a - b) * (a - b)).sum::<f32>();
-                    if best.is_none_or(|(_, c)| cost < c) {
-                        best = Some((i, cost));
+                    let cost = d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + fw2 * f.iter().zip(g).map(|(a, b)| (a - b) * (a - b)).sum::<f32>();
+                    if best.is_none_or(|b| (cost, i) < b) {
+                        best = Some((cost, i));
                     }
                 }
-                let Some((i, _)) = best else { return ([0.0; 3], 0.0) };
-                let (y, n) = (self.target.points[i as usize], self.target.normals[i as usize]);
-                let along = (x[0] - y[0]) * n[0] + (x[1] - y[1]) * n[1] + (x[2] - y[2]) * n[2];
-                let projected = if to_plane { [x[0] - along * n[0], x[1] - along * n[1], x[2] - along * n[2]] } else { y };
-                let d = rhpipe_geometry::mesh::norm(rhpipe_geometry::mesh::sub(projected, *x));
-                if d > max_distance {
-                    ([0.0; 3], 0.0)
-                } else {
-                    // Geman-McClure-like falloff: far matches count less.
-                    let s = max_distance / 3.0;
-                    (projected, f64::from(1.0 / (1.0 + (d * d) / (s * s))))
+                match best {
+                    // Far or dissimilar matches count less (Geman-McClure-like falloff).
+                    Some((cost, i)) => {
+                        let (y, n) = (self.target.points[i as usize], self.target.normals[i as usize]);
+                        let matched = if to_plane {
+                            let along = (x[0] - y[0]) * n[0] + (x[1] - y[1]) * n[1] + (x[2] - y[2]) * n[2];
+                            [x[0] - along * n[0], x[1] - along * n[1], x[2] - along * n[2]]
+                        } else {
+                            y
+                        };
+                        (matched, f64::from(1.0 / (1.0 + cost / sigma2)))
+                    }
+                    None => ([0.0; 3], 0.0),
                 }
             })
             .collect()
@@ -229,7 +246,7 @@ pub fn register(source: &Source, target: &Target, config: &OptimConfig) -> Regis
     let coarse_rows: Vec<&[f32]> = coarse.iter().map(|&j| row(j)).collect();
     for _ in 0..config.coarse_iterations {
         let deformed = deform_subset(source, &coarse, &transforms);
-        let matches = matcher.correspond(&deformed, &coarse_rows, config.coarse_max_distance, false);
+        let matches = matcher.correspond(&deformed, &coarse_rows, config.coarse_search_radius, false);
         transforms = (0..anchors.len())
             .into_par_iter()
             .map(|k| {
@@ -256,7 +273,7 @@ pub fn register(source: &Source, target: &Target, config: &OptimConfig) -> Regis
     let rows: Vec<&[f32]> = all.iter().map(|&j| row(j)).collect();
     for _ in 0..config.fine_iterations {
         let deformed = deform_subset(source, &all, &transforms);
-        let matches = matcher.correspond(&deformed, &rows, config.fine_max_distance, true);
+        let matches = matcher.correspond(&deformed, &rows, config.fine_search_radius, config.fine_to_plane);
         transforms = (0..anchors.len())
             .into_par_iter()
             .map(|k| {
@@ -271,7 +288,7 @@ pub fn register(source: &Source, target: &Target, config: &OptimConfig) -> Regis
                 }
                 let c0 = coarse_transforms[k];
                 let pivot: Vec3 = std::array::from_fn(|i| (f64::from(anchors[k][i]) + c0.translation[i]) as f32);
-                fit_pivoted(&src, &dst, &w, pivot, true).map(|residual| c0.then(&residual)).unwrap_or(transforms[k])
+                fit_pivoted(&src, &dst, &w, pivot, config.fine_scale).map(|residual| c0.then(&residual)).unwrap_or(transforms[k])
             })
             .collect();
         smooth(&mut transforms, anchors, &graph, config);

@@ -1,0 +1,533 @@
+//! Stage `register`: every expression as the *neutral's* mesh moved by a deformation, so
+//! `v(w) = v0 + sum_t w_t (v_t - v0)` animates it (paper Sec. 3.2-3.3). Per identity the
+//! neutral gets K anchors and N queries (`rhpipe_motion`), each query and each neutral
+//! vertex its K' skinning weights; then, per method in `register.methods`:
+//!
+//! - `identity`: the neutral unchanged for every expression (the floor of every table).
+//! - `optim`: `rhpipe_motion::optim` — coarse-to-fine registration to the aligned target,
+//!   matching positions and voxel tokens (segmentation eye/mouth + albedo from `voxelize`).
+//! - any name in `register.imported` (ActionMesh, V2M4, T2Bs, a RegHead run, ...): one
+//!   prediction mesh per item read from the configured pattern, any topology; a mesh with
+//!   the neutral's vertex count and triangles is a corresponded blendshape, any other is
+//!   kept as a mesh (evaluation fits it to the target neutral first).
+//!
+//! With `register.ground_truth` (the fixture's `ground_truth/`: registered blendshapes in
+//! the neutral input's frame, one topology per identity), every corresponded row gets its
+//! mean per-vertex error against the truth, in units of head size (the canonical frame's
+//! largest extent is 1), overall and inside the eye and mouth labels. Each neutral vertex
+//! is located on the truth's neutral (closest point, barycentric) and followed to the
+//! truth's expression.
+//!
+//! Output schema (one row per identity x expression x method, the neutral included):
+//!
+//! | column | type | meaning |
+//! |---|---|---|
+//! | identity, expression, method | utf8 | the item and the method |
+//! | corresponded | bool | the mesh has the neutral's topology (a blendshape) |
+//! | vertices | uint32 | vertex count of `mesh` |
+//! | mesh | binary (null if `problem`) | the prediction, `RHM1` (positions, recomputed normals, the neutral's colours/uvs/texture/labels) |
+//! | anchors | list<float32> (null unless `optim`) | K x 3 anchor positions on the neutral |
+//! | transforms | list<float32> (null unless `optim`) | K x 13 per anchor: scale, rotation (row-major 9), translation — `phi(q) = s R (q - a) + a + t` |
+//! | seconds | float64 | wall time of this expression (measured: the one column that differs between runs) |
+//! | identity_seconds | float64 | wall time of the identity's whole set for this method, anchor set-up included (the paper's "Time") |
+//! | gt_error, gt_error_eye, gt_error_mouth | float32 (null without truth) | mean per-vertex distance to the ground truth |
+//! | problem | utf8 (null if fine) | why an imported prediction is missing or unreadable |
+
+use crate::table::{self, column};
+use rayon::prelude::*;
+use rhpipe_engine::arrow::array::{Array, ArrayRef, BinaryArray, BooleanArray, Float32Array, Float32Builder, Float64Array, ListArray, ListBuilder, StringArray, UInt32Array};
+use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rhpipe_engine::arrow::record_batch::RecordBatch;
+use rhpipe_engine::{Item, Rejection, RunContext, ShardContext, ShardOutput, Stage, StageError};
+use rhpipe_geometry::mesh::{norm, sub};
+use rhpipe_geometry::rng::Rng;
+use rhpipe_geometry::voxel::VoxelField;
+use rhpipe_geometry::{encode, Mesh, Vec3};
+use rhpipe_motion::optim::{self, OptimConfig};
+use rhpipe_motion::skinning::SkinningConfig;
+use rhpipe_motion::{deform, sampling, PivotedSimilarity, Skinning, SurfaceSampler};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// `register:` config section.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RegisterConfig {
+    /// Methods to run, each giving its own rows (`method` column): `identity`, `optim`, or
+    /// a name of `imported`.
+    pub methods: Vec<String>,
+    /// K: anchors on the neutral.
+    pub anchors: usize,
+    /// N: dense query points on the neutral (the neutral's vertices are queries too).
+    pub queries: usize,
+    /// Seed of the anchor (and query) draw; each identity draws from its own stream.
+    pub anchor_seed: u64,
+    /// Ablation: a seed-free farthest-point anchor layout instead of the stochastic draw.
+    pub fixed_anchors: bool,
+    /// Points sampled on each target for matching (`optim`).
+    pub target_samples: usize,
+    /// K': anchors per query.
+    pub skinning_neighbours: usize,
+    /// Normal axis of the skinning covariance relative to the tangential ones.
+    pub normal_ratio: f32,
+    pub optim: OptimConfig,
+    /// Imported methods: name -> path pattern with `{identity}` and `{expression}`
+    /// (`.obj`, `.gltf`, `.glb`), e.g. `predictions/actionmesh/{identity}/{expression}.glb`.
+    pub imported: BTreeMap<String, String>,
+    /// Ground-truth registered blendshapes `<root>/<identity>/<expression>.glb` (fixture).
+    pub ground_truth: Option<PathBuf>,
+}
+
+impl Default for RegisterConfig {
+    fn default() -> Self {
+        RegisterConfig {
+            methods: vec!["identity".into(), "optim".into()],
+            anchors: 3000,
+            queries: 30000,
+            anchor_seed: 4,
+            fixed_anchors: false,
+            target_samples: 60000,
+            skinning_neighbours: 10,
+            normal_ratio: 0.5,
+            optim: OptimConfig::default(),
+            imported: BTreeMap::new(),
+            ground_truth: None,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum RegisterError {
+    #[error("register.methods names `{0}`: not `identity`, `optim` or a key of register.imported")]
+    UnknownMethod(String),
+    #[error("Embree: {0}")]
+    Embree(#[from] rhpipe_render::EmbreeError),
+}
+
+pub struct Register;
+
+fn list(item: DataType) -> DataType {
+    DataType::List(Arc::new(Field::new("item", item, true)))
+}
+
+pub fn output_schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        Field::new("identity", DataType::Utf8, false),
+        Field::new("expression", DataType::Utf8, false),
+        Field::new("method", DataType::Utf8, false),
+        Field::new("corresponded", DataType::Boolean, false),
+        Field::new("vertices", DataType::UInt32, false),
+        Field::new("mesh", DataType::Binary, true),
+        Field::new("anchors", list(DataType::Float32), true),
+        Field::new("transforms", list(DataType::Float32), true),
+        Field::new("seconds", DataType::Float64, false),
+        Field::new("identity_seconds", DataType::Float64, false),
+        Field::new("gt_error", DataType::Float32, true),
+        Field::new("gt_error_eye", DataType::Float32, true),
+        Field::new("gt_error_mouth", DataType::Float32, true),
+        Field::new("problem", DataType::Utf8, true),
+    ]))
+}
+
+struct Row {
+    expression: String,
+    method: String,
+    corresponded: bool,
+    mesh: Option<Mesh>,
+    anchors: Option<Vec<f32>>,
+    transforms: Option<Vec<f32>>,
+    seconds: f64,
+    identity_seconds: f64,
+    gt: Option<[Option<f32>; 3]>,
+    problem: Option<String>,
+}
+
+/// One identity's aligned inputs.
+#[derive(Default)]
+struct Inputs {
+    meshes: BTreeMap<String, Mesh>,
+    /// The neutral's input -> canonical transform (column-major 4x4).
+    neutral_transform: Option<[f64; 16]>,
+    /// Per expression: the voxel features (8 channels) and segmentation (eye, mouth).
+    fields: BTreeMap<String, (VoxelField, VoxelField)>,
+}
+
+/// Matching features per point: segmentation eye, mouth, then albedo r, g, b (voxel
+/// feature channels 4-6).
+fn features_at(fields: Option<&(VoxelField, VoxelField)>, points: &[Vec3]) -> Vec<f32> {
+    let mut out = Vec::with_capacity(points.len() * 5);
+    for p in points {
+        match fields {
+            Some((features, seg)) => {
+                let (g, s) = (features.query(*p), seg.query(*p));
+                out.extend([s[0], s[1], g[4], g[5], g[6]]);
+            }
+            None => out.extend([0.0; 5]),
+        }
+    }
+    out
+}
+
+fn stream_of(identity: &str) -> u64 {
+    use sha2::{Digest, Sha256};
+    let digest = Sha256::digest(identity.as_bytes());
+    u64::from_le_bytes([digest[0], digest[1], digest[2], digest[3], digest[4], digest[5], digest[6], digest[7]])
+}
+
+fn apply_matrix(m: &[f64; 16], p: Vec3) -> Vec3 {
+    let [x, y, z] = p.map(f64::from);
+    std::array::from_fn(|r| (m[r] * x + m[4 + r] * y + m[8 + r] * z + m[12 + r]) as f32)
+}
+
+/// The neutral's anchor set-up, shared by every target of an identity.
+struct Rig {
+    anchors: Vec<Vec3>,
+    queries: Vec<Vec3>,
+    query_features: Vec<f32>,
+    query_skinning: Skinning,
+    vertex_skinning: Skinning,
+}
+
+impl Rig {
+    fn new(neutral: &Mesh, fields: Option<&(VoxelField, VoxelField)>, identity: &str, config: &RegisterConfig) -> Rig {
+        let sampler = SurfaceSampler::new(neutral);
+        let mut rng = Rng::new(config.anchor_seed, stream_of(identity));
+        let anchors = if config.fixed_anchors {
+            // A dense draw from a seed-free stream, thinned by farthest points.
+            let dense = sampler.sample(config.anchors * 8, &mut Rng::new(0, stream_of(identity)));
+            sampling::farthest_points(&dense, config.anchors)
+        } else {
+            sampler.sample(config.anchors, &mut rng)
+        };
+        let queries: Vec<Vec3> = sampler.sample(config.queries, &mut rng).iter().map(|s| s.position).collect();
+        let skin = SkinningConfig { neighbours: config.skinning_neighbours, normal_ratio: config.normal_ratio, ..SkinningConfig::default() };
+        Rig {
+            query_skinning: Skinning::new(&anchors, &queries, skin),
+            vertex_skinning: Skinning::new(&anchors, &neutral.positions, skin),
+            query_features: features_at(fields, &queries),
+            anchors: anchors.iter().map(|a| a.position).collect(),
+            queries,
+        }
+    }
+}
+
+/// Per-vertex error of `predicted` (neutral topology) against the truth, overall and per
+/// label (1 eye, 2 mouth).
+struct Truth {
+    scene: rhpipe_render::Scene,
+    neutral: Mesh,
+    expressions: BTreeMap<String, Mesh>,
+}
+
+impl Truth {
+    fn load(device: &rhpipe_render::Device, root: &Path, identity: &str, expressions: &[String], neutral_name: &str, transform: &[f64; 16]) -> Result<Truth, String> {
+        let read = |e: &str| -> Result<Mesh, String> {
+            let path = root.join(identity).join(format!("{e}.glb"));
+            let (mut mesh, _) = rhpipe_geometry::read_mesh(&path).map_err(|err| err.to_string())?;
+            mesh.positions = mesh.positions.iter().map(|p| apply_matrix(transform, *p)).collect();
+            Ok(mesh)
+        };
+        let neutral = read(neutral_name)?;
+        let mut meshes = BTreeMap::new();
+        for e in expressions {
+            meshes.insert(e.clone(), read(e)?);
+        }
+        let scene = device.scene(&neutral).map_err(|e| e.to_string())?;
+        Ok(Truth { scene, neutral, expressions: meshes })
+    }
+
+    /// Where each neutral vertex is on the truth's neutral: (triangle, barycentric).
+    fn locate(&self, vertices: &[Vec3]) -> Vec<Option<(u32, [f32; 3])>> {
+        vertices
+            .par_iter()
+            .map(|v| {
+                let (p, t, _) = self.scene.closest_point(*v, f32::INFINITY)?;
+                let [a, b, c] = self.neutral.triangles[t as usize].map(|i| self.neutral.positions[i as usize]);
+                Some((t, barycentric(p, a, b, c)))
+            })
+            .collect()
+    }
+
+    fn errors(&self, expression: &str, located: &[Option<(u32, [f32; 3])>], predicted: &[Vec3], labels: Option<&[u8]>) -> [Option<f32>; 3] {
+        let Some(truth) = self.expressions.get(expression) else { return [None; 3] };
+        let mut sums = [(0.0f64, 0usize); 3];
+        for (i, (loc, p)) in located.iter().zip(predicted).enumerate() {
+            let Some((t, w)) = loc else { continue };
+            let [a, b, c] = truth.triangles[*t as usize].map(|v| truth.positions[v as usize]);
+            let g: Vec3 = std::array::from_fn(|k| w[0] * a[k] + w[1] * b[k] + w[2] * c[k]);
+            let e = f64::from(norm(sub(*p, g)));
+            sums[0].0 += e;
+            sums[0].1 += 1;
+            if let Some(label) = labels.map(|l| l[i]).filter(|l| (1..=2).contains(l)) {
+                sums[label as usize].0 += e;
+                sums[label as usize].1 += 1;
+            }
+        }
+        let mean = |(s, n): (f64, usize)| (n > 0).then(|| (s / n as f64) as f32);
+        [mean(sums[0]), if labels.is_some() { mean(sums[1]) } else { None }, if labels.is_some() { mean(sums[2]) } else { None }]
+    }
+}
+
+fn barycentric(p: Vec3, a: Vec3, b: Vec3, c: Vec3) -> [f32; 3] {
+    use rhpipe_geometry::mesh::dot;
+    let (v0, v1, v2) = (sub(b, a), sub(c, a), sub(p, a));
+    let (d00, d01, d11, d20, d21) = (dot(v0, v0), dot(v0, v1), dot(v1, v1), dot(v2, v0), dot(v2, v1));
+    let denom = d00 * d11 - d01 * d01;
+    if denom.abs() < 1e-20 {
+        return [1.0, 0.0, 0.0];
+    }
+    let v = (d11 * d20 - d01 * d21) / denom;
+    let w = (d00 * d21 - d01 * d20) / denom;
+    [1.0 - v - w, v, w]
+}
+
+fn moved(neutral: &Mesh, positions: Vec<Vec3>) -> Mesh {
+    let mut mesh = neutral.clone();
+    mesh.positions = positions;
+    mesh.compute_normals();
+    mesh
+}
+
+/// Reads an imported prediction; `Err` is the row's `problem`.
+fn read_imported(pattern: &str, identity: &str, expression: &str) -> Result<Mesh, String> {
+    let path = PathBuf::from(pattern.replace("{identity}", identity).replace("{expression}", expression));
+    if !path.is_file() {
+        return Err(format!("identity {identity}, expression {expression}: no prediction at {}", path.display()));
+    }
+    rhpipe_geometry::read_mesh(&path).map(|(m, _)| m).map_err(|e| format!("identity {identity}, expression {expression}: {e}"))
+}
+
+fn same_topology(a: &Mesh, b: &Mesh) -> bool {
+    a.positions.len() == b.positions.len() && a.triangles == b.triangles
+}
+
+impl Register {
+    fn identity_rows(&self, ctx: &ShardContext, config: &RegisterConfig, device: &rhpipe_render::Device, item: &Item, inputs: &Inputs) -> Result<Vec<Row>, Rejection> {
+        let neutral_name = &ctx.run.vocabulary.neutral;
+        let reject = |code: &str, message: String| Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity));
+        let neutral = inputs.meshes.get(neutral_name).ok_or_else(|| reject("missing_neutral", format!("no aligned `{neutral_name}` mesh")))?;
+        let truth = match (&config.ground_truth, &inputs.neutral_transform) {
+            (Some(root), Some(transform)) => {
+                let t = Truth::load(device, root, &item.identity, &item.expressions, neutral_name, transform).map_err(|m| reject("bad_ground_truth", m))?;
+                let located = t.locate(&neutral.positions);
+                Some((t, located))
+            }
+            _ => None,
+        };
+        let labels = neutral.vertex_labels.as_deref();
+        let gt = |expression: &str, positions: &[Vec3]| truth.as_ref().map(|(t, located)| t.errors(expression, located, positions, labels));
+        let mut rows = Vec::new();
+        for method in &config.methods {
+            let started = Instant::now();
+            match method.as_str() {
+                "identity" => {
+                    for e in &item.expressions {
+                        let t = Instant::now();
+                        rows.push(Row { expression: e.clone(), method: method.clone(), corresponded: true, mesh: Some(neutral.clone()), anchors: None, transforms: None, seconds: t.elapsed().as_secs_f64(), identity_seconds: 0.0, gt: gt(e, &neutral.positions), problem: None });
+                    }
+                }
+                "optim" => {
+                    let rig = Rig::new(neutral, inputs.fields.get(neutral_name), &item.identity, config);
+                    let anchors_flat: Vec<f32> = rig.anchors.iter().flatten().copied().collect();
+                    let source = optim::Source { anchors: &rig.anchors, queries: &rig.queries, query_features: &rig.query_features, skinning: &rig.query_skinning };
+                    for e in &item.expressions {
+                        let t = Instant::now();
+                        let transforms = if e == neutral_name {
+                            vec![PivotedSimilarity::IDENTITY; rig.anchors.len()]
+                        } else {
+                            let target = inputs.meshes.get(e).ok_or_else(|| reject("missing_mesh", format!("no aligned `{e}` mesh")))?;
+                            // Dense samples, not the vertices: a match's position is not
+                            // quantised to the reconstruction's vertex spacing.
+                            let samples = SurfaceSampler::new(target).sample(config.target_samples, &mut Rng::new(config.anchor_seed, stream_of(&format!("{}/{e}", item.identity))));
+                            let points: Vec<Vec3> = samples.iter().map(|p| p.position).collect();
+                            let normals: Vec<Vec3> = samples.iter().map(|p| p.normal).collect();
+                            let target_features = features_at(inputs.fields.get(e), &points);
+                            let target_side = optim::Target { points: &points, normals: &normals, features: &target_features };
+                            optim::register(&source, &target_side, &config.optim).transforms
+                        };
+                        let positions = deform(&neutral.positions, &rig.vertex_skinning, &rig.anchors, &transforms);
+                        let flat: Vec<f32> = transforms.iter().flat_map(|t| t.to_row()).collect();
+                        let error = gt(e, &positions);
+                        rows.push(Row { expression: e.clone(), method: method.clone(), corresponded: true, mesh: Some(moved(neutral, positions)), anchors: Some(anchors_flat.clone()), transforms: Some(flat), seconds: t.elapsed().as_secs_f64(), identity_seconds: 0.0, gt: error, problem: None });
+                    }
+                }
+                name => {
+                    let pattern = config.imported.get(name).ok_or_else(|| reject("unknown_method", RegisterError::UnknownMethod(name.to_string()).to_string()))?;
+                    for e in &item.expressions {
+                        let t = Instant::now();
+                        let row = match read_imported(pattern, &item.identity, e) {
+                            Ok(mesh) => {
+                                let corresponded = same_topology(&mesh, neutral);
+                                let error = if corresponded { gt(e, &mesh.positions) } else { None };
+                                Row { expression: e.clone(), method: method.clone(), corresponded, mesh: Some(mesh), anchors: None, transforms: None, seconds: 0.0, identity_seconds: 0.0, gt: error, problem: None }
+                            }
+                            Err(problem) => {
+                                tracing::warn!("{problem}");
+                                Row { expression: e.clone(), method: method.clone(), corresponded: false, mesh: None, anchors: None, transforms: None, seconds: 0.0, identity_seconds: 0.0, gt: None, problem: Some(problem) }
+                            }
+                        };
+                        rows.push(Row { seconds: t.elapsed().as_secs_f64(), ..row });
+                    }
+                }
+            }
+            let total = started.elapsed().as_secs_f64();
+            let first = rows.len() - item.expressions.len();
+            rows[first..].iter_mut().for_each(|r| r.identity_seconds = total);
+        }
+        Ok(rows)
+    }
+}
+
+/// Gathers every identity's aligned meshes, transforms and voxel fields.
+fn gather_inputs(align: &[RecordBatch], voxelize: &[RecordBatch], neutral: &str) -> Result<BTreeMap<String, Inputs>, table::TableError> {
+    let mut by_identity: BTreeMap<String, Inputs> = BTreeMap::new();
+    for b in align {
+        let ids = column::<StringArray>(b, "identity")?;
+        let exprs = column::<StringArray>(b, "expression")?;
+        let meshes = column::<BinaryArray>(b, "mesh")?;
+        let transforms = column::<ListArray>(b, "transform")?;
+        for i in 0..b.num_rows() {
+            let inputs = by_identity.entry(ids.value(i).to_string()).or_insert_with(|| Inputs::default());
+            if meshes.is_valid(i) {
+                if let Ok(mesh) = encode::decode(meshes.value(i)) {
+                    inputs.meshes.insert(exprs.value(i).to_string(), mesh);
+                }
+            }
+            if exprs.value(i) == neutral {
+                let values = transforms.value(i);
+                if let Some(m) = values.as_any().downcast_ref::<Float64Array>().filter(|m| m.len() == 16) {
+                    inputs.neutral_transform = Some(std::array::from_fn(|k| m.value(k)));
+                }
+            }
+        }
+    }
+    for b in voxelize {
+        let ids = column::<StringArray>(b, "identity")?;
+        let exprs = column::<StringArray>(b, "expression")?;
+        let voxels = column::<ListArray>(b, "voxels")?;
+        let features = column::<ListArray>(b, "features")?;
+        let seg = column::<ListArray>(b, "seg")?;
+        for i in 0..b.num_rows() {
+            let Some(inputs) = by_identity.get_mut(ids.value(i)) else { continue };
+            let v = voxels.value(i);
+            let (f, s) = (features.value(i), seg.value(i));
+            let (Some(v), Some(f), Some(s)) = (v.as_any().downcast_ref::<UInt32Array>(), f.as_any().downcast_ref::<Float32Array>(), s.as_any().downcast_ref::<Float32Array>()) else {
+                return Err(table::TableError::MissingColumn("voxels/features/seg".into()));
+            };
+            let v = v.values().to_vec();
+            inputs.fields.insert(exprs.value(i).to_string(), (VoxelField::new(&v, f.values().to_vec(), 8), VoxelField::new(&v, s.values().to_vec(), 2)));
+        }
+    }
+    Ok(by_identity)
+}
+
+fn f32_lists(rows: &[(String, Row)], pick: impl Fn(&Row) -> Option<&Vec<f32>>) -> ArrayRef {
+    let mut builder = ListBuilder::new(Float32Builder::new());
+    for (_, r) in rows {
+        match pick(r) {
+            Some(values) => {
+                builder.values().append_slice(values);
+                builder.append(true);
+            }
+            None => builder.append(false),
+        }
+    }
+    Arc::new(builder.finish())
+}
+
+impl Stage for Register {
+    type Config = RegisterConfig;
+    const NAME: &'static str = "register";
+    const CODE_VERSION: u32 = 1;
+    /// Items and voxel tokens from `voxelize`, meshes and transforms from `align`.
+    const UPSTREAM: &'static [&'static str] = &["voxelize", "align"];
+
+    fn output_schema(&self) -> SchemaRef {
+        output_schema()
+    }
+
+    fn input_files(&self, _ctx: &RunContext, config: &RegisterConfig) -> Result<Vec<PathBuf>, StageError> {
+        let walk = |root: &Path| -> Vec<PathBuf> { walkdir::WalkDir::new(root).sort_by_file_name().into_iter().flatten().filter(|e| e.file_type().is_file()).map(|e| e.into_path()).collect() };
+        let mut files: Vec<PathBuf> = config.ground_truth.as_deref().map(walk).unwrap_or_default();
+        for pattern in config.imported.values() {
+            // The folder above the first placeholder holds every prediction.
+            let fixed = pattern.split('{').next().unwrap_or_default();
+            let root = if fixed.ends_with('/') { PathBuf::from(fixed) } else { PathBuf::from(fixed).parent().map(Path::to_path_buf).unwrap_or_default() };
+            files.extend(walk(&root));
+        }
+        Ok(files)
+    }
+
+    fn run_shard(&self, ctx: &ShardContext, config: &RegisterConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
+        for m in &config.methods {
+            if m != "identity" && m != "optim" && !config.imported.contains_key(m) {
+                return Err(RegisterError::UnknownMethod(m.clone()).into());
+            }
+        }
+        let device = rhpipe_render::Device::new("verbose=0").map_err(RegisterError::from)?;
+        let inputs = gather_inputs(ctx.upstream("align"), ctx.upstream("voxelize"), &ctx.run.vocabulary.neutral)?;
+        let empty = Inputs::default();
+        let outcomes: Vec<Result<Vec<(String, Row)>, Rejection>> = items
+            .par_iter()
+            .map(|item| {
+                let out = self.identity_rows(ctx, config, &device, item, inputs.get(&item.identity).unwrap_or(&empty));
+                ctx.tick(1);
+                out.map(|rows| rows.into_iter().map(|r| (item.identity.clone(), r)).collect())
+            })
+            .collect();
+        let (rows, rejections) = table::split_outcomes(outcomes);
+        let encoded: Vec<Option<Vec<u8>>> = rows.par_iter().map(|(_, r)| r.mesh.as_ref().map(encode::encode)).collect();
+        let gt = |k: usize| -> ArrayRef { Arc::new(rows.iter().map(|(_, r)| r.gt.and_then(|g| g[k])).collect::<Float32Array>()) };
+        let columns: Vec<ArrayRef> = vec![
+            table::strings(rows.iter().map(|(id, _)| Some(id.as_str()))),
+            table::strings(rows.iter().map(|(_, r)| Some(r.expression.as_str()))),
+            table::strings(rows.iter().map(|(_, r)| Some(r.method.as_str()))),
+            Arc::new(rows.iter().map(|(_, r)| Some(r.corresponded)).collect::<BooleanArray>()),
+            Arc::new(rows.iter().map(|(_, r)| r.mesh.as_ref().map_or(0, |m| m.positions.len() as u32)).collect::<UInt32Array>()),
+            table::binaries(encoded.iter().map(|e| e.as_deref())),
+            f32_lists(&rows, |r| r.anchors.as_ref()),
+            f32_lists(&rows, |r| r.transforms.as_ref()),
+            Arc::new(rows.iter().map(|(_, r)| r.seconds).collect::<Float64Array>()),
+            Arc::new(rows.iter().map(|(_, r)| r.identity_seconds).collect::<Float64Array>()),
+            gt(0),
+            gt(1),
+            gt(2),
+            table::strings(rows.iter().map(|(_, r)| r.problem.as_deref())),
+        ];
+        Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections })
+    }
+
+    /// The ground-truth correspondence error per method (when the truth is configured), and
+    /// the mean time per identity.
+    fn summary(&self, _config: &RegisterConfig, output: &[RecordBatch]) -> Option<String> {
+        let mut by_method: BTreeMap<String, ([f64; 3], [usize; 3], BTreeMap<String, f64>)> = BTreeMap::new();
+        for b in output {
+            let (Ok(ids), Ok(methods), Ok(secs)) = (column::<StringArray>(b, "identity"), column::<StringArray>(b, "method"), column::<Float64Array>(b, "identity_seconds")) else { continue };
+            let errors: Vec<&Float32Array> = ["gt_error", "gt_error_eye", "gt_error_mouth"].iter().filter_map(|c| column::<Float32Array>(b, c).ok()).collect();
+            for i in 0..b.num_rows() {
+                let entry = by_method.entry(methods.value(i).to_string()).or_default();
+                entry.2.insert(ids.value(i).to_string(), secs.value(i));
+                for (k, col) in errors.iter().enumerate() {
+                    if col.is_valid(i) {
+                        entry.0[k] += f64::from(col.value(i));
+                        entry.1[k] += 1;
+                    }
+                }
+            }
+        }
+        if by_method.is_empty() {
+            return None;
+        }
+        let cell = |sum: f64, n: usize| if n == 0 { "-".to_string() } else { format!("{:.5}", sum / n as f64) };
+        let mut text = format!("{:<12} {:>10} {:>10} {:>10} {:>12}\n", "method", "gt_error", "eye", "mouth", "s/identity");
+        for (method, (sums, counts, times)) in &by_method {
+            let mean_time = times.values().sum::<f64>() / times.len().max(1) as f64;
+            text.push_str(&format!("{method:<12} {:>10} {:>10} {:>10} {mean_time:>12.3}\n", cell(sums[0], counts[0]), cell(sums[1], counts[1]), cell(sums[2], counts[2])));
+        }
+        text.push_str("(gt_error: mean per-vertex distance to the ground-truth blendshape, head size = 1, every expression incl. the neutral)");
+        Some(text)
+    }
+}
