@@ -10,6 +10,10 @@ missing=()
 for pkg in "${APT_PACKAGES[@]}"; do
   dpkg -s "$pkg" >/dev/null 2>&1 || missing+=("$pkg")
 done
+# Node.js + npm for the Khronos glTF validator the export test runs (any install will do:
+# Debian's packages only when the commands are missing).
+command -v node >/dev/null 2>&1 || missing+=(nodejs)
+command -v npm >/dev/null 2>&1 || missing+=(npm)
 if [ ${#missing[@]} -gt 0 ]; then
   export DEBIAN_FRONTEND=noninteractive
   apt-get update -qq
@@ -23,4 +27,9 @@ if [ ! -x .venv/bin/python ]; then
 fi
 if ! .venv/bin/python -c "import pyarrow, polars, duckdb, PIL" 2>/dev/null; then
   .venv/bin/pip install -q --disable-pip-version-check -r scripts/requirements.txt
+fi
+
+# The Khronos glTF validator (npm `gltf-validator`, pinned) for the blendshape export test.
+if [ ! -f .tools/node_modules/gltf-validator/package.json ]; then
+  npm install --silent --no-audit --no-fund --prefix .tools gltf-validator@2.0.0-dev.3.10 >/dev/null
 fi

@@ -304,81 +304,79 @@ fn same_topology(a: &Mesh, b: &Mesh) -> bool {
     a.positions.len() == b.positions.len() && a.triangles == b.triangles
 }
 
-impl Register {
-    fn identity_rows(&self, ctx: &ShardContext, config: &RegisterConfig, device: &rhpipe_render::Device, item: &Item, inputs: &Inputs) -> Result<Vec<Row>, Rejection> {
-        let neutral_name = &ctx.run.vocabulary.neutral;
-        let reject = |code: &str, message: String| Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity));
-        let neutral = inputs.meshes.get(neutral_name).ok_or_else(|| reject("missing_neutral", format!("no aligned `{neutral_name}` mesh")))?;
-        let truth = match (&config.ground_truth, &inputs.neutral_transform) {
-            (Some(root), Some(transform)) => {
-                let t = Truth::load(device, root, &item.identity, &item.expressions, neutral_name, transform).map_err(|m| reject("bad_ground_truth", m))?;
-                let located = t.locate(&neutral.positions);
-                Some((t, located))
-            }
-            _ => None,
-        };
-        let labels = neutral.vertex_labels.as_deref();
-        let gt = |expression: &str, positions: &[Vec3]| truth.as_ref().map(|(t, located)| t.errors(expression, located, positions, labels));
-        let mut rows = Vec::new();
-        for method in &config.methods {
-            let started = Instant::now();
-            match method.as_str() {
-                "identity" => {
-                    for e in &item.expressions {
-                        let t = Instant::now();
-                        rows.push(Row { expression: e.clone(), method: method.clone(), corresponded: true, mesh: Some(neutral.clone()), anchors: None, transforms: None, seconds: t.elapsed().as_secs_f64(), identity_seconds: 0.0, gt: gt(e, &neutral.positions), problem: None });
-                    }
-                }
-                "optim" => {
-                    let rig = Rig::new(neutral, inputs.fields.get(neutral_name), &item.identity, config);
-                    let anchors_flat: Vec<f32> = rig.anchors.iter().flatten().copied().collect();
-                    let source = optim::Source { anchors: &rig.anchors, queries: &rig.queries, query_features: &rig.query_features, skinning: &rig.query_skinning };
-                    for e in &item.expressions {
-                        let t = Instant::now();
-                        let transforms = if e == neutral_name {
-                            vec![PivotedSimilarity::IDENTITY; rig.anchors.len()]
-                        } else {
-                            let target = inputs.meshes.get(e).ok_or_else(|| reject("missing_mesh", format!("no aligned `{e}` mesh")))?;
-                            // Dense samples, not the vertices: a match's position is not
-                            // quantised to the reconstruction's vertex spacing.
-                            let samples = SurfaceSampler::new(target).sample(config.target_samples, &mut Rng::new(config.anchor_seed, stream_of(&format!("{}/{e}", item.identity))));
-                            let points: Vec<Vec3> = samples.iter().map(|p| p.position).collect();
-                            let normals: Vec<Vec3> = samples.iter().map(|p| p.normal).collect();
-                            let target_features = features_at(inputs.fields.get(e), &points);
-                            let target_side = optim::Target { points: &points, normals: &normals, features: &target_features };
-                            optim::register(&source, &target_side, &config.optim).transforms
-                        };
-                        let positions = deform(&neutral.positions, &rig.vertex_skinning, &rig.anchors, &transforms);
-                        let flat: Vec<f32> = transforms.iter().flat_map(|t| t.to_row()).collect();
-                        let error = gt(e, &positions);
-                        rows.push(Row { expression: e.clone(), method: method.clone(), corresponded: true, mesh: Some(moved(neutral, positions)), anchors: Some(anchors_flat.clone()), transforms: Some(flat), seconds: t.elapsed().as_secs_f64(), identity_seconds: 0.0, gt: error, problem: None });
-                    }
-                }
-                name => {
-                    let pattern = config.imported.get(name).ok_or_else(|| reject("unknown_method", RegisterError::UnknownMethod(name.to_string()).to_string()))?;
-                    for e in &item.expressions {
-                        let t = Instant::now();
-                        let row = match read_imported(pattern, &item.identity, e) {
-                            Ok(mesh) => {
-                                let corresponded = same_topology(&mesh, neutral);
-                                let error = if corresponded { gt(e, &mesh.positions) } else { None };
-                                Row { expression: e.clone(), method: method.clone(), corresponded, mesh: Some(mesh), anchors: None, transforms: None, seconds: 0.0, identity_seconds: 0.0, gt: error, problem: None }
-                            }
-                            Err(problem) => {
-                                tracing::warn!("{problem}");
-                                Row { expression: e.clone(), method: method.clone(), corresponded: false, mesh: None, anchors: None, transforms: None, seconds: 0.0, identity_seconds: 0.0, gt: None, problem: Some(problem) }
-                            }
-                        };
-                        rows.push(Row { seconds: t.elapsed().as_secs_f64(), ..row });
-                    }
-                }
-            }
-            let total = started.elapsed().as_secs_f64();
-            let first = rows.len() - item.expressions.len();
-            rows[first..].iter_mut().for_each(|r| r.identity_seconds = total);
+/// Every method's rows for one identity.
+fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_render::Device, item: &Item, inputs: &Inputs) -> Result<Vec<Row>, Rejection> {
+    let reject = |code: &str, message: String| Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity));
+    let neutral = inputs.meshes.get(neutral_name).ok_or_else(|| reject("missing_neutral", format!("no aligned `{neutral_name}` mesh")))?;
+    let truth = match (&config.ground_truth, &inputs.neutral_transform) {
+        (Some(root), Some(transform)) => {
+            let t = Truth::load(device, root, &item.identity, &item.expressions, neutral_name, transform).map_err(|m| reject("bad_ground_truth", m))?;
+            let located = t.locate(&neutral.positions);
+            Some((t, located))
         }
-        Ok(rows)
+        _ => None,
+    };
+    let labels = neutral.vertex_labels.as_deref();
+    let gt = |expression: &str, positions: &[Vec3]| truth.as_ref().map(|(t, located)| t.errors(expression, located, positions, labels));
+    let mut rows = Vec::new();
+    for method in &config.methods {
+        let started = Instant::now();
+        match method.as_str() {
+            "identity" => {
+                for e in &item.expressions {
+                    let t = Instant::now();
+                    rows.push(Row { expression: e.clone(), method: method.clone(), corresponded: true, mesh: Some(neutral.clone()), anchors: None, transforms: None, seconds: t.elapsed().as_secs_f64(), identity_seconds: 0.0, gt: gt(e, &neutral.positions), problem: None });
+                }
+            }
+            "optim" => {
+                let rig = Rig::new(neutral, inputs.fields.get(neutral_name), &item.identity, config);
+                let anchors_flat: Vec<f32> = rig.anchors.iter().flatten().copied().collect();
+                let source = optim::Source { anchors: &rig.anchors, queries: &rig.queries, query_features: &rig.query_features, skinning: &rig.query_skinning };
+                for e in &item.expressions {
+                    let t = Instant::now();
+                    let transforms = if e == neutral_name {
+                        vec![PivotedSimilarity::IDENTITY; rig.anchors.len()]
+                    } else {
+                        let target = inputs.meshes.get(e).ok_or_else(|| reject("missing_mesh", format!("no aligned `{e}` mesh")))?;
+                        // Dense samples, not the vertices: a match's position is not
+                        // quantised to the reconstruction's vertex spacing.
+                        let samples = SurfaceSampler::new(target).sample(config.target_samples, &mut Rng::new(config.anchor_seed, stream_of(&format!("{}/{e}", item.identity))));
+                        let points: Vec<Vec3> = samples.iter().map(|p| p.position).collect();
+                        let normals: Vec<Vec3> = samples.iter().map(|p| p.normal).collect();
+                        let target_features = features_at(inputs.fields.get(e), &points);
+                        let target_side = optim::Target { points: &points, normals: &normals, features: &target_features };
+                        optim::register(&source, &target_side, &config.optim).transforms
+                    };
+                    let positions = deform(&neutral.positions, &rig.vertex_skinning, &rig.anchors, &transforms);
+                    let flat: Vec<f32> = transforms.iter().flat_map(|t| t.to_row()).collect();
+                    let error = gt(e, &positions);
+                    rows.push(Row { expression: e.clone(), method: method.clone(), corresponded: true, mesh: Some(moved(neutral, positions)), anchors: Some(anchors_flat.clone()), transforms: Some(flat), seconds: t.elapsed().as_secs_f64(), identity_seconds: 0.0, gt: error, problem: None });
+                }
+            }
+            name => {
+                let pattern = config.imported.get(name).ok_or_else(|| reject("unknown_method", RegisterError::UnknownMethod(name.to_string()).to_string()))?;
+                for e in &item.expressions {
+                    let t = Instant::now();
+                    let row = match read_imported(pattern, &item.identity, e) {
+                        Ok(mesh) => {
+                            let corresponded = same_topology(&mesh, neutral);
+                            let error = if corresponded { gt(e, &mesh.positions) } else { None };
+                            Row { expression: e.clone(), method: method.clone(), corresponded, mesh: Some(mesh), anchors: None, transforms: None, seconds: 0.0, identity_seconds: 0.0, gt: error, problem: None }
+                        }
+                        Err(problem) => {
+                            tracing::warn!("{problem}");
+                            Row { expression: e.clone(), method: method.clone(), corresponded: false, mesh: None, anchors: None, transforms: None, seconds: 0.0, identity_seconds: 0.0, gt: None, problem: Some(problem) }
+                        }
+                    };
+                    rows.push(Row { seconds: t.elapsed().as_secs_f64(), ..row });
+                }
+            }
+        }
+        let total = started.elapsed().as_secs_f64();
+        let first = rows.len() - item.expressions.len();
+        rows[first..].iter_mut().for_each(|r| r.identity_seconds = total);
     }
+    Ok(rows)
 }
 
 /// Gathers every identity's aligned meshes, transforms and voxel fields.
@@ -438,6 +436,21 @@ fn f32_lists(rows: &[(String, Row)], pick: impl Fn(&Row) -> Option<&Vec<f32>>) -
     Arc::new(builder.finish())
 }
 
+/// The benchmark: `optim` on each identity of the upstream outputs, one identity at a
+/// time over every core; (identity, targets, seconds for the whole set).
+pub fn bench_optim(align: &[RecordBatch], voxelize: &[RecordBatch], config: &RegisterConfig, neutral: &str) -> Result<Vec<(String, usize, f64)>, String> {
+    let device = rhpipe_render::Device::new("verbose=0").map_err(|e| e.to_string())?;
+    let inputs = gather_inputs(align, voxelize, neutral).map_err(|e| e.to_string())?;
+    let config = RegisterConfig { methods: vec!["optim".into()], ground_truth: None, ..config.clone() };
+    let mut out = Vec::new();
+    for (identity, inputs) in &inputs {
+        let item = Item { identity: identity.clone(), expressions: inputs.fields.keys().cloned().collect() };
+        let rows = identity_rows(&config, neutral, &device, &item, inputs).map_err(|r| r.message)?;
+        out.push((identity.clone(), item.expressions.len().saturating_sub(1), rows.first().map_or(0.0, |r| r.identity_seconds)));
+    }
+    Ok(out)
+}
+
 impl Stage for Register {
     type Config = RegisterConfig;
     const NAME: &'static str = "register";
@@ -473,7 +486,7 @@ impl Stage for Register {
         let outcomes: Vec<Result<Vec<(String, Row)>, Rejection>> = items
             .par_iter()
             .map(|item| {
-                let out = self.identity_rows(ctx, config, &device, item, inputs.get(&item.identity).unwrap_or(&empty));
+                let out = identity_rows(config, &ctx.run.vocabulary.neutral, &device, item, inputs.get(&item.identity).unwrap_or(&empty));
                 ctx.tick(1);
                 out.map(|rows| rows.into_iter().map(|r| (item.identity.clone(), r)).collect())
             })
@@ -529,5 +542,81 @@ impl Stage for Register {
         }
         text.push_str("(gt_error: mean per-vertex distance to the ground-truth blendshape, head size = 1, every expression incl. the neutral)");
         Some(text)
+    }
+}
+
+/// One identity's corresponded blendshapes for a method: the neutral and, in vocabulary
+/// order, every other expression in the neutral's topology.
+pub struct BlendshapeSet {
+    pub identity: String,
+    pub neutral: Mesh,
+    pub targets: Vec<(String, Mesh)>,
+}
+
+impl BlendshapeSet {
+    /// `v(w) = v0 + sum_t w_t (v_t - v0)`, normals recomputed. Unknown names are an error.
+    pub fn blend(&self, weights: &[(String, f32)]) -> Result<Mesh, String> {
+        let mut positions = self.neutral.positions.clone();
+        for (name, w) in weights {
+            let (_, target) = self.targets.iter().find(|(t, _)| t == name).ok_or_else(|| {
+                format!("identity {} has no blendshape `{name}` (it has: {})", self.identity, self.targets.iter().map(|(t, _)| t.as_str()).collect::<Vec<_>>().join(", "))
+            })?;
+            for (p, (t, v0)) in positions.iter_mut().zip(target.positions.iter().zip(&self.neutral.positions)) {
+                for k in 0..3 {
+                    p[k] += w * (t[k] - v0[k]);
+                }
+            }
+        }
+        Ok(moved(&self.neutral, positions))
+    }
+}
+
+/// The blendshape sets of `method` in `register`'s output (corresponded rows only),
+/// identities sorted, targets in `vocabulary` order.
+pub fn blendshape_sets(output: &[RecordBatch], method: &str, vocabulary: &rhpipe_engine::Vocabulary) -> Result<Vec<BlendshapeSet>, String> {
+    let mut by_identity: BTreeMap<String, BTreeMap<String, Mesh>> = BTreeMap::new();
+    let mut methods = std::collections::BTreeSet::new();
+    for b in output {
+        let ids = column::<StringArray>(b, "identity").map_err(|e| e.to_string())?;
+        let exprs = column::<StringArray>(b, "expression").map_err(|e| e.to_string())?;
+        let ms = column::<StringArray>(b, "method").map_err(|e| e.to_string())?;
+        let corresponded = column::<BooleanArray>(b, "corresponded").map_err(|e| e.to_string())?;
+        let meshes = column::<BinaryArray>(b, "mesh").map_err(|e| e.to_string())?;
+        for i in 0..b.num_rows() {
+            methods.insert(ms.value(i).to_string());
+            if ms.value(i) != method || !corresponded.value(i) || !meshes.is_valid(i) {
+                continue;
+            }
+            let mesh = encode::decode(meshes.value(i)).map_err(|e| format!("identity {}, expression {}: {e}", ids.value(i), exprs.value(i)))?;
+            by_identity.entry(ids.value(i).to_string()).or_default().insert(exprs.value(i).to_string(), mesh);
+        }
+    }
+    if !methods.contains(method) {
+        return Err(format!("register has no rows for method `{method}` (it has: {})", methods.into_iter().collect::<Vec<_>>().join(", ")));
+    }
+    let mut sets = Vec::new();
+    for (identity, mut meshes) in by_identity {
+        let Some(neutral) = meshes.remove(&vocabulary.neutral) else { continue };
+        let targets = vocabulary.expressions.iter().filter_map(|e| meshes.remove(e).map(|m| (e.clone(), m))).collect();
+        sets.push(BlendshapeSet { identity, neutral, targets });
+    }
+    Ok(sets)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn blending_is_linear_in_the_weights() {
+        let neutral = rhpipe_geometry::shapes::icosphere([0.0; 3], 0.5, 2);
+        let mut up = neutral.clone();
+        up.positions.iter_mut().for_each(|p| p[1] += 0.1);
+        let set = BlendshapeSet { identity: "x".into(), neutral: neutral.clone(), targets: vec![("up".into(), up.clone())] };
+        assert_eq!(set.blend(&[]).unwrap().positions, neutral.positions);
+        assert_eq!(set.blend(&[("up".into(), 1.0)]).unwrap().positions, up.positions);
+        let half = set.blend(&[("up".into(), 0.5)]).unwrap();
+        assert!((half.positions[0][1] - (neutral.positions[0][1] + 0.05)).abs() < 1e-6);
+        assert!(set.blend(&[("down".into(), 1.0)]).unwrap_err().contains("no blendshape `down`"));
     }
 }

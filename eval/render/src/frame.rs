@@ -97,6 +97,16 @@ impl Frame {
         (y * self.width + x) as usize
     }
 
+    /// The colour buffer as 8-bit RGB.
+    pub fn rgb8(&self) -> Vec<u8> {
+        self.rgb.iter().flat_map(|c| c.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)).collect()
+    }
+
+    /// Writes the colour buffer as an 8-bit RGB PNG.
+    pub fn save_rgb_png(&self, path: &Path) -> Result<(), image::ImageError> {
+        image::save_buffer(path, &self.rgb8(), self.width, self.height, image::ColorType::Rgb8)
+    }
+
     /// Writes `<stem>_rgb.png` (8-bit sRGB-coded as given), `<stem>_depth.png` (16-bit:
     /// depth in units of `depth_scale` metres-per-count, 0 for a miss), `<stem>_normal.png`
     /// ((n + 1) / 2 as 8-bit RGB), `<stem>_mask.png` (8-bit, 255 = hit).
@@ -104,8 +114,7 @@ impl Frame {
         std::fs::create_dir_all(dir).map_err(image::ImageError::IoError)?;
         let (w, h) = (self.width, self.height);
         let to8 = |v: f32| (v.clamp(0.0, 1.0) * 255.0).round() as u8;
-        let rgb: Vec<u8> = self.rgb.iter().flat_map(|c| c.map(to8)).collect();
-        image::save_buffer(dir.join(format!("{stem}_rgb.png")), &rgb, w, h, image::ColorType::Rgb8)?;
+        self.save_rgb_png(&dir.join(format!("{stem}_rgb.png")))?;
         let normal: Vec<u8> = self.normal.iter().zip(&self.hit).flat_map(|(n, hit)| if *hit { n.map(|c| to8((c + 1.0) / 2.0)) } else { [255; 3] }).collect();
         image::save_buffer(dir.join(format!("{stem}_normal.png")), &normal, w, h, image::ColorType::Rgb8)?;
         let mask: Vec<u8> = self.hit.iter().map(|&h| if h { 255 } else { 0 }).collect();

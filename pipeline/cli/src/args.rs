@@ -29,6 +29,12 @@ pub struct Control {
     pub strict: bool,
     pub limit: Option<usize>,
     pub table: Option<String>,
+    /// `export` / `blend`: the registration method, the output path, the identity and the
+    /// blend weights (`name:w,name:w`).
+    pub method: Option<String>,
+    pub out: Option<PathBuf>,
+    pub identity: Option<String>,
+    pub weights: Option<String>,
 }
 
 impl Control {
@@ -75,6 +81,10 @@ impl CommandArgs {
                 "shard" => control.shard = Some(ShardSpec::parse(value)?),
                 "limit" => control.limit = Some(value.parse().map_err(|_| anyhow::anyhow!("limit={value}: expected a number of rows"))?),
                 "table" => control.table = Some(value.to_string()),
+                "method" => control.method = Some(value.to_string()),
+                "out" => control.out = Some(PathBuf::from(value)),
+                "identity" => control.identity = Some(value.to_string()),
+                "weights" => control.weights = Some(value.to_string()),
                 _ => overrides.push(parse_override(arg)?),
             }
         }

@@ -2,8 +2,9 @@
 //! steer the command (`manifest`, `stage`, `only`, `shard`, `force`, `dry_run`, `strict`,
 //! `limit`, `table`), every other one overrides the config.
 
-mod bench;
 mod args;
+mod bench;
+mod blendshapes;
 
 use anyhow::Context;
 use args::{Backend, CommandArgs, Control};
@@ -43,8 +44,12 @@ enum Command {
     Clean { args: Vec<String> },
     /// Cancel the jobs of the newest Slurm run
     Cancel { args: Vec<String> },
-    /// Benchmarks that print a table: `rhpipe bench ingest|render|import|fixture [...]`
+    /// Benchmarks that print a table: `rhpipe bench ingest|render|import|voxelize|register [...]`
     Bench { what: String, args: Vec<String> },
+    /// One GLB per identity with every expression as a morph target: `rhpipe export stage=register method=NAME out=DIR`
+    Export { args: Vec<String> },
+    /// Render an identity's blended mesh to a PNG: `rhpipe blend identity=ID weights=frown:0.7,close_m_close_e:1 [method=optim] [out=FILE.png]`
+    Blend { args: Vec<String> },
     /// Write the built-in fixture: `rhpipe fixture [out=DIR] [identities=N] [seed=S] [resolution=R] [image_size=P] [texture_size=T]` (the `fixture.*` keys)
     Fixture { args: Vec<String> },
 }
@@ -60,6 +65,10 @@ fn main() -> ExitCode {
         Command::Clean { args } => ("clean", args),
         Command::Cancel { args } => ("cancel", args),
         Command::Fixture { args } => ("fixture", args),
+        Command::Export { args } => ("export", args),
+        Command::Blend { args } => ("blend", args),
+        // The registration benchmark runs the fixture DAG first: it takes the run's keys.
+        Command::Bench { what, args } if what == "register" => ("bench", args),
         Command::Bench { what, args } => {
             return match bench::run(what, args) {
                 Ok(()) => ExitCode::SUCCESS,
@@ -102,7 +111,9 @@ fn main() -> ExitCode {
         Command::Fixture { .. } => fixture(&engine, true).map(|_| ExitCode::SUCCESS),
         Command::Show { .. } => show(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
         Command::Clean { .. } => clean(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
-        Command::Bench { .. } => unreachable!("handled above"),
+        Command::Export { .. } => blendshapes::export(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
+        Command::Blend { .. } => blendshapes::blend(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
+        Command::Bench { .. } => blendshapes::bench_register(&engine).map(|_| ExitCode::SUCCESS),
     };
     result.unwrap_or_else(|e| {
         let code = match e.downcast_ref::<EngineError>() {
@@ -181,7 +192,7 @@ fn report_config_error(command: &str, raw: &[String], error: &EngineError) {
 
 /// Writes the fixture of the config's `fixture:` section (always with `rhpipe fixture`; for a
 /// run only when `fixture.generate=true` and it is missing or was made differently).
-fn fixture(engine: &Engine, always: bool) -> anyhow::Result<()> {
+pub(crate) fn fixture(engine: &Engine, always: bool) -> anyhow::Result<()> {
     let config: rhpipe_fixture::FixtureConfig = engine.tree().section("fixture")?;
     if !always && !config.generate {
         return Ok(());

@@ -312,14 +312,19 @@ impl Engine {
             .collect())
     }
 
-    /// The stage's own summary of its complete output (see [`crate::Stage::summary`]).
-    pub fn summary(&self, stage: &str) -> Result<Option<String>, EngineError> {
-        let index = self.registry.index_of(stage)?;
+    /// Every shard of the stage's complete output, in shard order.
+    pub fn read_output(&self, stage: &str) -> Result<Vec<arrow::record_batch::RecordBatch>, EngineError> {
         let mut batches = Vec::new();
         for part in self.output_parts(stage, false)? {
             batches.extend(crate::store::read_parquet(&part)?);
         }
-        Ok(self.registry.stages[index].summary(&self.tree, &batches))
+        Ok(batches)
+    }
+
+    /// The stage's own summary of its complete output (see [`crate::Stage::summary`]).
+    pub fn summary(&self, stage: &str) -> Result<Option<String>, EngineError> {
+        let index = self.registry.index_of(stage)?;
+        Ok(self.registry.stages[index].summary(&self.tree, &self.read_output(stage)?))
     }
 
     fn execute(&self, stage: &dyn DynStage, plan: &StagePlan, plans: &[StagePlan], pending: &[ShardSpec]) -> Result<(), EngineError> {

@@ -122,18 +122,40 @@ pub fn read_gltf(path: &Path) -> Result<(Mesh, MeshReport), MeshError> {
 /// Writes a GLB: POSITION, NORMAL, TEXCOORD_0, COLOR_0 and `_LABEL` when present, u32
 /// indices, and the texture as an embedded PNG.
 pub fn write_glb(mesh: &Mesh, path: &Path) -> Result<(), MeshError> {
+    write_glb_with_targets(mesh, &[], path)
+}
+
+/// A blendshape of a mesh: the same vertices at other positions, with their normals.
+pub struct MorphTarget {
+    pub name: String,
+    pub positions: Vec<crate::Vec3>,
+    pub normals: Vec<crate::Vec3>,
+}
+
+/// Deltas at most this long are written as zero (sparse accessors hold the others).
+pub const MORPH_DELTA_EPSILON: f32 = 1e-6;
+
+/// [`write_glb`] with morph targets: POSITION and NORMAL deltas against the base mesh,
+/// default weights 0, names in `mesh.extras.targetNames` (three.js, Blender, Babylon) and
+/// again in the node's `extras` (some converters drop the mesh's). A target whose deltas
+/// are mostly zero (a localized expression) is written as a sparse accessor; an all-zero
+/// one as an accessor with no data (zeros by the spec).
+pub fn write_glb_with_targets(mesh: &Mesh, targets: &[MorphTarget], path: &Path) -> Result<(), MeshError> {
     let write_error = |message: String| MeshError::Write { path: path.to_path_buf(), message };
     let mut bin: Vec<u8> = Vec::new();
     let mut views = Vec::new();
     let mut accessors = Vec::new();
     let mut attributes = serde_json::Map::new();
-    let mut push_view = |bin: &mut Vec<u8>, bytes: &[u8], target: Option<u32>| -> usize {
+    let mut push_view = |bin: &mut Vec<u8>, bytes: &[u8], target: Option<u32>, stride: Option<u32>| -> usize {
         while bin.len() % 4 != 0 {
             bin.push(0);
         }
         let mut view = serde_json::json!({"buffer": 0, "byteOffset": bin.len(), "byteLength": bytes.len()});
         if let Some(t) = target {
             view["target"] = t.into();
+        }
+        if let Some(stride) = stride {
+            view["byteStride"] = stride.into();
         }
         bin.extend_from_slice(bytes);
         views.push(view);
@@ -142,32 +164,68 @@ pub fn write_glb(mesh: &Mesh, path: &Path) -> Result<(), MeshError> {
     let f32_bytes = |values: &mut dyn Iterator<Item = f32>| -> Vec<u8> { values.flat_map(f32::to_le_bytes).collect() };
     let n = mesh.positions.len();
     let (lo, hi) = mesh.bounds();
-    let v = push_view(&mut bin, &f32_bytes(&mut mesh.positions.iter().flatten().copied()), Some(34962));
+    let v = push_view(&mut bin, &f32_bytes(&mut mesh.positions.iter().flatten().copied()), Some(34962), None);
     accessors.push(serde_json::json!({"bufferView": v, "componentType": 5126, "count": n, "type": "VEC3", "min": lo, "max": hi}));
     attributes.insert("POSITION".into(), (accessors.len() - 1).into());
-    let v = push_view(&mut bin, &f32_bytes(&mut mesh.normals.iter().flatten().copied()), Some(34962));
+    let v = push_view(&mut bin, &f32_bytes(&mut mesh.normals.iter().flatten().copied()), Some(34962), None);
     accessors.push(serde_json::json!({"bufferView": v, "componentType": 5126, "count": n, "type": "VEC3"}));
     attributes.insert("NORMAL".into(), (accessors.len() - 1).into());
     if let Some(uvs) = &mesh.uvs {
-        let v = push_view(&mut bin, &f32_bytes(&mut uvs.iter().flatten().copied()), Some(34962));
+        let v = push_view(&mut bin, &f32_bytes(&mut uvs.iter().flatten().copied()), Some(34962), None);
         accessors.push(serde_json::json!({"bufferView": v, "componentType": 5126, "count": n, "type": "VEC2"}));
         attributes.insert("TEXCOORD_0".into(), (accessors.len() - 1).into());
     }
     if let Some(colors) = &mesh.colors {
-        let v = push_view(&mut bin, &f32_bytes(&mut colors.iter().flatten().copied()), Some(34962));
+        let v = push_view(&mut bin, &f32_bytes(&mut colors.iter().flatten().copied()), Some(34962), None);
         accessors.push(serde_json::json!({"bufferView": v, "componentType": 5126, "count": n, "type": "VEC3"}));
         attributes.insert("COLOR_0".into(), (accessors.len() - 1).into());
     }
     if let Some(labels) = &mesh.vertex_labels {
-        let v = push_view(&mut bin, labels, None);
+        // Vertex attributes must be 4-byte aligned per element: one byte, three of padding.
+        let padded: Vec<u8> = labels.iter().flat_map(|&l| [l, 0, 0, 0]).collect();
+        let v = push_view(&mut bin, &padded, Some(34962), Some(4));
         accessors.push(serde_json::json!({"bufferView": v, "componentType": 5121, "count": n, "type": "SCALAR"}));
         attributes.insert("_LABEL".into(), (accessors.len() - 1).into());
     }
     let index_bytes: Vec<u8> = mesh.triangles.iter().flatten().flat_map(|i| i.to_le_bytes()).collect();
-    let v = push_view(&mut bin, &index_bytes, Some(34963));
+    let v = push_view(&mut bin, &index_bytes, Some(34963), None);
     accessors.push(serde_json::json!({"bufferView": v, "componentType": 5125, "count": mesh.triangles.len() * 3, "type": "SCALAR"}));
     let indices = accessors.len() - 1;
     let mut primitive = serde_json::json!({"attributes": attributes, "indices": indices, "mode": 4});
+    let mut morphs = Vec::new();
+    for target in targets {
+        let mut attributes = serde_json::Map::new();
+        for (name, base, moved) in [("POSITION", &mesh.positions, &target.positions), ("NORMAL", &mesh.normals, &target.normals)] {
+            let deltas: Vec<[f32; 3]> = base.iter().zip(moved).map(|(a, b)| [b[0] - a[0], b[1] - a[1], b[2] - a[2]]).map(|d| if d.iter().all(|c| c.abs() <= MORPH_DELTA_EPSILON) { [0.0; 3] } else { d }).collect();
+            let nonzero: Vec<u32> = (0..n as u32).filter(|&i| deltas[i as usize] != [0.0; 3]).collect();
+            let mut lo = [0.0f32; 3];
+            let mut hi = [0.0f32; 3];
+            for d in &deltas {
+                for k in 0..3 {
+                    lo[k] = lo[k].min(d[k]);
+                    hi[k] = hi[k].max(d[k]);
+                }
+            }
+            let mut accessor = serde_json::json!({"componentType": 5126, "count": n, "type": "VEC3", "min": lo, "max": hi});
+            if nonzero.is_empty() {
+                // No bufferView and no sparse: all zeros.
+            } else if nonzero.len() * 2 < n {
+                let index_bytes: Vec<u8> = nonzero.iter().flat_map(|i| i.to_le_bytes()).collect();
+                let iv = push_view(&mut bin, &index_bytes, None, None);
+                let vv = push_view(&mut bin, &f32_bytes(&mut nonzero.iter().flat_map(|&i| deltas[i as usize])), None, None);
+                accessor["sparse"] = serde_json::json!({"count": nonzero.len(), "indices": {"bufferView": iv, "componentType": 5125}, "values": {"bufferView": vv}});
+            } else {
+                accessor["bufferView"] = push_view(&mut bin, &f32_bytes(&mut deltas.iter().flatten().copied()), Some(34962), None).into();
+            }
+            accessors.push(accessor);
+            attributes.insert(name.into(), (accessors.len() - 1).into());
+        }
+        morphs.push(serde_json::Value::Object(attributes));
+    }
+    let names: Vec<&str> = targets.iter().map(|t| t.name.as_str()).collect();
+    if !targets.is_empty() {
+        primitive["targets"] = morphs.into();
+    }
     let mut root = serde_json::json!({
         "asset": {"version": "2.0", "generator": "rhpipe"},
         "scene": 0,
@@ -178,7 +236,7 @@ pub fn write_glb(mesh: &Mesh, path: &Path) -> Result<(), MeshError> {
         let mut png = Vec::new();
         image::write_buffer_with_format(&mut std::io::Cursor::new(&mut png), &texture.rgba, texture.width, texture.height, image::ColorType::Rgba8, image::ImageFormat::Png)
             .map_err(|e| write_error(e.to_string()))?;
-        let v = push_view(&mut bin, &png, None);
+        let v = push_view(&mut bin, &png, None, None);
         root["images"] = serde_json::json!([{"bufferView": v, "mimeType": "image/png"}]);
         root["samplers"] = serde_json::json!([{"magFilter": 9729, "minFilter": 9729}]);
         root["textures"] = serde_json::json!([{"source": 0, "sampler": 0}]);
@@ -188,7 +246,12 @@ pub fn write_glb(mesh: &Mesh, path: &Path) -> Result<(), MeshError> {
     while bin.len() % 4 != 0 {
         bin.push(0);
     }
-    root["meshes"] = serde_json::json!([{"primitives": [primitive]}]);
+    root["meshes"] = if targets.is_empty() {
+        serde_json::json!([{"primitives": [primitive]}])
+    } else {
+        root["nodes"][0]["extras"] = serde_json::json!({"targetNames": names});
+        serde_json::json!([{"primitives": [primitive], "weights": vec![0.0; targets.len()], "extras": {"targetNames": names}}])
+    };
     root["bufferViews"] = views.into();
     root["accessors"] = accessors.into();
     root["buffers"] = serde_json::json!([{"byteLength": bin.len()}]);

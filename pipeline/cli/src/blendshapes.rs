@@ -1,0 +1,78 @@
+//! `rhpipe export` and `rhpipe blend`: the registered blendshapes as files people open;
+//! `rhpipe bench register`: the registration's time per identity.
+
+use crate::args::Control;
+use anyhow::Context;
+use rhpipe_engine::Engine;
+use rhpipe_geometry::gltf_io::{write_glb_with_targets, MorphTarget};
+use rhpipe_stages::register::{blendshape_sets, BlendshapeSet};
+
+fn sets(engine: &Engine, control: &Control) -> anyhow::Result<Vec<BlendshapeSet>> {
+    let stage = control.stage.as_deref().unwrap_or("register");
+    anyhow::ensure!(stage == "register", "stage={stage}: blendshapes come from stage=register");
+    let method = control.method.as_deref().unwrap_or("optim");
+    let output = engine.read_output(stage)?;
+    blendshape_sets(&output, method, &engine.config().vocabulary).map_err(anyhow::Error::msg)
+}
+
+/// One `<out>/<identity>.glb` per identity: the neutral as the base mesh (with its
+/// colours/texture), every expression a morph target.
+pub fn export(engine: &Engine, control: &Control) -> anyhow::Result<()> {
+    let out = control.out.clone().context("export needs out=DIR")?;
+    std::fs::create_dir_all(&out).with_context(|| out.display().to_string())?;
+    let sets = sets(engine, control)?;
+    anyhow::ensure!(!sets.is_empty(), "no identity has corresponded blendshapes for this method");
+    for set in &sets {
+        let targets: Vec<MorphTarget> = set.targets.iter().map(|(name, m)| MorphTarget { name: name.clone(), positions: m.positions.clone(), normals: m.normals.clone() }).collect();
+        let path = out.join(format!("{}.glb", set.identity));
+        write_glb_with_targets(&set.neutral, &targets, &path)?;
+        let size = std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
+        println!("{}  {} targets, {} vertices, {:.2} MB", path.display(), targets.len(), set.neutral.positions.len(), size as f64 / 1e6);
+    }
+    Ok(())
+}
+
+/// Renders `identity` blended with `weights` from the front (512 x 512) to a PNG.
+pub fn blend(engine: &Engine, control: &Control) -> anyhow::Result<()> {
+    let identity = control.identity.as_deref().context("blend needs identity=ID")?;
+    let weights: Vec<(String, f32)> = control
+        .weights
+        .as_deref()
+        .unwrap_or_default()
+        .split(',')
+        .filter(|s| !s.is_empty())
+        .map(|pair| {
+            let (name, w) = pair.split_once(':').with_context(|| format!("weights: `{pair}` is not name:weight"))?;
+            Ok((name.to_string(), w.parse::<f32>().with_context(|| format!("weights: `{w}` is not a number"))?))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    let sets = sets(engine, control)?;
+    let set = sets.iter().find(|s| s.identity == identity).with_context(|| format!("no blendshapes for identity {identity} (have: {})", sets.iter().map(|s| s.identity.as_str()).collect::<Vec<_>>().join(", ")))?;
+    let mesh = set.blend(&weights).map_err(anyhow::Error::msg)?;
+    let device = rhpipe_render::Device::new("verbose=0")?;
+    let scene = device.scene(&mesh)?;
+    let camera = rhpipe_geometry::Camera::orbit(0.0, 0.0, rhpipe_geometry::camera::CAMERA_RADIUS, rhpipe_geometry::camera::CAMERA_VFOV_DEG, 512, 512);
+    let frame = rhpipe_render::render(&scene, &mesh, &camera);
+    let out = control.out.clone().unwrap_or_else(|| format!("{identity}_blend.png").into());
+    frame.save_rgb_png(&out).with_context(|| out.display().to_string())?;
+    println!("{}", out.display());
+    Ok(())
+}
+
+/// `rhpipe bench register [key=value ...]`: runs the DAG up to `voxelize` (the fixture by
+/// default), then times `optim` on each identity alone, over every core.
+pub fn bench_register(engine: &Engine) -> anyhow::Result<()> {
+    crate::fixture(engine, false)?;
+    engine.run(&rhpipe_engine::RunOptions { target: Some("voxelize".into()), ..Default::default() })?;
+    let config: rhpipe_stages::register::RegisterConfig = engine.tree().section("register")?;
+    let (align, voxelize) = (engine.read_output("align")?, engine.read_output("voxelize")?);
+    let times = rhpipe_stages::register::bench_optim(&align, &voxelize, &config, &engine.config().vocabulary.neutral).map_err(anyhow::Error::msg)?;
+    println!("register benchmark: optim, K = {} anchors, N = {} queries, {} target samples, {} threads, one identity at a time", config.anchors, config.queries, config.target_samples, rayon::current_num_threads());
+    println!("{:<12} {:>8} {:>10}", "identity", "targets", "seconds");
+    for (identity, targets, seconds) in &times {
+        println!("{identity:<12} {targets:>8} {seconds:>10.3}");
+    }
+    let mean = times.iter().map(|t| t.2).sum::<f64>() / times.len().max(1) as f64;
+    println!("{:<12} {:>8} {mean:>10.3}", "mean", "");
+    Ok(())
+}

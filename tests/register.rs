@@ -1,0 +1,186 @@
+//! `register` on the built-in fixture: identity and optim against the ground truth, an
+//! imported method (another topology, one prediction missing), the anchor-draw robustness,
+//! thread-count determinism, the GLB export under the Khronos validator, and `blend`.
+
+mod support;
+
+use rhpipe_engine::arrow::array::{Array, BinaryArray, BooleanArray, Float32Array, StringArray};
+use rhpipe_engine::arrow::record_batch::RecordBatch;
+use std::collections::BTreeMap;
+use std::path::Path;
+use support::*;
+
+fn args(work: &Path, extra: &[String]) -> Vec<String> {
+    let fixture = work.join("fx");
+    let mut a = vec![
+        "run".to_string(),
+        "stage=register".into(),
+        format!("cache={}", work.join("cache").display()),
+        format!("fixture.out={}", fixture.display()),
+        format!("ingest.root={}", fixture.join("release").display()),
+        format!("import.root={}", fixture.join("meshes").display()),
+        format!("filter.annotations=[{}]", fixture.join("annotations.csv").display()),
+        format!("register.ground_truth={}", fixture.join("ground_truth").display()),
+    ];
+    a.extend(extra.iter().cloned());
+    a
+}
+
+fn run(args: &[String]) -> String {
+    rhpipe_ok(&args.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
+fn strings<'a>(b: &'a RecordBatch, name: &str) -> &'a StringArray {
+    b.column_by_name(name).unwrap().as_any().downcast_ref::<StringArray>().unwrap()
+}
+
+/// (method -> mean of a gt column over rows where it is set).
+fn mean_gt(batches: &[RecordBatch], column: &str) -> BTreeMap<String, f64> {
+    let mut acc: BTreeMap<String, (f64, usize)> = BTreeMap::new();
+    for b in batches {
+        let methods = strings(b, "method");
+        let values = b.column_by_name(column).unwrap().as_any().downcast_ref::<Float32Array>().unwrap();
+        for i in 0..b.num_rows() {
+            if values.is_valid(i) {
+                let e = acc.entry(methods.value(i).to_string()).or_default();
+                e.0 += f64::from(values.value(i));
+                e.1 += 1;
+            }
+        }
+    }
+    acc.into_iter().map(|(m, (s, n))| (m, s / n as f64)).collect()
+}
+
+/// The batches without the measured wall-time columns (the only ones that may differ).
+fn without_timing(batches: &[RecordBatch]) -> Vec<RecordBatch> {
+    batches
+        .iter()
+        .map(|b| {
+            let keep: Vec<usize> = (0..b.num_columns()).filter(|&i| !b.schema().field(i).name().contains("seconds")).collect();
+            b.project(&keep).unwrap()
+        })
+        .collect()
+}
+
+#[test]
+fn register_scores_methods_exports_and_blends() {
+    let work = tempfile::tempdir().unwrap();
+    let truth = work.path().join("fx/ground_truth");
+    // An imported method: copies of the ground-truth meshes (another topology than the
+    // reconstructions, and in the input frame), with one prediction missing.
+    run(&args(work.path(), &["stage=align".into()]));
+    let predictions = work.path().join("predictions");
+    for entry in walkdir::WalkDir::new(&truth).into_iter().flatten().filter(|e| e.file_type().is_file()) {
+        let to = predictions.join(entry.path().strip_prefix(&truth).unwrap());
+        std::fs::create_dir_all(to.parent().unwrap()).unwrap();
+        std::fs::copy(entry.path(), &to).unwrap();
+    }
+    std::fs::remove_file(predictions.join("id000/frown.glb")).unwrap();
+    let imported = format!("+register.imported.truthcopy='{}/{{identity}}/{{expression}}.glb'", predictions.display());
+    let out = run(&args(work.path(), &[imported.clone(), "register.methods=[identity,optim,truthcopy]".into()]));
+    assert!(out.contains("gt_error") && out.contains("optim"), "the stage summary prints the ground-truth table:\n{out}");
+    let cache = work.path().join("cache");
+    let rows = read_output(&cache, "register", false);
+    let align = rhpipe_stages::table::mesh_rows(&read_output(&cache, "align", false)).unwrap();
+    let neutral: BTreeMap<String, rhpipe_geometry::Mesh> =
+        align.iter().filter(|(_, e, _)| e == "open_m_open_e").map(|(i, _, b)| (i.clone(), rhpipe_geometry::encode::decode(b).unwrap())).collect();
+    assert!(neutral.len() >= 3, "the fixture leaves several identities: {}", neutral.len());
+
+    let mut per_method: BTreeMap<String, usize> = BTreeMap::new();
+    for b in &rows {
+        let (ids, exprs, methods) = (strings(b, "identity"), strings(b, "expression"), strings(b, "method"));
+        let meshes = b.column_by_name("mesh").unwrap().as_any().downcast_ref::<BinaryArray>().unwrap();
+        let corresponded = b.column_by_name("corresponded").unwrap().as_any().downcast_ref::<BooleanArray>().unwrap();
+        for i in 0..b.num_rows() {
+            *per_method.entry(methods.value(i).to_string()).or_default() += 1;
+            let n = &neutral[ids.value(i)];
+            match methods.value(i) {
+                "identity" => assert_eq!(rhpipe_geometry::encode::decode(meshes.value(i)).unwrap().positions, n.positions),
+                "optim" => {
+                    let m = rhpipe_geometry::encode::decode(meshes.value(i)).unwrap();
+                    assert!(corresponded.value(i) && m.triangles == n.triangles);
+                    if exprs.value(i) == "open_m_open_e" {
+                        assert_eq!(m.positions, n.positions, "identity transforms leave the neutral exactly");
+                    }
+                }
+                _ => {
+                    assert!(!corresponded.value(i), "the truth's topology is not the reconstruction's");
+                    let problem = strings(b, "problem");
+                    let missing = ids.value(i) == "id000" && exprs.value(i) == "frown";
+                    assert_eq!(problem.is_valid(i), missing, "only the deleted prediction is a problem");
+                    if missing {
+                        assert!(problem.value(i).contains("no prediction at") && meshes.is_null(i), "{}", problem.value(i));
+                    }
+                }
+            }
+        }
+    }
+    let n_items = neutral.len() * 10;
+    assert_eq!(per_method, BTreeMap::from([("identity".into(), n_items), ("optim".into(), n_items), ("truthcopy".into(), n_items)]));
+
+    // optim beats identity where the expressions act (eyes), and is no worse overall.
+    let (all, eye) = (mean_gt(&rows, "gt_error"), mean_gt(&rows, "gt_error_eye"));
+    assert!(eye["optim"] < 0.9 * eye["identity"], "eye error: {eye:?}");
+    assert!(all["optim"] < 1.05 * all["identity"], "overall error: {all:?}");
+    assert!(!all.contains_key("truthcopy"), "no per-vertex error without correspondence");
+
+    // Export: one GLB per identity, valid for the Khronos validator.
+    let export_dir = work.path().join("export");
+    let cache_arg = format!("cache={}", cache.display());
+    let listing = rhpipe_ok(&["export", "stage=register", "method=optim", &format!("out={}", export_dir.display()), &cache_arg, &imported, "register.methods=[identity,optim,truthcopy]", &format!("register.ground_truth={}", truth.display()), &format!("fixture.out={}", work.path().join("fx").display()), &format!("ingest.root={}", work.path().join("fx/release").display()), &format!("import.root={}", work.path().join("fx/meshes").display()), &format!("filter.annotations=[{}]", work.path().join("fx/annotations.csv").display())]);
+    assert_eq!(listing.lines().count(), neutral.len(), "{listing}");
+    let first = export_dir.join(format!("{}.glb", neutral.keys().next().unwrap()));
+    let node = std::process::Command::new("node").arg(repo_root().join("scripts/validate_gltf.js")).arg(&first).output();
+    match node {
+        Ok(o) => assert!(o.status.success(), "validator: {}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr)),
+        Err(e) => panic!("node is needed for the glTF validator (scripts/setup.sh installs it): {e}"),
+    }
+    let doc = gltf::Gltf::open(&first).unwrap();
+    let mesh = doc.meshes().next().unwrap();
+    let names: Vec<String> = mesh.extras().as_ref().map(|r| serde_json::from_str::<serde_json::Value>(r.get()).unwrap()["targetNames"].as_array().unwrap().iter().map(|v| v.as_str().unwrap().to_string()).collect()).unwrap();
+    assert_eq!(names.len(), 9);
+    assert!(names.contains(&"frown".to_string()) && !names.contains(&"open_m_open_e".to_string()));
+}
+
+#[test]
+fn anchor_draws_agree_and_threads_do_not_change_the_output() {
+    let work = tempfile::tempdir().unwrap();
+    let fast = ["register.methods=[optim]".to_string(), "register.anchors=1000".into(), "register.queries=10000".into()];
+    let run_with = |extra: &[&str]| -> Vec<RecordBatch> {
+        let mut a: Vec<String> = fast.to_vec();
+        a.extend(extra.iter().map(|s| s.to_string()));
+        run(&args(work.path(), &a));
+        read_output(&work.path().join("cache"), "register", false)
+    };
+    let seed4 = run_with(&["threads=2"]);
+    let seed4_one_thread = run_with(&["threads=1", "force=true"]);
+    assert_eq!(without_timing(&seed4), without_timing(&seed4_one_thread), "1 and 2 threads give the same rows");
+    let seed0 = run_with(&["register.anchor_seed=0"]);
+    let (a, b) = (mean_gt(&seed4, "gt_error")["optim"], mean_gt(&seed0, "gt_error")["optim"]);
+    assert!((a - b).abs() < 0.05 * a, "another anchor draw changes the error by < 5%: {a} vs {b}");
+    assert_ne!(without_timing(&seed4), without_timing(&seed0), "the draw does change the anchors");
+}
+
+#[test]
+fn blend_renders_the_blended_mesh() {
+    let work = tempfile::tempdir().unwrap();
+    let fast = ["register.methods=[optim]".to_string(), "register.anchors=500".into(), "register.queries=5000".into()];
+    run(&args(work.path(), &fast));
+    let rows = read_output(&work.path().join("cache"), "register", false);
+    let identity = strings(&rows[0], "identity").value(0).to_string();
+    let png = work.path().join("blend.png");
+    let mut a = args(work.path(), &fast);
+    a[0] = "blend".into();
+    a[1] = format!("identity={identity}");
+    a.push("weights=frown:0.7,close_m_close_e:1".into());
+    a.push(format!("out={}", png.display()));
+    let printed = run(&a);
+    assert!(printed.contains("blend.png"));
+    let image = image::open(&png).unwrap().to_rgb8();
+    assert_eq!(image.dimensions(), (512, 512));
+    assert!(image.pixels().any(|p| p.0 != [255, 255, 255]), "the head is in the picture");
+    a.retain(|s| !s.starts_with("weights="));
+    a.push("weights=no_such_shape:1".into());
+    let out = rhpipe(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(!out.status.success() && stderr(&out).contains("no blendshape `no_such_shape`"), "{}", stderr(&out));
+}
