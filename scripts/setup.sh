@@ -25,8 +25,9 @@ fi
 if [ ! -x .venv/bin/python ]; then
   python3 -m venv .venv
 fi
-if ! .venv/bin/python -c "import pyarrow, polars, duckdb, PIL" 2>/dev/null; then
-  .venv/bin/pip install -q --disable-pip-version-check -r scripts/requirements.txt
+# The golden metric values' references (scikit-image, scipy) come from tests/golden.
+if ! .venv/bin/python -c "import pyarrow, polars, duckdb, PIL, skimage, scipy" 2>/dev/null; then
+  .venv/bin/pip install -q --disable-pip-version-check -r scripts/requirements.txt -r tests/golden/requirements.txt
 fi
 
 # The Khronos glTF validator (npm `gltf-validator`, pinned) for the blendshape export test.
