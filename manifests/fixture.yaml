@@ -28,3 +28,7 @@ register:
   methods: [identity, optim]
   # The fixture knows the true correspondence: score every method against it.
   ground_truth: .rhpipe/fixture/ground_truth
+
+evaluate:
+  # Half the protocol's 512 px keeps the demo quick; the metrics' definitions are unchanged.
+  image_size: 256

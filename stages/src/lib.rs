@@ -10,17 +10,21 @@
 //! | `segment` | `segment.rs` | `align` meshes | eye/mouth masks from the 15 near-frontal views |
 //! | `voxelize` | `voxelize.rs` | `segment` masks, `align` meshes | 64^3 voxel tokens: features + unprojected segmentation |
 //! | `register` | `register.rs` | `voxelize` tokens, `align` meshes | per method, every expression as the neutral deformed (blendshapes) |
+//! | `evaluate` | `evaluate.rs` | `register` predictions, `align` targets, `voxelize` regions | the metrics per view and their means |
+//! | `report` (global) | `report.rs` | every `evaluate` and `register` shard | the metric tables (Markdown, CSV, LaTeX), contact sheets, `index.html` |
 //!
 //! `release.rs` knows the release's on-disk layouts (WebDataset shards, folders);
 //! `table.rs` has the column helpers the stages share.
 
 pub mod align;
 pub mod catalog;
+pub mod evaluate;
 pub mod filter;
 pub mod import;
 pub mod ingest;
 pub mod register;
 pub mod release;
+pub mod report;
 pub mod segment;
 pub mod table;
 pub mod voxelize;
@@ -30,6 +34,6 @@ use rhpipe_engine::Registry;
 /// Every stage, in dependency order.
 pub fn registry() -> Registry {
     let mut registry = Registry::new();
-    registry.register(ingest::Ingest::default()).register(catalog::Catalog).register(import::Import).register(filter::Filter).register(align::Align).register(segment::Segment).register(voxelize::Voxelize).register(register::Register);
+    registry.register(ingest::Ingest::default()).register(catalog::Catalog).register(import::Import).register(filter::Filter).register(align::Align).register(segment::Segment).register(voxelize::Voxelize).register(register::Register).register(evaluate::Evaluate).register(report::Report);
     registry
 }

@@ -1,0 +1,429 @@
+//! Stage `evaluate`: every method's prediction of every target expression against the
+//! aligned target reconstruction, rendered from the same evaluation views by the Embree
+//! renderer (`../shared/PROTOCOL.md`; the metrics are `rhpipe_metrics`):
+//!
+//! - appearance: PSNR, SSIM (`evaluate.ssim_mode`), LPIPS (see below);
+//! - visible geometry: Chamfer between the first-hit points, depth error, normal
+//!   consistency (interpolated shading normals, |cos| unless `normals_signed`), silhouette
+//!   IoU;
+//! - local amplitude per region (eye, mouth) against `reference_expression`: the region is
+//!   where the target's first hits have voxel segmentation > 0.5 (`voxelize`'s unprojected
+//!   masks); active pixels are those where the ground-truth change exceeds
+//!   `amplitude_tau_depth` (canonical units: the head is 1 across) or `amplitude_tau_rgb`
+//!   (mean |RGB| over channels), pooled over the views;
+//! - the method's runtime (`register`'s `identity_seconds`).
+//!
+//! Before the geometry, one similarity per (identity, method) maps the method's neutral onto
+//! the target neutral and is applied to all its expressions (ActionMesh's CD-4D protocol):
+//! the identity for the built-in methods (they deform the given neutral), a Procrustes fit
+//! on the shared vertices for corresponded imported predictions, a similarity ICP for
+//! others. The neutral itself is not scored (it is the input).
+//!
+//! LPIPS (AlexNet v0.1) needs the network weights (`evaluate.lpips_weights`); rhpipe does not
+//! ship them and this build has no LPIPS network: the column is null and `lpips_status`
+//! says why, never a number.
+//!
+//! Output schema (per identity x expression x method: one row per view, then one `mean` row):
+//!
+//! | column | type | meaning |
+//! |---|---|---|
+//! | identity, expression, method | utf8 | the item |
+//! | view | utf8 | the camera (`yaw-45_pitch-10`, ...) or `mean` (over the views) |
+//! | psnr | float64 | dB; `inf` for identical renders |
+//! | ssim | float64 | `ssim_mode` |
+//! | lpips | float64, null | null: see `lpips_status` |
+//! | chamfer | float64, null | visible Chamfer (null if a render is empty) |
+//! | depth_error | float64, null | mean abs z difference over pixels hit in both |
+//! | normal_consistency | float64, null | mean abs cos over pixels hit in both |
+//! | silhouette_iou | float64 | hit-mask IoU |
+//! | eye_target_depth, eye_pred_depth, eye_target_rgb, eye_pred_rgb | float64, null | `mean` rows: the local amplitudes A_target / A_pred in the eye region (null: no active pixel, or the reference expression itself) |
+//! | mouth_target_depth, mouth_pred_depth, mouth_target_rgb, mouth_pred_rgb | float64, null | the same for the mouth |
+//! | method_seconds | float64 | `register`'s time for the identity's set |
+//! | lpips_status | utf8 | `ok` or why LPIPS is missing |
+//! | protocol | utf8 | the protocol as JSON (views, resolution, background, SSIM mode, LPIPS, Chamfer, normals, alignment, amplitude) |
+//! | thumbnail_target, thumbnail_pred | binary, null | `mean` rows: PNG of the front view (`thumbnail_size`), for the report's contact sheets |
+
+use crate::table::{self, column};
+use rayon::prelude::*;
+use rhpipe_engine::arrow::array::{Array, ArrayRef, BinaryArray, BooleanArray, Float32Array, Float64Array, ListArray, StringArray, UInt32Array};
+use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rhpipe_engine::arrow::record_batch::RecordBatch;
+use rhpipe_engine::{Item, Rejection, ShardContext, ShardOutput, Stage, StageError};
+use rhpipe_geometry::voxel::VoxelField;
+use rhpipe_geometry::{encode, Camera, Mesh, Similarity, Vec3, ViewSet};
+use rhpipe_metrics::amplitude::{amplitude, Change, Maps};
+use rhpipe_metrics::SsimMode;
+use rhpipe_render::{Device, Frame};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+/// `evaluate:` config section.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvaluateConfig {
+    /// Side of the evaluation renders, pixels (the protocol's 8 views).
+    pub image_size: u32,
+    pub ssim_mode: SsimMode,
+    /// PyTorch3D's squared Chamfer instead of ActionMesh's Euclidean one.
+    pub chamfer_squared: bool,
+    /// Signed normal consistency instead of |cos|.
+    pub normals_signed: bool,
+    /// Local amplitude is measured against this expression.
+    pub reference_expression: String,
+    /// Active-pixel thresholds of the local amplitude: depth (canonical units) and RGB.
+    pub amplitude_tau_depth: f64,
+    pub amplitude_tau_rgb: f64,
+    /// LPIPS AlexNet v0.1 weights (safetensors); none configured: LPIPS is missing.
+    pub lpips_weights: Option<PathBuf>,
+    /// Side of the front-view thumbnails kept for the report's contact sheets.
+    pub thumbnail_size: u32,
+}
+
+impl Default for EvaluateConfig {
+    fn default() -> Self {
+        EvaluateConfig {
+            image_size: 512,
+            ssim_mode: SsimMode::Gs3d,
+            chamfer_squared: false,
+            normals_signed: false,
+            reference_expression: "close_m_o_e".into(),
+            amplitude_tau_depth: 0.002,
+            amplitude_tau_rgb: 0.05,
+            lpips_weights: None,
+            thumbnail_size: 160,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum EvaluateError {
+    #[error("Embree: {0}")]
+    Embree(#[from] rhpipe_render::EmbreeError),
+}
+
+pub struct Evaluate;
+
+pub const AMPLITUDE_COLUMNS: [&str; 8] = [
+    "eye_target_depth",
+    "eye_pred_depth",
+    "eye_target_rgb",
+    "eye_pred_rgb",
+    "mouth_target_depth",
+    "mouth_pred_depth",
+    "mouth_target_rgb",
+    "mouth_pred_rgb",
+];
+const METRIC_COLUMNS: [&str; 7] = ["psnr", "ssim", "lpips", "chamfer", "depth_error", "normal_consistency", "silhouette_iou"];
+
+pub fn output_schema() -> SchemaRef {
+    let mut fields = vec![
+        Field::new("identity", DataType::Utf8, false),
+        Field::new("expression", DataType::Utf8, false),
+        Field::new("method", DataType::Utf8, false),
+        Field::new("view", DataType::Utf8, false),
+    ];
+    fields.extend(METRIC_COLUMNS.iter().map(|c| Field::new(*c, DataType::Float64, true)));
+    fields.extend(AMPLITUDE_COLUMNS.iter().map(|c| Field::new(*c, DataType::Float64, true)));
+    fields.extend([
+        Field::new("method_seconds", DataType::Float64, false),
+        Field::new("lpips_status", DataType::Utf8, false),
+        Field::new("protocol", DataType::Utf8, false),
+        Field::new("thumbnail_target", DataType::Binary, true),
+        Field::new("thumbnail_pred", DataType::Binary, true),
+    ]);
+    Arc::new(Schema::new(fields))
+}
+
+/// The protocol a result was computed under; the report refuses to mix protocols.
+pub fn protocol(config: &EvaluateConfig, lpips_status: &str) -> String {
+    serde_json::json!({
+        "views": ViewSet::Evaluation.angles(),
+        "resolution": config.image_size,
+        "camera": {"radius": rhpipe_geometry::camera::CAMERA_RADIUS, "vfov_deg": rhpipe_geometry::camera::CAMERA_VFOV_DEG},
+        "background": "white",
+        "ssim": config.ssim_mode,
+        "lpips": if lpips_status == "ok" { "alex-v0.1, inputs 2x-1" } else { "missing" },
+        "chamfer": if config.chamfer_squared { "squared (PyTorch3D)" } else { "euclidean, mean per direction, summed (ActionMesh)" },
+        "normals": if config.normals_signed { "signed cos, interpolated normals" } else { "abs cos, interpolated normals" },
+        "alignment": "neutral-to-neutral similarity per identity and method",
+        "amplitude": {"reference": config.reference_expression, "tau_depth": config.amplitude_tau_depth, "tau_rgb": config.amplitude_tau_rgb, "regions": "voxel seg > 0.5 at the target's first hits"},
+    })
+    .to_string()
+}
+
+fn lpips_status(config: &EvaluateConfig) -> String {
+    match &config.lpips_weights {
+        None => "missing: no LPIPS weights configured (evaluate.lpips_weights)".into(),
+        Some(path) => format!("missing: this build has no LPIPS network to run {} on", path.display()),
+    }
+}
+
+#[derive(Default)]
+struct Row {
+    expression: String,
+    method: String,
+    view: String,
+    metrics: [Option<f64>; 7],
+    amplitudes: [Option<f64>; 8],
+    seconds: f64,
+    thumbnails: Option<(Vec<u8>, Vec<u8>)>,
+}
+
+/// One identity's inputs from upstream.
+#[derive(Default)]
+struct Inputs {
+    targets: BTreeMap<String, Mesh>,
+    seg: BTreeMap<String, VoxelField>,
+    /// method -> expression -> (prediction, corresponded, identity_seconds)
+    predictions: BTreeMap<String, BTreeMap<String, (Mesh, bool, f64)>>,
+}
+
+fn gather(register: &[RecordBatch], align: &[RecordBatch], voxelize: &[RecordBatch]) -> Result<BTreeMap<String, Inputs>, table::TableError> {
+    let mut out: BTreeMap<String, Inputs> = BTreeMap::new();
+    for (identity, expression, bytes) in table::mesh_rows(align)? {
+        if let Ok(mesh) = encode::decode(&bytes) {
+            out.entry(identity).or_default().targets.insert(expression, mesh);
+        }
+    }
+    for b in voxelize {
+        let ids = column::<StringArray>(b, "identity")?;
+        let exprs = column::<StringArray>(b, "expression")?;
+        let voxels = column::<ListArray>(b, "voxels")?;
+        let seg = column::<ListArray>(b, "seg")?;
+        for i in 0..b.num_rows() {
+            let (v, s) = (voxels.value(i), seg.value(i));
+            if let (Some(v), Some(s)) = (v.as_any().downcast_ref::<UInt32Array>(), s.as_any().downcast_ref::<Float32Array>()) {
+                out.entry(ids.value(i).to_string()).or_default().seg.insert(exprs.value(i).to_string(), VoxelField::new(v.values(), s.values().to_vec(), 2));
+            }
+        }
+    }
+    for b in register {
+        let ids = column::<StringArray>(b, "identity")?;
+        let exprs = column::<StringArray>(b, "expression")?;
+        let methods = column::<StringArray>(b, "method")?;
+        let meshes = column::<BinaryArray>(b, "mesh")?;
+        let corresponded = column::<BooleanArray>(b, "corresponded")?;
+        let seconds = column::<Float64Array>(b, "identity_seconds")?;
+        for i in 0..b.num_rows() {
+            if !meshes.is_valid(i) {
+                continue;
+            }
+            if let Ok(mesh) = encode::decode(meshes.value(i)) {
+                out.entry(ids.value(i).to_string())
+                    .or_default()
+                    .predictions
+                    .entry(methods.value(i).to_string())
+                    .or_default()
+                    .insert(exprs.value(i).to_string(), (mesh, corresponded.value(i), seconds.value(i)));
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// The similarity taking a method's neutral onto the target neutral (see the module docs).
+fn neutral_alignment(device: &Device, method: &str, predicted: &Mesh, corresponded: bool, target: &Mesh) -> Result<Similarity, String> {
+    if method == "identity" || method == "optim" {
+        return Ok(Similarity::IDENTITY);
+    }
+    if corresponded && predicted.positions.len() == target.positions.len() {
+        return Similarity::fit(&predicted.positions, &target.positions, None, true).ok_or_else(|| "degenerate neutral".to_string());
+    }
+    // Similarity ICP: start from matching bounding boxes, then closest points.
+    let ((lo_p, hi_p), (lo_t, hi_t)) = (predicted.bounds(), target.bounds());
+    let extent = |lo: Vec3, hi: Vec3| (0..3).map(|k| hi[k] - lo[k]).fold(0.0f32, f32::max).max(1e-9);
+    let scale = f64::from(extent(lo_t, hi_t) / extent(lo_p, hi_p));
+    let centre = |lo: Vec3, hi: Vec3| -> [f64; 3] { std::array::from_fn(|k| f64::from(lo[k] + hi[k]) / 2.0) };
+    let (cp, ct) = (centre(lo_p, hi_p), centre(lo_t, hi_t));
+    let mut total = Similarity { scale, rotation: Similarity::IDENTITY.rotation, translation: std::array::from_fn(|k| ct[k] - scale * cp[k]) };
+    let scene = device.scene(target).map_err(|e| e.to_string())?;
+    let stride = (predicted.positions.len() / 4000).max(1);
+    let samples: Vec<Vec3> = predicted.positions.iter().step_by(stride).copied().collect();
+    for _ in 0..30 {
+        let moved: Vec<Vec3> = samples.iter().map(|p| total.apply(*p)).collect();
+        let pairs: Vec<(Vec3, Vec3)> = moved.par_iter().filter_map(|p| scene.closest_point(*p, f32::INFINITY).map(|(q, _, _)| (*p, q))).collect();
+        let (from, to): (Vec<Vec3>, Vec<Vec3>) = pairs.into_iter().unzip();
+        let Some(step) = Similarity::fit(&from, &to, None, true) else { break };
+        total = step.after(&total);
+    }
+    Ok(total)
+}
+
+fn transformed(mesh: &Mesh, s: &Similarity) -> Mesh {
+    if *s == Similarity::IDENTITY {
+        return mesh.clone();
+    }
+    let mut out = mesh.clone();
+    out.positions = mesh.positions.iter().map(|p| s.apply(*p)).collect();
+    out.compute_normals();
+    out
+}
+
+fn maps(f: &Frame) -> Maps<'_> {
+    Maps { hit: &f.hit, depth: &f.depth, rgb: &f.rgb }
+}
+
+fn png(frame: &Frame) -> Vec<u8> {
+    let mut bytes = Vec::new();
+    let _ = image::write_buffer_with_format(&mut std::io::Cursor::new(&mut bytes), &frame.rgb8(), frame.width, frame.height, image::ColorType::Rgb8, image::ImageFormat::Png);
+    bytes
+}
+
+fn render_all(device: &Device, mesh: &Mesh, cameras: &[Camera]) -> Result<Vec<Frame>, String> {
+    let scene = device.scene(mesh).map_err(|e| e.to_string())?;
+    Ok(cameras.iter().map(|c| rhpipe_render::render(&scene, mesh, c)).collect())
+}
+
+/// Per view: the region masks (eye, mouth) where the target's first hits have seg > 0.5.
+fn region_masks(frame: &Frame, seg: Option<&VoxelField>) -> [Vec<bool>; 2] {
+    std::array::from_fn(|r| {
+        frame
+            .hit
+            .iter()
+            .zip(&frame.position)
+            .map(|(hit, p)| *hit && seg.is_some_and(|s| s.query(*p)[r] > 0.5))
+            .collect()
+    })
+}
+
+fn view_metrics(pred: &Frame, target: &Frame, config: &EvaluateConfig) -> [Option<f64>; 7] {
+    let (w, h) = (target.width as usize, target.height as usize);
+    let points = |f: &Frame| -> Vec<Vec3> { f.position.iter().zip(&f.hit).filter(|(_, h)| **h).map(|(p, _)| *p).collect() };
+    [
+        Some(rhpipe_metrics::psnr(&pred.rgb, &target.rgb)),
+        Some(rhpipe_metrics::ssim(&pred.rgb, &target.rgb, w, h, config.ssim_mode)),
+        None,
+        rhpipe_metrics::chamfer(&points(pred), &points(target), config.chamfer_squared),
+        rhpipe_metrics::depth_error(&pred.depth, &target.depth, &pred.hit, &target.hit),
+        rhpipe_metrics::normal_consistency(&pred.normal, &target.normal, &pred.hit, &target.hit, config.normals_signed),
+        Some(rhpipe_metrics::silhouette_iou(&pred.hit, &target.hit)),
+    ]
+}
+
+/// Mean over views of each metric that every view has (PSNR: of the per-view dB values).
+fn mean_metrics(rows: &[[Option<f64>; 7]]) -> [Option<f64>; 7] {
+    std::array::from_fn(|k| {
+        let values: Option<Vec<f64>> = rows.iter().map(|r| r[k]).collect();
+        values.filter(|v| !v.is_empty()).map(|v| v.iter().sum::<f64>() / v.len() as f64)
+    })
+}
+
+fn identity_rows(device: &Device, config: &EvaluateConfig, neutral_name: &str, item: &Item, inputs: &Inputs) -> Result<Vec<Row>, Rejection> {
+    let reject = |code: &str, message: String| Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity));
+    let cameras = ViewSet::Evaluation.cameras(config.image_size, config.image_size);
+    let thumb_camera = [Camera::orbit(0.0, 0.0, rhpipe_geometry::camera::CAMERA_RADIUS, rhpipe_geometry::camera::CAMERA_VFOV_DEG, config.thumbnail_size, config.thumbnail_size)];
+    let target_neutral = inputs.targets.get(neutral_name).ok_or_else(|| reject("missing_neutral", format!("no aligned `{neutral_name}`")))?;
+    let expressions: Vec<&String> = item.expressions.iter().filter(|e| *e != neutral_name).collect();
+    // The targets' renders, shared by every method.
+    let mut target_frames: BTreeMap<&str, (Vec<Frame>, [Vec<Vec<bool>>; 2])> = BTreeMap::new();
+    for e in &expressions {
+        let mesh = inputs.targets.get(*e).ok_or_else(|| reject("missing_mesh", format!("expression {e}: no aligned mesh")))?;
+        let frames = render_all(device, mesh, &cameras).map_err(|m| reject("render_error", m))?;
+        let masks: Vec<[Vec<bool>; 2]> = frames.iter().map(|f| region_masks(f, inputs.seg.get(*e))).collect();
+        let (eye, mouth): (Vec<Vec<bool>>, Vec<Vec<bool>>) = masks.into_iter().map(|[a, b]| (a, b)).unzip();
+        target_frames.insert(e.as_str(), (frames, [eye, mouth]));
+    }
+    let mut rows = Vec::new();
+    for (method, predictions) in &inputs.predictions {
+        let Some((neutral_pred, corresponded, _)) = predictions.get(neutral_name) else { continue };
+        let alignment = neutral_alignment(device, method, neutral_pred, *corresponded, target_neutral).map_err(|m| reject("alignment_failed", format!("method {method}: {m}")))?;
+        let mut pred_frames: BTreeMap<&str, Vec<Frame>> = BTreeMap::new();
+        for e in &expressions {
+            let Some((mesh, _, _)) = predictions.get(*e) else { continue };
+            let mesh = transformed(mesh, &alignment);
+            pred_frames.insert(e.as_str(), render_all(device, &mesh, &cameras).map_err(|m| reject("render_error", m))?);
+        }
+        for e in &expressions {
+            let (Some(pred), Some((target, regions))) = (pred_frames.get(e.as_str()), target_frames.get(e.as_str())) else { continue };
+            let seconds = predictions.get(*e).map_or(0.0, |p| p.2);
+            let per_view: Vec<[Option<f64>; 7]> = pred.iter().zip(target).map(|(p, t)| view_metrics(p, t, config)).collect();
+            for (camera, metrics) in cameras.iter().zip(&per_view) {
+                rows.push(Row { expression: (*e).clone(), method: method.clone(), view: camera.name.clone(), metrics: *metrics, seconds, ..Row::default() });
+            }
+            // Local amplitude against the reference expression, pooled over the views.
+            let reference = config.reference_expression.as_str();
+            let mut amplitudes = [None; 8];
+            if *e != reference {
+                if let (Some(pred_ref), Some((target_ref, _))) = (pred_frames.get(reference), target_frames.get(reference)) {
+                    for (r, region) in regions.iter().enumerate() {
+                        for (k, (kind, tau)) in [(Change::Depth, config.amplitude_tau_depth), (Change::Rgb, config.amplitude_tau_rgb)].into_iter().enumerate() {
+                            let (mut n, mut at, mut ap) = (0usize, 0.0f64, 0.0f64);
+                            for v in 0..cameras.len() {
+                                let a = amplitude(&region[v], &maps(&target_ref[v]), &maps(&target[v]), &maps(&pred_ref[v]), &maps(&pred[v]), kind, tau);
+                                n += a.active_pixels;
+                                at += a.target * a.active_pixels as f64;
+                                ap += a.predicted * a.active_pixels as f64;
+                            }
+                            if n > 0 {
+                                amplitudes[r * 4 + k * 2] = Some(at / n as f64);
+                                amplitudes[r * 4 + k * 2 + 1] = Some(ap / n as f64);
+                            }
+                        }
+                    }
+                }
+            }
+            let thumbnails = {
+                let target_mesh = &inputs.targets[*e];
+                let pred_mesh = transformed(&predictions[*e].0, &alignment);
+                let t = render_all(device, target_mesh, &thumb_camera).map_err(|m| reject("render_error", m))?;
+                let p = render_all(device, &pred_mesh, &thumb_camera).map_err(|m| reject("render_error", m))?;
+                Some((png(&t[0]), png(&p[0])))
+            };
+            rows.push(Row { expression: (*e).clone(), method: method.clone(), view: "mean".into(), metrics: mean_metrics(&per_view), amplitudes, seconds, thumbnails });
+        }
+    }
+    Ok(rows)
+}
+
+impl Stage for Evaluate {
+    type Config = EvaluateConfig;
+    const NAME: &'static str = "evaluate";
+    const CODE_VERSION: u32 = 1;
+    /// Items and predictions from `register`, targets from `align`, regions from `voxelize`.
+    const UPSTREAM: &'static [&'static str] = &["register", "align", "voxelize"];
+
+    fn output_schema(&self) -> SchemaRef {
+        output_schema()
+    }
+
+    fn input_files(&self, _ctx: &rhpipe_engine::RunContext, config: &EvaluateConfig) -> Result<Vec<PathBuf>, StageError> {
+        Ok(config.lpips_weights.iter().filter(|p| p.is_file()).cloned().collect())
+    }
+
+    fn run_shard(&self, ctx: &ShardContext, config: &EvaluateConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
+        let device = Device::new("verbose=0").map_err(EvaluateError::from)?;
+        let inputs = gather(ctx.upstream("register"), ctx.upstream("align"), ctx.upstream("voxelize"))?;
+        let empty = Inputs::default();
+        let outcomes: Vec<Result<Vec<(String, Row)>, Rejection>> = items
+            .iter()
+            .map(|item| {
+                let out = identity_rows(&device, config, &ctx.run.vocabulary.neutral, item, inputs.get(&item.identity).unwrap_or(&empty));
+                ctx.tick(1);
+                out.map(|rows| rows.into_iter().map(|r| (item.identity.clone(), r)).collect())
+            })
+            .collect();
+        let (rows, rejections) = table::split_outcomes(outcomes);
+        let status = lpips_status(config);
+        let protocol = protocol(config, &status);
+        let mut columns: Vec<ArrayRef> = vec![
+            table::strings(rows.iter().map(|(id, _)| Some(id.as_str()))),
+            table::strings(rows.iter().map(|(_, r)| Some(r.expression.as_str()))),
+            table::strings(rows.iter().map(|(_, r)| Some(r.method.as_str()))),
+            table::strings(rows.iter().map(|(_, r)| Some(r.view.as_str()))),
+        ];
+        for k in 0..METRIC_COLUMNS.len() {
+            columns.push(Arc::new(rows.iter().map(|(_, r)| r.metrics[k]).collect::<Float64Array>()));
+        }
+        for k in 0..AMPLITUDE_COLUMNS.len() {
+            columns.push(Arc::new(rows.iter().map(|(_, r)| r.amplitudes[k]).collect::<Float64Array>()));
+        }
+        columns.push(Arc::new(rows.iter().map(|(_, r)| r.seconds).collect::<Float64Array>()));
+        columns.push(table::strings(rows.iter().map(|_| Some(status.as_str()))));
+        columns.push(table::strings(rows.iter().map(|_| Some(protocol.as_str()))));
+        columns.push(table::binaries(rows.iter().map(|(_, r)| r.thumbnails.as_ref().map(|t| t.0.as_slice()))));
+        columns.push(table::binaries(rows.iter().map(|(_, r)| r.thumbnails.as_ref().map(|t| t.1.as_slice()))));
+        Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections })
+    }
+}

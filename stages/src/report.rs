@@ -1,0 +1,570 @@
+//! Stage `report` (global): the paper's tables from every `evaluate` shard, as Markdown, CSV
+//! and LaTeX (booktabs, the best value per column in bold), per-identity contact sheets and
+//! one `index.html` that shows the tables and links the sheets.
+//!
+//! | file | what |
+//! |---|---|
+//! | `table1.{md,csv,tex}` | one row per method: PSNR, SSIM, LPIPS, CD, D-Err., N-Cons., Sil. IoU, Time (Table 1) |
+//! | `per_expression.{md,csv,tex}` | the same per (expression, method) |
+//! | `local_amplitude.{md,csv,tex}` | Region, Expression, Target amp. (depth, canonical units), one % column per method (composite: mean of the depth and RGB percentages; the CSV has both) |
+//! | `ground_truth.{md,csv,tex}` | with ground truth (the fixture): `register`'s mean per-vertex error per method |
+//! | `sheets/<identity>.png` | per expression a row: target, then per method prediction and per-pixel error heatmap |
+//! | `index.html` | the tables and the sheets: the first thing to open |
+//!
+//! Aggregation: a metric is the mean over views (`evaluate`'s `mean` rows), then over
+//! items; sums are f64 in sorted (identity, expression, method) order and numbers have a
+//! fixed format, so the files are bit-identical on re-runs whatever the thread or shard
+//! count. (Plain sorted sums rather than a polars group-by: a parallel group-by does not
+//! promise a summation order, and the last digit of a table must not depend on it.) The
+//! `Time` column is the measured runtime; `runtime=false` leaves it out (for byte-for-byte
+//! comparisons between separately computed runs). Results computed under different
+//! protocols (`evaluate`'s `protocol` column) are refused, naming the field that differs.
+//!
+//! The output table holds the files themselves (one row per file: `path`, `bytes`); after
+//! every run `rhpipe run` writes them under `report.out` (atomically, file by file), so a
+//! deleted or edited report folder comes back from the cache.
+
+use crate::table::{self, column};
+use rhpipe_engine::arrow::array::{Array, ArrayRef, BinaryArray, Float32Array, Float64Array, StringArray};
+use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rhpipe_engine::arrow::record_batch::RecordBatch;
+use rhpipe_engine::{Item, ShardContext, ShardOutput, Stage, StageError, StageKind};
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// `report:` config section.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReportConfig {
+    /// Where `rhpipe run` writes the report's files.
+    pub out: PathBuf,
+    /// Include the measured `Time` column.
+    pub runtime: bool,
+    /// Rows of the local-amplitude table: region -> expressions (those evaluated are shown).
+    pub amplitude_rows: BTreeMap<String, Vec<String>>,
+}
+
+impl Default for ReportConfig {
+    fn default() -> Self {
+        let rows = |v: &[&str]| v.iter().map(|s| s.to_string()).collect();
+        ReportConfig {
+            out: PathBuf::from(".rhpipe/report"),
+            runtime: true,
+            amplitude_rows: BTreeMap::from([
+                ("eye".to_string(), rows(&["close_m_close_e", "close_m_0_25o_e", "close_m_halfo_e", "close_m_0_75o_e"])),
+                ("mouth".to_string(), rows(&["frown", "close_m_smile", "halfo_m_o_e", "open_m_open_e"])),
+            ]),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    #[error("evaluate results were computed under different protocols: `{field}` is {a} in some rows and {b} in others; re-run evaluate with one protocol")]
+    MixedProtocols { field: String, a: String, b: String },
+    #[error("cannot draw a contact sheet: {0}")]
+    Image(String),
+}
+
+pub struct Report;
+
+pub fn output_schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![Field::new("path", DataType::Utf8, false), Field::new("bytes", DataType::Binary, false)]))
+}
+
+/// A column of a table: header, whether higher is better, decimals.
+struct Metric {
+    column: &'static str,
+    header: &'static str,
+    higher_is_better: bool,
+    decimals: usize,
+}
+
+const METRICS: [Metric; 7] = [
+    Metric { column: "psnr", header: "PSNR ↑", higher_is_better: true, decimals: 4 },
+    Metric { column: "ssim", header: "SSIM ↑", higher_is_better: true, decimals: 4 },
+    Metric { column: "lpips", header: "LPIPS ↓", higher_is_better: false, decimals: 4 },
+    Metric { column: "chamfer", header: "CD ↓", higher_is_better: false, decimals: 5 },
+    Metric { column: "depth_error", header: "D-Err. ↓", higher_is_better: false, decimals: 5 },
+    Metric { column: "normal_consistency", header: "N-Cons. ↑", higher_is_better: true, decimals: 4 },
+    Metric { column: "silhouette_iou", header: "Sil. IoU ↑", higher_is_better: true, decimals: 4 },
+];
+
+/// One `mean` row of `evaluate`.
+struct EvalRow {
+    identity: String,
+    expression: String,
+    method: String,
+    metrics: [Option<f64>; 7],
+    amplitudes: [Option<f64>; 8],
+    seconds: f64,
+    thumbnails: Option<(Vec<u8>, Vec<u8>)>,
+}
+
+fn f64_at(col: &Float64Array, i: usize) -> Option<f64> {
+    col.is_valid(i).then(|| col.value(i))
+}
+
+fn read_rows(evaluate: &[RecordBatch]) -> Result<(Vec<EvalRow>, String, String), StageError> {
+    let mut rows = Vec::new();
+    let mut protocol: Option<serde_json::Value> = None;
+    let mut lpips_status = String::new();
+    for b in evaluate {
+        let ids = column::<StringArray>(b, "identity")?;
+        let exprs = column::<StringArray>(b, "expression")?;
+        let methods = column::<StringArray>(b, "method")?;
+        let views = column::<StringArray>(b, "view")?;
+        let metrics: Vec<&Float64Array> = METRICS.iter().map(|m| column::<Float64Array>(b, m.column)).collect::<Result<_, _>>()?;
+        let amplitudes: Vec<&Float64Array> = crate::evaluate::AMPLITUDE_COLUMNS.iter().map(|c| column::<Float64Array>(b, c)).collect::<Result<_, _>>()?;
+        let seconds = column::<Float64Array>(b, "method_seconds")?;
+        let protocols = column::<StringArray>(b, "protocol")?;
+        let status = column::<StringArray>(b, "lpips_status")?;
+        let thumbs = (column::<BinaryArray>(b, "thumbnail_target")?, column::<BinaryArray>(b, "thumbnail_pred")?);
+        for i in 0..b.num_rows() {
+            let p: serde_json::Value = serde_json::from_str(protocols.value(i)).unwrap_or_default();
+            match &protocol {
+                None => protocol = Some(p),
+                Some(first) if *first != p => {
+                    let (a, c) = (first.as_object().cloned().unwrap_or_default(), p.as_object().cloned().unwrap_or_default());
+                    let field = a.keys().chain(c.keys()).find(|k| a.get(*k) != c.get(*k)).cloned().unwrap_or_default();
+                    let show = |m: &serde_json::Map<String, serde_json::Value>| m.get(&field).map(|v| v.to_string()).unwrap_or_else(|| "absent".into());
+                    return Err(ReportError::MixedProtocols { field: field.clone(), a: show(&a), b: show(&c) }.into());
+                }
+                _ => {}
+            }
+            lpips_status = status.value(i).to_string();
+            if views.value(i) != "mean" {
+                continue;
+            }
+            rows.push(EvalRow {
+                identity: ids.value(i).to_string(),
+                expression: exprs.value(i).to_string(),
+                method: methods.value(i).to_string(),
+                metrics: std::array::from_fn(|k| f64_at(metrics[k], i)),
+                amplitudes: std::array::from_fn(|k| f64_at(amplitudes[k], i)),
+                seconds: seconds.value(i),
+                thumbnails: (thumbs.0.is_valid(i) && thumbs.1.is_valid(i)).then(|| (thumbs.0.value(i).to_vec(), thumbs.1.value(i).to_vec())),
+            });
+        }
+    }
+    rows.sort_by(|a, b| (&a.identity, &a.expression, &a.method).cmp(&(&b.identity, &b.expression, &b.method)));
+    Ok((rows, protocol.map(|p| p.to_string()).unwrap_or_default(), lpips_status))
+}
+
+/// A table: header and rows of cells (None = missing), plus which columns get a bold best.
+pub struct Table {
+    pub title: String,
+    pub header: Vec<String>,
+    pub rows: Vec<Vec<Cell>>,
+    pub notes: Vec<String>,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub enum Cell {
+    Text(String),
+    /// A number, its formatted text, and whether it is the column's best.
+    Number { value: f64, text: String, best: bool },
+    Missing,
+}
+
+impl Cell {
+    fn plain(&self) -> String {
+        match self {
+            Cell::Text(t) => t.clone(),
+            Cell::Number { text, .. } => text.clone(),
+            Cell::Missing => "—".into(),
+        }
+    }
+}
+
+fn number(value: Option<f64>, decimals: usize) -> Cell {
+    match value {
+        Some(v) if v.is_infinite() => Cell::Number { value: v, text: if v > 0.0 { "inf".into() } else { "-inf".into() }, best: false },
+        Some(v) if v.is_finite() => Cell::Number { value: v, text: format!("{v:.decimals$}"), best: false },
+        _ => Cell::Missing,
+    }
+}
+
+/// Marks the best number of each listed column (`true`: higher is better).
+fn mark_best(rows: &mut [Vec<Cell>], columns: &[(usize, bool)]) {
+    for &(c, higher) in columns {
+        let values: Vec<f64> = rows.iter().filter_map(|r| if let Cell::Number { value, .. } = r[c] { Some(value) } else { None }).collect();
+        if values.len() < 2 {
+            continue;
+        }
+        let best = values.iter().copied().fold(if higher { f64::NEG_INFINITY } else { f64::INFINITY }, |a, b| if higher { a.max(b) } else { a.min(b) });
+        for r in rows.iter_mut() {
+            if let Cell::Number { value, best: b, .. } = &mut r[c] {
+                *b = *value == best;
+            }
+        }
+    }
+}
+
+impl Table {
+    pub fn markdown(&self) -> String {
+        let mut out = format!("**{}**\n\n| {} |\n|{}|\n", self.title, self.header.join(" | "), self.header.iter().map(|_| "---").collect::<Vec<_>>().join("|"));
+        for row in &self.rows {
+            let cells: Vec<String> = row.iter().map(|c| if let Cell::Number { text, best: true, .. } = c { format!("**{text}**") } else { c.plain() }).collect();
+            out.push_str(&format!("| {} |\n", cells.join(" | ")));
+        }
+        for n in &self.notes {
+            out.push_str(&format!("\n{n}\n"));
+        }
+        out
+    }
+
+    pub fn csv(&self) -> String {
+        let quote = |s: &str| if s.contains([',', '"', '\n']) { format!("\"{}\"", s.replace('"', "\"\"")) } else { s.to_string() };
+        let mut out = self.header.iter().map(|h| quote(h)).collect::<Vec<_>>().join(",") + "\n";
+        for row in &self.rows {
+            out.push_str(&(row.iter().map(|c| if *c == Cell::Missing { String::new() } else { quote(&c.plain()) }).collect::<Vec<_>>().join(",") + "\n"));
+        }
+        out
+    }
+
+    pub fn latex(&self) -> String {
+        let escape = |s: &str| s.replace('\\', "\\textbackslash{}").replace('_', "\\_").replace('%', "\\%").replace('&', "\\&").replace('#', "\\#").replace('↑', "$\\uparrow$").replace('↓', "$\\downarrow$").replace('—', "--");
+        let mut out = format!("% {}\n\\begin{{tabular}}{{l{}}}\n\\toprule\n", self.title, "c".repeat(self.header.len().saturating_sub(1)));
+        out.push_str(&(self.header.iter().map(|h| escape(h)).collect::<Vec<_>>().join(" & ") + " \\\\\n\\midrule\n"));
+        for row in &self.rows {
+            let cells: Vec<String> = row.iter().map(|c| if let Cell::Number { text, best: true, .. } = c { format!("\\textbf{{{}}}", escape(text)) } else { escape(&c.plain()) }).collect();
+            out.push_str(&(cells.join(" & ") + " \\\\\n"));
+        }
+        out.push_str("\\bottomrule\n\\end{tabular}\n");
+        out
+    }
+
+    fn html(&self) -> String {
+        let esc = |s: &str| s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;");
+        let mut out = format!("<h2>{}</h2>\n<table>\n<tr>{}</tr>\n", esc(&self.title), self.header.iter().map(|h| format!("<th>{}</th>", esc(h))).collect::<String>());
+        for row in &self.rows {
+            out.push_str("<tr>");
+            for c in row {
+                match c {
+                    Cell::Number { text, best: true, .. } => out.push_str(&format!("<td><b>{}</b></td>", esc(text))),
+                    other => out.push_str(&format!("<td>{}</td>", esc(&other.plain()))),
+                }
+            }
+            out.push_str("</tr>\n");
+        }
+        out.push_str("</table>\n");
+        for n in &self.notes {
+            out.push_str(&format!("<p>{}</p>\n", esc(n)));
+        }
+        out
+    }
+}
+
+fn mean(values: impl Iterator<Item = Option<f64>>) -> Option<f64> {
+    let mut sum = 0.0;
+    let mut n = 0usize;
+    for v in values {
+        sum += v?;
+        n += 1;
+    }
+    (n > 0).then(|| sum / n as f64)
+}
+
+fn methods_of(rows: &[EvalRow]) -> Vec<String> {
+    rows.iter().map(|r| r.method.clone()).collect::<BTreeSet<_>>().into_iter().collect()
+}
+
+/// The runtime per method: the mean over identities of the set's time.
+fn runtime(rows: &[&EvalRow]) -> Option<f64> {
+    let per_identity: BTreeMap<&str, f64> = rows.iter().map(|r| (r.identity.as_str(), r.seconds)).collect();
+    mean(per_identity.values().map(|s| Some(*s)))
+}
+
+fn metric_table(title: &str, rows: &[EvalRow], keys: &[(Option<String>, String)], config: &ReportConfig, lpips_status: &str) -> Table {
+    let mut header: Vec<String> = Vec::new();
+    let by_expression = keys.iter().any(|(e, _)| e.is_some());
+    if by_expression {
+        header.push("Expression".into());
+    }
+    header.push("Method".into());
+    header.extend(METRICS.iter().map(|m| m.header.to_string()));
+    if config.runtime {
+        header.push("Time ↓".into());
+    }
+    let mut body = Vec::new();
+    for (expression, method) in keys {
+        let selected: Vec<&EvalRow> = rows.iter().filter(|r| r.method == *method && expression.as_ref().is_none_or(|e| r.expression == *e)).collect();
+        let mut row = Vec::new();
+        if let Some(e) = expression {
+            row.push(Cell::Text(e.clone()));
+        }
+        row.push(Cell::Text(method.clone()));
+        for (k, m) in METRICS.iter().enumerate() {
+            row.push(number(mean(selected.iter().map(|r| r.metrics[k])), m.decimals));
+        }
+        if config.runtime {
+            row.push(match runtime(&selected) {
+                Some(s) => Cell::Number { value: s, text: format!("{s:.2} s"), best: false },
+                None => Cell::Missing,
+            });
+        }
+        body.push(row);
+    }
+    let offset = usize::from(by_expression) + 1;
+    let mut best: Vec<(usize, bool)> = METRICS.iter().enumerate().map(|(k, m)| (offset + k, m.higher_is_better)).collect();
+    if config.runtime {
+        best.push((offset + METRICS.len(), false));
+    }
+    if by_expression {
+        // Bold the best method within each expression.
+        let mut start = 0;
+        while start < body.len() {
+            let e = body[start][0].clone();
+            let end = (start..body.len()).find(|&i| body[i][0] != e).unwrap_or(body.len());
+            mark_best(&mut body[start..end], &best);
+            start = end;
+        }
+    } else {
+        mark_best(&mut body, &best);
+    }
+    let mut notes = vec!["Means over the evaluation views, then over the (identity, expression) items; PSNR inf = identical renders.".to_string()];
+    if !lpips_status.starts_with("ok") {
+        notes.push(format!("LPIPS {lpips_status}."));
+    }
+    Table { title: title.into(), header, rows: body, notes }
+}
+
+fn amplitude_table(rows: &[EvalRow], config: &ReportConfig, composite_only: bool) -> Table {
+    let methods = methods_of(rows);
+    let mut header = vec!["Region".to_string(), "Expression".into(), "Target amp.".into()];
+    for m in &methods {
+        if composite_only {
+            header.push(m.clone());
+        } else {
+            header.extend([format!("{m} depth %"), format!("{m} rgb %"), format!("{m} %")]);
+        }
+    }
+    let mut body = Vec::new();
+    for (region, expressions) in &config.amplitude_rows {
+        let base = match region.as_str() {
+            "eye" => 0,
+            "mouth" => 4,
+            _ => continue,
+        };
+        for e in expressions {
+            let of = |m: &str, k: usize| -> Option<f64> { mean(rows.iter().filter(|x| x.expression == *e && x.method == m).map(|x| x.amplitudes[base + k])) };
+            let Some(first) = methods.first() else { continue };
+            let Some(target) = of(first, 0) else { continue };
+            let mut row = vec![Cell::Text(region.clone()), Cell::Text(e.clone()), number(Some(target), 4)];
+            for m in &methods {
+                let pct = |k: usize| -> Option<f64> {
+                    let (t, p) = (of(m, k)?, of(m, k + 1)?);
+                    (t > 0.0).then(|| 100.0 * p / t)
+                };
+                let (depth, rgb) = (pct(0), pct(2));
+                let composite = match (depth, rgb) {
+                    (Some(a), Some(b)) => Some((a + b) / 2.0),
+                    _ => None,
+                };
+                let cell = |v: Option<f64>| match v {
+                    Some(v) => Cell::Number { value: -(v - 100.0).abs(), text: format!("{v:.1}%"), best: false },
+                    None => Cell::Missing,
+                };
+                if composite_only {
+                    row.push(cell(composite));
+                } else {
+                    row.extend([cell(depth), cell(rgb), cell(composite)]);
+                }
+            }
+            body.push(row);
+        }
+    }
+    // Per row, the method closest to 100% is best (the cell's value is -|pct - 100|).
+    if composite_only {
+        for row in &mut body {
+            let values: Vec<f64> = row[3..].iter().filter_map(|c| if let Cell::Number { value, .. } = c { Some(*value) } else { None }).collect();
+            if values.len() >= 2 {
+                let best = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                for c in &mut row[3..] {
+                    if let Cell::Number { value, best: b, .. } = c {
+                        *b = *value == best;
+                    }
+                }
+            }
+        }
+    }
+    Table {
+        title: "Local amplitude".into(),
+        header,
+        rows: body,
+        notes: vec!["Target amp.: mean depth change (head size 1) between the reference expression and the target inside the region, over the active pixels; method columns: 100 x A_pred / A_target (closest to 100% in bold), composite of depth and RGB.".into()],
+    }
+}
+
+fn ground_truth_table(register: &[RecordBatch]) -> Option<Table> {
+    let mut acc: BTreeMap<String, [(f64, usize); 3]> = BTreeMap::new();
+    let mut rows: Vec<(String, String, String, [Option<f32>; 3])> = Vec::new();
+    for b in register {
+        let (Ok(ids), Ok(exprs), Ok(methods)) = (column::<StringArray>(b, "identity"), column::<StringArray>(b, "expression"), column::<StringArray>(b, "method")) else { continue };
+        let cols: Vec<&Float32Array> = ["gt_error", "gt_error_eye", "gt_error_mouth"].iter().filter_map(|c| column::<Float32Array>(b, c).ok()).collect();
+        if cols.len() < 3 {
+            return None;
+        }
+        for i in 0..b.num_rows() {
+            rows.push((ids.value(i).to_string(), exprs.value(i).to_string(), methods.value(i).to_string(), std::array::from_fn(|k| cols[k].is_valid(i).then(|| cols[k].value(i)))));
+        }
+    }
+    rows.sort_by(|a, b| (&a.0, &a.1, &a.2).cmp(&(&b.0, &b.1, &b.2)));
+    for (_, _, method, values) in &rows {
+        for (k, v) in values.iter().enumerate() {
+            if let Some(v) = v {
+                let e = &mut acc.entry(method.clone()).or_default()[k];
+                e.0 += f64::from(*v);
+                e.1 += 1;
+            }
+        }
+    }
+    acc.retain(|_, v| v[0].1 > 0);
+    if acc.is_empty() {
+        return None;
+    }
+    let mut body: Vec<Vec<Cell>> = acc.iter().map(|(m, v)| {
+        let mut row = vec![Cell::Text(m.clone())];
+        row.extend(v.iter().map(|(s, n)| number((*n > 0).then(|| s / *n as f64), 5)));
+        row
+    }).collect();
+    mark_best(&mut body, &[(1, false), (2, false), (3, false)]);
+    Some(Table {
+        title: "Ground-truth correspondence error".into(),
+        header: vec!["Method".into(), "Overall ↓".into(), "Eye ↓".into(), "Mouth ↓".into()],
+        rows: body,
+        notes: vec!["Mean per-vertex distance to the ground-truth registered blendshape (head size 1), every expression incl. the neutral.".into()],
+    })
+}
+
+/// A heat colour for an error in [0, 1] (black, red, yellow, white).
+fn heat(e: f32) -> [u8; 3] {
+    let t = (e * 4.0).clamp(0.0, 1.0) * 3.0;
+    let c = |x: f32| (x.clamp(0.0, 1.0) * 255.0).round() as u8;
+    [c(t), c(t - 1.0), c(t - 2.0)]
+}
+
+/// Per expression a row: target, then per method prediction and error heatmap.
+fn contact_sheet(rows: &[&EvalRow], methods: &[String]) -> Result<Vec<u8>, ReportError> {
+    let decode = |b: &[u8]| image::load_from_memory(b).map(|i| i.to_rgb8()).map_err(|e| ReportError::Image(e.to_string()));
+    let expressions: Vec<&str> = rows.iter().map(|r| r.expression.as_str()).collect::<BTreeSet<_>>().into_iter().collect();
+    let Some(size) = rows.iter().find_map(|r| r.thumbnails.as_ref()).map(|t| decode(&t.0)).transpose()?.map(|i| i.width()) else { return Ok(Vec::new()) };
+    let columns = 1 + 2 * methods.len() as u32;
+    let mut sheet = image::RgbImage::from_pixel(columns * size, expressions.len() as u32 * size, image::Rgb([255, 255, 255]));
+    for (y, e) in expressions.iter().enumerate() {
+        for (m, method) in methods.iter().enumerate() {
+            let Some(row) = rows.iter().find(|r| r.expression == *e && r.method == *method) else { continue };
+            let Some((t, p)) = &row.thumbnails else { continue };
+            let (t, p) = (decode(t)?, decode(p)?);
+            let oy = y as u32 * size;
+            if m == 0 {
+                image::imageops::replace(&mut sheet, &t, 0, i64::from(oy));
+            }
+            let ox = (1 + 2 * m as u32) * size;
+            image::imageops::replace(&mut sheet, &p, i64::from(ox), i64::from(oy));
+            for (x, yy, px) in p.enumerate_pixels() {
+                let q = t.get_pixel(x, yy);
+                let e = (0..3).map(|c| (f32::from(px[c]) - f32::from(q[c])).abs() / 255.0).sum::<f32>() / 3.0;
+                sheet.put_pixel(ox + size + x, oy + yy, image::Rgb(heat(e)));
+            }
+        }
+    }
+    let mut bytes = Vec::new();
+    image::DynamicImage::ImageRgb8(sheet).write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png).map_err(|e| ReportError::Image(e.to_string()))?;
+    Ok(bytes)
+}
+
+/// Every file of the report, sorted by path.
+pub fn build(evaluate: &[RecordBatch], register: &[RecordBatch], config: &ReportConfig) -> Result<Vec<(String, Vec<u8>)>, StageError> {
+    let (rows, protocol, lpips_status) = read_rows(evaluate)?;
+    let methods = methods_of(&rows);
+    let mut files: Vec<(String, Vec<u8>)> = Vec::new();
+    let mut tables: Vec<(&str, Table)> = Vec::new();
+    let keys: Vec<(Option<String>, String)> = methods.iter().map(|m| (None, m.clone())).collect();
+    tables.push(("table1", metric_table("Table 1: quantitative comparison", &rows, &keys, config, &lpips_status)));
+    let expressions: BTreeSet<&str> = rows.iter().map(|r| r.expression.as_str()).collect();
+    let keys: Vec<(Option<String>, String)> = expressions.iter().flat_map(|e| methods.iter().map(move |m| (Some(e.to_string()), m.clone()))).collect();
+    tables.push(("per_expression", metric_table("Per expression", &rows, &keys, config, &lpips_status)));
+    tables.push(("local_amplitude", amplitude_table(&rows, config, true)));
+    if let Some(t) = ground_truth_table(register) {
+        tables.push(("ground_truth", t));
+    }
+    for (name, t) in &tables {
+        files.push((format!("{name}.md"), t.markdown().into_bytes()));
+        files.push((format!("{name}.tex"), t.latex().into_bytes()));
+        let csv = if *name == "local_amplitude" { amplitude_table(&rows, config, false).csv() } else { t.csv() };
+        files.push((format!("{name}.csv"), csv.into_bytes()));
+    }
+    let identities: BTreeSet<&str> = rows.iter().map(|r| r.identity.as_str()).collect();
+    let mut sheets = Vec::new();
+    for id in &identities {
+        let of: Vec<&EvalRow> = rows.iter().filter(|r| r.identity == *id).collect();
+        let png = contact_sheet(&of, &methods)?;
+        if !png.is_empty() {
+            files.push((format!("sheets/{id}.png"), png));
+            sheets.push(*id);
+        }
+    }
+    let mut html = String::from("<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\"><title>rhpipe report</title>\n<style>body{font-family:sans-serif;margin:2em}table{border-collapse:collapse;margin-bottom:1em}td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}td:first-child,th:first-child{text-align:left}img{max-width:100%}</style></head><body>\n<h1>rhpipe report</h1>\n");
+    for (name, t) in &tables {
+        html.push_str(&t.html());
+        html.push_str(&format!("<p>Files: <a href=\"{name}.md\">Markdown</a> · <a href=\"{name}.csv\">CSV</a> · <a href=\"{name}.tex\">LaTeX</a></p>\n"));
+    }
+    html.push_str(&format!("<h2>Contact sheets</h2>\n<p>Per expression (rows): the target, then for each method ({}) its prediction and the per-pixel error.</p>\n", methods.join(", ")));
+    for id in &sheets {
+        html.push_str(&format!("<h3>{id}</h3>\n<a href=\"sheets/{id}.png\"><img src=\"sheets/{id}.png\" alt=\"contact sheet {id}\"></a>\n"));
+    }
+    html.push_str(&format!("<h2>Protocol</h2>\n<pre>{}</pre>\n</body></html>\n", protocol.replace('&', "&amp;").replace('<', "&lt;")));
+    files.push(("index.html".into(), html.into_bytes()));
+    files.sort();
+    Ok(files)
+}
+
+/// Writes the report's files under `out` (each atomically); returns the index path.
+pub fn publish(output: &[RecordBatch], out: &Path) -> Result<PathBuf, String> {
+    for b in output {
+        let paths = column::<StringArray>(b, "path").map_err(|e| e.to_string())?;
+        let bytes = column::<BinaryArray>(b, "bytes").map_err(|e| e.to_string())?;
+        for i in 0..b.num_rows() {
+            let path = out.join(paths.value(i));
+            if let Some(dir) = path.parent() {
+                std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+            }
+            if std::fs::read(&path).ok().as_deref() != Some(bytes.value(i)) {
+                rhpipe_engine::store::write_atomic(&path, bytes.value(i)).map_err(|e| e.to_string())?;
+            }
+        }
+    }
+    Ok(out.join("index.html"))
+}
+
+impl Stage for Report {
+    type Config = ReportConfig;
+    const NAME: &'static str = "report";
+    const CODE_VERSION: u32 = 1;
+    const UPSTREAM: &'static [&'static str] = &["evaluate", "register"];
+    const KIND: StageKind = StageKind::Global;
+
+    fn output_schema(&self) -> SchemaRef {
+        output_schema()
+    }
+
+    fn run_shard(&self, ctx: &ShardContext, config: &ReportConfig, _items: &[Item]) -> Result<ShardOutput, StageError> {
+        let files = build(ctx.upstream("evaluate"), ctx.upstream("register"), config)?;
+        let columns: Vec<ArrayRef> = vec![table::strings(files.iter().map(|(p, _)| Some(p.as_str()))), table::binaries(files.iter().map(|(_, b)| Some(b.as_slice())))];
+        Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections: Vec::new() })
+    }
+
+    /// Writes the files under `report.out` and shows where, with Table 1.
+    fn summary(&self, config: &ReportConfig, output: &[RecordBatch]) -> Option<String> {
+        let index = match publish(output, &config.out) {
+            Ok(index) => index,
+            Err(e) => return Some(format!("could not write the report under {}: {e}", config.out.display())),
+        };
+        let table1 = std::fs::read_to_string(config.out.join("table1.md")).unwrap_or_default();
+        Some(format!("{}\n{table1}", index.display()))
+    }
+}
