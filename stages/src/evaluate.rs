@@ -427,3 +427,67 @@ impl Stage for Evaluate {
         Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rhpipe_geometry::shapes;
+
+    fn front(size: u32) -> Camera {
+        Camera::orbit(0.0, 0.0, rhpipe_geometry::camera::CAMERA_RADIUS, rhpipe_geometry::camera::CAMERA_VFOV_DEG, size, size)
+    }
+
+    #[test]
+    fn a_mesh_against_itself_is_perfect() {
+        let device = Device::new("verbose=0").unwrap();
+        let mut mesh = shapes::icosphere([0.0; 3], 0.4, 3);
+        mesh.colors = Some(mesh.positions.iter().map(|p| [0.5 + p[0], 0.5, 0.5 - p[1]]).collect());
+        let cameras = ViewSet::Evaluation.cameras(96, 96);
+        let frames = render_all(&device, &mesh, &cameras).unwrap();
+        for f in &frames {
+            let m = view_metrics(f, f, &EvaluateConfig::default());
+            assert_eq!(m[0], Some(f64::INFINITY), "PSNR");
+            assert!((m[1].unwrap() - 1.0).abs() < 1e-12, "SSIM");
+            assert_eq!(m[2], None, "LPIPS is missing, not a number");
+            assert_eq!(m[3], Some(0.0), "Chamfer");
+            assert_eq!(m[4], Some(0.0), "depth error");
+            assert!((m[5].unwrap() - 1.0).abs() < 1e-6, "normal consistency");
+            assert_eq!(m[6], Some(1.0), "IoU");
+        }
+    }
+
+    #[test]
+    fn a_known_shift_gives_the_known_depth_error() {
+        let device = Device::new("verbose=0").unwrap();
+        // A plane facing the front camera, moved 0.03 towards it: every pixel hit in both
+        // is 0.03 nearer; the plane is larger than the view, so the silhouettes agree.
+        let (a, b) = (shapes::quad(-2.0, 2.0, -2.0, 2.0, 0.0), shapes::quad(-2.0, 2.0, -2.0, 2.0, 0.03));
+        let camera = [front(64)];
+        let (fa, fb) = (render_all(&device, &a, &camera).unwrap(), render_all(&device, &b, &camera).unwrap());
+        let m = view_metrics(&fb[0], &fa[0], &EvaluateConfig::default());
+        assert!((m[4].unwrap() - 0.03).abs() < 1e-5, "{:?}", m[4]);
+        assert_eq!(m[6], Some(1.0));
+        assert!((m[5].unwrap() - 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn imported_predictions_are_brought_onto_the_target_neutral() {
+        let device = Device::new("verbose=0").unwrap();
+        let target = shapes::icosphere([0.0; 3], 0.45, 3);
+        let (s, c) = 0.2f64.sin_cos();
+        let frame = Similarity { scale: 2.0, rotation: [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], translation: [0.3, -0.1, 0.2] };
+        let predicted = transformed(&target, &frame);
+        // Corresponded: Procrustes on the shared vertices recovers the inverse exactly.
+        let fit = neutral_alignment(&device, "imported", &predicted, true, &target).unwrap();
+        for (p, q) in predicted.positions.iter().zip(&target.positions) {
+            let back = fit.apply(*p);
+            assert!((0..3).all(|k| (back[k] - q[k]).abs() < 1e-4));
+        }
+        // Another topology: the ICP fit puts it on the target surface.
+        let other = shapes::icosphere([0.0; 3], 0.45, 4);
+        let moved = transformed(&other, &Similarity { scale: 1.5, ..Similarity::IDENTITY });
+        let fit = neutral_alignment(&device, "imported", &moved, false, &target).unwrap();
+        assert!((fit.scale - 1.0 / 1.5).abs() < 0.01, "{}", fit.scale);
+        assert_eq!(neutral_alignment(&device, "optim", &predicted, true, &target).unwrap(), Similarity::IDENTITY);
+    }
+}

@@ -1,0 +1,93 @@
+//! `evaluate` + `report` on the fixture: the README's run goes to the report and prints it,
+//! the files are bit-identical for 1 and 4 shards and on re-runs, every link of
+//! `index.html` resolves, and mixed protocols are refused.
+
+mod support;
+
+use rhpipe_engine::arrow::array::{ArrayRef, StringArray};
+use rhpipe_engine::arrow::record_batch::RecordBatch;
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::Arc;
+use support::*;
+
+fn args(work: &Path, cache: &str, out: &str, extra: &[&str]) -> Vec<String> {
+    let fixture = work.join("fx");
+    let mut a = vec![
+        "run".to_string(),
+        format!("cache={}", work.join(cache).display()),
+        format!("fixture.out={}", fixture.display()),
+        format!("ingest.root={}", fixture.join("release").display()),
+        format!("import.root={}", fixture.join("meshes").display()),
+        format!("filter.annotations=[{}]", fixture.join("annotations.csv").display()),
+        format!("register.ground_truth={}", fixture.join("ground_truth").display()),
+        format!("report.out={}", work.join(out).display()),
+        "register.anchors=1000".into(),
+        "register.queries=10000".into(),
+        "evaluate.image_size=128".into(),
+        "report.runtime=false".into(),
+    ];
+    a.extend(extra.iter().map(|s| s.to_string()));
+    a
+}
+
+fn files(dir: &Path) -> BTreeMap<String, Vec<u8>> {
+    walkdir::WalkDir::new(dir)
+        .into_iter()
+        .flatten()
+        .filter(|e| e.file_type().is_file())
+        .map(|e| (e.path().strip_prefix(dir).unwrap().display().to_string(), std::fs::read(e.path()).unwrap()))
+        .collect()
+}
+
+#[test]
+fn the_report_is_complete_reproducible_and_linked() {
+    let work = tempfile::tempdir().unwrap();
+    let run = |a: Vec<String>| rhpipe_ok(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    let out = run(args(work.path(), "cache1", "report1", &["shards=1"]));
+    let index = work.path().join("report1/index.html");
+    assert!(out.contains(&index.display().to_string()), "the run prints where index.html is:\n{out}");
+    assert!(out.contains("| Method | PSNR ↑ | SSIM ↑ | LPIPS ↓ | CD ↓ | D-Err. ↓ | N-Cons. ↑ | Sil. IoU ↑ |"), "and Table 1:\n{out}");
+    let first = files(&work.path().join("report1"));
+    for name in ["table1.md", "table1.csv", "table1.tex", "per_expression.md", "local_amplitude.md", "local_amplitude.csv", "ground_truth.md", "index.html"] {
+        assert!(first.contains_key(name), "{name} missing: {:?}", first.keys().collect::<Vec<_>>());
+    }
+    let table1 = String::from_utf8(first["table1.md"].clone()).unwrap();
+    assert!(table1.contains("LPIPS missing: no LPIPS weights configured"), "the missing LPIPS says why:\n{table1}");
+    assert!(table1.contains("| optim |") && table1.contains("| identity |"));
+    assert!(String::from_utf8_lossy(&first["table1.tex"]).contains("\\toprule") && String::from_utf8_lossy(&first["table1.tex"]).contains("\\textbf{"));
+
+    // Every link and image of index.html resolves (what a browser would fetch).
+    let html = String::from_utf8(first["index.html"].clone()).unwrap();
+    let mut links = 0;
+    for attr in ["href=\"", "src=\""] {
+        for part in html.split(attr).skip(1) {
+            let target = part.split('"').next().unwrap();
+            assert!(first.contains_key(target), "index.html links {target}, which is not in the report");
+            links += 1;
+        }
+    }
+    assert!(links > 10 && html.contains("<img src=\"sheets/"), "{links} links");
+
+    // A re-run changes no byte (and restores a deleted file from the cache).
+    std::fs::remove_file(work.path().join("report1/table1.md")).unwrap();
+    run(args(work.path(), "cache1", "report1", &["shards=1"]));
+    assert_eq!(files(&work.path().join("report1")), first);
+
+    // 4 shards from scratch: the same bytes.
+    run(args(work.path(), "cache4", "report4", &["shards=4"]));
+    assert_eq!(files(&work.path().join("report4")), first, "1 shard and 4 shards give the same report");
+
+    // Results under different protocols are refused, naming the field.
+    let evaluate = read_output(&work.path().join("cache1"), "evaluate", false);
+    let mut changed: Vec<RecordBatch> = evaluate.clone();
+    let b = &changed[0];
+    let index = b.schema().index_of("protocol").unwrap();
+    let protocols = b.column(index).as_any().downcast_ref::<StringArray>().unwrap();
+    let other: StringArray = (0..b.num_rows()).map(|i| Some(if i == 0 { protocols.value(i).replace("\"resolution\":128", "\"resolution\":512") } else { protocols.value(i).to_string() })).collect();
+    let mut columns: Vec<ArrayRef> = b.columns().to_vec();
+    columns[index] = Arc::new(other);
+    changed[0] = RecordBatch::try_new(b.schema(), columns).unwrap();
+    let error = rhpipe_stages::report::build(&changed, &[], &rhpipe_stages::report::ReportConfig::default()).err().expect("mixed protocols are refused").to_string();
+    assert!(error.contains("`resolution`") && error.contains("128") && error.contains("512"), "{error}");
+}
