@@ -523,6 +523,47 @@ pub fn build(evaluate: &[RecordBatch], register: &[RecordBatch], config: &Report
     Ok(files)
 }
 
+/// A sweep's variants side by side (the paper's ablation tables): Table 1 with a `Variant`
+/// column, the best value per column over every row in bold. `variants` are (label,
+/// that variant's `evaluate` output); they must share one protocol.
+pub fn ablation(variants: &[(String, Vec<RecordBatch>)], config: &ReportConfig) -> Result<Vec<(String, Vec<u8>)>, StageError> {
+    let mut header = Vec::new();
+    let mut body = Vec::new();
+    let mut first_protocol: Option<(String, String)> = None;
+    let mut notes = Vec::new();
+    for (label, evaluate) in variants {
+        let (rows, protocol, lpips_status) = read_rows(evaluate)?;
+        match &first_protocol {
+            None => first_protocol = Some((label.clone(), protocol.clone())),
+            Some((first, p)) if *p != protocol => {
+                let (a, b): (serde_json::Value, serde_json::Value) = (serde_json::from_str(p).unwrap_or_default(), serde_json::from_str(&protocol).unwrap_or_default());
+                let field = a.as_object().into_iter().flatten().find(|(k, v)| b.get(*k) != Some(*v)).map(|(k, _)| k.clone()).unwrap_or_default();
+                return Err(ReportError::MixedProtocols { field: field.clone(), a: format!("{} ({first})", a.get(&field).map(|v| v.to_string()).unwrap_or_default()), b: format!("{} ({label})", b.get(&field).map(|v| v.to_string()).unwrap_or_default()) }.into());
+            }
+            _ => {}
+        }
+        let keys: Vec<(Option<String>, String)> = methods_of(&rows).into_iter().map(|m| (None, m)).collect();
+        let table = metric_table("", &rows, &keys, config, &lpips_status);
+        header = std::iter::once("Variant".to_string()).chain(table.header).collect();
+        body.extend(table.rows.into_iter().map(|r| std::iter::once(Cell::Text(label.clone())).chain(r).collect::<Vec<_>>()));
+        notes = table.notes;
+    }
+    for row in &mut body {
+        for c in row.iter_mut() {
+            if let Cell::Number { best, .. } = c {
+                *best = false;
+            }
+        }
+    }
+    let mut best: Vec<(usize, bool)> = METRICS.iter().enumerate().map(|(k, m)| (2 + k, m.higher_is_better)).collect();
+    if config.runtime {
+        best.push((2 + METRICS.len(), false));
+    }
+    mark_best(&mut body, &best);
+    let table = Table { title: "Ablation: the sweep's variants".into(), header, rows: body, notes };
+    Ok(vec![("ablation.csv".into(), table.csv().into_bytes()), ("ablation.md".into(), table.markdown().into_bytes()), ("ablation.tex".into(), table.latex().into_bytes())])
+}
+
 /// Writes the report's files under `out` (each atomically); returns the index path.
 pub fn publish(output: &[RecordBatch], out: &Path) -> Result<PathBuf, String> {
     for b in output {

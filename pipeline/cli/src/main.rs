@@ -5,6 +5,7 @@
 mod args;
 mod bench;
 mod blendshapes;
+mod sweep;
 
 use anyhow::Context;
 use args::{Backend, CommandArgs, Control};
@@ -32,8 +33,11 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Run stages: `rhpipe run [manifest=PATH] [stage=NAME] [only=true] [shard=I/N] [force=true] [dry_run=true] [strict=true] [key=value ...]`
-    Run { args: Vec<String> },
+    /// Run stages: `rhpipe run [manifest=PATH] [stage=NAME] [only=true] [shard=I/N] [force=true] [dry_run=true] [strict=true] [key=value ...]`; `rhpipe run -m key=a,b ...` sweeps
+    Run {
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
     /// Stages, edges and freshness (fresh / partial / stale with the cause / missing)
     Dag { args: Vec<String> },
     /// Per stage: shards done, rows, rejections
@@ -76,6 +80,10 @@ fn main() -> ExitCode {
             }
         }
     };
+    if name == "run" && raw.iter().any(|a| a == "-m" || a == "--multirun") {
+        let rest: Vec<String> = raw.iter().filter(|a| *a != "-m" && *a != "--multirun").cloned().collect();
+        return sweep::sweep(&rest).unwrap_or_else(|e| fail(&e, EXIT_FAILURE));
+    }
     // `rhpipe fixture out=DIR identities=N ...`: bare keys are the `fixture:` section's.
     let aliased: Vec<String>;
     let raw = if name == "fixture" {
@@ -137,7 +145,7 @@ fn fail(error: &anyhow::Error, code: u8) -> ExitCode {
 }
 
 /// Defaults, then the manifest, then the overrides, then a validated engine.
-fn build_engine(parsed: &CommandArgs) -> Result<Engine, EngineError> {
+pub(crate) fn build_engine(parsed: &CommandArgs) -> Result<Engine, EngineError> {
     let registry = rhpipe_stages::registry();
     let mut tree = match &parsed.control.config {
         Some(resolved) => ConfigTree::from_file(resolved)?,
@@ -211,7 +219,7 @@ pub(crate) fn fixture(engine: &Engine, always: bool) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn run(engine: &Engine, control: &Control, command: &str, raw: &[String]) -> anyhow::Result<ExitCode> {
+pub(crate) fn run(engine: &Engine, control: &Control, command: &str, raw: &[String]) -> anyhow::Result<ExitCode> {
     fixture(engine, false)?;
     let cancel = engine.cancel_flag();
     let _ = ctrlc::set_handler(move || {
