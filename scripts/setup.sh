@@ -34,3 +34,17 @@ fi
 if [ ! -f .tools/node_modules/gltf-validator/package.json ]; then
   npm install --silent --no-audit --no-fund --prefix .tools gltf-validator@2.0.0-dev.3.10 >/dev/null
 fi
+
+# libtorch for LPIPS (`tch` 0.26 is built for PyTorch 2.13.0): the PyPI torch wheel, whose
+# CPU library needs only the CUDA runtime and CUPTI libraries it links (~540 MB, not the
+# 2.7 GB GPU stack), in .venv-torch; .cargo/config.toml points the build (LIBTORCH) and the
+# binaries' run-time search path there. GPU users install the full wheel instead.
+LIBTORCH_DIR=.venv-torch/lib/python3.11/site-packages/torch
+if [ ! -f "$LIBTORCH_DIR/lib/libtorch_cpu.so" ]; then
+  python3 -m venv .venv-torch
+  .venv-torch/bin/pip install -q --disable-pip-version-check --no-deps torch==2.13.0 nvidia-cuda-runtime==13.0.96 nvidia-cuda-cupti==13.0.85
+fi
+if [ ! -f "$LIBTORCH_DIR/lib/libtorch_cpu.so" ]; then
+  echo "setup: libtorch not found at $LIBTORCH_DIR (the wheel is for Python 3.11; .cargo/config.toml expects that path)" >&2
+  exit 1
+fi

@@ -91,6 +91,13 @@ fn the_report_is_complete_reproducible_and_linked() {
     let error = rhpipe_stages::report::build(&changed, &[], &rhpipe_stages::report::ReportConfig::default()).err().expect("mixed protocols are refused").to_string();
     assert!(error.contains("`resolution`") && error.contains("128") && error.contains("512"), "{error}");
 
+    // With LPIPS weights (the parity fixture), the column has numbers and the note is gone.
+    let weights = repo_root().join("tests/golden/lpips_alex_rand_seed0.safetensors");
+    let lpips_weights = format!("evaluate.lpips_weights={}", weights.display());
+    run(args(work.path(), "cache1", "lpips", &["shards=1", &lpips_weights]));
+    let table1 = std::fs::read_to_string(work.path().join("lpips/table1.md")).unwrap();
+    assert!(!table1.contains("LPIPS missing") && !table1.lines().any(|l| l.starts_with("| optim |") && l.contains("—")), "{table1}");
+
     // A sweep: two variants, side by side; variants under different protocols are refused.
     let mut sweep = args(work.path(), "cache1", "sweep", &["shards=1", "register.optim.fine_iterations=1,2"]);
     sweep.insert(1, "-m".into());

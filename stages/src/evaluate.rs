@@ -19,9 +19,11 @@
 //! on the shared vertices for corresponded imported predictions, a similarity ICP for
 //! others. The neutral itself is not scored (it is the input).
 //!
-//! LPIPS (AlexNet v0.1) needs the network weights (`evaluate.lpips_weights`); rhpipe does not
-//! ship them and this build has no LPIPS network: the column is null and `lpips_status`
-//! says why, never a number.
+//! LPIPS (AlexNet v0.1, `rhpipe_lpips` on libtorch) needs the network weights
+//! (`evaluate.lpips_weights`, a safetensors file from `scripts/export_lpips_weights.py`);
+//! rhpipe does not ship the ImageNet trunk. Without weights the column is null and
+//! `lpips_status` says why, never a number; `evaluate.device=cuda` runs it on the GPU when
+//! libtorch has CUDA (else the shard fails saying so).
 //!
 //! Output schema (per identity x expression x method: one row per view, then one `mean` row):
 //!
@@ -77,6 +79,10 @@ pub struct EvaluateConfig {
     pub amplitude_tau_rgb: f64,
     /// LPIPS AlexNet v0.1 weights (safetensors); none configured: LPIPS is missing.
     pub lpips_weights: Option<PathBuf>,
+    /// Feed LPIPS [0, 1] images unmapped: only to reproduce tables that skipped `2x - 1`.
+    pub lpips_legacy_01_input: bool,
+    /// Where LPIPS runs: `cpu` or `cuda`.
+    pub device: LpipsDevice,
     /// Side of the front-view thumbnails kept for the report's contact sheets.
     pub thumbnail_size: u32,
 }
@@ -92,15 +98,38 @@ impl Default for EvaluateConfig {
             amplitude_tau_depth: 0.002,
             amplitude_tau_rgb: 0.05,
             lpips_weights: None,
+            lpips_legacy_01_input: false,
+            device: LpipsDevice::Cpu,
             thumbnail_size: 160,
         }
     }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LpipsDevice {
+    Cpu,
+    Cuda,
 }
 
 #[derive(Debug, thiserror::Error)]
 pub enum EvaluateError {
     #[error("Embree: {0}")]
     Embree(#[from] rhpipe_render::EmbreeError),
+    #[error(transparent)]
+    Lpips(#[from] rhpipe_lpips::LpipsError),
+    #[error("evaluate.device=cuda, but this libtorch sees no CUDA device (install a CUDA torch wheel, or use device=cpu)")]
+    NoCuda,
+}
+
+/// The LPIPS model of a shard, or why there is none.
+fn load_lpips(config: &EvaluateConfig) -> Result<Option<rhpipe_lpips::Lpips>, EvaluateError> {
+    let Some(path) = &config.lpips_weights else { return Ok(None) };
+    let device = match config.device {
+        LpipsDevice::Cpu => rhpipe_lpips::Device::Cpu,
+        LpipsDevice::Cuda => rhpipe_lpips::cuda_device().ok_or(EvaluateError::NoCuda)?,
+    };
+    Ok(Some(rhpipe_lpips::Lpips::load(path, device)?))
 }
 
 pub struct Evaluate;
@@ -144,7 +173,11 @@ pub fn protocol(config: &EvaluateConfig, lpips_status: &str) -> String {
         "camera": {"radius": rhpipe_geometry::camera::CAMERA_RADIUS, "vfov_deg": rhpipe_geometry::camera::CAMERA_VFOV_DEG},
         "background": "white",
         "ssim": config.ssim_mode,
-        "lpips": if lpips_status == "ok" { "alex-v0.1, inputs 2x-1" } else { "missing" },
+        "lpips": match (lpips_status == "ok", config.lpips_legacy_01_input) {
+            (false, _) => "missing",
+            (true, false) => "alex-v0.1, inputs 2x-1",
+            (true, true) => "alex-v0.1, legacy [0,1] inputs",
+        },
         "chamfer": if config.chamfer_squared { "squared (PyTorch3D)" } else { "euclidean, mean per direction, summed (ActionMesh)" },
         "normals": if config.normals_signed { "signed cos, interpolated normals" } else { "abs cos, interpolated normals" },
         "alignment": "neutral-to-neutral similarity per identity and method",
@@ -155,8 +188,8 @@ pub fn protocol(config: &EvaluateConfig, lpips_status: &str) -> String {
 
 fn lpips_status(config: &EvaluateConfig) -> String {
     match &config.lpips_weights {
-        None => "missing: no LPIPS weights configured (evaluate.lpips_weights)".into(),
-        Some(path) => format!("missing: this build has no LPIPS network to run {} on", path.display()),
+        None => "missing: no LPIPS weights configured (evaluate.lpips_weights; scripts/export_lpips_weights.py writes them)".into(),
+        Some(_) => "ok".into(),
     }
 }
 
@@ -288,18 +321,19 @@ fn region_masks(frame: &Frame, seg: Option<&VoxelField>) -> [Vec<bool>; 2] {
     })
 }
 
-fn view_metrics(pred: &Frame, target: &Frame, config: &EvaluateConfig) -> [Option<f64>; 7] {
+fn view_metrics(pred: &Frame, target: &Frame, config: &EvaluateConfig, lpips: Option<&rhpipe_lpips::Lpips>) -> Result<[Option<f64>; 7], rhpipe_lpips::LpipsError> {
     let (w, h) = (target.width as usize, target.height as usize);
+    let lpips = lpips.map(|m| m.distance(&pred.rgb, &target.rgb, w, h, config.lpips_legacy_01_input)).transpose()?;
     let points = |f: &Frame| -> Vec<Vec3> { f.position.iter().zip(&f.hit).filter(|(_, h)| **h).map(|(p, _)| *p).collect() };
-    [
+    Ok([
         Some(rhpipe_metrics::psnr(&pred.rgb, &target.rgb)),
         Some(rhpipe_metrics::ssim(&pred.rgb, &target.rgb, w, h, config.ssim_mode)),
-        None,
+        lpips,
         rhpipe_metrics::chamfer(&points(pred), &points(target), config.chamfer_squared),
         rhpipe_metrics::depth_error(&pred.depth, &target.depth, &pred.hit, &target.hit),
         rhpipe_metrics::normal_consistency(&pred.normal, &target.normal, &pred.hit, &target.hit, config.normals_signed),
         Some(rhpipe_metrics::silhouette_iou(&pred.hit, &target.hit)),
-    ]
+    ])
 }
 
 /// Mean over views of each metric that every view has (PSNR: of the per-view dB values).
@@ -310,7 +344,7 @@ fn mean_metrics(rows: &[[Option<f64>; 7]]) -> [Option<f64>; 7] {
     })
 }
 
-fn identity_rows(device: &Device, config: &EvaluateConfig, neutral_name: &str, item: &Item, inputs: &Inputs) -> Result<Vec<Row>, Rejection> {
+fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &EvaluateConfig, neutral_name: &str, item: &Item, inputs: &Inputs) -> Result<Vec<Row>, Rejection> {
     let reject = |code: &str, message: String| Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity));
     let cameras = ViewSet::Evaluation.cameras(config.image_size, config.image_size);
     let thumb_camera = [Camera::orbit(0.0, 0.0, rhpipe_geometry::camera::CAMERA_RADIUS, rhpipe_geometry::camera::CAMERA_VFOV_DEG, config.thumbnail_size, config.thumbnail_size)];
@@ -338,7 +372,7 @@ fn identity_rows(device: &Device, config: &EvaluateConfig, neutral_name: &str, i
         for e in &expressions {
             let (Some(pred), Some((target, regions))) = (pred_frames.get(e.as_str()), target_frames.get(e.as_str())) else { continue };
             let seconds = predictions.get(*e).map_or(0.0, |p| p.2);
-            let per_view: Vec<[Option<f64>; 7]> = pred.iter().zip(target).map(|(p, t)| view_metrics(p, t, config)).collect();
+            let per_view: Vec<[Option<f64>; 7]> = pred.iter().zip(target).map(|(p, t)| view_metrics(p, t, config, lpips)).collect::<Result<_, _>>().map_err(|err| reject("lpips_failed", format!("expression {e}: {err}")))?;
             for (camera, metrics) in cameras.iter().zip(&per_view) {
                 rows.push(Row { expression: (*e).clone(), method: method.clone(), view: camera.name.clone(), metrics: *metrics, seconds, ..Row::default() });
             }
@@ -394,12 +428,13 @@ impl Stage for Evaluate {
 
     fn run_shard(&self, ctx: &ShardContext, config: &EvaluateConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
         let device = Device::new("verbose=0").map_err(EvaluateError::from)?;
+        let lpips = load_lpips(config)?;
         let inputs = gather(ctx.upstream("register"), ctx.upstream("align"), ctx.upstream("voxelize"))?;
         let empty = Inputs::default();
         let outcomes: Vec<Result<Vec<(String, Row)>, Rejection>> = items
             .iter()
             .map(|item| {
-                let out = identity_rows(&device, config, &ctx.run.vocabulary.neutral, item, inputs.get(&item.identity).unwrap_or(&empty));
+                let out = identity_rows(&device, lpips.as_ref(), config, &ctx.run.vocabulary.neutral, item, inputs.get(&item.identity).unwrap_or(&empty));
                 ctx.tick(1);
                 out.map(|rows| rows.into_iter().map(|r| (item.identity.clone(), r)).collect())
             })
@@ -445,7 +480,7 @@ mod tests {
         let cameras = ViewSet::Evaluation.cameras(96, 96);
         let frames = render_all(&device, &mesh, &cameras).unwrap();
         for f in &frames {
-            let m = view_metrics(f, f, &EvaluateConfig::default());
+            let m = view_metrics(f, f, &EvaluateConfig::default(), None).unwrap();
             assert_eq!(m[0], Some(f64::INFINITY), "PSNR");
             assert!((m[1].unwrap() - 1.0).abs() < 1e-12, "SSIM");
             assert_eq!(m[2], None, "LPIPS is missing, not a number");
@@ -457,6 +492,26 @@ mod tests {
     }
 
     #[test]
+    fn lpips_of_a_render_against_itself_is_zero_and_of_another_positive() {
+        let weights = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/golden/lpips_alex_rand_seed0.safetensors");
+        let config = EvaluateConfig { lpips_weights: Some(weights), ..EvaluateConfig::default() };
+        let model = load_lpips(&config).unwrap().expect("weights configured");
+        let device = Device::new("verbose=0").unwrap();
+        let mut a = shapes::icosphere([0.0; 3], 0.4, 3);
+        a.colors = Some(a.positions.iter().map(|p| [0.5 + p[0], 0.5, 0.5 - p[1]]).collect());
+        let mut b = a.clone();
+        b.positions.iter_mut().for_each(|p| p[0] += 0.05);
+        let camera = [front(64)];
+        let (fa, fb) = (render_all(&device, &a, &camera).unwrap(), render_all(&device, &b, &camera).unwrap());
+        assert_eq!(view_metrics(&fa[0], &fa[0], &config, Some(&model)).unwrap()[2], Some(0.0));
+        assert!(view_metrics(&fb[0], &fa[0], &config, Some(&model)).unwrap()[2].unwrap() > 0.0);
+        let cuda = EvaluateConfig { device: LpipsDevice::Cuda, ..config };
+        if rhpipe_lpips::cuda_device().is_none() {
+            assert!(load_lpips(&cuda).err().unwrap().to_string().contains("no CUDA device"));
+        }
+    }
+
+    #[test]
     fn a_known_shift_gives_the_known_depth_error() {
         let device = Device::new("verbose=0").unwrap();
         // A plane facing the front camera, moved 0.03 towards it: every pixel hit in both
@@ -464,7 +519,7 @@ mod tests {
         let (a, b) = (shapes::quad(-2.0, 2.0, -2.0, 2.0, 0.0), shapes::quad(-2.0, 2.0, -2.0, 2.0, 0.03));
         let camera = [front(64)];
         let (fa, fb) = (render_all(&device, &a, &camera).unwrap(), render_all(&device, &b, &camera).unwrap());
-        let m = view_metrics(&fb[0], &fa[0], &EvaluateConfig::default());
+        let m = view_metrics(&fb[0], &fa[0], &EvaluateConfig::default(), None).unwrap();
         assert!((m[4].unwrap() - 0.03).abs() < 1e-5, "{:?}", m[4]);
         assert_eq!(m[6], Some(1.0));
         assert!((m[5].unwrap() - 1.0).abs() < 1e-6);

@@ -1,0 +1,112 @@
+//! LPIPS (Zhang et al. 2018), `lpips` 0.1.4 with `net='alex'`, `version='0.1'`, as
+//! `../shared/PROTOCOL.md` defines it:
+//!
+//! 1. inputs in [0, 1] mapped to `2x - 1` (`legacy_01_input` skips this, only to reproduce
+//!    tables that made that mistake);
+//! 2. ScalingLayer: `(x - shift) / scale`, shift (-0.030, -0.088, -0.188), scale (0.458,
+//!    0.448, 0.450);
+//! 3. torchvision AlexNet `features`, taps after relu1..relu5 (slices [0:2], [2:5], [5:8],
+//!    [8:10], [10:12]: 64/192/384/256/256 channels);
+//! 4. each tap divided by `sqrt(sum_c x^2) + 1e-10`, squared difference, the 1x1 conv
+//!    `lin{k}` (no bias), spatial mean; the sum over the five taps.
+//!
+//! Weights: one safetensors file with `conv{1..5}.weight`, `conv{1..5}.bias` (the AlexNet
+//! trunk) and `lin{0..4}.weight` (the linear heads), written by
+//! `scripts/export_lpips_weights.py` from torchvision's ImageNet AlexNet and the `lpips`
+//! wheel's `alex.pth` (standard LPIPS), or from `lpips.LPIPS(pnet_rand=True)` with a seed
+//! (the parity fixture of the golden test: not standard LPIPS).
+
+use rhpipe_geometry::Vec3;
+use std::path::Path;
+pub use tch::Device;
+use tch::{Kind, Tensor};
+
+/// The first CUDA device, when this libtorch has CUDA and sees one.
+pub fn cuda_device() -> Option<Device> {
+    tch::Cuda::is_available().then_some(Device::Cuda(0))
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum LpipsError {
+    #[error("{path}: cannot read LPIPS weights: {message}")]
+    Read { path: String, message: String },
+    #[error("{path}: LPIPS weights lack `{name}` (expected conv1..5.weight/bias and lin0..4.weight)")]
+    Missing { path: String, name: String },
+    #[error("{path}: `{name}` has shape {found:?}, expected {expected:?}")]
+    Shape { path: String, name: String, found: Vec<i64>, expected: Vec<i64> },
+    #[error("LPIPS forward pass failed: {0}")]
+    Torch(#[from] tch::TchError),
+}
+
+/// (out, in, kernel, stride, padding) of the AlexNet convolutions.
+const CONVS: [(i64, i64, i64, i64, i64); 5] = [(64, 3, 11, 4, 2), (192, 64, 5, 1, 2), (384, 192, 3, 1, 1), (256, 384, 3, 1, 1), (256, 256, 3, 1, 1)];
+const SHIFT: [f32; 3] = [-0.030, -0.088, -0.188];
+const SCALE: [f32; 3] = [0.458, 0.448, 0.450];
+
+pub struct Lpips {
+    convs: Vec<(Tensor, Tensor)>,
+    lins: Vec<Tensor>,
+    device: Device,
+}
+
+impl Lpips {
+    /// Loads the weights onto `device` (`Device::Cpu`, or `Device::Cuda(0)` where libtorch
+    /// has CUDA).
+    pub fn load(path: &Path, device: Device) -> Result<Lpips, LpipsError> {
+        let shown = path.display().to_string();
+        let tensors = Tensor::read_safetensors(path).map_err(|e| LpipsError::Read { path: shown.clone(), message: e.to_string() })?;
+        let take = |name: &str, expected: Vec<i64>| -> Result<Tensor, LpipsError> {
+            let t = tensors.iter().find(|(n, _)| n == name).map(|(_, t)| t).ok_or_else(|| LpipsError::Missing { path: shown.clone(), name: name.into() })?;
+            if t.size() != expected {
+                return Err(LpipsError::Shape { path: shown.clone(), name: name.into(), found: t.size(), expected });
+            }
+            Ok(t.to_kind(Kind::Float).to_device(device))
+        };
+        let mut convs = Vec::new();
+        for (k, (out, inp, kernel, _, _)) in CONVS.iter().enumerate() {
+            convs.push((take(&format!("conv{}.weight", k + 1), vec![*out, *inp, *kernel, *kernel])?, take(&format!("conv{}.bias", k + 1), vec![*out])?));
+        }
+        let lins = CONVS.iter().enumerate().map(|(k, (out, ..))| take(&format!("lin{k}.weight"), vec![1, *out, 1, 1])).collect::<Result<_, _>>()?;
+        Ok(Lpips { convs, lins, device })
+    }
+
+    fn image(&self, rgb: &[Vec3], width: usize, height: usize, legacy_01_input: bool) -> Tensor {
+        // HWC -> CHW, then 2x - 1 and the scaling layer.
+        let mut chw = vec![0.0f32; 3 * width * height];
+        for (i, p) in rgb.iter().enumerate() {
+            for c in 0..3 {
+                let x = if legacy_01_input { p[c] } else { 2.0 * p[c] - 1.0 };
+                chw[c * width * height + i] = (x - SHIFT[c]) / SCALE[c];
+            }
+        }
+        Tensor::from_slice(&chw).reshape([1, 3, height as i64, width as i64]).to_device(self.device)
+    }
+
+    fn taps(&self, x: &Tensor) -> Vec<Tensor> {
+        let mut taps = Vec::with_capacity(5);
+        let mut h = x.shallow_clone();
+        for (k, ((w, b), (_, _, _, stride, padding))) in self.convs.iter().zip(CONVS).enumerate() {
+            if k == 1 || k == 2 {
+                h = h.max_pool2d([3, 3], [2, 2], [0, 0], [1, 1], false);
+            }
+            h = h.conv2d(w, Some(b), [stride, stride], [padding, padding], [1, 1], 1).relu();
+            taps.push(h.shallow_clone());
+        }
+        taps
+    }
+
+    /// The LPIPS distance of two RGB images (values in [0, 1], row-major HWC).
+    pub fn distance(&self, a: &[Vec3], b: &[Vec3], width: usize, height: usize, legacy_01_input: bool) -> Result<f64, LpipsError> {
+        tch::no_grad(|| {
+            let (ta, tb) = (self.taps(&self.image(a, width, height, legacy_01_input)), self.taps(&self.image(b, width, height, legacy_01_input)));
+            let mut total = Tensor::zeros([1], (Kind::Float, self.device));
+            for ((fa, fb), lin) in ta.iter().zip(&tb).zip(&self.lins) {
+                let unit = |f: &Tensor| f / (f.square().sum_dim_intlist([1i64].as_slice(), true, Kind::Float).sqrt() + 1e-10);
+                let d = (unit(fa) - unit(fb)).square();
+                let scored = d.conv2d(lin, None::<Tensor>, [1, 1], [0, 0], [1, 1], 1);
+                total += scored.mean_dim([2i64, 3].as_slice(), true, Kind::Float).reshape([1]);
+            }
+            Ok(f64::try_from(total.to_device(Device::Cpu).reshape([] as [i64; 0]))?)
+        })
+    }
+}

@@ -1,0 +1,48 @@
+//! LPIPS against `lpips` 0.1.4 itself (`tests/golden/make_lpips_golden.py`): the parity
+//! weights (random AlexNet trunk, seed 0, the wheel's linear heads) on the golden images.
+
+use rhpipe_geometry::Vec3;
+use rhpipe_lpips::Lpips;
+use std::path::PathBuf;
+
+fn golden() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/golden")
+}
+
+fn image(name: &str) -> Vec<Vec3> {
+    let bytes = std::fs::read(golden().join("inputs").join(format!("{name}.bin"))).unwrap();
+    bytes.chunks_exact(12).map(|c| std::array::from_fn(|k| f32::from_le_bytes([c[4 * k], c[4 * k + 1], c[4 * k + 2], c[4 * k + 3]]))).collect()
+}
+
+#[test]
+fn lpips_matches_the_reference_package() {
+    let expected: serde_json::Value = serde_json::from_slice(&std::fs::read(golden().join("lpips.json")).unwrap()).unwrap();
+    let model = Lpips::load(&golden().join("lpips_alex_rand_seed0.safetensors"), tch::Device::Cpu).unwrap();
+    let (pred, target) = (image("pred_rgb"), image("target_rgb"));
+    let (w, h) = (64, 48);
+    let d = model.distance(&pred, &target, w, h, false).unwrap();
+    assert!((d - expected["lpips"].as_f64().unwrap()).abs() < 1e-4, "{d} vs {}", expected["lpips"]);
+    let legacy = model.distance(&pred, &target, w, h, true).unwrap();
+    assert!((legacy - expected["lpips_legacy_01_input"].as_f64().unwrap()).abs() < 1e-4, "{legacy}");
+    assert_eq!(model.distance(&target, &target, w, h, false).unwrap(), 0.0);
+}
+
+#[test]
+fn bad_weight_files_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("broken.safetensors");
+    std::fs::write(&path, b"not a safetensors file").unwrap();
+    let error = Lpips::load(&path, tch::Device::Cpu).err().unwrap().to_string();
+    assert!(error.contains("broken.safetensors"), "{error}");
+}
+
+/// The reference script reproduces the committed weights and values. It needs the full torch
+/// install (tests/golden/requirements-lpips.txt, ~2.7 GB), which CI does not carry, so it is
+/// opt-in: `RHPIPE_TORCH_PYTHON=/path/to/python cargo test -p rhpipe-lpips -- --ignored`.
+#[test]
+#[ignore = "needs the full torch install: set RHPIPE_TORCH_PYTHON and run with --ignored"]
+fn the_reference_script_reproduces_the_committed_values() {
+    let python = std::env::var("RHPIPE_TORCH_PYTHON").expect("RHPIPE_TORCH_PYTHON: a Python with tests/golden/requirements-lpips.txt");
+    let out = std::process::Command::new(python).arg(golden().join("make_lpips_golden.py")).arg("--check").output().unwrap();
+    assert!(out.status.success(), "{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+}
