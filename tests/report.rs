@@ -69,6 +69,28 @@ fn the_report_is_complete_reproducible_and_linked() {
     }
     assert!(links > 10 && html.contains("<img src=\"sheets/"), "{links} links");
 
+    // Headless Chromium loads index.html with every image; a missing sheet shows as broken.
+    let browse = |dir: &Path| -> String {
+        std::fs::copy(repo_root().join("tests/data/check_report.html"), dir.join("check.html")).unwrap();
+        let out = std::process::Command::new("chromium")
+            .args(["--headless", "--no-sandbox", "--disable-gpu", "--allow-file-access-from-files", "--virtual-time-budget=10000", "--dump-dom"])
+            .arg(format!("file://{}", dir.join("check.html").display()))
+            .output()
+            .expect("headless chromium (scripts/setup.sh installs Debian's chromium)");
+        let dom = String::from_utf8_lossy(&out.stdout).into_owned();
+        dom.split("<pre id=\"result\">").nth(1).and_then(|r| r.split('<').next()).unwrap_or_default().to_string()
+    };
+    let copy = work.path().join("browse");
+    for (name, bytes) in &first {
+        std::fs::create_dir_all(copy.join(name).parent().unwrap()).unwrap();
+        std::fs::write(copy.join(name), bytes).unwrap();
+    }
+    let loaded = browse(&copy);
+    assert!(loaded.starts_with(&format!("images={} broken=0", first.keys().filter(|k| k.starts_with("sheets/")).count())) && loaded.contains("tables=4"), "{loaded}");
+    let sheet = first.keys().find(|k| k.starts_with("sheets/")).unwrap().clone();
+    std::fs::remove_file(copy.join(&sheet)).unwrap();
+    assert!(browse(&copy).contains(&format!("broken=1 {sheet}")), "the check sees a broken image");
+
     // A re-run changes no byte (and restores a deleted file from the cache).
     std::fs::remove_file(work.path().join("report1/table1.md")).unwrap();
     run(args(work.path(), "cache1", "report1", &["shards=1"]));
