@@ -123,7 +123,7 @@ pub enum EvaluateError {
 }
 
 /// The LPIPS model of a shard, or why there is none.
-fn load_lpips(config: &EvaluateConfig) -> Result<Option<rhpipe_lpips::Lpips>, EvaluateError> {
+pub fn load_lpips(config: &EvaluateConfig) -> Result<Option<rhpipe_lpips::Lpips>, EvaluateError> {
     let Some(path) = &config.lpips_weights else { return Ok(None) };
     let device = match config.device {
         LpipsDevice::Cpu => rhpipe_lpips::Device::Cpu,
@@ -144,7 +144,7 @@ pub const AMPLITUDE_COLUMNS: [&str; 8] = [
     "mouth_target_rgb",
     "mouth_pred_rgb",
 ];
-const METRIC_COLUMNS: [&str; 7] = ["psnr", "ssim", "lpips", "chamfer", "depth_error", "normal_consistency", "silhouette_iou"];
+pub const METRIC_COLUMNS: [&str; 7] = ["psnr", "ssim", "lpips", "chamfer", "depth_error", "normal_consistency", "silhouette_iou"];
 
 pub fn output_schema() -> SchemaRef {
     let mut fields = vec![
@@ -298,13 +298,14 @@ fn maps(f: &Frame) -> Maps<'_> {
     Maps { hit: &f.hit, depth: &f.depth, rgb: &f.rgb }
 }
 
-fn png(frame: &Frame) -> Vec<u8> {
+fn png(frame: &Frame) -> Option<Vec<u8>> {
     let mut bytes = Vec::new();
-    let _ = image::write_buffer_with_format(&mut std::io::Cursor::new(&mut bytes), &frame.rgb8(), frame.width, frame.height, image::ColorType::Rgb8, image::ImageFormat::Png);
-    bytes
+    image::write_buffer_with_format(&mut std::io::Cursor::new(&mut bytes), &frame.rgb8(), frame.width, frame.height, image::ColorType::Rgb8, image::ImageFormat::Png).ok()?;
+    Some(bytes)
 }
 
-fn render_all(device: &Device, mesh: &Mesh, cameras: &[Camera]) -> Result<Vec<Frame>, String> {
+/// Renders `mesh` from every camera.
+pub fn render_all(device: &Device, mesh: &Mesh, cameras: &[Camera]) -> Result<Vec<Frame>, String> {
     let scene = device.scene(mesh).map_err(|e| e.to_string())?;
     Ok(cameras.iter().map(|c| rhpipe_render::render(&scene, mesh, c)).collect())
 }
@@ -321,7 +322,8 @@ fn region_masks(frame: &Frame, seg: Option<&VoxelField>) -> [Vec<bool>; 2] {
     })
 }
 
-fn view_metrics(pred: &Frame, target: &Frame, config: &EvaluateConfig, lpips: Option<&rhpipe_lpips::Lpips>) -> Result<[Option<f64>; 7], rhpipe_lpips::LpipsError> {
+/// The seven metrics of one view, in `METRIC_COLUMNS` order.
+pub fn view_metrics(pred: &Frame, target: &Frame, config: &EvaluateConfig, lpips: Option<&rhpipe_lpips::Lpips>) -> Result<[Option<f64>; 7], rhpipe_lpips::LpipsError> {
     let (w, h) = (target.width as usize, target.height as usize);
     let lpips = lpips.map(|m| m.distance(&pred.rgb, &target.rgb, w, h, config.lpips_legacy_01_input)).transpose()?;
     let points = |f: &Frame| -> Vec<Vec3> { f.position.iter().zip(&f.hit).filter(|(_, h)| **h).map(|(p, _)| *p).collect() };
@@ -403,12 +405,30 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
                 let pred_mesh = transformed(&predictions[*e].0, &alignment);
                 let t = render_all(device, target_mesh, &thumb_camera).map_err(|m| reject("render_error", m))?;
                 let p = render_all(device, &pred_mesh, &thumb_camera).map_err(|m| reject("render_error", m))?;
-                Some((png(&t[0]), png(&p[0])))
+                png(&t[0]).zip(png(&p[0]))
             };
             rows.push(Row { expression: (*e).clone(), method: method.clone(), view: "mean".into(), metrics: mean_metrics(&per_view), amplitudes, seconds, thumbnails });
         }
     }
     Ok(rows)
+}
+
+/// The benchmark: `evaluate`'s whole work for one identity and one method (renders,
+/// metrics, amplitudes, thumbnails); returns the (target, prediction) meshes of its
+/// expressions too, so that a reference can be timed on the same renders.
+pub fn bench_identity(register: &[RecordBatch], align: &[RecordBatch], voxelize: &[RecordBatch], config: &EvaluateConfig, neutral: &str, method: &str) -> Result<(String, usize, f64, Vec<(Mesh, Mesh)>), String> {
+    let device = Device::new("verbose=0").map_err(|e| e.to_string())?;
+    let lpips = load_lpips(config).map_err(|e| e.to_string())?;
+    let mut all = gather(register, align, voxelize).map_err(|e| e.to_string())?;
+    let (identity, mut inputs) = all.pop_first().ok_or("no identity to evaluate")?;
+    inputs.predictions.retain(|m, _| m == method);
+    let predictions = inputs.predictions.get(method).ok_or_else(|| format!("no `{method}` predictions"))?;
+    let expressions: Vec<String> = predictions.keys().cloned().collect();
+    let pairs: Vec<(Mesh, Mesh)> = expressions.iter().filter(|e| *e != neutral).filter_map(|e| Some((inputs.targets.get(e)?.clone(), predictions.get(e)?.0.clone()))).collect();
+    let item = Item { identity: identity.clone(), expressions };
+    let started = std::time::Instant::now();
+    identity_rows(&device, lpips.as_ref(), config, neutral, &item, &inputs).map_err(|r| r.message)?;
+    Ok((identity, pairs.len(), started.elapsed().as_secs_f64(), pairs))
 }
 
 impl Stage for Evaluate {

@@ -132,6 +132,7 @@ pub fn output_schema() -> SchemaRef {
     ]))
 }
 
+#[derive(Default)]
 struct Row {
     expression: String,
     method: String,
@@ -325,7 +326,7 @@ fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_re
             "identity" => {
                 for e in &item.expressions {
                     let t = Instant::now();
-                    rows.push(Row { expression: e.clone(), method: method.clone(), corresponded: true, mesh: Some(neutral.clone()), anchors: None, transforms: None, seconds: t.elapsed().as_secs_f64(), identity_seconds: 0.0, gt: gt(e, &neutral.positions), problem: None });
+                    rows.push(Row { expression: e.clone(), method: method.clone(), corresponded: true, mesh: Some(neutral.clone()), seconds: t.elapsed().as_secs_f64(), gt: gt(e, &neutral.positions), ..Row::default() });
                 }
             }
             "optim" => {
@@ -350,7 +351,7 @@ fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_re
                     let positions = deform(&neutral.positions, &rig.vertex_skinning, &rig.anchors, &transforms);
                     let flat: Vec<f32> = transforms.iter().flat_map(|t| t.to_row()).collect();
                     let error = gt(e, &positions);
-                    rows.push(Row { expression: e.clone(), method: method.clone(), corresponded: true, mesh: Some(moved(neutral, positions)), anchors: Some(anchors_flat.clone()), transforms: Some(flat), seconds: t.elapsed().as_secs_f64(), identity_seconds: 0.0, gt: error, problem: None });
+                    rows.push(Row { expression: e.clone(), method: method.clone(), corresponded: true, mesh: Some(moved(neutral, positions)), anchors: Some(anchors_flat.clone()), transforms: Some(flat), seconds: t.elapsed().as_secs_f64(), gt: error, ..Row::default() });
                 }
             }
             name => {
@@ -361,14 +362,14 @@ fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_re
                         Ok(mesh) => {
                             let corresponded = same_topology(&mesh, neutral);
                             let error = if corresponded { gt(e, &mesh.positions) } else { None };
-                            Row { expression: e.clone(), method: method.clone(), corresponded, mesh: Some(mesh), anchors: None, transforms: None, seconds: 0.0, identity_seconds: 0.0, gt: error, problem: None }
+                            Row { corresponded, mesh: Some(mesh), gt: error, ..Row::default() }
                         }
                         Err(problem) => {
                             tracing::warn!("{problem}");
-                            Row { expression: e.clone(), method: method.clone(), corresponded: false, mesh: None, anchors: None, transforms: None, seconds: 0.0, identity_seconds: 0.0, gt: None, problem: Some(problem) }
+                            Row { problem: Some(problem), ..Row::default() }
                         }
                     };
-                    rows.push(Row { seconds: t.elapsed().as_secs_f64(), ..row });
+                    rows.push(Row { expression: e.clone(), method: method.clone(), seconds: t.elapsed().as_secs_f64(), ..row });
                 }
             }
         }
@@ -388,7 +389,7 @@ fn gather_inputs(align: &[RecordBatch], voxelize: &[RecordBatch], neutral: &str)
         let meshes = column::<BinaryArray>(b, "mesh")?;
         let transforms = column::<ListArray>(b, "transform")?;
         for i in 0..b.num_rows() {
-            let inputs = by_identity.entry(ids.value(i).to_string()).or_insert_with(|| Inputs::default());
+            let inputs = by_identity.entry(ids.value(i).to_string()).or_default();
             if meshes.is_valid(i) {
                 if let Ok(mesh) = encode::decode(meshes.value(i)) {
                     inputs.meshes.insert(exprs.value(i).to_string(), mesh);

@@ -35,6 +35,9 @@ pub struct Control {
     pub out: Option<PathBuf>,
     pub identity: Option<String>,
     pub weights: Option<String>,
+    /// `bench evaluate`: LPIPS weights to time with, and the Python of the reference.
+    pub lpips: Option<PathBuf>,
+    pub python: Option<PathBuf>,
 }
 
 impl Control {
@@ -85,6 +88,8 @@ impl CommandArgs {
                 "out" => control.out = Some(PathBuf::from(value)),
                 "identity" => control.identity = Some(value.to_string()),
                 "weights" => control.weights = Some(value.to_string()),
+                "lpips" => control.lpips = Some(PathBuf::from(value)),
+                "python" => control.python = Some(PathBuf::from(value)),
                 _ => overrides.push(parse_override(arg)?),
             }
         }

@@ -5,6 +5,7 @@
 mod args;
 mod bench;
 mod blendshapes;
+mod evaluate_bench;
 mod sweep;
 
 use anyhow::Context;
@@ -48,7 +49,7 @@ enum Command {
     Clean { args: Vec<String> },
     /// Cancel the jobs of the newest Slurm run
     Cancel { args: Vec<String> },
-    /// Benchmarks that print a table: `rhpipe bench ingest|render|import|voxelize|register [...]`
+    /// Benchmarks that print a table: `rhpipe bench ingest|render|import|voxelize|register|evaluate [...]`
     Bench { what: String, args: Vec<String> },
     /// One GLB per identity with every expression as a morph target: `rhpipe export stage=register method=NAME out=DIR`
     Export { args: Vec<String> },
@@ -71,8 +72,9 @@ fn main() -> ExitCode {
         Command::Fixture { args } => ("fixture", args),
         Command::Export { args } => ("export", args),
         Command::Blend { args } => ("blend", args),
-        // The registration benchmark runs the fixture DAG first: it takes the run's keys.
-        Command::Bench { what, args } if what == "register" => ("bench", args),
+        // The registration and evaluation benchmarks run the fixture DAG first: they take
+        // the run's keys.
+        Command::Bench { what, args } if what == "register" || what == "evaluate" => ("bench", args),
         Command::Bench { what, args } => {
             return match bench::run(what, args) {
                 Ok(()) => ExitCode::SUCCESS,
@@ -121,6 +123,7 @@ fn main() -> ExitCode {
         Command::Clean { .. } => clean(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
         Command::Export { .. } => blendshapes::export(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
         Command::Blend { .. } => blendshapes::blend(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
+        Command::Bench { what, .. } if what == "evaluate" => evaluate_bench::bench_evaluate(&engine, parsed.control.lpips.clone(), parsed.control.python.clone()).map(|_| ExitCode::SUCCESS),
         Command::Bench { .. } => blendshapes::bench_register(&engine).map(|_| ExitCode::SUCCESS),
     };
     result.unwrap_or_else(|e| {

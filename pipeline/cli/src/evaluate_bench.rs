@@ -1,0 +1,71 @@
+//! `rhpipe bench evaluate [lpips=PATH] [python=PATH] [key=value ...]`: `evaluate`'s time for
+//! one identity (9 targets x 8 views x `evaluate.image_size`, `optim`), with and without
+//! LPIPS, beside the same metrics computed on the same renders by scikit-image + `lpips` +
+//! scipy + numpy (`bench/evaluate_reference.py`) in one Python run.
+
+use anyhow::Context;
+use rhpipe_engine::Engine;
+use rhpipe_geometry::ViewSet;
+use rhpipe_stages::evaluate::{bench_identity, render_all, EvaluateConfig};
+use std::io::Write;
+use std::time::Instant;
+
+fn write_f32(path: &std::path::Path, values: impl Iterator<Item = f32>) -> anyhow::Result<()> {
+    let mut f = std::io::BufWriter::new(std::fs::File::create(path).with_context(|| path.display().to_string())?);
+    for v in values {
+        f.write_all(&v.to_le_bytes())?;
+    }
+    Ok(())
+}
+
+pub fn bench_evaluate(engine: &Engine, lpips: Option<std::path::PathBuf>, python: Option<std::path::PathBuf>) -> anyhow::Result<()> {
+    crate::fixture(engine, false)?;
+    engine.run(&rhpipe_engine::RunOptions { target: Some("register".into()), ..Default::default() })?;
+    let config: EvaluateConfig = engine.tree().section("evaluate")?;
+    let (register, align, voxelize) = (engine.read_output("register")?, engine.read_output("align")?, engine.read_output("voxelize")?);
+    let neutral = &engine.config().vocabulary.neutral;
+    let without = bench_identity(&register, &align, &voxelize, &EvaluateConfig { lpips_weights: None, ..config.clone() }, neutral, "optim").map_err(anyhow::Error::msg)?;
+    let size = config.image_size;
+    println!("evaluate benchmark: identity {}, {} targets x 8 views x {size}^2, method optim, {} threads", without.0, without.1, rayon::current_num_threads());
+    println!("{:<64} {:>9}", "what", "seconds");
+    println!("{:<64} {:>9.2}", "rhpipe evaluate (renders + all metrics + amplitude), no LPIPS", without.2);
+    if let Some(weights) = &lpips {
+        let with = bench_identity(&register, &align, &voxelize, &EvaluateConfig { lpips_weights: Some(weights.clone()), ..config.clone() }, neutral, "optim").map_err(anyhow::Error::msg)?;
+        println!("{:<64} {:>9.2}", "rhpipe evaluate, with LPIPS (tch, CPU)", with.2);
+    }
+    // The renders, once more, for the metrics-only comparison.
+    let device = rhpipe_render::Device::new("verbose=0")?;
+    let cameras = ViewSet::Evaluation.cameras(size, size);
+    let mut frames = Vec::new();
+    for (target, pred) in &without.3 {
+        let (t, p) = (render_all(&device, target, &cameras).map_err(anyhow::Error::msg)?, render_all(&device, pred, &cameras).map_err(anyhow::Error::msg)?);
+        frames.extend(t.into_iter().zip(p));
+    }
+    let metrics_config = EvaluateConfig { lpips_weights: lpips.clone(), ..config.clone() };
+    let model = rhpipe_stages::evaluate::load_lpips(&metrics_config)?;
+    let started = Instant::now();
+    for (t, p) in &frames {
+        rhpipe_stages::evaluate::view_metrics(p, t, &metrics_config, model.as_ref())?;
+    }
+    let label = if model.is_some() { "rhpipe metrics only (PSNR, SSIM, LPIPS, CD, D-Err, N-Cons, IoU)" } else { "rhpipe metrics only (PSNR, SSIM, CD, D-Err, N-Cons, IoU)" };
+    println!("{label:<64} {:>9.2}", started.elapsed().as_secs_f64());
+    let Some(python) = python else { return Ok(()) };
+    let work = tempfile::tempdir()?;
+    for (i, (t, p)) in frames.iter().enumerate() {
+        for (side, f) in [("target", t), ("pred", p)] {
+            write_f32(&work.path().join(format!("{i:03}_{side}_rgb.bin")), f.rgb.iter().flatten().copied())?;
+            write_f32(&work.path().join(format!("{i:03}_{side}_depth.bin")), f.depth.iter().copied())?;
+            write_f32(&work.path().join(format!("{i:03}_{side}_normal.bin")), f.normal.iter().flatten().copied())?;
+            write_f32(&work.path().join(format!("{i:03}_{side}_position.bin")), f.position.iter().flatten().copied())?;
+        }
+    }
+    let mut command = std::process::Command::new(&python);
+    command.arg("bench/evaluate_reference.py").arg(work.path()).arg(frames.len().to_string()).arg(size.to_string());
+    if let Some(w) = &lpips {
+        command.arg(w);
+    }
+    let out = command.output().with_context(|| format!("{} bench/evaluate_reference.py", python.display()))?;
+    anyhow::ensure!(out.status.success(), "bench/evaluate_reference.py failed: {}", String::from_utf8_lossy(&out.stderr));
+    print!("{}", String::from_utf8_lossy(&out.stdout));
+    Ok(())
+}
