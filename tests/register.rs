@@ -159,6 +159,12 @@ fn anchor_draws_agree_and_threads_do_not_change_the_output() {
     let (a, b) = (mean_gt(&seed4, "gt_error")["optim"], mean_gt(&seed0, "gt_error")["optim"]);
     assert!((a - b).abs() < 0.05 * a, "another anchor draw changes the error by < 5%: {a} vs {b}");
     assert_ne!(without_timing(&seed4), without_timing(&seed0), "the draw does change the anchors");
+    // The ablation's fixed layout does not depend on the seed.
+    let anchors = |batches: &[RecordBatch]| batches.iter().map(|b| b.column_by_name("anchors").unwrap().clone()).collect::<Vec<_>>();
+    let fixed4 = run_with(&["register.fixed_anchors=true"]);
+    let fixed0 = run_with(&["register.fixed_anchors=true", "register.anchor_seed=0"]);
+    assert_eq!(anchors(&fixed4), anchors(&fixed0));
+    assert_ne!(anchors(&fixed4), anchors(&seed4));
 }
 
 #[test]

@@ -269,8 +269,11 @@ pub(crate) fn run(engine: &Engine, control: &Control, command: &str, raw: &[Stri
     }
     if !options.dry_run {
         for report in &reports {
-            if let Some(summary) = engine.summary(report.name)? {
-                println!("\n{}:\n{summary}", report.name);
+            // A stage with shards still missing (a `shard=I/N` task) has nothing to sum up yet.
+            match engine.summary(report.name) {
+                Ok(Some(summary)) => println!("\n{}:\n{summary}", report.name),
+                Ok(None) | Err(EngineError::NotCached { .. }) => {}
+                Err(e) => tracing::warn!("no summary for {}: {e}", report.name),
             }
         }
     }
