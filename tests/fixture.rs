@@ -102,16 +102,21 @@ fn default_fixture_dag_end_to_end_rejects_the_planted_mesh_and_reruns_nothing() 
             format!("ingest.root={}", fixture.join("release").display()),
             format!("import.root={}", fixture.join("meshes").display()),
             format!("filter.annotations=[{}]", fixture.join("annotations.csv").display()),
+            format!("register.ground_truth={}", fixture.join("ground_truth").display()),
+            format!("report.out={}", work.path().join("report").display()),
             "fixture.identities=6".into(),
             "fixture.resolution=40".into(),
             "fixture.image_size=64".into(),
+            "register.anchors=500".into(),
+            "register.queries=5000".into(),
+            "evaluate.image_size=64".into(),
         ];
         a.extend(extra.iter().map(|s| s.to_string()));
         a
     };
     let first = args(&[]);
     let out = rhpipe_ok(&first.iter().map(String::as_str).collect::<Vec<_>>());
-    for stage in ["ingest", "catalog", "import", "filter", "align", "segment", "voxelize"] {
+    for stage in ["ingest", "catalog", "import", "filter", "align", "segment", "voxelize", "register", "evaluate", "report"] {
         assert!(out.lines().any(|l| l.starts_with(stage) && l.contains("ran")), "{stage} ran: {out}");
     }
     let cache = work.path().join("cache");
@@ -132,7 +137,8 @@ fn default_fixture_dag_end_to_end_rejects_the_planted_mesh_and_reruns_nothing() 
     assert_eq!(ingested_identities_of(&cache, "align"), filtered);
     // A second run does no work.
     let again = rhpipe_ok(&first.iter().map(String::as_str).collect::<Vec<_>>());
-    assert_eq!(again.matches("fresh: nothing to do").count(), 7, "{again}");
+    assert_eq!(again.matches("fresh: nothing to do").count(), 10, "{again}");
+    assert!(work.path().join("report/index.html").is_file(), "the run goes through the report");
     // Without require_complete, id005 keeps its other expressions.
     let lenient = args(&["filter.require_complete=false"]);
     rhpipe_ok(&lenient.iter().map(String::as_str).collect::<Vec<_>>());

@@ -51,9 +51,12 @@ fn slurm_run_of_the_fixture_dag_gives_the_bytes_of_a_local_run() {
     let work = tempfile::tempdir().unwrap();
     let fixture = work.path().join("fx");
     rhpipe_ok(&["fixture", &format!("out={}", fixture.display()), "identities=4", "resolution=40", "image_size=64"]);
-    // The whole default (fixture) DAG, 4 shards, with the fixture made above.
+    // The default (fixture) DAG up to voxelize (its upstream chain: catalog is not in it),
+    // 4 shards, with the fixture made above; the stages after it carry measured wall
+    // times, which no two runs share.
     let dag = |cache: &Path| -> Vec<String> {
         vec![
+            "stage=voxelize".into(),
             format!("cache={}", cache.display()),
             "fixture.generate=false".into(),
             format!("ingest.root={}", fixture.join("release").display()),
@@ -74,12 +77,12 @@ fn slurm_run_of_the_fixture_dag_gives_the_bytes_of_a_local_run() {
     let out = rhpipe(&args.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(out.status.success(), "{}\n{}", stdout(&out), stderr(&out));
     let text = stdout(&out);
-    for stage in ["ingest", "catalog", "import", "filter", "align", "segment", "voxelize"] {
+    for stage in ["ingest", "import", "filter", "align", "segment", "voxelize"] {
         assert!(text.contains(&format!("submitted {stage}")), "{stage}: {text}");
     }
-    assert!(!text.contains(" failed,") || text.matches(" 0 failed").count() == 7, "{text}");
+    assert!(!text.contains(" failed,") || text.matches(" 0 failed").count() == 6, "{text}");
     let (a, b) = (parquet_files(&local), parquet_files(&slurm.join("cache")));
-    assert_eq!(a.len(), 2 * (6 * 4 + 1), "6 sharded stages x 4 parts + catalog, each with its rejections");
+    assert_eq!(a.len(), 2 * (6 * 4), "6 sharded stages x 4 parts, each with its rejections");
     assert_eq!(a, b, "every Parquet output and rejection table bit-identical");
     // Nothing left to do: nothing submitted.
     let again = rhpipe(&args.iter().map(String::as_str).collect::<Vec<_>>());

@@ -309,12 +309,19 @@ fn same_topology(a: &Mesh, b: &Mesh) -> bool {
 fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_render::Device, item: &Item, inputs: &Inputs) -> Result<Vec<Row>, Rejection> {
     let reject = |code: &str, message: String| Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity));
     let neutral = inputs.meshes.get(neutral_name).ok_or_else(|| reject("missing_neutral", format!("no aligned `{neutral_name}` mesh")))?;
+    // The truth is a score, not an input: where it is missing or unreadable the rows have
+    // no gt_error (and a warning says why); the registration itself goes on.
     let truth = match (&config.ground_truth, &inputs.neutral_transform) {
-        (Some(root), Some(transform)) => {
-            let t = Truth::load(device, root, &item.identity, &item.expressions, neutral_name, transform).map_err(|m| reject("bad_ground_truth", m))?;
-            let located = t.locate(&neutral.positions);
-            Some((t, located))
-        }
+        (Some(root), Some(transform)) => match Truth::load(device, root, &item.identity, &item.expressions, neutral_name, transform) {
+            Ok(t) => {
+                let located = t.locate(&neutral.positions);
+                Some((t, located))
+            }
+            Err(m) => {
+                tracing::warn!("identity {}: no ground-truth score: {m}", item.identity);
+                None
+            }
+        },
         _ => None,
     };
     let labels = neutral.vertex_labels.as_deref();
