@@ -312,14 +312,17 @@ pub fn render_all(device: &Device, mesh: &Mesh, cameras: &[Camera]) -> Result<Ve
 
 /// Per view: the region masks (eye, mouth) where the target's first hits have seg > 0.5.
 fn region_masks(frame: &Frame, seg: Option<&VoxelField>) -> [Vec<bool>; 2] {
-    std::array::from_fn(|r| {
-        frame
-            .hit
-            .iter()
-            .zip(&frame.position)
-            .map(|(hit, p)| *hit && seg.is_some_and(|s| s.query(*p)[r] > 0.5))
-            .collect()
-    })
+    let n = frame.hit.len();
+    let mut masks = [vec![false; n], vec![false; n]];
+    let Some(seg) = seg else { return masks };
+    let values: Vec<Option<Vec<f32>>> = frame.hit.par_iter().zip(&frame.position).map(|(hit, p)| hit.then(|| seg.query(*p))).collect();
+    for (i, v) in values.iter().enumerate() {
+        if let Some(v) = v {
+            masks[0][i] = v[0] > 0.5;
+            masks[1][i] = v[1] > 0.5;
+        }
+    }
+    masks
 }
 
 /// The seven metrics of one view, in `METRIC_COLUMNS` order.
