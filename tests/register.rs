@@ -118,10 +118,10 @@ fn register_scores_methods_exports_and_blends() {
     let n_items = neutral.len() * 10;
     assert_eq!(per_method, BTreeMap::from([("identity".into(), n_items), ("optim".into(), n_items), ("truthcopy".into(), n_items)]));
 
-    // optim beats identity where the expressions act (eyes), and is no worse overall.
+    // optim beats identity: clearly where the expressions act (eyes), a little overall.
     let (all, eye) = (mean_gt(&rows, "gt_error"), mean_gt(&rows, "gt_error_eye"));
     assert!(eye["optim"] < 0.9 * eye["identity"], "eye error: {eye:?}");
-    assert!(all["optim"] < 1.05 * all["identity"], "overall error: {all:?}");
+    assert!(all["optim"] < all["identity"], "overall error: {all:?}");
     assert!(!all.contains_key("truthcopy"), "no per-vertex error without correspondence");
 
     // Export: one GLB per identity, valid for the Khronos validator.

@@ -19,11 +19,13 @@
 //! the deformed query, the one minimising `|x - y|^2 + feature_weight^2 |f_q - f_y|^2`,
 //! where the features are the voxel tokens sampled at both points (segmentation eye/mouth
 //! and albedo): an eyelid point prefers the lid, not the eyeball right under it, and a
-//! textured patch follows its pattern along the surface. The global stage uses the match
-//! itself (point-to-point: it may move along the surface); the local stage projects onto
-//! the target's tangent plane there (point-to-plane), so it only corrects the distance to
-//! the surface and does not drift along it, where a surface alone says nothing. The
-//! weight of a match falls off with its cost.
+//! textured patch follows its pattern along the surface. The global stage slides along the
+//! surface (point-to-point to that match) only where the features beat the nearest point's
+//! by more than `slide_evidence`, and is point-to-plane at the nearest point elsewhere; the
+//! local stage is point-to-plane throughout, so it only corrects the distance to the
+//! surface. Why: a surface alone says nothing about motion along it, and sliding on the
+//! noise of the matches is what makes still regions drift. The weight of a match falls off
+//! with its cost.
 //!
 //! Everything is deterministic: fixed iteration counts, per-anchor
 //! work in parallel but each anchor's sums in a fixed order.
@@ -53,6 +55,10 @@ pub struct OptimConfig {
     pub smoothing_rounds: usize,
     /// Anchors in each anchor's smoothness neighbourhood.
     pub graph_neighbours: usize,
+    /// Global stage: a match slides along the surface (point-to-point to the best feature
+    /// match) only when its features beat the nearest point's by more than this (in the
+    /// cost's length units); otherwise it is point-to-plane at the nearest point.
+    pub slide_evidence: f32,
     /// Local residuals with scale (similarities) or rigid.
     pub fine_scale: bool,
     /// Local matches projected onto the target's tangent plane (point-to-plane): the local
@@ -73,6 +79,7 @@ impl Default for OptimConfig {
             smoothness: 0.5,
             smoothing_rounds: 2,
             graph_neighbours: 8,
+            slide_evidence: 0.01,
             fine_scale: true,
             fine_to_plane: true,
         }
@@ -119,30 +126,44 @@ impl Matcher<'_> {
             .zip(feature_rows.par_iter())
             .map_init(Vec::new, |candidates, (x, f)| {
                 self.tree.within(*x, radius, candidates);
-                // The lowest cost, ties to the lower index (the tree returns no fixed order).
-                let mut best: Option<(f32, u32)> = None;
+                // The lowest cost, and the nearest point; ties to the lower index (the tree
+                // returns no fixed order).
+                let mut best: Option<(f32, u32, f32)> = None;
+                let mut nearest: Option<(f32, u32, f32)> = None;
                 for &i in candidates.iter() {
                     let y = self.target.points[i as usize];
                     let d = rhpipe_geometry::mesh::sub(y, *x);
                     let g = &self.target.features[i as usize * self.features..(i as usize + 1) * self.features];
-                    let cost = d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + fw2 * f.iter().zip(g).map(|(a, b)| (a - b) * (a - b)).sum::<f32>();
-                    if best.is_none_or(|b| (cost, i) < b) {
-                        best = Some((cost, i));
+                    let d2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
+                    let feature = fw2 * f.iter().zip(g).map(|(a, b)| (a - b) * (a - b)).sum::<f32>();
+                    if best.is_none_or(|b| (d2 + feature, i) < (b.0, b.1)) {
+                        best = Some((d2 + feature, i, feature));
+                    }
+                    if nearest.is_none_or(|b| (d2, i) < (b.0, b.1)) {
+                        nearest = Some((d2, i, feature));
                     }
                 }
-                match best {
+                let project = |i: u32| -> Vec3 {
+                    let (y, n) = (self.target.points[i as usize], self.target.normals[i as usize]);
+                    let along = (x[0] - y[0]) * n[0] + (x[1] - y[1]) * n[1] + (x[2] - y[2]) * n[2];
+                    [x[0] - along * n[0], x[1] - along * n[1], x[2] - along * n[2]]
+                };
+                match (best, nearest) {
                     // Far or dissimilar matches count less (Geman-McClure-like falloff).
-                    Some((cost, i)) => {
-                        let (y, n) = (self.target.points[i as usize], self.target.normals[i as usize]);
+                    (Some((cost, i, feature)), Some((_, j, nearest_feature))) => {
                         let matched = if to_plane {
-                            let along = (x[0] - y[0]) * n[0] + (x[1] - y[1]) * n[1] + (x[2] - y[2]) * n[2];
-                            [x[0] - along * n[0], x[1] - along * n[1], x[2] - along * n[2]]
+                            project(i)
+                        } else if nearest_feature - feature > self.config.slide_evidence * self.config.slide_evidence {
+                            // The features say the match is elsewhere along the surface: slide.
+                            self.target.points[i as usize]
                         } else {
-                            y
+                            // No such evidence: only correct the distance to the surface
+                            // (sliding on noise is what makes still regions drift).
+                            project(j)
                         };
                         (matched, f64::from(1.0 / (1.0 + cost / sigma2)))
                     }
-                    None => ([0.0; 3], 0.0),
+                    _ => ([0.0; 3], 0.0),
                 }
             })
             .collect()
