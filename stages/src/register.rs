@@ -109,10 +109,6 @@ pub enum RegisterError {
 
 pub struct Register;
 
-fn list(item: DataType) -> DataType {
-    DataType::List(Arc::new(Field::new("item", item, true)))
-}
-
 pub fn output_schema() -> SchemaRef {
     Arc::new(Schema::new(vec![
         Field::new("identity", DataType::Utf8, false),
@@ -121,8 +117,8 @@ pub fn output_schema() -> SchemaRef {
         Field::new("corresponded", DataType::Boolean, false),
         Field::new("vertices", DataType::UInt32, false),
         Field::new("mesh", DataType::Binary, true),
-        Field::new("anchors", list(DataType::Float32), true),
-        Field::new("transforms", list(DataType::Float32), true),
+        Field::new("anchors", table::list_of(DataType::Float32), true),
+        Field::new("transforms", table::list_of(DataType::Float32), true),
         Field::new("seconds", DataType::Float64, false),
         Field::new("identity_seconds", DataType::Float64, false),
         Field::new("gt_error", DataType::Float32, true),

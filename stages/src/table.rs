@@ -17,6 +17,11 @@ pub fn column<'a, T: 'static>(batch: &'a RecordBatch, name: &str) -> Result<&'a 
     batch.column_by_name(name).and_then(|c| c.as_any().downcast_ref::<T>()).ok_or_else(|| TableError::MissingColumn(name.to_string()))
 }
 
+/// A list column type with nullable items (what pyarrow and polars write).
+pub fn list_of(item: rhpipe_engine::arrow::datatypes::DataType) -> rhpipe_engine::arrow::datatypes::DataType {
+    rhpipe_engine::arrow::datatypes::DataType::List(Arc::new(rhpipe_engine::arrow::datatypes::Field::new("item", item, true)))
+}
+
 pub fn strings<'a>(values: impl Iterator<Item = Option<&'a str>>) -> ArrayRef {
     Arc::new(values.collect::<StringArray>())
 }

@@ -86,10 +86,6 @@ pub enum VoxelizeError {
 
 pub struct Voxelize;
 
-fn list(item: DataType) -> DataType {
-    DataType::List(Arc::new(Field::new("item", item, true)))
-}
-
 pub fn output_schema() -> SchemaRef {
     Arc::new(Schema::new(vec![
         Field::new("identity", DataType::Utf8, false),
@@ -97,9 +93,9 @@ pub fn output_schema() -> SchemaRef {
         Field::new("feature_source", DataType::Utf8, false),
         Field::new("channels", DataType::Utf8, false),
         Field::new("count", DataType::UInt32, false),
-        Field::new("voxels", list(DataType::UInt32), false),
-        Field::new("features", list(DataType::Float32), false),
-        Field::new("seg", list(DataType::Float32), false),
+        Field::new("voxels", table::list_of(DataType::UInt32), false),
+        Field::new("features", table::list_of(DataType::Float32), false),
+        Field::new("seg", table::list_of(DataType::Float32), false),
     ]))
 }
 
