@@ -286,10 +286,10 @@ pub(crate) fn run(engine: &Engine, control: &Control, command: &str, raw: &[Stri
 
 fn dag(engine: &Engine) -> anyhow::Result<()> {
     let plans = engine.plan()?;
-    println!("{:<10} {:<14} {:<34} status", "stage", "upstream", "key");
+    println!("{:<10} {:<24} {:<34} status", "stage", "upstream", "key");
     for plan in &plans {
         let upstream = if plan.upstream.is_empty() { "-".to_string() } else { plan.upstream.join(",") };
-        println!("{:<10} {:<14} {:<34} {}", plan.name, upstream, plan.key, plan.freshness);
+        println!("{:<10} {:<24} {:<34} {}", plan.name, upstream, plan.key, plan.freshness);
     }
     let edges: Vec<String> = plans.iter().flat_map(|p| p.upstream.iter().map(move |u| format!("{u} -> {}", p.name))).collect();
     if !edges.is_empty() {
