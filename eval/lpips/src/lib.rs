@@ -19,6 +19,7 @@
 use rhpipe_geometry::Vec3;
 use std::path::Path;
 pub use tch::Device;
+use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
 /// The first CUDA device, when this libtorch has CUDA and sees one.
@@ -44,30 +45,38 @@ const SHIFT: [f32; 3] = [-0.030, -0.088, -0.188];
 const SCALE: [f32; 3] = [0.458, 0.448, 0.450];
 
 pub struct Lpips {
-    convs: Vec<(Tensor, Tensor)>,
-    lins: Vec<Tensor>,
+    /// Owns the parameters of the layers below.
+    _vars: nn::VarStore,
+    convs: Vec<nn::Conv2D>,
+    lins: Vec<nn::Conv2D>,
     device: Device,
 }
 
 impl Lpips {
     /// Loads the weights onto `device` (`Device::Cpu`, or `Device::Cuda(0)` where libtorch
-    /// has CUDA).
+    /// has CUDA): the network is built with `tch::nn`, then every parameter is checked for
+    /// presence and shape in the file and copied in.
     pub fn load(path: &Path, device: Device) -> Result<Lpips, LpipsError> {
         let shown = path.display().to_string();
         let tensors = Tensor::read_safetensors(path).map_err(|e| LpipsError::Read { path: shown.clone(), message: e.to_string() })?;
-        let take = |name: &str, expected: Vec<i64>| -> Result<Tensor, LpipsError> {
-            let t = tensors.iter().find(|(n, _)| n == name).map(|(_, t)| t).ok_or_else(|| LpipsError::Missing { path: shown.clone(), name: name.into() })?;
-            if t.size() != expected {
-                return Err(LpipsError::Shape { path: shown.clone(), name: name.into(), found: t.size(), expected });
+        let vars = nn::VarStore::new(device);
+        let root = vars.root();
+        let convs = CONVS
+            .iter()
+            .enumerate()
+            .map(|(k, &(out, inp, kernel, stride, padding))| nn::conv2d(&root / format!("conv{}", k + 1), inp, out, kernel, nn::ConvConfig { stride, padding, ..Default::default() }))
+            .collect();
+        let lins = CONVS.iter().enumerate().map(|(k, &(out, ..))| nn::conv2d(&root / format!("lin{k}"), out, 1, 1, nn::ConvConfig { bias: false, ..Default::default() })).collect();
+        let mut parameters: Vec<(String, Tensor)> = vars.variables().into_iter().collect();
+        parameters.sort_by(|a, b| a.0.cmp(&b.0));
+        for (name, mut var) in parameters {
+            let source = tensors.iter().find(|(n, _)| *n == name).map(|(_, t)| t).ok_or_else(|| LpipsError::Missing { path: shown.clone(), name: name.clone() })?;
+            if source.size() != var.size() {
+                return Err(LpipsError::Shape { path: shown.clone(), name, found: source.size(), expected: var.size() });
             }
-            Ok(t.to_kind(Kind::Float).to_device(device))
-        };
-        let mut convs = Vec::new();
-        for (k, (out, inp, kernel, _, _)) in CONVS.iter().enumerate() {
-            convs.push((take(&format!("conv{}.weight", k + 1), vec![*out, *inp, *kernel, *kernel])?, take(&format!("conv{}.bias", k + 1), vec![*out])?));
+            tch::no_grad(|| var.f_copy_(&source.to_kind(Kind::Float).to_device(device)))?;
         }
-        let lins = CONVS.iter().enumerate().map(|(k, (out, ..))| take(&format!("lin{k}.weight"), vec![1, *out, 1, 1])).collect::<Result<_, _>>()?;
-        Ok(Lpips { convs, lins, device })
+        Ok(Lpips { _vars: vars, convs, lins, device })
     }
 
     fn image(&self, rgb: &[Vec3], width: usize, height: usize, legacy_01_input: bool) -> Tensor {
@@ -85,11 +94,11 @@ impl Lpips {
     fn taps(&self, x: &Tensor) -> Vec<Tensor> {
         let mut taps = Vec::with_capacity(5);
         let mut h = x.shallow_clone();
-        for (k, ((w, b), (_, _, _, stride, padding))) in self.convs.iter().zip(CONVS).enumerate() {
+        for (k, conv) in self.convs.iter().enumerate() {
             if k == 1 || k == 2 {
                 h = h.max_pool2d([3, 3], [2, 2], [0, 0], [1, 1], false);
             }
-            h = h.conv2d(w, Some(b), [stride, stride], [padding, padding], [1, 1], 1).relu();
+            h = conv.forward(&h).relu();
             taps.push(h.shallow_clone());
         }
         taps
@@ -103,7 +112,7 @@ impl Lpips {
             for ((fa, fb), lin) in ta.iter().zip(&tb).zip(&self.lins) {
                 let unit = |f: &Tensor| f / (f.square().sum_dim_intlist([1i64].as_slice(), true, Kind::Float).sqrt() + 1e-10);
                 let d = (unit(fa) - unit(fb)).square();
-                let scored = d.conv2d(lin, None::<Tensor>, [1, 1], [0, 0], [1, 1], 1);
+                let scored = lin.forward(&d);
                 total += scored.mean_dim([2i64, 3].as_slice(), true, Kind::Float).reshape([1]);
             }
             Ok(f64::try_from(total.to_device(Device::Cpu).reshape([] as [i64; 0]))?)
