@@ -355,27 +355,33 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
     let thumb_camera = [Camera::orbit(0.0, 0.0, rhpipe_geometry::camera::CAMERA_RADIUS, rhpipe_geometry::camera::CAMERA_VFOV_DEG, config.thumbnail_size, config.thumbnail_size)];
     let target_neutral = inputs.targets.get(neutral_name).ok_or_else(|| reject("missing_neutral", format!("no aligned `{neutral_name}`")))?;
     let expressions: Vec<&String> = item.expressions.iter().filter(|e| *e != neutral_name).collect();
+    // One render pass per mesh: the 8 evaluation views, then the front-view thumbnail.
+    let passes: Vec<Camera> = cameras.iter().cloned().chain(thumb_camera).collect();
+    let render = |mesh: &Mesh| -> Result<(Vec<Frame>, Option<Vec<u8>>), Rejection> {
+        let mut frames = render_all(device, mesh, &passes).map_err(|m| reject("render_error", m))?;
+        let thumbnail = frames.pop().and_then(|f| png(&f));
+        Ok((frames, thumbnail))
+    };
     // The targets' renders, shared by every method.
-    let mut target_frames: BTreeMap<&str, (Vec<Frame>, [Vec<Vec<bool>>; 2])> = BTreeMap::new();
+    let mut target_frames: BTreeMap<&str, (Vec<Frame>, [Vec<Vec<bool>>; 2], Option<Vec<u8>>)> = BTreeMap::new();
     for e in &expressions {
         let mesh = inputs.targets.get(*e).ok_or_else(|| reject("missing_mesh", format!("expression {e}: no aligned mesh")))?;
-        let frames = render_all(device, mesh, &cameras).map_err(|m| reject("render_error", m))?;
+        let (frames, thumbnail) = render(mesh)?;
         let masks: Vec<[Vec<bool>; 2]> = frames.iter().map(|f| region_masks(f, inputs.seg.get(*e))).collect();
         let (eye, mouth): (Vec<Vec<bool>>, Vec<Vec<bool>>) = masks.into_iter().map(|[a, b]| (a, b)).unzip();
-        target_frames.insert(e.as_str(), (frames, [eye, mouth]));
+        target_frames.insert(e.as_str(), (frames, [eye, mouth], thumbnail));
     }
     let mut rows = Vec::new();
     for (method, predictions) in &inputs.predictions {
         let Some((neutral_pred, corresponded, _)) = predictions.get(neutral_name) else { continue };
         let alignment = neutral_alignment(device, method, neutral_pred, *corresponded, target_neutral).map_err(|m| reject("alignment_failed", format!("method {method}: {m}")))?;
-        let mut pred_frames: BTreeMap<&str, Vec<Frame>> = BTreeMap::new();
+        let mut pred_frames: BTreeMap<&str, (Vec<Frame>, Option<Vec<u8>>)> = BTreeMap::new();
         for e in &expressions {
             let Some((mesh, _, _)) = predictions.get(*e) else { continue };
-            let mesh = transformed(mesh, &alignment);
-            pred_frames.insert(e.as_str(), render_all(device, &mesh, &cameras).map_err(|m| reject("render_error", m))?);
+            pred_frames.insert(e.as_str(), render(&transformed(mesh, &alignment))?);
         }
         for e in &expressions {
-            let (Some(pred), Some((target, regions))) = (pred_frames.get(e.as_str()), target_frames.get(e.as_str())) else { continue };
+            let (Some((pred, pred_thumbnail)), Some((target, regions, target_thumbnail))) = (pred_frames.get(e.as_str()), target_frames.get(e.as_str())) else { continue };
             let seconds = predictions.get(*e).map_or(0.0, |p| p.2);
             let per_view: Vec<[Option<f64>; 7]> = pred.iter().zip(target).map(|(p, t)| view_metrics(p, t, config, lpips)).collect::<Result<_, _>>().map_err(|err| reject("lpips_failed", format!("expression {e}: {err}")))?;
             for (camera, metrics) in cameras.iter().zip(&per_view) {
@@ -385,7 +391,7 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
             let reference = config.reference_expression.as_str();
             let mut amplitudes = [None; 8];
             if *e != reference {
-                if let (Some(pred_ref), Some((target_ref, _))) = (pred_frames.get(reference), target_frames.get(reference)) {
+                if let (Some((pred_ref, _)), Some((target_ref, _, _))) = (pred_frames.get(reference), target_frames.get(reference)) {
                     for (r, region) in regions.iter().enumerate() {
                         for (k, (kind, tau)) in [(Change::Depth, config.amplitude_tau_depth), (Change::Rgb, config.amplitude_tau_rgb)].into_iter().enumerate() {
                             let (mut n, mut at, mut ap) = (0usize, 0.0f64, 0.0f64);
@@ -403,13 +409,7 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
                     }
                 }
             }
-            let thumbnails = {
-                let target_mesh = &inputs.targets[*e];
-                let pred_mesh = transformed(&predictions[*e].0, &alignment);
-                let t = render_all(device, target_mesh, &thumb_camera).map_err(|m| reject("render_error", m))?;
-                let p = render_all(device, &pred_mesh, &thumb_camera).map_err(|m| reject("render_error", m))?;
-                png(&t[0]).zip(png(&p[0]))
-            };
+            let thumbnails = target_thumbnail.clone().zip(pred_thumbnail.clone());
             rows.push(Row { expression: (*e).clone(), method: method.clone(), view: "mean".into(), metrics: mean_metrics(&per_view), amplitudes, seconds, thumbnails });
         }
     }

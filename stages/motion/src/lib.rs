@@ -81,20 +81,19 @@ impl PivotedSimilarity {
 /// (phi_k(q) - q)` (the same for weights summing to one, and exact for identities).
 pub fn deform(points: &[Vec3], skinning: &Skinning, anchors: &[Vec3], transforms: &[PivotedSimilarity]) -> Vec<Vec3> {
     use rayon::prelude::*;
-    points
-        .par_iter()
-        .enumerate()
-        .map(|(j, q)| {
-            let mut d = [0.0f64; 3];
-            for (k, w) in skinning.of(j) {
-                let dk = transforms[k].displacement(anchors[k], *q);
-                for c in 0..3 {
-                    d[c] += f64::from(w) * dk[c];
-                }
-            }
-            [(f64::from(q[0]) + d[0]) as f32, (f64::from(q[1]) + d[1]) as f32, (f64::from(q[2]) + d[2]) as f32]
-        })
-        .collect()
+    points.par_iter().enumerate().map(|(j, q)| blend(*q, skinning.of(j), anchors, transforms)).collect()
+}
+
+/// One point of [`deform`]: `q` moved by its (anchor, weight) pairs.
+pub fn blend(q: Vec3, weights: impl Iterator<Item = (usize, f32)>, anchors: &[Vec3], transforms: &[PivotedSimilarity]) -> Vec3 {
+    let mut d = [0.0f64; 3];
+    for (k, w) in weights {
+        let dk = transforms[k].displacement(anchors[k], q);
+        for c in 0..3 {
+            d[c] += f64::from(w) * dk[c];
+        }
+    }
+    std::array::from_fn(|c| (f64::from(q[c]) + d[c]) as f32)
 }
 
 #[cfg(test)]

@@ -222,20 +222,22 @@ fn smooth(transforms: &mut [PivotedSimilarity], anchors: &[Vec3], graph: &[Vec<u
 
 /// LBS of the queries `subset` (indices into the source's queries) by `transforms`.
 fn deform_subset(source: &Source, subset: &[u32], transforms: &[PivotedSimilarity]) -> Vec<Vec3> {
-    subset
-        .par_iter()
-        .map(|&j| {
-            let q = source.queries[j as usize];
-            let mut d = [0.0f64; 3];
-            for (k, w) in source.skinning.of(j as usize) {
-                let dk = transforms[k].displacement(source.anchors[k], q);
-                for c in 0..3 {
-                    d[c] += f64::from(w) * dk[c];
-                }
-            }
-            std::array::from_fn(|c| (f64::from(q[c]) + d[c]) as f32)
-        })
-        .collect()
+    subset.par_iter().map(|&j| crate::blend(source.queries[j as usize], source.skinning.of(j as usize), source.anchors, transforms)).collect()
+}
+
+/// The weighted (source, match) pairs of one anchor's fit: `entries` are (point index,
+/// weight) into `points` and `matches`; points without a match are left out.
+fn fit_pairs(entries: impl Iterator<Item = (u32, f64)>, points: &[Vec3], matches: &[(Vec3, f64)]) -> (Vec<Vec3>, Vec<Vec3>, Vec<f64>) {
+    let (mut src, mut dst, mut w) = (Vec::new(), Vec::new(), Vec::new());
+    for (i, weight) in entries {
+        let (y, c) = matches[i as usize];
+        if c > 0.0 {
+            src.push(points[i as usize]);
+            dst.push(y);
+            w.push(c * weight);
+        }
+    }
+    (src, dst, w)
 }
 
 /// Registers the source to the target; deterministic for given inputs.
@@ -271,15 +273,7 @@ pub fn register(source: &Source, target: &Target, config: &OptimConfig) -> Regis
         transforms = (0..anchors.len())
             .into_par_iter()
             .map(|k| {
-                let (mut src, mut dst, mut w) = (Vec::new(), Vec::new(), Vec::new());
-                for &(i, falloff) in &support[k] {
-                    let (y, c) = matches[i as usize];
-                    if c > 0.0 {
-                        src.push(coarse_points[i as usize]);
-                        dst.push(y);
-                        w.push(c * falloff);
-                    }
-                }
+                let (src, dst, w) = fit_pairs(support[k].iter().copied(), &coarse_points, &matches);
                 fit_pivoted(&src, &dst, &w, anchors[k], false).unwrap_or(transforms[k])
             })
             .collect();
@@ -298,15 +292,7 @@ pub fn register(source: &Source, target: &Target, config: &OptimConfig) -> Regis
         transforms = (0..anchors.len())
             .into_par_iter()
             .map(|k| {
-                let (mut src, mut dst, mut w) = (Vec::new(), Vec::new(), Vec::new());
-                for &(j, skin) in &driven[k] {
-                    let (y, c) = matches[j as usize];
-                    if c > 0.0 {
-                        src.push(base[j as usize]);
-                        dst.push(y);
-                        w.push(c * f64::from(skin));
-                    }
-                }
+                let (src, dst, w) = fit_pairs(driven[k].iter().map(|&(j, skin)| (j, f64::from(skin))), &base, &matches);
                 let c0 = coarse_transforms[k];
                 let pivot: Vec3 = std::array::from_fn(|i| (f64::from(anchors[k][i]) + c0.translation[i]) as f32);
                 fit_pivoted(&src, &dst, &w, pivot, config.fine_scale).map(|residual| c0.then(&residual)).unwrap_or(transforms[k])
