@@ -459,6 +459,7 @@ impl Stage for Register {
     type Config = RegisterConfig;
     const NAME: &'static str = "register";
     const CODE_VERSION: u32 = 1;
+    const HAS_SUMMARY: bool = true;
     /// Items and voxel tokens from `voxelize`, meshes and transforms from `align`.
     const UPSTREAM: &'static [&'static str] = &["voxelize", "align"];
 

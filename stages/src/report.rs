@@ -586,6 +586,7 @@ impl Stage for Report {
     type Config = ReportConfig;
     const NAME: &'static str = "report";
     const CODE_VERSION: u32 = 1;
+    const HAS_SUMMARY: bool = true;
     const UPSTREAM: &'static [&'static str] = &["evaluate", "register"];
     const KIND: StageKind = StageKind::Global;
 

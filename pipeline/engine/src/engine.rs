@@ -324,7 +324,11 @@ impl Engine {
     /// The stage's own summary of its complete output (see [`crate::Stage::summary`]).
     pub fn summary(&self, stage: &str) -> Result<Option<String>, EngineError> {
         let index = self.registry.index_of(stage)?;
-        Ok(self.registry.stages[index].summary(&self.tree, &self.read_output(stage)?))
+        let dyn_stage = self.registry.stages[index].as_ref();
+        if !dyn_stage.has_summary() {
+            return Ok(None);
+        }
+        Ok(dyn_stage.summary(&self.tree, &self.read_output(stage)?))
     }
 
     fn execute(&self, stage: &dyn DynStage, plan: &StagePlan, plans: &[StagePlan], pending: &[ShardSpec]) -> Result<(), EngineError> {

@@ -41,6 +41,7 @@ pub(crate) trait DynStage: Send + Sync {
     fn input_files(&self, tree: &ConfigTree, ctx: &RunContext) -> Result<Vec<PathBuf>, StageError>;
     fn discover(&self, tree: &ConfigTree, ctx: &RunContext) -> Result<Option<Discovery>, StageError>;
     fn run_shard(&self, tree: &ConfigTree, ctx: &ShardContext, items: &[Item]) -> Result<ShardOutput, StageError>;
+    fn has_summary(&self) -> bool;
     fn summary(&self, tree: &ConfigTree, output: &[arrow::record_batch::RecordBatch]) -> Option<String>;
 }
 
@@ -82,6 +83,9 @@ impl<S: Stage> DynStage for S {
     }
     fn run_shard(&self, tree: &ConfigTree, ctx: &ShardContext, items: &[Item]) -> Result<ShardOutput, StageError> {
         Stage::run_shard(self, ctx, &tree.section(S::NAME)?, items)
+    }
+    fn has_summary(&self) -> bool {
+        S::HAS_SUMMARY
     }
     fn summary(&self, tree: &ConfigTree, output: &[arrow::record_batch::RecordBatch]) -> Option<String> {
         Stage::summary(self, &tree.section(S::NAME).ok()?, output)

@@ -45,8 +45,12 @@ pub trait Stage: Send + Sync + 'static {
     /// Per-item failures are rejections; an `Err` fails the whole shard (nothing written).
     fn run_shard(&self, ctx: &ShardContext, config: &Self::Config, items: &[Item]) -> Result<ShardOutput, StageError>;
 
+    /// Whether [`Stage::summary`] says anything: the engine reads the whole output for it,
+    /// so stages without a summary must not pay for that on every run.
+    const HAS_SUMMARY: bool = false;
+
     /// A few lines for the user after a run, computed from the whole output (every shard);
-    /// `None` (the default) prints nothing beyond the row counts.
+    /// `None` (the default) prints nothing beyond the row counts. Set `HAS_SUMMARY`.
     fn summary(&self, _config: &Self::Config, _output: &[RecordBatch]) -> Option<String> {
         None
     }
