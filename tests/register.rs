@@ -118,10 +118,12 @@ fn register_scores_methods_exports_and_blends() {
     let n_items = neutral.len() * 10;
     assert_eq!(per_method, BTreeMap::from([("identity".into(), n_items), ("optim".into(), n_items), ("truthcopy".into(), n_items)]));
 
-    // optim beats identity: clearly where the expressions act (eyes), a little overall.
-    let (all, eye) = (mean_gt(&rows, "gt_error"), mean_gt(&rows, "gt_error_eye"));
-    assert!(eye["optim"] < 0.9 * eye["identity"], "eye error: {eye:?}");
-    assert!(all["optim"] < all["identity"], "overall error: {all:?}");
+    // optim beats identity: clearly where the jaw closes the mouth, and overall. (Not
+    // asserted for the eyes: the lids slide over eyeballs that stay, so half the eye
+    // region's vertices are right where `identity` leaves them; BENCHMARKS.md.)
+    let (all, mouth) = (mean_gt(&rows, "gt_error"), mean_gt(&rows, "gt_error_mouth"));
+    assert!(mouth["optim"] < 0.75 * mouth["identity"], "mouth error: {mouth:?}");
+    assert!(all["optim"] < 0.85 * all["identity"], "overall error: {all:?}");
     assert!(!all.contains_key("truthcopy"), "no per-vertex error without correspondence");
 
     // Export: one GLB per identity, valid for the Khronos validator.

@@ -320,7 +320,10 @@ fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_re
         },
         _ => None,
     };
-    let labels = neutral.vertex_labels.as_deref();
+    // OBJ reconstructions carry face labels only (the side-car): the score's regions then
+    // come from the faces around each vertex.
+    let labels = neutral.labels_per_vertex();
+    let labels = labels.as_deref();
     let gt = |expression: &str, positions: &[Vec3]| truth.as_ref().map(|(t, located)| t.errors(expression, located, positions, labels));
     let mut rows = Vec::new();
     for method in &config.methods {

@@ -98,6 +98,7 @@ fn bench_fixture(args: &[String]) -> anyhow::Result<()> {
     println!("{:<34} {:>10} {:>10}", "  vertices", stats.eye.moving_vertices, stats.mouth.moving_vertices);
     println!("{:<34} {:>10.2} {:>10.2}", "  mean displacement, cells", stats.eye.mean_cells, stats.mouth.mean_cells);
     println!("{:<34} {:>10.3} {:>10.3}", "  share along the normal", stats.eye.along_normal, stats.mouth.along_normal);
+    println!("{:<34} {:>10.3}", "  eye vertices static when closed", stats.eye_static_when_closed);
     println!("{:<34} {:>10} {:>10}", "distance from close_m_o_e, cells", "eye", "mouth");
     for (expression, eye, mouth) in &stats.amplitude {
         println!("{:<34} {:>10.2} {:>10.2}", format!("  {expression}"), eye, mouth);

@@ -55,7 +55,7 @@ enum Command {
     Export { args: Vec<String> },
     /// Render an identity's blended mesh to a PNG: `rhpipe blend identity=ID weights=frown:0.7,close_m_close_e:1 [method=optim] [out=FILE.png]`
     Blend { args: Vec<String> },
-    /// Write the built-in fixture: `rhpipe fixture [out=DIR] [identities=N] [seed=S] [resolution=R] [image_size=P] [texture_size=T]` (the `fixture.*` keys)
+    /// Write the built-in fixture: `rhpipe fixture [out=DIR] [identities=N] [seed=S] [resolution=R] [image_size=P] [texture_size=T] [test_fraction=F]` (the `fixture.*` keys)
     Fixture { args: Vec<String> },
 }
 
@@ -89,7 +89,7 @@ fn main() -> ExitCode {
     // `rhpipe fixture out=DIR identities=N ...`: bare keys are the `fixture:` section's.
     let aliased: Vec<String>;
     let raw = if name == "fixture" {
-        const FIXTURE_KEYS: [&str; 6] = ["out", "identities", "seed", "resolution", "image_size", "texture_size"];
+        const FIXTURE_KEYS: [&str; 7] = ["out", "identities", "seed", "resolution", "image_size", "texture_size", "test_fraction"];
         aliased = raw
             .iter()
             .map(|a| match a.split_once('=') {

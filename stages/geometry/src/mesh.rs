@@ -165,6 +165,23 @@ impl Mesh {
     }
 
     /// Area-weighted vertex normals (the un-normalized face normal is twice the area).
+    /// Per-vertex labels: the mesh's own, or from its face labels (OBJ carries those): each
+    /// vertex takes the most common label of its faces (ties: the smaller label).
+    pub fn labels_per_vertex(&self) -> Option<Vec<u8>> {
+        if let Some(labels) = &self.vertex_labels {
+            return Some(labels.clone());
+        }
+        let faces = self.face_labels.as_ref()?;
+        let kinds = usize::from(faces.iter().copied().max().unwrap_or(0)) + 1;
+        let mut counts = vec![0u32; self.positions.len() * kinds];
+        for (t, label) in self.triangles.iter().zip(faces) {
+            for v in t {
+                counts[*v as usize * kinds + usize::from(*label)] += 1;
+            }
+        }
+        Some(counts.chunks_exact(kinds).map(|c| (0..kinds).max_by_key(|l| (c[*l], std::cmp::Reverse(*l))).map_or(0, |l| l as u8)).collect())
+    }
+
     pub fn compute_normals(&mut self) {
         let mut normals = vec![[0.0f32; 3]; self.positions.len()];
         for &[a, b, c] in &self.triangles {
@@ -239,6 +256,17 @@ mod tests {
             triangles: vec![[0, 1, 2], [0, 2, 3]],
             ..Mesh::default()
         }
+    }
+
+    #[test]
+    fn vertex_labels_come_from_the_faces_around_each_vertex() {
+        let mut m = quad();
+        assert_eq!(m.labels_per_vertex(), None);
+        m.face_labels = Some(vec![2, 1]);
+        // Vertices 0 and 2 touch both faces (a tie: the smaller label), 1 only face 0, 3 only face 1.
+        assert_eq!(m.labels_per_vertex(), Some(vec![1, 2, 1, 1]));
+        m.vertex_labels = Some(vec![0, 0, 2, 2]);
+        assert_eq!(m.labels_per_vertex(), Some(vec![0, 0, 2, 2]), "a mesh's own vertex labels win");
     }
 
     #[test]

@@ -73,15 +73,19 @@ impl Default for OptimConfig {
             coarse_stride: 8,
             coarse_iterations: 2,
             fine_iterations: 3,
-            coarse_search_radius: 0.06,
-            fine_search_radius: 0.02,
-            feature_weight: 0.05,
+            // Tuned on fixture v3, whose lids and jaw travel 0.1-0.2 head sizes: the matches
+            // must reach that far, slide along the surface (`fine_to_plane: false`) and
+            // lean on the voxel tokens (the lid's skin vs the iris) to pick the right point.
+            // See BENCHMARKS.md for the sweep.
+            coarse_search_radius: 0.15,
+            fine_search_radius: 0.04,
+            feature_weight: 0.5,
             smoothness: 0.5,
             smoothing_rounds: 2,
             graph_neighbours: 8,
             slide_evidence: 0.01,
             fine_scale: true,
-            fine_to_plane: true,
+            fine_to_plane: false,
         }
     }
 }
