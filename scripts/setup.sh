@@ -28,7 +28,7 @@ if [ ! -x .venv/bin/python ]; then
   python3 -m venv .venv
 fi
 # The golden metric values' references (scikit-image, scipy) come from tests/golden.
-if ! .venv/bin/python -c "import pyarrow, polars, duckdb, PIL, skimage, scipy" 2>/dev/null; then
+if ! .venv/bin/python -c "import pyarrow, polars, duckdb, PIL, skimage, scipy, trimesh" 2>/dev/null; then
   .venv/bin/pip install -q --disable-pip-version-check -r scripts/requirements.txt -r tests/golden/requirements.txt
 fi
 

@@ -118,6 +118,29 @@ fn register_scores_methods_exports_and_blends() {
     let n_items = neutral.len() * 10;
     assert_eq!(per_method, BTreeMap::from([("identity".into(), n_items), ("optim".into(), n_items), ("truthcopy".into(), n_items)]));
 
+    // A corresponded method written as OBJ (the neutral's `v` order and triangles, as trimesh
+    // or Blender write it): every row is corresponded and scores exactly like `identity`,
+    // whose meshes it copies.
+    let obj_predictions = work.path().join("obj_predictions");
+    for (identity, mesh) in &neutral {
+        std::fs::create_dir_all(obj_predictions.join(identity)).unwrap();
+        for e in ["open_m_open_e", "halfo_m_o_e", "close_m_o_e", "close_m_halfo_e", "close_m_0_25o_e", "close_m_0_75o_e", "close_m_close_e", "close_m_smile", "raise_eyebrows", "frown"] {
+            let plain = rhpipe_geometry::Mesh { positions: mesh.positions.clone(), triangles: mesh.triangles.clone(), ..Default::default() };
+            rhpipe_geometry::obj::write_obj(&plain, &obj_predictions.join(identity).join(format!("{e}.obj"))).unwrap();
+        }
+    }
+    let objcopy = format!("+register.imported.objcopy='{}/{{identity}}/{{expression}}.obj'", obj_predictions.display());
+    run(&args(work.path(), &[objcopy, "register.methods=[identity,objcopy]".into()]));
+    let obj_rows = read_output(&cache, "register", false);
+    for b in &obj_rows {
+        let corresponded = b.column_by_name("corresponded").unwrap().as_any().downcast_ref::<BooleanArray>().unwrap();
+        for i in 0..b.num_rows() {
+            assert!(corresponded.value(i), "{} {} {}", strings(b, "method").value(i), strings(b, "identity").value(i), strings(b, "expression").value(i));
+        }
+    }
+    let obj_gt = mean_gt(&obj_rows, "gt_error");
+    assert_eq!(obj_gt["objcopy"], obj_gt["identity"], "{obj_gt:?}");
+
     // optim beats identity: clearly where the jaw closes the mouth, and overall. (Not
     // asserted for the eyes: the lids slide over eyeballs that stay, so half the eye
     // region's vertices are right where `identity` leaves them; BENCHMARKS.md.)

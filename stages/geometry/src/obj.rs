@@ -1,48 +1,155 @@
-//! Wavefront OBJ + MTL (what Hunyuan3D and many tools write): read with `tobj`
-//! (triangulated, every object merged into one mesh, `map_Kd` as the texture), written
-//! with the texture as a PNG beside the MTL.
+//! Wavefront OBJ + MTL (what Hunyuan3D, trimesh, Blender and most research code write).
+//!
+//! The geometry is parsed here, not by `tobj`: a registration's predictions are corresponded
+//! by *vertex order* (the neutral's `v` lines), and `tobj` renumbers vertices in the order
+//! faces first use them (single-index mode), which silently breaks correspondence. Here a
+//! vertex is its `v` line: index k is the k-th `v` of the file. Faces are fan-triangulated;
+//! negative (relative) indices are resolved. `vn` is ignored (normals are recomputed). A
+//! vertex is split only where the format forces it: when faces give one `v` several `vt`,
+//! the first `vt` stays on the vertex and each other one gets a copy appended after the
+//! file's vertices (a warning says how many; such a mesh keeps the file's order for every
+//! unsplit vertex, but a prediction whose vertices were split has more vertices than the
+//! neutral and is not corresponded). Materials come from `tobj::load_mtl` (`map_Kd` of the
+//! face's `usemtl`, else the first textured material, is the texture).
 
 use crate::mesh::{Mesh, MeshError, MeshReport, Texture};
+use std::collections::HashMap;
 use std::io::Write;
 use std::path::Path;
 
+/// What the `f` lines say of one corner: its `v` and `vt` (0-based).
+type Corner = (usize, Option<usize>);
+
+struct Parsed {
+    positions: Vec<[f32; 3]>,
+    colors: Vec<[f32; 3]>,
+    texcoords: Vec<[f32; 2]>,
+    triangles: Vec<[Corner; 3]>,
+    mtllib: Option<String>,
+    material: Option<String>,
+}
+
+fn parse(path: &Path, text: &str) -> Result<Parsed, MeshError> {
+    let error = |line: usize, message: String| MeshError::Read { path: path.to_path_buf(), message: format!("line {}: {message}", line + 1) };
+    let mut parsed = Parsed { positions: Vec::new(), colors: Vec::new(), texcoords: Vec::new(), triangles: Vec::new(), mtllib: None, material: None };
+    let floats = |line: usize, fields: &[&str]| -> Result<Vec<f32>, MeshError> { fields.iter().map(|f| f.parse::<f32>().map_err(|_| error(line, format!("`{f}` is not a number")))).collect() };
+    for (line, content) in text.lines().enumerate() {
+        let fields: Vec<&str> = content.split('#').next().unwrap_or("").split_whitespace().collect();
+        let Some((keyword, rest)) = fields.split_first() else { continue };
+        match *keyword {
+            "v" => {
+                let v = floats(line, rest)?;
+                if v.len() < 3 {
+                    return Err(error(line, format!("a vertex needs 3 coordinates, found {}", v.len())));
+                }
+                parsed.positions.push([v[0], v[1], v[2]]);
+                if v.len() >= 6 {
+                    parsed.colors.push([v[3], v[4], v[5]]);
+                }
+            }
+            "vt" => {
+                let t = floats(line, rest)?;
+                parsed.texcoords.push([t.first().copied().unwrap_or(0.0), t.get(1).copied().unwrap_or(0.0)]);
+            }
+            "f" => {
+                let corners = rest.iter().map(|c| corner(c, parsed.positions.len(), parsed.texcoords.len()).map_err(|m| error(line, m))).collect::<Result<Vec<Corner>, _>>()?;
+                if corners.len() < 3 {
+                    return Err(error(line, format!("a face needs 3 vertices, found {}", corners.len())));
+                }
+                for k in 1..corners.len() - 1 {
+                    parsed.triangles.push([corners[0], corners[k], corners[k + 1]]);
+                }
+            }
+            "mtllib" if parsed.mtllib.is_none() => parsed.mtllib = Some(rest.join(" ")),
+            "usemtl" if parsed.material.is_none() => parsed.material = Some(rest.join(" ")),
+            _ => {}
+        }
+    }
+    Ok(parsed)
+}
+
+/// One `f` token (`v`, `v/vt`, `v/vt/vn`, `v//vn`; 1-based or negative) as 0-based indices.
+fn corner(token: &str, vertices: usize, texcoords: usize) -> Result<Corner, String> {
+    let mut parts = token.split('/');
+    let resolve = |field: &str, count: usize, what: &str| -> Result<usize, String> {
+        let i: i64 = field.parse().map_err(|_| format!("`{token}`: `{field}` is not an index"))?;
+        let resolved = if i < 0 { count as i64 + i } else { i - 1 };
+        if resolved < 0 || resolved >= count as i64 {
+            return Err(format!("face {what} index {i} is out of bounds (the file has {count} before this line)"));
+        }
+        Ok(resolved as usize)
+    };
+    let v = resolve(parts.next().unwrap_or(""), vertices, "vertex")?;
+    let vt = match parts.next() {
+        Some(t) if !t.is_empty() => Some(resolve(t, texcoords, "texture")?),
+        _ => None,
+    };
+    Ok((v, vt))
+}
+
 pub fn read_obj(path: &Path) -> Result<(Mesh, MeshReport), MeshError> {
     let read_error = |message: String| MeshError::Read { path: path.to_path_buf(), message };
-    let options = tobj::LoadOptions { triangulate: true, single_index: true, ignore_points: true, ignore_lines: true };
-    let (models, materials) = tobj::load_obj(path, &options).map_err(|e| read_error(e.to_string()))?;
+    let bytes = std::fs::read(path).map_err(|e| read_error(e.to_string()))?;
+    let parsed = parse(path, &String::from_utf8_lossy(&bytes))?;
     let mut warnings = Vec::new();
-    let materials = materials.unwrap_or_else(|e| {
-        warnings.push(format!("{}: material library not loaded ({e}); no texture", path.display()));
-        Vec::new()
-    });
-    let dir = path.parent().unwrap_or(Path::new("."));
-    let mut mesh = Mesh::default();
-    let mut texture_file = None;
-    for model in models {
-        let m = model.mesh;
-        let n = m.positions.len() / 3;
-        let part = Mesh {
-            positions: m.positions.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
-            triangles: m.indices.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
-            colors: (m.vertex_color.len() == n * 3 && n > 0).then(|| m.vertex_color.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()),
-            // OBJ's v points up, glTF's (ours) down.
-            uvs: (m.texcoords.len() == n * 2 && n > 0).then(|| m.texcoords.chunks_exact(2).map(|c| [c[0], 1.0 - c[1]]).collect()),
-            ..Mesh::default()
-        };
-        if texture_file.is_none() {
-            texture_file = m.material_id.and_then(|id| materials.get(id)).and_then(|mat| mat.diffuse_texture.clone());
-        }
-        mesh.append(part);
-    }
-    if let Some(file) = texture_file {
-        let texture_path = dir.join(&file);
-        match image::open(&texture_path) {
-            Ok(img) => {
-                let rgba = img.to_rgba8();
-                mesh.texture = Some(Texture { width: rgba.width(), height: rgba.height(), rgba: rgba.into_raw() });
+    let n = parsed.positions.len();
+    let mut positions = parsed.positions;
+    let mut colors = (parsed.colors.len() == n).then_some(parsed.colors);
+    // Every corner has a vt: uvs per vertex, splitting a vertex only for a second vt.
+    let with_uvs = !parsed.triangles.is_empty() && parsed.triangles.iter().flatten().all(|(_, t)| t.is_some());
+    let mut uv_of: Vec<Option<usize>> = vec![None; n];
+    let mut copies: HashMap<Corner, u32> = HashMap::new();
+    let mut uv_index: Vec<Option<usize>> = Vec::new();
+    let mut triangles = Vec::with_capacity(parsed.triangles.len());
+    for face in &parsed.triangles {
+        triangles.push(face.map(|(v, t)| {
+            if !with_uvs {
+                return v as u32;
             }
-            Err(e) if texture_path.exists() => warnings.push(format!("{}: texture {} unreadable ({e}); no texture", path.display(), texture_path.display())),
-            Err(_) => warnings.push(MeshError::MissingTexture { path: path.to_path_buf(), texture: texture_path }.to_string()),
+            match uv_of[v] {
+                None => {
+                    uv_of[v] = t;
+                    v as u32
+                }
+                Some(first) if Some(first) == t => v as u32,
+                Some(_) => *copies.entry((v, t)).or_insert_with(|| {
+                    positions.push(positions[v]);
+                    if let Some(c) = colors.as_mut() {
+                        c.push(c[v]);
+                    }
+                    uv_index.push(t);
+                    (positions.len() - 1) as u32
+                }),
+            }
+        }));
+    }
+    if !copies.is_empty() {
+        warnings.push(format!("{}: {} vertices split where faces give one `v` several `vt` (appended after the file's {n})", path.display(), copies.len()));
+    }
+    // OBJ's v points up, glTF's (ours) down. Unreferenced vertices get uv (0, 0).
+    let uvs = with_uvs.then(|| uv_of.iter().chain(&uv_index).map(|t| t.map_or([0.0, 0.0], |t| [parsed.texcoords[t][0], 1.0 - parsed.texcoords[t][1]])).collect());
+    if colors.as_ref().is_some_and(|c| c.len() != positions.len()) {
+        colors = None;
+    }
+    let mut mesh = Mesh { positions, triangles, colors, uvs, ..Mesh::default() };
+    let dir = path.parent().unwrap_or(Path::new("."));
+    if let Some(library) = &parsed.mtllib {
+        match tobj::load_mtl(dir.join(library)) {
+            Ok((materials, names)) => {
+                let chosen = parsed.material.as_ref().and_then(|m| names.get(m)).and_then(|i| materials.get(*i)).and_then(|m| m.diffuse_texture.clone());
+                if let Some(file) = chosen.or_else(|| materials.iter().find_map(|m| m.diffuse_texture.clone())) {
+                    let texture_path = dir.join(&file);
+                    match image::open(&texture_path) {
+                        Ok(img) => {
+                            let rgba = img.to_rgba8();
+                            mesh.texture = Some(Texture { width: rgba.width(), height: rgba.height(), rgba: rgba.into_raw() });
+                        }
+                        Err(e) if texture_path.exists() => warnings.push(format!("{}: texture {} unreadable ({e}); no texture", path.display(), texture_path.display())),
+                        Err(_) => warnings.push(MeshError::MissingTexture { path: path.to_path_buf(), texture: texture_path }.to_string()),
+                    }
+                }
+            }
+            Err(e) => warnings.push(format!("{}: material library not loaded ({e}); no texture", path.display())),
         }
     }
     let labels_path = path.with_extension("labels");

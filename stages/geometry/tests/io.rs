@@ -21,12 +21,8 @@ fn obj_round_trip_keeps_geometry_uvs_texture_and_colours() {
     assert!(report.warnings.is_empty(), "{:?}", report.warnings);
     assert_eq!(back.triangles.len(), 2);
     assert_eq!(back.texture, mesh.texture);
-    // tobj's single-index mode may reorder vertices: compare (position, uv) pairs as sets.
-    let mut a: Vec<String> = mesh.positions.iter().zip(mesh.uvs.as_ref().unwrap()).map(|(p, uv)| format!("{p:?}{uv:?}")).collect();
-    let mut b: Vec<String> = back.positions.iter().zip(back.uvs.as_ref().unwrap()).map(|(p, uv)| format!("{p:?}{uv:?}")).collect();
-    a.sort();
-    b.sort();
-    assert_eq!(a, b);
+    // The file's vertex order is kept: vertex k is the k-th `v` line.
+    assert_eq!((&back.positions, &back.uvs, &back.triangles), (&mesh.positions, &mesh.uvs, &mesh.triangles));
 
     let mut coloured = icosphere([0.0; 3], 0.5, 1);
     coloured.colors = Some(coloured.positions.iter().map(|p| [p[0] + 0.5, p[1] + 0.5, 0.25]).collect());
@@ -34,12 +30,7 @@ fn obj_round_trip_keeps_geometry_uvs_texture_and_colours() {
     write_obj(&coloured, &path).unwrap();
     let (back, _) = read_mesh(&path).unwrap();
     assert_eq!(back.positions.len(), coloured.positions.len());
-    let pairs = |m: &rhpipe_geometry::Mesh| {
-        let mut v: Vec<String> = m.positions.iter().zip(m.colors.as_ref().unwrap()).map(|(p, c)| format!("{p:?}{c:?}")).collect();
-        v.sort();
-        v
-    };
-    assert_eq!(pairs(&back), pairs(&coloured));
+    assert_eq!((&back.positions, &back.colors, &back.triangles), (&coloured.positions, &coloured.colors, &coloured.triangles));
     assert!((back.surface_area() - coloured.surface_area()).abs() < 1e-5);
 }
 
@@ -119,4 +110,78 @@ fn bad_files_give_specific_errors_naming_the_file() {
     let garbage = write("garbage.glb", "not a glb");
     assert!(read_mesh(&garbage).unwrap_err().to_string().contains("garbage.glb"));
     assert!(matches!(read_mesh(&write("mesh.ply", "")), Err(MeshError::UnsupportedFormat { .. })));
+}
+
+/// Faces that use vertices out of order (as a corresponded prediction's do: the neutral's
+/// `v` order, its triangles), polygons, negative indices and `v//vn`: the vertex order and the
+/// triangles are the file's.
+#[test]
+fn obj_faces_out_of_order_keep_the_files_vertex_order() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("order.obj");
+    std::fs::write(&path, "# by hand\nv 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nv 0.5 0.5 1\nvn 0 0 1\nf 5 3 2\nf -1 -2 -4\nf 4//1 1//1 2//1 3//1\n").unwrap();
+    let (mesh, report) = read_obj(&path).unwrap();
+    assert!(report.warnings.is_empty(), "{:?}", report.warnings);
+    assert_eq!(mesh.positions, vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0], [0.5, 0.5, 1.0]]);
+    assert_eq!(mesh.triangles, vec![[4, 2, 1], [4, 3, 1], [3, 0, 1], [3, 1, 2]]);
+}
+
+/// `vt` indices that differ from `v` indices: a vertex is split only where faces give it a
+/// second `vt`, the copy appended after the file's vertices, with a warning.
+#[test]
+fn obj_vertices_split_only_where_uvs_force_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("seam.obj");
+    // Two triangles sharing the edge 2-3; vertex 3 has one uv in the first face, another in the second.
+    std::fs::write(&path, "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\nvt 0.5 0.5\nf 1/1 2/2 3/3\nf 1/1 3/5 4/4\n").unwrap();
+    let (mesh, report) = read_obj(&path).unwrap();
+    assert_eq!(mesh.positions.len(), 5, "one copy");
+    assert_eq!(&mesh.positions[..4], &[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0]]);
+    assert_eq!(mesh.positions[4], [1.0, 1.0, 0.0]);
+    assert_eq!(mesh.triangles, vec![[0, 1, 2], [0, 4, 3]]);
+    let uvs = mesh.uvs.unwrap();
+    assert_eq!((uvs[2], uvs[4]), ([1.0, 0.0], [0.5, 0.5]), "v flipped to glTF's convention");
+    assert!(report.warnings.iter().any(|w| w.contains("1 vertices split")), "{:?}", report.warnings);
+}
+
+#[test]
+fn obj_face_index_out_of_bounds_names_the_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("bad.obj");
+    std::fs::write(&path, "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\nf 1 2 9\n").unwrap();
+    let message = read_obj(&path).unwrap_err().to_string();
+    assert!(message.contains("bad.obj") && message.contains("line 5") && message.contains("out of bounds"), "{message}");
+    std::fs::write(&path, "v 0 0 zero\n").unwrap();
+    let message = read_obj(&path).unwrap_err().to_string();
+    assert!(message.contains("line 1") && message.contains("`zero` is not a number"), "{message}");
+}
+
+/// An OBJ written by trimesh (the library most research code exports with) keeps trimesh's
+/// vertex order and faces.
+#[test]
+fn obj_written_by_trimesh_keeps_its_vertex_order() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let python = std::env::var("RHPIPE_PYTHON").map(std::path::PathBuf::from).unwrap_or_else(|_| root.join(".venv/bin/python"));
+    assert!(python.exists(), "{} not found: run `bash scripts/setup.sh` (it installs trimesh), or set RHPIPE_PYTHON", python.display());
+    let dir = tempfile::tempdir().unwrap();
+    let (obj, expected) = (dir.path().join("trimesh.obj"), dir.path().join("expected.txt"));
+    // A shuffled icosphere: faces reference vertices in no particular order.
+    let script = format!(
+        "import numpy as np, trimesh\nm = trimesh.creation.icosphere(subdivisions=2)\nrng = np.random.default_rng(0)\np = rng.permutation(len(m.vertices))\ninv = np.argsort(p)\nv = m.vertices[p]\nf = inv[m.faces]\nt = trimesh.Trimesh(v, f, process=False)\nt.export('{}')\nnp.savetxt('{}', np.concatenate([v.ravel(), f.ravel()]))\n",
+        obj.display(),
+        expected.display()
+    );
+    let out = std::process::Command::new(&python).arg("-c").arg(script).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let values: Vec<f64> = std::fs::read_to_string(&expected).unwrap().split_whitespace().map(|x| x.parse().unwrap()).collect();
+    let (mesh, _) = read_obj(&obj).unwrap();
+    let n = mesh.positions.len();
+    assert_eq!(n, 162);
+    for (k, p) in mesh.positions.iter().enumerate() {
+        for c in 0..3 {
+            assert!((f64::from(p[c]) - values[3 * k + c]).abs() < 1e-6, "vertex {k}");
+        }
+    }
+    let faces: Vec<u32> = values[3 * n..].iter().map(|x| *x as u32).collect();
+    assert_eq!(mesh.triangles.iter().flatten().copied().collect::<Vec<u32>>(), faces);
 }
