@@ -4,7 +4,7 @@
 
 mod support;
 
-use rhpipe_engine::arrow::array::{ArrayRef, StringArray};
+use rhpipe_engine::arrow::array::{Array, ArrayRef, Float64Array, StringArray};
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -51,6 +51,33 @@ fn the_report_is_complete_reproducible_and_linked() {
     let first = files(&work.path().join("report1"));
     for name in ["table1.md", "table1.csv", "table1.tex", "per_expression.md", "local_amplitude.md", "local_amplitude.csv", "ground_truth.md", "index.html"] {
         assert!(first.contains_key(name), "{name} missing: {:?}", first.keys().collect::<Vec<_>>());
+    }
+    // Local amplitude: every row of the paper's Table 5, the open mouth (the registration
+    // neutral) included, with depth, RGB and composite columns; the open mouth is not a
+    // Table 1 / per-expression item.
+    let amplitude = String::from_utf8(first["local_amplitude.md"].clone()).unwrap();
+    for row in ["| eye | close_m_close_e |", "| mouth | open_m_open_e |", "| mouth | halfo_m_o_e |"] {
+        assert!(amplitude.contains(row), "{row} missing:\n{amplitude}");
+    }
+    assert!(amplitude.contains("optim depth %") && amplitude.contains("optim RGB %") && amplitude.contains("optim composite %"), "{amplitude}");
+    assert!(!String::from_utf8_lossy(&first["per_expression.md"]).contains("open_m_open_e"), "the neutral is not scored");
+    // A_target comes from the ground-truth pair alone: the same for every method of a row.
+    let cache = work.path().join("cache1");
+    let evaluated = read_output(&cache, "evaluate", false);
+    let mut targets: BTreeMap<(String, String), Vec<Option<f64>>> = BTreeMap::new();
+    for b in &evaluated {
+        let col = |name: &str| b.column_by_name(name).unwrap().as_any().downcast_ref::<StringArray>().unwrap().clone();
+        let (ids, exprs, views) = (col("identity"), col("expression"), col("view"));
+        let mouth = b.column_by_name("mouth_target_depth").unwrap().as_any().downcast_ref::<Float64Array>().unwrap();
+        for i in 0..b.num_rows() {
+            if views.value(i) == "mean" {
+                targets.entry((ids.value(i).to_string(), exprs.value(i).to_string())).or_default().push(mouth.is_valid(i).then(|| mouth.value(i)));
+            }
+        }
+    }
+    assert!(targets.keys().any(|(_, e)| e == "open_m_open_e"), "the neutral's amplitude rows are there");
+    for (key, values) in &targets {
+        assert!(values.len() == 2 && values.windows(2).all(|w| w[0] == w[1]), "{key:?}: {values:?}");
     }
     let table1 = String::from_utf8(first["table1.md"].clone()).unwrap();
     assert!(table1.contains("LPIPS missing: no LPIPS weights configured"), "the missing LPIPS says why:\n{table1}");

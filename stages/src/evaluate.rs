@@ -8,9 +8,12 @@
 //!   IoU;
 //! - local amplitude per region (eye, mouth) against `reference_expression`: the region is
 //!   where the target's first hits have voxel segmentation > 0.5 (`voxelize`'s unprojected
-//!   masks); active pixels are those where the ground-truth change exceeds
-//!   `amplitude_tau_depth` (canonical units: the head is 1 across) or `amplitude_tau_rgb`
-//!   (mean |RGB| over channels), pooled over the views;
+//!   masks); active pixels come from the ground-truth pair alone (hit in both of its
+//!   renders, change above `amplitude_tau_depth` — canonical units: the head is 1 across —
+//!   or `amplitude_tau_rgb`, the mean |RGB| over channels), so `A_target` is the same for
+//!   every method (`rhpipe_metrics::amplitude`), pooled over the views. The registration
+//!   neutral is a target too (the paper's open-mouth row): its `mean` row carries the
+//!   amplitudes only, no metrics (the neutral itself is not scored);
 //! - the method's runtime (`register`'s `identity_seconds`).
 //!
 //! Before the geometry, one similarity per (identity, method) maps the method's neutral onto
@@ -38,7 +41,7 @@
 //! | depth_error | float64, null | mean abs z difference over pixels hit in both |
 //! | normal_consistency | float64, null | mean abs cos over pixels hit in both |
 //! | silhouette_iou | float64 | hit-mask IoU |
-//! | eye_target_depth, eye_pred_depth, eye_target_rgb, eye_pred_rgb | float64, null | `mean` rows: the local amplitudes A_target / A_pred in the eye region (null: no active pixel, or the reference expression itself) |
+//! | eye_target_depth, eye_pred_depth, eye_target_rgb, eye_pred_rgb | float64, null | `mean` rows: the local amplitudes A_target / A_pred in the eye region (null: no active pixel, or the reference expression itself; the neutral's `mean` row has these only) |
 //! | mouth_target_depth, mouth_pred_depth, mouth_target_rgb, mouth_pred_rgb | float64, null | the same for the mouth |
 //! | method_seconds | float64 | `register`'s time for the identity's set |
 //! | lpips_status | utf8 | `ok` or why LPIPS is missing |
@@ -181,7 +184,7 @@ pub fn protocol(config: &EvaluateConfig, lpips_status: &str) -> String {
         "chamfer": if config.chamfer_squared { "squared (PyTorch3D)" } else { "euclidean, mean per direction, summed (ActionMesh)" },
         "normals": if config.normals_signed { "signed cos, interpolated normals" } else { "abs cos, interpolated normals" },
         "alignment": "neutral-to-neutral similarity per identity and method",
-        "amplitude": {"reference": config.reference_expression, "tau_depth": config.amplitude_tau_depth, "tau_rgb": config.amplitude_tau_rgb, "regions": "voxel seg > 0.5 at the target's first hits"},
+        "amplitude": {"reference": config.reference_expression, "active": "ground-truth pair", "tau_depth": config.amplitude_tau_depth, "tau_rgb": config.amplitude_tau_rgb, "regions": "voxel seg > 0.5 at the target's first hits"},
     })
     .to_string()
 }
@@ -355,6 +358,10 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
     let thumb_camera = [Camera::orbit(0.0, 0.0, rhpipe_geometry::camera::CAMERA_RADIUS, rhpipe_geometry::camera::CAMERA_VFOV_DEG, config.thumbnail_size, config.thumbnail_size)];
     let target_neutral = inputs.targets.get(neutral_name).ok_or_else(|| reject("missing_neutral", format!("no aligned `{neutral_name}`")))?;
     let expressions: Vec<&String> = item.expressions.iter().filter(|e| *e != neutral_name).collect();
+    let reference = config.reference_expression.as_str();
+    // The registration neutral is also a local-amplitude target (Table 5's open mouth, from
+    // the closed-mouth reference): rendered for that alone, its row carries no metrics.
+    let neutral_amplitude = reference != neutral_name && expressions.iter().any(|e| *e == reference);
     // One render pass per mesh: the 8 evaluation views, then the front-view thumbnail.
     let passes: Vec<Camera> = cameras.iter().cloned().chain(thumb_camera).collect();
     let render = |mesh: &Mesh| -> Result<(Vec<Frame>, Option<Vec<u8>>), Rejection> {
@@ -364,7 +371,8 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
     };
     // The targets' renders, shared by every method.
     let mut target_frames: BTreeMap<&str, (Vec<Frame>, [Vec<Vec<bool>>; 2], Option<Vec<u8>>)> = BTreeMap::new();
-    for e in &expressions {
+    let rendered_targets: Vec<&String> = expressions.iter().copied().chain(item.expressions.iter().filter(|e| neutral_amplitude && *e == neutral_name)).collect();
+    for e in &rendered_targets {
         let mesh = inputs.targets.get(*e).ok_or_else(|| reject("missing_mesh", format!("expression {e}: no aligned mesh")))?;
         let (frames, thumbnail) = render(mesh)?;
         let masks: Vec<[Vec<bool>; 2]> = frames.iter().map(|f| region_masks(f, inputs.seg.get(*e))).collect();
@@ -376,44 +384,56 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
         let Some((neutral_pred, corresponded, _)) = predictions.get(neutral_name) else { continue };
         let alignment = neutral_alignment(device, method, neutral_pred, *corresponded, target_neutral).map_err(|m| reject("alignment_failed", format!("method {method}: {m}")))?;
         let mut pred_frames: BTreeMap<&str, (Vec<Frame>, Option<Vec<u8>>)> = BTreeMap::new();
-        for e in &expressions {
+        for e in &rendered_targets {
             let Some((mesh, _, _)) = predictions.get(*e) else { continue };
             pred_frames.insert(e.as_str(), render(&transformed(mesh, &alignment))?);
         }
+        let amplitudes_of = |e: &str| -> [Option<f64>; 8] {
+            match (pred_frames.get(e), target_frames.get(e), pred_frames.get(reference), target_frames.get(reference)) {
+                (Some((pred, _)), Some((target, regions, _)), Some((pred_ref, _)), Some((target_ref, _, _))) if e != reference => local_amplitudes(config, regions, target_ref, target, pred_ref, pred),
+                _ => [None; 8],
+            }
+        };
         for e in &expressions {
-            let (Some((pred, pred_thumbnail)), Some((target, regions, target_thumbnail))) = (pred_frames.get(e.as_str()), target_frames.get(e.as_str())) else { continue };
+            let (Some((pred, pred_thumbnail)), Some((target, _, target_thumbnail))) = (pred_frames.get(e.as_str()), target_frames.get(e.as_str())) else { continue };
             let seconds = predictions.get(*e).map_or(0.0, |p| p.2);
             let per_view: Vec<[Option<f64>; 7]> = pred.iter().zip(target).map(|(p, t)| view_metrics(p, t, config, lpips)).collect::<Result<_, _>>().map_err(|err| reject("lpips_failed", format!("expression {e}: {err}")))?;
             for (camera, metrics) in cameras.iter().zip(&per_view) {
                 rows.push(Row { expression: (*e).clone(), method: method.clone(), view: camera.name.clone(), metrics: *metrics, seconds, ..Row::default() });
             }
-            // Local amplitude against the reference expression, pooled over the views.
-            let reference = config.reference_expression.as_str();
-            let mut amplitudes = [None; 8];
-            if *e != reference {
-                if let (Some((pred_ref, _)), Some((target_ref, _, _))) = (pred_frames.get(reference), target_frames.get(reference)) {
-                    for (r, region) in regions.iter().enumerate() {
-                        for (k, (kind, tau)) in [(Change::Depth, config.amplitude_tau_depth), (Change::Rgb, config.amplitude_tau_rgb)].into_iter().enumerate() {
-                            let (mut n, mut at, mut ap) = (0usize, 0.0f64, 0.0f64);
-                            for v in 0..cameras.len() {
-                                let a = amplitude(&region[v], &maps(&target_ref[v]), &maps(&target[v]), &maps(&pred_ref[v]), &maps(&pred[v]), kind, tau);
-                                n += a.active_pixels;
-                                at += a.target * a.active_pixels as f64;
-                                ap += a.predicted * a.active_pixels as f64;
-                            }
-                            if n > 0 {
-                                amplitudes[r * 4 + k * 2] = Some(at / n as f64);
-                                amplitudes[r * 4 + k * 2 + 1] = Some(ap / n as f64);
-                            }
-                        }
-                    }
-                }
-            }
+            let amplitudes = amplitudes_of(e.as_str());
             let thumbnails = target_thumbnail.clone().zip(pred_thumbnail.clone());
             rows.push(Row { expression: (*e).clone(), method: method.clone(), view: "mean".into(), metrics: mean_metrics(&per_view), amplitudes, seconds, thumbnails });
         }
+        if neutral_amplitude {
+            let seconds = predictions.get(neutral_name).map_or(0.0, |p| p.2);
+            rows.push(Row { expression: neutral_name.to_string(), method: method.clone(), view: "mean".into(), amplitudes: amplitudes_of(neutral_name), seconds, ..Row::default() });
+        }
     }
     Ok(rows)
+}
+
+/// Local amplitude against the reference expression, per region and kind (the
+/// `AMPLITUDE_COLUMNS` order), pooled over the views: each view's means weighted by its
+/// active pixels.
+fn local_amplitudes(config: &EvaluateConfig, regions: &[Vec<Vec<bool>>; 2], target_ref: &[Frame], target: &[Frame], pred_ref: &[Frame], pred: &[Frame]) -> [Option<f64>; 8] {
+    let mut amplitudes = [None; 8];
+    for (r, region) in regions.iter().enumerate() {
+        for (k, (kind, tau)) in [(Change::Depth, config.amplitude_tau_depth), (Change::Rgb, config.amplitude_tau_rgb)].into_iter().enumerate() {
+            let (mut n, mut at, mut ap) = (0usize, 0.0f64, 0.0f64);
+            for v in 0..target.len() {
+                let a = amplitude(&region[v], &maps(&target_ref[v]), &maps(&target[v]), &maps(&pred_ref[v]), &maps(&pred[v]), kind, tau);
+                n += a.active_pixels;
+                at += a.target * a.active_pixels as f64;
+                ap += a.predicted * a.active_pixels as f64;
+            }
+            if n > 0 {
+                amplitudes[r * 4 + k * 2] = Some(at / n as f64);
+                amplitudes[r * 4 + k * 2 + 1] = Some(ap / n as f64);
+            }
+        }
+    }
+    amplitudes
 }
 
 /// The benchmark: `evaluate`'s whole work for one identity and one method (renders,
@@ -437,7 +457,7 @@ pub fn bench_identity(register: &[RecordBatch], align: &[RecordBatch], voxelize:
 impl Stage for Evaluate {
     type Config = EvaluateConfig;
     const NAME: &'static str = "evaluate";
-    const CODE_VERSION: u32 = 1;
+    const CODE_VERSION: u32 = 2;
     /// Items and predictions from `register`, targets from `align`, regions from `voxelize`.
     const UPSTREAM: &'static [&'static str] = &["register", "align", "voxelize"];
 

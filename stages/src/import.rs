@@ -164,7 +164,7 @@ fn import_one(config: &ImportConfig, identity: &str, expression: &str) -> Result
 impl Stage for Import {
     type Config = ImportConfig;
     const NAME: &'static str = "import";
-    const CODE_VERSION: u32 = 1;
+    const CODE_VERSION: u32 = 2;
     const UPSTREAM: &'static [&'static str] = &["ingest"];
 
     fn output_schema(&self) -> SchemaRef {

@@ -461,7 +461,7 @@ pub fn bench_optim(align: &[RecordBatch], voxelize: &[RecordBatch], config: &Reg
 impl Stage for Register {
     type Config = RegisterConfig;
     const NAME: &'static str = "register";
-    const CODE_VERSION: u32 = 1;
+    const CODE_VERSION: u32 = 2;
     const HAS_SUMMARY: bool = true;
     /// Items and voxel tokens from `voxelize`, meshes and transforms from `align`.
     const UPSTREAM: &'static [&'static str] = &["voxelize", "align"];

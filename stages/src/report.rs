@@ -6,7 +6,7 @@
 //! |---|---|
 //! | `table1.{md,csv,tex}` | one row per method: PSNR, SSIM, LPIPS, CD, D-Err., N-Cons., Sil. IoU, Time (Table 1) |
 //! | `per_expression.{md,csv,tex}` | the same per (expression, method) |
-//! | `local_amplitude.{md,csv,tex}` | Region, Expression, Target amp. (depth, canonical units), one % column per method (composite: mean of the depth and RGB percentages; the CSV has both) |
+//! | `local_amplitude.{md,csv,tex}` | Region, Expression, Target amp. depth (canonical units) and RGB, per method depth %, RGB % and composite % (the mean of the two); the open-mouth row comes from the registration neutral's amplitude-only rows |
 //! | `ground_truth.{md,csv,tex}` | with ground truth (the fixture): `register`'s mean per-vertex error per method |
 //! | `sheets/<identity>.png` | per expression a row: target, then per method prediction and per-pixel error heatmap |
 //! | `index.html` | the tables and the sheets: the first thing to open |
@@ -93,6 +93,7 @@ const METRICS: [Metric; 7] = [
 ];
 
 /// One `mean` row of `evaluate`.
+#[derive(Clone)]
 struct EvalRow {
     identity: String,
     expression: String,
@@ -101,6 +102,14 @@ struct EvalRow {
     amplitudes: [Option<f64>; 8],
     seconds: f64,
     thumbnails: Option<(Vec<u8>, Vec<u8>)>,
+}
+
+impl EvalRow {
+    /// Whether the row has metrics: the registration neutral's rows carry local amplitudes
+    /// only (it is not scored, but it is the open-mouth amplitude target).
+    fn is_scored(&self) -> bool {
+        self.metrics.iter().any(Option::is_some)
+    }
 }
 
 fn f64_at(col: &Float64Array, i: usize) -> Option<f64> {
@@ -332,59 +341,48 @@ fn metric_table(title: &str, rows: &[EvalRow], keys: &[(Option<String>, String)]
     Table { title: title.into(), header, rows: body, notes }
 }
 
-fn amplitude_table(rows: &[EvalRow], config: &ReportConfig, composite_only: bool) -> Table {
+/// `100 A_pred / A_target` for depth and RGB, and the composite: their mean.
+fn amplitude_percents(depth: Option<(f64, f64)>, rgb: Option<(f64, f64)>) -> [Option<f64>; 3] {
+    let pct = |ratio: Option<(f64, f64)>| ratio.and_then(|(t, p)| (t > 0.0).then(|| 100.0 * p / t));
+    let (d, r) = (pct(depth), pct(rgb));
+    [d, r, d.zip(r).map(|(a, b)| (a + b) / 2.0)]
+}
+
+fn amplitude_table(rows: &[EvalRow], config: &ReportConfig) -> Table {
     let methods = methods_of(rows);
-    let mut header = vec!["Region".to_string(), "Expression".into(), "Target amp.".into()];
+    let mut header = vec!["Region".to_string(), "Expression".into(), "Target amp. depth".into(), "Target amp. RGB".into()];
     for m in &methods {
-        if composite_only {
-            header.push(m.clone());
-        } else {
-            header.extend([format!("{m} depth %"), format!("{m} rgb %"), format!("{m} %")]);
-        }
+        header.extend([format!("{m} depth %"), format!("{m} RGB %"), format!("{m} composite %")]);
     }
     let mut body = Vec::new();
     for (region, expressions) in &config.amplitude_rows {
-        let base = match region.as_str() {
-            "eye" => 0,
-            "mouth" => 4,
-            _ => continue,
-        };
+        let Some(region_index) = crate::segment::REGIONS.iter().position(|(name, _)| name == region) else { continue };
+        let base = region_index * 4;
         for e in expressions {
             let of = |m: &str, k: usize| -> Option<f64> { mean(rows.iter().filter(|x| x.expression == *e && x.method == m).map(|x| x.amplitudes[base + k])) };
+            // A_target is the ground-truth pair's: the same for every method.
             let Some(first) = methods.first() else { continue };
-            let Some(target) = of(first, 0) else { continue };
-            let mut row = vec![Cell::Text(region.clone()), Cell::Text(e.clone()), number(Some(target), 4)];
+            let (Some(target_depth), target_rgb) = (of(first, 0), of(first, 2)) else { continue };
+            let mut row = vec![Cell::Text(region.clone()), Cell::Text(e.clone()), number(Some(target_depth), 4), number(target_rgb, 4)];
             for m in &methods {
-                let pct = |k: usize| -> Option<f64> {
-                    let (t, p) = (of(m, k)?, of(m, k + 1)?);
-                    (t > 0.0).then(|| 100.0 * p / t)
-                };
-                let (depth, rgb) = (pct(0), pct(2));
-                let composite = match (depth, rgb) {
-                    (Some(a), Some(b)) => Some((a + b) / 2.0),
-                    _ => None,
-                };
-                let cell = |v: Option<f64>| match v {
+                let percents = amplitude_percents(of(m, 0).zip(of(m, 1)), of(m, 2).zip(of(m, 3)));
+                row.extend(percents.map(|v| match v {
                     Some(v) => Cell::Number { value: -(v - 100.0).abs(), text: format!("{v:.1}%"), best: false },
                     None => Cell::Missing,
-                };
-                if composite_only {
-                    row.push(cell(composite));
-                } else {
-                    row.extend([cell(depth), cell(rgb), cell(composite)]);
-                }
+                }));
             }
             body.push(row);
         }
     }
-    // Per row, the method closest to 100% is best (the cell's value is -|pct - 100|).
-    if composite_only {
+    // Per row and kind (depth, RGB, composite), the method closest to 100% is best (the
+    // cell's value is -|pct - 100|).
+    if methods.len() >= 2 {
         for row in &mut body {
-            let values: Vec<f64> = row[3..].iter().filter_map(|c| if let Cell::Number { value, .. } = c { Some(*value) } else { None }).collect();
-            if values.len() >= 2 {
-                let best = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-                for c in &mut row[3..] {
-                    if let Cell::Number { value, best: b, .. } = c {
+            for kind in 0..3 {
+                let cells: Vec<usize> = (0..methods.len()).map(|m| 4 + 3 * m + kind).collect();
+                let best = cells.iter().filter_map(|&c| if let Cell::Number { value, .. } = &row[c] { Some(*value) } else { None }).fold(f64::NEG_INFINITY, f64::max);
+                for &c in &cells {
+                    if let Cell::Number { value, best: b, .. } = &mut row[c] {
                         *b = *value == best;
                     }
                 }
@@ -395,7 +393,7 @@ fn amplitude_table(rows: &[EvalRow], config: &ReportConfig, composite_only: bool
         title: "Local amplitude".into(),
         header,
         rows: body,
-        notes: vec!["Target amp.: mean depth change (head size 1) between the reference expression and the target inside the region, over the active pixels; method columns: 100 x A_pred / A_target (closest to 100% in bold), composite of depth and RGB.".into()],
+        notes: vec!["Target amp.: A_target, the mean change between the ground-truth reference and target renders over the active pixels (inside the region, where that change exceeds the threshold; depth in head sizes, RGB as the mean |difference| over channels); method columns: 100 x A_pred / A_target for depth, for RGB, and the composite (their mean); closest to 100% in bold per kind.".into()],
     }
 }
 
@@ -479,7 +477,8 @@ fn contact_sheet(rows: &[&EvalRow], methods: &[String]) -> Result<Vec<u8>, Repor
 
 /// Every file of the report, sorted by path.
 pub fn build(evaluate: &[RecordBatch], register: &[RecordBatch], config: &ReportConfig) -> Result<Vec<(String, Vec<u8>)>, StageError> {
-    let (rows, protocol, lpips_status) = read_rows(evaluate)?;
+    let (all_rows, protocol, lpips_status) = read_rows(evaluate)?;
+    let rows: Vec<EvalRow> = all_rows.iter().filter(|r| r.is_scored()).cloned().collect();
     let methods = methods_of(&rows);
     let mut files: Vec<(String, Vec<u8>)> = Vec::new();
     let mut tables: Vec<(&str, Table)> = Vec::new();
@@ -488,15 +487,14 @@ pub fn build(evaluate: &[RecordBatch], register: &[RecordBatch], config: &Report
     let expressions: BTreeSet<&str> = rows.iter().map(|r| r.expression.as_str()).collect();
     let keys: Vec<(Option<String>, String)> = expressions.iter().flat_map(|e| methods.iter().map(move |m| (Some(e.to_string()), m.clone()))).collect();
     tables.push(("per_expression", metric_table("Per expression", &rows, &keys, config, &lpips_status)));
-    tables.push(("local_amplitude", amplitude_table(&rows, config, true)));
+    tables.push(("local_amplitude", amplitude_table(&all_rows, config)));
     if let Some(t) = ground_truth_table(register) {
         tables.push(("ground_truth", t));
     }
     for (name, t) in &tables {
         files.push((format!("{name}.md"), t.markdown().into_bytes()));
         files.push((format!("{name}.tex"), t.latex().into_bytes()));
-        let csv = if *name == "local_amplitude" { amplitude_table(&rows, config, false).csv() } else { t.csv() };
-        files.push((format!("{name}.csv"), csv.into_bytes()));
+        files.push((format!("{name}.csv"), t.csv().into_bytes()));
     }
     let identities: BTreeSet<&str> = rows.iter().map(|r| r.identity.as_str()).collect();
     let mut sheets = Vec::new();
@@ -533,6 +531,7 @@ pub fn ablation(variants: &[(String, Vec<RecordBatch>)], config: &ReportConfig) 
     let mut notes = Vec::new();
     for (label, evaluate) in variants {
         let (rows, protocol, lpips_status) = read_rows(evaluate)?;
+        let rows: Vec<EvalRow> = rows.into_iter().filter(EvalRow::is_scored).collect();
         match &first_protocol {
             None => first_protocol = Some((label.clone(), protocol.clone())),
             Some((first, p)) if *p != protocol => {
@@ -585,7 +584,7 @@ pub fn publish(output: &[RecordBatch], out: &Path) -> Result<PathBuf, String> {
 impl Stage for Report {
     type Config = ReportConfig;
     const NAME: &'static str = "report";
-    const CODE_VERSION: u32 = 1;
+    const CODE_VERSION: u32 = 2;
     const HAS_SUMMARY: bool = true;
     const UPSTREAM: &'static [&'static str] = &["evaluate", "register"];
     const KIND: StageKind = StageKind::Global;
@@ -608,5 +607,20 @@ impl Stage for Report {
         };
         let table1 = std::fs::read_to_string(config.out.join("table1.md")).unwrap_or_default();
         Some(format!("{}\n{table1}", index.display()))
+    }
+}
+
+#[cfg(test)]
+mod amplitude_tests {
+    use super::amplitude_percents;
+
+    #[test]
+    fn depth_rgb_and_composite_percentages() {
+        // A_target / A_pred: depth 0.2 / 0.15 (75%), RGB 0.1 / 0.12 (120%): composite 97.5%.
+        let [depth, rgb, composite] = amplitude_percents(Some((0.2, 0.15)), Some((0.1, 0.12)));
+        assert!((depth.unwrap() - 75.0).abs() < 1e-9 && (rgb.unwrap() - 120.0).abs() < 1e-9 && (composite.unwrap() - 97.5).abs() < 1e-9);
+        // No RGB amplitude: no composite; a zero target: no percentage.
+        assert_eq!(amplitude_percents(Some((0.2, 0.1)), None)[2], None);
+        assert_eq!(amplitude_percents(Some((0.0, 0.1)), None)[0], None);
     }
 }

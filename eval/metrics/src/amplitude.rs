@@ -2,11 +2,16 @@
 //! the target's local change between a reference expression and the target expression a
 //! method reproduces, inside a semantic region, per view.
 //!
-//! Active pixels: inside the region mask, hit in all four renders, where the ground-truth
-//! change (|depth| or mean |RGB| L1 over the channels) exceeds the threshold tau.
-//! `A_target` = mean ground-truth change over the active pixels, `A_pred` = mean change
-//! between the method's reference and its prediction over the same pixels; the reported
-//! value is `100 A_pred / A_target`.
+//! "The active region is defined from the target pair, i.e., the local image-space changes
+//! between the GT neutral and GT target meshes inside the SAM3 semantic region": active
+//! pixels are inside the region mask, hit in both ground-truth renders, where the
+//! ground-truth change (|depth|, or the mean over channels of |RGB| L1) exceeds the threshold
+//! tau — the same pixels, and the same `A_target`, for every method.
+//! `A_target` = mean ground-truth change over the active pixels; `A_pred` = mean change
+//! between the method's reference and its prediction over the same pixels, where a pixel
+//! that either of the method's renders misses has no depth change (there is no depth to
+//! compare) and its RGB change is taken between the rendered colours (the background where
+//! the render misses). The reported value is `100 A_pred / A_target`.
 
 use rhpipe_geometry::Vec3;
 
@@ -48,14 +53,15 @@ fn change(a: &Maps, b: &Maps, i: usize, kind: Change) -> f64 {
 pub fn amplitude(region: &[bool], truth_reference: &Maps, truth_target: &Maps, pred_reference: &Maps, pred_target: &Maps, kind: Change, tau: f64) -> Amplitude {
     let (mut n, mut target, mut predicted) = (0usize, 0.0f64, 0.0f64);
     for i in 0..region.len() {
-        if !(region[i] && truth_reference.hit[i] && truth_target.hit[i] && pred_reference.hit[i] && pred_target.hit[i]) {
+        if !(region[i] && truth_reference.hit[i] && truth_target.hit[i]) {
             continue;
         }
         let t = change(truth_reference, truth_target, i, kind);
         if t > tau {
             n += 1;
             target += t;
-            predicted += change(pred_reference, pred_target, i, kind);
+            let both_hit = pred_reference.hit[i] && pred_target.hit[i];
+            predicted += if both_hit || kind == Change::Rgb { change(pred_reference, pred_target, i, kind) } else { 0.0 };
         }
     }
     let mean = |s: f64| if n > 0 { s / n as f64 } else { 0.0 };
@@ -84,5 +90,38 @@ mod tests {
         assert!((h.percent().unwrap() - 50.0).abs() < 1e-4);
         let none = amplitude(&region, &m(&r, &hit, &rgb), &m(&r, &hit, &rgb), &m(&r, &hit, &rgb), &m(&t, &hit, &rgb), Change::Depth, 0.05);
         assert_eq!(none.percent(), None);
+    }
+
+    /// The active pixels and A_target come from the ground-truth pair alone; a prediction
+    /// that misses an active pixel counts no depth change there, and its RGB change is taken
+    /// against the background it renders. Values computed by hand.
+    #[test]
+    fn the_target_pair_alone_defines_the_active_pixels() {
+        let region = vec![true; 4];
+        let hit = vec![true; 4];
+        let pred_hit = vec![true, false, true, true];
+        let (r, t) = (vec![1.0f32, 1.0, 1.0, 1.0], vec![1.3f32, 1.2, 1.0, 1.1]);
+        let pred_t = vec![1.15f32, 0.0, 1.0, 1.1];
+        let black = vec![[0.0f32; 3]; 4];
+        let truth_rgb = vec![[0.6f32, 0.3, 0.0], [0.3, 0.3, 0.3], [0.0; 3], [0.0; 3]];
+        let pred_rgb = vec![[0.3f32, 0.0, 0.0], [0.0; 3], [0.0; 3], [0.0; 3]];
+        let truth_ref = Maps { hit: &hit, depth: &r, rgb: &black };
+        let truth_target = Maps { hit: &hit, depth: &t, rgb: &truth_rgb };
+        let pred_ref = Maps { hit: &hit, depth: &r, rgb: &black };
+        let pred_target = Maps { hit: &pred_hit, depth: &pred_t, rgb: &pred_rgb };
+        // Depth: pixels 0, 1, 3 change by more than 0.05 (0.3, 0.2, 0.1): A_target = 0.2.
+        // The prediction: 0.15 at pixel 0, pixel 1 missed (no depth change), 0.1 at pixel 3.
+        let depth = amplitude(&region, &truth_ref, &truth_target, &pred_ref, &pred_target, Change::Depth, 0.05);
+        assert_eq!(depth.active_pixels, 3);
+        assert!((depth.target - 0.2).abs() < 1e-6 && (depth.predicted - 0.25 / 3.0).abs() < 1e-6, "{depth:?}");
+        // The same truth against a prediction that renders every pixel: the same A_target.
+        let all = Maps { hit: &hit, depth: &pred_t, rgb: &pred_rgb };
+        assert_eq!(amplitude(&region, &truth_ref, &truth_target, &pred_ref, &all, Change::Depth, 0.05).target, depth.target);
+        // RGB (mean |L1| over channels): truth 0.3 at pixel 0 and 0.3 at pixel 1, 0 elsewhere
+        // (below tau); the prediction 0.1 at pixel 0 and 0 at pixel 1 (black background).
+        let rgb = amplitude(&region, &truth_ref, &truth_target, &pred_ref, &pred_target, Change::Rgb, 0.05);
+        assert_eq!(rgb.active_pixels, 2);
+        assert!((rgb.target - 0.3).abs() < 1e-6 && (rgb.predicted - 0.05).abs() < 1e-6, "{rgb:?}");
+        assert!((rgb.percent().unwrap() - 100.0 * 0.05 / 0.3).abs() < 1e-4);
     }
 }
