@@ -185,6 +185,84 @@ fn trellis_latents_are_imported_and_checked() {
     assert_eq!(column(&batches, "feature_source")[0].as_deref(), Some("latent"));
 }
 
+/// TRELLIS structured latents as `encode_latent.py` writes them (`np.savez_compressed` of
+/// `feats` float32 (N, 8) and `coords` uint8 (N, 3)), made here by numpy: the values land on
+/// their voxels; bad dtypes, shapes and coordinates are rejections naming the file.
+#[test]
+fn trellis_slat_npz_latents_are_read_at_their_coordinates() {
+    let work = tempfile::tempdir().unwrap();
+    run(&base_args(work.path(), "voxelize", &[]));
+    let cache = work.path().join("cache");
+    let batches = read_output(&cache, "voxelize", false);
+    // Per item its occupied voxels, as a float32 .npy of linear indices for the script. One
+    // latent root per case: all good (compressed and stored archives alternating), and per
+    // broken kind the same with the second identity's first file broken (a bad latent
+    // rejects its whole identity).
+    let kinds = ["good", "float64", "shape", "outside"];
+    let mut jobs = String::new();
+    let mut items: Vec<(String, String)> = Vec::new();
+    for b in &batches {
+        let (ids, exprs) = (b.column_by_name("identity").unwrap().as_any().downcast_ref::<StringArray>().unwrap(), b.column_by_name("expression").unwrap().as_any().downcast_ref::<StringArray>().unwrap());
+        let vox = b.column_by_name("voxels").unwrap().as_any().downcast_ref::<ListArray>().unwrap();
+        for i in 0..b.num_rows() {
+            let voxels: Vec<f32> = list_u32(vox, i).iter().map(|v| *v as f32).collect();
+            let input = work.path().join(format!("voxels-{}.npy", items.len()));
+            write_npy(&input, &[voxels.len()], &voxels, "<f4");
+            items.push((ids.value(i).to_string(), exprs.value(i).to_string()));
+            for kind in kinds {
+                let out = work.path().join(format!("latents-{kind}")).join(ids.value(i)).join(format!("{}.npz", exprs.value(i)));
+                std::fs::create_dir_all(out.parent().unwrap()).unwrap();
+                let first_of_second = items.len() > 1 && items[items.len() - 2].0 != ids.value(i) && items[0].0 != ids.value(i);
+                let what = if first_of_second && kind != "good" { kind } else if items.len() % 2 == 0 { "stored" } else { "compressed" };
+                jobs.push_str(&format!("{} {} {what}\n", input.display(), out.display()));
+            }
+        }
+    }
+    let second = items.iter().find(|(i, _)| *i != items[0].0).cloned().expect("two identities");
+    let jobs_path = work.path().join("jobs.txt");
+    std::fs::write(&jobs_path, jobs).unwrap();
+    // Channel c of voxel (x, y, z) is c + x + y / 64; each broken kind breaks one rule.
+    let script = format!(
+        "import numpy as np\nfor line in open('{}'):\n    src, out, kind = line.split()\n    v = np.load(src).astype(np.int64)\n    xyz = np.stack([v % 64, (v // 64) % 64, v // 4096], 1)\n    feats = (np.arange(8)[None, :] + xyz[:, :1] + xyz[:, 1:2] / 64.0).astype(np.float32)\n    coords = xyz.astype(np.uint8)\n    if kind == 'float64': feats = feats.astype(np.float64)\n    if kind == 'shape': feats = feats[:, :7]\n    if kind == 'outside': coords[0] = [70, 0, 0]\n    (np.savez if kind == 'stored' else np.savez_compressed)(out, feats=feats, coords=coords)\n",
+        jobs_path.display()
+    );
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let python = std::env::var("RHPIPE_PYTHON").map(std::path::PathBuf::from).unwrap_or_else(|_| root.join(".venv/bin/python"));
+    assert!(python.exists(), "{} not found: run `bash scripts/setup.sh`, or set RHPIPE_PYTHON", python.display());
+    let done = std::process::Command::new(&python).arg("-c").arg(script).output().unwrap();
+    assert!(done.status.success(), "{}", String::from_utf8_lossy(&done.stderr));
+
+    for (kind, expected) in [("float64", "dtype '<f8'"), ("shape", "shape [") , ("outside", "outside the 64^3 grid")] {
+        run(&base_args(work.path(), "voxelize", &["voxelize.features=latent", &format!("voxelize.latent_root={}", work.path().join(format!("latents-{kind}")).display())]));
+        let messages: Vec<String> = column(&read_output(&cache, "voxelize", true), "message").into_iter().flatten().collect();
+        let m = messages.iter().find(|m| m.contains(&format!("{}/{}.npz", second.0, second.1))).unwrap_or_else(|| panic!("{kind}: no rejection in {messages:?}"));
+        assert!(m.contains(expected), "{kind}: {m}");
+    }
+    run(&base_args(work.path(), "voxelize", &["voxelize.features=latent", &format!("voxelize.latent_root={}", work.path().join("latents-good").display())]));
+    let latent = read_output(&cache, "voxelize", false);
+    let mut checked = 0;
+    for b in &latent {
+        let (ids, exprs) = (b.column_by_name("identity").unwrap().as_any().downcast_ref::<StringArray>().unwrap(), b.column_by_name("expression").unwrap().as_any().downcast_ref::<StringArray>().unwrap());
+        let (vox, feats) = (b.column_by_name("voxels").unwrap().as_any().downcast_ref::<ListArray>().unwrap(), b.column_by_name("features").unwrap().as_any().downcast_ref::<ListArray>().unwrap());
+        for i in 0..b.num_rows() {
+            if !items.iter().any(|(id, e)| id == ids.value(i) && e == exprs.value(i)) {
+                continue;
+            }
+            let (v, f) = (list_u32(vox, i), list_f32(feats, i));
+            for (row, index) in v.iter().enumerate() {
+                let [x, y, _] = rhpipe_geometry::voxel::unlinear(*index);
+                for c in 0..8 {
+                    let expected = c as f32 + x as f32 + y as f32 / 64.0;
+                    assert!((f[row * 8 + c] - expected).abs() < 1e-5, "voxel {index} channel {c}: {} vs {expected}", f[row * 8 + c]);
+                }
+            }
+            checked += 1;
+        }
+    }
+    assert_eq!(checked, items.len(), "every item, from compressed and stored archives");
+    assert_eq!(column(&latent, "feature_source")[0].as_deref(), Some("latent"));
+}
+
 #[test]
 fn mask_providers_report_their_failures() {
     let work = tempfile::tempdir().unwrap();

@@ -77,6 +77,10 @@ pub struct RegisterConfig {
     /// Imported methods: name -> path pattern with `{identity}` and `{expression}`
     /// (`.obj`, `.gltf`, `.glb`), e.g. `predictions/actionmesh/{identity}/{expression}.glb`.
     pub imported: BTreeMap<String, String>,
+    /// Voxel feature channels the `optim` matcher compares, besides the segmentation (eye,
+    /// mouth). Default (unset): the albedo channels 4-6 of `voxelize.features=geometry`, and
+    /// none for a TRELLIS latent, whose channels have no fixed meaning (name them to use them).
+    pub feature_channels: Option<Vec<usize>>,
     /// Ground-truth registered blendshapes `<root>/<identity>/<expression>.glb` (fixture).
     pub ground_truth: Option<PathBuf>,
 }
@@ -94,6 +98,7 @@ impl Default for RegisterConfig {
             normal_ratio: 0.5,
             optim: OptimConfig::default(),
             imported: BTreeMap::new(),
+            feature_channels: None,
             ground_truth: None,
         }
     }
@@ -150,22 +155,37 @@ struct Inputs {
     neutral_transform: Option<[f64; 16]>,
     /// Per expression: the voxel features (8 channels) and segmentation (eye, mouth).
     fields: BTreeMap<String, (VoxelField, VoxelField)>,
+    /// `voxelize`'s `feature_source` of the neutral: `geometry` or `latent`.
+    feature_source: String,
 }
 
-/// Matching features per point: segmentation eye, mouth, then albedo r, g, b (voxel
-/// feature channels 4-6).
-fn features_at(fields: Option<&(VoxelField, VoxelField)>, points: &[Vec3]) -> Vec<f32> {
-    let mut out = Vec::with_capacity(points.len() * 5);
+/// Matching features per point: segmentation eye, mouth, then the chosen voxel feature
+/// channels (by default albedo r, g, b: `feature_channels_of`).
+fn features_at(fields: Option<&(VoxelField, VoxelField)>, points: &[Vec3], channels: &[usize]) -> Vec<f32> {
+    let mut out = Vec::with_capacity(points.len() * (2 + channels.len()));
     for p in points {
         match fields {
             Some((features, seg)) => {
                 let (g, s) = (features.query(*p), seg.query(*p));
-                out.extend([s[0], s[1], g[4], g[5], g[6]]);
+                out.extend([s[0], s[1]]);
+                out.extend(channels.iter().map(|c| g[*c]));
             }
-            None => out.extend([0.0; 5]),
+            None => out.extend(std::iter::repeat_n(0.0, 2 + channels.len())),
         }
     }
     out
+}
+
+/// The feature channels the matcher uses for an identity (see `RegisterConfig::feature_channels`).
+fn feature_channels_of(config: &RegisterConfig, feature_source: &str) -> Result<Vec<usize>, String> {
+    match &config.feature_channels {
+        Some(channels) => match channels.iter().find(|c| **c >= 8) {
+            Some(c) => Err(format!("register.feature_channels names channel {c}; the voxel features have 8 (0-7)")),
+            None => Ok(channels.clone()),
+        },
+        None if feature_source == "latent" => Ok(Vec::new()),
+        None => Ok(vec![4, 5, 6]),
+    }
 }
 
 fn stream_of(identity: &str) -> u64 {
@@ -189,7 +209,7 @@ struct Rig {
 }
 
 impl Rig {
-    fn new(neutral: &Mesh, fields: Option<&(VoxelField, VoxelField)>, identity: &str, config: &RegisterConfig) -> Rig {
+    fn new(neutral: &Mesh, fields: Option<&(VoxelField, VoxelField)>, channels: &[usize], identity: &str, config: &RegisterConfig) -> Rig {
         let sampler = SurfaceSampler::new(neutral);
         let mut rng = Rng::new(config.anchor_seed, stream_of(identity));
         let anchors = if config.fixed_anchors {
@@ -204,7 +224,7 @@ impl Rig {
         Rig {
             query_skinning: Skinning::new(&anchors, &queries, skin),
             vertex_skinning: Skinning::new(&anchors, &neutral.positions, skin),
-            query_features: features_at(fields, &queries),
+            query_features: features_at(fields, &queries, channels),
             anchors: anchors.iter().map(|a| a.position).collect(),
             queries,
         }
@@ -336,7 +356,11 @@ fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_re
                 }
             }
             "optim" => {
-                let rig = Rig::new(neutral, inputs.fields.get(neutral_name), &item.identity, config);
+                let channels = feature_channels_of(config, &inputs.feature_source).map_err(|m| reject("bad_config", m))?;
+                if inputs.feature_source == "latent" && config.feature_channels.is_none() {
+                    tracing::warn!("identity {}: the voxel features are a TRELLIS latent: optim matches on segmentation only (name latent channels in register.feature_channels to use them)", item.identity);
+                }
+                let rig = Rig::new(neutral, inputs.fields.get(neutral_name), &channels, &item.identity, config);
                 let anchors_flat: Vec<f32> = rig.anchors.iter().flatten().copied().collect();
                 let source = optim::Source { anchors: &rig.anchors, queries: &rig.queries, query_features: &rig.query_features, skinning: &rig.query_skinning };
                 for e in &item.expressions {
@@ -350,7 +374,7 @@ fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_re
                         let samples = SurfaceSampler::new(target).sample(config.target_samples, &mut Rng::new(config.anchor_seed, stream_of(&format!("{}/{e}", item.identity))));
                         let points: Vec<Vec3> = samples.iter().map(|p| p.position).collect();
                         let normals: Vec<Vec3> = samples.iter().map(|p| p.normal).collect();
-                        let target_features = features_at(inputs.fields.get(e), &points);
+                        let target_features = features_at(inputs.fields.get(e), &points, &channels);
                         let target_side = optim::Target { points: &points, normals: &normals, features: &target_features };
                         optim::register(&source, &target_side, &config.optim).transforms
                     };
@@ -415,8 +439,12 @@ fn gather_inputs(align: &[RecordBatch], voxelize: &[RecordBatch], neutral: &str)
         let voxels = column::<ListArray>(b, "voxels")?;
         let features = column::<ListArray>(b, "features")?;
         let seg = column::<ListArray>(b, "seg")?;
+        let sources = column::<StringArray>(b, "feature_source")?;
         for i in 0..b.num_rows() {
             let Some(inputs) = by_identity.get_mut(ids.value(i)) else { continue };
+            if exprs.value(i) == neutral {
+                inputs.feature_source = sources.value(i).to_string();
+            }
             let v = voxels.value(i);
             let (f, s) = (features.value(i), seg.value(i));
             let (Some(v), Some(f), Some(s)) = (v.as_any().downcast_ref::<UInt32Array>(), f.as_any().downcast_ref::<Float32Array>(), s.as_any().downcast_ref::<Float32Array>()) else {
@@ -613,6 +641,18 @@ pub fn blendshape_sets(output: &[RecordBatch], method: &str, vocabulary: &rhpipe
 
 #[cfg(test)]
 mod tests {
+
+    /// A TRELLIS latent's channels are never read as colour unless named.
+    #[test]
+    fn the_matcher_reads_albedo_from_geometry_and_nothing_from_a_latent_by_default() {
+        let mut config = RegisterConfig::default();
+        assert_eq!(feature_channels_of(&config, "geometry"), Ok(vec![4, 5, 6]));
+        assert_eq!(feature_channels_of(&config, "latent"), Ok(vec![]));
+        config.feature_channels = Some(vec![0, 7]);
+        assert_eq!(feature_channels_of(&config, "latent"), Ok(vec![0, 7]));
+        config.feature_channels = Some(vec![8]);
+        assert!(feature_channels_of(&config, "geometry").unwrap_err().contains("channel 8"));
+    }
     use super::*;
 
     #[test]

@@ -12,10 +12,15 @@
 //!   the surface from the voxel centre along that normal, in voxels. Together they say how
 //!   much surface there is, which way it faces, what it looks like and where in the voxel
 //!   it sits — what a matcher needs and the TRELLIS latent is not available to give.
-//! - `latent`: a TRELLIS sparse-structure latent per mesh the user computed, read from
-//!   `<voxelize.latent_root>/<identity>/<expression>.npy`: float32, C order, shape
-//!   (8, 16, 16, 16) (TRELLIS's `ss_latent`, sampled trilinearly at the voxel centres) or
-//!   (8, 64, 64, 64); anything else is rejected with the shape and dtype found.
+//! - `latent`: a TRELLIS latent per mesh the user computed, read from
+//!   `<voxelize.latent_root>/<identity>/<expression>.npz` or `.npy`: the `.npz` is the
+//!   structured latent (SLAT) that TRELLIS's `dataset_toolkits/encode_latent.py` writes —
+//!   `feats` float32 (N, 8) at `coords` uint8 (N, 3) of the 64^3 grid, compressed or not —
+//!   read at each occupied voxel (zero where the SLAT has no coordinate); a `.npy` is float32,
+//!   C order, (8, 16, 16, 16) (the occupancy-only sparse-structure latent `ss_latent`, sampled
+//!   trilinearly at the voxel centres) or (8, 64, 64, 64). Anything else is rejected with the
+//!   shape, dtype or coordinate found. A latent's channels have no fixed meaning: `register`
+//!   matches on them only when `register.feature_channels` names them.
 //!
 //! Segmentation: each occupied voxel centre is projected into each view; where it is
 //! visible (its depth is at most one voxel behind the rendered first-hit depth) it takes
@@ -161,36 +166,90 @@ pub fn geometry_features(mesh: &Mesh) -> (Vec<u32>, Vec<f32>) {
     (voxels, features)
 }
 
-/// Reads a float32 C-order `.npy`; returns (shape, values).
-pub fn read_npy_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>), String> {
-    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+/// A `.npy` array's dtype (`descr`), shape and data bytes; `name` names it in errors.
+fn parse_npy<'a>(bytes: &'a [u8], name: &str) -> Result<(String, Vec<usize>, &'a [u8]), String> {
     if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
-        return Err(format!("{}: not a .npy file", path.display()));
+        return Err(format!("{name}: not a .npy file"));
     }
     let (header_len, start) = if bytes[6] == 1 { (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10) } else { (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12) };
-    let header = std::str::from_utf8(bytes.get(start..start + header_len).ok_or("truncated header")?).map_err(|e| e.to_string())?;
+    let header = std::str::from_utf8(bytes.get(start..start + header_len).ok_or(format!("{name}: truncated header"))?).map_err(|e| format!("{name}: {e}"))?;
     let field = |key: &str| header.split(&format!("'{key}':")).nth(1).map(str::trim).unwrap_or_default().to_string();
-    let descr = field("descr");
-    if !descr.starts_with("'<f4'") {
-        return Err(format!("{}: dtype {} (expected float32 '<f4')", path.display(), descr.split(',').next().unwrap_or_default()));
-    }
+    let descr = field("descr").trim_start_matches('\'').split('\'').next().unwrap_or_default().to_string();
     if field("fortran_order").starts_with("True") {
-        return Err(format!("{}: Fortran order (expected C order)", path.display()));
+        return Err(format!("{name}: Fortran order (expected C order)"));
     }
     let shape_text = field("shape");
     let inner = shape_text.trim_start_matches('(').split(')').next().unwrap_or_default();
     let shape: Vec<usize> = inner.split(',').filter(|s| !s.trim().is_empty()).map(|s| s.trim().parse().unwrap_or(0)).collect();
     let data = &bytes[start + header_len..];
-    let n: usize = shape.iter().product();
-    if data.len() != n * 4 {
-        return Err(format!("{}: {} data bytes for shape {shape:?}", path.display(), data.len()));
+    let size = match descr.as_str() {
+        "<f4" => 4,
+        "|u1" | "<u1" => 1,
+        _ => return Ok((descr, shape, data)),
+    };
+    if data.len() != shape.iter().product::<usize>() * size {
+        return Err(format!("{name}: {} data bytes for shape {shape:?} of {descr}", data.len()));
     }
-    Ok((shape, data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()))
+    Ok((descr, shape, data))
+}
+
+fn f32_values(data: &[u8]) -> Vec<f32> {
+    data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+}
+
+/// Reads a float32 C-order `.npy`; returns (shape, values).
+pub fn read_npy_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>), String> {
+    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let (descr, shape, data) = parse_npy(&bytes, &path.display().to_string())?;
+    if descr != "<f4" {
+        return Err(format!("{}: dtype '{descr}' (expected float32 '<f4')", path.display()));
+    }
+    Ok((shape, f32_values(data)))
+}
+
+/// Reads a TRELLIS structured latent (`dataset_toolkits/encode_latent.py`: `np.savez_compressed`
+/// of `feats`, float32 N x 8, and `coords`, uint8 N x 3, indices in the 64^3 grid; stored or
+/// deflated members) as a dense (8, 64, 64, 64) grid, zero where no coordinate is given.
+pub fn read_slat_npz(path: &Path) -> Result<Vec<f32>, String> {
+    let name = path.display().to_string();
+    let file = std::fs::File::open(path).map_err(|e| format!("{name}: {e}"))?;
+    let mut archive = zip::ZipArchive::new(file).map_err(|e| format!("{name}: not an .npz (zip) archive: {e}"))?;
+    let mut member = |member: &str| -> Result<Vec<u8>, String> {
+        let mut entry = archive.by_name(&format!("{member}.npy")).map_err(|_| format!("{name}: no `{member}` array (a TRELLIS SLAT .npz has `feats` and `coords`)"))?;
+        let mut bytes = Vec::new();
+        std::io::Read::read_to_end(&mut entry, &mut bytes).map_err(|e| format!("{name}: `{member}`: {e}"))?;
+        Ok(bytes)
+    };
+    let (feats, coords) = (member("feats")?, member("coords")?);
+    let (feats_descr, feats_shape, feats_data) = parse_npy(&feats, &format!("{name} `feats`"))?;
+    let (coords_descr, coords_shape, coords_data) = parse_npy(&coords, &format!("{name} `coords`"))?;
+    if feats_descr != "<f4" {
+        return Err(format!("{name}: `feats` dtype '{feats_descr}' (expected float32 '<f4')"));
+    }
+    if !matches!(coords_descr.as_str(), "|u1" | "<u1") {
+        return Err(format!("{name}: `coords` dtype '{coords_descr}' (expected uint8 '|u1')"));
+    }
+    let n = match (feats_shape.as_slice(), coords_shape.as_slice()) {
+        ([n, 8], [m, 3]) if n == m => *n,
+        (f, c) => return Err(format!("{name}: `feats` shape {f:?} and `coords` shape {c:?} (expected (N, 8) and (N, 3))")),
+    };
+    let values = f32_values(feats_data);
+    let mut dense = vec![0.0f32; 8 * 64 * 64 * 64];
+    for row in 0..n {
+        let [x, y, z] = [coords_data[row * 3], coords_data[row * 3 + 1], coords_data[row * 3 + 2]].map(usize::from);
+        if x >= 64 || y >= 64 || z >= 64 {
+            return Err(format!("{name}: `coords` row {row} is ({x}, {y}, {z}), outside the 64^3 grid"));
+        }
+        for c in 0..8 {
+            dense[((c * 64 + x) * 64 + y) * 64 + z] = values[row * 8 + c];
+        }
+    }
+    Ok(dense)
 }
 
 /// Samples an (8, R, R, R) latent at the voxel centres (trilinear for R = 16).
 fn latent_features(path: &Path, voxels: &[u32]) -> Result<Vec<f32>, String> {
-    let (shape, values) = read_npy_f32(path)?;
+    let (shape, values) = if path.extension().is_some_and(|e| e == "npz") { (vec![8, 64, 64, 64], read_slat_npz(path)?) } else { read_npy_f32(path)? };
     let r = match shape.as_slice() {
         [8, 16, 16, 16] => 16usize,
         [8, 64, 64, 64] => 64,
@@ -352,10 +411,10 @@ impl Stage for Voxelize {
                         let features = match config.features {
                             Features::Geometry => geometry,
                             Features::Latent => {
-                                let path = config.latent_root.join(&item.identity).join(format!("{e}.npy"));
-                                if !path.is_file() {
-                                    return Err(reject("missing_latent", format!("no TRELLIS latent at {} (voxelize.features=latent)", path.display())));
-                                }
+                                let stem = config.latent_root.join(&item.identity).join(e);
+                                let Some(path) = ["npz", "npy"].iter().map(|ext| stem.with_extension(ext)).find(|p| p.is_file()) else {
+                                    return Err(reject("missing_latent", format!("no TRELLIS latent at {}.npz or .npy (voxelize.features=latent)", stem.display())));
+                                };
                                 latent_features(&path, &voxels).map_err(|m| reject("bad_latent", m))?
                             }
                         };
