@@ -371,13 +371,16 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
     };
     // The targets' renders, shared by every method.
     let mut target_frames: BTreeMap<&str, (Vec<Frame>, [Vec<Vec<bool>>; 2], Option<Vec<u8>>)> = BTreeMap::new();
-    let rendered_targets: Vec<&String> = expressions.iter().copied().chain(item.expressions.iter().filter(|e| neutral_amplitude && *e == neutral_name)).collect();
+    let mut rendered_targets: Vec<&str> = expressions.iter().map(|e| e.as_str()).collect();
+    if neutral_amplitude {
+        rendered_targets.push(neutral_name);
+    }
     for e in &rendered_targets {
         let mesh = inputs.targets.get(*e).ok_or_else(|| reject("missing_mesh", format!("expression {e}: no aligned mesh")))?;
         let (frames, thumbnail) = render(mesh)?;
         let masks: Vec<[Vec<bool>; 2]> = frames.iter().map(|f| region_masks(f, inputs.seg.get(*e))).collect();
         let (eye, mouth): (Vec<Vec<bool>>, Vec<Vec<bool>>) = masks.into_iter().map(|[a, b]| (a, b)).unzip();
-        target_frames.insert(e.as_str(), (frames, [eye, mouth], thumbnail));
+        target_frames.insert(*e, (frames, [eye, mouth], thumbnail));
     }
     let mut rows = Vec::new();
     for (method, predictions) in &inputs.predictions {
@@ -386,7 +389,7 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
         let mut pred_frames: BTreeMap<&str, (Vec<Frame>, Option<Vec<u8>>)> = BTreeMap::new();
         for e in &rendered_targets {
             let Some((mesh, _, _)) = predictions.get(*e) else { continue };
-            pred_frames.insert(e.as_str(), render(&transformed(mesh, &alignment))?);
+            pred_frames.insert(*e, render(&transformed(mesh, &alignment))?);
         }
         let amplitudes_of = |e: &str| -> [Option<f64>; 8] {
             match (pred_frames.get(e), target_frames.get(e), pred_frames.get(reference), target_frames.get(reference)) {
