@@ -62,7 +62,7 @@ fn a_killed_shard_is_redone_and_completed_shards_are_kept() {
     assert!(dag.contains("partial (1/2 shards)"), "{dag}");
 
     let key = dag.lines().find(|l| l.starts_with("ingest")).unwrap().split_whitespace().nth(2).unwrap().to_string();
-    let key_dir = work.path().join("cache/ingest-v1").join(&key);
+    let key_dir = stage_dir(&work.path().join("cache"), "ingest").join(&key);
     let record0 = std::fs::read(key_dir.join("part-0-of-2.done.json")).unwrap();
     let part0 = std::fs::read(key_dir.join("part-0-of-2.parquet")).unwrap();
     // A run killed while writing shard 1: a temp file and a table, but no completion record.
@@ -79,7 +79,7 @@ fn a_killed_shard_is_redone_and_completed_shards_are_kept() {
     assert_eq!(ingested_identities(&work.path().join("cache")).len(), 17);
     assert!(key_dir.join("config.yaml").is_file() && key_dir.join("overrides.yaml").is_file());
     let record: serde_json::Value = serde_json::from_slice(&std::fs::read(key_dir.join("part-1-of-2.done.json")).unwrap()).unwrap();
-    for field in ["config", "upstream", "inputs_digest", "rows", "rejected", "wall_time_s", "rhpipe_version"] {
+    for field in ["config", "upstream", "inputs_digest", "rows", "rejected", "wall_time_s", "rhpipe_version", "table", "rejections_table"] {
         assert!(record.get(field).is_some(), "record lacks {field}: {record}");
     }
 }
@@ -169,7 +169,7 @@ fn outputs_open_in_pyarrow_polars_and_duckdb_unchanged() {
     let work = tempfile::tempdir().unwrap();
     let cache = cache_arg(work.path());
     rhpipe_ok(&["run", MANIFEST, &cache]);
-    let stage_dir = work.path().join("cache/ingest-v1");
+    let stage_dir = stage_dir(&work.path().join("cache"), "ingest");
     let key = std::fs::read_to_string(stage_dir.join("LATEST")).unwrap();
     let out = std::process::Command::new(python)
         .arg(repo_root().join("tests/python/check_outputs.py"))

@@ -105,7 +105,7 @@ fn a_failed_shard_is_reported_with_its_log_and_a_resubmission_finishes_only_it()
     dag_args.extend(args[3..].iter());
     let dag = rhpipe_ok(&dag_args);
     let key = dag.lines().find(|l| l.starts_with("ingest")).unwrap().split_whitespace().nth(2).unwrap().to_string();
-    let blocker = work.path().join("cache/ingest-v1").join(&key).join("part-2-of-4.parquet");
+    let blocker = stage_dir(&work.path().join("cache"), "ingest").join(&key).join("part-2-of-4.parquet");
     std::fs::create_dir_all(blocker.join("in-the-way")).unwrap();
 
     let out = rhpipe(&args);

@@ -26,7 +26,7 @@
 
 use crate::table;
 use rayon::prelude::*;
-use rhpipe_engine::arrow::array::{ArrayRef, Float32Array, Float64Array, ListBuilder, Float64Builder, UInt32Array};
+use rhpipe_engine::arrow::array::{ArrayRef, Float32Array, Float64Array, ListBuilder, Float64Builder, StringArray, UInt32Array};
 use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use rhpipe_engine::{Item, Rejection, ShardContext, ShardOutput, Stage, StageError};
 use rhpipe_geometry::mesh::norm;
@@ -50,11 +50,18 @@ pub struct AlignConfig {
     pub max_distance: f32,
     /// Stop when an iteration's step (rotation in radians + translation length) is below this.
     pub tolerance: f64,
+    /// Reject the identity (`extent_mismatch`) when an expression's bounding-box diagonal is
+    /// more than this many times the neutral's, or less than its inverse: a mesh exported in
+    /// other units or a fragment, which alignment would silently shrink or blow up.
+    pub max_extent_ratio: f64,
+    /// Reject the identity (`alignment_failed`) when ICP kept fewer correspondences than
+    /// this in its last iteration: the expression does not overlap the neutral.
+    pub min_kept_pairs: u32,
 }
 
 impl Default for AlignConfig {
     fn default() -> Self {
-        AlignConfig { iterations: 30, samples: 4000, trim_fraction: 0.6, max_distance: 0.2, tolerance: 1e-8 }
+        AlignConfig { iterations: 30, samples: 4000, trim_fraction: 0.6, max_distance: 0.2, tolerance: 1e-8, max_extent_ratio: 2.0, min_kept_pairs: 100 }
     }
 }
 
@@ -227,6 +234,31 @@ struct Row {
     mesh: Vec<u8>,
 }
 
+/// Puts the imported file of the expression at fault into each rejection (message and
+/// `source`): the user fixes files, not (identity, expression) pairs.
+fn name_the_mesh_files(rejections: &mut [Rejection], import: &[rhpipe_engine::arrow::record_batch::RecordBatch]) -> Result<(), table::TableError> {
+    let mut sources: BTreeMap<(String, String), String> = BTreeMap::new();
+    for b in import {
+        let (ids, exprs, files) = (table::column::<StringArray>(b, "identity")?, table::column::<StringArray>(b, "expression")?, table::column::<StringArray>(b, "source")?);
+        for i in 0..b.num_rows() {
+            sources.insert((ids.value(i).to_string(), exprs.value(i).to_string()), files.value(i).to_string());
+        }
+    }
+    for r in rejections.iter_mut().filter(|r| r.source.is_none()) {
+        if let Some(file) = r.expression.as_ref().and_then(|e| sources.get(&(r.identity.clone(), e.clone()))) {
+            r.message = format!("{file}: {}", r.message);
+            r.source = Some(file.clone());
+        }
+    }
+    Ok(())
+}
+
+/// Length of the mesh's bounding-box diagonal (as read, before alignment).
+fn diagonal(mesh: &Mesh) -> f64 {
+    let (lo, hi) = mesh.bounds();
+    f64::from(norm([hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]]))
+}
+
 fn align_identity(device: &Device, config: &AlignConfig, neutral_name: &str, identity: &str, meshes: &BTreeMap<String, Vec<u8>>, order: &[String]) -> Result<Vec<Row>, Rejection> {
     let decode = |expression: &str, bytes: &[u8]| {
         encode::decode(bytes).map_err(|e| Rejection::expression(identity, expression, "corrupt_mesh_row", format!("identity {identity}, expression {expression}: {e}")).whole_identity())
@@ -243,11 +275,19 @@ fn align_identity(device: &Device, config: &AlignConfig, neutral_name: &str, ide
     let mut rows = Vec::new();
     for expression in order.iter().filter(|e| meshes.contains_key(*e)) {
         let mesh = decode(expression, &meshes[expression])?;
+        let reject = |code: &str, message: String| Rejection::expression(identity, expression, code, format!("identity {identity}, expression {expression}: {message}")).whole_identity();
+        let ratio = diagonal(&mesh) / diagonal(&neutral).max(f64::MIN_POSITIVE);
+        if !(ratio <= config.max_extent_ratio && ratio * config.max_extent_ratio >= 1.0) {
+            return Err(reject("extent_mismatch", format!("bounding-box diagonal {ratio:.3} x the neutral's ({neutral_name}), outside align.max_extent_ratio = {} (other units, or a fragment?)", config.max_extent_ratio)));
+        }
         let canonical = transformed(&mesh, &normalize);
         let (drift, residual, kept, iterations) = if expression == neutral_name {
             (Similarity::IDENTITY, 0.0, canonical.positions.len(), 0)
         } else {
             let r = icp(&scene, &canonical_neutral, &canonical, config);
+            if r.kept_pairs < config.min_kept_pairs as usize {
+                return Err(reject("alignment_failed", format!("ICP kept {} correspondence(s) within align.max_distance = {} of the neutral, fewer than align.min_kept_pairs = {}", r.kept_pairs, config.max_distance, config.min_kept_pairs)));
+            }
             (r.transform, r.residual_rms, r.kept_pairs, r.iterations)
         };
         let total = drift.after(&normalize);
@@ -297,7 +337,8 @@ impl Stage for Align {
                 out
             })
             .collect();
-        let (rows, rejections) = table::split_outcomes(results);
+        let (rows, mut rejections) = table::split_outcomes(results);
+        name_the_mesh_files(&mut rejections, ctx.upstream("import"))?;
         let mut transform = ListBuilder::new(Float64Builder::new());
         for r in &rows {
             transform.values().append_slice(&r.transform);

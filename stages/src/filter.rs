@@ -89,7 +89,55 @@ pub struct Vote {
     pub verdict: String,
     pub reason: String,
     pub time: i64,
+    /// Where it was read: `file:line` (CSV, JSONL) or `file:row N` (Parquet).
+    pub origin: String,
 }
+
+/// A row that is not a valid vote (a field missing, an unknown verdict or target, a time
+/// that is not an integer). It is never counted: the item it names is rejected
+/// (`bad_annotation`), because its decision would rest on a vote nobody can read.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BadRow {
+    pub origin: String,
+    pub identity: String,
+    pub expression: String,
+    pub problem: String,
+}
+
+/// What an annotation file holds.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Annotations {
+    pub votes: Vec<Vote>,
+    pub bad: Vec<BadRow>,
+}
+
+impl Annotations {
+    fn push(&mut self, origin: String, fields: [String; 6], time: Result<i64, String>) {
+        let [identity, expression, target, annotator, verdict, reason] = fields;
+        let missing: Vec<&str> = [("identity", &identity), ("target", &target), ("annotator", &annotator), ("verdict", &verdict)]
+            .iter()
+            .filter(|(_, v)| v.is_empty())
+            .map(|(name, _)| *name)
+            .collect();
+        let problem = if !missing.is_empty() {
+            Some(format!("missing field(s) {}", missing.join(", ")))
+        } else if !VERDICTS.contains(&verdict.as_str()) {
+            Some(format!("unknown verdict `{verdict}` (expected {})", VERDICTS.join(", ")))
+        } else if !TARGETS.contains(&target.as_str()) {
+            Some(format!("unknown target `{target}` (expected {})", TARGETS.join(", ")))
+        } else {
+            time.as_ref().err().cloned()
+        };
+        match (problem, time) {
+            (None, Ok(time)) => self.votes.push(Vote { identity, expression, target, annotator, verdict, reason, time, origin }),
+            (problem, _) => self.bad.push(BadRow { origin, identity, expression, problem: problem.unwrap_or_default() }),
+        }
+    }
+}
+
+const VERDICTS: [&str; 3] = ["accept", "reject", "unsure"];
+const TARGETS: [&str; 2] = ["image", "mesh"];
+const FIELDS: [&str; 6] = ["identity", "expression", "target", "annotator", "verdict", "reason"];
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct Counts {
@@ -120,7 +168,7 @@ pub fn decide(config: &FilterConfig, counts: Counts) -> Option<(Decision, String
 
 pub struct Filter;
 
-fn read_csv(path: &Path) -> Result<Vec<Vote>, FilterError> {
+fn read_csv(path: &Path) -> Result<Annotations, FilterError> {
     let bad = |message: String| FilterError::Annotations { path: path.to_path_buf(), message };
     let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
     let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
@@ -133,64 +181,64 @@ fn read_csv(path: &Path) -> Result<Vec<Vote>, FilterError> {
             return Err(bad(format!("missing column `{name}` (header: {header})")));
         }
     }
-    let mut votes = Vec::new();
+    let mut out = Annotations::default();
     for (line_no, line) in lines {
         let fields: Vec<&str> = line.split(',').map(str::trim).collect();
         let get = |name: &str| index(name).and_then(|i| fields.get(i)).map(|s| s.trim_matches('"').to_string()).unwrap_or_default();
         let time = get("time");
-        votes.push(Vote {
-            identity: get("identity"),
-            expression: get("expression"),
-            target: get("target"),
-            annotator: get("annotator"),
-            verdict: get("verdict"),
-            reason: get("reason"),
-            time: if time.is_empty() { 0 } else { time.parse().map_err(|_| bad(format!("line {}: time `{time}` is not an integer", line_no + 1)))? },
-        });
+        let time = if time.is_empty() { Ok(0) } else { time.parse().map_err(|_| format!("time `{time}` is not an integer")) };
+        out.push(format!("{}:{}", path.display(), line_no + 1), FIELDS.map(get), time);
     }
-    Ok(votes)
+    Ok(out)
 }
 
-fn read_jsonl(path: &Path) -> Result<Vec<Vote>, FilterError> {
+fn read_jsonl(path: &Path) -> Result<Annotations, FilterError> {
     let bad = |message: String| FilterError::Annotations { path: path.to_path_buf(), message };
     let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
-    let mut votes = Vec::new();
+    let mut out = Annotations::default();
     for (n, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-        let v: serde_json::Value = serde_json::from_str(line).map_err(|e| bad(format!("line {}: {e}", n + 1)))?;
+        let origin = format!("{}:{}", path.display(), n + 1);
+        let v: serde_json::Value = match serde_json::from_str(line) {
+            Ok(v) => v,
+            Err(e) => {
+                out.bad.push(BadRow { origin, identity: String::new(), expression: String::new(), problem: format!("not a JSON object: {e}") });
+                continue;
+            }
+        };
         let s = |k: &str| v.get(k).and_then(|x| x.as_str()).unwrap_or_default().to_string();
-        votes.push(Vote { identity: s("identity"), expression: s("expression"), target: s("target"), annotator: s("annotator"), verdict: s("verdict"), reason: s("reason"), time: v.get("time").and_then(|t| t.as_i64()).unwrap_or(0) });
+        let time = match v.get("time") {
+            None | Some(serde_json::Value::Null) => Ok(0),
+            Some(t) => t.as_i64().ok_or_else(|| format!("time `{t}` is not an integer")),
+        };
+        out.push(origin, FIELDS.map(s), time);
     }
-    Ok(votes)
+    Ok(out)
 }
 
-fn read_parquet(path: &Path) -> Result<Vec<Vote>, FilterError> {
+fn read_parquet(path: &Path) -> Result<Annotations, FilterError> {
     let bad = |message: String| FilterError::Annotations { path: path.to_path_buf(), message };
     let batches = rhpipe_engine::store::read_parquet(path).map_err(|e| bad(e.to_string()))?;
-    let mut votes = Vec::new();
+    let mut out = Annotations::default();
+    let mut row = 0;
     for b in &batches {
         let text = |name: &str| b.column_by_name(name).and_then(|c| c.as_any().downcast_ref::<StringArray>().cloned());
-        let cols: Vec<Option<StringArray>> = ["identity", "expression", "target", "annotator", "verdict", "reason"].iter().map(|n| text(n)).collect();
+        let cols: Vec<Option<StringArray>> = FIELDS.iter().map(|n| text(n)).collect();
         if cols[..5].iter().any(Option::is_none) {
             return Err(bad("needs utf8 columns identity, expression, target, annotator, verdict".into()));
         }
         let times = b.column_by_name("time").and_then(|c| c.as_any().downcast_ref::<Int64Array>().cloned());
         let value = |c: &Option<StringArray>, i: usize| c.as_ref().filter(|a| a.is_valid(i)).map(|a| a.value(i).to_string()).unwrap_or_default();
         for i in 0..b.num_rows() {
-            votes.push(Vote {
-                identity: value(&cols[0], i),
-                expression: value(&cols[1], i),
-                target: value(&cols[2], i),
-                annotator: value(&cols[3], i),
-                verdict: value(&cols[4], i),
-                reason: value(&cols[5], i),
-                time: times.as_ref().map(|t| t.value(i)).unwrap_or(0),
-            });
+            row += 1;
+            let fields: [String; 6] = std::array::from_fn(|k| value(&cols[k], i));
+            let time = times.as_ref().filter(|t| t.is_valid(i)).map(|t| t.value(i)).unwrap_or(0);
+            out.push(format!("{}:row {row}", path.display()), fields, Ok(time));
         }
     }
-    Ok(votes)
+    Ok(out)
 }
 
-pub fn read_annotations(path: &Path) -> Result<Vec<Vote>, FilterError> {
+pub fn read_annotations(path: &Path) -> Result<Annotations, FilterError> {
     match path.extension().and_then(|e| e.to_str()) {
         Some("csv") => read_csv(path),
         Some("jsonl") => read_jsonl(path),
@@ -263,6 +311,23 @@ pub fn decide_item(config: &FilterConfig, votes: &[&Vote]) -> ItemDecision {
     }
 }
 
+/// The `bad_annotation` rejections of the identities in this shard: the whole identity for a
+/// row without an expression, else that expression.
+fn bad_row_rejections(bad_rows: &[BadRow], shard_ids: &BTreeSet<&str>) -> Vec<Rejection> {
+    bad_rows
+        .iter()
+        .filter(|r| shard_ids.contains(r.identity.as_str()))
+        .map(|r| {
+            let message = |scope: String| format!("{}: identity {}{scope}: unusable annotation row ({}); the item is rejected rather than decided without it", r.origin, r.identity, r.problem);
+            if r.expression.is_empty() {
+                Rejection::identity(&r.identity, "bad_annotation", message(String::new())).with_source(&r.origin)
+            } else {
+                Rejection::expression(&r.identity, &r.expression, "bad_annotation", message(format!(", expression {}", r.expression))).with_source(&r.origin)
+            }
+        })
+        .collect()
+}
+
 pub fn output_schema() -> SchemaRef {
     let mut fields = vec![
         Field::new("identity", DataType::Utf8, false),
@@ -295,21 +360,32 @@ impl Stage for Filter {
 
     fn run_shard(&self, ctx: &ShardContext, config: &FilterConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
         let mut votes = Vec::new();
+        let mut bad_rows = Vec::new();
         for path in &config.annotations {
-            votes.extend(read_annotations(path)?);
+            let read = read_annotations(path)?;
+            votes.extend(read.votes);
+            bad_rows.extend(read.bad);
         }
         let shard_ids: BTreeSet<&str> = items.iter().map(|i| i.identity.as_str()).collect();
+        let mut rejections = bad_row_rejections(&bad_rows, &shard_ids);
+        if ctx.shard.index == 0 {
+            for row in bad_rows.iter().filter(|r| r.identity.is_empty()) {
+                tracing::warn!("{}: annotation row ignored: {} (it names no identity)", row.origin, row.problem);
+            }
+        }
         let mut by_identity: BTreeMap<&str, Vec<&Vote>> = BTreeMap::new();
         for v in votes.iter().filter(|v| shard_ids.contains(v.identity.as_str())) {
             by_identity.entry(v.identity.as_str()).or_default().push(v);
         }
         let vocabulary = &ctx.run.vocabulary;
         let mut rows: Vec<(String, String, ItemDecision)> = Vec::new();
-        let mut rejections = Vec::new();
         for item in items {
             let identity_votes = by_identity.get(item.identity.as_str()).map(Vec::as_slice).unwrap_or(&[]);
             let mut kept = Vec::new();
             for expression in &item.expressions {
+                if rejections.iter().any(|r: &Rejection| r.covers(&item.identity, Some(expression))) {
+                    continue;
+                }
                 let votes: Vec<&Vote> = identity_votes.iter().filter(|v| v.expression.is_empty() || v.expression == *expression).copied().collect();
                 let d = decide_item(config, &votes);
                 if d.decision == Decision::Accept {
@@ -363,7 +439,7 @@ mod tests {
     use super::*;
 
     fn vote(annotator: &str, verdict: &str, time: i64) -> Vote {
-        Vote { identity: "id".into(), expression: "e".into(), target: "image".into(), annotator: annotator.into(), verdict: verdict.into(), reason: String::new(), time }
+        Vote { identity: "id".into(), expression: "e".into(), target: "image".into(), annotator: annotator.into(), verdict: verdict.into(), reason: String::new(), time, origin: String::new() }
     }
 
     #[test]
@@ -422,15 +498,55 @@ mod tests {
         ];
         let batch = RecordBatch::try_new(Arc::new(Schema::new(fields)), columns).unwrap();
         rhpipe_engine::store::write_parquet_atomic(&parquet, &batch).unwrap();
-        let a = read_annotations(&csv).unwrap();
+        let without_origin = |path: &Path| -> Vec<Vote> {
+            let read = read_annotations(path).unwrap();
+            assert!(read.bad.is_empty(), "{:?}", read.bad);
+            read.votes.into_iter().map(|v| Vote { origin: String::new(), ..v }).collect()
+        };
+        let a = without_origin(&csv);
         assert_eq!(a.len(), 2);
-        assert_eq!(a, read_annotations(&jsonl).unwrap());
-        assert_eq!(a, read_annotations(&parquet).unwrap());
+        assert_eq!(a, without_origin(&jsonl));
+        assert_eq!(a, without_origin(&parquet));
         assert_eq!(a[0].expression, "");
+        assert_eq!(read_annotations(&csv).unwrap().votes[1].origin, format!("{}:3", csv.display()));
         let bad = dir.path().join("b.csv");
         std::fs::write(&bad, "identity,verdict\nid1,accept\n").unwrap();
         assert!(read_annotations(&bad).unwrap_err().to_string().contains("missing column `expression`"));
         assert!(read_annotations(&dir.path().join("x.txt")).is_err());
+    }
+
+    #[test]
+    fn rows_with_missing_fields_or_unknown_values_are_bad_rows_with_their_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let csv = dir.path().join("a.csv");
+        std::fs::write(
+            &csv,
+            "identity,expression,target,annotator,verdict,reason,time\nid1,,image,ann_a,accept,,1\nid1,frown,image,,reject,,2\nid2,,image,ann_a,maybe,,3\nid3,,face,ann_a,accept,,4\nid4,,image,ann_a,accept,,soon\n,,image,ann_b,accept,,5\n",
+        )
+        .unwrap();
+        let read = read_annotations(&csv).unwrap();
+        assert_eq!(read.votes.len(), 1);
+        let problems: Vec<(String, &str)> = read.bad.iter().map(|b| (b.origin.rsplit(':').next().unwrap().to_string(), b.problem.as_str())).collect();
+        assert_eq!(
+            problems,
+            vec![
+                ("3".to_string(), "missing field(s) annotator"),
+                ("4".to_string(), "unknown verdict `maybe` (expected accept, reject, unsure)"),
+                ("5".to_string(), "unknown target `face` (expected image, mesh)"),
+                ("6".to_string(), "time `soon` is not an integer"),
+                ("7".to_string(), "missing field(s) identity"),
+            ]
+        );
+        let ids: BTreeSet<&str> = ["id1", "id2"].into_iter().collect();
+        let rejected = bad_row_rejections(&read.bad, &ids);
+        assert_eq!(rejected.len(), 2);
+        assert!(!rejected[0].whole_identity && rejected[0].expression.as_deref() == Some("frown"));
+        assert!(rejected[1].whole_identity && rejected[1].message.contains("a.csv:4") && rejected[1].message.contains("maybe"), "{}", rejected[1].message);
+        let jsonl = dir.path().join("a.jsonl");
+        std::fs::write(&jsonl, "{\"identity\":\"id1\",\"target\":\"mesh\",\"annotator\":\"a\",\"verdict\":\"accept\"}\nnot json\n").unwrap();
+        let read = read_annotations(&jsonl).unwrap();
+        assert_eq!((read.votes.len(), read.bad.len()), (1, 1));
+        assert!(read.bad[0].origin.ends_with(":2") && read.bad[0].problem.starts_with("not a JSON object"));
     }
 
     #[test]

@@ -25,6 +25,7 @@ use crate::table;
 use rayon::prelude::*;
 use rhpipe_engine::arrow::array::{ArrayRef, BooleanArray, Float32Array, UInt32Array};
 use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rhpipe_engine::names::join_under;
 use rhpipe_engine::{Item, Rejection, RunContext, ShardContext, ShardOutput, Stage, StageError};
 use rhpipe_geometry::{encode, read_mesh, Mesh};
 use serde::{Deserialize, Serialize};
@@ -45,6 +46,9 @@ pub struct ImportConfig {
     /// Which generator wrote the meshes: `generic` (as is), `trellis` (GLB export is
     /// already Y-up: as is), `hunyuan3d` (faces reversed on export: winding flipped back).
     pub source: SourceAdapter,
+    /// A mesh with fewer triangles (after validation) is rejected (`too_few_triangles`): no
+    /// head reconstruction is that small, a broken export or a placeholder is.
+    pub min_triangles: u32,
 }
 
 impl Default for ImportConfig {
@@ -54,6 +58,7 @@ impl Default for ImportConfig {
             pattern: "{identity}/{expression}".into(),
             extensions: vec!["glb".into(), "gltf".into(), "obj".into()],
             source: SourceAdapter::Generic,
+            min_triangles: 100,
         }
     }
 }
@@ -119,14 +124,18 @@ struct Row {
 }
 
 impl ImportConfig {
-    fn candidates(&self, identity: &str, expression: &str) -> Vec<PathBuf> {
+    /// The files tried for one item, in order; `Err` when the identity or expression would
+    /// make the path leave `root` (names from downloaded data are never trusted as paths).
+    fn candidates(&self, identity: &str, expression: &str) -> Result<Vec<PathBuf>, String> {
         let stem = self.pattern.replace("{identity}", identity).replace("{expression}", expression);
-        self.extensions.iter().map(|ext| self.root.join(format!("{stem}.{ext}"))).collect()
+        self.extensions.iter().map(|ext| join_under(&self.root, &format!("{stem}.{ext}"))).collect()
     }
 }
 
 fn import_one(config: &ImportConfig, identity: &str, expression: &str) -> Result<Row, Rejection> {
-    let candidates = config.candidates(identity, expression);
+    let candidates = config.candidates(identity, expression).map_err(|why| {
+        Rejection::expression(identity, expression, "unsafe_name", format!("identity {identity:?}, expression {expression:?}: the mesh path {why}")).whole_identity()
+    })?;
     let Some(path) = candidates.iter().find(|p| p.is_file()) else {
         let tried: Vec<String> = candidates.iter().map(|p| p.display().to_string()).collect();
         return Err(Rejection::expression(identity, expression, "missing_mesh", format!("identity {identity}, expression {expression}: no mesh at {}", tried.join(" or "))).whole_identity());
@@ -136,6 +145,16 @@ fn import_one(config: &ImportConfig, identity: &str, expression: &str) -> Result
     let (mut mesh, report) = read_mesh(path).map_err(|e| {
         Rejection::expression(identity, expression, "invalid_mesh", format!("identity {identity}, expression {expression}: {e}")).with_source(&shown).whole_identity()
     })?;
+    if mesh.triangles.len() < config.min_triangles as usize {
+        return Err(Rejection::expression(
+            identity,
+            expression,
+            "too_few_triangles",
+            format!("{shown}: identity {identity}, expression {expression}: {} triangle(s) after validation, fewer than import.min_triangles = {}", mesh.triangles.len(), config.min_triangles),
+        )
+        .with_source(&shown)
+        .whole_identity());
+    }
     let adapter = config.source.apply(&mut mesh);
     let topology = mesh.topology();
     let (lo, hi) = mesh.bounds();

@@ -23,6 +23,7 @@ pub mod filter;
 pub mod import;
 pub mod ingest;
 pub mod register;
+pub mod rejection_codes;
 pub mod release;
 pub mod report;
 pub mod segment;

@@ -100,13 +100,18 @@ pub fn scan_folder(root: &Path, extensions: &[String], vocabulary: &Vocabulary) 
             .collect();
         let folder = root.join(&identity).display().to_string();
         rejections.extend(missing_expressions(&identity, &folder, &found.keys().cloned().collect(), vocabulary));
-        index.accept(identity, images, rejections);
+        index.accept(identity, images, rejections, &folder);
     }
     Ok(index)
 }
 
 impl ReleaseIndex {
-    fn accept(&mut self, identity: String, images: Vec<ImageRef>, rejections: Vec<Rejection>) {
+    /// Records one identity's outcome; `source` names where the identity came from.
+    fn accept(&mut self, identity: String, images: Vec<ImageRef>, mut rejections: Vec<Rejection>, source: &str) {
+        // The identity becomes a path part downstream (meshes, sheets, exports).
+        if let Err(why) = rhpipe_engine::names::check_name(&identity) {
+            rejections.push(Rejection::identity(&identity, "unsafe_name", format!("{source}: identity {identity:?} is not a safe name: {why}")).with_source(source));
+        }
         let accepted = !rejections.iter().any(|r| r.whole_identity);
         self.rejections.extend(rejections);
         if accepted {
@@ -318,7 +323,7 @@ pub fn scan_release(
                 continue;
             }
             seen_identities.insert(identity.clone(), sample.key.clone());
-            index.accept(identity, images, rejections);
+            index.accept(identity, images, rejections, &format!("{shown}!{}.json", sample.key));
         }
         if let Some(error) = &scan_error {
             let unreached: Vec<&&SamplesRow> = listed_here.iter().filter(|r| !seen_keys.contains(&r.sample_key)).collect();

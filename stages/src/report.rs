@@ -569,7 +569,8 @@ pub fn publish(output: &[RecordBatch], out: &Path) -> Result<PathBuf, String> {
         let paths = column::<StringArray>(b, "path").map_err(|e| e.to_string())?;
         let bytes = column::<BinaryArray>(b, "bytes").map_err(|e| e.to_string())?;
         for i in 0..b.num_rows() {
-            let path = out.join(paths.value(i));
+            // Paths hold identities (`sheets/<identity>.png`): never let one leave `out`.
+            let path = rhpipe_engine::names::join_under(out, paths.value(i))?;
             if let Some(dir) = path.parent() {
                 std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
             }
@@ -622,5 +623,25 @@ mod amplitude_tests {
         // No RGB amplitude: no composite; a zero target: no percentage.
         assert_eq!(amplitude_percents(Some((0.2, 0.1)), None)[2], None);
         assert_eq!(amplitude_percents(Some((0.0, 0.1)), None)[0], None);
+    }
+}
+
+#[cfg(test)]
+mod publish_tests {
+    use super::*;
+
+    #[test]
+    fn a_report_path_never_leaves_the_output_folder() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("report");
+        let batch = |path: &str| {
+            let columns: Vec<ArrayRef> = vec![table::strings(std::iter::once(Some(path))), table::binaries(std::iter::once(Some(b"x".as_slice())))];
+            table::batch(output_schema(), columns).unwrap()
+        };
+        assert!(publish(&[batch("sheets/id000.png")], &out).is_ok());
+        assert!(out.join("sheets/id000.png").is_file());
+        let err = publish(&[batch("sheets/../../../evil003.png")], &out).unwrap_err();
+        assert!(err.contains("would leave"), "{err}");
+        assert!(!dir.path().join("evil003.png").exists() && !dir.path().parent().unwrap().join("evil003.png").exists());
     }
 }

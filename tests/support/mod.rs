@@ -139,9 +139,14 @@ pub fn resync_json(sample: &mut Sample) {
     json_member.1 = serde_json::to_vec(&json).unwrap();
 }
 
+/// A stage's folder in the cache (`<cache>/<stage>-v<format>`).
+pub fn stage_dir(cache: &Path, stage: &str) -> PathBuf {
+    cache.join(format!("{stage}-v{}", rhpipe_engine::store::FORMAT_VERSION))
+}
+
 /// Reads every part of a stage's current output (or rejections) through the engine's reader.
 pub fn read_output(cache: &Path, stage: &str, rejections: bool) -> Vec<RecordBatch> {
-    let stage_dir = cache.join(format!("{stage}-v1"));
+    let stage_dir = stage_dir(cache, stage);
     let key = std::fs::read_to_string(stage_dir.join("LATEST")).expect("LATEST").trim().to_string();
     let dir = if rejections { stage_dir.join(&key).join("rejections") } else { stage_dir.join(&key) };
     let mut parts: Vec<PathBuf> = std::fs::read_dir(&dir)

@@ -24,7 +24,7 @@ pub fn export(engine: &Engine, control: &Control) -> anyhow::Result<()> {
     anyhow::ensure!(!sets.is_empty(), "no identity has corresponded blendshapes for this method");
     for set in &sets {
         let targets: Vec<MorphTarget> = set.targets.iter().map(|(name, m)| MorphTarget { name: name.clone(), positions: m.positions.clone(), normals: m.normals.clone() }).collect();
-        let path = out.join(format!("{}.glb", set.identity));
+        let path = rhpipe_engine::names::join_under(&out, &format!("{}.glb", set.identity)).map_err(anyhow::Error::msg)?;
         write_glb_with_targets(&set.neutral, &targets, &path)?;
         let size = std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
         println!("{}  {} targets, {} vertices, {:.2} MB", path.display(), targets.len(), set.neutral.positions.len(), size as f64 / 1e6);

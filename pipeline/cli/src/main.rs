@@ -239,13 +239,13 @@ pub(crate) fn run(engine: &Engine, control: &Control, command: &str, raw: &[Stri
         dry_run: control.dry_run,
     };
     let reports = engine.run(&options).inspect_err(|e| {
-        if !matches!(e, EngineError::UpstreamNotCached { .. }) {
+        if e.is_transient() {
             eprintln!("hint: to resume, run the same command again: rhpipe {command} {}", raw.join(" "));
         }
     })?;
     let mut total_rejected = 0;
     if !options.dry_run {
-        println!("outputs: {}/<stage>-v1/<key>/part-*.parquet (rhpipe show stage=NAME)", engine.store().root().display());
+        println!("outputs: {}/<stage>-v{}/<key>/part-*.parquet (rhpipe show stage=NAME)", engine.store().root().display(), rhpipe_engine::store::FORMAT_VERSION);
     }
     for report in &reports {
         let rejected: usize = report.rejected_by_code.values().sum();

@@ -7,18 +7,28 @@ use crate::error::{did_you_mean, ConfigError};
 use crate::overrides::{Override, OverrideOp};
 use serde::de::DeserializeOwned;
 use serde_yaml::{Mapping, Value};
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 pub struct ConfigTree {
     root: Value,
+    /// Dotted key -> the manifest file (or `command line`) that last set it, so an invalid
+    /// value's error can say where to fix it.
+    origins: BTreeMap<String, String>,
+}
+
+impl PartialEq for ConfigTree {
+    fn eq(&self, other: &Self) -> bool {
+        self.root == other.root
+    }
 }
 
 impl ConfigTree {
     /// `defaults` must be a mapping.
     pub fn new(defaults: Value) -> Self {
         let root = if defaults.is_mapping() { defaults } else { Value::Mapping(Mapping::new()) };
-        ConfigTree { root }
+        ConfigTree { root, origins: BTreeMap::new() }
     }
 
     /// A resolved config written by an earlier run, used as it is (no defaults layered in).
@@ -29,7 +39,8 @@ impl ConfigTree {
         if !value.is_mapping() {
             return Err(manifest_error("the top level must be a mapping of config keys".to_string()));
         }
-        Ok(ConfigTree { root: value })
+        let origins = collect_leaves(&value).into_iter().map(|key| (key, path.display().to_string())).collect();
+        Ok(ConfigTree { root: value, origins })
     }
 
     pub fn as_value(&self) -> &Value {
@@ -55,7 +66,11 @@ impl ConfigTree {
     /// Merges `layer` over the tree: mappings merge key by key, anything else replaces.
     pub fn merge(&mut self, layer: &Value, origin: &str) -> Result<(), ConfigError> {
         let known = self.dotted_keys();
-        merge_into(&mut self.root, layer, &mut Vec::new(), origin, &known)
+        merge_into(&mut self.root, layer, &mut Vec::new(), origin, &known)?;
+        for key in collect_leaves(layer) {
+            self.origins.insert(key, origin.to_string());
+        }
+        Ok(())
     }
 
     pub fn apply(&mut self, ov: &Override) -> Result<(), ConfigError> {
@@ -89,7 +104,9 @@ impl ConfigTree {
             }
             _ => {
                 let value = ov.value.clone().unwrap_or(Value::Null);
-                self.set(&ov.path, value, origin)
+                self.set(&ov.path, value, origin)?;
+                self.origins.insert(key, origin.to_string());
+                Ok(())
             }
         }
     }
@@ -134,12 +151,42 @@ impl ConfigTree {
     /// unknown keys and wrong types; the error names the section.
     pub fn section<T: DeserializeOwned>(&self, name: &str) -> Result<T, ConfigError> {
         let value = self.get(&[name.to_string()]).cloned().unwrap_or(Value::Null);
-        serde_yaml::from_value(value).map_err(|e| ConfigError::Invalid { section: name.to_string(), message: e.to_string() })
+        serde_yaml::from_value(value).map_err(|e| ConfigError::Invalid { section: name.to_string(), message: format!("{e}{}", self.where_set(name)) })
+    }
+
+    /// ` (set in m.yaml, command line)`: where the keys of a section were given, if not the defaults.
+    fn where_set(&self, section: &str) -> String {
+        let prefix = format!("{section}.");
+        let origins: BTreeSet<&str> = self.origins.iter().filter(|(k, _)| *k == section || k.starts_with(&prefix)).map(|(_, o)| o.as_str()).collect();
+        if origins.is_empty() {
+            String::new()
+        } else {
+            format!(" (set in {})", origins.into_iter().collect::<Vec<_>>().join(", "))
+        }
     }
 }
 
 fn inline_yaml(value: &Value) -> String {
     serde_yaml::to_string(value).unwrap_or_default().trim().to_string()
+}
+
+/// The dotted keys of a layer's leaves (values that are not mappings).
+fn collect_leaves(layer: &Value) -> Vec<String> {
+    fn walk(node: &Value, prefix: &str, out: &mut Vec<String>) {
+        match node {
+            Value::Mapping(map) => {
+                for (key, value) in map {
+                    let dotted = if prefix.is_empty() { yaml_key_string(key) } else { format!("{prefix}.{}", yaml_key_string(key)) };
+                    walk(value, &dotted, out);
+                }
+            }
+            _ if !prefix.is_empty() => out.push(prefix.to_string()),
+            _ => {}
+        }
+    }
+    let mut out = Vec::new();
+    walk(layer, "", &mut out);
+    out
 }
 
 fn collect_keys(node: &Value, prefix: &str, out: &mut Vec<String>) {
@@ -213,6 +260,22 @@ mod tests {
         assert!(matches!(t.apply(&parse_override("+ingest.root=y").unwrap()), Err(ConfigError::KeyExists { .. })));
         assert!(matches!(t.apply(&parse_override("~ingest.root=z").unwrap()), Err(ConfigError::DeleteMismatch { .. })));
         assert!(matches!(t.apply(&parse_override("~nothing").unwrap()), Err(ConfigError::UnknownKey { .. })));
+    }
+
+    #[test]
+    fn an_invalid_value_names_the_file_that_set_it() {
+        let mut t = ConfigTree::new(serde_yaml::from_str("{shards: 1, ingest: {decode: true}}").unwrap());
+        t.merge(&serde_yaml::from_str("{shards: many}").unwrap(), "manifests/m.yaml").unwrap();
+        let err = t.section::<u32>("shards").unwrap_err().to_string();
+        assert!(err.contains("set in manifests/m.yaml"), "{err}");
+        t.apply(&parse_override("ingest.decode=maybe").unwrap()).unwrap();
+        #[derive(Debug, serde::Deserialize)]
+        #[allow(dead_code)]
+        struct Ingest {
+            decode: bool,
+        }
+        let err = t.section::<Ingest>("ingest").unwrap_err().to_string();
+        assert!(err.contains("set in command line"), "{err}");
     }
 
     #[test]

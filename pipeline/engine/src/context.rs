@@ -45,8 +45,13 @@ impl Vocabulary {
         }
         let mut seen = std::collections::BTreeSet::new();
         for name in &self.expressions {
-            if name.is_empty() || name.contains(['.', '/']) {
-                return Err(format!("expression name `{name}` must be non-empty and contain no '.' or '/'"));
+            // Expressions become file names (`<identity>/<expression>.<ext>`): a safe name
+            // without '.', so the extension is unambiguous.
+            if let Err(why) = crate::names::check_name(name) {
+                return Err(format!("expression name `{name}`: {why}"));
+            }
+            if name.contains('.') {
+                return Err(format!("expression name `{name}` must contain no '.'"));
             }
             if !seen.insert(name) {
                 return Err(format!("expression `{name}` is listed twice in vocabulary.expressions"));

@@ -198,6 +198,10 @@ impl Engine {
     fn freshness(&self, stage: &dyn DynStage, key: &str, info: &KeyInfo) -> Freshness {
         let name = stage.name();
         let wanted = self.shard_count(stage);
+        let corrupt = self.store.corrupt_shards(name, key, wanted);
+        if !corrupt.is_empty() {
+            return Freshness::Corrupt(corrupt.into_iter().map(|(shard, problem)| format!("shard {shard}: {problem}")).collect());
+        }
         if self.store.complete_count(name, key, wanted).is_some() {
             return Freshness::Fresh;
         }
@@ -262,7 +266,7 @@ impl Engine {
                 StageOutcome::WouldRun(if stage_work.forced { Freshness::Missing } else { plan.freshness.clone() })
             } else {
                 let stage = self.registry.stages[stage_work.index].as_ref();
-                pool.install(|| self.execute(stage, plan, &plans, pending))?;
+                pool.install(|| self.execute(stage, plan, &plans, pending, stage_work.forced))?;
                 StageOutcome::Ran { shards_run: pending.len(), shards_cached: stage_work.cached }
             };
             let (rows, rejected_by_code) = self.totals(plan);
@@ -331,7 +335,7 @@ impl Engine {
         Ok(dyn_stage.summary(&self.tree, &self.read_output(stage)?))
     }
 
-    fn execute(&self, stage: &dyn DynStage, plan: &StagePlan, plans: &[StagePlan], pending: &[ShardSpec]) -> Result<(), EngineError> {
+    fn execute(&self, stage: &dyn DynStage, plan: &StagePlan, plans: &[StagePlan], pending: &[ShardSpec], forced: bool) -> Result<(), EngineError> {
         let name = plan.name;
         self.store.write_key_info(&plan.key, &plan.info)?;
         let key_dir = self.store.key_dir(name, &plan.key);
@@ -352,43 +356,41 @@ impl Engine {
         bar.set_prefix(name);
         tracing::info!(stage = name, key = %plan.key, shards = pending.len(), "running");
 
+        let job = ShardJob { stage, plan, plans, ctx: &ctx, discovery: discovery.as_ref(), schema: &schema, bar: &bar, forced };
         let failures: Vec<EngineError> = pending
             .par_iter()
             .filter_map(|&shard| {
                 if self.cancel.load(Ordering::SeqCst) {
                     return None;
                 }
-                self.run_one_shard(stage, plan, plans, &ctx, discovery.as_ref(), &schema, shard, &bar).err()
+                self.run_one_shard(&job, shard).err()
             })
             .collect();
         bar.finish_and_clear();
         if let Some(first) = failures.into_iter().next() {
             return Err(first);
         }
-        if self.cancel.load(Ordering::SeqCst) {
-            return Err(EngineError::Interrupted);
-        }
+        // Before honouring an interruption: a stage whose last shards finished while Ctrl-C
+        // was pressed is complete, and `dag` needs its LATEST to explain later keys.
         if self.store.complete_count(name, &plan.key, self.shard_count(stage)).is_some() {
             self.store.set_latest(name, &plan.key)?;
+        }
+        if self.cancel.load(Ordering::SeqCst) {
+            return Err(EngineError::Interrupted);
         }
         Ok(())
     }
 
-    #[allow(clippy::too_many_arguments)]
-    fn run_one_shard(
-        &self,
-        stage: &dyn DynStage,
-        plan: &StagePlan,
-        plans: &[StagePlan],
-        ctx: &RunContext,
-        discovery: Option<&crate::stage::Discovery>,
-        schema: &arrow::datatypes::SchemaRef,
-        shard: ShardSpec,
-        bar: &ProgressBar,
-    ) -> Result<(), EngineError> {
+    fn run_one_shard(&self, job: &ShardJob, shard: ShardSpec) -> Result<(), EngineError> {
+        let ShardJob { stage, plan, plans, ctx, discovery, schema, bar, forced } = *job;
         let started = Instant::now();
         let name = plan.name;
         let failed = |message: String| EngineError::StageFailed { stage: name.into(), shard: shard.to_string(), message };
+        let _lock = self.store.lock_shard(name, &plan.key, shard)?;
+        if !forced && self.store.is_complete(name, &plan.key, shard) {
+            tracing::info!(stage = name, shard = %shard, "computed meanwhile by another rhpipe process: kept");
+            return Ok(());
+        }
         self.store.discard_incomplete(name, &plan.key, shard)?;
 
         let mut upstream = BTreeMap::new();
@@ -433,8 +435,10 @@ impl Engine {
             rejected_by_code: summarize(&rejections),
             wall_time_s: started.elapsed().as_secs_f64(),
             rhpipe_version: env!("CARGO_PKG_VERSION").to_string(),
+            table: Default::default(),
+            rejections_table: Default::default(),
         };
-        self.store.write_shard(name, &plan.key, shard, &table, &rejected, &record)?;
+        let record = self.store.write_shard(name, &plan.key, shard, &table, &rejected, record)?;
         bar.set_message(format!("shard {shard} done"));
         tracing::info!(stage = name, shard = %shard, rows = record.rows, rejected = record.rejected, seconds = format!("{:.2}", record.wall_time_s), "shard done");
         Ok(())
@@ -477,6 +481,20 @@ impl Engine {
         }
         Ok(removed)
     }
+}
+
+/// What every shard of one stage's run shares.
+#[derive(Clone, Copy)]
+struct ShardJob<'a> {
+    stage: &'a dyn DynStage,
+    plan: &'a StagePlan,
+    plans: &'a [StagePlan],
+    ctx: &'a RunContext,
+    discovery: Option<&'a crate::stage::Discovery>,
+    schema: &'a arrow::datatypes::SchemaRef,
+    bar: &'a ProgressBar,
+    /// `force=true`: recompute even a shard another process completed meanwhile.
+    forced: bool,
 }
 
 fn string_column<'a>(batch: &'a RecordBatch, name: &str) -> Option<&'a StringArray> {

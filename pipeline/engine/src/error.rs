@@ -44,11 +44,25 @@ pub enum EngineError {
     BadShardSelector { text: String },
     #[error("interrupted: the shards in flight were finished and kept; run the same command again to resume")]
     Interrupted,
+    #[error("stage `{stage}`, shard {shard} is corrupt: {problem}\nhint: `rhpipe run` recomputes it (`rhpipe status` lists corrupt shards)")]
+    CorruptShard { stage: String, shard: String, problem: String },
 }
 
 impl EngineError {
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         EngineError::Io { path: path.into(), source }
+    }
+
+    /// Whether running the same command again may succeed without changing anything: an
+    /// interruption, a corrupt shard (recomputed), or a passing I/O condition (a full disk,
+    /// a timeout). Config errors, bad stage code and bad inputs are not.
+    pub fn is_transient(&self) -> bool {
+        use std::io::ErrorKind::*;
+        match self {
+            EngineError::Interrupted | EngineError::CorruptShard { .. } => true,
+            EngineError::Io { source, .. } => matches!(source.kind(), StorageFull | Interrupted | TimedOut | WouldBlock | ResourceBusy | QuotaExceeded | ConnectionReset | StaleNetworkFileHandle),
+            _ => false,
+        }
     }
 }
 

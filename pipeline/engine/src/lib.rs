@@ -14,6 +14,7 @@
 //! | `plan`        | keys, freshness and stale causes                            |
 //! | `engine`      | running a plan on a rayon pool                              |
 //! | `rejections`  | the `rejections` table                                      |
+//! | `names`       | names safe to become path parts, paths kept under a root    |
 
 pub mod cache_key;
 pub mod config;
@@ -21,6 +22,7 @@ pub mod context;
 pub mod engine;
 pub mod error;
 pub mod fingerprint;
+pub mod names;
 pub mod overrides;
 pub mod plan;
 pub mod registry;

@@ -16,6 +16,9 @@ pub enum Freshness {
     Stale(Vec<StaleCause>),
     /// Never computed.
     Missing,
+    /// Shards of the current key whose files no longer match their completion records
+    /// (`shard: problem`); the next run recomputes them.
+    Corrupt(Vec<String>),
 }
 
 impl Freshness {
@@ -28,6 +31,7 @@ impl Freshness {
             Freshness::Partial { .. } => "partial",
             Freshness::Stale(_) => "stale",
             Freshness::Missing => "missing",
+            Freshness::Corrupt(_) => "corrupt",
         }
     }
 }
@@ -38,6 +42,7 @@ impl fmt::Display for Freshness {
             Freshness::Fresh => write!(f, "fresh"),
             Freshness::Missing => write!(f, "missing"),
             Freshness::Partial { done, total } => write!(f, "partial ({done}/{total} shards)"),
+            Freshness::Corrupt(problems) => write!(f, "corrupt ({})", problems.join("; ")),
             Freshness::Stale(causes) => {
                 let text: Vec<String> = causes.iter().map(ToString::to_string).collect();
                 write!(f, "stale ({})", text.join("; "))

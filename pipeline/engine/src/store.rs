@@ -11,12 +11,26 @@
 //!       part-<i>-of-<n>.parquet          output rows of shard i
 //!       rejections/part-<i>-of-<n>.parquet
 //!       part-<i>-of-<n>.done.json        completion record: written last, so its presence
-//!                                        is what makes a shard complete
+//!                                        is what makes a shard complete; it holds the
+//!                                        size and BLAKE3 hash of both tables
+//!       part-<i>-of-<n>.lock             advisory lock of the process computing the shard
 //! ```
 //! Every file is written to a temporary file in the same directory and renamed into
 //! place, so a killed run leaves either the old state or a `.tmp-*` file, never a torn
 //! file. A shard whose completion record is missing is redone; one that has it is never
-//! rewritten (unless `force=true`).
+//! rewritten (unless `force=true`) — as long as both tables still have the bytes the record
+//! says ([`ShardState`]). A table that was truncated, altered or lost since is *corrupt*: no
+//! reader uses it, `dag` / `status` show it, and the next run recomputes it. Each shard is
+//! verified (hashed) once per process.
+//!
+//! Concurrent runs on one cache: a process computes a shard only while it holds the shard's
+//! `.lock` file (`flock`, exclusive). The OS releases it when the process exits, however it
+//! dies, so a kill -9 never leaves a stuck lock; a second process waits for it, then finds
+//! the shard complete and skips it. Holding the lock is also what makes it safe to delete the
+//! shard's leftover temp files: no live process can be writing them. On NFS, Linux emulates
+//! `flock` with POSIX byte-range locks (NFSv4, or v3 with `lockd`); Lustre needs the `flock`
+//! mount option and BeeGFS `tuneUseGlobalFileLocks`. Where locks are unsupported (`ENOLCK`,
+//! `EOPNOTSUPP`) rhpipe warns and runs unlocked.
 
 use crate::error::EngineError;
 use crate::shard::ShardSpec;
@@ -27,12 +41,41 @@ use parquet::arrow::ArrowWriter;
 use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 
 /// Version of this layout and of the completion records; in every stage directory's name.
-pub const FORMAT_VERSION: u32 = 1;
+/// 2: completion records carry the size and BLAKE3 hash of both tables.
+pub const FORMAT_VERSION: u32 = 2;
+
+/// Size and BLAKE3 hash of a published file. BLAKE3 rather than SHA-256 because every
+/// process verifies every shard it plans or reads: at SIMD speed (GB/s on one core) that
+/// costs little next to reading the files at all.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FileDigest {
+    pub bytes: u64,
+    pub blake3: String,
+}
+
+impl FileDigest {
+    pub fn of(bytes: &[u8]) -> Self {
+        FileDigest { bytes: bytes.len() as u64, blake3: blake3::hash(bytes).to_hex().to_string() }
+    }
+}
+
+/// Where one shard of a key stands on disk.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ShardState {
+    /// No completion record: never computed, or interrupted before it was published.
+    Absent,
+    /// The record exists and both tables have exactly the bytes it records.
+    Complete,
+    /// A record exists but a table is missing, truncated or altered, or the record itself is
+    /// unreadable: what is wrong, naming the file.
+    Corrupt(String),
+}
 
 /// What a cache key was computed from, kept beside the outputs so that a later run can say
 /// *why* its key differs.
@@ -65,16 +108,28 @@ pub struct CompletionRecord {
     pub rejected_by_code: BTreeMap<String, usize>,
     pub wall_time_s: f64,
     pub rhpipe_version: String,
+    /// The output table's file, as published (filled in by [`CacheStore::write_shard`]).
+    pub table: FileDigest,
+    /// The rejections table's file, as published.
+    pub rejections_table: FileDigest,
 }
 
 #[derive(Debug, Clone)]
 pub struct CacheStore {
     root: PathBuf,
+    /// Completion records whose tables this process has verified (or written).
+    verified: Arc<Mutex<BTreeSet<PathBuf>>>,
+}
+
+/// Held while a process computes a shard; dropping it (or the process dying) releases it.
+#[derive(Debug)]
+pub struct ShardLock {
+    _file: Option<std::fs::File>,
 }
 
 impl CacheStore {
     pub fn new(root: impl Into<PathBuf>) -> Self {
-        CacheStore { root: root.into() }
+        CacheStore { root: root.into(), verified: Arc::default() }
     }
     pub fn root(&self) -> &Path {
         &self.root
@@ -94,31 +149,84 @@ impl CacheStore {
     pub fn record_path(&self, stage: &str, key: &str, shard: ShardSpec) -> PathBuf {
         self.key_dir(stage, key).join(format!("{}.done.json", shard.file_stem()))
     }
+    fn lock_path(&self, stage: &str, key: &str, shard: ShardSpec) -> PathBuf {
+        self.key_dir(stage, key).join(format!("{}.lock", shard.file_stem()))
+    }
 
     pub fn read_record(&self, stage: &str, key: &str, shard: ShardSpec) -> Option<CompletionRecord> {
         let bytes = std::fs::read(self.record_path(stage, key, shard)).ok()?;
         serde_json::from_slice(&bytes).ok()
     }
 
-    /// A shard is complete when its record and both tables exist.
+    /// Whether the shard is published and intact (verified once per process, then memoized).
+    pub fn shard_state(&self, stage: &str, key: &str, shard: ShardSpec) -> ShardState {
+        let record_path = self.record_path(stage, key, shard);
+        if self.is_verified(&record_path) {
+            return ShardState::Complete;
+        }
+        let bytes = match std::fs::read(&record_path) {
+            Ok(bytes) => bytes,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return ShardState::Absent,
+            Err(e) => return ShardState::Corrupt(format!("{}: {e}", record_path.display())),
+        };
+        let record: CompletionRecord = match serde_json::from_slice(&bytes) {
+            Ok(record) => record,
+            Err(e) => return ShardState::Corrupt(format!("{}: unreadable completion record ({e})", record_path.display())),
+        };
+        for (path, expected) in [(self.part_path(stage, key, shard), &record.table), (self.rejections_path(stage, key, shard), &record.rejections_table)] {
+            if let Err(problem) = verify_file(&path, expected) {
+                return ShardState::Corrupt(problem);
+            }
+        }
+        self.mark_verified(record_path);
+        ShardState::Complete
+    }
+
+    fn is_verified(&self, record_path: &Path) -> bool {
+        self.verified.lock().map(|set| set.contains(record_path)).unwrap_or(false)
+    }
+    fn mark_verified(&self, record_path: PathBuf) {
+        if let Ok(mut set) = self.verified.lock() {
+            set.insert(record_path);
+        }
+    }
+
+    /// A shard is complete when its record exists and both tables match it.
     pub fn is_complete(&self, stage: &str, key: &str, shard: ShardSpec) -> bool {
-        self.record_path(stage, key, shard).is_file()
-            && self.part_path(stage, key, shard).is_file()
-            && self.rejections_path(stage, key, shard).is_file()
+        self.shard_state(stage, key, shard) == ShardState::Complete
+    }
+
+    /// The shards of `count` (of this key) that have a record but fail verification.
+    pub fn corrupt_shards(&self, stage: &str, key: &str, count: u32) -> Vec<(ShardSpec, String)> {
+        self.recorded_shards(stage, key)
+            .into_iter()
+            .filter(|s| s.count == count)
+            .filter_map(|s| match self.shard_state(stage, key, s) {
+                ShardState::Corrupt(problem) => Some((s, problem)),
+                _ => None,
+            })
+            .collect()
+    }
+
+    /// Every shard of this key with a completion record, intact or not.
+    fn recorded_shards(&self, stage: &str, key: &str) -> Vec<ShardSpec> {
+        let Ok(entries) = std::fs::read_dir(self.key_dir(stage, key)) else { return Vec::new() };
+        let mut shards: Vec<ShardSpec> = entries
+            .flatten()
+            .filter_map(|entry| entry.file_name().to_string_lossy().strip_suffix(".done.json").and_then(parse_file_stem))
+            .collect();
+        shards.sort();
+        shards
     }
 
     /// The shard counts for which this key has records, each with its complete shards.
     pub fn completed_layouts(&self, stage: &str, key: &str) -> BTreeMap<u32, Vec<ShardSpec>> {
         let mut layouts: BTreeMap<u32, Vec<ShardSpec>> = BTreeMap::new();
-        let Ok(entries) = std::fs::read_dir(self.key_dir(stage, key)) else { return layouts };
-        for entry in entries.flatten() {
-            let name = entry.file_name().to_string_lossy().into_owned();
-            let Some(spec) = name.strip_suffix(".done.json").and_then(parse_file_stem) else { continue };
+        for spec in self.recorded_shards(stage, key) {
             if self.is_complete(stage, key, spec) {
                 layouts.entry(spec.count).or_default().push(spec);
             }
         }
-        layouts.values_mut().for_each(|shards| shards.sort());
         layouts
     }
 
@@ -132,8 +240,32 @@ impl CacheStore {
         layouts.iter().find(|(n, s)| full(n, s)).map(|(n, _)| *n)
     }
 
-    /// Removes leftovers of an interrupted write of this shard (temp files, a table without
-    /// its record) so it is redone from scratch.
+    /// Takes the shard's lock, waiting while another live process holds it.
+    pub fn lock_shard(&self, stage: &str, key: &str, shard: ShardSpec) -> Result<ShardLock, EngineError> {
+        let path = self.lock_path(stage, key, shard);
+        let dir = self.key_dir(stage, key);
+        std::fs::create_dir_all(&dir).map_err(|e| EngineError::io(&dir, e))?;
+        let file = std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(&path).map_err(|e| EngineError::io(&path, e))?;
+        let unsupported = |e: &std::io::Error| matches!(e.raw_os_error(), Some(code) if code == ENOLCK || code == EOPNOTSUPP);
+        match file.try_lock() {
+            Ok(()) => Ok(ShardLock { _file: Some(file) }),
+            Err(std::fs::TryLockError::WouldBlock) => {
+                tracing::info!(stage, shard = %shard, lock = %path.display(), "another rhpipe process is computing this shard: waiting for it");
+                match file.lock() {
+                    Ok(()) => Ok(ShardLock { _file: Some(file) }),
+                    Err(e) if unsupported(&e) => Ok(unlocked(&path, &e)),
+                    Err(e) => Err(EngineError::io(&path, e)),
+                }
+            }
+            Err(std::fs::TryLockError::Error(e)) if unsupported(&e) => Ok(unlocked(&path, &e)),
+            Err(std::fs::TryLockError::Error(e)) => Err(EngineError::io(&path, e)),
+        }
+    }
+
+    /// Removes what an interrupted or corrupt earlier attempt left of this shard (temp files
+    /// of dead processes, the record of a shard that fails verification) so it is redone
+    /// from scratch. Call it only while holding the shard's lock: then no live process is
+    /// writing these files.
     pub fn discard_incomplete(&self, stage: &str, key: &str, shard: ShardSpec) -> Result<(), EngineError> {
         let dir = self.key_dir(stage, key);
         let stem = shard.file_stem();
@@ -141,15 +273,20 @@ impl CacheStore {
             let Ok(entries) = std::fs::read_dir(&folder) else { continue };
             for entry in entries.flatten() {
                 let name = entry.file_name().to_string_lossy().into_owned();
-                if name.starts_with(".tmp-") && name.contains(&stem) {
+                if name.starts_with(".tmp-") && name.contains(&format!("{stem}.")) {
                     std::fs::remove_file(entry.path()).map_err(|e| EngineError::io(entry.path(), e))?;
                 }
             }
         }
+        if let ShardState::Corrupt(problem) = self.shard_state(stage, key, shard) {
+            tracing::warn!(stage, shard = %shard, "recomputing a corrupt shard: {problem}");
+            let record = self.record_path(stage, key, shard);
+            std::fs::remove_file(&record).map_err(|e| EngineError::io(&record, e))?;
+        }
         Ok(())
     }
 
-    /// Publishes one shard: both tables first, the completion record last.
+    /// Publishes one shard: both tables first, the completion record (with their digests) last.
     pub fn write_shard(
         &self,
         stage: &str,
@@ -157,12 +294,15 @@ impl CacheStore {
         shard: ShardSpec,
         table: &RecordBatch,
         rejections: &RecordBatch,
-        record: &CompletionRecord,
-    ) -> Result<(), EngineError> {
-        write_parquet_atomic(&self.part_path(stage, key, shard), table)?;
-        write_parquet_atomic(&self.rejections_path(stage, key, shard), rejections)?;
-        let json = serde_json::to_vec_pretty(record).unwrap_or_default();
-        write_atomic(&self.record_path(stage, key, shard), &json)
+        mut record: CompletionRecord,
+    ) -> Result<CompletionRecord, EngineError> {
+        record.table = write_parquet_atomic(&self.part_path(stage, key, shard), table)?;
+        record.rejections_table = write_parquet_atomic(&self.rejections_path(stage, key, shard), rejections)?;
+        let json = serde_json::to_vec_pretty(&record).unwrap_or_default();
+        let record_path = self.record_path(stage, key, shard);
+        write_atomic(&record_path, &json)?;
+        self.mark_verified(record_path);
+        Ok(record)
     }
 
     pub fn read_key_info(&self, stage: &str, key: &str) -> Option<KeyInfo> {
@@ -185,6 +325,9 @@ impl CacheStore {
     pub fn read_parts(&self, stage: &str, key: &str, shards: &[ShardSpec], rejections: bool) -> Result<Vec<RecordBatch>, EngineError> {
         let mut batches = Vec::new();
         for shard in shards {
+            if let ShardState::Corrupt(problem) = self.shard_state(stage, key, *shard) {
+                return Err(EngineError::CorruptShard { stage: stage.into(), shard: shard.to_string(), problem });
+            }
             let path = if rejections { self.rejections_path(stage, key, *shard) } else { self.part_path(stage, key, *shard) };
             batches.extend(read_parquet(&path)?);
         }
@@ -199,12 +342,41 @@ fn parse_file_stem(stem: &str) -> Option<ShardSpec> {
     (spec.index < spec.count).then_some(spec)
 }
 
-/// Writes bytes to `path` through a temp file in the same directory and a rename.
+const ENOLCK: i32 = 37;
+const EOPNOTSUPP: i32 = 95;
+
+fn unlocked(path: &Path, e: &std::io::Error) -> ShardLock {
+    tracing::warn!(lock = %path.display(), "the cache's filesystem does not support file locks ({e}): running unlocked, so concurrent runs on this cache are not safe");
+    ShardLock { _file: None }
+}
+
+/// Checks a published file against its recorded size and hash.
+fn verify_file(path: &Path, expected: &FileDigest) -> Result<(), String> {
+    let file = std::fs::File::open(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let size = file.metadata().map(|m| m.len()).map_err(|e| format!("{}: {e}", path.display()))?;
+    if size != expected.bytes {
+        return Err(format!("{}: {size} bytes, but its completion record says {} (truncated or replaced)", path.display(), expected.bytes));
+    }
+    let mut hasher = blake3::Hasher::new();
+    std::io::copy(&mut std::io::BufReader::with_capacity(1 << 20, file), &mut hasher).map_err(|e| format!("{}: {e}", path.display()))?;
+    let actual = hasher.finalize().to_hex().to_string();
+    if actual != expected.blake3 {
+        return Err(format!("{}: BLAKE3 {} differs from its completion record's {} (the file was altered)", path.display(), &actual[..12], expected.blake3.get(..12).unwrap_or("?")));
+    }
+    Ok(())
+}
+
+/// Writes bytes to `path` through a temp file in the same directory and a rename; on
+/// failure (e.g. a full disk) the temp file is removed.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), EngineError> {
     let (tmp, mut file) = temp_beside(path)?;
-    file.write_all(bytes).and_then(|_| file.sync_all()).map_err(|e| EngineError::io(&tmp, e))?;
+    let written = file.write_all(bytes).and_then(|_| file.sync_all()).map_err(|e| EngineError::io(&tmp, e));
     drop(file);
-    std::fs::rename(&tmp, path).map_err(|e| EngineError::io(path, e))
+    let published = written.and_then(|_| std::fs::rename(&tmp, path).map_err(|e| EngineError::io(path, e)));
+    if published.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    published
 }
 
 fn temp_beside(path: &Path) -> Result<(PathBuf, std::fs::File), EngineError> {
@@ -227,14 +399,14 @@ fn writer_properties() -> WriterProperties {
     WriterProperties::builder().set_compression(Compression::SNAPPY).set_max_row_group_row_count(Some(64 * 1024)).build()
 }
 
-pub fn write_parquet_atomic(path: &Path, table: &RecordBatch) -> Result<(), EngineError> {
+/// Encodes `table` as Parquet and publishes it atomically at `path`; returns the file's digest.
+pub fn write_parquet_atomic(path: &Path, table: &RecordBatch) -> Result<FileDigest, EngineError> {
     let parquet_error = |e: parquet::errors::ParquetError| EngineError::Parquet { path: path.to_path_buf(), message: e.to_string() };
-    let (tmp, file) = temp_beside(path)?;
-    let mut writer = ArrowWriter::try_new(file, table.schema(), Some(writer_properties())).map_err(parquet_error)?;
+    let mut writer = ArrowWriter::try_new(Vec::new(), table.schema(), Some(writer_properties())).map_err(parquet_error)?;
     writer.write(table).map_err(parquet_error)?;
-    let file = writer.into_inner().map_err(parquet_error)?;
-    file.sync_all().map_err(|e| EngineError::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| EngineError::io(path, e))
+    let bytes = writer.into_inner().map_err(parquet_error)?;
+    write_atomic(path, &bytes)?;
+    Ok(FileDigest::of(&bytes))
 }
 
 pub fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>, EngineError> {

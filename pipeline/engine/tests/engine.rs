@@ -320,3 +320,69 @@ fn a_missing_input_of_one_stage_does_not_stop_planning_or_other_stages() {
     assert!(states[0].1.is_fresh());
     e.run(&RunOptions::default()).unwrap();
 }
+
+/// Every output and rejections file of every stage, by path, as bytes.
+fn cache_files(cache: &std::path::Path) -> std::collections::BTreeMap<std::path::PathBuf, Vec<u8>> {
+    let mut files = std::collections::BTreeMap::new();
+    let mut stack = vec![cache.to_path_buf()];
+    while let Some(dir) = stack.pop() {
+        for entry in std::fs::read_dir(&dir).unwrap().flatten() {
+            let path = entry.path();
+            if path.is_dir() {
+                stack.push(path);
+            } else if path.extension().is_some_and(|e| e == "parquet") {
+                files.insert(path.clone(), std::fs::read(&path).unwrap());
+            }
+        }
+    }
+    files
+}
+
+#[test]
+fn a_flipped_byte_or_a_truncation_is_corrupt_and_the_next_run_recomputes_it() {
+    let dir = tempfile::tempdir().unwrap();
+    engine(dir.path(), &[]).run(&RunOptions::default()).unwrap();
+    let intact = cache_files(dir.path());
+    let double_part = engine(dir.path(), &[]).output_parts("double", false).unwrap()[1].clone();
+    let total_part = engine(dir.path(), &[]).output_parts("total", false).unwrap()[0].clone();
+
+    let mut bytes = std::fs::read(&double_part).unwrap();
+    let middle = bytes.len() / 2;
+    bytes[middle] ^= 0x40;
+    std::fs::write(&double_part, &bytes).unwrap();
+    // A new process (a new engine: its own verification memo) sees it before running.
+    let e = engine(dir.path(), &[]);
+    let states = freshness(&e);
+    match &states[1] {
+        (name, Freshness::Corrupt(problems)) => {
+            assert_eq!(name, "double");
+            assert!(problems.len() == 1 && problems[0].contains("shard 1/3") && problems[0].contains("part-1-of-3.parquet") && problems[0].contains("altered"), "{problems:?}");
+        }
+        other => panic!("{other:?}"),
+    }
+    assert!(states[0].1.is_fresh() && states[2].1.is_fresh(), "{states:?}");
+    assert!(e.read_output("double").is_err(), "a corrupt shard is never read");
+    let reports = e.run(&RunOptions::default()).unwrap();
+    assert!(matches!(reports[1].outcome, StageOutcome::Ran { shards_run: 1, shards_cached: 2 }), "{:?}", reports[1].outcome);
+    assert_eq!(cache_files(dir.path()), intact, "recomputed bytes equal the originals");
+
+    // Truncated: same, and the shard's own reader refuses it in the meantime.
+    let len = std::fs::metadata(&total_part).unwrap().len();
+    std::fs::OpenOptions::new().write(true).open(&total_part).unwrap().set_len(len / 2).unwrap();
+    let e = engine(dir.path(), &[]);
+    let status = freshness(&e)[2].1.to_string();
+    assert!(status.starts_with("corrupt (") && status.contains("truncated"), "{status}");
+    e.run(&RunOptions::default()).unwrap();
+    assert_eq!(cache_files(dir.path()), intact);
+    assert!(freshness(&engine(dir.path(), &[])).iter().all(|(_, f)| f.is_fresh()));
+
+    // A lost table or an unreadable record is corrupt too.
+    std::fs::remove_file(&double_part).unwrap();
+    assert!(freshness(&engine(dir.path(), &[]))[1].1.to_string().contains("No such file"));
+    engine(dir.path(), &[]).run(&RunOptions::default()).unwrap();
+    let record = double_part.with_file_name("part-1-of-3.done.json");
+    std::fs::write(&record, b"{ not json").unwrap();
+    assert!(freshness(&engine(dir.path(), &[]))[1].1.to_string().contains("unreadable completion record"));
+    engine(dir.path(), &[]).run(&RunOptions::default()).unwrap();
+    assert_eq!(cache_files(dir.path()), intact);
+}

@@ -43,8 +43,34 @@ fn to_texture(data: &gltf::image::Data) -> Option<Texture> {
     Some(Texture { width: data.width, height: data.height, rgba })
 }
 
+/// Says what a file is when it is not what its extension claims: the gltf crate reads any
+/// file without the `glTF` magic as JSON, so random bytes in a `.glb` would otherwise be
+/// reported as "expected value at line 1 column 1".
+fn check_container(path: &Path) -> Result<(), MeshError> {
+    let read = |message: String| MeshError::Read { path: path.to_path_buf(), message };
+    let mut head = [0u8; 64];
+    let mut file = std::fs::File::open(path).map_err(|e| read(e.to_string()))?;
+    let got = std::io::Read::read(&mut file, &mut head).map_err(|e| read(e.to_string()))?;
+    let is_glb = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("glb"));
+    if is_glb && (got < 12 || &head[..4] != b"glTF") {
+        return Err(read(format!("not a GLB file: it does not start with the `glTF` magic (first bytes {:02x?})", &head[..got.min(8)])));
+    }
+    let text = head[..got].strip_prefix(b"\xEF\xBB\xBF").unwrap_or(&head[..got]);
+    if !is_glb && !text.starts_with(b"glTF") && text.iter().find(|b| !b.is_ascii_whitespace()) != Some(&b'{') {
+        return Err(read("not a glTF JSON file: it does not start with `{` (nor with the GLB `glTF` magic)".to_string()));
+    }
+    Ok(())
+}
+
 pub fn read_gltf(path: &Path) -> Result<(Mesh, MeshReport), MeshError> {
-    let (document, buffers, images) = gltf::import(path).map_err(|e| match e {
+    check_container(path)?;
+    // gltf-json 1.4 indexes accessors unchecked while validating (a POSITION attribute naming
+    // an accessor that does not exist panics): a malformed file must be an error, not a crash.
+    let imported = std::panic::catch_unwind(|| gltf::import(path)).map_err(|_| MeshError::Read {
+        path: path.to_path_buf(),
+        message: "malformed glTF: an attribute or index refers to an accessor, buffer view or buffer that does not exist".to_string(),
+    })?;
+    let (document, buffers, images) = imported.map_err(|e| match e {
         gltf::Error::Io(io) if io.kind() == std::io::ErrorKind::NotFound && path.exists() => {
             MeshError::Read { path: path.to_path_buf(), message: format!("a buffer or image it refers to is missing ({io})") }
         }
@@ -70,7 +96,12 @@ pub fn read_gltf(path: &Path) -> Result<(Mesh, MeshReport), MeshError> {
             }
             let reader = primitive.reader(|b| buffers.get(b.index()).map(|d| &d.0[..]));
             let Some(positions) = reader.read_positions() else { continue };
-            let positions: Vec<[f32; 3]> = positions.map(|p| transform_point(&world, p)).collect();
+            let positions: Vec<[f32; 3]> = positions.collect();
+            if let Some((i, p)) = positions.iter().enumerate().find(|(_, p)| p.iter().any(|c| !c.is_finite())) {
+                let location = format!("mesh {} primitive {}, POSITION element {i}", gmesh.index(), primitive.index());
+                return Err(MeshError::NonFinite { path: path.to_path_buf(), location, position: *p });
+            }
+            let positions: Vec<[f32; 3]> = positions.into_iter().map(|p| transform_point(&world, p)).collect();
             let n = positions.len() as u32;
             let mut triangles: Vec<[u32; 3]> = match reader.read_indices() {
                 Some(indices) => indices.into_u32().collect::<Vec<_>>().chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),

@@ -74,8 +74,10 @@ pub enum MeshError {
     Write { path: PathBuf, message: String },
     #[error("{path}: the mesh is empty ({vertices} vertices, {triangles} triangles)")]
     Empty { path: PathBuf, vertices: usize, triangles: usize },
-    #[error("{path}: vertex {vertex} has a non-finite position {position:?}")]
-    NonFinite { path: PathBuf, vertex: usize, position: Vec3 },
+    /// `location` as the file counts: an OBJ's line and `v` number, a glTF primitive's
+    /// POSITION element.
+    #[error("{path}: {location} has a non-finite position {position:?}")]
+    NonFinite { path: PathBuf, location: String, position: Vec3 },
     #[error("{path}: triangle {triangle} refers to vertex {index}, but there are {vertices}")]
     IndexOutOfRange { path: PathBuf, triangle: usize, index: u32, vertices: usize },
     #[error("{path}: every triangle has zero area")]
@@ -113,7 +115,7 @@ impl Mesh {
             return Err(MeshError::Empty { path: path_buf, vertices, triangles: self.triangles.len() });
         }
         if let Some((vertex, position)) = self.positions.iter().enumerate().find(|(_, p)| p.iter().any(|c| !c.is_finite())) {
-            return Err(MeshError::NonFinite { path: path_buf, vertex, position: *position });
+            return Err(MeshError::NonFinite { path: path_buf, location: format!("vertex {vertex} (0-based)"), position: *position });
         }
         for (triangle, tri) in self.triangles.iter().enumerate() {
             if let Some(&index) = tri.iter().find(|&&i| i as usize >= vertices) {
@@ -275,7 +277,7 @@ mod tests {
         assert!(matches!(Mesh::default().validated(p), Err(MeshError::Empty { .. })));
         let mut m = quad();
         m.positions[2][1] = f32::NAN;
-        assert!(matches!(m.validated(p), Err(MeshError::NonFinite { vertex: 2, .. })));
+        assert!(matches!(m.validated(p), Err(MeshError::NonFinite { .. })));
         let mut m = quad();
         m.triangles.push([0, 1, 9]);
         let err = m.validated(p).unwrap_err().to_string();

@@ -42,6 +42,10 @@ fn parse(path: &Path, text: &str) -> Result<Parsed, MeshError> {
                 if v.len() < 3 {
                     return Err(error(line, format!("a vertex needs 3 coordinates, found {}", v.len())));
                 }
+                if v[..3].iter().any(|c| !c.is_finite()) {
+                    let location = format!("line {} (`v` {})", line + 1, parsed.positions.len() + 1);
+                    return Err(MeshError::NonFinite { path: path.to_path_buf(), location, position: [v[0], v[1], v[2]] });
+                }
                 parsed.positions.push([v[0], v[1], v[2]]);
                 if v.len() >= 6 {
                     parsed.colors.push([v[3], v[4], v[5]]);

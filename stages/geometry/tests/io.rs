@@ -92,8 +92,9 @@ fn bad_files_give_specific_errors_naming_the_file() {
     assert!(matches!(read_obj(&empty), Err(MeshError::Empty { .. })));
     let nan = write("nan.obj", "v 0 0 0\nv 1 0 0\nv nan 1 0\nf 1 2 3\n");
     let err = read_obj(&nan).unwrap_err();
-    assert!(matches!(err, MeshError::NonFinite { vertex: 2, .. } | MeshError::Read { .. }), "{err}");
-    assert!(err.to_string().contains("nan.obj"));
+    // Located as the file counts: the line, and the `v` number faces would use.
+    assert!(matches!(err, MeshError::NonFinite { .. }), "{err}");
+    assert!(err.to_string().contains("nan.obj: line 3 (`v` 3)"), "{err}");
     let flat = write("flat.obj", "v 0 0 0\nv 1 0 0\nv 2 0 0\nf 1 2 3\n");
     assert!(matches!(read_obj(&flat), Err(MeshError::ZeroArea { .. })));
     let degenerate = write("degenerate.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 2 0 0\nf 1 2 3\nf 1 2 4\n");
@@ -184,4 +185,19 @@ fn obj_written_by_trimesh_keeps_its_vertex_order() {
     }
     let faces: Vec<u32> = values[3 * n..].iter().map(|x| *x as u32).collect();
     assert_eq!(mesh.triangles.iter().flatten().copied().collect::<Vec<u32>>(), faces);
+}
+
+#[test]
+fn a_glb_naming_an_accessor_that_does_not_exist_is_an_error_not_a_panic() {
+    // Found by the GLB fuzz target: gltf-json 1.4 panics validating such a file.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("m.glb");
+    rhpipe_geometry::gltf_io::write_glb(&rhpipe_geometry::shapes::icosphere([0.0; 3], 1.0, 1), &path).unwrap();
+    let mut bytes = std::fs::read(&path).unwrap();
+    let needle = b"\"POSITION\":0";
+    let at = bytes.windows(needle.len()).position(|w| w == needle).expect("the writer names POSITION accessor 0");
+    bytes[at + needle.len() - 1] = b'9';
+    std::fs::write(&path, &bytes).unwrap();
+    let err = rhpipe_geometry::gltf_io::read_gltf(&path).unwrap_err().to_string();
+    assert!(err.contains("m.glb") && err.contains("malformed glTF"), "{err}");
 }
