@@ -9,3 +9,11 @@ export RHPIPE_PYTHON="$PWD/.venv/bin/python"
 eval "$(bash scripts/slurm.sh start)"
 trap 'bash scripts/slurm.sh stop' EXIT
 cargo test --locked --workspace "$@"
+# The orchestrator without libtorch (cargo feature `torch` off): it must build, link no
+# libtorch, and run; then the default binary is restored (cached: a relink).
+cargo build --locked --no-default-features --bin rhpipe
+if ldd target/debug/rhpipe | grep -q libtorch; then echo "test.sh: the no-torch build links libtorch" >&2; exit 1; fi
+notorch_cache="$(mktemp -d)"
+./target/debug/rhpipe run manifest=manifests/reghead-samples.yaml stage=catalog cache="$notorch_cache" >/dev/null
+rm -rf "$notorch_cache"
+cargo build --locked --bin rhpipe

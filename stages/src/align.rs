@@ -323,7 +323,7 @@ impl Stage for Align {
     fn run_shard(&self, ctx: &ShardContext, config: &AlignConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
         let device = Device::new("verbose=0").map_err(AlignError::from)?;
         let mut by_identity: BTreeMap<String, BTreeMap<String, Vec<u8>>> = BTreeMap::new();
-        for (identity, expression, mesh) in table::mesh_rows(ctx.upstream("import"))? {
+        for (identity, expression, mesh) in table::mesh_rows(ctx.upstream("import")?)? {
             by_identity.entry(identity).or_default().insert(expression, mesh);
         }
         let neutral = &ctx.run.vocabulary.neutral;
@@ -338,7 +338,7 @@ impl Stage for Align {
             })
             .collect();
         let (rows, mut rejections) = table::split_outcomes(results);
-        name_the_mesh_files(&mut rejections, ctx.upstream("import"))?;
+        name_the_mesh_files(&mut rejections, ctx.upstream("import")?)?;
         let mut transform = ListBuilder::new(Float64Builder::new());
         for r in &rows {
             transform.values().append_slice(&r.transform);

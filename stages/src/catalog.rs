@@ -61,7 +61,7 @@ impl Stage for Catalog {
 
     fn run_shard(&self, ctx: &ShardContext, _config: &CatalogConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
         let mut summaries: BTreeMap<String, Summary> = items.iter().map(|i| (i.identity.clone(), Summary::default())).collect();
-        for batch in ctx.upstream("ingest") {
+        for batch in ctx.upstream("ingest")? {
             let ids = column::<StringArray>(batch, "identity")?;
             let lengths = column::<UInt64Array>(batch, "length")?;
             let widths = column::<UInt32Array>(batch, "width")?;

@@ -191,6 +191,7 @@ pub fn protocol(config: &EvaluateConfig, lpips_status: &str) -> String {
 
 fn lpips_status(config: &EvaluateConfig) -> String {
     match &config.lpips_weights {
+        None if !rhpipe_lpips::AVAILABLE => "missing: this rhpipe was built without the `torch` feature, so it has no LPIPS".into(),
         None => "missing: no LPIPS weights configured (evaluate.lpips_weights; scripts/export_lpips_weights.py writes them)".into(),
         Some(_) => "ok".into(),
     }
@@ -463,6 +464,7 @@ impl Stage for Evaluate {
     const CODE_VERSION: u32 = 2;
     /// Items and predictions from `register`, targets from `align`, regions from `voxelize`.
     const UPSTREAM: &'static [&'static str] = &["register", "align", "voxelize"];
+    const GLOBAL_PARAMS: &'static [&'static str] = &["vocabulary.neutral"];
 
     fn output_schema(&self) -> SchemaRef {
         output_schema()
@@ -475,7 +477,7 @@ impl Stage for Evaluate {
     fn run_shard(&self, ctx: &ShardContext, config: &EvaluateConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
         let device = Device::new("verbose=0").map_err(EvaluateError::from)?;
         let lpips = load_lpips(config)?;
-        let inputs = gather(ctx.upstream("register"), ctx.upstream("align"), ctx.upstream("voxelize"))?;
+        let inputs = gather(ctx.upstream("register")?, ctx.upstream("align")?, ctx.upstream("voxelize")?)?;
         let empty = Inputs::default();
         let outcomes: Vec<Result<Vec<(String, Row)>, Rejection>> = items
             .iter()
@@ -538,6 +540,7 @@ mod tests {
     }
 
     #[test]
+    #[cfg(feature = "torch")]
     fn lpips_of_a_render_against_itself_is_zero_and_of_another_positive() {
         let weights = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/golden/lpips_alex_rand_seed0.safetensors");
         let config = EvaluateConfig { lpips_weights: Some(weights), ..EvaluateConfig::default() };

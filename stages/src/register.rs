@@ -493,6 +493,7 @@ impl Stage for Register {
     const HAS_SUMMARY: bool = true;
     /// Items and voxel tokens from `voxelize`, meshes and transforms from `align`.
     const UPSTREAM: &'static [&'static str] = &["voxelize", "align"];
+    const GLOBAL_PARAMS: &'static [&'static str] = &["vocabulary.neutral"];
 
     fn output_schema(&self) -> SchemaRef {
         output_schema()
@@ -517,7 +518,7 @@ impl Stage for Register {
             }
         }
         let device = rhpipe_render::Device::new("verbose=0").map_err(RegisterError::from)?;
-        let inputs = gather_inputs(ctx.upstream("align"), ctx.upstream("voxelize"), &ctx.run.vocabulary.neutral)?;
+        let inputs = gather_inputs(ctx.upstream("align")?, ctx.upstream("voxelize")?, &ctx.run.vocabulary.neutral)?;
         let empty = Inputs::default();
         let outcomes: Vec<Result<Vec<(String, Row)>, Rejection>> = items
             .par_iter()

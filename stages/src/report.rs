@@ -595,7 +595,7 @@ impl Stage for Report {
     }
 
     fn run_shard(&self, ctx: &ShardContext, config: &ReportConfig, _items: &[Item]) -> Result<ShardOutput, StageError> {
-        let files = build(ctx.upstream("evaluate"), ctx.upstream("register"), config)?;
+        let files = build(ctx.upstream("evaluate")?, ctx.upstream("register")?, config)?;
         let columns: Vec<ArrayRef> = vec![table::strings(files.iter().map(|(p, _)| Some(p.as_str()))), table::binaries(files.iter().map(|(_, b)| Some(b.as_slice())))];
         Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections: Vec::new() })
     }

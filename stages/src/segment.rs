@@ -241,7 +241,7 @@ impl Stage for Segment {
             .map(|((yaw, pitch), camera)| (camera, yaw, pitch))
             .collect();
         let mut meshes: BTreeMap<(String, String), Vec<u8>> = BTreeMap::new();
-        for (identity, expression, bytes) in table::mesh_rows(ctx.upstream("align"))? {
+        for (identity, expression, bytes) in table::mesh_rows(ctx.upstream("align")?)? {
             meshes.insert((identity, expression), bytes);
         }
         let results: Vec<Vec<Result<Vec<Row>, Rejection>>> = items

@@ -389,10 +389,10 @@ impl Stage for Voxelize {
     fn run_shard(&self, ctx: &ShardContext, config: &VoxelizeConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
         let device = Device::new("verbose=0").map_err(VoxelizeError::from)?;
         let mut meshes: BTreeMap<(String, String), Vec<u8>> = BTreeMap::new();
-        for (identity, expression, bytes) in table::mesh_rows(ctx.upstream("align"))? {
+        for (identity, expression, bytes) in table::mesh_rows(ctx.upstream("align")?)? {
             meshes.insert((identity, expression), bytes);
         }
-        let views = views_of(ctx.upstream("segment"))?;
+        let views = views_of(ctx.upstream("segment")?)?;
         let results: Vec<Vec<Result<Row, Rejection>>> = items
             .par_iter()
             .map(|item| {

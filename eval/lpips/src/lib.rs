@@ -16,16 +16,23 @@
 //! wheel's `alex.pth` (standard LPIPS), or from `lpips.LPIPS(pnet_rand=True)` with a seed
 //! (the parity fixture of the golden test: not standard LPIPS).
 
-use rhpipe_geometry::Vec3;
-use std::path::Path;
-pub use tch::Device;
-use tch::nn::{self, Module};
-use tch::{Kind, Tensor};
+//!
+//! Everything that links libtorch is behind the `torch` feature (on by default). Without it
+//! the crate keeps its API so the rest of rhpipe builds unchanged: [`AVAILABLE`] is false,
+//! [`Lpips::load`] returns [`LpipsError::Unavailable`], and no CUDA device is seen.
 
-/// The first CUDA device, when this libtorch has CUDA and sees one.
-pub fn cuda_device() -> Option<Device> {
-    tch::Cuda::is_available().then_some(Device::Cuda(0))
-}
+#[cfg(feature = "torch")]
+mod model;
+#[cfg(feature = "torch")]
+pub use model::{cuda_device, Device, Lpips};
+
+#[cfg(not(feature = "torch"))]
+mod unavailable;
+#[cfg(not(feature = "torch"))]
+pub use unavailable::{cuda_device, Device, Lpips};
+
+/// Whether this build computes LPIPS (it was built with the `torch` feature).
+pub const AVAILABLE: bool = cfg!(feature = "torch");
 
 #[derive(Debug, thiserror::Error)]
 pub enum LpipsError {
@@ -35,87 +42,9 @@ pub enum LpipsError {
     Missing { path: String, name: String },
     #[error("{path}: `{name}` has shape {found:?}, expected {expected:?}")]
     Shape { path: String, name: String, found: Vec<i64>, expected: Vec<i64> },
+    #[cfg(feature = "torch")]
     #[error("LPIPS forward pass failed: {0}")]
     Torch(#[from] tch::TchError),
-}
-
-/// (out, in, kernel, stride, padding) of the AlexNet convolutions.
-const CONVS: [(i64, i64, i64, i64, i64); 5] = [(64, 3, 11, 4, 2), (192, 64, 5, 1, 2), (384, 192, 3, 1, 1), (256, 384, 3, 1, 1), (256, 256, 3, 1, 1)];
-const SHIFT: [f32; 3] = [-0.030, -0.088, -0.188];
-const SCALE: [f32; 3] = [0.458, 0.448, 0.450];
-
-pub struct Lpips {
-    /// Owns the parameters of the layers below.
-    _vars: nn::VarStore,
-    convs: Vec<nn::Conv2D>,
-    lins: Vec<nn::Conv2D>,
-    device: Device,
-}
-
-impl Lpips {
-    /// Loads the weights onto `device` (`Device::Cpu`, or `Device::Cuda(0)` where libtorch
-    /// has CUDA): the network is built with `tch::nn`, then every parameter is checked for
-    /// presence and shape in the file and copied in.
-    pub fn load(path: &Path, device: Device) -> Result<Lpips, LpipsError> {
-        let shown = path.display().to_string();
-        let tensors = Tensor::read_safetensors(path).map_err(|e| LpipsError::Read { path: shown.clone(), message: e.to_string() })?;
-        let vars = nn::VarStore::new(device);
-        let root = vars.root();
-        let convs = CONVS
-            .iter()
-            .enumerate()
-            .map(|(k, &(out, inp, kernel, stride, padding))| nn::conv2d(&root / format!("conv{}", k + 1), inp, out, kernel, nn::ConvConfig { stride, padding, ..Default::default() }))
-            .collect();
-        let lins = CONVS.iter().enumerate().map(|(k, &(out, ..))| nn::conv2d(&root / format!("lin{k}"), out, 1, 1, nn::ConvConfig { bias: false, ..Default::default() })).collect();
-        let mut parameters: Vec<(String, Tensor)> = vars.variables().into_iter().collect();
-        parameters.sort_by(|a, b| a.0.cmp(&b.0));
-        for (name, mut var) in parameters {
-            let source = tensors.iter().find(|(n, _)| *n == name).map(|(_, t)| t).ok_or_else(|| LpipsError::Missing { path: shown.clone(), name: name.clone() })?;
-            if source.size() != var.size() {
-                return Err(LpipsError::Shape { path: shown.clone(), name, found: source.size(), expected: var.size() });
-            }
-            tch::no_grad(|| var.f_copy_(&source.to_kind(Kind::Float).to_device(device)))?;
-        }
-        Ok(Lpips { _vars: vars, convs, lins, device })
-    }
-
-    fn image(&self, rgb: &[Vec3], width: usize, height: usize, legacy_01_input: bool) -> Tensor {
-        // HWC -> CHW, then 2x - 1 and the scaling layer.
-        let mut chw = vec![0.0f32; 3 * width * height];
-        for (i, p) in rgb.iter().enumerate() {
-            for c in 0..3 {
-                let x = if legacy_01_input { p[c] } else { 2.0 * p[c] - 1.0 };
-                chw[c * width * height + i] = (x - SHIFT[c]) / SCALE[c];
-            }
-        }
-        Tensor::from_slice(&chw).reshape([1, 3, height as i64, width as i64]).to_device(self.device)
-    }
-
-    fn taps(&self, x: &Tensor) -> Vec<Tensor> {
-        let mut taps = Vec::with_capacity(5);
-        let mut h = x.shallow_clone();
-        for (k, conv) in self.convs.iter().enumerate() {
-            if k == 1 || k == 2 {
-                h = h.max_pool2d([3, 3], [2, 2], [0, 0], [1, 1], false);
-            }
-            h = conv.forward(&h).relu();
-            taps.push(h.shallow_clone());
-        }
-        taps
-    }
-
-    /// The LPIPS distance of two RGB images (values in [0, 1], row-major HWC).
-    pub fn distance(&self, a: &[Vec3], b: &[Vec3], width: usize, height: usize, legacy_01_input: bool) -> Result<f64, LpipsError> {
-        tch::no_grad(|| {
-            let (ta, tb) = (self.taps(&self.image(a, width, height, legacy_01_input)), self.taps(&self.image(b, width, height, legacy_01_input)));
-            let mut total = Tensor::zeros([1], (Kind::Float, self.device));
-            for ((fa, fb), lin) in ta.iter().zip(&tb).zip(&self.lins) {
-                let unit = |f: &Tensor| f / (f.square().sum_dim_intlist([1i64].as_slice(), true, Kind::Float).sqrt() + 1e-10);
-                let d = (unit(fa) - unit(fb)).square();
-                let scored = lin.forward(&d);
-                total += scored.mean_dim([2i64, 3].as_slice(), true, Kind::Float).reshape([1]);
-            }
-            Ok(f64::try_from(total.to_device(Device::Cpu).reshape([] as [i64; 0]))?)
-        })
-    }
+    #[error("{path}: this rhpipe was built without the `torch` feature, so it has no LPIPS (build with default features and libtorch: scripts/setup.sh)")]
+    Unavailable { path: String },
 }

@@ -1,6 +1,9 @@
 //! LPIPS against `lpips` 0.1.4 itself (`tests/golden/make_lpips_golden.py`): the parity
 //! weights (random AlexNet trunk, seed 0, the wheel's linear heads) on the golden images.
 
+// The network exists only with the `torch` feature (the default).
+#![cfg(feature = "torch")]
+
 use rhpipe_geometry::Vec3;
 use rhpipe_lpips::Lpips;
 use std::path::PathBuf;

@@ -93,6 +93,14 @@ impl RunContext {
     }
 }
 
+/// A stage asked for the rows of a stage it does not declare in `UPSTREAM`.
+#[derive(Debug, thiserror::Error)]
+#[error("reads upstream `{name}`, which the stage does not declare in UPSTREAM (declared: {declared})")]
+pub struct UndeclaredUpstream {
+    pub name: String,
+    pub declared: String,
+}
+
 /// One shard's view: its selector, the upstream rows of its identities, a progress ticker.
 pub struct ShardContext<'a> {
     pub run: &'a RunContext,
@@ -103,9 +111,13 @@ pub struct ShardContext<'a> {
 
 impl ShardContext<'_> {
     /// The accepted rows of an upstream stage for this shard's identities (all identities
-    /// for a global stage).
-    pub fn upstream(&self, stage: &str) -> &[RecordBatch] {
-        self.upstream.get(stage).map(Vec::as_slice).unwrap_or(&[])
+    /// for a global stage). Only a stage's declared `UPSTREAM` can be read: any other name
+    /// (a typo, a stage not declared) is an error, never an empty table.
+    pub fn upstream(&self, stage: &str) -> Result<&[RecordBatch], UndeclaredUpstream> {
+        self.upstream.get(stage).map(Vec::as_slice).ok_or_else(|| UndeclaredUpstream {
+            name: stage.to_string(),
+            declared: self.upstream.keys().cloned().collect::<Vec<_>>().join(", "),
+        })
     }
 
     /// Call once per finished item (identity) to feed the progress bar.

@@ -33,7 +33,7 @@ pub mod store;
 
 pub use cache_key::{cache_digest, CacheKey, KeyHasher};
 pub use config::ConfigTree;
-pub use context::{RunContext, ShardContext, Vocabulary};
+pub use context::{RunContext, ShardContext, UndeclaredUpstream, Vocabulary};
 pub use engine::{Engine, PendingStage, RunOptions, StageOutcome, StagePlan, StageReport};
 pub use error::{ConfigError, EngineError, StageError};
 pub use plan::{Freshness, StaleCause};

@@ -68,7 +68,12 @@ impl<S: Stage> DynStage for S {
         params.insert(Value::String(S::NAME.to_string()), normalized);
         for key in S::GLOBAL_PARAMS {
             let path: Vec<String> = key.split('.').map(str::to_string).collect();
-            params.insert(Value::String(key.to_string()), tree.get(&path).cloned().unwrap_or(Value::Null));
+            // A misspelt entry would key as `null` forever: a stale cache reused silently.
+            let value = tree.get(&path).cloned().ok_or_else(|| ConfigError::Invalid {
+                section: S::NAME.to_string(),
+                message: format!("the stage declares global parameter `{key}` (GLOBAL_PARAMS), which is not a config key"),
+            })?;
+            params.insert(Value::String(key.to_string()), value);
         }
         Ok(Value::Mapping(params))
     }

@@ -96,7 +96,7 @@ impl Stage for Double {
         schema()
     }
     fn run_shard(&self, ctx: &ShardContext, config: &DoubleConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
-        let upstream = rows_of(ctx.upstream("source"));
+        let upstream = rows_of(ctx.upstream("source")?);
         let identities: Vec<&str> = items.iter().map(|i| i.identity.as_str()).collect();
         let mut rows = Vec::new();
         let mut rejections = Vec::new();
@@ -123,7 +123,7 @@ impl Stage for Total {
         schema()
     }
     fn run_shard(&self, ctx: &ShardContext, _config: &DoubleConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
-        let mut rows = rows_of(ctx.upstream("double"));
+        let mut rows = rows_of(ctx.upstream("double")?);
         rows.sort();
         let sum: u64 = rows.iter().map(|r| r.2).sum();
         let count = rows.len() as u64;
@@ -385,4 +385,45 @@ fn a_flipped_byte_or_a_truncation_is_corrupt_and_the_next_run_recomputes_it() {
     assert!(freshness(&engine(dir.path(), &[]))[1].1.to_string().contains("unreadable completion record"));
     engine(dir.path(), &[]).run(&RunOptions::default()).unwrap();
     assert_eq!(cache_files(dir.path()), intact);
+}
+
+/// Reads a stage it does not declare (a typo of `source`), or declares a global parameter
+/// that is not a config key.
+struct Careless<const READ_TYPO: bool>;
+impl<const READ_TYPO: bool> Stage for Careless<READ_TYPO> {
+    type Config = DoubleConfig;
+    const NAME: &'static str = "careless";
+    const CODE_VERSION: u32 = 1;
+    const UPSTREAM: &'static [&'static str] = &["source"];
+    const GLOBAL_PARAMS: &'static [&'static str] = if READ_TYPO { &["vocabulary.neutral"] } else { &["vocabulary.neutrl"] };
+    fn output_schema(&self) -> SchemaRef {
+        schema()
+    }
+    fn run_shard(&self, ctx: &ShardContext, _config: &DoubleConfig, _items: &[Item]) -> Result<ShardOutput, StageError> {
+        let rows = rows_of(ctx.upstream(if READ_TYPO { "sorce" } else { "source" })?);
+        Ok(ShardOutput { table: table(&rows), rejections: Vec::new() })
+    }
+}
+
+fn careless_engine<const READ_TYPO: bool>(cache: &std::path::Path) -> Result<Engine, EngineError> {
+    let mut registry = Registry::new();
+    registry.register(Source).register(Careless::<READ_TYPO>);
+    let mut tree = ConfigTree::new(registry.default_config());
+    let base: serde_yaml::Value = serde_yaml::from_str(&format!("{{cache: '{}', shards: 1, source: {{identities: 3}}}}", cache.display())).unwrap();
+    tree.merge(&base, "test").unwrap();
+    Engine::new(registry, tree, Vec::new())
+}
+
+#[test]
+fn reading_an_undeclared_upstream_is_an_error_naming_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let err = careless_engine::<true>(dir.path()).unwrap().run(&RunOptions::default()).unwrap_err().to_string();
+    assert!(err.contains("`careless`") && err.contains("reads upstream `sorce`, which the stage does not declare in UPSTREAM (declared: source)"), "{err}");
+}
+
+#[test]
+fn a_misspelt_global_parameter_fails_at_start_up() {
+    let dir = tempfile::tempdir().unwrap();
+    let err = careless_engine::<false>(dir.path()).err().expect("refused").to_string();
+    assert!(err.contains("careless") && err.contains("`vocabulary.neutrl`") && err.contains("not a config key"), "{err}");
 }
