@@ -45,7 +45,7 @@ use rhpipe_geometry::voxel::VoxelField;
 use rhpipe_geometry::{encode, Mesh, Vec3};
 use rhpipe_motion::optim::{self, OptimConfig};
 use rhpipe_motion::skinning::SkinningConfig;
-use rhpipe_motion::{deform, sampling, PivotedSimilarity, Skinning, SurfaceSampler};
+use rhpipe_motion::{deform, PivotedSimilarity, Rig, RigConfig, SurfaceSampler};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -199,36 +199,15 @@ fn apply_matrix(m: &[f64; 16], p: Vec3) -> Vec3 {
     std::array::from_fn(|r| (m[r] * x + m[4 + r] * y + m[8 + r] * z + m[12 + r]) as f32)
 }
 
-/// The neutral's anchor set-up, shared by every target of an identity.
-struct Rig {
-    anchors: Vec<Vec3>,
-    queries: Vec<Vec3>,
-    query_features: Vec<f32>,
-    query_skinning: Skinning,
-    vertex_skinning: Skinning,
-}
-
-impl Rig {
-    fn new(neutral: &Mesh, fields: Option<&(VoxelField, VoxelField)>, channels: &[usize], identity: &str, config: &RegisterConfig) -> Rig {
-        let sampler = SurfaceSampler::new(neutral);
-        let mut rng = Rng::new(config.anchor_seed, stream_of(identity));
-        let anchors = if config.fixed_anchors {
-            // A dense draw from a seed-free stream, thinned by farthest points.
-            let dense = sampler.sample(config.anchors * 8, &mut Rng::new(0, stream_of(identity)));
-            sampling::farthest_points(&dense, config.anchors)
-        } else {
-            sampler.sample(config.anchors, &mut rng)
-        };
-        let queries: Vec<Vec3> = sampler.sample(config.queries, &mut rng).iter().map(|s| s.position).collect();
-        let skin = SkinningConfig { neighbours: config.skinning_neighbours, normal_ratio: config.normal_ratio, ..SkinningConfig::default() };
-        Rig {
-            query_skinning: Skinning::new(&anchors, &queries, skin),
-            vertex_skinning: Skinning::new(&anchors, &neutral.positions, skin),
-            query_features: features_at(fields, &queries, channels),
-            anchors: anchors.iter().map(|a| a.position).collect(),
-            queries,
-        }
-    }
+/// The neutral's anchor set-up for an identity (its own random stream of `anchor_seed`).
+fn rig_of(neutral: &Mesh, identity: &str, config: &RegisterConfig) -> Rig {
+    let rig = RigConfig {
+        anchors: config.anchors,
+        queries: config.queries,
+        fixed_anchors: config.fixed_anchors,
+        skinning: SkinningConfig { neighbours: config.skinning_neighbours, normal_ratio: config.normal_ratio, ..SkinningConfig::default() },
+    };
+    Rig::new(neutral, &rig, &mut Rng::new(config.anchor_seed, stream_of(identity)), stream_of(identity))
 }
 
 /// Per-vertex error of `predicted` (neutral topology) against the truth, overall and per
@@ -360,9 +339,10 @@ fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_re
                 if inputs.feature_source == "latent" && config.feature_channels.is_none() {
                     tracing::warn!("identity {}: the voxel features are a TRELLIS latent: optim matches on segmentation only (name latent channels in register.feature_channels to use them)", item.identity);
                 }
-                let rig = Rig::new(neutral, inputs.fields.get(neutral_name), &channels, &item.identity, config);
+                let rig = rig_of(neutral, &item.identity, config);
+                let query_features = features_at(inputs.fields.get(neutral_name), &rig.queries, &channels);
                 let anchors_flat: Vec<f32> = rig.anchors.iter().flatten().copied().collect();
-                let source = optim::Source { anchors: &rig.anchors, queries: &rig.queries, query_features: &rig.query_features, skinning: &rig.query_skinning };
+                let source = optim::Source { anchors: &rig.anchors, queries: &rig.queries, query_features: &query_features, skinning: &rig.query_skinning };
                 for e in &item.expressions {
                     let t = Instant::now();
                     let transforms = if e == neutral_name {

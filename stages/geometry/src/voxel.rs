@@ -139,6 +139,18 @@ impl VoxelField {
         VoxelField { index: voxels.iter().enumerate().map(|(row, v)| (*v, row)).collect(), features, channels }
     }
 
+    /// The features stored at one voxel (linear index), if it is occupied.
+    pub fn at(&self, voxel: u32) -> Option<&[f32]> {
+        self.index.get(&voxel).map(|&row| &self.features[row * self.channels..(row + 1) * self.channels])
+    }
+
+    /// The occupied voxels, in the order they were given.
+    pub fn voxels(&self) -> Vec<u32> {
+        let mut rows: Vec<(usize, u32)> = self.index.iter().map(|(v, r)| (*r, *v)).collect();
+        rows.sort_unstable();
+        rows.into_iter().map(|(_, v)| v).collect()
+    }
+
     pub fn query(&self, p: Vec3) -> Vec<f32> {
         let g = p.map(|x| (f64::from(x) + 0.5) / VOXEL - 0.5); // in voxel-centre coordinates
         let base = g.map(f64::floor);

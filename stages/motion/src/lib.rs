@@ -1,6 +1,7 @@
 //! The stochastic-anchor motion representation of RegHead (paper Sec. 3.2), shared by every
 //! registration method — the non-learned ones here and the learned network later:
 //!
+//! - [`rig`]: one identity's anchors, queries and skinning, shared by every method.
 //! - [`sampling`]: K anchors and N dense query points drawn on the neutral surface,
 //!   area-weighted and seeded (or a fixed farthest-point layout for the ablation).
 //! - [`skinning`]: each query driven by its K' nearest anchors with fixed weights, the
@@ -13,10 +14,12 @@
 //!   Procrustes, an embedded-deformation (as-rigid-as-possible) smoothness term.
 
 pub mod optim;
+pub mod rig;
 pub mod sampling;
 pub mod skinning;
 
 use rhpipe_geometry::Vec3;
+pub use rig::{Rig, RigConfig};
 pub use sampling::{SurfacePoint, SurfaceSampler};
 pub use skinning::Skinning;
 

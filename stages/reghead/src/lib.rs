@@ -1,0 +1,122 @@
+//! RegHead's learned feed-forward registration (paper Sec. 3.3-3.4, 4.1).
+//!
+//! - [`config`]: the architecture and the ablation switches of Table 2.
+//! - [`neighbourhood`]: voxel token fields, global-token draws, the structured stencil
+//!   (and the k-NN ablation) — plain Rust.
+//! - `network` (feature `torch`): anchor / global / neighbour tokens, the global matcher,
+//!   the structured local matcher, the anchor-graph self-attention, the transforms.
+//! - `splat` (feature `torch`): the differentiable point-splat renderer of L_rend.
+//! - `training` (feature `torch`): the losses, the steps, checkpoints that resume.
+//! - `params` (feature `torch`): parameters, AdamW, safetensors checkpoints.
+//!
+//! Built without the `torch` feature, [`AVAILABLE`] is false and the pipeline's `train`
+//! stage and `reghead` method say so instead of running.
+
+pub mod config;
+pub mod neighbourhood;
+#[cfg(feature = "torch")]
+pub mod network;
+#[cfg(feature = "torch")]
+pub mod params;
+#[cfg(feature = "torch")]
+pub mod splat;
+#[cfg(feature = "torch")]
+pub mod training;
+
+pub use config::{ModelConfig, Neighbourhood};
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+
+/// Whether this build has the network (the `torch` feature).
+pub const AVAILABLE: bool = cfg!(feature = "torch");
+
+/// What a binary without the network says.
+pub const UNAVAILABLE: &str = "this rhpipe was built without the `torch` feature (cargo build --no-default-features): the RegHead network needs libtorch; rebuild with default features";
+
+#[derive(Debug, thiserror::Error)]
+pub enum RegHeadError {
+    #[error("RegHead checkpoint {path}: {message}")]
+    Checkpoint { path: String, message: String },
+    #[error("training diverged at step {step}: loss {loss}")]
+    Diverged { step: usize, loss: f64 },
+    #[error("train.device=cuda, but this libtorch sees no CUDA device (install the CUDA torch wheel on a GPU node, or use train.device=cpu)")]
+    NoCuda,
+    #[error("{0}")]
+    Unavailable(&'static str),
+    #[cfg(feature = "torch")]
+    #[error("libtorch: {0}")]
+    Torch(#[from] tch::TchError),
+}
+
+/// `train:` config section — the paper's recipe (Sec. 4.1) at a size these 2 CPU cores
+/// train in an hour; on a GPU raise `anchors` / `queries` / `image_size` to the paper's.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    pub model: ModelConfig,
+    /// Optimiser steps (one identity each).
+    pub steps: usize,
+    /// AdamW learning rate. The paper's 1e-4 is for 2000 epochs of 10k identities on 32
+    /// GPUs; a few thousand CPU steps need 1e-3 to move (see BENCHMARKS.md).
+    pub learning_rate: f64,
+    pub weight_decay: f64,
+    /// Targets per step ("randomly selecting three target expressions").
+    pub targets_per_step: usize,
+    /// K and N of the training rig, re-drawn every step (the paper: 3000, 30000).
+    pub anchors: usize,
+    pub queries: usize,
+    /// The fixed-anchors ablation (the same layout every step).
+    pub fixed_anchors: bool,
+    /// Points sampled on each target for the splats (and the coarse Chamfer's subsample).
+    pub target_points: usize,
+    /// Random cameras per target and their image side, pixels.
+    pub views: usize,
+    pub image_size: usize,
+    pub lambda_seg: f64,
+    pub lambda_coarse: f64,
+    /// Seed of the initialisation and of every step's draws.
+    pub seed: u64,
+    /// `cpu` or `cuda` (the first GPU).
+    pub device: String,
+    /// Steps between checkpoints (and the final one).
+    pub checkpoint_every: usize,
+    /// Checkpoints of runs in progress, per run fingerprint (resumed after a kill).
+    pub work_dir: PathBuf,
+    /// Where the finished weights are also written (for `register.reghead.weights`).
+    pub publish: Option<PathBuf>,
+    /// The identities' split: a JSON-lines file with `identity` and `split` per line (the
+    /// release's `metadata/webdataset_samples.jsonl`, the fixture's `release/` copy).
+    /// Without it, a hash split of the identities (`test_fraction` held out).
+    pub splits: Option<PathBuf>,
+    pub test_fraction: f64,
+    /// Train on at most this many of the training identities (the first by name).
+    pub max_identities: Option<usize>,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            model: ModelConfig::default(),
+            steps: 2000,
+            learning_rate: 1e-3,
+            weight_decay: 1e-4,
+            targets_per_step: 3,
+            anchors: 3000,
+            queries: 8000,
+            fixed_anchors: false,
+            target_points: 8000,
+            views: 2,
+            image_size: 64,
+            lambda_seg: 1.0,
+            lambda_coarse: 10.0,
+            seed: 1,
+            device: "cpu".into(),
+            checkpoint_every: 50,
+            work_dir: PathBuf::from(".rhpipe/train"),
+            publish: None,
+            splits: None,
+            test_fraction: 0.125,
+            max_identities: None,
+        }
+    }
+}

@@ -1,0 +1,387 @@
+//! The network (paper Sec. 3.3, "Feed-Forward Registration"), on libtorch:
+//!
+//! > "For each anchor a_k, we form a neutral anchor token h_k^0 by encoding its position
+//! > together with the interpolated neutral voxel tokens. [...] global tokens v^t by
+//! > randomly subsampling the valid voxels from the target feature field [...] encoding
+//! > each voxel's position and feature." — `anchor_tokens`, `global_tokens`.
+//! > "h_k^{t,global} = XAttn(h_k^0, v^t). From h^{t,global} we predict a coarse anchor
+//! > transform T_k^{t,0} and warp the anchors" — `global_stage`.
+//! > "we gather a structured stencil neighborhood around each coarsely warped anchor [...]
+//! > encode each neighbor voxel into a token using its relative offset and voxel tokens"
+//! > (appendix: "together with voxel features and feature differences to the neutral
+//! > field") "h^{t,loc} = LocalXAttn(h^{t,global}, {n_km}), followed by lightweight
+//! > anchor-graph self-attention [...] predict a residual transform and compose it with the
+//! > coarse transform: T_k^t = dT_k^t ∘ T_k^{t,0}" — `local_stage`.
+//!
+//! Choices the paper leaves open, and why:
+//! - **Transform parameters** (7 per anchor): log-scale `0.2 tanh(p0)` (scale within
+//!   0.82-1.22: expressions do not grow the face), a rotation from the quaternion
+//!   `(1, p1, p2, p3)` normalised (identity at zero, no singularity near it, unlike axis-
+//!   angle's derivative at 0), and a translation `0.05 p4..6` plus a *soft-argmax* term: a
+//!   learned gate (0 at start) times the attention-weighted mean of the attended tokens'
+//!   positions minus the anchor. Why the soft-argmax: matching is what the attention
+//!   does; reading its weights as a displacement gives the heads a direct path from "this
+//!   token looks like me" to "move there", which a small network on 2 CPU cores otherwise
+//!   learns slowly. The heads' last layers and the gates start at zero, so an untrained
+//!   network is the identity registration.
+//! - **Encodings**: positions by Fourier features `x, sin/cos(2^l pi x)` (l < `frequencies`;
+//!   the head spans [-0.5, 0.5]); stencil offsets in voxel units / 3 with 3 octaves.
+//! - **Blocks**: pre-norm residual attention (`heads` heads) + a 2x-wide GELU feed-forward,
+//!   one block per stage; width 64 by default (the CPU configuration).
+//! - Parameters are initialised from the config's seed by this crate's own generator
+//!   (U(-1/sqrt(in), 1/sqrt(in)), as `torch.nn.Linear`), so a seed means the same network
+//!   on any device.
+
+use crate::config::{ModelConfig, TOKEN_CHANNELS};
+use crate::neighbourhood::{stencil_offsets, TokenField, SLOTS};
+use crate::params::Params;
+use rayon::prelude::*;
+use rhpipe_geometry::voxel;
+use rhpipe_geometry::Vec3;
+use tch::{Device, Kind, Tensor};
+
+/// Per-anchor transforms as tensors: scale (K), rotation (K, 3, 3), translation (K, 3),
+/// `phi(q) = s R (q - a) + a + t`.
+pub struct Transforms {
+    pub scale: Tensor,
+    pub rotation: Tensor,
+    pub translation: Tensor,
+}
+
+impl Transforms {
+    pub fn identity(anchors: i64, device: Device) -> Transforms {
+        Transforms {
+            scale: Tensor::ones([anchors], (Kind::Float, device)),
+            rotation: Tensor::eye(3, (Kind::Float, device)).unsqueeze(0).repeat([anchors, 1, 1]),
+            translation: Tensor::zeros([anchors, 3], (Kind::Float, device)),
+        }
+    }
+
+    /// `residual ∘ self`, as `rhpipe_motion::PivotedSimilarity::then`.
+    pub fn then(&self, residual: &Transforms) -> Transforms {
+        Transforms { scale: &self.scale * &residual.scale, rotation: residual.rotation.matmul(&self.rotation), translation: &self.translation + &residual.translation }
+    }
+
+    /// Back to the motion crate's f64 transforms (row-major rotation).
+    pub fn to_similarities(&self) -> Vec<rhpipe_motion::PivotedSimilarity> {
+        let (s, r, t) = (to_vec(&self.scale), to_vec(&self.rotation), to_vec(&self.translation));
+        (0..s.len())
+            .map(|k| rhpipe_motion::PivotedSimilarity {
+                scale: f64::from(s[k]),
+                rotation: std::array::from_fn(|i| std::array::from_fn(|j| f64::from(r[k * 9 + i * 3 + j]))),
+                translation: std::array::from_fn(|i| f64::from(t[k * 3 + i])),
+            })
+            .collect()
+    }
+
+    /// Linear blend skinning of `queries` (N, 3) by their (N, K') anchor indices and
+    /// weights: `q + sum_k w (s R (q - a) - (q - a) + t)`.
+    pub fn deform(&self, anchors: &Tensor, queries: &Tensor, index: &Tensor, weights: &Tensor) -> Tensor {
+        let (n, kk) = (index.size()[0], index.size()[1]);
+        let flat = index.view([-1]);
+        let d = queries.unsqueeze(1) - anchors.index_select(0, &flat).view([n, kk, 3]);
+        let rotated = self.rotation.index_select(0, &flat).view([n, kk, 3, 3]).matmul(&d.unsqueeze(-1)).squeeze_dim(-1);
+        let moved = rotated * self.scale.index_select(0, &flat).view([n, kk, 1]) - &d + self.translation.index_select(0, &flat).view([n, kk, 3]);
+        queries + (moved * weights.unsqueeze(-1)).sum_dim_intlist(1, false, Kind::Float)
+    }
+}
+
+pub fn to_vec(t: &Tensor) -> Vec<f32> {
+    Vec::<f32>::try_from(t.to_device(Device::Cpu).to_kind(Kind::Float).contiguous().view([-1])).unwrap_or_default()
+}
+
+pub fn tensor(values: &[f32], shape: &[i64], device: Device) -> Tensor {
+    Tensor::from_slice(values).view(shape).to_device(device)
+}
+
+fn flat(points: &[Vec3]) -> Vec<f32> {
+    points.iter().flatten().copied().collect()
+}
+
+/// The neutral side of one identity, shared by every target.
+pub struct NeutralSide<'a> {
+    pub anchors: &'a [Vec3],
+    pub field: &'a TokenField,
+}
+
+/// What the network predicts for one target.
+pub struct Prediction {
+    pub coarse: Transforms,
+    pub transforms: Transforms,
+    /// The coarsely warped anchors `a + t0` (K, 3): L_coarse's points.
+    pub coarse_anchors: Tensor,
+}
+
+pub struct RegHead {
+    pub params: Params,
+    pub config: ModelConfig,
+    pub device: Device,
+    offsets: Vec<[i32; 3]>,
+}
+
+/// The per-stage weights' names (see `RegHead::layout`).
+const BLOCKS: [&str; 3] = ["global", "local", "graph"];
+
+impl RegHead {
+    /// The layout of every parameter: (name, shape, zero-initialised).
+    pub fn layout(config: &ModelConfig) -> Vec<(String, Vec<i64>, bool)> {
+        let d = config.width as i64;
+        let pe = 3 + 6 * config.frequencies as i64;
+        let c = TOKEN_CHANNELS as i64;
+        let mut out = Vec::new();
+        let mut linear = |name: &str, inputs: i64, outputs: i64, zero: bool| {
+            out.push((format!("{name}.weight"), vec![outputs, inputs], zero));
+            out.push((format!("{name}.bias"), vec![outputs], true));
+        };
+        linear("anchor.0", pe + c, d, false);
+        linear("anchor.1", d, d, false);
+        linear("global_token.0", pe + c, d, false);
+        linear("global_token.1", d, d, false);
+        linear("local_token.0", 3 + 6 * 3 + 2 * c, d, false);
+        linear("local_token.1", d, d, false);
+        linear("graph_position", pe, d, false);
+        for block in BLOCKS {
+            for p in ["q", "k", "v", "o"] {
+                linear(&format!("{block}.attention.{p}"), d, d, false);
+            }
+            linear(&format!("{block}.ffn.0"), d, 2 * d, false);
+            linear(&format!("{block}.ffn.1"), 2 * d, d, false);
+        }
+        for head in ["coarse_head", "fine_head"] {
+            linear(&format!("{head}.0"), d, d, false);
+            linear(&format!("{head}.1"), d, 7, true);
+        }
+        for block in BLOCKS {
+            for norm in ["norm_query", "norm_ffn"] {
+                out.push((format!("{block}.{norm}.weight"), vec![d], false));
+                out.push((format!("{block}.{norm}.bias"), vec![d], true));
+            }
+        }
+        out.push(("coarse_gate".into(), vec![1], true));
+        out.push(("fine_gate".into(), vec![1], true));
+        out
+    }
+
+    /// A fresh network from `seed`.
+    pub fn new(config: ModelConfig, seed: u64, device: Device) -> RegHead {
+        RegHead { params: Params::initialised(&Self::layout(&config), seed, device), config, device, offsets: stencil_offsets() }
+    }
+
+    /// A network around loaded parameters (checked against the layout by the caller).
+    pub fn from_params(config: ModelConfig, params: Params) -> RegHead {
+        let device = params.device();
+        RegHead { params, config, device, offsets: stencil_offsets() }
+    }
+
+    fn p(&self, name: &str) -> &Tensor {
+        self.params.get(name)
+    }
+
+    fn linear(&self, name: &str, x: &Tensor) -> Tensor {
+        x.linear(self.p(&format!("{name}.weight")), Some(self.p(&format!("{name}.bias"))))
+    }
+
+    fn mlp(&self, name: &str, x: &Tensor) -> Tensor {
+        self.linear(&format!("{name}.1"), &self.linear(&format!("{name}.0"), x).gelu("none"))
+    }
+
+    fn norm(&self, name: &str, x: &Tensor) -> Tensor {
+        x.layer_norm([self.config.width as i64], Some(self.p(&format!("{name}.weight"))), Some(self.p(&format!("{name}.bias"))), 1e-5, false)
+    }
+
+    fn encode(&self, x: &Tensor, octaves: usize) -> Tensor {
+        let mut parts = vec![x.shallow_clone()];
+        for l in 0..octaves {
+            let scaled = x * (std::f64::consts::PI * f64::from(1u32 << l));
+            parts.push(scaled.sin());
+            parts.push(scaled.cos());
+        }
+        Tensor::cat(&parts, -1)
+    }
+
+    /// Pre-norm cross-attention block: `query` (B, d) attends over `tokens` (B, M, d)
+    /// (`mask` (B, M) true = valid), or over shared tokens (M, d) when `shared`. Returns the
+    /// updated query and the head-averaged attention weights (B, M).
+    fn attend(&self, block: &str, query: &Tensor, tokens: &Tensor, mask: Option<&Tensor>) -> (Tensor, Tensor) {
+        let (h, d) = (self.config.heads as i64, self.config.width as i64);
+        let dh = d / h;
+        let b = query.size()[0];
+        let q = self.linear(&format!("{block}.attention.q"), &self.norm(&format!("{block}.norm_query"), query)).view([b, h, 1, dh]);
+        let shared = tokens.dim() == 2;
+        let m = tokens.size()[tokens.dim() - 2];
+        let kv = |p: &str| {
+            let x = self.linear(&format!("{block}.attention.{p}"), tokens);
+            if shared {
+                x.view([1, m, h, dh]).permute([0, 2, 1, 3])
+            } else {
+                x.view([b, m, h, dh]).permute([0, 2, 1, 3])
+            }
+        };
+        let (k, v) = (kv("k"), kv("v"));
+        let mut scores = q.matmul(&k.transpose(-1, -2)) / (dh as f64).sqrt(); // (B, h, 1, M)
+        if let Some(mask) = mask {
+            scores = scores.masked_fill(&mask.logical_not().view([b, 1, 1, m]), -1e9);
+        }
+        let weights = scores.softmax(-1, Kind::Float);
+        let mut attended = weights.matmul(&v).view([b, d]); // (B, h, 1, dh) -> (B, d)
+        attended = self.linear(&format!("{block}.attention.o"), &attended);
+        if let Some(mask) = mask {
+            // An anchor with no valid slot at all learns nothing from its neighbourhood.
+            attended = attended * mask.any_dim(1, true).to_kind(Kind::Float);
+        }
+        let x = query + attended;
+        let x = &x + self.mlp(&format!("{block}.ffn"), &self.norm(&format!("{block}.norm_ffn"), &x));
+        (x, weights.mean_dim(1, false, Kind::Float).view([b, m]))
+    }
+
+    /// The 7 parameters -> transforms; `soft` is the soft-argmax displacement (K, 3).
+    fn transforms(&self, head: &str, gate: &str, h: &Tensor, soft: &Tensor) -> Transforms {
+        let p = self.mlp(head, h);
+        let scale = (p.select(1, 0).tanh() * 0.2).exp();
+        let v = p.narrow(1, 1, 3);
+        let quaternion = Tensor::cat(&[Tensor::ones([p.size()[0], 1], (Kind::Float, self.device)), v], 1);
+        let quaternion = &quaternion / quaternion.norm_scalaropt_dim(2, [1], true);
+        let translation = p.narrow(1, 4, 3) * 0.05 + soft * self.p(gate);
+        Transforms { scale, rotation: rotation_matrices(&quaternion), translation }
+    }
+
+    /// Neutral anchor tokens h^0 (K, d) from the anchors and the neutral field.
+    fn anchor_tokens(&self, neutral: &NeutralSide) -> (Tensor, Tensor) {
+        let k = neutral.anchors.len() as i64;
+        let anchors = tensor(&flat(neutral.anchors), &[k, 3], self.device);
+        let tokens: Vec<f32> = neutral.anchors.par_iter().flat_map_iter(|a| neutral.field.query(*a)).collect();
+        let tokens = tensor(&tokens, &[k, TOKEN_CHANNELS as i64], self.device);
+        let h0 = self.mlp("anchor", &Tensor::cat(&[self.encode(&anchors, self.config.frequencies), tokens], 1));
+        (anchors, h0)
+    }
+
+    /// Registers the neutral to one target. `global` are the target's drawn global-token
+    /// voxels; `graph` each anchor's `graph_neighbours` nearest anchors (K x that, flat).
+    pub fn forward(&self, neutral: &NeutralSide, target: &TokenField, global: &[u32], graph: &[u32]) -> Prediction {
+        let (anchors, h0) = self.anchor_tokens(neutral);
+        let k = anchors.size()[0];
+        let (h, coarse) = if self.config.global_matcher && !global.is_empty() {
+            self.global_stage(&anchors, &h0, target, global)
+        } else {
+            (h0, Transforms::identity(k, self.device))
+        };
+        let coarse_anchors = &anchors + &coarse.translation;
+        let transforms = if self.config.local_matcher {
+            let residual = self.local_stage(neutral, &anchors, &coarse_anchors, &h, target, graph);
+            coarse.then(&residual)
+        } else {
+            coarse.then(&Transforms::identity(k, self.device))
+        };
+        Prediction { coarse, transforms, coarse_anchors }
+    }
+
+    fn global_stage(&self, anchors: &Tensor, h0: &Tensor, target: &TokenField, global: &[u32]) -> (Tensor, Transforms) {
+        let g = global.len() as i64;
+        let positions: Vec<f32> = global.iter().flat_map(|v| voxel::centre(*v)).collect();
+        let features: Vec<f32> = global.iter().flat_map(|v| target.at(*v).map(<[f32]>::to_vec).unwrap_or_else(|| vec![0.0; TOKEN_CHANNELS])).collect();
+        let positions = tensor(&positions, &[g, 3], self.device);
+        let tokens = self.mlp("global_token", &Tensor::cat(&[self.encode(&positions, self.config.frequencies), tensor(&features, &[g, TOKEN_CHANNELS as i64], self.device)], 1));
+        let (h, weights) = self.attend("global", h0, &tokens, None);
+        let soft = weights.matmul(&positions) - anchors;
+        let coarse = self.transforms("coarse_head", "coarse_gate", &h, &soft);
+        (h, coarse)
+    }
+
+    fn local_stage(&self, neutral: &NeutralSide, anchors: &Tensor, warped: &Tensor, h: &Tensor, target: &TokenField, graph: &[u32]) -> Transforms {
+        let k = anchors.size()[0];
+        let c = TOKEN_CHANNELS;
+        // The neighbourhoods are looked up where the coarse stage put the anchors (no
+        // gradient through the lookup; the offsets below carry it).
+        let warped_cpu = to_vec(&warped.detach());
+        let (kind, snap_radius, stencil) = (self.config.neighbourhood, self.config.snap_radius, &self.offsets);
+        let slots: Vec<(Vec<f32>, Vec<bool>, Vec<f32>)> = (0..k as usize)
+            .into_par_iter()
+            .map(|a| {
+                let p = [warped_cpu[3 * a], warped_cpu[3 * a + 1], warped_cpu[3 * a + 2]];
+                let found = target.neighbourhood(p, kind, snap_radius, stencil);
+                let mut centres = Vec::with_capacity(SLOTS * 3);
+                let mut valid = Vec::with_capacity(SLOTS);
+                let mut features = Vec::with_capacity(SLOTS * 2 * c);
+                for slot in found {
+                    match slot {
+                        Some(v) => {
+                            let x = voxel::centre(v);
+                            let ft = target.at(v).map(<[f32]>::to_vec).unwrap_or_else(|| vec![0.0; c]);
+                            let f0 = neutral.field.query(x);
+                            centres.extend(x);
+                            valid.push(true);
+                            features.extend(ft.iter().copied());
+                            features.extend(ft.iter().zip(&f0).map(|(t, n)| t - n));
+                        }
+                        None => {
+                            centres.extend(p);
+                            valid.push(false);
+                            features.extend(std::iter::repeat_n(0.0, 2 * c));
+                        }
+                    }
+                }
+                (centres, valid, features)
+            })
+            .collect();
+        let centres: Vec<f32> = slots.iter().flat_map(|s| s.0.iter().copied()).collect();
+        let valid: Vec<bool> = slots.iter().flat_map(|s| s.1.iter().copied()).collect();
+        let features: Vec<f32> = slots.iter().flat_map(|s| s.2.iter().copied()).collect();
+        let m = SLOTS as i64;
+        let centres = tensor(&centres, &[k, m, 3], self.device);
+        let mask = Tensor::from_slice(&valid).view([k, m]).to_device(self.device);
+        let offsets = &centres - warped.unsqueeze(1);
+        let encoded = self.encode(&(&offsets * (voxel::GRID as f64 / 3.0)), 3);
+        let tokens = self.mlp("local_token", &Tensor::cat(&[encoded, tensor(&features, &[k, m, 2 * c as i64], self.device)], 2));
+        let (h, weights) = self.attend("local", h, &tokens, Some(&mask));
+        let soft = (weights.unsqueeze(-1) * (offsets * mask.unsqueeze(-1).to_kind(Kind::Float))).sum_dim_intlist(1, false, Kind::Float);
+        // Anchor-graph self-attention: each anchor over its nearest anchors' tokens, with
+        // their relative position.
+        let n = self.config.graph_neighbours.min(graph.len() / k.max(1) as usize) as i64;
+        let h = if n > 0 {
+            let index = Tensor::from_slice(&graph.iter().map(|i| i64::from(*i)).collect::<Vec<_>>()).to_device(self.device);
+            let neighbours = h.index_select(0, &index).view([k, n, -1]);
+            let relative = anchors.index_select(0, &index).view([k, n, 3]) - anchors.unsqueeze(1);
+            let tokens = neighbours + self.linear("graph_position", &self.encode(&relative, self.config.frequencies));
+            self.attend("graph", &h, &tokens, None).0
+        } else {
+            h
+        };
+        self.transforms("fine_head", "fine_gate", &h, &soft)
+    }
+}
+
+/// Unit quaternions (w, x, y, z) (K, 4) -> rotation matrices (K, 3, 3).
+fn rotation_matrices(q: &Tensor) -> Tensor {
+    let (w, x, y, z) = (q.select(1, 0), q.select(1, 1), q.select(1, 2), q.select(1, 3));
+    let one = Tensor::ones_like(&w);
+    let rows = [
+        &one - (&y * &y + &z * &z) * 2.0,
+        (&x * &y - &w * &z) * 2.0,
+        (&x * &z + &w * &y) * 2.0,
+        (&x * &y + &w * &z) * 2.0,
+        &one - (&x * &x + &z * &z) * 2.0,
+        (&y * &z - &w * &x) * 2.0,
+        (&x * &z - &w * &y) * 2.0,
+        (&y * &z + &w * &x) * 2.0,
+        &one - (&x * &x + &y * &y) * 2.0,
+    ];
+    Tensor::stack(&rows, 1).view([-1, 3, 3])
+}
+
+/// Each anchor's `k` nearest other anchors (flat K x k), the anchor graph.
+pub fn anchor_graph(anchors: &[Vec3], k: usize) -> Vec<u32> {
+    let tree = rhpipe_geometry::kdtree::KdTree::new(anchors);
+    let k = k.min(anchors.len().saturating_sub(1));
+    anchors
+        .par_iter()
+        .map_init(Vec::new, |out, a| {
+            tree.k_nearest(*a, k + 1, out);
+            let mut found: Vec<u32> = out.iter().map(|(i, _)| *i).filter(|i| anchors[*i as usize] != *a).take(k).collect();
+            while found.len() < k {
+                found.push(out.last().map_or(0, |(i, _)| *i));
+            }
+            found
+        })
+        .flatten_iter()
+        .collect()
+}

@@ -1,0 +1,198 @@
+//! Training without correspondence (paper Sec. 3.4 and 4.1): per step one identity, three
+//! random targets, anchors and queries re-drawn; `L = L_rend + lambda_coarse L_coarse` with
+//! `L_rend = RGB L2 + lambda_seg seg L2` of point splats (`splat`) under random cameras,
+//! and `L_coarse = Chamfer(coarse anchors, a K-point subsample of the target points)`;
+//! AdamW. The ground truth of a fixture is never read here. Every random draw of step `s`
+//! comes from the stream `(seed, s)`, so a run resumed from a checkpoint takes exactly the
+//! steps the uninterrupted run would have.
+
+use crate::config::{ALBEDO, SEGMENTATION};
+use crate::neighbourhood::TokenField;
+use crate::network::{anchor_graph, tensor, NeutralSide, RegHead};
+use crate::params::{self, AdamW, CheckpointMeta};
+use crate::splat::{self, Camera};
+use crate::{RegHeadError, TrainConfig};
+use rayon::prelude::*;
+use rhpipe_geometry::rng::Rng;
+use rhpipe_geometry::{Mesh, Vec3};
+use rhpipe_motion::skinning::SkinningConfig;
+use rhpipe_motion::{Rig, RigConfig, SurfaceSampler};
+use std::path::{Path, PathBuf};
+use tch::{Device, Kind, Tensor};
+
+/// One training identity: its aligned neutral and targets with their voxel tokens.
+pub struct IdentityData {
+    pub identity: String,
+    pub neutral: Mesh,
+    pub neutral_field: TokenField,
+    pub targets: Vec<(String, Mesh, TokenField)>,
+}
+
+/// One step's losses (means over its targets).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct StepLoss {
+    pub step: usize,
+    pub loss: f64,
+    pub rgb: f64,
+    pub seg: f64,
+    pub coarse: f64,
+    /// Wall time of the step (measured).
+    pub seconds: f64,
+}
+
+/// The colours the splats carry: RGB (albedo) then segmentation, from a token field.
+fn splat_colours(field: &TokenField, points: &[Vec3]) -> Vec<f32> {
+    points
+        .par_iter()
+        .flat_map_iter(|p| {
+            let t = field.query(*p);
+            let mut c = t[ALBEDO].to_vec();
+            c.extend_from_slice(&t[SEGMENTATION]);
+            c
+        })
+        .collect()
+}
+
+/// `CD(a, b)`: mean squared distance to the nearest point, both ways (PyTorch3D's
+/// `chamfer_distance` with its default mean reductions).
+pub fn chamfer(a: &Tensor, b: &Tensor) -> Tensor {
+    let d = (a.unsqueeze(1) - b.unsqueeze(0)).square().sum_dim_intlist(2, false, Kind::Float);
+    d.amin(1, false).mean(Kind::Float) + d.amin(0, false).mean(Kind::Float)
+}
+
+pub struct Trainer<'a> {
+    pub config: &'a TrainConfig,
+    pub model: RegHead,
+    pub optimiser: AdamW,
+    pub curve: Vec<StepLoss>,
+    pub identities: Vec<String>,
+    pub fingerprint: String,
+    device: Device,
+}
+
+impl<'a> Trainer<'a> {
+    /// A fresh run, or the one checkpointed at `resume` when it exists and belongs to this
+    /// run (same fingerprint: config and training identities).
+    pub fn new(config: &'a TrainConfig, identities: Vec<String>, fingerprint: String, resume: &Path, device: Device) -> Result<Trainer<'a>, RegHeadError> {
+        if resume.is_file() {
+            let loaded = params::load(resume, device)?;
+            if loaded.meta.fingerprint == fingerprint {
+                if let Some((m, v)) = loaded.moments {
+                    let model = RegHead::from_params(config.model.clone(), loaded.params);
+                    let mut optimiser = AdamW::new(&model.params, config.learning_rate, config.weight_decay);
+                    optimiser.step = loaded.meta.step;
+                    optimiser.m = m;
+                    optimiser.v = v;
+                    let curve = serde_json::from_value(loaded.meta.training.get("curve").cloned().unwrap_or_default()).unwrap_or_default();
+                    tracing::info!("train: resuming from {} at step {}", resume.display(), loaded.meta.step);
+                    return Ok(Trainer { config, model, optimiser, curve, identities, fingerprint, device });
+                }
+            }
+            tracing::warn!("train: {} is another run's checkpoint: starting afresh", resume.display());
+        }
+        let model = RegHead::new(config.model.clone(), config.seed, device);
+        let optimiser = AdamW::new(&model.params, config.learning_rate, config.weight_decay);
+        Ok(Trainer { config, model, optimiser, curve: Vec::new(), identities, fingerprint, device })
+    }
+
+    pub fn step_count(&self) -> usize {
+        self.optimiser.step
+    }
+
+    pub fn meta(&self) -> CheckpointMeta {
+        let mut training = serde_json::to_value(self.config).unwrap_or_default();
+        if let Some(map) = training.as_object_mut() {
+            map.insert("curve".into(), serde_json::to_value(&self.curve).unwrap_or_default());
+        }
+        CheckpointMeta { format: params::FORMAT.into(), model: self.config.model.clone(), step: self.optimiser.step, training_identities: self.identities.clone(), training, fingerprint: self.fingerprint.clone() }
+    }
+
+    /// Writes the training checkpoint (parameters + optimiser moments).
+    pub fn checkpoint(&self, path: &Path) -> Result<(), RegHeadError> {
+        params::save(path, &self.model.params, Some(&self.optimiser), &self.meta())
+    }
+
+    /// One optimiser step on `set`; the step's draws come from `(seed, step)`.
+    pub fn step(&mut self, set: &[IdentityData]) -> Result<StepLoss, RegHeadError> {
+        let started = std::time::Instant::now();
+        let step = self.optimiser.step;
+        let mut rng = Rng::new(self.config.seed, 1 + step as u64);
+        let data = &set[rng.below(set.len())];
+        let rig_config = RigConfig { anchors: self.config.anchors, queries: self.config.queries, fixed_anchors: self.config.fixed_anchors, skinning: SkinningConfig::default() };
+        // The fixed-anchors ablation's layout depends on the identity only.
+        let fixed_stream = data.identity.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3));
+        let rig = Rig::new(&data.neutral, &rig_config, &mut rng, fixed_stream);
+        let graph = anchor_graph(&rig.anchors, self.config.model.graph_neighbours);
+        let d = self.device;
+        let (k, n) = (rig.anchors.len() as i64, rig.queries.len() as i64);
+        let anchors = tensor(&rig.anchors.iter().flatten().copied().collect::<Vec<_>>(), &[k, 3], d);
+        let queries = tensor(&rig.queries.iter().flatten().copied().collect::<Vec<_>>(), &[n, 3], d);
+        let kk = rig.query_skinning.neighbours_per_query as i64;
+        let index = Tensor::from_slice(&rig.query_skinning.anchors.iter().map(|a| i64::from(*a)).collect::<Vec<_>>()).view([n, kk]).to_device(d);
+        let weights = tensor(&rig.query_skinning.weights, &[n, kk], d);
+        let query_colours = tensor(&splat_colours(&data.neutral_field, &rig.queries), &[n, 5], d);
+        let query_sigma = splat::spacing(&rig.queries, d);
+        let neutral = NeutralSide { anchors: &rig.anchors, field: &data.neutral_field };
+        // Three distinct targets (fewer when the identity has fewer).
+        let mut order: Vec<usize> = (0..data.targets.len()).collect();
+        let take = self.config.targets_per_step.min(order.len());
+        for i in 0..take {
+            let j = i + rng.below(order.len() - i);
+            order.swap(i, j);
+        }
+        let (mut total, mut sums) = (Tensor::zeros([], (Kind::Float, d)), [0.0f64; 3]);
+        for &t in &order[..take] {
+            let (_, mesh, field) = &data.targets[t];
+            let global = field.draw_global(self.config.model.global_tokens, &mut rng);
+            let prediction = self.model.forward(&neutral, field, &global, &graph);
+            let deformed = prediction.transforms.deform(&anchors, &queries, &index, &weights);
+            let samples: Vec<Vec3> = SurfaceSampler::new(mesh).sample(self.config.target_points, &mut rng).iter().map(|s| s.position).collect();
+            let p = samples.len() as i64;
+            let target_points = tensor(&samples.iter().flatten().copied().collect::<Vec<_>>(), &[p, 3], d);
+            let target_colours = tensor(&splat_colours(field, &samples), &[p, 5], d);
+            let target_sigma = splat::spacing(&samples, d);
+            let (mut rgb, mut seg) = (Tensor::zeros([], (Kind::Float, d)), Tensor::zeros([], (Kind::Float, d)));
+            for _ in 0..self.config.views {
+                let camera = Camera::orbit(rng.range(-60.0, 60.0), rng.range(-25.0, 25.0), self.config.image_size);
+                let predicted = splat::render(&deformed, &query_colours, &query_sigma, &camera);
+                let wanted = splat::render(&target_points, &target_colours, &target_sigma, &camera);
+                let diff = (predicted - wanted).square();
+                rgb = rgb + diff.narrow(1, 0, 3).mean(Kind::Float);
+                seg = seg + diff.narrow(1, 3, 2).mean(Kind::Float);
+            }
+            let views = self.config.views.max(1) as f64;
+            let (rgb, seg) = (rgb / views, seg / views);
+            // L_coarse: the coarse anchors against as many target points, drawn uniformly.
+            let picks: Vec<i64> = (0..k).map(|_| rng.below(samples.len()) as i64).collect();
+            let subsample = target_points.index_select(0, &Tensor::from_slice(&picks).to_device(d));
+            let coarse = if self.config.model.global_matcher { chamfer(&prediction.coarse_anchors, &subsample) } else { Tensor::zeros([], (Kind::Float, d)) };
+            sums[0] += rgb.double_value(&[]);
+            sums[1] += seg.double_value(&[]);
+            sums[2] += coarse.double_value(&[]);
+            total = total + rgb + seg * self.config.lambda_seg + coarse * self.config.lambda_coarse;
+        }
+        let scale = take.max(1) as f64;
+        let total = total / scale;
+        let loss = total.double_value(&[]);
+        if !loss.is_finite() {
+            return Err(RegHeadError::Diverged { step, loss });
+        }
+        total.backward();
+        self.optimiser.step(&mut self.model.params);
+        let record = StepLoss { step: step + 1, loss, rgb: sums[0] / scale, seg: sums[1] / scale, coarse: sums[2] / scale, seconds: started.elapsed().as_secs_f64() };
+        self.curve.push(record);
+        Ok(record)
+    }
+}
+
+/// Where a run keeps its checkpoint: `<work_dir>/<fingerprint>/checkpoint.safetensors`.
+pub fn checkpoint_path(work_dir: &Path, fingerprint: &str) -> PathBuf {
+    work_dir.join(fingerprint).join("checkpoint.safetensors")
+}
+
+/// Inference: the per-anchor transforms registering the neutral to one target, without
+/// gradients; the global tokens are drawn from `rng`.
+pub fn infer(model: &RegHead, neutral: &NeutralSide, graph: &[u32], target: &TokenField, rng: &mut Rng) -> Vec<rhpipe_motion::PivotedSimilarity> {
+    let global = target.draw_global(model.config.global_tokens, rng);
+    tch::no_grad(|| model.forward(neutral, target, &global, graph).transforms.to_similarities())
+}

@@ -1,0 +1,132 @@
+//! The network and its training on a tiny synthetic identity: a textured sphere whose
+//! target expression is the sphere moved, its pattern moving with it.
+
+use rhpipe_geometry::voxel::{self, voxelize};
+use rhpipe_geometry::{shapes, Mesh, Vec3};
+use rhpipe_reghead::neighbourhood::TokenField;
+use rhpipe_reghead::network::{anchor_graph, NeutralSide, RegHead};
+use rhpipe_reghead::training::{infer, IdentityData, Trainer};
+use rhpipe_reghead::{ModelConfig, TrainConfig};
+use tch::Device;
+
+/// Albedo and an "eye" label painted on the surface, so the features say where it went.
+fn paint(p: Vec3) -> ([f32; 3], f32) {
+    let r = 0.5 + 0.5 * (12.0 * p[0]).sin();
+    let g = 0.5 + 0.5 * (9.0 * p[1] + 1.0).cos();
+    ([r, g, 0.3], if p[0] > 0.15 && p[1] > 0.0 { 1.0 } else { 0.0 })
+}
+
+/// Tokens of `mesh`, painted as the neutral was at `p - moved`.
+fn tokens(mesh: &Mesh, moved: Vec3) -> TokenField {
+    let pairs = voxelize(&mesh.positions, &mesh.triangles);
+    let mut voxels: Vec<u32> = pairs.iter().map(|(v, _)| *v).collect();
+    voxels.dedup();
+    let (mut features, mut seg) = (Vec::new(), Vec::new());
+    for v in &voxels {
+        let c = voxel::centre(*v);
+        let (rgb, eye) = paint([c[0] - moved[0], c[1] - moved[1], c[2] - moved[2]]);
+        let n = rhpipe_geometry::mesh::normalize(c.map(|x| x) .iter().zip(moved).map(|(a, b)| a - b).collect::<Vec<_>>().try_into().unwrap_or([0.0, 0.0, 1.0]));
+        features.extend([1.0, n[0], n[1], n[2], rgb[0], rgb[1], rgb[2], 0.0]);
+        seg.extend([eye, 0.0]);
+    }
+    TokenField::new(&voxels, &features, &seg, true)
+}
+
+fn identity(name: &str, shift: Vec3) -> IdentityData {
+    let neutral = shapes::icosphere([0.0; 3], 0.3, 3);
+    let mut target = neutral.clone();
+    target.positions.iter_mut().for_each(|p| *p = [p[0] + shift[0], p[1] + shift[1], p[2] + shift[2]]);
+    IdentityData { identity: name.into(), neutral_field: tokens(&neutral, [0.0; 3]), targets: vec![("moved".into(), target.clone(), tokens(&target, shift))], neutral }
+}
+
+fn small() -> TrainConfig {
+    TrainConfig {
+        model: ModelConfig { width: 32, heads: 2, global_tokens: 256, ..ModelConfig::default() },
+        steps: 12,
+        anchors: 200,
+        queries: 1500,
+        target_points: 1500,
+        views: 2,
+        image_size: 32,
+        ..TrainConfig::default()
+    }
+}
+
+#[test]
+fn a_few_steps_lower_the_loss() {
+    tch::set_num_threads(2);
+    let set = vec![identity("a", [0.05, 0.02, 0.0])];
+    let config = small();
+    let dir = tempfile::tempdir().unwrap();
+    let mut trainer = Trainer::new(&config, vec!["a".into()], "test".into(), &dir.path().join("none"), Device::Cpu).unwrap();
+    let first = trainer.step(&set).unwrap();
+    let mut last = Vec::new();
+    for _ in 1..config.steps {
+        last.push(trainer.step(&set).unwrap().loss);
+    }
+    let tail = last[last.len() - 3..].iter().sum::<f64>() / 3.0;
+    assert!(tail < 0.9 * first.loss, "loss {} -> {tail} ({last:?})", first.loss);
+}
+
+#[test]
+fn a_resumed_run_takes_the_same_next_step() {
+    tch::set_num_threads(1);
+    let set = vec![identity("a", [0.04, 0.0, 0.0]), identity("b", [0.0, 0.03, 0.0])];
+    let config = small();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("run").join("checkpoint.safetensors");
+    let mut straight = Trainer::new(&config, vec!["a".into(), "b".into()], "fp".into(), &path, Device::Cpu).unwrap();
+    for _ in 0..3 {
+        straight.step(&set).unwrap();
+    }
+    straight.checkpoint(&path).unwrap();
+    let expected = straight.step(&set).unwrap();
+    // "Killed" after the checkpoint: a new process picks it up.
+    let mut resumed = Trainer::new(&config, vec!["a".into(), "b".into()], "fp".into(), &path, Device::Cpu).unwrap();
+    assert_eq!(resumed.step_count(), 3);
+    let again = resumed.step(&set).unwrap();
+    assert_eq!((again.step, again.loss, again.rgb, again.coarse), (expected.step, expected.loss, expected.rgb, expected.coarse));
+    assert_eq!(resumed.curve.len(), 4);
+    // Another run's checkpoint (other fingerprint) is not resumed.
+    let other = Trainer::new(&config, vec!["a".into()], "other".into(), &path, Device::Cpu).unwrap();
+    assert_eq!(other.step_count(), 0);
+}
+
+#[test]
+fn inference_is_deterministic_and_the_switches_do_what_they_say() {
+    tch::set_num_threads(2);
+    let data = identity("a", [0.05, 0.0, 0.0]);
+    let anchors: Vec<Vec3> = rhpipe_motion::SurfaceSampler::new(&data.neutral).sample(300, &mut rhpipe_geometry::rng::Rng::new(3, 0)).iter().map(|s| s.position).collect();
+    let graph = anchor_graph(&anchors, 8);
+    let neutral = NeutralSide { anchors: &anchors, field: &data.neutral_field };
+    let target = &data.targets[0].2;
+    let mut model = RegHead::new(ModelConfig { width: 32, heads: 2, ..ModelConfig::default() }, 5, Device::Cpu);
+    // Untrained: the heads and gates are zero, so every transform is the identity.
+    let untrained = infer(&model, &neutral, &graph, target, &mut rhpipe_geometry::rng::Rng::new(1, 1));
+    assert!(untrained.iter().all(|t| t.translation == [0.0; 3] && t.scale == 1.0));
+    // Give the heads weights (as training would) and compare the switches.
+    tch::no_grad(|| {
+        for (name, p) in model.params.tensors.iter_mut() {
+            if name.contains("head.1") || name.contains("gate") {
+                let _ = p.uniform_(-0.5, 0.5);
+            }
+        }
+    });
+    let run = |m: &RegHead| {
+        let global = target.draw_global(m.config.global_tokens, &mut rhpipe_geometry::rng::Rng::new(1, 1));
+        tch::no_grad(|| {
+            let p = m.forward(&neutral, target, &global, &graph);
+            (p.coarse.to_similarities(), p.transforms.to_similarities())
+        })
+    };
+    let (coarse, full) = run(&model);
+    assert_eq!(run(&model), (coarse.clone(), full.clone()), "inference is deterministic on CPU");
+    assert_ne!(coarse, full, "the local matcher adds a residual");
+    let no_local = RegHead::from_params(ModelConfig { local_matcher: false, ..model.config.clone() }, rhpipe_reghead::params::Params { tensors: model.params.tensors.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect() });
+    let (c, f) = run(&no_local);
+    assert_eq!(c, coarse);
+    assert_eq!(f, c, "without the local matcher the residual is the identity");
+    let no_global = RegHead::from_params(ModelConfig { global_matcher: false, ..model.config.clone() }, rhpipe_reghead::params::Params { tensors: model.params.tensors.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect() });
+    let (c, _) = run(&no_global);
+    assert!(c.iter().all(|t| *t == rhpipe_motion::PivotedSimilarity::IDENTITY), "without the global matcher the coarse transform is the identity");
+}
