@@ -6,6 +6,8 @@
 //! - `identity`: the neutral unchanged for every expression (the floor of every table).
 //! - `optim`: `rhpipe_motion::optim` — coarse-to-fine registration to the aligned target,
 //!   matching positions and voxel tokens (segmentation eye/mouth + albedo from `voxelize`).
+//! - `reghead`: the paper's feed-forward network (`rhpipe_reghead`), weights from
+//!   `register.reghead.weights` (the `train` stage writes them); the same rig as `optim`.
 //! - any name in `register.imported` (ActionMesh, V2M4, T2Bs, a RegHead run, ...): one
 //!   prediction mesh per item read from the configured pattern, any topology; a mesh with
 //!   the neutral's vertex count and triangles is a corresponded blendshape, any other is
@@ -26,11 +28,12 @@
 //! | corresponded | bool | the mesh has the neutral's topology (a blendshape) |
 //! | vertices | uint32 | vertex count of `mesh` |
 //! | mesh | binary (null if `problem`) | the prediction, `RHM1` (positions, recomputed normals, the neutral's colours/uvs/texture/labels) |
-//! | anchors | list<float32> (null unless `optim`) | K x 3 anchor positions on the neutral |
-//! | transforms | list<float32> (null unless `optim`) | K x 13 per anchor: scale, rotation (row-major 9), translation — `phi(q) = s R (q - a) + a + t` |
+//! | anchors | list<float32> (null unless `optim` / `reghead`) | K x 3 anchor positions on the neutral |
+//! | transforms | list<float32> (null unless `optim` / `reghead`) | K x 13 per anchor: scale, rotation (row-major 9), translation — `phi(q) = s R (q - a) + a + t` |
 //! | seconds | float64 | wall time of this expression (measured: the one column that differs between runs) |
 //! | identity_seconds | float64 | wall time of the identity's whole set for this method, anchor set-up included (the paper's "Time") |
 //! | gt_error, gt_error_eye, gt_error_mouth | float32 (null without truth) | mean per-vertex distance to the ground truth |
+//! | trained_on | bool (null unless `reghead`) | the network's weights were trained on this identity (its checkpoint says): `report` then leaves the identity out |
 //! | problem | utf8 (null if fine) | why an imported prediction is missing or unreadable |
 
 use crate::table::{self, column};
@@ -46,6 +49,7 @@ use rhpipe_geometry::{encode, Mesh, Vec3};
 use rhpipe_motion::optim::{self, OptimConfig};
 use rhpipe_motion::skinning::SkinningConfig;
 use rhpipe_motion::{deform, PivotedSimilarity, Rig, RigConfig, SurfaceSampler};
+use rhpipe_reghead::neighbourhood::TokenField;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -74,6 +78,7 @@ pub struct RegisterConfig {
     /// Normal axis of the skinning covariance relative to the tangential ones.
     pub normal_ratio: f32,
     pub optim: OptimConfig,
+    pub reghead: RegheadMethodConfig,
     /// Imported methods: name -> path pattern with `{identity}` and `{expression}`
     /// (`.obj`, `.gltf`, `.glb`), e.g. `predictions/actionmesh/{identity}/{expression}.glb`.
     pub imported: BTreeMap<String, String>,
@@ -97,6 +102,7 @@ impl Default for RegisterConfig {
             skinning_neighbours: 10,
             normal_ratio: 0.5,
             optim: OptimConfig::default(),
+            reghead: RegheadMethodConfig::default(),
             imported: BTreeMap::new(),
             feature_channels: None,
             ground_truth: None,
@@ -104,10 +110,32 @@ impl Default for RegisterConfig {
     }
 }
 
+/// `register.reghead:` — the learned method's weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RegheadMethodConfig {
+    /// A checkpoint written by the `train` stage (`train.publish`); the default is the
+    /// small network committed with rhpipe, trained on fixture identities (see its
+    /// `README.md`). Its content is part of `register`'s cache key.
+    pub weights: PathBuf,
+    /// `cpu` or `cuda`.
+    pub device: String,
+    /// K for this method; unset: the K the network was trained with (its checkpoint says).
+    pub anchors: Option<usize>,
+}
+
+impl Default for RegheadMethodConfig {
+    fn default() -> Self {
+        RegheadMethodConfig { weights: PathBuf::from("stages/reghead/weights/fixture.safetensors"), device: "cpu".into(), anchors: None }
+    }
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum RegisterError {
-    #[error("register.methods names `{0}`: not `identity`, `optim` or a key of register.imported")]
+    #[error("register.methods names `{0}`: not `identity`, `optim`, `reghead` or a key of register.imported")]
     UnknownMethod(String),
+    #[error("register.reghead.weights: {0}")]
+    Weights(#[from] rhpipe_reghead::RegHeadError),
     #[error("Embree: {0}")]
     Embree(#[from] rhpipe_render::EmbreeError),
 }
@@ -129,6 +157,7 @@ pub fn output_schema() -> SchemaRef {
         Field::new("gt_error", DataType::Float32, true),
         Field::new("gt_error_eye", DataType::Float32, true),
         Field::new("gt_error_mouth", DataType::Float32, true),
+        Field::new("trained_on", DataType::Boolean, true),
         Field::new("problem", DataType::Utf8, true),
     ]))
 }
@@ -144,19 +173,20 @@ struct Row {
     seconds: f64,
     identity_seconds: f64,
     gt: Option<[Option<f32>; 3]>,
+    trained_on: Option<bool>,
     problem: Option<String>,
 }
 
 /// One identity's aligned inputs.
 #[derive(Default)]
-struct Inputs {
-    meshes: BTreeMap<String, Mesh>,
+pub(crate) struct Inputs {
+    pub(crate) meshes: BTreeMap<String, Mesh>,
     /// The neutral's input -> canonical transform (column-major 4x4).
-    neutral_transform: Option<[f64; 16]>,
+    pub(crate) neutral_transform: Option<[f64; 16]>,
     /// Per expression: the voxel features (8 channels) and segmentation (eye, mouth).
-    fields: BTreeMap<String, (VoxelField, VoxelField)>,
+    pub(crate) fields: BTreeMap<String, (VoxelField, VoxelField)>,
     /// `voxelize`'s `feature_source` of the neutral: `geometry` or `latent`.
-    feature_source: String,
+    pub(crate) feature_source: String,
 }
 
 /// Matching features per point: segmentation eye, mouth, then the chosen voxel feature
@@ -199,10 +229,10 @@ fn apply_matrix(m: &[f64; 16], p: Vec3) -> Vec3 {
     std::array::from_fn(|r| (m[r] * x + m[4 + r] * y + m[8 + r] * z + m[12 + r]) as f32)
 }
 
-/// The neutral's anchor set-up for an identity (its own random stream of `anchor_seed`).
-fn rig_of(neutral: &Mesh, identity: &str, config: &RegisterConfig) -> Rig {
+/// The neutral's `anchors` and queries for an identity (its own stream of `anchor_seed`).
+fn rig_of(neutral: &Mesh, identity: &str, config: &RegisterConfig, anchors: usize) -> Rig {
     let rig = RigConfig {
-        anchors: config.anchors,
+        anchors,
         queries: config.queries,
         fixed_anchors: config.fixed_anchors,
         skinning: SkinningConfig { neighbours: config.skinning_neighbours, normal_ratio: config.normal_ratio, ..SkinningConfig::default() },
@@ -300,8 +330,47 @@ fn same_topology(a: &Mesh, b: &Mesh) -> bool {
     a.positions.len() == b.positions.len() && a.triangles == b.triangles
 }
 
+/// Per target expression, the anchor transforms of `optim` or `reghead` for one identity
+/// (the rig and the per-identity set-up shared by its targets).
+type AnchorRegistration<'a> = Box<dyn Fn(&str) -> Result<Vec<PivotedSimilarity>, Rejection> + 'a>;
+
+fn anchor_method<'a>(method: &str, config: &'a RegisterConfig, neutral_name: &str, item: &'a Item, inputs: &'a Inputs, rig: &'a Rig, reghead: Option<&'a rhpipe_reghead::Registrar>) -> Result<AnchorRegistration<'a>, Rejection> {
+    let reject = |code: &str, message: String| Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity));
+    let target_mesh = move |e: &str| inputs.meshes.get(e).ok_or_else(|| Rejection::identity(&item.identity, "missing_mesh", format!("identity {}: no aligned `{e}` mesh", item.identity)));
+    let stream = move |e: &str| Rng::new(config.anchor_seed, stream_of(&format!("{}/{e}", item.identity)));
+    if method == "reghead" {
+        let Some(model) = reghead else { return Err(reject("bad_config", "reghead: no weights loaded".into())) };
+        let tokens = |e: &str| inputs.fields.get(e).map(|(f, s)| TokenField::from_fields(f, s, model.segmentation()));
+        let neutral_field = tokens(neutral_name).ok_or_else(|| reject("missing_voxels", format!("no voxel tokens of `{neutral_name}`")))?;
+        let session = model.session();
+        let graph = session.graph(&rig.anchors);
+        return Ok(Box::new(move |e: &str| {
+            target_mesh(e)?;
+            let target = tokens(e).ok_or_else(|| Rejection::identity(&item.identity, "missing_voxels", format!("identity {}: no voxel tokens of `{e}`", item.identity)))?;
+            Ok(session.register(&rig.anchors, &graph, &neutral_field, &target, &mut stream(e)))
+        }));
+    }
+    let channels = feature_channels_of(config, &inputs.feature_source).map_err(|m| reject("bad_config", m))?;
+    if inputs.feature_source == "latent" && config.feature_channels.is_none() {
+        tracing::warn!("identity {}: the voxel features are a TRELLIS latent: optim matches on segmentation only (name latent channels in register.feature_channels to use them)", item.identity);
+    }
+    let query_features = features_at(inputs.fields.get(neutral_name), &rig.queries, &channels);
+    Ok(Box::new(move |e: &str| {
+        let target = target_mesh(e)?;
+        // Dense samples, not the vertices: a match's position is not quantised to the
+        // reconstruction's vertex spacing.
+        let samples = SurfaceSampler::new(target).sample(config.target_samples, &mut stream(e));
+        let points: Vec<Vec3> = samples.iter().map(|p| p.position).collect();
+        let normals: Vec<Vec3> = samples.iter().map(|p| p.normal).collect();
+        let target_features = features_at(inputs.fields.get(e), &points, &channels);
+        let source = optim::Source { anchors: &rig.anchors, queries: &rig.queries, query_features: &query_features, skinning: &rig.query_skinning };
+        let target_side = optim::Target { points: &points, normals: &normals, features: &target_features };
+        Ok(optim::register(&source, &target_side, &config.optim).transforms)
+    }))
+}
+
 /// Every method's rows for one identity.
-fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_render::Device, item: &Item, inputs: &Inputs) -> Result<Vec<Row>, Rejection> {
+fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_render::Device, item: &Item, inputs: &Inputs, reghead: Option<&rhpipe_reghead::Registrar>) -> Result<Vec<Row>, Rejection> {
     let reject = |code: &str, message: String| Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity));
     let neutral = inputs.meshes.get(neutral_name).ok_or_else(|| reject("missing_neutral", format!("no aligned `{neutral_name}` mesh")))?;
     // The truth is a score, not an input: where it is missing or unreadable the rows have
@@ -334,34 +403,22 @@ fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_re
                     rows.push(Row { expression: e.clone(), method: method.clone(), corresponded: true, mesh: Some(neutral.clone()), seconds: t.elapsed().as_secs_f64(), gt: gt(e, &neutral.positions), ..Row::default() });
                 }
             }
-            "optim" => {
-                let channels = feature_channels_of(config, &inputs.feature_source).map_err(|m| reject("bad_config", m))?;
-                if inputs.feature_source == "latent" && config.feature_channels.is_none() {
-                    tracing::warn!("identity {}: the voxel features are a TRELLIS latent: optim matches on segmentation only (name latent channels in register.feature_channels to use them)", item.identity);
-                }
-                let rig = rig_of(neutral, &item.identity, config);
-                let query_features = features_at(inputs.fields.get(neutral_name), &rig.queries, &channels);
+            "optim" | "reghead" => {
+                let anchors = match reghead.filter(|_| method == "reghead") {
+                    Some(model) => config.reghead.anchors.or(model.training_anchors()).unwrap_or(config.anchors),
+                    None => config.anchors,
+                };
+                let rig = rig_of(neutral, &item.identity, config, anchors);
                 let anchors_flat: Vec<f32> = rig.anchors.iter().flatten().copied().collect();
-                let source = optim::Source { anchors: &rig.anchors, queries: &rig.queries, query_features: &query_features, skinning: &rig.query_skinning };
+                let register_to = anchor_method(method, config, neutral_name, item, inputs, &rig, reghead)?;
                 for e in &item.expressions {
                     let t = Instant::now();
-                    let transforms = if e == neutral_name {
-                        vec![PivotedSimilarity::IDENTITY; rig.anchors.len()]
-                    } else {
-                        let target = inputs.meshes.get(e).ok_or_else(|| reject("missing_mesh", format!("no aligned `{e}` mesh")))?;
-                        // Dense samples, not the vertices: a match's position is not
-                        // quantised to the reconstruction's vertex spacing.
-                        let samples = SurfaceSampler::new(target).sample(config.target_samples, &mut Rng::new(config.anchor_seed, stream_of(&format!("{}/{e}", item.identity))));
-                        let points: Vec<Vec3> = samples.iter().map(|p| p.position).collect();
-                        let normals: Vec<Vec3> = samples.iter().map(|p| p.normal).collect();
-                        let target_features = features_at(inputs.fields.get(e), &points, &channels);
-                        let target_side = optim::Target { points: &points, normals: &normals, features: &target_features };
-                        optim::register(&source, &target_side, &config.optim).transforms
-                    };
+                    let transforms = if e == neutral_name { vec![PivotedSimilarity::IDENTITY; rig.anchors.len()] } else { register_to(e)? };
                     let positions = deform(&neutral.positions, &rig.vertex_skinning, &rig.anchors, &transforms);
                     let flat: Vec<f32> = transforms.iter().flat_map(|t| t.to_row()).collect();
                     let error = gt(e, &positions);
-                    rows.push(Row { expression: e.clone(), method: method.clone(), corresponded: true, mesh: Some(moved(neutral, positions)), anchors: Some(anchors_flat.clone()), transforms: Some(flat), seconds: t.elapsed().as_secs_f64(), gt: error, ..Row::default() });
+                    let trained_on = reghead.filter(|_| method == "reghead").map(|m| m.meta.training_identities.contains(&item.identity));
+                    rows.push(Row { expression: e.clone(), method: method.clone(), corresponded: true, mesh: Some(moved(neutral, positions)), anchors: Some(anchors_flat.clone()), transforms: Some(flat), seconds: t.elapsed().as_secs_f64(), gt: error, trained_on, ..Row::default() });
                 }
             }
             name => {
@@ -391,7 +448,7 @@ fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_re
 }
 
 /// Gathers every identity's aligned meshes, transforms and voxel fields.
-fn gather_inputs(align: &[RecordBatch], voxelize: &[RecordBatch], neutral: &str) -> Result<BTreeMap<String, Inputs>, table::TableError> {
+pub(crate) fn gather_inputs(align: &[RecordBatch], voxelize: &[RecordBatch], neutral: &str) -> Result<BTreeMap<String, Inputs>, table::TableError> {
     let mut by_identity: BTreeMap<String, Inputs> = BTreeMap::new();
     for b in align {
         let ids = column::<StringArray>(b, "identity")?;
@@ -460,7 +517,7 @@ pub fn bench_optim(align: &[RecordBatch], voxelize: &[RecordBatch], config: &Reg
     let mut out = Vec::new();
     for (identity, inputs) in &inputs {
         let item = Item { identity: identity.clone(), expressions: inputs.fields.keys().cloned().collect() };
-        let rows = identity_rows(&config, neutral, &device, &item, inputs).map_err(|r| r.message)?;
+        let rows = identity_rows(&config, neutral, &device, &item, inputs, None).map_err(|r| r.message)?;
         out.push((identity.clone(), item.expressions.len().saturating_sub(1), rows.first().map_or(0.0, |r| r.identity_seconds)));
     }
     Ok(out)
@@ -469,7 +526,7 @@ pub fn bench_optim(align: &[RecordBatch], voxelize: &[RecordBatch], config: &Reg
 impl Stage for Register {
     type Config = RegisterConfig;
     const NAME: &'static str = "register";
-    const CODE_VERSION: u32 = 2;
+    const CODE_VERSION: u32 = 3;
     const HAS_SUMMARY: bool = true;
     /// Items and voxel tokens from `voxelize`, meshes and transforms from `align`.
     const UPSTREAM: &'static [&'static str] = &["voxelize", "align"];
@@ -482,6 +539,9 @@ impl Stage for Register {
     fn input_files(&self, _ctx: &RunContext, config: &RegisterConfig) -> Result<Vec<PathBuf>, StageError> {
         let walk = |root: &Path| -> Vec<PathBuf> { walkdir::WalkDir::new(root).sort_by_file_name().into_iter().flatten().filter(|e| e.file_type().is_file()).map(|e| e.into_path()).collect() };
         let mut files: Vec<PathBuf> = config.ground_truth.as_deref().map(walk).unwrap_or_default();
+        if config.methods.iter().any(|m| m == "reghead") {
+            files.push(config.reghead.weights.clone());
+        }
         for pattern in config.imported.values() {
             // The folder above the first placeholder holds every prediction.
             let fixed = pattern.split('{').next().unwrap_or_default();
@@ -493,17 +553,23 @@ impl Stage for Register {
 
     fn run_shard(&self, ctx: &ShardContext, config: &RegisterConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
         for m in &config.methods {
-            if m != "identity" && m != "optim" && !config.imported.contains_key(m) {
+            if m != "identity" && m != "optim" && m != "reghead" && !config.imported.contains_key(m) {
                 return Err(RegisterError::UnknownMethod(m.clone()).into());
             }
         }
+        // The network is loaded once per shard; a missing or foreign checkpoint fails the
+        // stage (a config error, not one identity's).
+        let reghead = match config.methods.iter().any(|m| m == "reghead") {
+            true => Some(rhpipe_reghead::Registrar::load(&config.reghead.weights, &config.reghead.device).map_err(RegisterError::from)?),
+            false => None,
+        };
         let device = rhpipe_render::Device::new("verbose=0").map_err(RegisterError::from)?;
         let inputs = gather_inputs(ctx.upstream("align")?, ctx.upstream("voxelize")?, &ctx.run.vocabulary.neutral)?;
         let empty = Inputs::default();
         let outcomes: Vec<Result<Vec<(String, Row)>, Rejection>> = items
             .par_iter()
             .map(|item| {
-                let out = identity_rows(config, &ctx.run.vocabulary.neutral, &device, item, inputs.get(&item.identity).unwrap_or(&empty));
+                let out = identity_rows(config, &ctx.run.vocabulary.neutral, &device, item, inputs.get(&item.identity).unwrap_or(&empty), reghead.as_ref());
                 ctx.tick(1);
                 out.map(|rows| rows.into_iter().map(|r| (item.identity.clone(), r)).collect())
             })
@@ -525,6 +591,7 @@ impl Stage for Register {
             gt(0),
             gt(1),
             gt(2),
+            Arc::new(rows.iter().map(|(_, r)| r.trained_on).collect::<BooleanArray>()),
             table::strings(rows.iter().map(|(_, r)| r.problem.as_deref())),
         ];
         Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections })

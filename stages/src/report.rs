@@ -476,8 +476,35 @@ fn contact_sheet(rows: &[&EvalRow], methods: &[String]) -> Result<Vec<u8>, Repor
 }
 
 /// Every file of the report, sorted by path.
+/// Identities a learned method was trained on (`register`'s `trained_on`): no table may
+/// score a model on its own training heads, so they are left out of every table.
+fn training_identities(register: &[RecordBatch]) -> BTreeSet<String> {
+    let mut out = BTreeSet::new();
+    for b in register {
+        let (Ok(ids), Ok(trained)) = (column::<StringArray>(b, "identity"), column::<rhpipe_engine::arrow::array::BooleanArray>(b, "trained_on")) else { continue };
+        out.extend((0..b.num_rows()).filter(|&i| trained.is_valid(i) && trained.value(i)).map(|i| ids.value(i).to_string()));
+    }
+    out
+}
+
+/// `batches` without the rows of `identities`.
+fn without(batches: &[RecordBatch], identities: &BTreeSet<String>) -> Result<Vec<RecordBatch>, StageError> {
+    if identities.is_empty() {
+        return Ok(batches.to_vec());
+    }
+    let mut out = Vec::new();
+    for b in batches {
+        let ids = column::<StringArray>(b, "identity")?;
+        let keep: rhpipe_engine::arrow::array::BooleanArray = (0..b.num_rows()).map(|i| Some(!identities.contains(ids.value(i)))).collect();
+        out.push(rhpipe_engine::arrow::compute::filter_record_batch(b, &keep)?);
+    }
+    Ok(out)
+}
+
 pub fn build(evaluate: &[RecordBatch], register: &[RecordBatch], config: &ReportConfig) -> Result<Vec<(String, Vec<u8>)>, StageError> {
-    let (all_rows, protocol, lpips_status) = read_rows(evaluate)?;
+    let trained = training_identities(register);
+    let (evaluate, register) = (without(evaluate, &trained)?, without(register, &trained)?);
+    let (all_rows, protocol, lpips_status) = read_rows(&evaluate)?;
     let rows: Vec<EvalRow> = all_rows.iter().filter(|r| r.is_scored()).cloned().collect();
     let methods = methods_of(&rows);
     let mut files: Vec<(String, Vec<u8>)> = Vec::new();
@@ -488,8 +515,12 @@ pub fn build(evaluate: &[RecordBatch], register: &[RecordBatch], config: &Report
     let keys: Vec<(Option<String>, String)> = expressions.iter().flat_map(|e| methods.iter().map(move |m| (Some(e.to_string()), m.clone()))).collect();
     tables.push(("per_expression", metric_table("Per expression", &rows, &keys, config, &lpips_status)));
     tables.push(("local_amplitude", amplitude_table(&all_rows, config)));
-    if let Some(t) = ground_truth_table(register) {
+    if let Some(t) = ground_truth_table(&register) {
         tables.push(("ground_truth", t));
+    }
+    if !trained.is_empty() {
+        let note = format!("Held-out identities only: {} identities the `reghead` weights were trained on are left out of every table ({}).", trained.len(), trained.iter().cloned().collect::<Vec<_>>().join(", "));
+        tables.iter_mut().for_each(|(_, t)| t.notes.push(note.clone()));
     }
     for (name, t) in &tables {
         files.push((format!("{name}.md"), t.markdown().into_bytes()));

@@ -222,7 +222,7 @@ impl Engine {
         let selected: Vec<usize> = match &options.target {
             Some(target) if options.only => vec![self.registry.index_of(target)?],
             Some(target) => self.registry.with_ancestors(target)?,
-            None => (0..plans.len()).collect(),
+            None => (0..plans.len()).filter(|&i| self.registry.stages[i].runs_by_default()).collect(),
         };
         let mut work = Vec::new();
         for index in selected {

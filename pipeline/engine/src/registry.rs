@@ -34,6 +34,7 @@ pub(crate) trait DynStage: Send + Sync {
     fn code_version(&self) -> u32;
     fn upstream(&self) -> &'static [&'static str];
     fn kind(&self) -> StageKind;
+    fn runs_by_default(&self) -> bool;
     fn default_section(&self) -> Value;
     /// The declared params, normalized through the typed config (defaults filled in).
     fn params(&self, tree: &ConfigTree) -> Result<Value, ConfigError>;
@@ -57,6 +58,9 @@ impl<S: Stage> DynStage for S {
     }
     fn kind(&self) -> StageKind {
         S::KIND
+    }
+    fn runs_by_default(&self) -> bool {
+        S::RUNS_BY_DEFAULT
     }
     fn default_section(&self) -> Value {
         serde_yaml::to_value(S::Config::default()).unwrap_or(Value::Null)

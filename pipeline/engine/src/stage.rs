@@ -24,6 +24,9 @@ pub trait Stage: Send + Sync + 'static {
     const CODE_VERSION: u32;
     const UPSTREAM: &'static [&'static str];
     const KIND: StageKind = StageKind::Sharded;
+    /// Whether `rhpipe run` without `stage=` runs it. A stage no other stage reads that is
+    /// expensive and wanted only sometimes (training) says `false`: it runs when named.
+    const RUNS_BY_DEFAULT: bool = true;
     /// Top-level config keys, besides the stage's own section, that its outputs depend on.
     const GLOBAL_PARAMS: &'static [&'static str] = &[];
 

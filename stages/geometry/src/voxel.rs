@@ -123,12 +123,32 @@ mod tests {
     }
 }
 
+/// Voxel indices are small dense integers and not attacker-chosen: a multiplicative hash
+/// spreads them well, and std's SipHash (built against hash flooding) was the network's
+/// local-matcher lookups' main cost.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct VoxelHasher(u64);
+
+impl std::hash::Hasher for VoxelHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for b in bytes {
+            self.0 = (self.0.rotate_left(8) ^ u64::from(*b)).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        }
+    }
+    fn write_u32(&mut self, value: u32) {
+        self.0 = u64::from(value).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    }
+}
+
 /// Sparse per-voxel features with trilinear interpolation between voxel centres, for
 /// sampling the field at any point (registration's anchor tokens). Missing neighbours are
 /// skipped and the weights of the present ones renormalized (a validity-aware blend).
 #[derive(Debug, Clone)]
 pub struct VoxelField {
-    index: std::collections::HashMap<u32, usize>,
+    index: std::collections::HashMap<u32, usize, std::hash::BuildHasherDefault<VoxelHasher>>,
     features: Vec<f32>,
     pub channels: usize,
 }

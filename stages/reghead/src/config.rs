@@ -15,7 +15,8 @@ pub enum Neighbourhood {
     Knn,
 }
 
-/// `model:` — the network's shape. Widths are small: these defaults train on 2 CPU cores.
+/// `model:` — the network's shape. Small by default: it trains on 2 CPU cores and infers
+/// a 3000-anchor identity in about a second (BENCHMARKS.md); the paper's GPUs afford more.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ModelConfig {
@@ -44,8 +45,8 @@ pub struct ModelConfig {
 impl Default for ModelConfig {
     fn default() -> Self {
         ModelConfig {
-            width: 64,
-            heads: 4,
+            width: 32,
+            heads: 2,
             frequencies: 6,
             global_tokens: 1024,
             graph_neighbours: 8,

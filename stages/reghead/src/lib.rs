@@ -12,18 +12,22 @@
 //! Built without the `torch` feature, [`AVAILABLE`] is false and the pipeline's `train`
 //! stage and `reghead` method say so instead of running.
 
+pub mod checkpoint;
 pub mod config;
 pub mod neighbourhood;
 #[cfg(feature = "torch")]
 pub mod network;
 #[cfg(feature = "torch")]
 pub mod params;
+pub mod registrar;
 #[cfg(feature = "torch")]
 pub mod splat;
 #[cfg(feature = "torch")]
 pub mod training;
 
+pub use checkpoint::{read_meta, CheckpointMeta};
 pub use config::{ModelConfig, Neighbourhood};
+pub use registrar::Registrar;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 
@@ -43,6 +47,8 @@ pub enum RegHeadError {
     NoCuda,
     #[error("{0}")]
     Unavailable(&'static str),
+    #[error("device `{0}`: expected cpu or cuda")]
+    UnknownDevice(String),
     #[cfg(feature = "torch")]
     #[error("libtorch: {0}")]
     Torch(#[from] tch::TchError),
@@ -62,7 +68,10 @@ pub struct TrainConfig {
     pub weight_decay: f64,
     /// Targets per step ("randomly selecting three target expressions").
     pub targets_per_step: usize,
-    /// K and N of the training rig, re-drawn every step (the paper: 3000, 30000).
+    /// K and N of the training rig, re-drawn every step (the paper: 3000, 30000; 1000 and
+    /// 6000 here so that a step takes about a second on 2 CPU cores). `register` draws
+    /// the same K by default (the paper: "at test time we sample anchors from the same
+    /// distribution").
     pub anchors: usize,
     pub queries: usize,
     /// The fixed-anchors ablation (the same layout every step).
@@ -89,6 +98,9 @@ pub struct TrainConfig {
     /// Without it, a hash split of the identities (`test_fraction` held out).
     pub splits: Option<PathBuf>,
     pub test_fraction: f64,
+    /// Identities never trained on, whatever the split (e.g. the default 8-identity
+    /// fixture's, so that its demo scores a network trained on a larger fixture fairly).
+    pub held_out: Vec<String>,
     /// Train on at most this many of the training identities (the first by name).
     pub max_identities: Option<usize>,
 }
@@ -101,10 +113,10 @@ impl Default for TrainConfig {
             learning_rate: 1e-3,
             weight_decay: 1e-4,
             targets_per_step: 3,
-            anchors: 3000,
-            queries: 8000,
+            anchors: 1000,
+            queries: 6000,
             fixed_anchors: false,
-            target_points: 8000,
+            target_points: 6000,
             views: 2,
             image_size: 64,
             lambda_seg: 1.0,
@@ -116,6 +128,7 @@ impl Default for TrainConfig {
             publish: None,
             splits: None,
             test_fraction: 0.125,
+            held_out: Vec::new(),
             max_identities: None,
         }
     }

@@ -51,6 +51,18 @@ impl TokenField {
         TokenField { field: VoxelField::new(voxels, rows, TOKEN_CHANNELS) }
     }
 
+    /// From the two fields `voxelize` gives (8 features, 2 segmentation channels).
+    pub fn from_fields(features: &VoxelField, seg: &VoxelField, segmentation: bool) -> TokenField {
+        let voxels = features.voxels();
+        let mut f = Vec::with_capacity(voxels.len() * 8);
+        let mut s = Vec::with_capacity(voxels.len() * 2);
+        for v in &voxels {
+            f.extend_from_slice(features.at(*v).unwrap_or(&[0.0; 8]));
+            s.extend_from_slice(seg.at(*v).unwrap_or(&[0.0; 2]));
+        }
+        TokenField::new(&voxels, &f, &s, segmentation)
+    }
+
     /// Trilinear, validity-aware tokens at any point.
     pub fn query(&self, p: Vec3) -> Vec<f32> {
         self.field.query(p)

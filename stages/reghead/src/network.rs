@@ -27,7 +27,7 @@
 //! - **Encodings**: positions by Fourier features `x, sin/cos(2^l pi x)` (l < `frequencies`;
 //!   the head spans [-0.5, 0.5]); stencil offsets in voxel units / 3 with 3 octaves.
 //! - **Blocks**: pre-norm residual attention (`heads` heads) + a 2x-wide GELU feed-forward,
-//!   one block per stage; width 64 by default (the CPU configuration).
+//!   one block per stage; width 32, 2 heads by default (the CPU configuration).
 //! - Parameters are initialised from the config's seed by this crate's own generator
 //!   (U(-1/sqrt(in), 1/sqrt(in)), as `torch.nn.Linear`), so a seed means the same network
 //!   on any device.
@@ -199,39 +199,42 @@ impl RegHead {
         Tensor::cat(&parts, -1)
     }
 
-    /// Pre-norm cross-attention block: `query` (B, d) attends over `tokens` (B, M, d)
-    /// (`mask` (B, M) true = valid), or over shared tokens (M, d) when `shared`. Returns the
-    /// updated query and the head-averaged attention weights (B, M).
+    /// Pre-norm cross-attention block: `query` (B, d) attends over its own `tokens`
+    /// (B, M, d) (`mask` (B, M) true = valid), or over tokens (M, d) shared by every query.
+    /// Returns the updated query and the head-averaged attention weights (B, M).
     fn attend(&self, block: &str, query: &Tensor, tokens: &Tensor, mask: Option<&Tensor>) -> (Tensor, Tensor) {
         let (h, d) = (self.config.heads as i64, self.config.width as i64);
         let dh = d / h;
         let b = query.size()[0];
-        let q = self.linear(&format!("{block}.attention.q"), &self.norm(&format!("{block}.norm_query"), query)).view([b, h, 1, dh]);
-        let shared = tokens.dim() == 2;
         let m = tokens.size()[tokens.dim() - 2];
-        let kv = |p: &str| {
-            let x = self.linear(&format!("{block}.attention.{p}"), tokens);
-            if shared {
-                x.view([1, m, h, dh]).permute([0, 2, 1, 3])
-            } else {
-                x.view([b, m, h, dh]).permute([0, 2, 1, 3])
+        let q = self.linear(&format!("{block}.attention.q"), &self.norm(&format!("{block}.norm_query"), query));
+        let k = self.linear(&format!("{block}.attention.k"), tokens);
+        let v = self.linear(&format!("{block}.attention.v"), tokens);
+        let scale = 1.0 / (dh as f64).sqrt();
+        let (attended, weights) = if tokens.dim() == 2 {
+            // Shared tokens: one (B x M) product per head (not B broadcast ones).
+            let q = q.view([b, h, dh]).permute([1, 0, 2]);
+            let (k, v) = (k.view([m, h, dh]).permute([1, 2, 0]), v.view([m, h, dh]).permute([1, 0, 2]));
+            let weights = (q.matmul(&k) * scale).softmax(-1, Kind::Float); // (h, B, M)
+            (weights.matmul(&v).permute([1, 0, 2]).reshape([b, d]), weights.mean_dim(0, false, Kind::Float))
+        } else {
+            let q = q.view([b, h, 1, dh]);
+            let (k, v) = (k.view([b, m, h, dh]).permute([0, 2, 3, 1]), v.view([b, m, h, dh]).permute([0, 2, 1, 3]));
+            let mut scores = q.matmul(&k) * scale; // (B, h, 1, M)
+            if let Some(mask) = mask {
+                scores = scores.masked_fill(&mask.logical_not().view([b, 1, 1, m]), -1e9);
             }
+            let weights = scores.softmax(-1, Kind::Float);
+            (weights.matmul(&v).reshape([b, d]), weights.mean_dim(1, false, Kind::Float).view([b, m]))
         };
-        let (k, v) = (kv("k"), kv("v"));
-        let mut scores = q.matmul(&k.transpose(-1, -2)) / (dh as f64).sqrt(); // (B, h, 1, M)
-        if let Some(mask) = mask {
-            scores = scores.masked_fill(&mask.logical_not().view([b, 1, 1, m]), -1e9);
-        }
-        let weights = scores.softmax(-1, Kind::Float);
-        let mut attended = weights.matmul(&v).view([b, d]); // (B, h, 1, dh) -> (B, d)
-        attended = self.linear(&format!("{block}.attention.o"), &attended);
+        let mut attended = self.linear(&format!("{block}.attention.o"), &attended);
         if let Some(mask) = mask {
             // An anchor with no valid slot at all learns nothing from its neighbourhood.
             attended = attended * mask.any_dim(1, true).to_kind(Kind::Float);
         }
         let x = query + attended;
         let x = &x + self.mlp(&format!("{block}.ffn"), &self.norm(&format!("{block}.norm_ffn"), &x));
-        (x, weights.mean_dim(1, false, Kind::Float).view([b, m]))
+        (x, weights)
     }
 
     /// The 7 parameters -> transforms; `soft` is the soft-argmax displacement (K, 3).

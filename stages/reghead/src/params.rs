@@ -6,30 +6,13 @@
 //! command), and in a training checkpoint also `adam.m.<name>` / `adam.v.<name>`, so that a
 //! resumed run takes exactly the step the killed one would have taken.
 
-use crate::config::ModelConfig;
 use crate::RegHeadError;
 use rhpipe_geometry::rng::Rng;
-use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::Path;
 use tch::{Device, Kind, Tensor};
 
-pub const FORMAT: &str = "rhpipe-reghead-1";
-
-/// What a checkpoint says about itself.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct CheckpointMeta {
-    pub format: String,
-    pub model: ModelConfig,
-    /// Optimiser steps taken.
-    pub step: usize,
-    /// Identities the network was trained on (a report must not score it on them unsaid).
-    pub training_identities: Vec<String>,
-    /// The training configuration, as given (JSON).
-    pub training: serde_json::Value,
-    /// What identifies the training run: a resumed run must match it.
-    pub fingerprint: String,
-}
+pub use crate::checkpoint::{CheckpointMeta, FORMAT};
 
 pub struct Params {
     pub tensors: BTreeMap<String, Tensor>,

@@ -196,3 +196,12 @@ pub fn infer(model: &RegHead, neutral: &NeutralSide, graph: &[u32], target: &Tok
     let global = target.draw_global(model.config.global_tokens, rng);
     tch::no_grad(|| model.forward(neutral, target, &global, graph).transforms.to_similarities())
 }
+
+/// `cpu` or `cuda` (the first GPU, when this libtorch has CUDA and sees one).
+pub fn device(name: &str) -> Result<Device, RegHeadError> {
+    match name {
+        "cpu" => Ok(Device::Cpu),
+        "cuda" => tch::Cuda::is_available().then_some(Device::Cuda(0)).ok_or(RegHeadError::NoCuda),
+        other => Err(RegHeadError::UnknownDevice(other.to_string())),
+    }
+}

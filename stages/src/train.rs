@@ -1,0 +1,246 @@
+//! Stage `train` (global): trains the RegHead network (`rhpipe_reghead`) on the training
+//! identities' aligned meshes and voxel tokens, without their correspondence (paper Sec.
+//! 3.4): the fixture's ground truth is never read. Cached like every stage — its key covers
+//! `train:` and the upstream tables — and resumable: every `train.checkpoint_every` steps
+//! the weights and the optimiser's moments go atomically to
+//! `<train.work_dir>/<fingerprint>/checkpoint.safetensors` (the fingerprint: the config
+//! that shapes training, the identities and a digest of their data), and a killed run
+//! started again continues from there to the same result.
+//!
+//! Training identities: those whose `split` is `train` in `train.splits` (JSON lines with
+//! `identity` and `split`, e.g. the release's `metadata/webdataset_samples.jsonl`), else a
+//! hash split keeping `1 - train.test_fraction`; never those in `train.held_out`.
+//!
+//! Output schema (one row per step; the last carries the weights):
+//!
+//! | column | type | meaning |
+//! |---|---|---|
+//! | identity | utf8 | `train` (the stage's one item) |
+//! | step | uint32 | optimiser step (from 1) |
+//! | loss, rgb, seg, coarse | float64 | the step's total loss and its terms (means over its targets) |
+//! | seconds | float64 | wall time of the step (measured) |
+//! | weights | binary (null but on the last row) | the trained network: a safetensors file (parameters + `__meta__`), what `register.reghead.weights` reads |
+
+use crate::register::{gather_inputs, Inputs};
+use crate::table::{self, column};
+use rhpipe_engine::arrow::array::{Array, ArrayRef, BinaryArray, Float64Array, ListArray, StringArray, UInt32Array};
+use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rhpipe_engine::arrow::record_batch::RecordBatch;
+use rhpipe_engine::{Item, RunContext, ShardContext, ShardOutput, Stage, StageError, StageKind};
+use rhpipe_reghead::TrainConfig;
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::PathBuf;
+use std::sync::Arc;
+
+pub struct Train;
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error("train.splits {path}: {message}")]
+    Splits { path: String, message: String },
+    #[error("train: no training identities (of {available} reaching `voxelize`, after the split and train.held_out)")]
+    NoIdentities { available: usize },
+    #[error("train: identity {identity}: the voxel features are `{features}`; the splats' colours are the albedo channels of voxelize.features=geometry")]
+    NotGeometry { identity: String, features: String },
+    #[error("{0}")]
+    Model(#[from] rhpipe_reghead::RegHeadError),
+}
+
+pub fn output_schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        Field::new("identity", DataType::Utf8, false),
+        Field::new("step", DataType::UInt32, false),
+        Field::new("loss", DataType::Float64, false),
+        Field::new("rgb", DataType::Float64, false),
+        Field::new("seg", DataType::Float64, false),
+        Field::new("coarse", DataType::Float64, false),
+        Field::new("seconds", DataType::Float64, false),
+        Field::new("weights", DataType::Binary, true),
+    ]))
+}
+
+/// The split of each identity named in a JSON-lines file (`identity`, `split` per line).
+fn read_splits(path: &std::path::Path) -> Result<BTreeMap<String, String>, TrainError> {
+    let bad = |message: String| TrainError::Splits { path: path.display().to_string(), message };
+    let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
+    let mut splits = BTreeMap::new();
+    for (n, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+        let row: serde_json::Value = serde_json::from_str(line).map_err(|e| bad(format!("line {}: {e}", n + 1)))?;
+        let field = |k: &str| row.get(k).and_then(|v| v.as_str()).map(str::to_string).ok_or_else(|| bad(format!("line {}: no string `{k}`", n + 1)));
+        splits.insert(field("identity")?, field("split")?);
+    }
+    Ok(splits)
+}
+
+/// The training identities among `available`, sorted.
+pub fn training_identities(config: &TrainConfig, available: impl Iterator<Item = String>) -> Result<Vec<String>, TrainError> {
+    let splits = config.splits.as_deref().map(read_splits).transpose()?;
+    let held_out: BTreeSet<&String> = config.held_out.iter().collect();
+    let mut chosen: Vec<String> = available
+        .filter(|id| !held_out.contains(id))
+        .filter(|id| match &splits {
+            Some(s) => s.get(id).is_some_and(|split| split == "train"),
+            None => {
+                let h = blake3::hash(format!("{}/{id}", config.seed).as_bytes());
+                let unit = u64::from_le_bytes(h.as_bytes()[..8].try_into().unwrap_or([0; 8])) as f64 / u64::MAX as f64;
+                unit >= config.test_fraction
+            }
+        })
+        .collect();
+    chosen.sort();
+    chosen.dedup();
+    if let Some(max) = config.max_identities {
+        chosen.truncate(max);
+    }
+    Ok(chosen)
+}
+
+impl Stage for Train {
+    type Config = TrainConfig;
+    const NAME: &'static str = "train";
+    const CODE_VERSION: u32 = 1;
+    const UPSTREAM: &'static [&'static str] = &["voxelize", "align"];
+    const KIND: StageKind = StageKind::Global;
+    /// Hours of work that only `stage=train` asks for; `register` reads weights files.
+    const RUNS_BY_DEFAULT: bool = false;
+    const HAS_SUMMARY: bool = true;
+    const GLOBAL_PARAMS: &'static [&'static str] = &["vocabulary.neutral"];
+
+    fn output_schema(&self) -> SchemaRef {
+        output_schema()
+    }
+
+    fn input_files(&self, _ctx: &RunContext, config: &TrainConfig) -> Result<Vec<PathBuf>, StageError> {
+        Ok(config.splits.iter().cloned().collect())
+    }
+
+    fn run_shard(&self, ctx: &ShardContext, config: &TrainConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
+        if !rhpipe_reghead::AVAILABLE {
+            return Err(rhpipe_reghead::RegHeadError::Unavailable(rhpipe_reghead::UNAVAILABLE).into());
+        }
+        let neutral = &ctx.run.vocabulary.neutral;
+        let identities = training_identities(config, items.iter().map(|i| i.identity.clone()))?;
+        if identities.is_empty() {
+            return Err(TrainError::NoIdentities { available: items.len() }.into());
+        }
+        let wanted: BTreeSet<&str> = identities.iter().map(String::as_str).collect();
+        let (align, voxelize) = (ctx.upstream("align")?, ctx.upstream("voxelize")?);
+        let digest = data_digest(align, voxelize, &wanted)?;
+        let inputs = gather_inputs(align, voxelize, neutral)?;
+        let steps = run(config, identities, digest, inputs, neutral)?;
+        ctx.tick(items.len() as u64);
+        Ok(ShardOutput { table: table::batch(output_schema(), steps)?, rejections: Vec::new() })
+    }
+
+    fn summary(&self, config: &TrainConfig, output: &[RecordBatch]) -> Option<String> {
+        let mut last = None;
+        for b in output {
+            let (Ok(steps), Ok(loss), Ok(secs), Ok(weights)) = (column::<UInt32Array>(b, "step"), column::<Float64Array>(b, "loss"), column::<Float64Array>(b, "seconds"), column::<BinaryArray>(b, "weights")) else { continue };
+            let total: f64 = secs.values().iter().sum();
+            for i in 0..b.num_rows() {
+                if weights.is_valid(i) {
+                    last = Some((steps.value(i), loss.value(i), total, weights.value(i).to_vec()));
+                }
+            }
+        }
+        let (step, loss, seconds, weights) = last?;
+        let published = match &config.publish {
+            Some(path) => match rhpipe_engine::store::write_atomic(path, &weights) {
+                Ok(()) => format!("weights: {} (use register.reghead.weights={})", path.display(), path.display()),
+                Err(e) => format!("could not write the weights to {}: {e}", path.display()),
+            },
+            None => "weights: in the cache (set train.publish=FILE to write them out)".to_string(),
+        };
+        Some(format!("{step} steps, final loss {loss:.5}, {:.2} steps/s\n{published}", f64::from(step) / seconds.max(1e-9)))
+    }
+}
+
+/// BLAKE3 of the training identities' meshes and voxel tokens: a resumed run must train on
+/// the same data as the one it continues.
+fn data_digest(align: &[RecordBatch], voxelize: &[RecordBatch], wanted: &BTreeSet<&str>) -> Result<String, table::TableError> {
+    let mut hasher = blake3::Hasher::new();
+    for b in align {
+        let (ids, meshes) = (column::<StringArray>(b, "identity")?, column::<BinaryArray>(b, "mesh")?);
+        for i in (0..b.num_rows()).filter(|&i| wanted.contains(ids.value(i)) && meshes.is_valid(i)) {
+            hasher.update(meshes.value(i));
+        }
+    }
+    for b in voxelize {
+        let ids = column::<StringArray>(b, "identity")?;
+        for name in ["voxels", "features", "seg"] {
+            let list = column::<ListArray>(b, name)?;
+            for i in (0..b.num_rows()).filter(|&i| wanted.contains(ids.value(i))) {
+                let values = list.value(i);
+                let data = values.to_data();
+                for buffer in data.buffers() {
+                    hasher.update(buffer.as_slice());
+                }
+            }
+        }
+    }
+    Ok(hasher.finalize().to_hex()[..16].to_string())
+}
+
+#[cfg(feature = "torch")]
+fn run(config: &TrainConfig, identities: Vec<String>, digest: String, mut inputs: BTreeMap<String, Inputs>, neutral: &str) -> Result<Vec<ArrayRef>, TrainError> {
+    use rhpipe_reghead::neighbourhood::TokenField;
+    use rhpipe_reghead::training::{checkpoint_path, IdentityData, Trainer};
+    let device = rhpipe_reghead::training::device(&config.device)?;
+    let mut set = Vec::new();
+    for id in &identities {
+        let Some(mut data) = inputs.remove(id) else { continue };
+        if data.feature_source != "geometry" {
+            return Err(TrainError::NotGeometry { identity: id.clone(), features: data.feature_source });
+        }
+        let tokens = |fields: &(rhpipe_geometry::voxel::VoxelField, rhpipe_geometry::voxel::VoxelField)| TokenField::from_fields(&fields.0, &fields.1, config.model.segmentation);
+        let (Some(neutral_mesh), Some(neutral_fields)) = (data.meshes.remove(neutral), data.fields.get(neutral)) else { continue };
+        let neutral_field = tokens(neutral_fields);
+        let targets = data.meshes.into_iter().filter_map(|(e, mesh)| data.fields.get(&e).map(|f| (e, mesh, tokens(f)))).collect::<Vec<_>>();
+        if !targets.is_empty() {
+            set.push(IdentityData { identity: id.clone(), neutral: neutral_mesh, neutral_field, targets });
+        }
+    }
+    if set.is_empty() {
+        return Err(TrainError::NoIdentities { available: identities.len() });
+    }
+    let names: Vec<String> = set.iter().map(|d| d.identity.clone()).collect();
+    // What shapes the result: the config but where it is kept and how often, the data.
+    let shaping = TrainConfig { device: String::new(), checkpoint_every: 0, work_dir: PathBuf::new(), publish: None, ..config.clone() };
+    let fingerprint = blake3::hash(format!("{}|{}|{digest}", serde_json::to_string(&shaping).unwrap_or_default(), names.join(",")).as_bytes()).to_hex()[..16].to_string();
+    let path = checkpoint_path(&config.work_dir, &fingerprint);
+    let mut trainer = Trainer::new(config, names, fingerprint, &path, device)?;
+    tracing::info!("train: {} identities, {} parameters, steps {}..{}, checkpoints in {}", set.len(), trainer.model.params.count(), trainer.step_count(), config.steps, path.display());
+    let bar = indicatif::ProgressBar::new(config.steps as u64).with_position(trainer.step_count() as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("train {bar:30} {pos}/{len} steps  {msg}  [{elapsed_precise} < {eta}]").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    while trainer.step_count() < config.steps {
+        let record = trainer.step(&set)?;
+        bar.set_position(record.step as u64);
+        bar.set_message(format!("loss {:.5} (rgb {:.5} seg {:.5} coarse {:.6})  {:.2} steps/s", record.loss, record.rgb, record.seg, record.coarse, 1.0 / record.seconds.max(1e-9)));
+        if record.step % config.checkpoint_every.max(1) == 0 || record.step == config.steps {
+            trainer.checkpoint(&path)?;
+        }
+    }
+    bar.finish_and_clear();
+    // The published weights: parameters and meta, no optimiser moments.
+    let weights_path = path.with_file_name("weights.safetensors");
+    rhpipe_reghead::params::save(&weights_path, &trainer.model.params, None, &trainer.meta())?;
+    let weights = std::fs::read(&weights_path).map_err(|e| rhpipe_reghead::RegHeadError::Checkpoint { path: weights_path.display().to_string(), message: e.to_string() })?;
+    let curve = &trainer.curve;
+    let last = curve.len().saturating_sub(1);
+    let f = |pick: fn(&rhpipe_reghead::training::StepLoss) -> f64| -> ArrayRef { Arc::new(curve.iter().map(pick).collect::<Float64Array>()) };
+    Ok(vec![
+        table::strings(curve.iter().map(|_| Some("train"))),
+        Arc::new(curve.iter().map(|r| r.step as u32).collect::<UInt32Array>()),
+        f(|r| r.loss),
+        f(|r| r.rgb),
+        f(|r| r.seg),
+        f(|r| r.coarse),
+        f(|r| r.seconds),
+        table::binaries(curve.iter().enumerate().map(|(i, _)| (i == last).then_some(weights.as_slice()))),
+    ])
+}
+
+#[cfg(not(feature = "torch"))]
+fn run(_: &TrainConfig, _: Vec<String>, _: String, _: BTreeMap<String, Inputs>, _: &str) -> Result<Vec<ArrayRef>, TrainError> {
+    Err(rhpipe_reghead::RegHeadError::Unavailable(rhpipe_reghead::UNAVAILABLE).into())
+}
