@@ -165,6 +165,63 @@ fn register_scores_methods_exports_and_blends() {
     let names: Vec<String> = mesh.extras().as_ref().map(|r| serde_json::from_str::<serde_json::Value>(r.get()).unwrap()["targetNames"].as_array().unwrap().iter().map(|v| v.as_str().unwrap().to_string()).collect()).unwrap();
     assert_eq!(names.len(), 9);
     assert!(names.contains(&"frown".to_string()) && !names.contains(&"open_m_open_e".to_string()));
+
+    reghead_committed_trained_and_held_out(work.path(), &neutral);
+}
+
+/// The learned method on the same fixture DAG: the committed weights load into the current
+/// architecture and give the scores recorded beside them; a tiny `train` run writes
+/// weights that `reghead` uses; the report leaves the identities they were trained on out.
+fn reghead_committed_trained_and_held_out(work: &Path, neutral: &BTreeMap<String, rhpipe_geometry::Mesh>) {
+    let cache = work.join("cache");
+    let recorded: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(repo_root().join("stages/reghead/weights/fixture.json")).unwrap()).unwrap();
+    let weights = format!("register.reghead.weights={}", repo_root().join("stages/reghead/weights/fixture.safetensors").display());
+    run(&args(work, &["register.methods=[identity,reghead]".into(), weights]));
+    let rows = read_output(&cache, "register", false);
+    for (column, key) in [("gt_error", "overall"), ("gt_error_eye", "eye"), ("gt_error_mouth", "mouth")] {
+        let (got, want) = (mean_gt(&rows, column)["reghead"], recorded["demo_gt_error"][key].as_f64().unwrap());
+        // libtorch may pick other CPU kernels on another machine: the last digits may move.
+        assert!((got - want).abs() <= 1e-4 * want.max(1e-3), "{column}: {got} vs recorded {want}");
+    }
+
+    // A few training steps on the fixture, id000 held out.
+    let train_dir = work.join("train");
+    let published = work.join("weights.safetensors");
+    let tiny = ["train.steps=4", "train.checkpoint_every=2", "train.anchors=200", "train.queries=1000", "train.target_points=1000", "train.views=1", "train.image_size=32", "train.model.global_tokens=128", "train.test_fraction=0", "train.held_out=[id000]"];
+    let mut train_args = args(work, &[format!("train.work_dir={}", train_dir.display()), format!("train.publish={}", published.display())]);
+    train_args.retain(|a| a != "stage=register");
+    train_args.push("stage=train".into());
+    train_args.extend(tiny.iter().map(|s| s.to_string()));
+    let out = run(&train_args);
+    assert!(out.contains("4 steps, final loss") && out.contains("use register.reghead.weights="), "{out}");
+    assert_eq!(read_output(&cache, "train", false).iter().map(|b| b.num_rows()).sum::<usize>(), 4);
+    let plot = image::open(published.with_extension("loss.png")).unwrap();
+    assert_eq!((plot.width(), plot.height()), (640, 360));
+    assert_eq!(std::fs::read_to_string(published.with_extension("loss.csv")).unwrap().lines().count(), 5);
+    let meta = rhpipe_reghead::read_meta(&published).unwrap();
+    assert_eq!(meta.step, 4);
+    assert!(!meta.training_identities.contains(&"id000".to_string()) && meta.training_identities.len() == neutral.len() - 1, "{:?}", meta.training_identities);
+    assert!(std::fs::read_dir(&train_dir).unwrap().flatten().any(|d| d.path().join("checkpoint.safetensors").is_file()));
+
+    // Scored with those weights, the report keeps only id000.
+    let scored = [format!("register.reghead.weights={}", published.display()), "register.methods=[identity,reghead]".into(), "evaluate.image_size=64".into()];
+    let mut report_args = args(work, &scored);
+    report_args.retain(|a| a != "stage=register");
+    report_args.extend(["stage=report".to_string(), format!("report.out={}", work.join("report").display())]);
+    run(&report_args);
+    let trained_on: Vec<(String, bool)> = read_output(&cache, "register", false)
+        .iter()
+        .flat_map(|b| {
+            let flags = b.column_by_name("trained_on").unwrap().as_any().downcast_ref::<BooleanArray>().unwrap().clone();
+            let (ids, methods) = (strings(b, "identity").clone(), strings(b, "method").clone());
+            (0..b.num_rows()).filter(move |&i| methods.value(i) == "reghead").map(move |i| (ids.value(i).to_string(), flags.value(i))).collect::<Vec<_>>()
+        })
+        .collect();
+    assert!(trained_on.iter().all(|(id, t)| *t == (id != "id000")), "{trained_on:?}");
+    let table = std::fs::read_to_string(work.join("report/ground_truth.md")).unwrap();
+    assert!(table.contains("Held-out identities only") && table.contains("reghead"), "{table}");
+    let per_identity = std::fs::read_dir(work.join("report/sheets")).unwrap().flatten().map(|e| e.file_name().to_string_lossy().to_string()).collect::<Vec<_>>();
+    assert_eq!(per_identity, vec!["id000.png".to_string()], "only the held-out identity is shown");
 }
 
 #[test]

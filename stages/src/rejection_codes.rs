@@ -43,6 +43,7 @@ pub const REJECTION_CODES: &[(&str, &str, &str)] = &[
     ("missing_latent", "voxelize", "no TRELLIS latent file (`voxelize.features=latent`)"),
     ("bad_latent", "voxelize", "a latent file with the wrong dtype, shape or coordinates"),
     ("unknown_method", "register", "an imported method without `register.imported` pattern"),
+    ("missing_voxels", "register", "no voxel tokens for an expression (`reghead`)"),
     ("bad_config", "register", "the config cannot apply to this identity (e.g. feature channels the voxels lack)"),
     ("lpips_failed", "evaluate", "LPIPS failed on a frame"),
 ];

@@ -134,9 +134,11 @@ impl Stage for Train {
 
     fn summary(&self, config: &TrainConfig, output: &[RecordBatch]) -> Option<String> {
         let mut last = None;
+        let mut curve = Vec::new();
         for b in output {
             let (Ok(steps), Ok(loss), Ok(secs), Ok(weights)) = (column::<UInt32Array>(b, "step"), column::<Float64Array>(b, "loss"), column::<Float64Array>(b, "seconds"), column::<BinaryArray>(b, "weights")) else { continue };
             let total: f64 = secs.values().iter().sum();
+            curve.extend((0..b.num_rows()).map(|i| (steps.value(i), loss.value(i))));
             for i in 0..b.num_rows() {
                 if weights.is_valid(i) {
                     last = Some((steps.value(i), loss.value(i), total, weights.value(i).to_vec()));
@@ -145,14 +147,51 @@ impl Stage for Train {
         }
         let (step, loss, seconds, weights) = last?;
         let published = match &config.publish {
-            Some(path) => match rhpipe_engine::store::write_atomic(path, &weights) {
-                Ok(()) => format!("weights: {} (use register.reghead.weights={})", path.display(), path.display()),
+            Some(path) => match publish(path, &weights, &curve) {
+                Ok(()) => format!("weights: {} (use register.reghead.weights={}); loss curve: {}", path.display(), path.display(), path.with_extension("loss.png").display()),
                 Err(e) => format!("could not write the weights to {}: {e}", path.display()),
             },
             None => "weights: in the cache (set train.publish=FILE to write them out)".to_string(),
         };
         Some(format!("{step} steps, final loss {loss:.5}, {:.2} steps/s\n{published}", f64::from(step) / seconds.max(1e-9)))
     }
+}
+
+/// The weights, and beside them the loss curve as `<name>.loss.csv` and a plot
+/// `<name>.loss.png` (each loss, and its 25-step running mean in black).
+fn publish(path: &std::path::Path, weights: &[u8], curve: &[(u32, f64)]) -> Result<(), rhpipe_engine::EngineError> {
+    rhpipe_engine::store::write_atomic(path, weights)?;
+    let csv: String = std::iter::once("step,loss\n".to_string()).chain(curve.iter().map(|(s, l)| format!("{s},{l}\n"))).collect();
+    rhpipe_engine::store::write_atomic(&path.with_extension("loss.csv"), csv.as_bytes())?;
+    let (w, h, margin) = (640u32, 360u32, 30u32);
+    let mut image = image::RgbImage::from_pixel(w, h, image::Rgb([255, 255, 255]));
+    let top = curve.iter().map(|c| c.1).fold(0.0f64, f64::max).max(1e-12);
+    let last = curve.last().map_or(1, |c| c.0).max(1);
+    let at = |step: u32, loss: f64| -> (u32, u32) {
+        let x = margin + ((w - 2 * margin) as f64 * f64::from(step) / f64::from(last)) as u32;
+        let y = h - margin - ((h - 2 * margin) as f64 * (loss / top).clamp(0.0, 1.0)) as u32;
+        (x.min(w - 1), y.min(h - 1))
+    };
+    for x in margin..w - margin {
+        image.put_pixel(x, h - margin, image::Rgb([0, 0, 0]));
+    }
+    for y in margin..h - margin {
+        image.put_pixel(margin, y, image::Rgb([0, 0, 0]));
+    }
+    for (step, loss) in curve {
+        let (x, y) = at(*step, *loss);
+        image.put_pixel(x, y, image::Rgb([120, 160, 230]));
+    }
+    for i in 0..curve.len() {
+        let window = &curve[i.saturating_sub(24)..=i];
+        let (x, y) = at(curve[i].0, window.iter().map(|c| c.1).sum::<f64>() / window.len() as f64);
+        for dy in 0..2 {
+            image.put_pixel(x, (y + dy).min(h - 1), image::Rgb([0, 0, 0]));
+        }
+    }
+    let mut png = Vec::new();
+    image::DynamicImage::ImageRgb8(image).write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).map_err(|e| rhpipe_engine::EngineError::Io { path: path.with_extension("loss.png"), source: std::io::Error::other(e.to_string()) })?;
+    rhpipe_engine::store::write_atomic(&path.with_extension("loss.png"), &png)
 }
 
 /// BLAKE3 of the training identities' meshes and voxel tokens: a resumed run must train on
@@ -204,8 +243,9 @@ fn run(config: &TrainConfig, identities: Vec<String>, digest: String, mut inputs
         return Err(TrainError::NoIdentities { available: identities.len() });
     }
     let names: Vec<String> = set.iter().map(|d| d.identity.clone()).collect();
-    // What shapes the result: the config but where it is kept and how often, the data.
-    let shaping = TrainConfig { device: String::new(), checkpoint_every: 0, work_dir: PathBuf::new(), publish: None, ..config.clone() };
+    // What shapes the result: the config but where it is kept, how often, and how long (a
+    // step's draws depend on its number only, so a longer run continues a shorter one).
+    let shaping = TrainConfig { device: String::new(), checkpoint_every: 0, work_dir: PathBuf::new(), publish: None, steps: 0, ..config.clone() };
     let fingerprint = blake3::hash(format!("{}|{}|{digest}", serde_json::to_string(&shaping).unwrap_or_default(), names.join(",")).as_bytes()).to_hex()[..16].to_string();
     let path = checkpoint_path(&config.work_dir, &fingerprint);
     let mut trainer = Trainer::new(config, names, fingerprint, &path, device)?;

@@ -34,6 +34,10 @@ impl Registrar {
     #[cfg(feature = "torch")]
     pub fn load(weights: &Path, device: &str) -> Result<Registrar, RegHeadError> {
         let device = crate::training::device(device)?;
+        // One libtorch thread: `register` already runs identities in parallel (rayon), and
+        // libtorch's idle OpenMP workers spin-wait on the cores the other identities' work
+        // (`optim`) needs — with its default threads `optim` ran 6x slower beside it.
+        tch::set_num_threads(1);
         let loaded = crate::params::load(weights, tch::Device::Cpu)?;
         let weights = loaded.params.tensors.iter().map(|(n, t)| (n.clone(), t.size(), crate::network::to_vec(t))).collect();
         Ok(Registrar { weights, device, meta: loaded.meta })

@@ -1,0 +1,36 @@
+# Trains the RegHead network on a 256-identity fixture (fixture v3, seed 7): the command
+# that produced stages/reghead/weights/fixture.safetensors (see its README.md).
+#
+#   rhpipe run manifest=manifests/train-fixture.yaml stage=train
+#
+# The default 8-identity fixture's identities (id000-id007: the same heads, same seed) are
+# held out, so `bash scripts/demo.sh` scores the committed network on heads it never saw;
+# the release split's `test` identities are held out too.
+
+fixture:
+  generate: true
+  out: .rhpipe/fixture256
+  identities: 256
+  seed: 7
+
+cache: .rhpipe/cache256
+shards: 4
+
+ingest:
+  root: .rhpipe/fixture256/release
+  layout: webdataset
+
+import:
+  root: .rhpipe/fixture256/meshes
+
+filter:
+  annotations: [.rhpipe/fixture256/annotations.csv]
+  policy: majority
+  require_complete: true
+
+train:
+  splits: .rhpipe/fixture256/release/metadata/webdataset_samples.jsonl
+  held_out: [id000, id001, id002, id003, id004, id005, id006, id007]
+  steps: 600
+  seed: 1
+  publish: stages/reghead/weights/fixture.safetensors
