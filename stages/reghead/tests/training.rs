@@ -25,7 +25,8 @@ fn tokens(mesh: &Mesh, moved: Vec3) -> TokenField {
     for v in &voxels {
         let c = voxel::centre(*v);
         let (rgb, eye) = paint([c[0] - moved[0], c[1] - moved[1], c[2] - moved[2]]);
-        let n = rhpipe_geometry::mesh::normalize(c.map(|x| x) .iter().zip(moved).map(|(a, b)| a - b).collect::<Vec<_>>().try_into().unwrap_or([0.0, 0.0, 1.0]));
+        // The sphere is centred where it moved to: its normal is the direction from there.
+        let n = rhpipe_geometry::mesh::normalize(rhpipe_geometry::mesh::sub(c, moved));
         features.extend([1.0, n[0], n[1], n[2], rgb[0], rgb[1], rgb[2], 0.0]);
         seg.extend([eye, 0.0]);
     }
