@@ -34,3 +34,14 @@ train:
   steps: 600
   seed: 1
   publish: stages/reghead/weights/fixture.safetensors
+
+# Scoring on the held-out heads (`rhpipe run manifest=manifests/train-fixture.yaml
+# stage=report`): the 8 default-fixture identities and the split's test identities, every
+# method on the same heads; the training heads are not registered.
+register:
+  methods: [identity, optim, reghead]
+  held_out_only: true
+  ground_truth: .rhpipe/fixture256/ground_truth
+
+evaluate:
+  image_size: 256

@@ -222,6 +222,12 @@ fn reghead_committed_trained_and_held_out(work: &Path, neutral: &BTreeMap<String
     assert!(table.contains("Held-out identities only") && table.contains("reghead"), "{table}");
     let per_identity = std::fs::read_dir(work.join("report/sheets")).unwrap().flatten().map(|e| e.file_name().to_string_lossy().to_string()).collect::<Vec<_>>();
     assert_eq!(per_identity, vec!["id000.png".to_string()], "only the held-out identity is shown");
+
+    // register.held_out_only: every method registers id000 alone.
+    run(&[args(work, &scored), vec!["register.held_out_only=true".into()]].concat());
+    let registered: Vec<(String, String)> = read_output(&cache, "register", false).iter().flat_map(|b| (0..b.num_rows()).map(|i| (strings(b, "identity").value(i).to_string(), strings(b, "method").value(i).to_string())).collect::<Vec<_>>()).collect();
+    assert!(!registered.is_empty() && registered.iter().all(|(id, _)| id == "id000"), "{registered:?}");
+    assert!(["identity", "reghead"].iter().all(|m| registered.iter().any(|(_, method)| method == m)), "{registered:?}");
 }
 
 #[test]

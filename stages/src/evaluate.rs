@@ -355,6 +355,11 @@ fn mean_metrics(rows: &[[Option<f64>; 7]]) -> [Option<f64>; 7] {
 
 fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &EvaluateConfig, neutral_name: &str, item: &Item, inputs: &Inputs) -> Result<Vec<Row>, Rejection> {
     let reject = |code: &str, message: String| Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity));
+    // Nothing registered (`register.held_out_only` skipped a training identity): nothing
+    // to score, so the targets are not rendered either.
+    if inputs.predictions.is_empty() {
+        return Ok(Vec::new());
+    }
     let cameras = ViewSet::Evaluation.cameras(config.image_size, config.image_size);
     let thumb_camera = [Camera::orbit(0.0, 0.0, rhpipe_geometry::camera::CAMERA_RADIUS, rhpipe_geometry::camera::CAMERA_VFOV_DEG, config.thumbnail_size, config.thumbnail_size)];
     let target_neutral = inputs.targets.get(neutral_name).ok_or_else(|| reject("missing_neutral", format!("no aligned `{neutral_name}`")))?;

@@ -88,6 +88,11 @@ pub struct RegisterConfig {
     pub feature_channels: Option<Vec<usize>>,
     /// Ground-truth registered blendshapes `<root>/<identity>/<expression>.glb` (fixture).
     pub ground_truth: Option<PathBuf>,
+    /// Register only the identities the `reghead` weights were not trained on (needs
+    /// `reghead` in `methods`): every method then scores the same held-out heads, and a
+    /// training fixture's held-out identities are scored without registering (and
+    /// evaluating) its training heads, which `report` would leave out anyway.
+    pub held_out_only: bool,
 }
 
 impl Default for RegisterConfig {
@@ -106,6 +111,7 @@ impl Default for RegisterConfig {
             imported: BTreeMap::new(),
             feature_channels: None,
             ground_truth: None,
+            held_out_only: false,
         }
     }
 }
@@ -134,6 +140,8 @@ impl Default for RegheadMethodConfig {
 pub enum RegisterError {
     #[error("register.methods names `{0}`: not `identity`, `optim`, `reghead` or a key of register.imported")]
     UnknownMethod(String),
+    #[error("register.held_out_only needs `reghead` in register.methods (its weights say which identities were trained on)")]
+    HeldOutWithoutReghead,
     #[error("register.reghead.weights: {0}")]
     Weights(#[from] rhpipe_reghead::RegHeadError),
     #[error("Embree: {0}")]
@@ -230,11 +238,11 @@ fn apply_matrix(m: &[f64; 16], p: Vec3) -> Vec3 {
 }
 
 /// The neutral's `anchors` and queries for an identity (its own stream of `anchor_seed`).
-fn rig_of(neutral: &Mesh, identity: &str, config: &RegisterConfig, anchors: usize) -> Rig {
+fn rig_of(neutral: &Mesh, identity: &str, config: &RegisterConfig, anchors: usize, fixed_anchors: bool) -> Rig {
     let rig = RigConfig {
         anchors,
         queries: config.queries,
-        fixed_anchors: config.fixed_anchors,
+        fixed_anchors,
         skinning: SkinningConfig { neighbours: config.skinning_neighbours, normal_ratio: config.normal_ratio, ..SkinningConfig::default() },
     };
     Rig::new(neutral, &rig, &mut Rng::new(config.anchor_seed, stream_of(identity)), stream_of(identity))
@@ -372,6 +380,9 @@ fn anchor_method<'a>(method: &str, config: &'a RegisterConfig, neutral_name: &st
 /// Every method's rows for one identity.
 fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_render::Device, item: &Item, inputs: &Inputs, reghead: Option<&rhpipe_reghead::Registrar>) -> Result<Vec<Row>, Rejection> {
     let reject = |code: &str, message: String| Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity));
+    if config.held_out_only && reghead.is_some_and(|m| m.meta.training_identities.contains(&item.identity)) {
+        return Ok(Vec::new());
+    }
     let neutral = inputs.meshes.get(neutral_name).ok_or_else(|| reject("missing_neutral", format!("no aligned `{neutral_name}` mesh")))?;
     // The truth is a score, not an input: where it is missing or unreadable the rows have
     // no gt_error (and a warning says why); the registration itself goes on.
@@ -404,11 +415,12 @@ fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_re
                 }
             }
             "optim" | "reghead" => {
-                let anchors = match reghead.filter(|_| method == "reghead") {
-                    Some(model) => config.reghead.anchors.or(model.training_anchors()).unwrap_or(config.anchors),
-                    None => config.anchors,
+                // The network is run on the anchor distribution it was trained on.
+                let (anchors, fixed_anchors) = match reghead.filter(|_| method == "reghead") {
+                    Some(model) => (config.reghead.anchors.or(model.training_anchors()).unwrap_or(config.anchors), config.fixed_anchors || model.training_fixed_anchors()),
+                    None => (config.anchors, config.fixed_anchors),
                 };
-                let rig = rig_of(neutral, &item.identity, config, anchors);
+                let rig = rig_of(neutral, &item.identity, config, anchors, fixed_anchors);
                 let anchors_flat: Vec<f32> = rig.anchors.iter().flatten().copied().collect();
                 let register_to = anchor_method(method, config, neutral_name, item, inputs, &rig, reghead)?;
                 for e in &item.expressions {
@@ -556,6 +568,9 @@ impl Stage for Register {
             if m != "identity" && m != "optim" && m != "reghead" && !config.imported.contains_key(m) {
                 return Err(RegisterError::UnknownMethod(m.clone()).into());
             }
+        }
+        if config.held_out_only && !config.methods.iter().any(|m| m == "reghead") {
+            return Err(RegisterError::HeldOutWithoutReghead.into());
         }
         // The network is loaded once per shard; a missing or foreign checkpoint fails the
         // stage (a config error, not one identity's).

@@ -3,10 +3,75 @@
 //! whatever upstream output their keys have in common — content addressing does that), each
 //! writing its report under `<report.out>/variants/<label>/`; then the variants' Table 1
 //! side by side in `<report.out>/ablation.{md,csv,tex}` (the paper's ablation tables).
+//!
+//! Ablations change one thing at a time, which a product of axes cannot say: `sweep=FILE`
+//! names the variants (each a set of overrides) and, optionally, the stages every variant
+//! runs in order (e.g. `[train, report]`: a variant trains its own network, then scores it):
+//!
+//! ```yaml
+//! stages: [train, report]
+//! overrides:              # every variant; {variant} is replaced by the variant's name
+//!   train.publish: .rhpipe/ablation/{variant}.safetensors
+//! variants:
+//!   full: {}
+//!   without_local_matcher: {train.model.local_matcher: false}
+//! ```
+//!
+//! Axes given on the command line multiply the file's variants.
 
 use crate::args::CommandArgs;
 use anyhow::Context;
+use serde::Deserialize;
+use std::path::Path;
 use std::process::ExitCode;
+
+/// A `sweep=FILE`: named variants of overrides.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SweepFile {
+    /// Stages each variant runs, in order (default: the command's `stage=`, or the whole DAG).
+    #[serde(default)]
+    stages: Vec<String>,
+    /// Overrides of every variant.
+    #[serde(default)]
+    overrides: serde_yaml::Mapping,
+    /// Variant name -> its overrides (applied after `overrides`), in the file's order (the
+    /// ablation table's).
+    variants: serde_yaml::Mapping,
+}
+
+/// A YAML value as the text of a `key=value` override, `{variant}` replaced.
+fn override_text(value: &serde_yaml::Value, variant: &str) -> anyhow::Result<String> {
+    Ok(match value {
+        serde_yaml::Value::String(s) => s.replace("{variant}", variant),
+        serde_yaml::Value::Bool(b) => b.to_string(),
+        serde_yaml::Value::Number(n) => n.to_string(),
+        serde_yaml::Value::Null => "null".into(),
+        serde_yaml::Value::Sequence(items) => format!("[{}]", items.iter().map(|v| override_text(v, variant)).collect::<anyhow::Result<Vec<_>>>()?.join(",")),
+        other => anyhow::bail!("a sweep override is a scalar or a list, not {other:?}"),
+    })
+}
+
+/// The file's variants as (name, overrides), and its stages.
+fn read_sweep_file(path: &Path) -> anyhow::Result<(Vec<(String, Vec<String>)>, Vec<String>)> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("sweep file {}", path.display()))?;
+    let file: SweepFile = serde_yaml::from_str(&text).with_context(|| format!("sweep file {}", path.display()))?;
+    anyhow::ensure!(!file.variants.is_empty(), "sweep file {}: no variants", path.display());
+    let text_of = |key: &serde_yaml::Value| key.as_str().map(str::to_string).with_context(|| format!("sweep file {}: {key:?} is not a name", path.display()));
+    let mut variants = Vec::new();
+    for (name, own) in &file.variants {
+        let name = text_of(name)?;
+        let empty = serde_yaml::Mapping::new();
+        let own = match own {
+            serde_yaml::Value::Mapping(m) => m,
+            serde_yaml::Value::Null => &empty,
+            other => anyhow::bail!("sweep file {}, variant {name}: overrides are a mapping, not {other:?}", path.display()),
+        };
+        let overrides = file.overrides.iter().chain(own).map(|(k, v)| Ok(format!("{}={}", text_of(k)?, override_text(v, &name)?))).collect::<anyhow::Result<Vec<_>>>().with_context(|| format!("sweep file {}, variant {name}", path.display()))?;
+        variants.push((name, overrides));
+    }
+    Ok((variants, file.stages))
+}
 
 /// An unquoted, unbracketed value with commas is a sweep axis.
 fn axis(value: &str) -> Option<Vec<String>> {
@@ -17,34 +82,63 @@ fn axis(value: &str) -> Option<Vec<String>> {
 pub fn sweep(raw: &[String]) -> anyhow::Result<ExitCode> {
     let mut fixed = Vec::new();
     let mut axes: Vec<(String, Vec<String>)> = Vec::new();
+    let mut named: Vec<(String, Vec<String>)> = vec![(String::new(), Vec::new())];
+    let mut stages: Vec<Option<String>> = vec![None];
     for arg in raw {
+        if let Some(path) = arg.strip_prefix("sweep=") {
+            let (variants, file_stages) = read_sweep_file(Path::new(path))?;
+            named = variants;
+            if !file_stages.is_empty() {
+                stages = file_stages.into_iter().map(Some).collect();
+            }
+            continue;
+        }
         match arg.split_once('=').and_then(|(k, v)| axis(v).map(|values| (k.to_string(), values))) {
             Some(a) => axes.push(a),
             None => fixed.push(arg.clone()),
         }
     }
-    anyhow::ensure!(!axes.is_empty(), "-m (multirun) needs at least one swept key, e.g. register.anchors=300,3000");
+    anyhow::ensure!(!axes.is_empty() || named.len() > 1 || !named[0].0.is_empty(), "-m (multirun) needs at least one swept key, e.g. register.anchors=300,3000, or sweep=FILE");
+    if stages[0].is_some() {
+        fixed.retain(|a| !a.starts_with("stage="));
+    }
     let base_engine = crate::build_engine(&CommandArgs::parse(&fixed)?).map_err(|e| anyhow::anyhow!("{e}"))?;
     let report: rhpipe_stages::report::ReportConfig = base_engine.tree().section("report")?;
-    let mut variants: Vec<Vec<(String, String)>> = vec![Vec::new()];
+    // (label, overrides): the file's variants times every axis value.
+    let mut variants: Vec<(String, Vec<String>)> = named;
     for (key, values) in &axes {
-        variants = variants.into_iter().flat_map(|v| values.iter().map(move |value| [v.clone(), vec![(key.clone(), value.clone())]].concat())).collect();
+        variants = variants
+            .into_iter()
+            .flat_map(|(label, overrides)| {
+                values.iter().map(move |value| {
+                    let setting = format!("{key}={value}");
+                    let label = if label.is_empty() { setting.clone() } else { format!("{label} {setting}") };
+                    (label, [overrides.clone(), vec![setting]].concat())
+                })
+            })
+            .collect();
     }
     let mut results = Vec::new();
-    for (n, variant) in variants.iter().enumerate() {
-        let label = variant.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>().join(" ");
+    for (n, (label, overrides)) in variants.iter().enumerate() {
         let folder = report.out.join("variants").join(label.replace([' ', '/'], "_"));
         println!("== variant {}/{}: {label}", n + 1, variants.len());
         let mut args = fixed.clone();
-        args.extend(variant.iter().map(|(k, v)| format!("{k}={v}")));
+        args.extend(overrides.iter().cloned());
         args.push(format!("report.out={}", folder.display()));
-        let parsed = CommandArgs::parse(&args)?;
-        let engine = crate::build_engine(&parsed).map_err(|e| anyhow::anyhow!("variant {label}: {e}"))?;
-        let code = crate::run(&engine, &parsed.control, "run", &args)?;
-        if code != ExitCode::SUCCESS {
-            return Ok(code);
+        let mut engine = None;
+        for stage in &stages {
+            let mut stage_args = args.clone();
+            stage_args.extend(stage.as_ref().map(|s| format!("stage={s}")));
+            let parsed = CommandArgs::parse(&stage_args)?;
+            let built = crate::build_engine(&parsed).map_err(|e| anyhow::anyhow!("variant {label}: {e}"))?;
+            let code = crate::run(&built, &parsed.control, "run", &stage_args)?;
+            if code != ExitCode::SUCCESS {
+                return Ok(code);
+            }
+            engine = Some(built);
         }
-        results.push((label, engine.read_output("evaluate").context("the sweep compares the variants' evaluate results")?));
+        let engine = engine.context("a sweep runs at least one stage")?;
+        results.push((label.clone(), engine.read_output("evaluate").context("the sweep compares the variants' evaluate results")?));
     }
     let files = rhpipe_stages::report::ablation(&results, &report).map_err(|e| anyhow::anyhow!("{e}"))?;
     for (name, bytes) in &files {
@@ -54,4 +148,31 @@ pub fn sweep(raw: &[String]) -> anyhow::Result<ExitCode> {
     }
     println!("\nablation: {}\n{}", report.out.join("ablation.md").display(), String::from_utf8_lossy(&files.iter().find(|f| f.0 == "ablation.md").map(|f| f.1.clone()).unwrap_or_default()));
     Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sweep_file_variants_keep_their_order_and_name_their_paths() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("ablation.yaml");
+        let text = "stages: [train, report]\noverrides:\n  train.publish: w/{variant}.safetensors\n  register.methods: [reghead, optim]\nvariants:\n  full:\n  knn: {train.model.neighbourhood: knn, train.anchors: 300}\n  b_last: {train.fixed_anchors: true}\n";
+        std::fs::write(&path, text).unwrap();
+        let (variants, stages) = read_sweep_file(&path).unwrap();
+        assert_eq!(stages, ["train", "report"]);
+        let names: Vec<&str> = variants.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(names, ["full", "knn", "b_last"], "the file's order, not sorted");
+        assert_eq!(variants[0].1, ["train.publish=w/full.safetensors", "register.methods=[reghead,optim]"]);
+        assert_eq!(variants[1].1[2..], ["train.model.neighbourhood=knn".to_string(), "train.anchors=300".into()]);
+        for (_, overrides) in &variants {
+            for o in overrides {
+                rhpipe_engine::overrides::parse_override(o).unwrap();
+            }
+        }
+        std::fs::write(&path, "variants:\n  bad: {train.model: {width: 8}}\n").unwrap();
+        let err = read_sweep_file(&path).unwrap_err();
+        assert!(format!("{err:#}").contains("variant bad"), "{err:#}");
+    }
 }

@@ -53,6 +53,12 @@ impl Registrar {
         self.meta.training.get("anchors").and_then(serde_json::Value::as_u64).map(|k| k as usize)
     }
 
+    /// Whether the network was trained on the fixed anchor layout (the ablation): `register`
+    /// then uses that layout too.
+    pub fn training_fixed_anchors(&self) -> bool {
+        self.meta.training.get("fixed_anchors").and_then(serde_json::Value::as_bool).unwrap_or(false)
+    }
+
     /// Whether the network's tokens carry the segmentation channels.
     pub fn segmentation(&self) -> bool {
         self.meta.model.segmentation
