@@ -466,7 +466,7 @@ pub fn bench_identity(register: &[RecordBatch], align: &[RecordBatch], voxelize:
 impl Stage for Evaluate {
     type Config = EvaluateConfig;
     const NAME: &'static str = "evaluate";
-    const CODE_VERSION: u32 = 2;
+    const CODE_VERSION: u32 = 3;
     /// Items and predictions from `register`, targets from `align`, regions from `voxelize`.
     const UPSTREAM: &'static [&'static str] = &["register", "align", "voxelize"];
     const GLOBAL_PARAMS: &'static [&'static str] = &["vocabulary.neutral"];

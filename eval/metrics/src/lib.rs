@@ -14,8 +14,9 @@
 //! | [`silhouette_iou`] | intersection over union of the hit masks (1 when both are empty) | numpy |
 
 pub mod amplitude;
+pub mod grid;
 
-use rhpipe_geometry::kdtree::KdTree;
+use grid::PointGrid;
 use rhpipe_geometry::Vec3;
 
 /// SSIM conventions (`evaluate.ssim_mode`).
@@ -46,84 +47,90 @@ pub fn psnr(a: &[Vec3], b: &[Vec3]) -> f64 {
 
 const SSIM_RADIUS: usize = 5;
 
-fn gaussian_taps() -> [f64; 2 * SSIM_RADIUS + 1] {
+/// The normalised 11-tap Gaussian (sigma 1.5), computed in f64 and rounded once.
+fn gaussian_taps() -> [f32; 2 * SSIM_RADIUS + 1] {
     let sigma = 1.5f64;
-    let mut taps: [f64; 2 * SSIM_RADIUS + 1] = std::array::from_fn(|i| {
+    let taps: [f64; 2 * SSIM_RADIUS + 1] = std::array::from_fn(|i| {
         let x = i as f64 - SSIM_RADIUS as f64;
         (-(x * x) / (2.0 * sigma * sigma)).exp()
     });
     let total: f64 = taps.iter().sum();
-    taps.iter_mut().for_each(|t| *t /= total);
-    taps
+    taps.map(|t| (t / total) as f32)
 }
 
-/// Separable Gaussian filtering of several planes at once, zero outside the image
-/// ("same" size): the 2-D window is the outer product of the 1-D taps.
-fn filter_planes<const P: usize>(planes: &[[f64; P]], width: usize, height: usize) -> Vec<[f64; P]> {
+/// One channel's SSIM map summed over the rows `rows` and the columns `cols` (f64).
+///
+/// The five window means (x, y, x², y², xy) come from separable Gaussian passes in f32 over
+/// the image padded by the window radius. x and y are centred on 0.5 first (the padding,
+/// "zero outside the image", is then -0.5). Why centred: the variances are differences of
+/// window means (E[x²] - E[x]²), which lose digits to cancellation in f32 when the means are
+/// large; about 0.5 they are small. Each pass is a loop of contiguous multiply-adds over a
+/// row (vectorised), rows in parallel; every value is the same sequence of operations
+/// whatever the threads, and the row sums are added in order.
+fn ssim_channel(a: &[Vec3], b: &[Vec3], channel: usize, width: usize, height: usize, rows: std::ops::Range<usize>, cols: std::ops::Range<usize>) -> f64 {
     use rayon::prelude::*;
+    let (c1, c2) = (0.01f64 * 0.01, 0.03f64 * 0.03);
     let taps = gaussian_taps();
-    let r = SSIM_RADIUS as isize;
-    let mut horizontal = vec![[0.0f64; P]; width * height];
-    horizontal.par_chunks_mut(width).enumerate().for_each(|(y, row)| {
-        for (x, out) in row.iter_mut().enumerate() {
+    let (pw, ph) = (width + 2 * SSIM_RADIUS, height + 2 * SSIM_RADIUS);
+    let centred = |image: &[Vec3]| -> Vec<f32> {
+        let mut plane = vec![-0.5f32; pw * ph];
+        for row in 0..height {
+            let at = (row + SSIM_RADIUS) * pw + SSIM_RADIUS;
+            for (out, p) in plane[at..at + width].iter_mut().zip(&image[row * width..(row + 1) * width]) {
+                *out = p[channel] - 0.5;
+            }
+        }
+        plane
+    };
+    let (x, y) = (centred(a), centred(b));
+    // Horizontal pass: per padded row, the five moments side by side (5 x width).
+    let mut horizontal = vec![0.0f32; ph * 5 * width];
+    horizontal.par_chunks_mut(5 * width).enumerate().for_each(|(row, out)| {
+        let (xs, ys) = (&x[row * pw..(row + 1) * pw], &y[row * pw..(row + 1) * pw]);
+        let products: [Vec<f32>; 3] = [xs.iter().map(|v| v * v).collect(), ys.iter().map(|v| v * v).collect(), xs.iter().zip(ys).map(|(u, v)| u * v).collect()];
+        let sources: [&[f32]; 5] = [xs, ys, &products[0], &products[1], &products[2]];
+        for (moment, src) in out.chunks_mut(width).zip(sources) {
             for (k, t) in taps.iter().enumerate() {
-                let xs = x as isize + k as isize - r;
-                if xs >= 0 && (xs as usize) < width {
-                    let v = &planes[y * width + xs as usize];
-                    for p in 0..P {
-                        out[p] += t * v[p];
-                    }
+                for (o, v) in moment.iter_mut().zip(&src[k..k + width]) {
+                    *o += t * v;
                 }
             }
         }
     });
-    let mut out = vec![[0.0f64; P]; width * height];
-    out.par_chunks_mut(width).enumerate().for_each(|(y, row)| {
-        for (k, t) in taps.iter().enumerate() {
-            let ys = y as isize + k as isize - r;
-            if ys >= 0 && (ys as usize) < height {
-                let src = &horizontal[ys as usize * width..(ys as usize + 1) * width];
-                for (o, v) in row.iter_mut().zip(src) {
-                    for p in 0..P {
-                        o[p] += t * v[p];
-                    }
+    // Vertical pass and the SSIM map, one output row at a time.
+    let row_sums: Vec<f64> = rows
+        .into_par_iter()
+        .map(|row| {
+            let mut m = vec![0.0f32; 5 * width];
+            for (k, t) in taps.iter().enumerate() {
+                for (o, v) in m.iter_mut().zip(&horizontal[(row + k) * 5 * width..(row + k + 1) * 5 * width]) {
+                    *o += t * v;
                 }
             }
-        }
-    });
-    out
+            let [mx, my, mxx, myy, mxy]: [&[f32]; 5] = std::array::from_fn(|p| &m[p * width..(p + 1) * width]);
+            let mut sum = 0.0f64;
+            for i in cols.clone() {
+                let (dx, dy) = (f64::from(mx[i]), f64::from(my[i]));
+                let (vx, vy, vxy) = (f64::from(mxx[i]) - dx * dx, f64::from(myy[i]) - dy * dy, f64::from(mxy[i]) - dx * dy);
+                let (ux, uy) = (dx + 0.5, dy + 0.5);
+                sum += ((2.0 * ux * uy + c1) * (2.0 * vxy + c2)) / ((ux * ux + uy * uy + c1) * (vx + vy + c2));
+            }
+            sum
+        })
+        .collect();
+    row_sums.iter().sum()
 }
 
-/// SSIM of two RGB images of `width x height` (values in [0, 1]).
+/// SSIM of two RGB images of `width x height` (values in [0, 1]). The window means are
+/// f32 (within 1e-7 of the f64 references here: the golden tests); the SSIM map and its
+/// mean are f64.
 pub fn ssim(a: &[Vec3], b: &[Vec3], width: usize, height: usize, mode: SsimMode) -> f64 {
-    let (c1, c2) = (0.01f64 * 0.01, 0.03f64 * 0.03);
-    let (x0, x1, y0, y1) = match mode {
-        SsimMode::Gs3d => (0, width, 0, height),
-        SsimMode::Skimage => (SSIM_RADIUS, width.saturating_sub(SSIM_RADIUS), SSIM_RADIUS, height.saturating_sub(SSIM_RADIUS)),
+    let (rows, cols) = match mode {
+        SsimMode::Gs3d => (0..height, 0..width),
+        SsimMode::Skimage => (SSIM_RADIUS..height.saturating_sub(SSIM_RADIUS), SSIM_RADIUS..width.saturating_sub(SSIM_RADIUS)),
     };
-    let mut total = 0.0f64;
-    for c in 0..3 {
-        // Planes: x, y, x², y², xy.
-        let planes: Vec<[f64; 5]> = a
-            .iter()
-            .zip(b)
-            .map(|(p, q)| {
-                let (x, y) = (f64::from(p[c]), f64::from(q[c]));
-                [x, y, x * x, y * y, x * y]
-            })
-            .collect();
-        let f = filter_planes(&planes, width, height);
-        let mut sum = 0.0f64;
-        for yy in y0..y1 {
-            for xx in x0..x1 {
-                let [mx, my, mxx, myy, mxy] = f[yy * width + xx];
-                let (vx, vy, vxy) = (mxx - mx * mx, myy - my * my, mxy - mx * my);
-                sum += ((2.0 * mx * my + c1) * (2.0 * vxy + c2)) / ((mx * mx + my * my + c1) * (vx + vy + c2));
-            }
-        }
-        total += sum / ((x1 - x0) * (y1 - y0)).max(1) as f64;
-    }
-    total / 3.0
+    let pixels = (rows.len() * cols.len()).max(1) as f64;
+    (0..3).map(|c| ssim_channel(a, b, c, width, height, rows.clone(), cols.clone()) / pixels).sum::<f64>() / 3.0
 }
 
 /// Visible Chamfer distance between two point sets; `None` if either is empty.
@@ -133,13 +140,11 @@ pub fn chamfer(p: &[Vec3], g: &[Vec3], squared: bool) -> Option<f64> {
         return None;
     }
     let one_way = |from: &[Vec3], to: &[Vec3]| -> f64 {
-        let tree = KdTree::new(to);
+        let grid = PointGrid::new(to);
         let distances: Vec<f64> = from
             .par_iter()
             .map(|q| {
-                let (i, _) = tree.nearest(*q).unwrap_or((0, 0.0));
-                let t = to[i as usize];
-                let d2: f64 = (0..3).map(|k| (f64::from(q[k]) - f64::from(t[k])).powi(2)).sum();
+                let d2 = grid.nearest_squared(*q).unwrap_or(0.0);
                 if squared { d2 } else { d2.sqrt() }
             })
             .collect();

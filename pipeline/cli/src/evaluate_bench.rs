@@ -49,6 +49,23 @@ pub fn bench_evaluate(engine: &Engine, lpips: Option<std::path::PathBuf>, python
     }
     let label = if model.is_some() { "rhpipe metrics only (PSNR, SSIM, LPIPS, CD, D-Err, N-Cons, IoU)" } else { "rhpipe metrics only (PSNR, SSIM, CD, D-Err, N-Cons, IoU)" };
     println!("{label:<64} {:>9.2}", started.elapsed().as_secs_f64());
+    // Where the metrics' time goes (the same calls as view_metrics, one metric at a time).
+    let time = |f: &dyn Fn(&rhpipe_render::Frame, &rhpipe_render::Frame)| {
+        let started = Instant::now();
+        for (t, p) in &frames {
+            f(p, t);
+        }
+        started.elapsed().as_secs_f64()
+    };
+    let points = |f: &rhpipe_render::Frame| -> Vec<[f32; 3]> { f.position.iter().zip(&f.hit).filter(|(_, h)| **h).map(|(p, _)| *p).collect() };
+    let parts: [(&str, f64); 3] = [
+        ("  of which SSIM", time(&|p, t| { std::hint::black_box(rhpipe_metrics::ssim(&p.rgb, &t.rgb, size as usize, size as usize, config.ssim_mode)); })),
+        ("  of which visible Chamfer", time(&|p, t| { std::hint::black_box(rhpipe_metrics::chamfer(&points(p), &points(t), config.chamfer_squared)); })),
+        ("  of which PSNR, D-Err, N-Cons, IoU", time(&|p, t| { std::hint::black_box((rhpipe_metrics::psnr(&p.rgb, &t.rgb), rhpipe_metrics::depth_error(&p.depth, &t.depth, &p.hit, &t.hit), rhpipe_metrics::normal_consistency(&p.normal, &t.normal, &p.hit, &t.hit, config.normals_signed), rhpipe_metrics::silhouette_iou(&p.hit, &t.hit))); })),
+    ];
+    for (what, seconds) in parts {
+        println!("{what:<64} {seconds:>9.2}");
+    }
     let Some(python) = python else { return Ok(()) };
     let work = tempfile::tempdir()?;
     for (i, (t, p)) in frames.iter().enumerate() {

@@ -1,0 +1,189 @@
+//! Exact nearest-neighbour distances for the visible Chamfer distance.
+//!
+//! Why not the k-d tree of `rhpipe_geometry`: the Chamfer's point sets are a rendered
+//! view's visible surface points (~10⁵ at 512²), dense and surface-like, and each is queried
+//! once per view and method. The tree's build (a sort per level) and its branchy descent
+//! took a quarter of `evaluate`. A uniform grid over the points' bounding box, filled by a
+//! counting sort (two linear passes), answers a query from the 27 cells around it for almost
+//! every point, since the other set's nearest point is usually closer than one cell, and
+//! skips those of them farther than the best point found so far.
+//!
+//! The search is exact: cells are visited in shells of growing Chebyshev radius r around
+//! the query's cell, and it stops once the best distance is at most the distance from the
+//! query to the nearest face of the visited cube that has cells beyond it (at least r·h,
+//! h: the cell side), the least distance of any point not yet seen. Distances are
+//! computed in f64 from the f32 coordinates, like scipy's cKDTree on float32 input.
+
+use rhpipe_geometry::Vec3;
+
+/// The cells per axis for `n` points is about `CELLS_PER_SQRT_N * sqrt(n)`: a surface
+/// sampled by n points crosses about (that)² · (a small factor) cells, a few points each.
+const CELLS_PER_SQRT_N: f64 = 0.25;
+/// At most this many cells per axis (the offsets table is 4 bytes per cell).
+const MAX_CELLS_PER_AXIS: usize = 256;
+
+/// The points sorted by cell, and each cell's range in that order.
+pub struct PointGrid {
+    origin: [f64; 3],
+    cell: f64,
+    dims: [usize; 3],
+    /// `start[c]..start[c + 1]` are cell c's points in `points`.
+    start: Vec<u32>,
+    points: Vec<[f64; 3]>,
+}
+
+impl PointGrid {
+    pub fn new(points: &[Vec3]) -> PointGrid {
+        let wide: Vec<[f64; 3]> = points.iter().map(|p| p.map(f64::from)).collect();
+        let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+        for p in &wide {
+            for k in 0..3 {
+                lo[k] = lo[k].min(p[k]);
+                hi[k] = hi[k].max(p[k]);
+            }
+        }
+        if wide.is_empty() {
+            return PointGrid { origin: [0.0; 3], cell: 1.0, dims: [1; 3], start: vec![0, 0], points: Vec::new() };
+        }
+        let extent = (0..3).map(|k| hi[k] - lo[k]).fold(0.0f64, f64::max);
+        let per_axis = ((wide.len() as f64).sqrt() * CELLS_PER_SQRT_N).clamp(1.0, MAX_CELLS_PER_AXIS as f64);
+        // A degenerate cloud (every point equal) still gets a positive cell.
+        let cell = if extent > 0.0 { extent / per_axis } else { 1.0 };
+        let dims: [usize; 3] = std::array::from_fn(|k| ((hi[k] - lo[k]) / cell).floor() as usize + 1);
+        let mut grid = PointGrid { origin: lo, cell, dims, start: Vec::new(), points: Vec::new() };
+        let cells: Vec<usize> = wide.iter().map(|p| grid.cell_index(grid.cell_of(*p))).collect();
+        let total = dims[0] * dims[1] * dims[2];
+        let mut start = vec![0u32; total + 1];
+        for &c in &cells {
+            start[c + 1] += 1;
+        }
+        for c in 0..total {
+            start[c + 1] += start[c];
+        }
+        let mut next: Vec<u32> = start[..total].to_vec();
+        let mut sorted = vec![[0.0f64; 3]; wide.len()];
+        for (p, &c) in wide.iter().zip(&cells) {
+            sorted[next[c] as usize] = *p;
+            next[c] += 1;
+        }
+        grid.start = start;
+        grid.points = sorted;
+        grid
+    }
+
+    /// The cell of a position (outside the grid for some queries).
+    fn cell_of(&self, p: [f64; 3]) -> [i64; 3] {
+        std::array::from_fn(|k| (((p[k] - self.origin[k]) / self.cell).floor() as i64).clamp(i64::MIN / 4, i64::MAX / 4))
+    }
+
+    /// The index of a cell inside the grid.
+    fn cell_index(&self, c: [i64; 3]) -> usize {
+        (c[2] as usize * self.dims[1] + c[1] as usize) * self.dims[0] + c[0] as usize
+    }
+
+    /// The squared distance from `q` to the nearest point; `None` for an empty grid.
+    pub fn nearest_squared(&self, q: Vec3) -> Option<f64> {
+        if self.points.is_empty() {
+            return None;
+        }
+        let q = q.map(f64::from);
+        let centre = self.cell_of(q);
+        let dims = self.dims.map(|d| d as i64);
+        // The first shell that meets the grid, and the last that can hold a point.
+        let outside = (0..3).map(|k| (-centre[k]).max(centre[k] - (dims[k] - 1)).max(0)).max().unwrap_or(0);
+        let last = (0..3).map(|k| centre[k].max(dims[k] - 1 - centre[k]).max(centre[k] - (dims[k] - 1))).max().unwrap_or(0);
+        let mut best = f64::INFINITY;
+        for r in outside..=last {
+            let range = |k: usize| ((centre[k] - r).max(0), (centre[k] + r).min(dims[k] - 1));
+            let ((x0, x1), (y0, y1), (z0, z1)) = (range(0), range(1), range(2));
+            let mut scan = |x: i64, y: i64, z: i64| {
+                // A cell farther than the best distance so far cannot hold the nearest point.
+                let gap = |k: usize, c: i64| {
+                    let lo = self.origin[k] + c as f64 * self.cell;
+                    (lo - q[k]).max(q[k] - (lo + self.cell)).max(0.0)
+                };
+                if gap(0, x).powi(2) + gap(1, y).powi(2) + gap(2, z).powi(2) >= best {
+                    return;
+                }
+                let c = self.cell_index([x, y, z]);
+                for p in &self.points[self.start[c] as usize..self.start[c + 1] as usize] {
+                    best = best.min((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2));
+                }
+            };
+            for z in z0..=z1 {
+                for y in y0..=y1 {
+                    if (z - centre[2]).abs() < r && (y - centre[1]).abs() < r {
+                        // Inside the shell's yz-extent only its two x ends belong to it.
+                        for x in [centre[0] - r, centre[0] + r] {
+                            if (x0..=x1).contains(&x) {
+                                scan(x, y, z);
+                            }
+                        }
+                    } else {
+                        for x in x0..=x1 {
+                            scan(x, y, z);
+                        }
+                    }
+                }
+            }
+            // Any point not yet seen lies outside the cube of cells visited (and inside the
+            // grid): at least the distance from q to that cube's nearest face with cells
+            // beyond it (less a hair for the cells' floating-point edges).
+            let mut reach = f64::INFINITY;
+            for k in 0..3 {
+                if centre[k] - r > 0 {
+                    reach = reach.min(q[k] - (self.origin[k] + (centre[k] - r) as f64 * self.cell));
+                }
+                if centre[k] + r < dims[k] - 1 {
+                    reach = reach.min(self.origin[k] + (centre[k] + r + 1) as f64 * self.cell - q[k]);
+                }
+            }
+            let reach = reach.max(0.0) * (1.0 - 1e-9);
+            if best <= reach * reach {
+                break;
+            }
+        }
+        Some(best)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn brute(points: &[Vec3], q: Vec3) -> f64 {
+        points.iter().map(|p| (0..3).map(|k| (f64::from(p[k]) - f64::from(q[k])).powi(2)).sum::<f64>()).fold(f64::INFINITY, f64::min)
+    }
+
+    #[test]
+    fn nearest_is_exact_inside_outside_and_on_degenerate_clouds() {
+        // A sphere's surface (like a rendered view's points) and queries near and far.
+        let mut state = 12345u64;
+        let mut uniform = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((state >> 11) as f64 / (1u64 << 53) as f64) as f32
+        };
+        let sphere: Vec<Vec3> = (0..5000)
+            .map(|_| {
+                let (u, v) = (uniform() * std::f32::consts::TAU, uniform() * 2.0 - 1.0);
+                let s = (1.0 - v * v).sqrt();
+                [s * u.cos(), s * u.sin(), v]
+            })
+            .collect();
+        let grid = PointGrid::new(&sphere);
+        let queries: Vec<Vec3> = (0..2000).map(|i| {
+            let scale = [0.0, 0.5, 0.98, 1.02, 3.0][i % 5];
+            let p = sphere[(i * 7) % sphere.len()];
+            [p[0] * scale + uniform() * 0.01, p[1] * scale, p[2] * scale - uniform() * 0.01]
+        }).collect();
+        for q in queries {
+            assert_eq!(grid.nearest_squared(q), Some(brute(&sphere, q)), "query {q:?}");
+        }
+        let flat: Vec<Vec3> = (0..100).map(|i| [i as f32 * 0.01, 0.5, 0.0]).collect();
+        let grid = PointGrid::new(&flat);
+        assert_eq!(grid.nearest_squared([0.333, 0.0, 0.2]), Some(brute(&flat, [0.333, 0.0, 0.2])));
+        let same = vec![[0.25f32, 0.25, 0.25]; 10];
+        assert_eq!(PointGrid::new(&same).nearest_squared([0.0; 3]), Some(brute(&same, [0.0; 3])));
+        assert_eq!(PointGrid::new(&[]).nearest_squared([0.0; 3]), None);
+    }
+}
