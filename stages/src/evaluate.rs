@@ -375,51 +375,78 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
         let thumbnail = frames.pop().and_then(|f| png(&f));
         Ok((frames, thumbnail))
     };
-    // The targets' renders, shared by every method.
-    let mut target_frames: BTreeMap<&str, (Vec<Frame>, [Vec<Vec<bool>>; 2], Option<Vec<u8>>)> = BTreeMap::new();
     let mut rendered_targets: Vec<&str> = expressions.iter().map(|e| e.as_str()).collect();
     if neutral_amplitude {
         rendered_targets.push(neutral_name);
     }
+    let target_of = |e: &str| inputs.targets.get(e).ok_or_else(|| reject("missing_mesh", format!("expression {e}: no aligned mesh")));
     for e in &rendered_targets {
-        let mesh = inputs.targets.get(*e).ok_or_else(|| reject("missing_mesh", format!("expression {e}: no aligned mesh")))?;
-        let (frames, thumbnail) = render(mesh)?;
-        let masks: Vec<[Vec<bool>; 2]> = frames.iter().map(|f| region_masks(f, inputs.seg.get(*e))).collect();
-        let (eye, mouth): (Vec<Vec<bool>>, Vec<Vec<bool>>) = masks.into_iter().map(|[a, b]| (a, b)).unzip();
-        target_frames.insert(*e, (frames, [eye, mouth], thumbnail));
+        target_of(e)?;
     }
-    let mut rows = Vec::new();
+    // Each method's similarity onto the target neutral, once.
+    let mut methods = Vec::new();
     for (method, predictions) in &inputs.predictions {
         let Some((neutral_pred, corresponded, _)) = predictions.get(neutral_name) else { continue };
         let alignment = neutral_alignment(device, method, neutral_pred, *corresponded, target_neutral).map_err(|m| reject("alignment_failed", format!("method {method}: {m}")))?;
-        let mut pred_frames: BTreeMap<&str, (Vec<Frame>, Option<Vec<u8>>)> = BTreeMap::new();
-        for e in &rendered_targets {
-            let Some((mesh, _, _)) = predictions.get(*e) else { continue };
-            pred_frames.insert(*e, render(&transformed(mesh, &alignment))?);
-        }
-        let amplitudes_of = |e: &str| -> [Option<f64>; 8] {
-            match (pred_frames.get(e), target_frames.get(e), pred_frames.get(reference), target_frames.get(reference)) {
-                (Some((pred, _)), Some((target, regions, _)), Some((pred_ref, _)), Some((target_ref, _, _))) if e != reference => local_amplitudes(config, regions, target_ref, target, pred_ref, pred),
-                _ => [None; 8],
+        methods.push((method, predictions, alignment));
+    }
+    // One expression at a time: its target's renders, then each method's, scored and
+    // dropped, so memory does not grow with the expressions. Only the reference
+    // expression's renders are kept (their rgb, depth and hits), for every other
+    // expression's local amplitude: it goes first.
+    let mut order: Vec<usize> = (0..rendered_targets.len()).collect();
+    order.sort_by_key(|&i| rendered_targets[i] != reference);
+    let mut target_ref: Option<Vec<Frame>> = None;
+    let mut pred_ref: Vec<Option<Vec<Frame>>> = vec![None; methods.len()];
+    // Rows per (method, expression), emitted method by method in expression order.
+    let mut rows_of: BTreeMap<(usize, usize), Vec<Row>> = BTreeMap::new();
+    for at in order {
+        let e = rendered_targets[at];
+        let (target, target_thumbnail) = render(target_of(e)?)?;
+        let regions: [Vec<Vec<bool>>; 2] = match e == reference {
+            true => Default::default(),
+            false => {
+                let masks: Vec<[Vec<bool>; 2]> = target.iter().map(|f| region_masks(f, inputs.seg.get(e))).collect();
+                let (eye, mouth) = masks.into_iter().map(|[a, b]| (a, b)).unzip();
+                [eye, mouth]
             }
         };
-        for e in &expressions {
-            let (Some((pred, pred_thumbnail)), Some((target, _, target_thumbnail))) = (pred_frames.get(e.as_str()), target_frames.get(e.as_str())) else { continue };
-            let seconds = predictions.get(*e).map_or(0.0, |p| p.2);
-            let per_view: Vec<[Option<f64>; 7]> = pred.iter().zip(target).map(|(p, t)| view_metrics(p, t, config, lpips)).collect::<Result<_, _>>().map_err(|err| reject("lpips_failed", format!("expression {e}: {err}")))?;
-            for (camera, metrics) in cameras.iter().zip(&per_view) {
-                rows.push(Row { expression: (*e).clone(), method: method.clone(), view: camera.name.clone(), metrics: *metrics, seconds, ..Row::default() });
+        for (m, (method, predictions, alignment)) in methods.iter().enumerate() {
+            let Some((mesh, _, seconds)) = predictions.get(e) else { continue };
+            let (pred, pred_thumbnail) = render(&transformed(mesh, alignment))?;
+            let amplitudes = match (&target_ref, &pred_ref[m]) {
+                (Some(target_ref), Some(pred_ref)) if e != reference => local_amplitudes(config, &regions, target_ref, &target, pred_ref, &pred),
+                _ => [None; 8],
+            };
+            let mut rows = Vec::new();
+            if e == neutral_name {
+                // The neutral's local-amplitude row (no metrics).
+                rows.push(Row { expression: e.to_string(), method: (*method).clone(), view: "mean".into(), amplitudes, seconds: *seconds, ..Row::default() });
+            } else {
+                let per_view: Vec<[Option<f64>; 7]> = pred.iter().zip(&target).map(|(p, t)| view_metrics(p, t, config, lpips)).collect::<Result<_, _>>().map_err(|err| reject("lpips_failed", format!("expression {e}: {err}")))?;
+                for (camera, metrics) in cameras.iter().zip(&per_view) {
+                    rows.push(Row { expression: e.to_string(), method: (*method).clone(), view: camera.name.clone(), metrics: *metrics, seconds: *seconds, ..Row::default() });
+                }
+                let thumbnails = target_thumbnail.clone().zip(pred_thumbnail);
+                rows.push(Row { expression: e.to_string(), method: (*method).clone(), view: "mean".into(), metrics: mean_metrics(&per_view), amplitudes, seconds: *seconds, thumbnails });
             }
-            let amplitudes = amplitudes_of(e.as_str());
-            let thumbnails = target_thumbnail.clone().zip(pred_thumbnail.clone());
-            rows.push(Row { expression: (*e).clone(), method: method.clone(), view: "mean".into(), metrics: mean_metrics(&per_view), amplitudes, seconds, thumbnails });
+            rows_of.insert((m, at), rows);
+            if e == reference {
+                pred_ref[m] = Some(pred.into_iter().map(amplitude_maps).collect());
+            }
         }
-        if neutral_amplitude {
-            let seconds = predictions.get(neutral_name).map_or(0.0, |p| p.2);
-            rows.push(Row { expression: neutral_name.to_string(), method: method.clone(), view: "mean".into(), amplitudes: amplitudes_of(neutral_name), seconds, ..Row::default() });
+        if e == reference {
+            target_ref = Some(target.into_iter().map(amplitude_maps).collect());
         }
     }
+    let rows: Vec<Row> = rows_of.into_values().flatten().collect();
     Ok(rows)
+}
+
+/// A frame reduced to what local amplitude reads (hits, depth, rgb): the reference
+/// expression's renders are kept this way for the whole identity.
+fn amplitude_maps(frame: Frame) -> Frame {
+    Frame { position: Vec::new(), normal: Vec::new(), geometric_normal: Vec::new(), triangle: Vec::new(), barycentric: Vec::new(), label: Vec::new(), ..frame }
 }
 
 /// Local amplitude against the reference expression, per region and kind (the
