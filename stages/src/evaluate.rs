@@ -329,6 +329,12 @@ fn region_masks(frame: &Frame, seg: Option<&VoxelField>) -> [Vec<bool>; 2] {
     masks
 }
 
+/// The region masks (eye, mouth) of every view of a target.
+fn view_regions(frames: &[Frame], seg: Option<&VoxelField>) -> [Vec<Vec<bool>>; 2] {
+    let (eye, mouth) = frames.iter().map(|f| region_masks(f, seg)).map(|[a, b]| (a, b)).unzip();
+    [eye, mouth]
+}
+
 /// The seven metrics of one view, in `METRIC_COLUMNS` order.
 pub fn view_metrics(pred: &Frame, target: &Frame, config: &EvaluateConfig, lpips: Option<&rhpipe_lpips::Lpips>) -> Result<[Option<f64>; 7], rhpipe_lpips::LpipsError> {
     let (w, h) = (target.width as usize, target.height as usize);
@@ -375,21 +381,16 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
         let thumbnail = frames.pop().and_then(|f| png(&f));
         Ok((frames, thumbnail))
     };
-    let mut rendered_targets: Vec<&str> = expressions.iter().map(|e| e.as_str()).collect();
-    if neutral_amplitude {
-        rendered_targets.push(neutral_name);
-    }
+    let rendered_targets: Vec<&str> = expressions.iter().map(|e| e.as_str()).chain(neutral_amplitude.then_some(neutral_name)).collect();
     let target_of = |e: &str| inputs.targets.get(e).ok_or_else(|| reject("missing_mesh", format!("expression {e}: no aligned mesh")));
-    for e in &rendered_targets {
-        target_of(e)?;
-    }
+    rendered_targets.iter().try_for_each(|e| target_of(e).map(drop))?;
     // Each method's similarity onto the target neutral, once.
-    let mut methods = Vec::new();
-    for (method, predictions) in &inputs.predictions {
-        let Some((neutral_pred, corresponded, _)) = predictions.get(neutral_name) else { continue };
-        let alignment = neutral_alignment(device, method, neutral_pred, *corresponded, target_neutral).map_err(|m| reject("alignment_failed", format!("method {method}: {m}")))?;
-        methods.push((method, predictions, alignment));
-    }
+    let methods: Vec<_> = inputs
+        .predictions
+        .iter()
+        .filter_map(|(method, predictions)| predictions.get(neutral_name).map(|neutral_pred| (method, predictions, neutral_pred)))
+        .map(|(method, predictions, (neutral_pred, corresponded, _))| neutral_alignment(device, method, neutral_pred, *corresponded, target_neutral).map(|a| (method, predictions, a)).map_err(|m| reject("alignment_failed", format!("method {method}: {m}"))))
+        .collect::<Result<_, _>>()?;
     // One expression at a time: its target's renders, then each method's, scored and
     // dropped, so memory does not grow with the expressions. Only the reference
     // expression's renders are kept (their rgb, depth and hits), for every other
@@ -403,14 +404,7 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
     for at in order {
         let e = rendered_targets[at];
         let (target, target_thumbnail) = render(target_of(e)?)?;
-        let regions: [Vec<Vec<bool>>; 2] = match e == reference {
-            true => Default::default(),
-            false => {
-                let masks: Vec<[Vec<bool>; 2]> = target.iter().map(|f| region_masks(f, inputs.seg.get(e))).collect();
-                let (eye, mouth) = masks.into_iter().map(|[a, b]| (a, b)).unzip();
-                [eye, mouth]
-            }
-        };
+        let regions = if e == reference { Default::default() } else { view_regions(&target, inputs.seg.get(e)) };
         for (m, (method, predictions, alignment)) in methods.iter().enumerate() {
             let Some((mesh, _, seconds)) = predictions.get(e) else { continue };
             let (pred, pred_thumbnail) = render(&transformed(mesh, alignment))?;
