@@ -335,16 +335,20 @@ fn view_regions(frames: &[Frame], seg: Option<&VoxelField>) -> [Vec<Vec<bool>>; 
     [eye, mouth]
 }
 
+/// The first-hit points of a view (the visible Chamfer's point set).
+pub fn visible_points(frame: &Frame) -> Vec<Vec3> {
+    frame.position.iter().zip(&frame.hit).filter(|(_, h)| **h).map(|(p, _)| *p).collect()
+}
+
 /// The seven metrics of one view, in `METRIC_COLUMNS` order.
 pub fn view_metrics(pred: &Frame, target: &Frame, config: &EvaluateConfig, lpips: Option<&rhpipe_lpips::Lpips>) -> Result<[Option<f64>; 7], rhpipe_lpips::LpipsError> {
     let (w, h) = (target.width as usize, target.height as usize);
     let lpips = lpips.map(|m| m.distance(&pred.rgb, &target.rgb, w, h, config.lpips_legacy_01_input)).transpose()?;
-    let points = |f: &Frame| -> Vec<Vec3> { f.position.iter().zip(&f.hit).filter(|(_, h)| **h).map(|(p, _)| *p).collect() };
     Ok([
         Some(rhpipe_metrics::psnr(&pred.rgb, &target.rgb)),
         Some(rhpipe_metrics::ssim(&pred.rgb, &target.rgb, w, h, config.ssim_mode)),
         lpips,
-        rhpipe_metrics::chamfer(&points(pred), &points(target), config.chamfer_squared),
+        rhpipe_metrics::chamfer(&visible_points(pred), &visible_points(target), config.chamfer_squared),
         rhpipe_metrics::depth_error(&pred.depth, &target.depth, &pred.hit, &target.hit),
         rhpipe_metrics::normal_consistency(&pred.normal, &target.normal, &pred.hit, &target.hit, config.normals_signed),
         Some(rhpipe_metrics::silhouette_iou(&pred.hit, &target.hit)),
