@@ -18,6 +18,7 @@
 //! | identity | utf8 | `train` (the stage's one item) |
 //! | step | uint32 | optimiser step (from 1) |
 //! | loss, rgb, seg, coarse | float64 | the step's total loss and its terms (means over its targets) |
+//! | lpips | float64, null | the LPIPS term (null unless `train.lpips_weights` is set) |
 //! | seconds | float64 | wall time of the step (measured) |
 //! | weights | binary (null but on the last row) | the trained network: a safetensors file (parameters + `__meta__`), what `register.reghead.weights` reads |
 
@@ -54,6 +55,7 @@ pub fn output_schema() -> SchemaRef {
         Field::new("rgb", DataType::Float64, false),
         Field::new("seg", DataType::Float64, false),
         Field::new("coarse", DataType::Float64, false),
+        Field::new("lpips", DataType::Float64, true),
         Field::new("seconds", DataType::Float64, false),
         Field::new("weights", DataType::Binary, true),
     ]))
@@ -255,7 +257,8 @@ fn run(config: &TrainConfig, identities: Vec<String>, digest: String, mut inputs
     while trainer.step_count() < config.steps {
         let record = trainer.step(&set)?;
         bar.set_position(record.step as u64);
-        bar.set_message(format!("loss {:.5} (rgb {:.5} seg {:.5} coarse {:.6})  {:.2} steps/s", record.loss, record.rgb, record.seg, record.coarse, 1.0 / record.seconds.max(1e-9)));
+        let lpips = record.lpips.map(|l| format!(" lpips {l:.5}")).unwrap_or_default();
+        bar.set_message(format!("loss {:.5} (rgb {:.5} seg {:.5} coarse {:.6}{lpips})  {:.2} steps/s", record.loss, record.rgb, record.seg, record.coarse, 1.0 / record.seconds.max(1e-9)));
         if record.step % config.checkpoint_every.max(1) == 0 || record.step == config.steps {
             trainer.checkpoint(&path)?;
         }
@@ -275,6 +278,7 @@ fn run(config: &TrainConfig, identities: Vec<String>, digest: String, mut inputs
         f(|r| r.rgb),
         f(|r| r.seg),
         f(|r| r.coarse),
+        Arc::new(curve.iter().map(|r| r.lpips).collect::<Float64Array>()),
         f(|r| r.seconds),
         table::binaries(curve.iter().enumerate().map(|(i, _)| (i == last).then_some(weights.as_slice()))),
     ])

@@ -45,6 +45,8 @@ pub enum LpipsError {
     #[cfg(feature = "torch")]
     #[error("LPIPS forward pass failed: {0}")]
     Torch(#[from] tch::TchError),
+    #[error("LPIPS compares two (B, 3, H, W) batches of one shape; got {found:?} and {expected:?}")]
+    Input { found: Vec<i64>, expected: Vec<i64> },
     #[error("{path}: this rhpipe was built without the `torch` feature, so it has no LPIPS (build with default features and libtorch: scripts/setup.sh)")]
     Unavailable { path: String },
 }

@@ -32,7 +32,7 @@ impl Lpips {
     pub fn load(path: &Path, device: Device) -> Result<Lpips, LpipsError> {
         let shown = path.display().to_string();
         let tensors = Tensor::read_safetensors(path).map_err(|e| LpipsError::Read { path: shown.clone(), message: e.to_string() })?;
-        let vars = nn::VarStore::new(device);
+        let mut vars = nn::VarStore::new(device);
         let root = vars.root();
         let convs = CONVS
             .iter()
@@ -49,19 +49,28 @@ impl Lpips {
             }
             tch::no_grad(|| var.f_copy_(&source.to_kind(Kind::Float).to_device(device)))?;
         }
+        // A fixed metric, also as a training loss: gradients go to the images only.
+        vars.freeze();
         Ok(Lpips { _vars: vars, convs, lins, device })
     }
 
-    fn image(&self, rgb: &[Vec3], width: usize, height: usize, legacy_01_input: bool) -> Tensor {
-        // HWC -> CHW, then 2x - 1 and the scaling layer.
+    /// An RGB image (values in [0, 1], row-major HWC) as a (1, 3, H, W) tensor.
+    fn image(&self, rgb: &[Vec3], width: usize, height: usize) -> Tensor {
         let mut chw = vec![0.0f32; 3 * width * height];
         for (i, p) in rgb.iter().enumerate() {
             for c in 0..3 {
-                let x = if legacy_01_input { p[c] } else { 2.0 * p[c] - 1.0 };
-                chw[c * width * height + i] = (x - SHIFT[c]) / SCALE[c];
+                chw[c * width * height + i] = p[c];
             }
         }
         Tensor::from_slice(&chw).reshape([1, 3, height as i64, width as i64]).to_device(self.device)
+    }
+
+    /// `2x - 1`, then the scaling layer (elementwise f32, as the per-pixel loop did).
+    fn scaled(&self, x: &Tensor, legacy_01_input: bool) -> Tensor {
+        let x = if legacy_01_input { x.shallow_clone() } else { x * 2.0 - 1.0 };
+        let shift = Tensor::from_slice(&SHIFT).view([1, 3, 1, 1]).to_device(self.device);
+        let scale = Tensor::from_slice(&SCALE).view([1, 3, 1, 1]).to_device(self.device);
+        (x - shift) / scale
     }
 
     fn taps(&self, x: &Tensor) -> Vec<Tensor> {
@@ -80,15 +89,27 @@ impl Lpips {
     /// The LPIPS distance of two RGB images (values in [0, 1], row-major HWC).
     pub fn distance(&self, a: &[Vec3], b: &[Vec3], width: usize, height: usize, legacy_01_input: bool) -> Result<f64, LpipsError> {
         tch::no_grad(|| {
-            let (ta, tb) = (self.taps(&self.image(a, width, height, legacy_01_input)), self.taps(&self.image(b, width, height, legacy_01_input)));
-            let mut total = Tensor::zeros([1], (Kind::Float, self.device));
-            for ((fa, fb), lin) in ta.iter().zip(&tb).zip(&self.lins) {
-                let unit = |f: &Tensor| f / (f.square().sum_dim_intlist([1i64].as_slice(), true, Kind::Float).sqrt() + 1e-10);
-                let d = (unit(fa) - unit(fb)).square();
-                let scored = lin.forward(&d);
-                total += scored.mean_dim([2i64, 3].as_slice(), true, Kind::Float).reshape([1]);
-            }
+            let total = self.f_distances(&self.image(a, width, height), &self.image(b, width, height), legacy_01_input)?;
             Ok(f64::try_from(total.to_device(Device::Cpu).reshape([] as [i64; 0]))?)
         })
+    }
+
+    /// LPIPS of two batches of RGB images (B, 3, H, W) in [0, 1], per image (B): a loss.
+    /// Differentiable in the images (the training's rendered splats); the weights are frozen
+    /// at load, so no gradient ever reaches them.
+    pub fn f_distances(&self, a: &Tensor, b: &Tensor, legacy_01_input: bool) -> Result<Tensor, LpipsError> {
+        let (batch, expected) = (a.size(), b.size());
+        if batch.len() != 4 || batch[1] != 3 || batch != expected {
+            return Err(LpipsError::Input { found: batch, expected });
+        }
+        let (ta, tb) = (self.taps(&self.scaled(a, legacy_01_input)), self.taps(&self.scaled(b, legacy_01_input)));
+        let mut total = Tensor::zeros([batch[0]], (Kind::Float, self.device));
+        for ((fa, fb), lin) in ta.iter().zip(&tb).zip(&self.lins) {
+            let unit = |f: &Tensor| f / (f.square().sum_dim_intlist([1i64].as_slice(), true, Kind::Float).sqrt() + 1e-10);
+            let d = (unit(fa) - unit(fb)).square();
+            let scored = lin.forward(&d);
+            total = total + scored.mean_dim([1i64, 2, 3].as_slice(), false, Kind::Float);
+        }
+        Ok(total)
     }
 }

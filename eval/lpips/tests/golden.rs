@@ -30,6 +30,27 @@ fn lpips_matches_the_reference_package() {
     assert_eq!(model.distance(&target, &target, w, h, false).unwrap(), 0.0);
 }
 
+/// The training loss's path: a batch scores each image as `distance` does, and the
+/// gradient reaches the prediction.
+#[test]
+fn the_batched_distance_is_the_metric_and_has_a_gradient() {
+    let model = Lpips::load(&golden().join("lpips_alex_rand_seed0.safetensors"), tch::Device::Cpu).unwrap();
+    let (pred, target) = (image("pred_rgb"), image("target_rgb"));
+    let (w, h) = (64, 48);
+    let chw = |rgb: &[Vec3]| tch::Tensor::from_slice(&rgb.iter().flatten().copied().collect::<Vec<f32>>()).view([h as i64, w as i64, 3]).permute([2, 0, 1]).unsqueeze(0);
+    let a = tch::Tensor::cat(&[chw(&pred), chw(&target)], 0).set_requires_grad(true);
+    let b = tch::Tensor::cat(&[chw(&target), chw(&target)], 0);
+    let d = model.f_distances(&a, &b, false).unwrap();
+    let each: Vec<f32> = Vec::try_from(&d.detach()).unwrap();
+    let single = model.distance(&pred, &target, w, h, false).unwrap();
+    assert!((f64::from(each[0]) - single).abs() < 1e-6 && each[1] == 0.0, "{each:?} vs {single}");
+    d.sum(tch::Kind::Float).backward();
+    let grad = a.grad();
+    assert!(f64::try_from(grad.get(0).abs().sum(tch::Kind::Float)).unwrap() > 0.0, "the prediction gets a gradient");
+    let error = model.f_distances(&a, &b.narrow(2, 0, 32), false).err().expect("shapes must agree").to_string();
+    assert!(error.contains("[2, 3, 48, 64]") && error.contains("[2, 3, 32, 64]"), "{error}");
+}
+
 #[test]
 fn bad_weight_files_are_named() {
     let dir = tempfile::tempdir().unwrap();

@@ -52,6 +52,8 @@ pub enum RegHeadError {
     #[cfg(feature = "torch")]
     #[error("libtorch: {0}")]
     Torch(#[from] tch::TchError),
+    #[error("train.lpips_weights: {0}")]
+    Lpips(#[from] rhpipe_lpips::LpipsError),
 }
 
 /// `train:` config section — the paper's recipe (Sec. 4.1) at a size these 2 CPU cores
@@ -83,6 +85,14 @@ pub struct TrainConfig {
     pub image_size: usize,
     pub lambda_seg: f64,
     pub lambda_coarse: f64,
+    /// LPIPS weights (a safetensors file, `scripts/export_lpips_weights.py`; the paper's
+    /// "feature loss (LPIPS) on RGB rendering"): with them L_rend gains `lambda_lpips *
+    /// LPIPS(splatted prediction, splatted target)` per view. None (the default): the term
+    /// is off, since rhpipe ships no LPIPS weights (the torchvision AlexNet's licence).
+    pub lpips_weights: Option<PathBuf>,
+    /// λ_lpips. The paper gives no value; 0.1 keeps the term below the RGB L2's scale at
+    /// the start of training (LPIPS of two 64² splats of one head is ~0.1-0.3).
+    pub lambda_lpips: f64,
     /// Seed of the initialisation and of every step's draws.
     pub seed: u64,
     /// `cpu` or `cuda` (the first GPU).
@@ -121,6 +131,8 @@ impl Default for TrainConfig {
             image_size: 64,
             lambda_seg: 1.0,
             lambda_coarse: 10.0,
+            lpips_weights: None,
+            lambda_lpips: 0.1,
             seed: 1,
             device: "cpu".into(),
             checkpoint_every: 50,

@@ -1,6 +1,7 @@
 //! Training without correspondence (paper Sec. 3.4 and 4.1): per step one identity, three
 //! random targets, anchors and queries re-drawn; `L = L_rend + lambda_coarse L_coarse` with
-//! `L_rend = RGB L2 + lambda_seg seg L2` of point splats (`splat`) under random cameras,
+//! `L_rend = RGB L2 + lambda_seg seg L2 (+ lambda_lpips LPIPS of the RGB splats, when
+//! `train.lpips_weights` is set)` of point splats (`splat`) under random cameras,
 //! and `L_coarse = Chamfer(coarse anchors, a K-point subsample of the target points)`;
 //! AdamW. The ground truth of a fixture is never read here. Every random draw of step `s`
 //! comes from the stream `(seed, s)`, so a run resumed from a checkpoint takes exactly the
@@ -36,6 +37,9 @@ pub struct StepLoss {
     pub rgb: f64,
     pub seg: f64,
     pub coarse: f64,
+    /// The LPIPS term (None when `train.lpips_weights` is not set; older curves lack it).
+    #[serde(default)]
+    pub lpips: Option<f64>,
     /// Wall time of the step (measured).
     pub seconds: f64,
 }
@@ -67,6 +71,8 @@ pub struct Trainer<'a> {
     pub curve: Vec<StepLoss>,
     pub identities: Vec<String>,
     pub fingerprint: String,
+    /// The frozen LPIPS network of the optional feature loss.
+    lpips: Option<rhpipe_lpips::Lpips>,
     device: Device,
 }
 
@@ -74,6 +80,7 @@ impl<'a> Trainer<'a> {
     /// A fresh run, or the one checkpointed at `resume` when it exists and belongs to this
     /// run (same fingerprint: config and training identities).
     pub fn new(config: &'a TrainConfig, identities: Vec<String>, fingerprint: String, resume: &Path, device: Device) -> Result<Trainer<'a>, RegHeadError> {
+        let lpips = config.lpips_weights.as_deref().map(|path| rhpipe_lpips::Lpips::load(path, device)).transpose()?;
         if resume.is_file() {
             let loaded = params::load(resume, device)?;
             if loaded.meta.fingerprint == fingerprint {
@@ -85,14 +92,14 @@ impl<'a> Trainer<'a> {
                     optimiser.v = v;
                     let curve = serde_json::from_value(loaded.meta.training.get("curve").cloned().unwrap_or_default()).unwrap_or_default();
                     tracing::info!("train: resuming from {} at step {}", resume.display(), loaded.meta.step);
-                    return Ok(Trainer { config, model, optimiser, curve, identities, fingerprint, device });
+                    return Ok(Trainer { config, model, optimiser, curve, identities, fingerprint, lpips, device });
                 }
             }
             tracing::warn!("train: {} is another run's checkpoint: starting afresh", resume.display());
         }
         let model = RegHead::new(config.model.clone(), config.seed, device);
         let optimiser = AdamW::new(&model.params, config.learning_rate, config.weight_decay);
-        Ok(Trainer { config, model, optimiser, curve: Vec::new(), identities, fingerprint, device })
+        Ok(Trainer { config, model, optimiser, curve: Vec::new(), identities, fingerprint, lpips, device })
     }
 
     pub fn step_count(&self) -> usize {
@@ -140,7 +147,7 @@ impl<'a> Trainer<'a> {
             let j = i + rng.below(order.len() - i);
             order.swap(i, j);
         }
-        let (mut total, mut sums) = (Tensor::zeros([], (Kind::Float, d)), [0.0f64; 3]);
+        let (mut total, mut sums) = (Tensor::zeros([], (Kind::Float, d)), [0.0f64; 4]);
         for &t in &order[..take] {
             let (_, mesh, field) = &data.targets[t];
             let global = field.draw_global(self.config.model.global_tokens, &mut rng);
@@ -151,17 +158,24 @@ impl<'a> Trainer<'a> {
             let target_points = tensor(&samples.iter().flatten().copied().collect::<Vec<_>>(), &[p, 3], d);
             let target_colours = tensor(&splat_colours(field, &samples), &[p, 5], d);
             let target_sigma = splat::spacing(&samples, d);
-            let (mut rgb, mut seg) = (Tensor::zeros([], (Kind::Float, d)), Tensor::zeros([], (Kind::Float, d)));
+            let zero = || Tensor::zeros([], (Kind::Float, d));
+            let (mut rgb, mut seg, mut lpips) = (zero(), zero(), zero());
             for _ in 0..self.config.views {
                 let camera = Camera::orbit(rng.range(-60.0, 60.0), rng.range(-25.0, 25.0), self.config.image_size);
                 let predicted = splat::render(&deformed, &query_colours, &query_sigma, &camera);
                 let wanted = splat::render(&target_points, &target_colours, &target_sigma, &camera);
+                if let Some(network) = &self.lpips {
+                    // (size², 5) -> the RGB channels as a (1, 3, size, size) image.
+                    let s = self.config.image_size as i64;
+                    let image = |x: &Tensor| x.narrow(1, 0, 3).reshape([s, s, 3]).permute([2, 0, 1]).unsqueeze(0);
+                    lpips = lpips + network.f_distances(&image(&predicted), &image(&wanted), false)?.sum(Kind::Float);
+                }
                 let diff = (predicted - wanted).square();
                 rgb = rgb + diff.narrow(1, 0, 3).mean(Kind::Float);
                 seg = seg + diff.narrow(1, 3, 2).mean(Kind::Float);
             }
             let views = self.config.views.max(1) as f64;
-            let (rgb, seg) = (rgb / views, seg / views);
+            let (rgb, seg, lpips) = (rgb / views, seg / views, lpips / views);
             // L_coarse: the coarse anchors against as many target points, drawn uniformly.
             let picks: Vec<i64> = (0..k).map(|_| rng.below(samples.len()) as i64).collect();
             let subsample = target_points.index_select(0, &Tensor::from_slice(&picks).to_device(d));
@@ -169,7 +183,8 @@ impl<'a> Trainer<'a> {
             sums[0] += rgb.double_value(&[]);
             sums[1] += seg.double_value(&[]);
             sums[2] += coarse.double_value(&[]);
-            total = total + rgb + seg * self.config.lambda_seg + coarse * self.config.lambda_coarse;
+            sums[3] += lpips.double_value(&[]);
+            total = total + rgb + seg * self.config.lambda_seg + coarse * self.config.lambda_coarse + lpips * self.config.lambda_lpips;
         }
         let scale = take.max(1) as f64;
         let total = total / scale;
@@ -179,7 +194,7 @@ impl<'a> Trainer<'a> {
         }
         total.backward();
         self.optimiser.step(&mut self.model.params);
-        let record = StepLoss { step: step + 1, loss, rgb: sums[0] / scale, seg: sums[1] / scale, coarse: sums[2] / scale, seconds: started.elapsed().as_secs_f64() };
+        let record = StepLoss { step: step + 1, loss, rgb: sums[0] / scale, seg: sums[1] / scale, coarse: sums[2] / scale, lpips: self.lpips.as_ref().map(|_| sums[3] / scale), seconds: started.elapsed().as_secs_f64() };
         self.curve.push(record);
         Ok(record)
     }

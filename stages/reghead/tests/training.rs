@@ -131,3 +131,27 @@ fn inference_is_deterministic_and_the_switches_do_what_they_say() {
     let (c, _) = run(&no_global);
     assert!(c.iter().all(|t| *t == rhpipe_motion::PivotedSimilarity::IDENTITY), "without the global matcher the coarse transform is the identity");
 }
+
+/// `train.lpips_weights`: the LPIPS term joins the loss with its weight, its gradient moves
+/// the network (the next step differs from the run without it), and a bad file is named.
+#[test]
+fn lpips_joins_the_training_loss_when_weights_are_set() {
+    tch::set_num_threads(1);
+    let set = vec![identity("a", [0.05, 0.02, 0.0])];
+    let weights = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/golden/lpips_alex_rand_seed0.safetensors");
+    let (plain, with) = (small(), TrainConfig { lpips_weights: Some(weights), lambda_lpips: 0.5, ..small() });
+    let dir = tempfile::tempdir().unwrap();
+    let none = dir.path().join("none");
+    let mut a = Trainer::new(&plain, vec!["a".into()], "a".into(), &none, Device::Cpu).unwrap();
+    let mut b = Trainer::new(&with, vec!["a".into()], "b".into(), &none, Device::Cpu).unwrap();
+    let (first_a, first_b) = (a.step(&set).unwrap(), b.step(&set).unwrap());
+    let lpips = first_b.lpips.expect("the term is recorded");
+    assert!(first_a.lpips.is_none() && lpips > 0.0 && lpips.is_finite(), "{first_b:?}");
+    assert_eq!((first_a.rgb, first_a.seg, first_a.coarse), (first_b.rgb, first_b.seg, first_b.coarse), "same draws, same network");
+    assert!((first_b.loss - (first_a.loss + 0.5 * lpips)).abs() < 1e-6, "{first_a:?} {first_b:?}");
+    let (second_a, second_b) = (a.step(&set).unwrap(), b.step(&set).unwrap());
+    assert_ne!(second_a.rgb, second_b.rgb, "the LPIPS gradient changed the update");
+    let broken = TrainConfig { lpips_weights: Some(dir.path().join("missing.safetensors")), ..small() };
+    let error = Trainer::new(&broken, vec!["a".into()], "c".into(), &none, Device::Cpu).err().expect("a missing file is an error").to_string();
+    assert!(error.contains("train.lpips_weights") && error.contains("missing.safetensors"), "{error}");
+}
