@@ -7,11 +7,48 @@ mod support;
 use rhpipe_engine::arrow::array::{Array, BinaryArray, BooleanArray, Float32Array, StringArray};
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
 use support::*;
 
+/// The fixture and its DAG through `voxelize`, computed once for this file's tests (they
+/// run as threads of one process: `OnceLock` makes the others wait); each test registers in
+/// a copy of this cache, so three fixture DAGs are not computed side by side on 2 cores.
+fn prepared() -> &'static Path {
+    static SHARED: OnceLock<PathBuf> = OnceLock::new();
+    SHARED.get_or_init(|| {
+        // One fixed folder (not a leaked temp dir per run), emptied by each run of this file.
+        let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("register-fixture");
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut a = args_in(&dir, &dir, &[]);
+        a[1] = "stage=voxelize".into();
+        run(&a);
+        dir
+    })
+}
+
+/// A fresh work folder holding a copy of the prepared cache.
+fn work_dir() -> tempfile::TempDir {
+    let work = tempfile::tempdir().unwrap();
+    let from = prepared().join("cache");
+    for entry in walkdir::WalkDir::new(&from).into_iter().flatten() {
+        let to = work.path().join("cache").join(entry.path().strip_prefix(&from).unwrap());
+        if entry.file_type().is_dir() {
+            std::fs::create_dir_all(&to).unwrap();
+        } else {
+            std::fs::copy(entry.path(), &to).unwrap();
+        }
+    }
+    work
+}
+
 fn args(work: &Path, extra: &[String]) -> Vec<String> {
-    let fixture = work.join("fx");
+    args_in(work, prepared(), extra)
+}
+
+/// `rhpipe run stage=register` with the cache under `work` and the fixture under `shared`.
+fn args_in(work: &Path, shared: &Path, extra: &[String]) -> Vec<String> {
+    let fixture = shared.join("fx");
     let mut a = vec![
         "run".to_string(),
         "stage=register".into(),
@@ -25,6 +62,10 @@ fn args(work: &Path, extra: &[String]) -> Vec<String> {
     a.extend(extra.iter().cloned());
     a
 }
+
+/// Fewer anchors and queries than the defaults (3000 / 30000) for the optim runs: a third
+/// of the time, and optim still beats identity by the margins asserted below.
+const FAST: [&str; 2] = ["register.anchors=1000", "register.queries=10000"];
 
 fn run(args: &[String]) -> String {
     rhpipe_ok(&args.iter().map(String::as_str).collect::<Vec<_>>())
@@ -64,11 +105,10 @@ fn without_timing(batches: &[RecordBatch]) -> Vec<RecordBatch> {
 
 #[test]
 fn register_scores_methods_exports_and_blends() {
-    let work = tempfile::tempdir().unwrap();
-    let truth = work.path().join("fx/ground_truth");
+    let work = work_dir();
+    let truth = prepared().join("fx/ground_truth");
     // An imported method: copies of the ground-truth meshes (another topology than the
     // reconstructions, and in the input frame), with one prediction missing.
-    run(&args(work.path(), &["stage=align".into()]));
     let predictions = work.path().join("predictions");
     for entry in walkdir::WalkDir::new(&truth).into_iter().flatten().filter(|e| e.file_type().is_file()) {
         let to = predictions.join(entry.path().strip_prefix(&truth).unwrap());
@@ -77,7 +117,7 @@ fn register_scores_methods_exports_and_blends() {
     }
     std::fs::remove_file(predictions.join("id000/frown.glb")).unwrap();
     let imported = format!("+register.imported.truthcopy='{}/{{identity}}/{{expression}}.glb'", predictions.display());
-    let out = run(&args(work.path(), &[imported.clone(), "register.methods=[identity,optim,truthcopy]".into()]));
+    let out = run(&args(work.path(), &[imported.clone(), "register.methods=[identity,optim,truthcopy]".into(), FAST[0].into(), FAST[1].into()]));
     assert!(out.contains("gt_error") && out.contains("optim"), "the stage summary prints the ground-truth table:\n{out}");
     let cache = work.path().join("cache");
     let rows = read_output(&cache, "register", false);
@@ -151,8 +191,10 @@ fn register_scores_methods_exports_and_blends() {
 
     // Export: one GLB per identity, valid for the Khronos validator.
     let export_dir = work.path().join("export");
-    let cache_arg = format!("cache={}", cache.display());
-    let listing = rhpipe_ok(&["export", "stage=register", "method=optim", &format!("out={}", export_dir.display()), &cache_arg, &imported, "register.methods=[identity,optim,truthcopy]", &format!("register.ground_truth={}", truth.display()), &format!("fixture.out={}", work.path().join("fx").display()), &format!("ingest.root={}", work.path().join("fx/release").display()), &format!("import.root={}", work.path().join("fx/meshes").display()), &format!("filter.annotations=[{}]", work.path().join("fx/annotations.csv").display())]);
+    let mut export = args(work.path(), &[imported.clone(), "register.methods=[identity,optim,truthcopy]".into(), FAST[0].into(), FAST[1].into()]);
+    export[0] = "export".into();
+    export.extend(["method=optim".to_string(), format!("out={}", export_dir.display())]);
+    let listing = run(&export);
     assert_eq!(listing.lines().count(), neutral.len(), "{listing}");
     let first = export_dir.join(format!("{}.glb", neutral.keys().next().unwrap()));
     let node = std::process::Command::new("node").arg(repo_root().join("scripts/validate_gltf.js")).arg(&first).output();
@@ -232,8 +274,8 @@ fn reghead_committed_trained_and_held_out(work: &Path, neutral: &BTreeMap<String
 
 #[test]
 fn anchor_draws_agree_and_threads_do_not_change_the_output() {
-    let work = tempfile::tempdir().unwrap();
-    let fast = ["register.methods=[optim]".to_string(), "register.anchors=1000".into(), "register.queries=10000".into()];
+    let work = work_dir();
+    let fast = ["register.methods=[optim]".to_string(), FAST[0].into(), FAST[1].into()];
     let run_with = |extra: &[&str]| -> Vec<RecordBatch> {
         let mut a: Vec<String> = fast.to_vec();
         a.extend(extra.iter().map(|s| s.to_string()));
@@ -257,7 +299,7 @@ fn anchor_draws_agree_and_threads_do_not_change_the_output() {
 
 #[test]
 fn blend_renders_the_blended_mesh() {
-    let work = tempfile::tempdir().unwrap();
+    let work = work_dir();
     let fast = ["register.methods=[optim]".to_string(), "register.anchors=500".into(), "register.queries=5000".into()];
     run(&args(work.path(), &fast));
     let rows = read_output(&work.path().join("cache"), "register", false);

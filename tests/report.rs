@@ -22,8 +22,9 @@ fn args(work: &Path, cache: &str, out: &str, extra: &[&str]) -> Vec<String> {
         format!("filter.annotations=[{}]", fixture.join("annotations.csv").display()),
         format!("register.ground_truth={}", fixture.join("ground_truth").display()),
         format!("report.out={}", work.join(out).display()),
-        "register.anchors=1000".into(),
-        "register.queries=10000".into(),
+        // Small optim settings: the report's files, not registration quality, are under test.
+        "register.anchors=500".into(),
+        "register.queries=5000".into(),
         "evaluate.image_size=128".into(),
         "report.runtime=false".into(),
     ];
