@@ -310,8 +310,22 @@ fn png(frame: &Frame) -> Option<Vec<u8>> {
 
 /// Renders `mesh` from every camera.
 pub fn render_all(device: &Device, mesh: &Mesh, cameras: &[Camera]) -> Result<Vec<Frame>, String> {
+    let mut frames = Vec::new();
+    render_all_into(device, mesh, cameras, &mut frames)?;
+    Ok(frames)
+}
+
+/// [`render_all`] into `frames` (one per camera, reused where they are already there): the
+/// stage renders every view of every mesh into a few sets of buffers instead of faulting in
+/// fresh memory for each (~70 bytes per pixel).
+pub fn render_all_into(device: &Device, mesh: &Mesh, cameras: &[Camera], frames: &mut Vec<Frame>) -> Result<(), String> {
     let scene = device.scene(mesh).map_err(|e| e.to_string())?;
-    Ok(cameras.iter().map(|c| rhpipe_render::render(&scene, mesh, c)).collect())
+    frames.truncate(cameras.len());
+    frames.resize_with(cameras.len(), || Frame::empty(0, 0));
+    for (camera, frame) in cameras.iter().zip(frames.iter_mut()) {
+        rhpipe_render::render_into(&scene, mesh, camera, frame);
+    }
+    Ok(())
 }
 
 /// Per view: the region masks (eye, mouth) where the target's first hits have seg > 0.5.
@@ -378,12 +392,13 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
     // The registration neutral is also a local-amplitude target (Table 5's open mouth, from
     // the closed-mouth reference): rendered for that alone, its row carries no metrics.
     let neutral_amplitude = reference != neutral_name && expressions.iter().any(|e| *e == reference);
-    // One render pass per mesh: the 8 evaluation views, then the front-view thumbnail.
+    // One render pass per mesh: the 8 evaluation views, then the front-view thumbnail, into
+    // `frames` (the views are `frames[..cameras.len()]`).
     let passes: Vec<Camera> = cameras.iter().cloned().chain(thumb_camera).collect();
-    let render = |mesh: &Mesh| -> Result<(Vec<Frame>, Option<Vec<u8>>), Rejection> {
-        let mut frames = render_all(device, mesh, &passes).map_err(|m| reject("render_error", m))?;
-        let thumbnail = frames.pop().and_then(|f| png(&f));
-        Ok((frames, thumbnail))
+    let views = cameras.len();
+    let render = |mesh: &Mesh, frames: &mut Vec<Frame>| -> Result<Option<Vec<u8>>, Rejection> {
+        render_all_into(device, mesh, &passes, frames).map_err(|m| reject("render_error", m))?;
+        Ok(frames.last().and_then(png))
     };
     let rendered_targets: Vec<&str> = expressions.iter().map(|e| e.as_str()).chain(neutral_amplitude.then_some(neutral_name)).collect();
     let target_of = |e: &str| inputs.targets.get(e).ok_or_else(|| reject("missing_mesh", format!("expression {e}: no aligned mesh")));
@@ -403,17 +418,21 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
     order.sort_by_key(|&i| rendered_targets[i] != reference);
     let mut target_ref: Option<Vec<Frame>> = None;
     let mut pred_ref: Vec<Option<Vec<Frame>>> = vec![None; methods.len()];
+    // The buffers every target and every prediction render into (the reference
+    // expression's are kept, reduced, and replaced).
+    let (mut target, mut pred): (Vec<Frame>, Vec<Frame>) = (Vec::new(), Vec::new());
     // Rows per (method, expression), emitted method by method in expression order.
     let mut rows_of: BTreeMap<(usize, usize), Vec<Row>> = BTreeMap::new();
     for at in order {
         let e = rendered_targets[at];
-        let (target, target_thumbnail) = render(target_of(e)?)?;
-        let regions = if e == reference { Default::default() } else { view_regions(&target, inputs.seg.get(e)) };
+        let target_thumbnail = render(target_of(e)?, &mut target)?;
+        let regions = if e == reference { Default::default() } else { view_regions(&target[..views], inputs.seg.get(e)) };
         for (m, (method, predictions, alignment)) in methods.iter().enumerate() {
             let Some((mesh, _, seconds)) = predictions.get(e) else { continue };
-            let (pred, pred_thumbnail) = render(&transformed(mesh, alignment))?;
+            let pred_thumbnail = render(&transformed(mesh, alignment), &mut pred)?;
+            let (target_views, pred_views) = (&target[..views], &pred[..views]);
             let amplitudes = match (&target_ref, &pred_ref[m]) {
-                (Some(target_ref), Some(pred_ref)) if e != reference => local_amplitudes(config, &regions, target_ref, &target, pred_ref, &pred),
+                (Some(target_ref), Some(pred_ref)) if e != reference => local_amplitudes(config, &regions, target_ref, target_views, pred_ref, pred_views),
                 _ => [None; 8],
             };
             let mut rows = Vec::new();
@@ -421,7 +440,7 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
                 // The neutral's local-amplitude row (no metrics).
                 rows.push(Row { expression: e.to_string(), method: (*method).clone(), view: "mean".into(), amplitudes, seconds: *seconds, ..Row::default() });
             } else {
-                let per_view: Vec<[Option<f64>; 7]> = pred.iter().zip(&target).map(|(p, t)| view_metrics(p, t, config, lpips)).collect::<Result<_, _>>().map_err(|err| reject("lpips_failed", format!("expression {e}: {err}")))?;
+                let per_view: Vec<[Option<f64>; 7]> = pred_views.iter().zip(target_views).map(|(p, t)| view_metrics(p, t, config, lpips)).collect::<Result<_, _>>().map_err(|err| reject("lpips_failed", format!("expression {e}: {err}")))?;
                 for (camera, metrics) in cameras.iter().zip(&per_view) {
                     rows.push(Row { expression: e.to_string(), method: (*method).clone(), view: camera.name.clone(), metrics: *metrics, seconds: *seconds, ..Row::default() });
                 }
@@ -430,11 +449,13 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
             }
             rows_of.insert((m, at), rows);
             if e == reference {
-                pred_ref[m] = Some(pred.into_iter().map(amplitude_maps).collect());
+                pred.truncate(views);
+                pred_ref[m] = Some(std::mem::take(&mut pred).into_iter().map(amplitude_maps).collect());
             }
         }
         if e == reference {
-            target_ref = Some(target.into_iter().map(amplitude_maps).collect());
+            target.truncate(views);
+            target_ref = Some(std::mem::take(&mut target).into_iter().map(amplitude_maps).collect());
         }
     }
     let rows: Vec<Row> = rows_of.into_values().flatten().collect();

@@ -237,11 +237,11 @@ fn apply_matrix(m: &[f64; 16], p: Vec3) -> Vec3 {
     std::array::from_fn(|r| (m[r] * x + m[4 + r] * y + m[8 + r] * z + m[12 + r]) as f32)
 }
 
-/// The neutral's `anchors` and queries for an identity (its own stream of `anchor_seed`).
-fn rig_of(neutral: &Mesh, identity: &str, config: &RegisterConfig, anchors: usize, fixed_anchors: bool) -> Rig {
+/// The neutral's `anchors` and `queries` for an identity (its own stream of `anchor_seed`).
+fn rig_of(neutral: &Mesh, identity: &str, config: &RegisterConfig, anchors: usize, queries: usize, fixed_anchors: bool) -> Rig {
     let rig = RigConfig {
         anchors,
-        queries: config.queries,
+        queries,
         fixed_anchors,
         skinning: SkinningConfig { neighbours: config.skinning_neighbours, normal_ratio: config.normal_ratio, ..SkinningConfig::default() },
     };
@@ -420,7 +420,11 @@ fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_re
                     Some(model) => (config.reghead.anchors.or(model.training_anchors()).unwrap_or(config.anchors), config.fixed_anchors || model.training_fixed_anchors()),
                     None => (config.anchors, config.fixed_anchors),
                 };
-                let rig = rig_of(neutral, &item.identity, config, anchors, fixed_anchors);
+                // The network predicts the anchors' transforms from voxel tokens alone: the
+                // dense queries (and their skinning) are `optim`'s, so `reghead` draws none
+                // (they are drawn after the anchors: the anchors stay the same).
+                let queries = if method == "reghead" { 0 } else { config.queries };
+                let rig = rig_of(neutral, &item.identity, config, anchors, queries, fixed_anchors);
                 let anchors_flat: Vec<f32> = rig.anchors.iter().flatten().copied().collect();
                 let register_to = anchor_method(method, config, neutral_name, item, inputs, &rig, reghead)?;
                 for e in &item.expressions {
@@ -522,15 +526,28 @@ fn f32_lists(rows: &[(String, Row)], pick: impl Fn(&Row) -> Option<&Vec<f32>>) -
 
 /// The benchmark: `optim` on each identity of the upstream outputs, one identity at a
 /// time over every core; (identity, targets, seconds for the whole set).
-pub fn bench_optim(align: &[RecordBatch], voxelize: &[RecordBatch], config: &RegisterConfig, neutral: &str) -> Result<Vec<(String, usize, f64)>, String> {
+/// The benchmark: each anchor method of `register.methods` (`optim`, `reghead`) alone on
+/// every identity, one identity at a time; (identity, method, targets, seconds) — the
+/// identity's whole registration (rig, every target, the LBS of the neutral's vertices).
+pub fn bench_methods(align: &[RecordBatch], voxelize: &[RecordBatch], config: &RegisterConfig, neutral: &str) -> Result<Vec<(String, String, usize, f64)>, String> {
     let device = rhpipe_render::Device::new("verbose=0").map_err(|e| e.to_string())?;
     let inputs = gather_inputs(align, voxelize, neutral).map_err(|e| e.to_string())?;
-    let config = RegisterConfig { methods: vec!["optim".into()], ground_truth: None, ..config.clone() };
+    let methods: Vec<&String> = config.methods.iter().filter(|m| *m == "optim" || *m == "reghead").collect();
+    if methods.is_empty() {
+        return Err("register.methods names neither `optim` nor `reghead`: nothing to time".into());
+    }
+    let reghead = match methods.iter().any(|m| *m == "reghead") {
+        true => Some(rhpipe_reghead::Registrar::load(&config.reghead.weights, &config.reghead.device).map_err(|e| e.to_string())?),
+        false => None,
+    };
     let mut out = Vec::new();
     for (identity, inputs) in &inputs {
         let item = Item { identity: identity.clone(), expressions: inputs.fields.keys().cloned().collect() };
-        let rows = identity_rows(&config, neutral, &device, &item, inputs, None).map_err(|r| r.message)?;
-        out.push((identity.clone(), item.expressions.len().saturating_sub(1), rows.first().map_or(0.0, |r| r.identity_seconds)));
+        for method in &methods {
+            let config = RegisterConfig { methods: vec![(*method).clone()], ground_truth: None, held_out_only: false, ..config.clone() };
+            let rows = identity_rows(&config, neutral, &device, &item, inputs, reghead.as_ref()).map_err(|r| r.message)?;
+            out.push((identity.clone(), (*method).clone(), item.expressions.len().saturating_sub(1), rows.first().map_or(0.0, |r| r.identity_seconds)));
+        }
     }
     Ok(out)
 }

@@ -123,52 +123,68 @@ mod tests {
     }
 }
 
-/// Voxel indices are small dense integers and not attacker-chosen: a multiplicative hash
-/// spreads them well, and std's SipHash (built against hash flooding) was the network's
-/// local-matcher lookups' main cost.
-#[derive(Debug, Default, Clone, Copy)]
-pub struct VoxelHasher(u64);
-
-impl std::hash::Hasher for VoxelHasher {
-    fn finish(&self) -> u64 {
-        self.0
-    }
-    fn write(&mut self, bytes: &[u8]) {
-        for b in bytes {
-            self.0 = (self.0.rotate_left(8) ^ u64::from(*b)).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-        }
-    }
-    fn write_u32(&mut self, value: u32) {
-        self.0 = u64::from(value).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    }
-}
-
 /// Sparse per-voxel features with trilinear interpolation between voxel centres, for
 /// sampling the field at any point (registration's anchor tokens). Missing neighbours are
 /// skipped and the weights of the present ones renormalized (a validity-aware blend).
+///
+/// The index is the grid's occupancy, one bit per voxel, with the count of occupied voxels
+/// before each 64-bit word: a voxel's row is its rank among the occupied ones (a prefix and
+/// one popcount), its features stored in voxel order. 48 KB per field whatever its size —
+/// smaller than a hash map of a head's ~15k surface voxels — and a lookup without hashing:
+/// the network's local matcher makes tens of millions per identity (BENCHMARKS.md).
 #[derive(Debug, Clone)]
 pub struct VoxelField {
-    index: std::collections::HashMap<u32, usize, std::hash::BuildHasherDefault<VoxelHasher>>,
+    occupied: Vec<u64>,
+    before: Vec<u32>,
+    /// Row `rank` holds the features of the `rank`-th occupied voxel (in index order).
     features: Vec<f32>,
+    /// The voxels in the order they were given.
+    given: Vec<u32>,
     pub channels: usize,
 }
 
+const WORDS: usize = GRID * GRID * GRID / 64;
+
 impl VoxelField {
-    /// `voxels` (linear indices) with `channels` features each, row-major in `features`.
+    /// `voxels` (linear indices) with `channels` features each, row-major in `features`. A
+    /// voxel given twice keeps its last row; indices outside the grid are not stored (no
+    /// cell can reach them).
     pub fn new(voxels: &[u32], features: Vec<f32>, channels: usize) -> VoxelField {
-        VoxelField { index: voxels.iter().enumerate().map(|(row, v)| (*v, row)).collect(), features, channels }
+        let mut rows: Vec<(u32, usize)> = voxels.iter().enumerate().filter(|(_, v)| (**v as usize) < WORDS * 64).map(|(row, v)| (*v, row)).collect();
+        // By voxel, the last given row first: `dedup_by_key` then keeps it.
+        rows.sort_unstable_by(|a, b| a.0.cmp(&b.0).then(b.1.cmp(&a.1)));
+        rows.dedup_by_key(|r| r.0);
+        let mut occupied = vec![0u64; WORDS];
+        let mut sorted = Vec::with_capacity(rows.len() * channels);
+        for &(v, row) in &rows {
+            occupied[v as usize / 64] |= 1 << (v % 64);
+            sorted.extend_from_slice(&features[row * channels..(row + 1) * channels]);
+        }
+        let mut before = Vec::with_capacity(WORDS);
+        let mut count = 0u32;
+        for word in &occupied {
+            before.push(count);
+            count += word.count_ones();
+        }
+        rows.sort_unstable_by_key(|r| r.1);
+        VoxelField { occupied, before, features: sorted, given: rows.into_iter().map(|r| r.0).collect(), channels }
+    }
+
+    /// The row of an occupied voxel.
+    fn row(&self, voxel: u32) -> Option<usize> {
+        let (word, bit) = (voxel as usize / 64, voxel % 64);
+        let bits = *self.occupied.get(word)?;
+        (bits >> bit & 1 == 1).then(|| self.before[word] as usize + (bits & ((1u64 << bit) - 1)).count_ones() as usize)
     }
 
     /// The features stored at one voxel (linear index), if it is occupied.
     pub fn at(&self, voxel: u32) -> Option<&[f32]> {
-        self.index.get(&voxel).map(|&row| &self.features[row * self.channels..(row + 1) * self.channels])
+        self.row(voxel).map(|row| &self.features[row * self.channels..(row + 1) * self.channels])
     }
 
     /// The occupied voxels, in the order they were given.
     pub fn voxels(&self) -> Vec<u32> {
-        let mut rows: Vec<(usize, u32)> = self.index.iter().map(|(v, r)| (*r, *v)).collect();
-        rows.sort_unstable();
-        rows.into_iter().map(|(_, v)| v).collect()
+        self.given.clone()
     }
 
     pub fn query(&self, p: Vec3) -> Vec<f32> {
@@ -179,15 +195,16 @@ impl VoxelField {
         let mut total = 0.0f64;
         for corner in 0..8 {
             let offset = [corner & 1, (corner >> 1) & 1, (corner >> 2) & 1];
-            let cell: Vec<i64> = (0..3).map(|k| base[k] as i64 + offset[k] as i64).collect();
-            if cell.iter().any(|c| *c < 0 || *c >= GRID as i64) {
-                continue;
-            }
-            let Some(&row) = self.index.get(&linear(cell[0] as usize, cell[1] as usize, cell[2] as usize)) else { continue };
+            // Weight first: at a voxel centre seven corners weigh nothing and need no lookup.
             let w: f64 = (0..3).map(|k| if offset[k] == 1 { frac[k] } else { 1.0 - frac[k] }).product();
             if w <= 0.0 {
                 continue;
             }
+            let cell: [i64; 3] = std::array::from_fn(|k| base[k] as i64 + offset[k] as i64);
+            if cell.iter().any(|c| *c < 0 || *c >= GRID as i64) {
+                continue;
+            }
+            let Some(row) = self.row(linear(cell[0] as usize, cell[1] as usize, cell[2] as usize)) else { continue };
             total += w;
             for (c, o) in out.iter_mut().enumerate() {
                 *o += (w * f64::from(self.features[row * self.channels + c])) as f32;
@@ -217,5 +234,25 @@ mod field_tests {
         let off = [mid[0], mid[1] + 0.3 / 64.0, mid[2]];
         assert!((field.query(off)[0] - 0.5).abs() < 1e-5);
         assert_eq!(field.query([0.4, 0.4, 0.4]), vec![0.0]);
+    }
+
+    /// The rank index answers as a map from voxel to its last given row would.
+    #[test]
+    fn the_rank_index_is_a_map() {
+        let mut rng = crate::rng::Rng::new(3, 0);
+        let mut voxels: Vec<u32> = (0..5000).map(|_| rng.below(GRID * GRID * GRID) as u32).collect();
+        voxels.extend([0, (GRID * GRID * GRID - 1) as u32, voxels[7], u32::MAX]);
+        let features: Vec<f32> = (0..voxels.len() * 2).map(|i| i as f32).collect();
+        let field = VoxelField::new(&voxels, features.clone(), 2);
+        let mut map = std::collections::BTreeMap::new();
+        for (row, v) in voxels.iter().enumerate().filter(|(_, v)| (**v as usize) < GRID * GRID * GRID) {
+            map.insert(*v, row);
+        }
+        for v in (0..(GRID * GRID * GRID) as u32).step_by(7).chain(voxels.iter().copied()) {
+            assert_eq!(field.at(v), map.get(&v).map(|&r| &features[r * 2..r * 2 + 2]), "voxel {v}");
+        }
+        let mut given: Vec<(usize, u32)> = map.iter().map(|(v, r)| (*r, *v)).collect();
+        given.sort_unstable();
+        assert_eq!(field.voxels(), given.into_iter().map(|(_, v)| v).collect::<Vec<_>>());
     }
 }

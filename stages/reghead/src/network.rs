@@ -297,38 +297,36 @@ impl RegHead {
         // gradient through the lookup; the offsets below carry it).
         let warped_cpu = to_vec(&warped.detach());
         let (kind, snap_radius, stencil) = (self.config.neighbourhood, self.config.snap_radius, &self.offsets);
-        let slots: Vec<(Vec<f32>, Vec<bool>, Vec<f32>)> = (0..k as usize)
-            .into_par_iter()
-            .map(|a| {
+        // Per anchor, its SLOTS slots' voxel centres, validity and features (the target's
+        // tokens, then their difference to the neutral field), written in place.
+        let (mut centres, mut valid, mut features) = (vec![0.0f32; k as usize * SLOTS * 3], vec![false; k as usize * SLOTS], vec![0.0f32; k as usize * SLOTS * 2 * c]);
+        centres
+            .par_chunks_mut(SLOTS * 3)
+            .zip(valid.par_chunks_mut(SLOTS))
+            .zip(features.par_chunks_mut(SLOTS * 2 * c))
+            .enumerate()
+            .for_each(|(a, ((centres, valid), features))| {
                 let p = [warped_cpu[3 * a], warped_cpu[3 * a + 1], warped_cpu[3 * a + 2]];
                 let found = target.neighbourhood(p, kind, snap_radius, stencil);
-                let mut centres = Vec::with_capacity(SLOTS * 3);
-                let mut valid = Vec::with_capacity(SLOTS);
-                let mut features = Vec::with_capacity(SLOTS * 2 * c);
-                for slot in found {
-                    match slot {
+                for (slot, voxel) in found.into_iter().enumerate() {
+                    let (centre, feature) = (&mut centres[slot * 3..slot * 3 + 3], &mut features[slot * 2 * c..(slot + 1) * 2 * c]);
+                    match voxel {
                         Some(v) => {
                             let x = voxel::centre(v);
-                            let ft = target.at(v).map(<[f32]>::to_vec).unwrap_or_else(|| vec![0.0; c]);
-                            let f0 = neutral.field.query(x);
-                            centres.extend(x);
-                            valid.push(true);
-                            features.extend(ft.iter().copied());
-                            features.extend(ft.iter().zip(&f0).map(|(t, n)| t - n));
+                            centre.copy_from_slice(&x);
+                            valid[slot] = true;
+                            // A slot's voxel is one of the target's; zeros otherwise, as for a
+                            // masked slot.
+                            let ft = target.at(v).unwrap_or(&[0.0; TOKEN_CHANNELS]);
+                            feature[..c].copy_from_slice(ft);
+                            for ((d, t), n) in feature[c..].iter_mut().zip(ft).zip(&neutral.field.query(x)) {
+                                *d = t - n;
+                            }
                         }
-                        None => {
-                            centres.extend(p);
-                            valid.push(false);
-                            features.extend(std::iter::repeat_n(0.0, 2 * c));
-                        }
+                        None => centre.copy_from_slice(&p),
                     }
                 }
-                (centres, valid, features)
-            })
-            .collect();
-        let centres: Vec<f32> = slots.iter().flat_map(|s| s.0.iter().copied()).collect();
-        let valid: Vec<bool> = slots.iter().flat_map(|s| s.1.iter().copied()).collect();
-        let features: Vec<f32> = slots.iter().flat_map(|s| s.2.iter().copied()).collect();
+            });
         let m = SLOTS as i64;
         let centres = tensor(&centres, &[k, m, 3], self.device);
         let mask = Tensor::from_slice(&valid).view([k, m]).to_device(self.device);
