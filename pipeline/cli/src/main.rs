@@ -59,7 +59,21 @@ enum Command {
     Fixture { args: Vec<String> },
 }
 
+/// glibc hands every freed block above its mmap threshold (at most 32 MB) back to the
+/// kernel, so the network's large activations and evaluate's frames were faulted in afresh
+/// at each use: 17% of `reghead`'s inference time was page faults (BENCHMARKS.md). Large
+/// blocks now stay in the heap for reuse; peak memory is unchanged.
+fn keep_large_allocations() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets allocator parameters; called before any thread starts.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+    }
+}
+
 fn main() -> ExitCode {
+    keep_large_allocations();
     let cli = Cli::parse();
     init_logging();
     let (name, raw) = match &cli.command {
