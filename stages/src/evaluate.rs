@@ -369,6 +369,15 @@ pub fn view_metrics(pred: &Frame, target: &Frame, config: &EvaluateConfig, lpips
     ])
 }
 
+/// One method's rows on one scored expression: one per view (metrics only), then `mean`
+/// with the views' mean metrics.
+fn view_rows(mean: Row, cameras: &[Camera], pred: &[Frame], target: &[Frame], config: &EvaluateConfig, lpips: Option<&rhpipe_lpips::Lpips>) -> Result<Vec<Row>, rhpipe_lpips::LpipsError> {
+    let per_view: Vec<[Option<f64>; 7]> = pred.iter().zip(target).map(|(p, t)| view_metrics(p, t, config, lpips)).collect::<Result<_, _>>()?;
+    let mut rows: Vec<Row> = cameras.iter().zip(&per_view).map(|(camera, metrics)| Row { expression: mean.expression.clone(), method: mean.method.clone(), view: camera.name.clone(), metrics: *metrics, seconds: mean.seconds, ..Row::default() }).collect();
+    rows.push(Row { metrics: mean_metrics(&per_view), ..mean });
+    Ok(rows)
+}
+
 /// Mean over views of each metric that every view has (PSNR: of the per-view dB values).
 fn mean_metrics(rows: &[[Option<f64>; 7]]) -> [Option<f64>; 7] {
     std::array::from_fn(|k| {
@@ -435,18 +444,12 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
                 (Some(target_ref), Some(pred_ref)) if e != reference => local_amplitudes(config, &regions, target_ref, target_views, pred_ref, pred_views),
                 _ => [None; 8],
             };
-            let mut rows = Vec::new();
-            if e == neutral_name {
-                // The neutral's local-amplitude row (no metrics).
-                rows.push(Row { expression: e.to_string(), method: (*method).clone(), view: "mean".into(), amplitudes, seconds: *seconds, ..Row::default() });
-            } else {
-                let per_view: Vec<[Option<f64>; 7]> = pred_views.iter().zip(target_views).map(|(p, t)| view_metrics(p, t, config, lpips)).collect::<Result<_, _>>().map_err(|err| reject("lpips_failed", format!("expression {e}: {err}")))?;
-                for (camera, metrics) in cameras.iter().zip(&per_view) {
-                    rows.push(Row { expression: e.to_string(), method: (*method).clone(), view: camera.name.clone(), metrics: *metrics, seconds: *seconds, ..Row::default() });
-                }
-                let thumbnails = target_thumbnail.clone().zip(pred_thumbnail);
-                rows.push(Row { expression: e.to_string(), method: (*method).clone(), view: "mean".into(), metrics: mean_metrics(&per_view), amplitudes, seconds: *seconds, thumbnails });
-            }
+            let mean = Row { expression: e.to_string(), method: (*method).clone(), view: "mean".into(), amplitudes, seconds: *seconds, ..Row::default() };
+            // The neutral has its local-amplitude row only (no metrics).
+            let rows = match e == neutral_name {
+                true => vec![mean],
+                false => view_rows(Row { thumbnails: target_thumbnail.clone().zip(pred_thumbnail), ..mean }, &cameras, pred_views, target_views, config, lpips).map_err(|err| reject("lpips_failed", format!("expression {e}: {err}")))?,
+            };
             rows_of.insert((m, at), rows);
             if e == reference {
                 pred.truncate(views);
