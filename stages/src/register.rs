@@ -524,8 +524,6 @@ fn f32_lists(rows: &[(String, Row)], pick: impl Fn(&Row) -> Option<&Vec<f32>>) -
     Arc::new(builder.finish())
 }
 
-/// The benchmark: `optim` on each identity of the upstream outputs, one identity at a
-/// time over every core; (identity, targets, seconds for the whole set).
 /// The benchmark: each anchor method of `register.methods` (`optim`, `reghead`) alone on
 /// every identity, one identity at a time; (identity, method, targets, seconds) — the
 /// identity's whole registration (rig, every target, the LBS of the neutral's vertices).
