@@ -41,6 +41,21 @@ pub fn bench_evaluate(engine: &Engine, lpips: Option<std::path::PathBuf>, python
         let (t, p) = (render_all(&device, target, &cameras).map_err(anyhow::Error::msg)?, render_all(&device, pred, &cameras).map_err(anyhow::Error::msg)?);
         frames.extend(t.into_iter().zip(p));
     }
+    // The floor: the same primary rays on the same meshes, first hits only (Embree's
+    // `rtcIntersect16` on coherent 4x4 packets, no shading, no buffers); the scenes and
+    // rays are built before the clock starts.
+    let rays: Vec<Vec<rhpipe_render::Ray>> = cameras.iter().map(|c| rhpipe_render::camera_rays(c).0).collect();
+    let mut casting = 0.0;
+    for mesh in without.3.iter().flat_map(|(t, p)| [t, p]) {
+        let scene = device.scene(mesh)?;
+        let started = Instant::now();
+        for camera_rays in &rays {
+            std::hint::black_box(rhpipe_render::cast_rays_packets(&scene, camera_rays, true));
+        }
+        casting += started.elapsed().as_secs_f64();
+    }
+    println!("{:<64} {:>9.2}", format!("pure ray casting, the same {} views (rtcIntersect16)", without.3.len() * 2 * cameras.len()), casting);
+    println!("{:<64} {:>9.2}", "  whole stage / ray casting", without.2 / casting.max(1e-9));
     let metrics_config = EvaluateConfig { lpips_weights: lpips.clone(), ..config.clone() };
     let model = rhpipe_stages::evaluate::load_lpips(&metrics_config)?;
     let started = Instant::now();
