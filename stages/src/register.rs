@@ -524,6 +524,14 @@ fn f32_lists(rows: &[(String, Row)], pick: impl Fn(&Row) -> Option<&Vec<f32>>) -
     Arc::new(builder.finish())
 }
 
+/// The network's weights when `reghead` is one of `register.methods`.
+fn load_reghead(config: &RegisterConfig) -> Result<Option<rhpipe_reghead::Registrar>, RegisterError> {
+    match config.methods.iter().any(|m| m == "reghead") {
+        true => Ok(Some(rhpipe_reghead::Registrar::load(&config.reghead.weights, &config.reghead.device)?)),
+        false => Ok(None),
+    }
+}
+
 /// The benchmark: each anchor method of `register.methods` (`optim`, `reghead`) alone on
 /// every identity, one identity at a time; (identity, method, targets, seconds) — the
 /// identity's whole registration (rig, every target, the LBS of the neutral's vertices).
@@ -534,10 +542,7 @@ pub fn bench_methods(align: &[RecordBatch], voxelize: &[RecordBatch], config: &R
     if methods.is_empty() {
         return Err("register.methods names neither `optim` nor `reghead`: nothing to time".into());
     }
-    let reghead = match methods.iter().any(|m| *m == "reghead") {
-        true => Some(rhpipe_reghead::Registrar::load(&config.reghead.weights, &config.reghead.device).map_err(|e| e.to_string())?),
-        false => None,
-    };
+    let reghead = load_reghead(config).map_err(|e| e.to_string())?;
     let mut out = Vec::new();
     for (identity, inputs) in &inputs {
         let item = Item { identity: identity.clone(), expressions: inputs.fields.keys().cloned().collect() };
@@ -589,10 +594,7 @@ impl Stage for Register {
         }
         // The network is loaded once per shard; a missing or foreign checkpoint fails the
         // stage (a config error, not one identity's).
-        let reghead = match config.methods.iter().any(|m| m == "reghead") {
-            true => Some(rhpipe_reghead::Registrar::load(&config.reghead.weights, &config.reghead.device).map_err(RegisterError::from)?),
-            false => None,
-        };
+        let reghead = load_reghead(config)?;
         let device = rhpipe_render::Device::new("verbose=0").map_err(RegisterError::from)?;
         let inputs = gather_inputs(ctx.upstream("align")?, ctx.upstream("voxelize")?, &ctx.run.vocabulary.neutral)?;
         let empty = Inputs::default();

@@ -159,23 +159,24 @@ impl<'a> Trainer<'a> {
             let target_colours = tensor(&splat_colours(field, &samples), &[p, 5], d);
             let target_sigma = splat::spacing(&samples, d);
             let zero = || Tensor::zeros([], (Kind::Float, d));
-            let (mut rgb, mut seg, mut lpips) = (zero(), zero(), zero());
+            // The LPIPS term exists only when its network is configured.
+            let (mut rgb, mut seg, mut lpips) = (zero(), zero(), self.lpips.as_ref().map(|_| zero()));
             for _ in 0..self.config.views {
                 let camera = Camera::orbit(rng.range(-60.0, 60.0), rng.range(-25.0, 25.0), self.config.image_size);
                 let predicted = splat::render(&deformed, &query_colours, &query_sigma, &camera);
                 let wanted = splat::render(&target_points, &target_colours, &target_sigma, &camera);
-                if let Some(network) = &self.lpips {
+                if let (Some(network), Some(sum)) = (&self.lpips, lpips.as_mut()) {
                     // (size², 5) -> the RGB channels as a (1, 3, size, size) image.
                     let s = self.config.image_size as i64;
                     let image = |x: &Tensor| x.narrow(1, 0, 3).reshape([s, s, 3]).permute([2, 0, 1]).unsqueeze(0);
-                    lpips = lpips + network.f_distances(&image(&predicted), &image(&wanted), false)?.sum(Kind::Float);
+                    *sum = &*sum + network.f_distances(&image(&predicted), &image(&wanted), false)?.sum(Kind::Float);
                 }
                 let diff = (predicted - wanted).square();
                 rgb = rgb + diff.narrow(1, 0, 3).mean(Kind::Float);
                 seg = seg + diff.narrow(1, 3, 2).mean(Kind::Float);
             }
             let views = self.config.views.max(1) as f64;
-            let (rgb, seg, lpips) = (rgb / views, seg / views, lpips / views);
+            let (rgb, seg, lpips) = (rgb / views, seg / views, lpips.map(|l| l / views));
             // L_coarse: the coarse anchors against as many target points, drawn uniformly.
             let picks: Vec<i64> = (0..k).map(|_| rng.below(samples.len()) as i64).collect();
             let subsample = target_points.index_select(0, &Tensor::from_slice(&picks).to_device(d));
@@ -183,8 +184,11 @@ impl<'a> Trainer<'a> {
             sums[0] += rgb.double_value(&[]);
             sums[1] += seg.double_value(&[]);
             sums[2] += coarse.double_value(&[]);
-            sums[3] += lpips.double_value(&[]);
-            total = total + rgb + seg * self.config.lambda_seg + coarse * self.config.lambda_coarse + lpips * self.config.lambda_lpips;
+            total = total + rgb + seg * self.config.lambda_seg + coarse * self.config.lambda_coarse;
+            if let Some(lpips) = lpips {
+                sums[3] += lpips.double_value(&[]);
+                total = total + lpips * self.config.lambda_lpips;
+            }
         }
         let scale = take.max(1) as f64;
         let total = total / scale;
