@@ -30,15 +30,7 @@ fn prepared() -> &'static Path {
 /// A fresh work folder holding a copy of the prepared cache.
 fn work_dir() -> tempfile::TempDir {
     let work = tempfile::tempdir().unwrap();
-    let from = prepared().join("cache");
-    for entry in walkdir::WalkDir::new(&from).into_iter().flatten() {
-        let to = work.path().join("cache").join(entry.path().strip_prefix(&from).unwrap());
-        if entry.file_type().is_dir() {
-            std::fs::create_dir_all(&to).unwrap();
-        } else {
-            std::fs::copy(entry.path(), &to).unwrap();
-        }
-    }
+    copy_tree(&prepared().join("cache"), &work.path().join("cache"));
     work
 }
 
@@ -110,11 +102,7 @@ fn register_scores_methods_exports_and_blends() {
     // An imported method: copies of the ground-truth meshes (another topology than the
     // reconstructions, and in the input frame), with one prediction missing.
     let predictions = work.path().join("predictions");
-    for entry in walkdir::WalkDir::new(&truth).into_iter().flatten().filter(|e| e.file_type().is_file()) {
-        let to = predictions.join(entry.path().strip_prefix(&truth).unwrap());
-        std::fs::create_dir_all(to.parent().unwrap()).unwrap();
-        std::fs::copy(entry.path(), &to).unwrap();
-    }
+    copy_tree(&truth, &predictions);
     std::fs::remove_file(predictions.join("id000/frown.glb")).unwrap();
     let imported = format!("+register.imported.truthcopy='{}/{{identity}}/{{expression}}.glb'", predictions.display());
     let out = run(&args(work.path(), &[imported.clone(), "register.methods=[identity,optim,truthcopy]".into(), FAST[0].into(), FAST[1].into()]));

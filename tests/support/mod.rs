@@ -40,6 +40,18 @@ pub fn rhpipe_ok(args: &[&str]) -> String {
     stdout(&out)
 }
 
+/// Copies the tree under `from` to `to` (folders created, files copied).
+pub fn copy_tree(from: &Path, to: &Path) {
+    for entry in walkdir::WalkDir::new(from).into_iter().flatten() {
+        let target = to.join(entry.path().strip_prefix(from).unwrap());
+        if entry.file_type().is_dir() {
+            std::fs::create_dir_all(&target).unwrap();
+        } else {
+            std::fs::copy(entry.path(), &target).unwrap();
+        }
+    }
+}
+
 /// One WebDataset sample of the committed release: its key and members in tar order.
 #[derive(Clone, Debug)]
 pub struct Sample {
