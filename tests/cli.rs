@@ -180,3 +180,45 @@ fn outputs_open_in_pyarrow_polars_and_duckdb_unchanged() {
     assert!(out.status.success(), "{}\n{}", stdout(&out), stderr(&out));
     assert!(stdout(&out).trim_end().ends_with("ok"));
 }
+
+/// The README's layout map is the workspace: one row per member crate with its folder, every
+/// folder it names exists, and each crate depends only on crates of lower layers.
+#[test]
+fn the_readme_layout_map_is_the_workspace() {
+    let root = repo_root();
+    let readme = std::fs::read_to_string(root.join("README.md")).unwrap();
+    let map = &readme[readme.find("## Layout\n").expect("a Layout section")..];
+    // | layer | `path/` | `crate` | job |
+    let rows: Vec<(Option<u32>, String, String)> = map
+        .lines()
+        .skip_while(|l| !l.starts_with("| layer"))
+        .skip(2)
+        .take_while(|l| l.starts_with('|'))
+        .map(|l| {
+            let cells: Vec<&str> = l.split('|').map(str::trim).collect();
+            let path = cells[2].split('`').nth(1).unwrap_or("").trim_end_matches('/').to_string();
+            (cells[1].parse().ok(), path, cells[3].trim_matches('`').to_string())
+        })
+        .collect();
+    for (_, path, _) in &rows {
+        assert!(root.join(path).exists(), "README layout map names `{path}`, which is not in the tree");
+    }
+    let manifest = std::fs::read_to_string(root.join("Cargo.toml")).unwrap();
+    let members_line = manifest.lines().find(|l| l.starts_with("members = [")).expect("workspace members");
+    let members: Vec<&str> = members_line.split('"').skip(1).step_by(2).collect();
+    let layer_of = |name: &str| rows.iter().find(|r| r.2 == name).and_then(|r| r.0);
+    for member in &members {
+        let toml = std::fs::read_to_string(root.join(member).join("Cargo.toml")).unwrap();
+        let name = toml.lines().find_map(|l| l.strip_prefix("name = \"")).map(|n| n.trim_end_matches('"')).unwrap();
+        let dir = if *member == "." { "src" } else { member };
+        let row = rows.iter().find(|r| r.2 == name).unwrap_or_else(|| panic!("crate {name} ({member}) has no row in the README's layout map"));
+        assert_eq!(row.1, dir, "README layout map: crate {name} lives in {dir}/");
+        let layer = row.0.unwrap();
+        let dependencies = toml.split("\n[").find(|s| s.starts_with("dependencies]")).unwrap_or("");
+        for line in dependencies.lines().filter(|l| l.starts_with("rhpipe-")) {
+            let dep = line.split(['.', ' ']).next().unwrap();
+            let below = layer_of(dep).unwrap_or_else(|| panic!("{name} depends on {dep}, which the layout map lacks"));
+            assert!(below < layer, "{name} (layer {layer}) depends on {dep} (layer {below}): the layout map's layers are not bottom-up");
+        }
+    }
+}

@@ -161,7 +161,7 @@ fn obj_face_index_out_of_bounds_names_the_line() {
 /// vertex order and faces.
 #[test]
 fn obj_written_by_trimesh_keeps_its_vertex_order() {
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let python = std::env::var("RHPIPE_PYTHON").map(std::path::PathBuf::from).unwrap_or_else(|_| root.join(".venv/bin/python"));
     assert!(python.exists(), "{} not found: run `bash scripts/setup.sh` (it installs trimesh), or set RHPIPE_PYTHON", python.display());
     let dir = tempfile::tempdir().unwrap();

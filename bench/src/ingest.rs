@@ -4,26 +4,13 @@
 //! default; the Python of `.venv`, which `scripts/setup.sh` fills) it also times `bench/ingest_reference.py`,
 //! the tarfile + hashlib + Pillow loop people write instead.
 
+
 use anyhow::{bail, Context};
 use rhpipe_engine::{ConfigTree, Engine, RunOptions};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-#[path = "render_bench.rs"]
-mod render_bench;
-
-pub fn run(what: &str, args: &[String]) -> anyhow::Result<()> {
-    match what {
-        "ingest" => bench_ingest(args),
-        "render" => render_bench::bench_render(args),
-        "import" => render_bench::bench_import(args),
-        "voxelize" => render_bench::bench_voxelize(args),
-        "fixture" => bench_fixture(args),
-        other => bail!("unknown benchmark `{other}`; benchmarks: ingest, render, import, voxelize, fixture, register, evaluate"),
-    }
-}
-
-fn bench_ingest(args: &[String]) -> anyhow::Result<()> {
+pub fn bench_ingest(args: &[String]) -> anyhow::Result<()> {
     let mut images = 2000usize;
     let mut source = PathBuf::from("tests/data/reghead-samples/webdataset");
     let mut python = true;
@@ -38,7 +25,7 @@ fn bench_ingest(args: &[String]) -> anyhow::Result<()> {
     let work = tempfile::tempdir()?;
     let release = work.path().join("release");
     let count = build_repeated_release(&source, &release, images)?;
-    println!("ingest benchmark: {count} images ({} identities x 10), 1 tar, {} threads", count / 10, rayon_threads());
+    println!("ingest benchmark: {count} images ({} identities x 10), 1 tar, {} threads", count / 10, crate::rayon_threads());
     println!("{:<28} {:>10} {:>12}", "tool", "seconds", "images/s");
     for decode in [true, false] {
         let cache = work.path().join(format!("cache-{decode}"));
@@ -54,64 +41,6 @@ fn bench_ingest(args: &[String]) -> anyhow::Result<()> {
         }
     }
     Ok(())
-}
-
-/// `rhpipe bench fixture [identities=64] [resolution=R] [out=DIR] [measure=DIR] [sheet=PNG]`:
-/// generates a fixture (timed) and measures what it offers registration
-/// (`rhpipe_fixture::stats`); `measure=DIR` measures an existing fixture instead (any
-/// generation), `sheet=PNG` also writes a contact sheet beside three release samples.
-fn bench_fixture(args: &[String]) -> anyhow::Result<()> {
-    let mut config = rhpipe_fixture::FixtureConfig { identities: 64, ..Default::default() };
-    let (mut measure, mut sheet, mut out) = (None, None, None);
-    for arg in args {
-        match arg.split_once('=') {
-            Some(("identities", n)) => config.identities = n.parse().context("identities=N")?,
-            Some(("resolution", n)) => config.resolution = n.parse().context("resolution=R")?,
-            Some(("seed", n)) => config.seed = n.parse().context("seed=S")?,
-            Some(("out", p)) => out = Some(PathBuf::from(p)),
-            Some(("measure", p)) => measure = Some(PathBuf::from(p)),
-            Some(("sheet", p)) => sheet = Some(PathBuf::from(p)),
-            _ => bail!("unknown argument `{arg}`; expected identities=N, resolution=R, seed=S, out=DIR, measure=DIR, sheet=PNG"),
-        }
-    }
-    let work = tempfile::tempdir()?;
-    let dir = match measure {
-        Some(dir) => dir,
-        None => {
-            config.out = out.unwrap_or_else(|| work.path().join("fixture"));
-            let vocabulary = rhpipe_engine::Vocabulary::default();
-            let start = Instant::now();
-            rhpipe_fixture::generate(&config, &vocabulary.expressions, &vocabulary.neutral)?;
-            println!("generated {} identities at resolution {} in {:.1} s ({} threads)", config.identities, config.resolution, start.elapsed().as_secs_f64(), rayon_threads());
-            config.out.clone()
-        }
-    };
-    let stats = rhpipe_fixture::stats::measure(&dir)?;
-    let (eyes, mouths): (Vec<f64>, Vec<f64>) = stats.front_view.iter().map(|(_, e, m)| (*e, *m)).unzip();
-    let least = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
-    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
-    println!("fixture {}: {} identities, grid cell {:.5}, {:.0} triangles per reconstruction", dir.display(), stats.identities, stats.cell, stats.mean_triangles);
-    println!("{:<34} {:>10} {:>10}", "front view (share of head pixels)", "eye", "mouth");
-    println!("{:<34} {:>10.4} {:>10.4}", "  least over identities", least(&eyes), least(&mouths));
-    println!("{:<34} {:>10.4} {:>10.4}", "  mean", mean(&eyes), mean(&mouths));
-    println!("{:<34} {:>10} {:>10}", "ground-truth motion (moving vertices)", "eye", "mouth");
-    println!("{:<34} {:>10} {:>10}", "  vertices", stats.eye.moving_vertices, stats.mouth.moving_vertices);
-    println!("{:<34} {:>10.2} {:>10.2}", "  mean displacement, cells", stats.eye.mean_cells, stats.mouth.mean_cells);
-    println!("{:<34} {:>10.3} {:>10.3}", "  share along the normal", stats.eye.along_normal, stats.mouth.along_normal);
-    println!("{:<34} {:>10.3}", "  eye vertices static when closed", stats.eye_static_when_closed);
-    println!("{:<34} {:>10} {:>10}", "distance from close_m_o_e, cells", "eye", "mouth");
-    for (expression, eye, mouth) in &stats.amplitude {
-        println!("{:<34} {:>10.2} {:>10.2}", format!("  {expression}"), eye, mouth);
-    }
-    if let Some(sheet) = sheet {
-        rhpipe_fixture::stats::contact_sheet(&dir, Path::new("tests/data/reghead-samples/images"), 4, 128, &sheet)?;
-        println!("contact sheet: {}", sheet.display());
-    }
-    Ok(())
-}
-
-fn rayon_threads() -> usize {
-    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
 }
 
 /// Writes one tar with the samples of `source` repeated under new keys until `images`.

@@ -33,7 +33,7 @@ fn obj_line() -> impl Strategy<Value = String> {
     ]
 }
 
-#[path = "../../../pipeline/engine/tests/common/fixed_seed.rs"]
+#[path = "../../pipeline/engine/tests/common/fixed_seed.rs"]
 mod common;
 use common::fixed_seed;
 

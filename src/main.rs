@@ -3,9 +3,7 @@
 //! `limit`, `table`), every other one overrides the config.
 
 mod args;
-mod bench;
 mod blendshapes;
-mod evaluate_bench;
 mod sweep;
 
 use anyhow::Context;
@@ -88,9 +86,9 @@ fn main() -> ExitCode {
         Command::Blend { args } => ("blend", args),
         // The registration and evaluation benchmarks run the fixture DAG first: they take
         // the run's keys.
-        Command::Bench { what, args } if what == "register" || what == "evaluate" => ("bench", args),
+        Command::Bench { what, args } if rhpipe_bench::ON_DAG.contains(&what.as_str()) => ("bench", args),
         Command::Bench { what, args } => {
-            return match bench::run(what, args) {
+            return match rhpipe_bench::run(what, args) {
                 Ok(()) => ExitCode::SUCCESS,
                 Err(e) => fail(&e, EXIT_FAILURE),
             }
@@ -137,8 +135,9 @@ fn main() -> ExitCode {
         Command::Clean { .. } => clean(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
         Command::Export { .. } => blendshapes::export(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
         Command::Blend { .. } => blendshapes::blend(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
-        Command::Bench { what, .. } if what == "evaluate" => evaluate_bench::bench_evaluate(&engine, parsed.control.lpips.clone(), parsed.control.python.clone()).map(|_| ExitCode::SUCCESS),
-        Command::Bench { .. } => blendshapes::bench_register(&engine).map(|_| ExitCode::SUCCESS),
+        Command::Bench { what, .. } => fixture(&engine, false)
+            .and_then(|_| rhpipe_bench::run_on_dag(&what, &engine, parsed.control.lpips.clone(), parsed.control.python.clone()))
+            .map(|_| ExitCode::SUCCESS),
     };
     result.unwrap_or_else(|e| {
         let code = match e.downcast_ref::<EngineError>() {

@@ -19,7 +19,6 @@ fn write_f32(path: &std::path::Path, values: impl Iterator<Item = f32>) -> anyho
 }
 
 pub fn bench_evaluate(engine: &Engine, lpips: Option<std::path::PathBuf>, python: Option<std::path::PathBuf>) -> anyhow::Result<()> {
-    crate::fixture(engine, false)?;
     engine.run(&rhpipe_engine::RunOptions { target: Some("register".into()), ..Default::default() })?;
     let config: EvaluateConfig = engine.tree().section("evaluate")?;
     let (register, align, voxelize) = (engine.read_output("register")?, engine.read_output("align")?, engine.read_output("voxelize")?);

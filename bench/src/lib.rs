@@ -1,0 +1,45 @@
+//! `rhpipe bench ...`: every benchmark of the project, each printing a table beside the
+//! Python tool people use instead (the references are the `*.py` files beside this crate,
+//! `bench/`). Timings belong here and in BENCHMARKS.md, never in tests.
+//!
+//! Standalone benchmarks build their own inputs ([`run`]); `register` and `evaluate` run
+//! the configured DAG first and take the run's keys ([`run_on_dag`]).
+
+mod evaluate;
+mod fixture;
+mod ingest;
+mod register;
+mod render;
+
+use anyhow::bail;
+use rhpipe_engine::Engine;
+use std::path::PathBuf;
+
+/// The benchmarks that take the run's config (the DAG's keys) rather than their own arguments.
+pub const ON_DAG: [&str; 2] = ["register", "evaluate"];
+
+/// A standalone benchmark: `ingest`, `render`, `import`, `voxelize`, `fixture`.
+pub fn run(what: &str, args: &[String]) -> anyhow::Result<()> {
+    match what {
+        "ingest" => ingest::bench_ingest(args),
+        "render" => render::bench_render(args),
+        "import" => render::bench_import(args),
+        "voxelize" => render::bench_voxelize(args),
+        "fixture" => fixture::bench_fixture(args),
+        other => bail!("unknown benchmark `{other}`; benchmarks: ingest, render, import, voxelize, fixture, {}", ON_DAG.join(", ")),
+    }
+}
+
+/// A benchmark of [`ON_DAG`] on the engine's DAG (whose fixture the caller has prepared):
+/// `lpips` and `python` are `evaluate`'s LPIPS weights and Python reference interpreter.
+pub fn run_on_dag(what: &str, engine: &Engine, lpips: Option<PathBuf>, python: Option<PathBuf>) -> anyhow::Result<()> {
+    match what {
+        "register" => register::bench_register(engine),
+        "evaluate" => evaluate::bench_evaluate(engine, lpips, python),
+        other => bail!("`{other}` is not a benchmark on the DAG ({})", ON_DAG.join(", ")),
+    }
+}
+
+fn rayon_threads() -> usize {
+    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+}
