@@ -155,9 +155,9 @@ fn import_and_align_stages_undo_the_drift_of_every_expression() {
     }
     assert_eq!(row, 20);
     // The aligned neutral fits [-0.5, 0.5]^3 with a largest extent of 1.
-    let meshes = rhpipe_stages::table::mesh_rows(&aligned).unwrap();
-    let (_, _, bytes) = meshes.iter().find(|(i, e, _)| i == "id001" && e == "open_m_open_e").unwrap();
-    let mesh = rhpipe_geometry::encode::decode(bytes).unwrap();
+    let meshes = rhpipe_stages::align::read(&aligned).unwrap();
+    let row = meshes.iter().find(|r| r.identity == "id001" && r.expression == "open_m_open_e").unwrap();
+    let mesh = rhpipe_geometry::encode::decode(row.mesh).unwrap();
     let (lo, hi) = mesh.bounds();
     let extent = (0..3).map(|k| hi[k] - lo[k]).fold(0.0f32, f32::max);
     assert!((extent - 1.0).abs() < 1e-5 && (0..3).all(|k| (lo[k] + hi[k]).abs() < 1e-5));

@@ -109,9 +109,13 @@ fn register_scores_methods_exports_and_blends() {
     assert!(out.contains("gt_error") && out.contains("optim"), "the stage summary prints the ground-truth table:\n{out}");
     let cache = work.path().join("cache");
     let rows = read_output(&cache, "register", false);
-    let align = rhpipe_stages::table::mesh_rows(&read_output(&cache, "align", false)).unwrap();
-    let neutral: BTreeMap<String, rhpipe_geometry::Mesh> =
-        align.iter().filter(|(_, e, _)| e == "open_m_open_e").map(|(i, _, b)| (i.clone(), rhpipe_geometry::encode::decode(b).unwrap())).collect();
+    let align = read_output(&cache, "align", false);
+    let neutral: BTreeMap<String, rhpipe_geometry::Mesh> = rhpipe_stages::align::read(&align)
+        .unwrap()
+        .iter()
+        .filter(|r| r.expression == "open_m_open_e")
+        .map(|r| (r.identity.to_string(), rhpipe_geometry::encode::decode(r.mesh).unwrap()))
+        .collect();
     assert!(neutral.len() >= 3, "the fixture leaves several identities: {}", neutral.len());
 
     let mut per_method: BTreeMap<String, usize> = BTreeMap::new();

@@ -49,7 +49,8 @@ fn unprojected_eye_voxels_match_the_eye_labelled_triangles() {
     assert!(out.lines().any(|l| l.starts_with("voxelize") && l.contains("ran")), "{out}");
     let cache = work.path().join("cache");
     let voxels = read_output(&cache, "voxelize", false);
-    let meshes = rhpipe_stages::table::mesh_rows(&read_output(&cache, "align", false)).unwrap();
+    let aligned = read_output(&cache, "align", false);
+    let meshes = rhpipe_stages::align::read(&aligned).unwrap();
     let (mut tp, mut fp, mut fn_) = (0usize, 0usize, 0usize);
     let mut checked = 0;
     let mut unobservable = 0usize;
@@ -73,7 +74,7 @@ fn unprojected_eye_voxels_match_the_eye_labelled_triangles() {
                 let n = &f[row * 8 + 1..row * 8 + 4];
                 assert!(((n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt() - 1.0).abs() < 1e-3);
             }
-            let (_, _, bytes) = meshes.iter().find(|(a, b, _)| a == identity && b == expression).unwrap();
+            let bytes = meshes.iter().find(|r| r.identity == identity && r.expression == expression).unwrap().mesh;
             let mesh = rhpipe_geometry::encode::decode(bytes).unwrap();
             // Eye triangles: face label eye (OBJ side-car), or most vertices eye (GLB; the
             // renderer labels a pixel by the nearest vertex).

@@ -212,6 +212,22 @@ impl Mesh {
         (lo, hi)
     }
 
+    /// The same mesh (topology, attributes) on new vertex positions, normals recomputed.
+    pub fn with_positions(&self, positions: Vec<Vec3>) -> Mesh {
+        let mut out = self.clone();
+        out.positions = positions;
+        out.compute_normals();
+        out
+    }
+
+    /// The mesh moved by a similarity, normals recomputed; the identity leaves it as it is.
+    pub fn transformed(&self, t: &crate::Similarity) -> Mesh {
+        if *t == crate::Similarity::IDENTITY {
+            return self.clone();
+        }
+        self.with_positions(self.positions.iter().map(|p| t.apply(*p)).collect())
+    }
+
     pub fn surface_area(&self) -> f64 {
         self.triangles.iter().map(|t| f64::from(self.triangle_area(*t))).sum()
     }

@@ -20,6 +20,15 @@ impl Default for Similarity {
 impl Similarity {
     pub const IDENTITY: Similarity = Similarity { scale: 1.0, rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], translation: [0.0; 3] };
 
+    /// Centres the box `(lo, hi)` at the origin and scales its largest side to `across` (a
+    /// flat box is only centred).
+    pub fn fitting_box((lo, hi): (Vec3, Vec3), across: f64) -> Similarity {
+        let extent = (0..3).map(|k| f64::from(hi[k] - lo[k])).fold(0.0, f64::max);
+        let scale = if extent > 0.0 { across / extent } else { 1.0 };
+        let centre: [f64; 3] = std::array::from_fn(|k| (f64::from(lo[k]) + f64::from(hi[k])) / 2.0);
+        Similarity { scale, translation: centre.map(|c| -scale * c), ..Similarity::IDENTITY }
+    }
+
     pub fn apply(&self, p: Vec3) -> Vec3 {
         let p = p.map(f64::from);
         let r = &self.rotation;

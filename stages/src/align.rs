@@ -24,9 +24,12 @@
 //! | iterations | uint32 | ICP iterations run |
 //! | mesh | binary | the aligned mesh, `RHM1` encoding |
 
+use crate::rejection_codes::RejectionCode as Code;
 use crate::table;
 use rayon::prelude::*;
-use rhpipe_engine::arrow::array::{ArrayRef, Float32Array, Float64Array, ListBuilder, Float64Builder, StringArray, UInt32Array};
+use rhpipe_engine::arrow::array::{ArrayRef, BinaryArray, Float32Array, Float64Array, Float64Builder, ListArray, ListBuilder, StringArray, UInt32Array};
+use rhpipe_engine::arrow::datatypes::Float64Type;
+use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use rhpipe_engine::{Item, Rejection, ShardContext, ShardOutput, Stage, StageError};
 use rhpipe_geometry::mesh::norm;
@@ -88,20 +91,33 @@ pub fn output_schema() -> SchemaRef {
     ]))
 }
 
-/// Scale-and-centre of the neutral: largest bbox extent -> 1, bbox centre -> origin.
-pub fn normalization(neutral: &Mesh) -> Similarity {
-    let (lo, hi) = neutral.bounds();
-    let extent = (0..3).map(|k| f64::from(hi[k] - lo[k])).fold(0.0, f64::max);
-    let scale = if extent > 0.0 { 1.0 / extent } else { 1.0 };
-    let centre: [f64; 3] = std::array::from_fn(|k| (f64::from(lo[k]) + f64::from(hi[k])) / 2.0);
-    Similarity { scale, translation: centre.map(|c| -scale * c), ..Similarity::IDENTITY }
+/// A row of `align`'s table as its consumers read it, borrowed from the batch.
+pub struct AlignedMesh<'a> {
+    pub identity: &'a str,
+    pub expression: &'a str,
+    /// Row-major 4x4 taking the imported mesh into the canonical frame.
+    pub transform: &'a [f64],
+    /// `RHM1` encoding, in the canonical frame.
+    pub mesh: &'a [u8],
 }
 
-pub fn transformed(mesh: &Mesh, t: &Similarity) -> Mesh {
-    let mut out = mesh.clone();
-    out.positions = mesh.positions.iter().map(|p| t.apply(*p)).collect();
-    out.compute_normals();
-    out
+/// The one reader of `align`'s table.
+pub fn read(batches: &[RecordBatch]) -> Result<Vec<AlignedMesh<'_>>, table::TableError> {
+    let mut rows = Vec::new();
+    for b in batches {
+        let (ids, exprs) = (table::column::<StringArray>(b, "identity")?, table::column::<StringArray>(b, "expression")?);
+        let (transforms, meshes) = (table::column::<ListArray>(b, "transform")?, table::column::<BinaryArray>(b, "mesh")?);
+        for i in 0..b.num_rows() {
+            let transform = table::list_values::<Float64Type>(transforms, "transform", i)?;
+            rows.push(AlignedMesh { identity: ids.value(i), expression: exprs.value(i), transform, mesh: meshes.value(i) });
+        }
+    }
+    Ok(rows)
+}
+
+/// Scale-and-centre of the neutral: largest bbox extent -> 1, bbox centre -> origin.
+pub fn normalization(neutral: &Mesh) -> Similarity {
+    Similarity::fitting_box(neutral.bounds(), 1.0)
 }
 
 /// Result of aligning one expression to the neutral.
@@ -238,11 +254,8 @@ struct Row {
 /// `source`): the user fixes files, not (identity, expression) pairs.
 fn name_the_mesh_files(rejections: &mut [Rejection], import: &[rhpipe_engine::arrow::record_batch::RecordBatch]) -> Result<(), table::TableError> {
     let mut sources: BTreeMap<(String, String), String> = BTreeMap::new();
-    for b in import {
-        let (ids, exprs, files) = (table::column::<StringArray>(b, "identity")?, table::column::<StringArray>(b, "expression")?, table::column::<StringArray>(b, "source")?);
-        for i in 0..b.num_rows() {
-            sources.insert((ids.value(i).to_string(), exprs.value(i).to_string()), files.value(i).to_string());
-        }
+    for row in crate::import::read(import)? {
+        sources.insert((row.identity.to_string(), row.expression.to_string()), row.source.to_string());
     }
     for r in rejections.iter_mut().filter(|r| r.source.is_none()) {
         if let Some(file) = r.expression.as_ref().and_then(|e| sources.get(&(r.identity.clone(), e.clone()))) {
@@ -261,37 +274,37 @@ fn diagonal(mesh: &Mesh) -> f64 {
 
 fn align_identity(device: &Device, config: &AlignConfig, neutral_name: &str, identity: &str, meshes: &BTreeMap<String, Vec<u8>>, order: &[String]) -> Result<Vec<Row>, Rejection> {
     let decode = |expression: &str, bytes: &[u8]| {
-        encode::decode(bytes).map_err(|e| Rejection::expression(identity, expression, "corrupt_mesh_row", format!("identity {identity}, expression {expression}: {e}")).whole_identity())
+        encode::decode(bytes).map_err(|e| Rejection::expression(identity, expression, Code::CorruptMeshRow, format!("identity {identity}, expression {expression}: {e}")).whole_identity())
     };
     let Some(neutral_bytes) = meshes.get(neutral_name) else {
-        return Err(Rejection::expression(identity, neutral_name, "missing_neutral", format!("identity {identity}: no imported mesh for the neutral expression {neutral_name}")).whole_identity());
+        return Err(Rejection::expression(identity, neutral_name, Code::MissingNeutral, format!("identity {identity}: no imported mesh for the neutral expression {neutral_name}")).whole_identity());
     };
     let neutral = decode(neutral_name, neutral_bytes)?;
     let normalize = normalization(&neutral);
-    let canonical_neutral = transformed(&neutral, &normalize);
+    let canonical_neutral = neutral.transformed(&normalize);
     let scene = device
         .scene(&canonical_neutral)
-        .map_err(|e| Rejection::expression(identity, neutral_name, "render_error", format!("identity {identity}: {e}")).whole_identity())?;
+        .map_err(|e| Rejection::expression(identity, neutral_name, Code::RenderError, format!("identity {identity}: {e}")).whole_identity())?;
     let mut rows = Vec::new();
     for expression in order.iter().filter(|e| meshes.contains_key(*e)) {
         let mesh = decode(expression, &meshes[expression])?;
-        let reject = |code: &str, message: String| Rejection::expression(identity, expression, code, format!("identity {identity}, expression {expression}: {message}")).whole_identity();
+        let reject = |code: Code, message: String| Rejection::expression(identity, expression, code, format!("identity {identity}, expression {expression}: {message}")).whole_identity();
         let ratio = diagonal(&mesh) / diagonal(&neutral).max(f64::MIN_POSITIVE);
         if !(ratio <= config.max_extent_ratio && ratio * config.max_extent_ratio >= 1.0) {
-            return Err(reject("extent_mismatch", format!("bounding-box diagonal {ratio:.3} x the neutral's ({neutral_name}), outside align.max_extent_ratio = {} (other units, or a fragment?)", config.max_extent_ratio)));
+            return Err(reject(Code::ExtentMismatch, format!("bounding-box diagonal {ratio:.3} x the neutral's ({neutral_name}), outside align.max_extent_ratio = {} (other units, or a fragment?)", config.max_extent_ratio)));
         }
-        let canonical = transformed(&mesh, &normalize);
+        let canonical = mesh.transformed(&normalize);
         let (drift, residual, kept, iterations) = if expression == neutral_name {
             (Similarity::IDENTITY, 0.0, canonical.positions.len(), 0)
         } else {
             let r = icp(&scene, &canonical_neutral, &canonical, config);
             if r.kept_pairs < config.min_kept_pairs as usize {
-                return Err(reject("alignment_failed", format!("ICP kept {} correspondence(s) within align.max_distance = {} of the neutral, fewer than align.min_kept_pairs = {}", r.kept_pairs, config.max_distance, config.min_kept_pairs)));
+                return Err(reject(Code::AlignmentFailed, format!("ICP kept {} correspondence(s) within align.max_distance = {} of the neutral, fewer than align.min_kept_pairs = {}", r.kept_pairs, config.max_distance, config.min_kept_pairs)));
             }
             (r.transform, r.residual_rms, r.kept_pairs, r.iterations)
         };
         let total = drift.after(&normalize);
-        let aligned = transformed(&mesh, &total);
+        let aligned = mesh.transformed(&total);
         rows.push(Row {
             identity: identity.to_string(),
             expression: expression.clone(),
@@ -323,8 +336,8 @@ impl Stage for Align {
     fn run_shard(&self, ctx: &ShardContext, config: &AlignConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
         let device = Device::new("verbose=0").map_err(AlignError::from)?;
         let mut by_identity: BTreeMap<String, BTreeMap<String, Vec<u8>>> = BTreeMap::new();
-        for (identity, expression, mesh) in table::mesh_rows(ctx.upstream("import")?)? {
-            by_identity.entry(identity).or_default().insert(expression, mesh);
+        for row in crate::import::read(ctx.upstream("import")?)? {
+            by_identity.entry(row.identity.to_string()).or_default().insert(row.expression.to_string(), row.mesh.to_vec());
         }
         let neutral = &ctx.run.vocabulary.neutral;
         let results: Vec<Result<Vec<Row>, Rejection>> = items

@@ -11,9 +11,9 @@
 //! | formats     | utf8         | image formats, sorted, comma-separated                |
 //! | sources     | uint32       | distinct source files (tars or image files)           |
 
-use rhpipe_engine::arrow::array::{Array, ArrayRef, StringArray, UInt32Array, UInt64Array};
+use rhpipe_engine::arrow::array::{ArrayRef, StringArray, UInt32Array, UInt64Array};
 use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
-use crate::table::{self, column};
+use crate::table;
 use rhpipe_engine::{Item, ShardContext, ShardOutput, Stage, StageError, StageKind};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet};
@@ -61,22 +61,14 @@ impl Stage for Catalog {
 
     fn run_shard(&self, ctx: &ShardContext, _config: &CatalogConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
         let mut summaries: BTreeMap<String, Summary> = items.iter().map(|i| (i.identity.clone(), Summary::default())).collect();
-        for batch in ctx.upstream("ingest")? {
-            let ids = column::<StringArray>(batch, "identity")?;
-            let lengths = column::<UInt64Array>(batch, "length")?;
-            let widths = column::<UInt32Array>(batch, "width")?;
-            let heights = column::<UInt32Array>(batch, "height")?;
-            let formats = column::<StringArray>(batch, "format")?;
-            let sources = column::<StringArray>(batch, "source")?;
-            for row in 0..batch.num_rows() {
-                let summary = summaries.entry(ids.value(row).to_string()).or_default();
-                summary.expressions += 1;
-                summary.bytes += lengths.value(row);
-                summary.widths.insert(widths.is_valid(row).then(|| widths.value(row)));
-                summary.heights.insert(heights.is_valid(row).then(|| heights.value(row)));
-                summary.formats.insert(formats.value(row).to_string());
-                summary.sources.insert(sources.value(row).to_string());
-            }
+        for image in crate::ingest::read(ctx.upstream("ingest")?)? {
+            let summary = summaries.entry(image.identity.to_string()).or_default();
+            summary.expressions += 1;
+            summary.bytes += image.length;
+            summary.widths.insert(image.width);
+            summary.heights.insert(image.height);
+            summary.formats.insert(image.format.to_string());
+            summary.sources.insert(image.source.to_string());
         }
         ctx.tick(summaries.len() as u64);
         let common = |set: &BTreeSet<Option<u32>>| if set.len() == 1 { set.iter().next().copied().flatten() } else { None };

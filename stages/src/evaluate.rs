@@ -48,9 +48,11 @@
 //! | protocol | utf8 | the protocol as JSON (views, resolution, background, SSIM mode, LPIPS, Chamfer, normals, alignment, amplitude) |
 //! | thumbnail_target, thumbnail_pred | binary, null | `mean` rows: PNG of the front view (`thumbnail_size`), for the report's contact sheets |
 
+use crate::rejection_codes::RejectionCode as Code;
+use crate::register::Method;
 use crate::table::{self, column};
 use rayon::prelude::*;
-use rhpipe_engine::arrow::array::{Array, ArrayRef, BinaryArray, BooleanArray, Float32Array, Float64Array, ListArray, StringArray, UInt32Array};
+use rhpipe_engine::arrow::array::{Array, ArrayRef, BinaryArray, Float64Array, StringArray};
 use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::{Item, Rejection, ShardContext, ShardOutput, Stage, StageError};
@@ -147,6 +149,25 @@ pub const AMPLITUDE_COLUMNS: [&str; 8] = [
     "mouth_target_rgb",
     "mouth_pred_rgb",
 ];
+/// Which of a region's four local amplitudes: A_target or A_pred, of depth or RGB change.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Amplitude {
+    TargetDepth,
+    PredDepth,
+    TargetRgb,
+    PredRgb,
+}
+
+impl Amplitude {
+    pub const ALL: [Amplitude; 4] = [Amplitude::TargetDepth, Amplitude::PredDepth, Amplitude::TargetRgb, Amplitude::PredRgb];
+
+    /// Its place in a row's `amplitudes` and in [`AMPLITUDE_COLUMNS`]: regions in
+    /// `segment::REGIONS` order, each with its four amplitudes in [`Amplitude::ALL`] order.
+    pub fn slot(self, region: usize) -> usize {
+        region * Self::ALL.len() + self as usize
+    }
+}
+
 pub const METRIC_COLUMNS: [&str; 7] = ["psnr", "ssim", "lpips", "chamfer", "depth_error", "normal_consistency", "silhouette_iou"];
 
 pub fn output_schema() -> SchemaRef {
@@ -197,15 +218,67 @@ fn lpips_status(config: &EvaluateConfig) -> String {
     }
 }
 
-#[derive(Default)]
-struct Row {
-    expression: String,
-    method: String,
-    view: String,
-    metrics: [Option<f64>; 7],
-    amplitudes: [Option<f64>; 8],
-    seconds: f64,
-    thumbnails: Option<(Vec<u8>, Vec<u8>)>,
+/// A row of `evaluate`'s table: the stage writes them, [`read`] gives them back.
+#[derive(Clone, Default)]
+pub struct Row {
+    pub identity: String,
+    pub expression: String,
+    pub method: String,
+    /// A view's name, or `mean` (the mean over the views, with the local amplitudes).
+    pub view: String,
+    /// In [`METRIC_COLUMNS`] order; `None` where a metric is missing.
+    pub metrics: [Option<f64>; 7],
+    /// In [`AMPLITUDE_COLUMNS`] order ([`Amplitude::slot`]).
+    pub amplitudes: [Option<f64>; 8],
+    /// `method_seconds`.
+    pub seconds: f64,
+    /// (target, prediction) PNGs of the front view, on `mean` rows.
+    pub thumbnails: Option<(Vec<u8>, Vec<u8>)>,
+}
+
+impl Row {
+    /// Whether the row has metrics: the registration neutral's rows carry local amplitudes
+    /// only (it is not scored, but it is the open-mouth amplitude target).
+    pub fn is_scored(&self) -> bool {
+        self.metrics.iter().any(Option::is_some)
+    }
+}
+
+/// A row as read back, with the shard's protocol and LPIPS status (borrowed from the batch).
+pub struct EvaluatedRow<'a> {
+    pub row: Row,
+    /// [`protocol`]'s JSON.
+    pub protocol: &'a str,
+    pub lpips_status: &'a str,
+}
+
+/// The one reader of `evaluate`'s table.
+pub fn read(batches: &[RecordBatch]) -> Result<Vec<EvaluatedRow<'_>>, table::TableError> {
+    let f64_at = |col: &Float64Array, i: usize| col.is_valid(i).then(|| col.value(i));
+    let mut rows = Vec::new();
+    for b in batches {
+        let (ids, exprs) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?);
+        let (methods, views) = (column::<StringArray>(b, "method")?, column::<StringArray>(b, "view")?);
+        let metrics: Vec<&Float64Array> = METRIC_COLUMNS.iter().map(|c| column::<Float64Array>(b, c)).collect::<Result<_, _>>()?;
+        let amplitudes: Vec<&Float64Array> = AMPLITUDE_COLUMNS.iter().map(|c| column::<Float64Array>(b, c)).collect::<Result<_, _>>()?;
+        let seconds = column::<Float64Array>(b, "method_seconds")?;
+        let (protocols, status) = (column::<StringArray>(b, "protocol")?, column::<StringArray>(b, "lpips_status")?);
+        let thumbs = (column::<BinaryArray>(b, "thumbnail_target")?, column::<BinaryArray>(b, "thumbnail_pred")?);
+        for i in 0..b.num_rows() {
+            let row = Row {
+                identity: ids.value(i).to_string(),
+                expression: exprs.value(i).to_string(),
+                method: methods.value(i).to_string(),
+                view: views.value(i).to_string(),
+                metrics: std::array::from_fn(|k| f64_at(metrics[k], i)),
+                amplitudes: std::array::from_fn(|k| f64_at(amplitudes[k], i)),
+                seconds: seconds.value(i),
+                thumbnails: (thumbs.0.is_valid(i) && thumbs.1.is_valid(i)).then(|| (thumbs.0.value(i).to_vec(), thumbs.1.value(i).to_vec())),
+            };
+            rows.push(EvaluatedRow { row, protocol: protocols.value(i), lpips_status: status.value(i) });
+        }
+    }
+    Ok(rows)
 }
 
 /// One identity's inputs from upstream.
@@ -219,42 +292,18 @@ struct Inputs {
 
 fn gather(register: &[RecordBatch], align: &[RecordBatch], voxelize: &[RecordBatch]) -> Result<BTreeMap<String, Inputs>, table::TableError> {
     let mut out: BTreeMap<String, Inputs> = BTreeMap::new();
-    for (identity, expression, bytes) in table::mesh_rows(align)? {
-        if let Ok(mesh) = encode::decode(&bytes) {
-            out.entry(identity).or_default().targets.insert(expression, mesh);
+    for row in crate::align::read(align)? {
+        if let Ok(mesh) = encode::decode(row.mesh) {
+            out.entry(row.identity.to_string()).or_default().targets.insert(row.expression.to_string(), mesh);
         }
     }
-    for b in voxelize {
-        let ids = column::<StringArray>(b, "identity")?;
-        let exprs = column::<StringArray>(b, "expression")?;
-        let voxels = column::<ListArray>(b, "voxels")?;
-        let seg = column::<ListArray>(b, "seg")?;
-        for i in 0..b.num_rows() {
-            let (v, s) = (voxels.value(i), seg.value(i));
-            if let (Some(v), Some(s)) = (v.as_any().downcast_ref::<UInt32Array>(), s.as_any().downcast_ref::<Float32Array>()) {
-                out.entry(ids.value(i).to_string()).or_default().seg.insert(exprs.value(i).to_string(), VoxelField::new(v.values(), s.values().to_vec(), 2));
-            }
-        }
+    for row in crate::voxelize::read(voxelize)? {
+        out.entry(row.identity.to_string()).or_default().seg.insert(row.expression.to_string(), VoxelField::new(row.voxels, row.seg.to_vec(), 2));
     }
-    for b in register {
-        let ids = column::<StringArray>(b, "identity")?;
-        let exprs = column::<StringArray>(b, "expression")?;
-        let methods = column::<StringArray>(b, "method")?;
-        let meshes = column::<BinaryArray>(b, "mesh")?;
-        let corresponded = column::<BooleanArray>(b, "corresponded")?;
-        let seconds = column::<Float64Array>(b, "identity_seconds")?;
-        for i in 0..b.num_rows() {
-            if !meshes.is_valid(i) {
-                continue;
-            }
-            if let Ok(mesh) = encode::decode(meshes.value(i)) {
-                out.entry(ids.value(i).to_string())
-                    .or_default()
-                    .predictions
-                    .entry(methods.value(i).to_string())
-                    .or_default()
-                    .insert(exprs.value(i).to_string(), (mesh, corresponded.value(i), seconds.value(i)));
-            }
+    for row in crate::register::read(register)? {
+        if let Some(Ok(mesh)) = row.mesh.map(encode::decode) {
+            let by_method = out.entry(row.identity.to_string()).or_default().predictions.entry(row.method.to_string()).or_default();
+            by_method.insert(row.expression.to_string(), (mesh, row.corresponded, row.identity_seconds));
         }
     }
     Ok(out)
@@ -262,7 +311,10 @@ fn gather(register: &[RecordBatch], align: &[RecordBatch], voxelize: &[RecordBat
 
 /// The similarity taking a method's neutral onto the target neutral (see the module docs).
 fn neutral_alignment(device: &Device, method: &str, predicted: &Mesh, corresponded: bool, target: &Mesh) -> Result<Similarity, String> {
-    if method == "identity" || method == "optim" {
+    // `identity` and `optim` are the aligned target neutral or deformations of it. (So are
+    // `reghead`'s meshes; they go through the fit below, which finds the identity up to
+    // rounding: kept so that its recorded numbers stay as they are.)
+    if matches!(Method::named(method), Method::Identity | Method::Optim) {
         return Ok(Similarity::IDENTITY);
     }
     if corresponded && predicted.positions.len() == target.positions.len() {
@@ -288,15 +340,6 @@ fn neutral_alignment(device: &Device, method: &str, predicted: &Mesh, correspond
     Ok(total)
 }
 
-fn transformed(mesh: &Mesh, s: &Similarity) -> Mesh {
-    if *s == Similarity::IDENTITY {
-        return mesh.clone();
-    }
-    let mut out = mesh.clone();
-    out.positions = mesh.positions.iter().map(|p| s.apply(*p)).collect();
-    out.compute_normals();
-    out
-}
 
 fn maps(f: &Frame) -> Maps<'_> {
     Maps { hit: &f.hit, depth: &f.depth, rgb: &f.rgb }
@@ -373,7 +416,7 @@ pub fn view_metrics(pred: &Frame, target: &Frame, config: &EvaluateConfig, lpips
 /// with the views' mean metrics.
 fn view_rows(mean: Row, cameras: &[Camera], pred: &[Frame], target: &[Frame], config: &EvaluateConfig, lpips: Option<&rhpipe_lpips::Lpips>) -> Result<Vec<Row>, rhpipe_lpips::LpipsError> {
     let per_view: Vec<[Option<f64>; 7]> = pred.iter().zip(target).map(|(p, t)| view_metrics(p, t, config, lpips)).collect::<Result<_, _>>()?;
-    let mut rows: Vec<Row> = cameras.iter().zip(&per_view).map(|(camera, metrics)| Row { expression: mean.expression.clone(), method: mean.method.clone(), view: camera.name.clone(), metrics: *metrics, seconds: mean.seconds, ..Row::default() }).collect();
+    let mut rows: Vec<Row> = cameras.iter().zip(&per_view).map(|(camera, metrics)| Row { identity: mean.identity.clone(), expression: mean.expression.clone(), method: mean.method.clone(), view: camera.name.clone(), metrics: *metrics, seconds: mean.seconds, ..Row::default() }).collect();
     rows.push(Row { metrics: mean_metrics(&per_view), ..mean });
     Ok(rows)
 }
@@ -387,7 +430,7 @@ fn mean_metrics(rows: &[[Option<f64>; 7]]) -> [Option<f64>; 7] {
 }
 
 fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &EvaluateConfig, neutral_name: &str, item: &Item, inputs: &Inputs) -> Result<Vec<Row>, Rejection> {
-    let reject = |code: &str, message: String| Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity));
+    let reject = |code: Code, message: String| Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity));
     // Nothing registered (`register.held_out_only` skipped a training identity): nothing
     // to score, so the targets are not rendered either.
     if inputs.predictions.is_empty() {
@@ -395,7 +438,7 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
     }
     let cameras = ViewSet::Evaluation.cameras(config.image_size, config.image_size);
     let thumb_camera = [Camera::orbit(0.0, 0.0, rhpipe_geometry::camera::CAMERA_RADIUS, rhpipe_geometry::camera::CAMERA_VFOV_DEG, config.thumbnail_size, config.thumbnail_size)];
-    let target_neutral = inputs.targets.get(neutral_name).ok_or_else(|| reject("missing_neutral", format!("no aligned `{neutral_name}`")))?;
+    let target_neutral = inputs.targets.get(neutral_name).ok_or_else(|| reject(Code::MissingNeutral, format!("no aligned `{neutral_name}`")))?;
     let expressions: Vec<&String> = item.expressions.iter().filter(|e| *e != neutral_name).collect();
     let reference = config.reference_expression.as_str();
     // The registration neutral is also a local-amplitude target (Table 5's open mouth, from
@@ -406,18 +449,18 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
     let passes: Vec<Camera> = cameras.iter().cloned().chain(thumb_camera).collect();
     let views = cameras.len();
     let render = |mesh: &Mesh, frames: &mut Vec<Frame>| -> Result<Option<Vec<u8>>, Rejection> {
-        render_all_into(device, mesh, &passes, frames).map_err(|m| reject("render_error", m))?;
+        render_all_into(device, mesh, &passes, frames).map_err(|m| reject(Code::RenderError, m))?;
         Ok(frames.last().and_then(png))
     };
     let rendered_targets: Vec<&str> = expressions.iter().map(|e| e.as_str()).chain(neutral_amplitude.then_some(neutral_name)).collect();
-    let target_of = |e: &str| inputs.targets.get(e).ok_or_else(|| reject("missing_mesh", format!("expression {e}: no aligned mesh")));
+    let target_of = |e: &str| inputs.targets.get(e).ok_or_else(|| reject(Code::MissingMesh, format!("expression {e}: no aligned mesh")));
     rendered_targets.iter().try_for_each(|e| target_of(e).map(drop))?;
     // Each method's similarity onto the target neutral, once.
     let methods: Vec<_> = inputs
         .predictions
         .iter()
         .filter_map(|(method, predictions)| predictions.get(neutral_name).map(|neutral_pred| (method, predictions, neutral_pred)))
-        .map(|(method, predictions, (neutral_pred, corresponded, _))| neutral_alignment(device, method, neutral_pred, *corresponded, target_neutral).map(|a| (method, predictions, a)).map_err(|m| reject("alignment_failed", format!("method {method}: {m}"))))
+        .map(|(method, predictions, (neutral_pred, corresponded, _))| neutral_alignment(device, method, neutral_pred, *corresponded, target_neutral).map(|a| (method, predictions, a)).map_err(|m| reject(Code::AlignmentFailed, format!("method {method}: {m}"))))
         .collect::<Result<_, _>>()?;
     // One expression at a time: its target's renders, then each method's, scored and
     // dropped, so memory does not grow with the expressions. Only the reference
@@ -438,17 +481,17 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
         let regions = if e == reference { Default::default() } else { view_regions(&target[..views], inputs.seg.get(e)) };
         for (m, (method, predictions, alignment)) in methods.iter().enumerate() {
             let Some((mesh, _, seconds)) = predictions.get(e) else { continue };
-            let pred_thumbnail = render(&transformed(mesh, alignment), &mut pred)?;
+            let pred_thumbnail = render(&mesh.transformed(alignment), &mut pred)?;
             let (target_views, pred_views) = (&target[..views], &pred[..views]);
             let amplitudes = match (&target_ref, &pred_ref[m]) {
                 (Some(target_ref), Some(pred_ref)) if e != reference => local_amplitudes(config, &regions, target_ref, target_views, pred_ref, pred_views),
                 _ => [None; 8],
             };
-            let mean = Row { expression: e.to_string(), method: (*method).clone(), view: "mean".into(), amplitudes, seconds: *seconds, ..Row::default() };
+            let mean = Row { identity: item.identity.clone(), expression: e.to_string(), method: (*method).clone(), view: "mean".into(), amplitudes, seconds: *seconds, ..Row::default() };
             // The neutral has its local-amplitude row only (no metrics).
             let rows = match e == neutral_name {
                 true => vec![mean],
-                false => view_rows(Row { thumbnails: target_thumbnail.clone().zip(pred_thumbnail), ..mean }, &cameras, pred_views, target_views, config, lpips).map_err(|err| reject("lpips_failed", format!("expression {e}: {err}")))?,
+                false => view_rows(Row { thumbnails: target_thumbnail.clone().zip(pred_thumbnail), ..mean }, &cameras, pred_views, target_views, config, lpips).map_err(|err| reject(Code::LpipsFailed, format!("expression {e}: {err}")))?,
             };
             rows_of.insert((m, at), rows);
             if e == reference {
@@ -477,7 +520,8 @@ fn amplitude_maps(frame: Frame) -> Frame {
 fn local_amplitudes(config: &EvaluateConfig, regions: &[Vec<Vec<bool>>; 2], target_ref: &[Frame], target: &[Frame], pred_ref: &[Frame], pred: &[Frame]) -> [Option<f64>; 8] {
     let mut amplitudes = [None; 8];
     for (r, region) in regions.iter().enumerate() {
-        for (k, (kind, tau)) in [(Change::Depth, config.amplitude_tau_depth), (Change::Rgb, config.amplitude_tau_rgb)].into_iter().enumerate() {
+        let kinds = [(Change::Depth, config.amplitude_tau_depth, Amplitude::TargetDepth, Amplitude::PredDepth), (Change::Rgb, config.amplitude_tau_rgb, Amplitude::TargetRgb, Amplitude::PredRgb)];
+        for (kind, tau, target_slot, pred_slot) in kinds {
             let (mut n, mut at, mut ap) = (0usize, 0.0f64, 0.0f64);
             for v in 0..target.len() {
                 let a = amplitude(&region[v], &maps(&target_ref[v]), &maps(&target[v]), &maps(&pred_ref[v]), &maps(&pred[v]), kind, tau);
@@ -486,8 +530,8 @@ fn local_amplitudes(config: &EvaluateConfig, regions: &[Vec<Vec<bool>>; 2], targ
                 ap += a.predicted * a.active_pixels as f64;
             }
             if n > 0 {
-                amplitudes[r * 4 + k * 2] = Some(at / n as f64);
-                amplitudes[r * 4 + k * 2 + 1] = Some(ap / n as f64);
+                amplitudes[target_slot.slot(r)] = Some(at / n as f64);
+                amplitudes[pred_slot.slot(r)] = Some(ap / n as f64);
             }
         }
     }
@@ -533,34 +577,34 @@ impl Stage for Evaluate {
         let lpips = load_lpips(config)?;
         let inputs = gather(ctx.upstream("register")?, ctx.upstream("align")?, ctx.upstream("voxelize")?)?;
         let empty = Inputs::default();
-        let outcomes: Vec<Result<Vec<(String, Row)>, Rejection>> = items
+        let outcomes: Vec<Result<Vec<Row>, Rejection>> = items
             .iter()
             .map(|item| {
                 let out = identity_rows(&device, lpips.as_ref(), config, &ctx.run.vocabulary.neutral, item, inputs.get(&item.identity).unwrap_or(&empty));
                 ctx.tick(1);
-                out.map(|rows| rows.into_iter().map(|r| (item.identity.clone(), r)).collect())
+                out
             })
             .collect();
         let (rows, rejections) = table::split_outcomes(outcomes);
         let status = lpips_status(config);
         let protocol = protocol(config, &status);
         let mut columns: Vec<ArrayRef> = vec![
-            table::strings(rows.iter().map(|(id, _)| Some(id.as_str()))),
-            table::strings(rows.iter().map(|(_, r)| Some(r.expression.as_str()))),
-            table::strings(rows.iter().map(|(_, r)| Some(r.method.as_str()))),
-            table::strings(rows.iter().map(|(_, r)| Some(r.view.as_str()))),
+            table::strings(rows.iter().map(|r| Some(r.identity.as_str()))),
+            table::strings(rows.iter().map(|r| Some(r.expression.as_str()))),
+            table::strings(rows.iter().map(|r| Some(r.method.as_str()))),
+            table::strings(rows.iter().map(|r| Some(r.view.as_str()))),
         ];
         for k in 0..METRIC_COLUMNS.len() {
-            columns.push(Arc::new(rows.iter().map(|(_, r)| r.metrics[k]).collect::<Float64Array>()));
+            columns.push(Arc::new(rows.iter().map(|r| r.metrics[k]).collect::<Float64Array>()));
         }
         for k in 0..AMPLITUDE_COLUMNS.len() {
-            columns.push(Arc::new(rows.iter().map(|(_, r)| r.amplitudes[k]).collect::<Float64Array>()));
+            columns.push(Arc::new(rows.iter().map(|r| r.amplitudes[k]).collect::<Float64Array>()));
         }
-        columns.push(Arc::new(rows.iter().map(|(_, r)| r.seconds).collect::<Float64Array>()));
+        columns.push(Arc::new(rows.iter().map(|r| r.seconds).collect::<Float64Array>()));
         columns.push(table::strings(rows.iter().map(|_| Some(status.as_str()))));
         columns.push(table::strings(rows.iter().map(|_| Some(protocol.as_str()))));
-        columns.push(table::binaries(rows.iter().map(|(_, r)| r.thumbnails.as_ref().map(|t| t.0.as_slice()))));
-        columns.push(table::binaries(rows.iter().map(|(_, r)| r.thumbnails.as_ref().map(|t| t.1.as_slice()))));
+        columns.push(table::binaries(rows.iter().map(|r| r.thumbnails.as_ref().map(|t| t.0.as_slice()))));
+        columns.push(table::binaries(rows.iter().map(|r| r.thumbnails.as_ref().map(|t| t.1.as_slice()))));
         Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections })
     }
 }
@@ -568,6 +612,17 @@ impl Stage for Evaluate {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn amplitude_slots_name_their_columns() {
+        let names = ["target_depth", "pred_depth", "target_rgb", "pred_rgb"];
+        for (r, (region, _)) in crate::segment::REGIONS.iter().enumerate() {
+            for (a, name) in Amplitude::ALL.into_iter().zip(names) {
+                assert_eq!(AMPLITUDE_COLUMNS[a.slot(r)], format!("{region}_{name}"));
+            }
+        }
+        assert_eq!(AMPLITUDE_COLUMNS.len(), crate::segment::REGIONS.len() * Amplitude::ALL.len());
+    }
     use rhpipe_geometry::shapes;
 
     fn front(size: u32) -> Camera {
@@ -634,7 +689,7 @@ mod tests {
         let target = shapes::icosphere([0.0; 3], 0.45, 3);
         let (s, c) = 0.2f64.sin_cos();
         let frame = Similarity { scale: 2.0, rotation: [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], translation: [0.3, -0.1, 0.2] };
-        let predicted = transformed(&target, &frame);
+        let predicted = target.transformed(&frame);
         // Corresponded: Procrustes on the shared vertices recovers the inverse exactly.
         let fit = neutral_alignment(&device, "imported", &predicted, true, &target).unwrap();
         for (p, q) in predicted.positions.iter().zip(&target.positions) {
@@ -643,7 +698,7 @@ mod tests {
         }
         // Another topology: the ICP fit puts it on the target surface.
         let other = shapes::icosphere([0.0; 3], 0.45, 4);
-        let moved = transformed(&other, &Similarity { scale: 1.5, ..Similarity::IDENTITY });
+        let moved = other.transformed(&Similarity { scale: 1.5, ..Similarity::IDENTITY });
         let fit = neutral_alignment(&device, "imported", &moved, false, &target).unwrap();
         assert!((fit.scale - 1.0 / 1.5).abs() < 0.01, "{}", fit.scale);
         assert_eq!(neutral_alignment(&device, "optim", &predicted, true, &target).unwrap(), Similarity::IDENTITY);

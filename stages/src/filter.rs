@@ -21,6 +21,7 @@
 //! | annotators | utf8 | who voted, sorted, comma-separated |
 //! | conflicts | utf8 | repeat votes resolved by time (`ann_b: reject -> accept`), `; `-separated |
 
+use crate::rejection_codes::RejectionCode as Code;
 use crate::table;
 use rhpipe_engine::arrow::array::{Array, ArrayRef, Int64Array, StringArray, UInt32Array};
 use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
@@ -320,9 +321,9 @@ fn bad_row_rejections(bad_rows: &[BadRow], shard_ids: &BTreeSet<&str>) -> Vec<Re
         .map(|r| {
             let message = |scope: String| format!("{}: identity {}{scope}: unusable annotation row ({}); the item is rejected rather than decided without it", r.origin, r.identity, r.problem);
             if r.expression.is_empty() {
-                Rejection::identity(&r.identity, "bad_annotation", message(String::new())).with_source(&r.origin)
+                Rejection::identity(&r.identity, Code::BadAnnotation, message(String::new())).with_source(&r.origin)
             } else {
-                Rejection::expression(&r.identity, &r.expression, "bad_annotation", message(format!(", expression {}", r.expression))).with_source(&r.origin)
+                Rejection::expression(&r.identity, &r.expression, Code::BadAnnotation, message(format!(", expression {}", r.expression))).with_source(&r.origin)
             }
         })
         .collect()
@@ -396,7 +397,7 @@ impl Stage for Filter {
                     rejections.push(Rejection::expression(
                         &item.identity,
                         expression,
-                        "annotator_reject",
+                        Code::AnnotatorReject,
                         format!("identity {}, expression {expression}: rejected by annotators ({}){}", item.identity, d.rule, if reasons.is_empty() { String::new() } else { format!(": {}", reasons.into_iter().collect::<Vec<_>>().join(", ")) }),
                     ));
                 }
@@ -407,7 +408,7 @@ impl Stage for Filter {
                 let why = if lost_neutral { "the neutral is always required" } else { "filter.require_complete=true" };
                 rejections.push(Rejection::identity(
                     &item.identity,
-                    "incomplete_identity",
+                    Code::IncompleteIdentity,
                     format!("identity {} lost {} ({why})", item.identity, lost.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", ")),
                 ));
             }

@@ -21,9 +21,11 @@
 //! | warnings | utf8 | what was fixed or ignored, `; `-separated (empty if none) |
 //! | mesh | binary | the mesh, `RHM1` encoding |
 
-use crate::table;
+use crate::rejection_codes::RejectionCode as Code;
+use crate::table::{self, column};
 use rayon::prelude::*;
-use rhpipe_engine::arrow::array::{ArrayRef, BooleanArray, Float32Array, UInt32Array};
+use rhpipe_engine::arrow::array::{ArrayRef, BinaryArray, BooleanArray, Float32Array, StringArray, UInt32Array};
+use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use rhpipe_engine::names::join_under;
 use rhpipe_engine::{Item, Rejection, RunContext, ShardContext, ShardOutput, Stage, StageError};
@@ -110,6 +112,27 @@ pub fn output_schema() -> SchemaRef {
     Arc::new(Schema::new(fields))
 }
 
+/// A row of `import`'s table as its consumers read it, borrowed from the batch.
+pub struct ImportedMesh<'a> {
+    pub identity: &'a str,
+    pub expression: &'a str,
+    /// The mesh file read.
+    pub source: &'a str,
+    /// `RHM1` encoding.
+    pub mesh: &'a [u8],
+}
+
+/// The one reader of `import`'s table.
+pub fn read(batches: &[RecordBatch]) -> Result<Vec<ImportedMesh<'_>>, table::TableError> {
+    let mut rows = Vec::new();
+    for b in batches {
+        let (ids, exprs) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?);
+        let (sources, meshes) = (column::<StringArray>(b, "source")?, column::<BinaryArray>(b, "mesh")?);
+        rows.extend((0..b.num_rows()).map(|i| ImportedMesh { identity: ids.value(i), expression: exprs.value(i), source: sources.value(i), mesh: meshes.value(i) }));
+    }
+    Ok(rows)
+}
+
 struct Row {
     identity: String,
     expression: String,
@@ -134,22 +157,22 @@ impl ImportConfig {
 
 fn import_one(config: &ImportConfig, identity: &str, expression: &str) -> Result<Row, Rejection> {
     let candidates = config.candidates(identity, expression).map_err(|why| {
-        Rejection::expression(identity, expression, "unsafe_name", format!("identity {identity:?}, expression {expression:?}: the mesh path {why}")).whole_identity()
+        Rejection::expression(identity, expression, Code::UnsafeName, format!("identity {identity:?}, expression {expression:?}: the mesh path {why}")).whole_identity()
     })?;
     let Some(path) = candidates.iter().find(|p| p.is_file()) else {
         let tried: Vec<String> = candidates.iter().map(|p| p.display().to_string()).collect();
-        return Err(Rejection::expression(identity, expression, "missing_mesh", format!("identity {identity}, expression {expression}: no mesh at {}", tried.join(" or "))).whole_identity());
+        return Err(Rejection::expression(identity, expression, Code::MissingMesh, format!("identity {identity}, expression {expression}: no mesh at {}", tried.join(" or "))).whole_identity());
     };
     let shown = path.display().to_string();
-    let bytes = std::fs::read(path).map_err(|e| Rejection::expression(identity, expression, "unreadable_mesh", format!("{shown}: identity {identity}, expression {expression}: {e}")).with_source(&shown).whole_identity())?;
+    let bytes = std::fs::read(path).map_err(|e| Rejection::expression(identity, expression, Code::UnreadableMesh, format!("{shown}: identity {identity}, expression {expression}: {e}")).with_source(&shown).whole_identity())?;
     let (mut mesh, report) = read_mesh(path).map_err(|e| {
-        Rejection::expression(identity, expression, "invalid_mesh", format!("identity {identity}, expression {expression}: {e}")).with_source(&shown).whole_identity()
+        Rejection::expression(identity, expression, Code::InvalidMesh, format!("identity {identity}, expression {expression}: {e}")).with_source(&shown).whole_identity()
     })?;
     if mesh.triangles.len() < config.min_triangles as usize {
         return Err(Rejection::expression(
             identity,
             expression,
-            "too_few_triangles",
+            Code::TooFewTriangles,
             format!("{shown}: identity {identity}, expression {expression}: {} triangle(s) after validation, fewer than import.min_triangles = {}", mesh.triangles.len(), config.min_triangles),
         )
         .with_source(&shown)

@@ -21,6 +21,7 @@
 //! | width, height | uint32, null | pixels (null when `ingest.decode=false`)             |
 //! | channels | uint8, null | colour channels of the decoded image                       |
 
+use crate::rejection_codes::RejectionCode as Code;
 use crate::release::{self, ReleaseIndex};
 use rhpipe_engine::arrow::array::{ArrayRef, StringArray, UInt32Array, UInt64Array, UInt8Array};
 use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
@@ -141,6 +142,40 @@ pub fn output_schema() -> SchemaRef {
     ]))
 }
 
+/// A row of `ingest`'s table as its consumers read it (the columns they use), borrowed.
+pub struct IngestedImage<'a> {
+    pub identity: &'a str,
+    /// Bytes of the image.
+    pub length: u64,
+    /// Null when decoding is off (`ingest.decode=false`).
+    pub width: Option<u32>,
+    pub height: Option<u32>,
+    pub format: &'a str,
+    /// The tar or folder the image came from.
+    pub source: &'a str,
+}
+
+/// The one reader of `ingest`'s table.
+pub fn read(batches: &[RecordBatch]) -> Result<Vec<IngestedImage<'_>>, crate::table::TableError> {
+    use crate::table::column;
+    use rhpipe_engine::arrow::array::Array;
+    let mut rows = Vec::new();
+    for b in batches {
+        let (ids, lengths) = (column::<StringArray>(b, "identity")?, column::<UInt64Array>(b, "length")?);
+        let (widths, heights) = (column::<UInt32Array>(b, "width")?, column::<UInt32Array>(b, "height")?);
+        let (formats, sources) = (column::<StringArray>(b, "format")?, column::<StringArray>(b, "source")?);
+        rows.extend((0..b.num_rows()).map(|i| IngestedImage {
+            identity: ids.value(i),
+            length: lengths.value(i),
+            width: widths.is_valid(i).then(|| widths.value(i)),
+            height: heights.is_valid(i).then(|| heights.value(i)),
+            format: formats.value(i),
+            source: sources.value(i),
+        }));
+    }
+    Ok(rows)
+}
+
 impl Stage for Ingest {
     type Config = IngestConfig;
     const NAME: &'static str = "ingest";
@@ -205,7 +240,7 @@ fn ingest_identity(identity: &str, refs: &[ImageRef], decode: bool) -> (Vec<Row>
     let mut rejections = Vec::new();
     for image in refs {
         let where_ = describe(image);
-        let reject = |code: &str, what: String| {
+        let reject = |code: Code, what: String| {
             Rejection::expression(identity, &image.expression, code, format!("{where_}: identity {identity}, expression {}: {what}", image.expression))
                 .with_source(where_.clone())
                 .whole_identity()
@@ -213,7 +248,7 @@ fn ingest_identity(identity: &str, refs: &[ImageRef], decode: bool) -> (Vec<Row>
         let bytes = match read_image_bytes(image) {
             Ok(bytes) => bytes,
             Err(e) => {
-                rejections.push(reject("unreadable_image", e.to_string()));
+                rejections.push(reject(Code::UnreadableImage, e.to_string()));
                 continue;
             }
         };
@@ -221,23 +256,23 @@ fn ingest_identity(identity: &str, refs: &[ImageRef], decode: bool) -> (Vec<Row>
             Ok(image::ImageFormat::Jpeg) => "jpeg",
             Ok(image::ImageFormat::Png) => "png",
             Ok(other) => {
-                rejections.push(reject("unsupported_image", format!("{other:?} images are not supported (JPEG or PNG)")));
+                rejections.push(reject(Code::UnsupportedImage, format!("{other:?} images are not supported (JPEG or PNG)")));
                 continue;
             }
             Err(_) => {
-                rejections.push(reject("corrupt_image", "not a JPEG or PNG file (unrecognised header)".to_string()));
+                rejections.push(reject(Code::CorruptImage, "not a JPEG or PNG file (unrecognised header)".to_string()));
                 continue;
             }
         };
         if format == "jpeg" && !jpeg_is_complete(&bytes) {
-            rejections.push(reject("corrupt_image", "JPEG data ends before its end-of-image marker (truncated file)".to_string()));
+            rejections.push(reject(Code::CorruptImage, "JPEG data ends before its end-of-image marker (truncated file)".to_string()));
             continue;
         }
         let size = if decode {
             match image::load_from_memory(&bytes) {
                 Ok(img) => Some((img.width(), img.height(), img.color().channel_count())),
                 Err(e) => {
-                    rejections.push(reject("corrupt_image", format!("cannot decode: {e}")));
+                    rejections.push(reject(Code::CorruptImage, format!("cannot decode: {e}")));
                     continue;
                 }
             }

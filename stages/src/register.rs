@@ -36,9 +36,10 @@
 //! | trained_on | bool (null unless `reghead`) | the network's weights were trained on this identity (its checkpoint says): `report` then leaves the identity out |
 //! | problem | utf8 (null if fine) | why an imported prediction is missing or unreadable |
 
+use crate::rejection_codes::RejectionCode as Code;
 use crate::table::{self, column};
 use rayon::prelude::*;
-use rhpipe_engine::arrow::array::{Array, ArrayRef, BinaryArray, BooleanArray, Float32Array, Float32Builder, Float64Array, ListArray, ListBuilder, StringArray, UInt32Array};
+use rhpipe_engine::arrow::array::{Array, ArrayRef, BinaryArray, BooleanArray, Float32Array, Float32Builder, Float64Array, ListBuilder, StringArray, UInt32Array};
 use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::{Item, Rejection, RunContext, ShardContext, ShardOutput, Stage, StageError};
@@ -60,8 +61,8 @@ use std::time::Instant;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RegisterConfig {
-    /// Methods to run, each giving its own rows (`method` column): `identity`, `optim`, or
-    /// a name of `imported`.
+    /// Methods to run, each giving its own rows (`method` column): `identity`, `optim`,
+    /// `reghead`, or a name of `imported` ([`Method`]).
     pub methods: Vec<String>,
     /// K: anchors on the neutral.
     pub anchors: usize,
@@ -136,6 +137,60 @@ impl Default for RegheadMethodConfig {
     }
 }
 
+/// A registration method, as `register.methods` and the `method` column name it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Method {
+    /// The neutral itself for every expression: the do-nothing baseline.
+    Identity,
+    /// Anchors fitted to the target by optimisation (`rhpipe_motion::optim`).
+    Optim,
+    /// The learned feed-forward network (`rhpipe_reghead`).
+    Reghead,
+    /// Predictions read from files (`register.imported`).
+    Imported(String),
+}
+
+impl Method {
+    /// The method a `method` column value names (any other name is an imported one).
+    pub fn named(name: &str) -> Method {
+        match name {
+            "identity" => Method::Identity,
+            "optim" => Method::Optim,
+            "reghead" => Method::Reghead,
+            other => Method::Imported(other.to_string()),
+        }
+    }
+
+    pub fn name(&self) -> &str {
+        match self {
+            Method::Identity => "identity",
+            Method::Optim => "optim",
+            Method::Reghead => "reghead",
+            Method::Imported(name) => name,
+        }
+    }
+
+    /// Whether it moves anchors (and so has a rig, anchors and transforms in its rows).
+    pub fn is_anchor_method(&self) -> bool {
+        matches!(self, Method::Optim | Method::Reghead)
+    }
+}
+
+impl RegisterConfig {
+    /// `methods` parsed; an imported method must have its pattern in `imported`.
+    pub fn parsed_methods(&self) -> Result<Vec<Method>, RegisterError> {
+        let parse = |name: &String| match Method::named(name) {
+            Method::Imported(name) if !self.imported.contains_key(&name) => Err(RegisterError::UnknownMethod(name)),
+            method => Ok(method),
+        };
+        self.methods.iter().map(parse).collect()
+    }
+
+    fn runs(&self, method: &Method) -> bool {
+        self.methods.iter().any(|m| Method::named(m) == *method)
+    }
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum RegisterError {
     #[error("register.methods names `{0}`: not `identity`, `optim`, `reghead` or a key of register.imported")]
@@ -168,6 +223,46 @@ pub fn output_schema() -> SchemaRef {
         Field::new("trained_on", DataType::Boolean, true),
         Field::new("problem", DataType::Utf8, true),
     ]))
+}
+
+/// A row of `register`'s table as its consumers read it (the columns they use), borrowed.
+pub struct Prediction<'a> {
+    pub identity: &'a str,
+    pub expression: &'a str,
+    pub method: &'a str,
+    /// Whether the mesh is in vertex correspondence with the method's neutral.
+    pub corresponded: bool,
+    /// `RHM1` encoding; `None` when the method produced nothing (see `problem`).
+    pub mesh: Option<&'a [u8]>,
+    /// The method's time for the whole identity.
+    pub identity_seconds: f64,
+    /// Mean distance to the ground truth: overall, eye, mouth (`gt_error*`; null without it).
+    pub gt_error: [Option<f32>; 3],
+    /// Whether a learned method was trained on this identity (null for the others).
+    pub trained_on: Option<bool>,
+}
+
+/// The one reader of `register`'s table.
+pub fn read(batches: &[RecordBatch]) -> Result<Vec<Prediction<'_>>, table::TableError> {
+    let mut rows = Vec::new();
+    for b in batches {
+        let (ids, exprs, methods) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?, column::<StringArray>(b, "method")?);
+        let (corresponded, meshes) = (column::<BooleanArray>(b, "corresponded")?, column::<BinaryArray>(b, "mesh")?);
+        let seconds = column::<Float64Array>(b, "identity_seconds")?;
+        let errors = [column::<Float32Array>(b, "gt_error")?, column::<Float32Array>(b, "gt_error_eye")?, column::<Float32Array>(b, "gt_error_mouth")?];
+        let trained = column::<BooleanArray>(b, "trained_on")?;
+        rows.extend((0..b.num_rows()).map(|i| Prediction {
+            identity: ids.value(i),
+            expression: exprs.value(i),
+            method: methods.value(i),
+            corresponded: corresponded.value(i),
+            mesh: meshes.is_valid(i).then(|| meshes.value(i)),
+            identity_seconds: seconds.value(i),
+            gt_error: errors.map(|e| e.is_valid(i).then(|| e.value(i))),
+            trained_on: trained.is_valid(i).then(|| trained.value(i)),
+        }));
+    }
+    Ok(rows)
 }
 
 #[derive(Default)]
@@ -318,12 +413,6 @@ fn barycentric(p: Vec3, a: Vec3, b: Vec3, c: Vec3) -> [f32; 3] {
     [1.0 - v - w, v, w]
 }
 
-fn moved(neutral: &Mesh, positions: Vec<Vec3>) -> Mesh {
-    let mut mesh = neutral.clone();
-    mesh.positions = positions;
-    mesh.compute_normals();
-    mesh
-}
 
 /// Reads an imported prediction; `Err` is the row's `problem`.
 fn read_imported(pattern: &str, identity: &str, expression: &str) -> Result<Mesh, String> {
@@ -342,23 +431,23 @@ fn same_topology(a: &Mesh, b: &Mesh) -> bool {
 /// (the rig and the per-identity set-up shared by its targets).
 type AnchorRegistration<'a> = Box<dyn Fn(&str) -> Result<Vec<PivotedSimilarity>, Rejection> + 'a>;
 
-fn anchor_method<'a>(method: &str, config: &'a RegisterConfig, neutral_name: &str, item: &'a Item, inputs: &'a Inputs, rig: &'a Rig, reghead: Option<&'a rhpipe_reghead::Registrar>) -> Result<AnchorRegistration<'a>, Rejection> {
-    let reject = |code: &str, message: String| Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity));
-    let target_mesh = move |e: &str| inputs.meshes.get(e).ok_or_else(|| Rejection::identity(&item.identity, "missing_mesh", format!("identity {}: no aligned `{e}` mesh", item.identity)));
+fn anchor_method<'a>(method: &Method, config: &'a RegisterConfig, neutral_name: &str, item: &'a Item, inputs: &'a Inputs, rig: &'a Rig, reghead: Option<&'a rhpipe_reghead::Registrar>) -> Result<AnchorRegistration<'a>, Rejection> {
+    let reject = |code: Code, message: String| Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity));
+    let target_mesh = move |e: &str| inputs.meshes.get(e).ok_or_else(|| Rejection::identity(&item.identity, Code::MissingMesh, format!("identity {}: no aligned `{e}` mesh", item.identity)));
     let stream = move |e: &str| Rng::new(config.anchor_seed, stream_of(&format!("{}/{e}", item.identity)));
-    if method == "reghead" {
-        let Some(model) = reghead else { return Err(reject("bad_config", "reghead: no weights loaded".into())) };
+    if *method == Method::Reghead {
+        let Some(model) = reghead else { return Err(reject(Code::BadConfig, "reghead: no weights loaded".into())) };
         let tokens = |e: &str| inputs.fields.get(e).map(|(f, s)| TokenField::from_fields(f, s, model.segmentation()));
-        let neutral_field = tokens(neutral_name).ok_or_else(|| reject("missing_voxels", format!("no voxel tokens of `{neutral_name}`")))?;
+        let neutral_field = tokens(neutral_name).ok_or_else(|| reject(Code::MissingVoxels, format!("no voxel tokens of `{neutral_name}`")))?;
         let session = model.session();
         let graph = session.graph(&rig.anchors);
         return Ok(Box::new(move |e: &str| {
             target_mesh(e)?;
-            let target = tokens(e).ok_or_else(|| Rejection::identity(&item.identity, "missing_voxels", format!("identity {}: no voxel tokens of `{e}`", item.identity)))?;
+            let target = tokens(e).ok_or_else(|| Rejection::identity(&item.identity, Code::MissingVoxels, format!("identity {}: no voxel tokens of `{e}`", item.identity)))?;
             Ok(session.register(&rig.anchors, &graph, &neutral_field, &target, &mut stream(e)))
         }));
     }
-    let channels = feature_channels_of(config, &inputs.feature_source).map_err(|m| reject("bad_config", m))?;
+    let channels = feature_channels_of(config, &inputs.feature_source).map_err(|m| reject(Code::BadConfig, m))?;
     if inputs.feature_source == "latent" && config.feature_channels.is_none() {
         tracing::warn!("identity {}: the voxel features are a TRELLIS latent: optim matches on segmentation only (name latent channels in register.feature_channels to use them)", item.identity);
     }
@@ -379,11 +468,11 @@ fn anchor_method<'a>(method: &str, config: &'a RegisterConfig, neutral_name: &st
 
 /// Every method's rows for one identity.
 fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_render::Device, item: &Item, inputs: &Inputs, reghead: Option<&rhpipe_reghead::Registrar>) -> Result<Vec<Row>, Rejection> {
-    let reject = |code: &str, message: String| Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity));
+    let reject = |code: Code, message: String| Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity));
     if config.held_out_only && reghead.is_some_and(|m| m.meta.training_identities.contains(&item.identity)) {
         return Ok(Vec::new());
     }
-    let neutral = inputs.meshes.get(neutral_name).ok_or_else(|| reject("missing_neutral", format!("no aligned `{neutral_name}` mesh")))?;
+    let neutral = inputs.meshes.get(neutral_name).ok_or_else(|| reject(Code::MissingNeutral, format!("no aligned `{neutral_name}` mesh")))?;
     // The truth is a score, not an input: where it is missing or unreadable the rows have
     // no gt_error (and a warning says why); the registration itself goes on.
     let truth = match (&config.ground_truth, &inputs.neutral_transform) {
@@ -405,40 +494,41 @@ fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_re
     let labels = labels.as_deref();
     let gt = |expression: &str, positions: &[Vec3]| truth.as_ref().map(|(t, located)| t.errors(expression, located, positions, labels));
     let mut rows = Vec::new();
-    for method in &config.methods {
+    for method in config.parsed_methods().map_err(|e| reject(Code::UnknownMethod, e.to_string()))? {
         let started = Instant::now();
-        match method.as_str() {
-            "identity" => {
+        match &method {
+            Method::Identity => {
                 for e in &item.expressions {
                     let t = Instant::now();
-                    rows.push(Row { expression: e.clone(), method: method.clone(), corresponded: true, mesh: Some(neutral.clone()), seconds: t.elapsed().as_secs_f64(), gt: gt(e, &neutral.positions), ..Row::default() });
+                    rows.push(Row { expression: e.clone(), method: method.name().to_string(), corresponded: true, mesh: Some(neutral.clone()), seconds: t.elapsed().as_secs_f64(), gt: gt(e, &neutral.positions), ..Row::default() });
                 }
             }
-            "optim" | "reghead" => {
+            Method::Optim | Method::Reghead => {
                 // The network is run on the anchor distribution it was trained on.
-                let (anchors, fixed_anchors) = match reghead.filter(|_| method == "reghead") {
+                let reghead = reghead.filter(|_| method == Method::Reghead);
+                let (anchors, fixed_anchors) = match reghead {
                     Some(model) => (config.reghead.anchors.or(model.training_anchors()).unwrap_or(config.anchors), config.fixed_anchors || model.training_fixed_anchors()),
                     None => (config.anchors, config.fixed_anchors),
                 };
                 // The network predicts the anchors' transforms from voxel tokens alone: the
                 // dense queries (and their skinning) are `optim`'s, so `reghead` draws none
                 // (they are drawn after the anchors: the anchors stay the same).
-                let queries = if method == "reghead" { 0 } else { config.queries };
+                let queries = if reghead.is_some() { 0 } else { config.queries };
                 let rig = rig_of(neutral, &item.identity, config, anchors, queries, fixed_anchors);
                 let anchors_flat: Vec<f32> = rig.anchors.iter().flatten().copied().collect();
-                let register_to = anchor_method(method, config, neutral_name, item, inputs, &rig, reghead)?;
+                let register_to = anchor_method(&method, config, neutral_name, item, inputs, &rig, reghead)?;
                 for e in &item.expressions {
                     let t = Instant::now();
                     let transforms = if e == neutral_name { vec![PivotedSimilarity::IDENTITY; rig.anchors.len()] } else { register_to(e)? };
                     let positions = deform(&neutral.positions, &rig.vertex_skinning, &rig.anchors, &transforms);
                     let flat: Vec<f32> = transforms.iter().flat_map(|t| t.to_row()).collect();
                     let error = gt(e, &positions);
-                    let trained_on = reghead.filter(|_| method == "reghead").map(|m| m.meta.training_identities.contains(&item.identity));
-                    rows.push(Row { expression: e.clone(), method: method.clone(), corresponded: true, mesh: Some(moved(neutral, positions)), anchors: Some(anchors_flat.clone()), transforms: Some(flat), seconds: t.elapsed().as_secs_f64(), gt: error, trained_on, ..Row::default() });
+                    let trained_on = reghead.map(|m| m.meta.training_identities.contains(&item.identity));
+                    rows.push(Row { expression: e.clone(), method: method.name().to_string(), corresponded: true, mesh: Some(neutral.with_positions(positions)), anchors: Some(anchors_flat.clone()), transforms: Some(flat), seconds: t.elapsed().as_secs_f64(), gt: error, trained_on, ..Row::default() });
                 }
             }
-            name => {
-                let pattern = config.imported.get(name).ok_or_else(|| reject("unknown_method", RegisterError::UnknownMethod(name.to_string()).to_string()))?;
+            Method::Imported(name) => {
+                let pattern = config.imported.get(name).ok_or_else(|| reject(Code::UnknownMethod, RegisterError::UnknownMethod(name.to_string()).to_string()))?;
                 for e in &item.expressions {
                     let t = Instant::now();
                     let row = match read_imported(pattern, &item.identity, e) {
@@ -452,7 +542,7 @@ fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_re
                             Row { problem: Some(problem), ..Row::default() }
                         }
                     };
-                    rows.push(Row { expression: e.clone(), method: method.clone(), seconds: t.elapsed().as_secs_f64(), ..row });
+                    rows.push(Row { expression: e.clone(), method: name.clone(), seconds: t.elapsed().as_secs_f64(), ..row });
                 }
             }
         }
@@ -466,46 +556,21 @@ fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_re
 /// Gathers every identity's aligned meshes, transforms and voxel fields.
 pub(crate) fn gather_inputs(align: &[RecordBatch], voxelize: &[RecordBatch], neutral: &str) -> Result<BTreeMap<String, Inputs>, table::TableError> {
     let mut by_identity: BTreeMap<String, Inputs> = BTreeMap::new();
-    for b in align {
-        let ids = column::<StringArray>(b, "identity")?;
-        let exprs = column::<StringArray>(b, "expression")?;
-        let meshes = column::<BinaryArray>(b, "mesh")?;
-        let transforms = column::<ListArray>(b, "transform")?;
-        for i in 0..b.num_rows() {
-            let inputs = by_identity.entry(ids.value(i).to_string()).or_default();
-            if meshes.is_valid(i) {
-                if let Ok(mesh) = encode::decode(meshes.value(i)) {
-                    inputs.meshes.insert(exprs.value(i).to_string(), mesh);
-                }
-            }
-            if exprs.value(i) == neutral {
-                let values = transforms.value(i);
-                if let Some(m) = values.as_any().downcast_ref::<Float64Array>().filter(|m| m.len() == 16) {
-                    inputs.neutral_transform = Some(std::array::from_fn(|k| m.value(k)));
-                }
-            }
+    for row in crate::align::read(align)? {
+        let inputs = by_identity.entry(row.identity.to_string()).or_default();
+        if let Ok(mesh) = encode::decode(row.mesh) {
+            inputs.meshes.insert(row.expression.to_string(), mesh);
+        }
+        if row.expression == neutral {
+            inputs.neutral_transform = <[f64; 16]>::try_from(row.transform).ok();
         }
     }
-    for b in voxelize {
-        let ids = column::<StringArray>(b, "identity")?;
-        let exprs = column::<StringArray>(b, "expression")?;
-        let voxels = column::<ListArray>(b, "voxels")?;
-        let features = column::<ListArray>(b, "features")?;
-        let seg = column::<ListArray>(b, "seg")?;
-        let sources = column::<StringArray>(b, "feature_source")?;
-        for i in 0..b.num_rows() {
-            let Some(inputs) = by_identity.get_mut(ids.value(i)) else { continue };
-            if exprs.value(i) == neutral {
-                inputs.feature_source = sources.value(i).to_string();
-            }
-            let v = voxels.value(i);
-            let (f, s) = (features.value(i), seg.value(i));
-            let (Some(v), Some(f), Some(s)) = (v.as_any().downcast_ref::<UInt32Array>(), f.as_any().downcast_ref::<Float32Array>(), s.as_any().downcast_ref::<Float32Array>()) else {
-                return Err(table::TableError::MissingColumn("voxels/features/seg".into()));
-            };
-            let v = v.values().to_vec();
-            inputs.fields.insert(exprs.value(i).to_string(), (VoxelField::new(&v, f.values().to_vec(), 8), VoxelField::new(&v, s.values().to_vec(), 2)));
+    for row in crate::voxelize::read(voxelize)? {
+        let Some(inputs) = by_identity.get_mut(row.identity) else { continue };
+        if row.expression == neutral {
+            inputs.feature_source = row.feature_source.to_string();
         }
+        inputs.fields.insert(row.expression.to_string(), (VoxelField::new(row.voxels, row.features.to_vec(), 8), VoxelField::new(row.voxels, row.seg.to_vec(), 2)));
     }
     Ok(by_identity)
 }
@@ -526,7 +591,7 @@ fn f32_lists(rows: &[(String, Row)], pick: impl Fn(&Row) -> Option<&Vec<f32>>) -
 
 /// The network's weights when `reghead` is one of `register.methods`.
 fn load_reghead(config: &RegisterConfig) -> Result<Option<rhpipe_reghead::Registrar>, RegisterError> {
-    match config.methods.iter().any(|m| m == "reghead") {
+    match config.runs(&Method::Reghead) {
         true => Ok(Some(rhpipe_reghead::Registrar::load(&config.reghead.weights, &config.reghead.device)?)),
         false => Ok(None),
     }
@@ -538,7 +603,7 @@ fn load_reghead(config: &RegisterConfig) -> Result<Option<rhpipe_reghead::Regist
 pub fn bench_methods(align: &[RecordBatch], voxelize: &[RecordBatch], config: &RegisterConfig, neutral: &str) -> Result<Vec<(String, String, usize, f64)>, String> {
     let device = rhpipe_render::Device::new("verbose=0").map_err(|e| e.to_string())?;
     let inputs = gather_inputs(align, voxelize, neutral).map_err(|e| e.to_string())?;
-    let methods: Vec<&String> = config.methods.iter().filter(|m| *m == "optim" || *m == "reghead").collect();
+    let methods: Vec<Method> = config.parsed_methods().map_err(|e| e.to_string())?.into_iter().filter(Method::is_anchor_method).collect();
     if methods.is_empty() {
         return Err("register.methods names neither `optim` nor `reghead`: nothing to time".into());
     }
@@ -547,9 +612,9 @@ pub fn bench_methods(align: &[RecordBatch], voxelize: &[RecordBatch], config: &R
     for (identity, inputs) in &inputs {
         let item = Item { identity: identity.clone(), expressions: inputs.fields.keys().cloned().collect() };
         for method in &methods {
-            let config = RegisterConfig { methods: vec![(*method).clone()], ground_truth: None, held_out_only: false, ..config.clone() };
+            let config = RegisterConfig { methods: vec![method.name().to_string()], ground_truth: None, held_out_only: false, ..config.clone() };
             let rows = identity_rows(&config, neutral, &device, &item, inputs, reghead.as_ref()).map_err(|r| r.message)?;
-            out.push((identity.clone(), (*method).clone(), item.expressions.len().saturating_sub(1), rows.first().map_or(0.0, |r| r.identity_seconds)));
+            out.push((identity.clone(), method.name().to_string(), item.expressions.len().saturating_sub(1), rows.first().map_or(0.0, |r| r.identity_seconds)));
         }
     }
     Ok(out)
@@ -571,7 +636,7 @@ impl Stage for Register {
     fn input_files(&self, _ctx: &RunContext, config: &RegisterConfig) -> Result<Vec<PathBuf>, StageError> {
         let walk = |root: &Path| -> Vec<PathBuf> { walkdir::WalkDir::new(root).sort_by_file_name().into_iter().flatten().filter(|e| e.file_type().is_file()).map(|e| e.into_path()).collect() };
         let mut files: Vec<PathBuf> = config.ground_truth.as_deref().map(walk).unwrap_or_default();
-        if config.methods.iter().any(|m| m == "reghead") {
+        if config.runs(&Method::Reghead) {
             files.push(config.reghead.weights.clone());
         }
         for pattern in config.imported.values() {
@@ -584,12 +649,8 @@ impl Stage for Register {
     }
 
     fn run_shard(&self, ctx: &ShardContext, config: &RegisterConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
-        for m in &config.methods {
-            if m != "identity" && m != "optim" && m != "reghead" && !config.imported.contains_key(m) {
-                return Err(RegisterError::UnknownMethod(m.clone()).into());
-            }
-        }
-        if config.held_out_only && !config.methods.iter().any(|m| m == "reghead") {
+        config.parsed_methods()?;
+        if config.held_out_only && !config.runs(&Method::Reghead) {
             return Err(RegisterError::HeldOutWithoutReghead.into());
         }
         // The network is loaded once per shard; a missing or foreign checkpoint fails the
@@ -633,17 +694,13 @@ impl Stage for Register {
     /// the mean time per identity.
     fn summary(&self, _config: &RegisterConfig, output: &[RecordBatch]) -> Option<String> {
         let mut by_method: BTreeMap<String, ([f64; 3], [usize; 3], BTreeMap<String, f64>)> = BTreeMap::new();
-        for b in output {
-            let (Ok(ids), Ok(methods), Ok(secs)) = (column::<StringArray>(b, "identity"), column::<StringArray>(b, "method"), column::<Float64Array>(b, "identity_seconds")) else { continue };
-            let errors: Vec<&Float32Array> = ["gt_error", "gt_error_eye", "gt_error_mouth"].iter().filter_map(|c| column::<Float32Array>(b, c).ok()).collect();
-            for i in 0..b.num_rows() {
-                let entry = by_method.entry(methods.value(i).to_string()).or_default();
-                entry.2.insert(ids.value(i).to_string(), secs.value(i));
-                for (k, col) in errors.iter().enumerate() {
-                    if col.is_valid(i) {
-                        entry.0[k] += f64::from(col.value(i));
-                        entry.1[k] += 1;
-                    }
+        for row in read(output).ok()? {
+            let entry = by_method.entry(row.method.to_string()).or_default();
+            entry.2.insert(row.identity.to_string(), row.identity_seconds);
+            for (k, error) in row.gt_error.iter().enumerate() {
+                if let Some(e) = error {
+                    entry.0[k] += f64::from(*e);
+                    entry.1[k] += 1;
                 }
             }
         }
@@ -683,7 +740,7 @@ impl BlendshapeSet {
                 }
             }
         }
-        Ok(moved(&self.neutral, positions))
+        Ok(self.neutral.with_positions(positions))
     }
 }
 
@@ -692,20 +749,11 @@ impl BlendshapeSet {
 pub fn blendshape_sets(output: &[RecordBatch], method: &str, vocabulary: &rhpipe_engine::Vocabulary) -> Result<Vec<BlendshapeSet>, String> {
     let mut by_identity: BTreeMap<String, BTreeMap<String, Mesh>> = BTreeMap::new();
     let mut methods = std::collections::BTreeSet::new();
-    for b in output {
-        let ids = column::<StringArray>(b, "identity").map_err(|e| e.to_string())?;
-        let exprs = column::<StringArray>(b, "expression").map_err(|e| e.to_string())?;
-        let ms = column::<StringArray>(b, "method").map_err(|e| e.to_string())?;
-        let corresponded = column::<BooleanArray>(b, "corresponded").map_err(|e| e.to_string())?;
-        let meshes = column::<BinaryArray>(b, "mesh").map_err(|e| e.to_string())?;
-        for i in 0..b.num_rows() {
-            methods.insert(ms.value(i).to_string());
-            if ms.value(i) != method || !corresponded.value(i) || !meshes.is_valid(i) {
-                continue;
-            }
-            let mesh = encode::decode(meshes.value(i)).map_err(|e| format!("identity {}, expression {}: {e}", ids.value(i), exprs.value(i)))?;
-            by_identity.entry(ids.value(i).to_string()).or_default().insert(exprs.value(i).to_string(), mesh);
-        }
+    for row in read(output).map_err(|e| e.to_string())? {
+        methods.insert(row.method.to_string());
+        let Some(bytes) = row.mesh.filter(|_| row.method == method && row.corresponded) else { continue };
+        let mesh = encode::decode(bytes).map_err(|e| format!("identity {}, expression {}: {e}", row.identity, row.expression))?;
+        by_identity.entry(row.identity.to_string()).or_default().insert(row.expression.to_string(), mesh);
     }
     if !methods.contains(method) {
         return Err(format!("register has no rows for method `{method}` (it has: {})", methods.into_iter().collect::<Vec<_>>().join(", ")));

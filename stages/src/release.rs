@@ -5,6 +5,7 @@
 //! belongs to sample key `dir/name` and field `ext.more`; a sample is a run of consecutive
 //! members with the same key.
 
+use crate::rejection_codes::RejectionCode as Code;
 use crate::ingest::ImageRef;
 use rhpipe_engine::error::did_you_mean;
 use rhpipe_engine::{Rejection, Vocabulary};
@@ -79,7 +80,7 @@ pub fn scan_folder(root: &Path, extensions: &[String], vocabulary: &Vocabulary) 
                     Rejection::expression(
                         &identity,
                         &stem,
-                        "duplicate_image",
+                        Code::DuplicateImage,
                         format!("{shown}: identity {identity}, expression {stem}: a second image for the expression (first: {})", first.display()),
                     )
                     .with_source(&shown)
@@ -110,7 +111,7 @@ impl ReleaseIndex {
     fn accept(&mut self, identity: String, images: Vec<ImageRef>, mut rejections: Vec<Rejection>, source: &str) {
         // The identity becomes a path part downstream (meshes, sheets, exports).
         if let Err(why) = rhpipe_engine::names::check_name(&identity) {
-            rejections.push(Rejection::identity(&identity, "unsafe_name", format!("{source}: identity {identity:?} is not a safe name: {why}")).with_source(source));
+            rejections.push(Rejection::identity(&identity, Code::UnsafeName, format!("{source}: identity {identity:?} is not a safe name: {why}")).with_source(source));
         }
         let accepted = !rejections.iter().any(|r| r.whole_identity);
         self.rejections.extend(rejections);
@@ -127,7 +128,7 @@ fn unknown_expression(identity: &str, name: &str, shown: &str, vocabulary: &Voca
     Rejection::expression(
         identity,
         name,
-        "unknown_expression",
+        Code::UnknownExpression,
         format!("{shown}: identity {identity}: `{name}` is not in vocabulary.expressions{hint}; the image is ignored"),
     )
     .with_source(shown)
@@ -139,7 +140,7 @@ fn missing_expressions(identity: &str, shown: &str, present: &BTreeSet<String>, 
         .iter()
         .filter(|e| !present.contains(*e))
         .map(|e| {
-            Rejection::expression(identity, e, "missing_expression", format!("{shown}: identity {identity} has no image for expression {e}"))
+            Rejection::expression(identity, e, Code::MissingExpression, format!("{shown}: identity {identity} has no image for expression {e}"))
                 .with_source(shown)
                 .whole_identity()
         })
@@ -287,7 +288,7 @@ pub fn scan_release(
             }
             for identity in identities {
                 index.rejections.push(
-                    Rejection::identity(&identity, "checksum_mismatch", format!("{shown}: identity {identity}: {problem}")).with_source(&shown),
+                    Rejection::identity(&identity, Code::ChecksumMismatch, format!("{shown}: identity {identity}: {problem}")).with_source(&shown),
                 );
             }
             seen_keys.extend(samples.iter().map(|s| s.key.clone()));
@@ -301,7 +302,7 @@ pub fn scan_release(
             if !seen_keys.insert(sample.key.clone()) {
                 index.rejections.push(Rejection::identity(
                     &identity_hint,
-                    "duplicate_sample",
+                    Code::DuplicateSample,
                     format!("{shown}: sample key {} appears again after other samples (members of a sample must be consecutive)", sample.key),
                 ).with_source(&shown));
                 continue;
@@ -311,13 +312,13 @@ pub fn scan_release(
             // The last sample before a scan error may be cut short: if it is incomplete, the
             // break in the tar is the reason, not the member that happens to be missing.
             if let Some(error) = scan_error.as_deref().filter(|_| position + 1 == sample_count && !rejections.is_empty()) {
-                rejections = vec![Rejection::identity(&identity, "truncated_tar", format!("{shown}: identity {identity} (sample {}): {error}", sample.key))
+                rejections = vec![Rejection::identity(&identity, Code::TruncatedTar, format!("{shown}: identity {identity} (sample {}): {error}", sample.key))
                     .with_source(&shown)];
             }
             if let Some(first_key) = seen_identities.get(&identity) {
                 index.rejections.push(Rejection::identity(
                     &identity,
-                    "duplicate_identity",
+                    Code::DuplicateIdentity,
                     format!("{shown}: identity {identity} in sample {} was already ingested from sample {first_key}", sample.key),
                 ).with_source(&shown));
                 continue;
@@ -330,7 +331,7 @@ pub fn scan_release(
             for row in unreached {
                 seen_keys.insert(row.sample_key.clone());
                 index.rejections.push(
-                    Rejection::identity(&row.identity, "truncated_tar", format!("{shown}: identity {} (sample {}) is past the point where the tar breaks: {error}", row.identity, row.sample_key))
+                    Rejection::identity(&row.identity, Code::TruncatedTar, format!("{shown}: identity {} (sample {}) is past the point where the tar breaks: {error}", row.identity, row.sample_key))
                         .with_source(&shown),
                 );
             }
@@ -339,7 +340,7 @@ pub fn scan_release(
     for row in samples_rows.values().filter(|r| !seen_keys.contains(&r.sample_key)) {
         index.rejections.push(Rejection::identity(
             &row.identity,
-            "missing_sample",
+            Code::MissingSample,
             format!("{}: identity {} (sample {}) is listed in {SAMPLES_JSONL} but shard {} has no such sample", root.display(), row.identity, row.sample_key, row.shard),
         ));
     }
@@ -412,22 +413,22 @@ fn check_sample(
     let key = &sample.key;
     let mut identity = listed.map(|r| r.identity.clone()).unwrap_or_else(|| key.clone());
     let mut problems = Vec::new();
-    let whole = |identity: &str, code: &str, message: String| Rejection::identity(identity, code, message).with_source(&shown);
+    let whole = |identity: &str, code: Code, message: String| Rejection::identity(identity, code, message).with_source(&shown);
 
     let mut fields: BTreeMap<&str, &Member> = BTreeMap::new();
     for (field, member) in &sample.members {
         if fields.insert(field.as_str(), member).is_some() {
-            problems.push(whole(&identity, "duplicate_member", format!("{shown}!{}: identity {identity}: field `{field}` appears twice in sample {key}", member.name)));
+            problems.push(whole(&identity, Code::DuplicateMember, format!("{shown}!{}: identity {identity}: field `{field}` appears twice in sample {key}", member.name)));
         }
     }
     let Some(json_member) = fields.get("json") else {
         let dotted = fields.keys().find(|f| f.ends_with(".json"));
         let (code, message) = match dotted {
             Some(f) => (
-                "key_contains_dot",
+                Code::KeyContainsDot,
                 format!("{shown}: sample key `{key}` has a field `{f}`: WebDataset keys must not contain dots (the key was probably `{key}.{}`)", f.trim_end_matches(".json")),
             ),
-            None => ("missing_json", format!("{shown}: sample {key} (identity {identity}) has no `{key}.json` member")),
+            None => (Code::MissingJson, format!("{shown}: sample {key} (identity {identity}) has no `{key}.json` member")),
         };
         problems.push(whole(&identity, code, message));
         return (identity, Vec::new(), problems);
@@ -438,43 +439,43 @@ fn check_sample(
     let json = match parsed {
         Ok(json) => json,
         Err(e) => {
-            problems.push(whole(&identity, "bad_sample_json", format!("{shown}!{}: identity {identity}: {e}", json_member.name)));
+            problems.push(whole(&identity, Code::BadSampleJson, format!("{shown}!{}: identity {identity}: {e}", json_member.name)));
             return (identity, Vec::new(), problems);
         }
     };
     identity = json.identity.clone();
     let json_name = &json_member.name;
     if json.sample_key != *key {
-        problems.push(whole(&identity, "json_mismatch", format!("{shown}!{json_name}: identity {identity}: sample_key is `{}` but the members say `{key}`", json.sample_key)));
+        problems.push(whole(&identity, Code::JsonMismatch, format!("{shown}!{json_name}: identity {identity}: sample_key is `{}` but the members say `{key}`", json.sample_key)));
     }
     if json.num_expressions != json.expressions.len() {
         problems.push(whole(
             &identity,
-            "json_mismatch",
+            Code::JsonMismatch,
             format!("{shown}!{json_name}: identity {identity}: num_expressions is {} but {} expressions are listed", json.num_expressions, json.expressions.len()),
         ));
     }
     match listed {
         Some(row) if row.identity != identity || row.shard != shard_name || row.num_expressions != json.num_expressions => problems.push(whole(
             &identity,
-            "metadata_mismatch",
+            Code::MetadataMismatch,
             format!(
                 "{SAMPLES_JSONL}: sample {key} says identity {} in {} with {} expressions; the shard says identity {identity} in {shard_name} with {}",
                 row.identity, row.shard, row.num_expressions, json.num_expressions
             ),
         )),
-        None if have_listing => problems.push(whole(&identity, "metadata_mismatch", format!("{shown}: sample {key} (identity {identity}) is not listed in {SAMPLES_JSONL}"))),
+        None if have_listing => problems.push(whole(&identity, Code::MetadataMismatch, format!("{shown}: sample {key} (identity {identity}) is not listed in {SAMPLES_JSONL}"))),
         _ => {}
     }
     let listed_fields: BTreeSet<&str> = json.expressions.iter().map(|e| e.field.as_str()).collect();
     for field in fields.keys().filter(|f| **f != "json" && !listed_fields.contains(**f)) {
-        problems.push(whole(&identity, "json_mismatch", format!("{shown}!{key}.{field}: identity {identity}: member is not listed in {json_name}")));
+        problems.push(whole(&identity, Code::JsonMismatch, format!("{shown}!{key}.{field}: identity {identity}: member is not listed in {json_name}")));
     }
     let mut found: BTreeMap<String, ImageRef> = BTreeMap::new();
     for entry in &json.expressions {
         let Some(member) = fields.get(entry.field.as_str()) else {
             problems.push(
-                Rejection::expression(&identity, &entry.expression, "missing_member", format!("{shown}: identity {identity}, expression {}: {json_name} lists field `{}` but the tar has no member {key}.{}", entry.expression, entry.field, entry.field))
+                Rejection::expression(&identity, &entry.expression, Code::MissingMember, format!("{shown}: identity {identity}, expression {}: {json_name} lists field `{}` but the tar has no member {key}.{}", entry.expression, entry.field, entry.field))
                     .with_source(&shown)
                     .whole_identity(),
             );
@@ -493,7 +494,7 @@ fn check_sample(
     let present: BTreeSet<String> = found.keys().cloned().collect();
     let missing = missing_expressions(&identity, &format!("{shown} (sample {key})"), &present, vocabulary);
     // A listed-but-absent member already explains its expression; don't report it twice.
-    let explained: BTreeSet<Option<String>> = problems.iter().filter(|p| p.code == "missing_member").map(|p| p.expression.clone()).collect();
+    let explained: BTreeSet<Option<String>> = problems.iter().filter(|p| p.code == Code::MissingMember).map(|p| p.expression.clone()).collect();
     problems.extend(missing.into_iter().filter(|m| !explained.contains(&m.expression)));
     let images = vocabulary.expressions.iter().filter_map(|e| found.remove(e)).collect();
     (identity, images, problems)

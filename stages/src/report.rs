@@ -24,8 +24,9 @@
 //! every run `rhpipe run` writes them under `report.out` (atomically, file by file), so a
 //! deleted or edited report folder comes back from the cache.
 
+use crate::evaluate::{Amplitude, Row as EvalRow};
 use crate::table::{self, column};
-use rhpipe_engine::arrow::array::{Array, ArrayRef, BinaryArray, Float32Array, Float64Array, StringArray};
+use rhpipe_engine::arrow::array::{ArrayRef, BinaryArray, StringArray};
 use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::{Item, ShardContext, ShardOutput, Stage, StageError, StageKind};
@@ -75,87 +76,44 @@ pub fn output_schema() -> SchemaRef {
 }
 
 /// A column of a table: header, whether higher is better, decimals.
+/// In `evaluate::METRIC_COLUMNS` order.
 struct Metric {
-    column: &'static str,
     header: &'static str,
     higher_is_better: bool,
     decimals: usize,
 }
 
 const METRICS: [Metric; 7] = [
-    Metric { column: "psnr", header: "PSNR ↑", higher_is_better: true, decimals: 4 },
-    Metric { column: "ssim", header: "SSIM ↑", higher_is_better: true, decimals: 4 },
-    Metric { column: "lpips", header: "LPIPS ↓", higher_is_better: false, decimals: 4 },
-    Metric { column: "chamfer", header: "CD ↓", higher_is_better: false, decimals: 5 },
-    Metric { column: "depth_error", header: "D-Err. ↓", higher_is_better: false, decimals: 5 },
-    Metric { column: "normal_consistency", header: "N-Cons. ↑", higher_is_better: true, decimals: 4 },
-    Metric { column: "silhouette_iou", header: "Sil. IoU ↑", higher_is_better: true, decimals: 4 },
+    Metric { header: "PSNR ↑", higher_is_better: true, decimals: 4 },
+    Metric { header: "SSIM ↑", higher_is_better: true, decimals: 4 },
+    Metric { header: "LPIPS ↓", higher_is_better: false, decimals: 4 },
+    Metric { header: "CD ↓", higher_is_better: false, decimals: 5 },
+    Metric { header: "D-Err. ↓", higher_is_better: false, decimals: 5 },
+    Metric { header: "N-Cons. ↑", higher_is_better: true, decimals: 4 },
+    Metric { header: "Sil. IoU ↑", higher_is_better: true, decimals: 4 },
 ];
 
-/// One `mean` row of `evaluate`.
-#[derive(Clone)]
-struct EvalRow {
-    identity: String,
-    expression: String,
-    method: String,
-    metrics: [Option<f64>; 7],
-    amplitudes: [Option<f64>; 8],
-    seconds: f64,
-    thumbnails: Option<(Vec<u8>, Vec<u8>)>,
-}
-
-impl EvalRow {
-    /// Whether the row has metrics: the registration neutral's rows carry local amplitudes
-    /// only (it is not scored, but it is the open-mouth amplitude target).
-    fn is_scored(&self) -> bool {
-        self.metrics.iter().any(Option::is_some)
-    }
-}
-
-fn f64_at(col: &Float64Array, i: usize) -> Option<f64> {
-    col.is_valid(i).then(|| col.value(i))
-}
-
+/// `evaluate`'s `mean` rows (sorted by identity, expression, method), their protocol and
+/// LPIPS status; an error if the shards were computed under different protocols.
 fn read_rows(evaluate: &[RecordBatch]) -> Result<(Vec<EvalRow>, String, String), StageError> {
     let mut rows = Vec::new();
     let mut protocol: Option<serde_json::Value> = None;
     let mut lpips_status = String::new();
-    for b in evaluate {
-        let ids = column::<StringArray>(b, "identity")?;
-        let exprs = column::<StringArray>(b, "expression")?;
-        let methods = column::<StringArray>(b, "method")?;
-        let views = column::<StringArray>(b, "view")?;
-        let metrics: Vec<&Float64Array> = METRICS.iter().map(|m| column::<Float64Array>(b, m.column)).collect::<Result<_, _>>()?;
-        let amplitudes: Vec<&Float64Array> = crate::evaluate::AMPLITUDE_COLUMNS.iter().map(|c| column::<Float64Array>(b, c)).collect::<Result<_, _>>()?;
-        let seconds = column::<Float64Array>(b, "method_seconds")?;
-        let protocols = column::<StringArray>(b, "protocol")?;
-        let status = column::<StringArray>(b, "lpips_status")?;
-        let thumbs = (column::<BinaryArray>(b, "thumbnail_target")?, column::<BinaryArray>(b, "thumbnail_pred")?);
-        for i in 0..b.num_rows() {
-            let p: serde_json::Value = serde_json::from_str(protocols.value(i)).unwrap_or_default();
-            match &protocol {
-                None => protocol = Some(p),
-                Some(first) if *first != p => {
-                    let (a, c) = (first.as_object().cloned().unwrap_or_default(), p.as_object().cloned().unwrap_or_default());
-                    let field = a.keys().chain(c.keys()).find(|k| a.get(*k) != c.get(*k)).cloned().unwrap_or_default();
-                    let show = |m: &serde_json::Map<String, serde_json::Value>| m.get(&field).map(|v| v.to_string()).unwrap_or_else(|| "absent".into());
-                    return Err(ReportError::MixedProtocols { field: field.clone(), a: show(&a), b: show(&c) }.into());
-                }
-                _ => {}
+    for read in crate::evaluate::read(evaluate)? {
+        let p: serde_json::Value = serde_json::from_str(read.protocol).unwrap_or_default();
+        match &protocol {
+            None => protocol = Some(p),
+            Some(first) if *first != p => {
+                let (a, c) = (first.as_object().cloned().unwrap_or_default(), p.as_object().cloned().unwrap_or_default());
+                let field = a.keys().chain(c.keys()).find(|k| a.get(*k) != c.get(*k)).cloned().unwrap_or_default();
+                let show = |m: &serde_json::Map<String, serde_json::Value>| m.get(&field).map(|v| v.to_string()).unwrap_or_else(|| "absent".into());
+                return Err(ReportError::MixedProtocols { field: field.clone(), a: show(&a), b: show(&c) }.into());
             }
-            lpips_status = status.value(i).to_string();
-            if views.value(i) != "mean" {
-                continue;
-            }
-            rows.push(EvalRow {
-                identity: ids.value(i).to_string(),
-                expression: exprs.value(i).to_string(),
-                method: methods.value(i).to_string(),
-                metrics: std::array::from_fn(|k| f64_at(metrics[k], i)),
-                amplitudes: std::array::from_fn(|k| f64_at(amplitudes[k], i)),
-                seconds: seconds.value(i),
-                thumbnails: (thumbs.0.is_valid(i) && thumbs.1.is_valid(i)).then(|| (thumbs.0.value(i).to_vec(), thumbs.1.value(i).to_vec())),
-            });
+            _ => {}
+        }
+        lpips_status = read.lpips_status.to_string();
+        if read.row.view == "mean" {
+            rows.push(read.row);
         }
     }
     rows.sort_by(|a, b| (&a.identity, &a.expression, &a.method).cmp(&(&b.identity, &b.expression, &b.method)));
@@ -357,15 +315,14 @@ fn amplitude_table(rows: &[EvalRow], config: &ReportConfig) -> Table {
     let mut body = Vec::new();
     for (region, expressions) in &config.amplitude_rows {
         let Some(region_index) = crate::segment::REGIONS.iter().position(|(name, _)| name == region) else { continue };
-        let base = region_index * 4;
         for e in expressions {
-            let of = |m: &str, k: usize| -> Option<f64> { mean(rows.iter().filter(|x| x.expression == *e && x.method == m).map(|x| x.amplitudes[base + k])) };
+            let of = |m: &str, a: Amplitude| -> Option<f64> { mean(rows.iter().filter(|x| x.expression == *e && x.method == m).map(|x| x.amplitudes[a.slot(region_index)])) };
             // A_target is the ground-truth pair's: the same for every method.
             let Some(first) = methods.first() else { continue };
-            let (Some(target_depth), target_rgb) = (of(first, 0), of(first, 2)) else { continue };
+            let (Some(target_depth), target_rgb) = (of(first, Amplitude::TargetDepth), of(first, Amplitude::TargetRgb)) else { continue };
             let mut row = vec![Cell::Text(region.clone()), Cell::Text(e.clone()), number(Some(target_depth), 4), number(target_rgb, 4)];
             for m in &methods {
-                let percents = amplitude_percents(of(m, 0).zip(of(m, 1)), of(m, 2).zip(of(m, 3)));
+                let percents = amplitude_percents(of(m, Amplitude::TargetDepth).zip(of(m, Amplitude::PredDepth)), of(m, Amplitude::TargetRgb).zip(of(m, Amplitude::PredRgb)));
                 row.extend(percents.map(|v| match v {
                     Some(v) => Cell::Number { value: -(v - 100.0).abs(), text: format!("{v:.1}%"), best: false },
                     None => Cell::Missing,
@@ -399,22 +356,12 @@ fn amplitude_table(rows: &[EvalRow], config: &ReportConfig) -> Table {
 
 fn ground_truth_table(register: &[RecordBatch]) -> Option<Table> {
     let mut acc: BTreeMap<String, [(f64, usize); 3]> = BTreeMap::new();
-    let mut rows: Vec<(String, String, String, [Option<f32>; 3])> = Vec::new();
-    for b in register {
-        let (Ok(ids), Ok(exprs), Ok(methods)) = (column::<StringArray>(b, "identity"), column::<StringArray>(b, "expression"), column::<StringArray>(b, "method")) else { continue };
-        let cols: Vec<&Float32Array> = ["gt_error", "gt_error_eye", "gt_error_mouth"].iter().filter_map(|c| column::<Float32Array>(b, c).ok()).collect();
-        if cols.len() < 3 {
-            return None;
-        }
-        for i in 0..b.num_rows() {
-            rows.push((ids.value(i).to_string(), exprs.value(i).to_string(), methods.value(i).to_string(), std::array::from_fn(|k| cols[k].is_valid(i).then(|| cols[k].value(i)))));
-        }
-    }
-    rows.sort_by(|a, b| (&a.0, &a.1, &a.2).cmp(&(&b.0, &b.1, &b.2)));
-    for (_, _, method, values) in &rows {
-        for (k, v) in values.iter().enumerate() {
+    let mut rows = crate::register::read(register).ok()?;
+    rows.sort_by(|a, b| (a.identity, a.expression, a.method).cmp(&(b.identity, b.expression, b.method)));
+    for row in &rows {
+        for (k, v) in row.gt_error.iter().enumerate() {
             if let Some(v) = v {
-                let e = &mut acc.entry(method.clone()).or_default()[k];
+                let e = &mut acc.entry(row.method.to_string()).or_default()[k];
                 e.0 += f64::from(*v);
                 e.1 += 1;
             }
@@ -475,16 +422,11 @@ fn contact_sheet(rows: &[&EvalRow], methods: &[String]) -> Result<Vec<u8>, Repor
     Ok(bytes)
 }
 
-/// Every file of the report, sorted by path.
 /// Identities a learned method was trained on (`register`'s `trained_on`): no table may
 /// score a model on its own training heads, so they are left out of every table.
 fn training_identities(register: &[RecordBatch]) -> BTreeSet<String> {
-    let mut out = BTreeSet::new();
-    for b in register {
-        let (Ok(ids), Ok(trained)) = (column::<StringArray>(b, "identity"), column::<rhpipe_engine::arrow::array::BooleanArray>(b, "trained_on")) else { continue };
-        out.extend((0..b.num_rows()).filter(|&i| trained.is_valid(i) && trained.value(i)).map(|i| ids.value(i).to_string()));
-    }
-    out
+    let rows = crate::register::read(register).unwrap_or_default();
+    rows.iter().filter(|r| r.trained_on == Some(true)).map(|r| r.identity.to_string()).collect()
 }
 
 /// `batches` without the rows of `identities`.

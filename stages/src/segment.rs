@@ -21,9 +21,11 @@
 //! | mask | binary | bit-packed, row-major from the top-left pixel, least significant bit first, `ceil(w*h/8)` bytes |
 //! | pixels | uint32 | pixels inside the mask |
 
+use crate::rejection_codes::RejectionCode as Code;
 use crate::table;
 use rayon::prelude::*;
-use rhpipe_engine::arrow::array::{ArrayRef, Float32Array, UInt32Array};
+use rhpipe_engine::arrow::array::{ArrayRef, BinaryArray, Float32Array, StringArray, UInt32Array};
+use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use rhpipe_engine::{Item, Rejection, ShardContext, ShardOutput, Stage, StageError};
 use rhpipe_geometry::{encode, Camera, ViewSet};
@@ -98,6 +100,46 @@ pub fn output_schema() -> SchemaRef {
     ]))
 }
 
+/// A row of `segment`'s table as its consumers read it, borrowed from the batch.
+pub struct RegionMask<'a> {
+    pub identity: &'a str,
+    pub expression: &'a str,
+    pub view: &'a str,
+    /// One of [`REGIONS`].
+    pub region: &'a str,
+    pub yaw_deg: f32,
+    pub pitch_deg: f32,
+    pub width: u32,
+    pub height: u32,
+    /// Bit-packed, row-major ([`unpack_bits`]).
+    pub mask: &'a [u8],
+}
+
+/// The one reader of `segment`'s table.
+pub fn read(batches: &[RecordBatch]) -> Result<Vec<RegionMask<'_>>, table::TableError> {
+    use table::column;
+    let mut rows = Vec::new();
+    for b in batches {
+        let (ids, exprs) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?);
+        let (views, regions) = (column::<StringArray>(b, "view")?, column::<StringArray>(b, "region")?);
+        let (yaws, pitches) = (column::<Float32Array>(b, "yaw_deg")?, column::<Float32Array>(b, "pitch_deg")?);
+        let (widths, heights) = (column::<UInt32Array>(b, "width")?, column::<UInt32Array>(b, "height")?);
+        let masks = column::<BinaryArray>(b, "mask")?;
+        rows.extend((0..b.num_rows()).map(|i| RegionMask {
+            identity: ids.value(i),
+            expression: exprs.value(i),
+            view: views.value(i),
+            region: regions.value(i),
+            yaw_deg: yaws.value(i),
+            pitch_deg: pitches.value(i),
+            width: widths.value(i),
+            height: heights.value(i),
+            mask: masks.value(i),
+        }));
+    }
+    Ok(rows)
+}
+
 pub fn pack_bits(mask: &[bool]) -> Vec<u8> {
     let mut out = vec![0u8; mask.len().div_ceil(8)];
     for (i, &m) in mask.iter().enumerate() {
@@ -166,9 +208,9 @@ fn run_command(config: &SegmentConfig, input: &Path, output: &Path) -> Result<()
 }
 
 fn segment_expression(config: &SegmentConfig, device: &Device, cameras: &[(Camera, f32, f32)], identity: &str, expression: &str, bytes: &[u8]) -> Result<Vec<Row>, Rejection> {
-    let reject = |code: &str, message: String| Rejection::expression(identity, expression, code, format!("identity {identity}, expression {expression}: {message}")).whole_identity();
-    let mesh = encode::decode(bytes).map_err(|e| reject("corrupt_mesh_row", e.to_string()))?;
-    let scene = device.scene(&mesh).map_err(|e| reject("render_error", e.to_string()))?;
+    let reject = |code: Code, message: String| Rejection::expression(identity, expression, code, format!("identity {identity}, expression {expression}: {message}")).whole_identity();
+    let mesh = encode::decode(bytes).map_err(|e| reject(Code::CorruptMeshRow, e.to_string()))?;
+    let scene = device.scene(&mesh).map_err(|e| reject(Code::RenderError, e.to_string()))?;
     let mut rows = Vec::new();
     let mut push = |camera: &(Camera, f32, f32), region: &'static str, mask: Vec<bool>| {
         rows.push(Row { identity: identity.into(), expression: expression.into(), camera: (camera.0.name.clone(), camera.1, camera.2), region, size: config.image_size, mask });
@@ -189,24 +231,24 @@ fn segment_expression(config: &SegmentConfig, device: &Device, cameras: &[(Camer
                 let run = config.work_dir.join(format!("{identity}-{expression}-{}", std::process::id()));
                 let (input, output) = (run.join("renders"), run.join("masks"));
                 let folder = input.join(identity).join(expression);
-                std::fs::create_dir_all(&folder).and_then(|_| std::fs::create_dir_all(&output)).map_err(|e| reject("segmenter_failed", format!("{}: {e}", run.display())))?;
+                std::fs::create_dir_all(&folder).and_then(|_| std::fs::create_dir_all(&output)).map_err(|e| reject(Code::SegmenterFailed, format!("{}: {e}", run.display())))?;
                 for camera in cameras {
                     let frame = rhpipe_render::render(&scene, &mesh, &camera.0);
                     let path = folder.join(format!("{}.png", camera.0.name));
                     let rgb: Vec<u8> = frame.rgb.iter().flat_map(|c| c.map(|x| (x * 255.0).round() as u8)).collect();
-                    image::save_buffer(&path, &rgb, frame.width, frame.height, image::ColorType::Rgb8).map_err(|e| reject("segmenter_failed", format!("{}: {e}", path.display())))?;
+                    image::save_buffer(&path, &rgb, frame.width, frame.height, image::ColorType::Rgb8).map_err(|e| reject(Code::SegmenterFailed, format!("{}: {e}", path.display())))?;
                 }
-                run_command(config, &input, &output).map_err(|e| reject("segmenter_failed", e))?;
+                run_command(config, &input, &output).map_err(|e| reject(Code::SegmenterFailed, e))?;
                 output
             };
             for camera in cameras {
                 for (region, _) in REGIONS {
                     let path = root.join(identity).join(expression).join(format!("{}_{region}.png", camera.0.name));
                     if !path.is_file() {
-                        let code = if config.provider == Provider::Command { "segmenter_wrote_nothing" } else { "missing_mask" };
+                        let code = if config.provider == Provider::Command { Code::SegmenterWroteNothing } else { Code::MissingMask };
                         return Err(reject(code, format!("no mask at {}", path.display())).with_source(path.display().to_string()));
                     }
-                    let mask = read_mask(&path, config.image_size).map_err(|e| reject("bad_mask", e).with_source(path.display().to_string()))?;
+                    let mask = read_mask(&path, config.image_size).map_err(|e| reject(Code::BadMask, e).with_source(path.display().to_string()))?;
                     push(camera, region, mask);
                 }
             }
@@ -241,8 +283,8 @@ impl Stage for Segment {
             .map(|((yaw, pitch), camera)| (camera, yaw, pitch))
             .collect();
         let mut meshes: BTreeMap<(String, String), Vec<u8>> = BTreeMap::new();
-        for (identity, expression, bytes) in table::mesh_rows(ctx.upstream("align")?)? {
-            meshes.insert((identity, expression), bytes);
+        for row in crate::align::read(ctx.upstream("align")?)? {
+            meshes.insert((row.identity.to_string(), row.expression.to_string()), row.mesh.to_vec());
         }
         let results: Vec<Vec<Result<Vec<Row>, Rejection>>> = items
             .par_iter()
@@ -252,7 +294,7 @@ impl Stage for Segment {
                     .iter()
                     .map(|e| match meshes.get(&(item.identity.clone(), e.clone())) {
                         Some(bytes) => segment_expression(config, &device, &cameras, &item.identity, e, bytes),
-                        None => Err(Rejection::expression(&item.identity, e, "missing_mesh", format!("identity {}, expression {e}: no aligned mesh", item.identity)).whole_identity()),
+                        None => Err(Rejection::expression(&item.identity, e, Code::MissingMesh, format!("identity {}, expression {e}: no aligned mesh", item.identity)).whole_identity()),
                     })
                     .collect();
                 ctx.tick(1);

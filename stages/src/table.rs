@@ -1,6 +1,6 @@
 //! Small helpers for reading upstream columns and building output columns.
 
-use rhpipe_engine::arrow::array::{Array, ArrayRef, BinaryArray, StringArray};
+use rhpipe_engine::arrow::array::{Array, ArrayRef, ArrowPrimitiveType, BinaryArray, GenericListArray, PrimitiveArray, StringArray};
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use std::sync::Arc;
 
@@ -49,18 +49,9 @@ pub fn batch(schema: rhpipe_engine::arrow::datatypes::SchemaRef, columns: Vec<Ar
     RecordBatch::try_new(schema, columns).map_err(|e| TableError::Build(e.to_string()))
 }
 
-/// Rows of (identity, expression, mesh bytes) from upstream batches with those columns.
-pub fn mesh_rows(batches: &[RecordBatch]) -> Result<Vec<(String, String, Vec<u8>)>, TableError> {
-    let mut rows = Vec::new();
-    for b in batches {
-        let ids = column::<StringArray>(b, "identity")?;
-        let exprs = column::<StringArray>(b, "expression")?;
-        let meshes = column::<BinaryArray>(b, "mesh")?;
-        for i in 0..b.num_rows() {
-            if meshes.is_valid(i) {
-                rows.push((ids.value(i).to_string(), exprs.value(i).to_string(), meshes.value(i).to_vec()));
-            }
-        }
-    }
-    Ok(rows)
+/// The values of a list column's row `i`, borrowed from the batch (no copy).
+pub fn list_values<'a, T: ArrowPrimitiveType>(list: &'a GenericListArray<i32>, name: &str, i: usize) -> Result<&'a [T::Native], TableError> {
+    let values = list.values().as_any().downcast_ref::<PrimitiveArray<T>>().ok_or_else(|| TableError::MissingColumn(name.to_string()))?;
+    let offsets = list.value_offsets();
+    Ok(&values.values()[offsets[i] as usize..offsets[i + 1] as usize])
 }

@@ -24,7 +24,7 @@
 
 use crate::register::{gather_inputs, Inputs};
 use crate::table::{self, column};
-use rhpipe_engine::arrow::array::{Array, ArrayRef, BinaryArray, Float64Array, ListArray, StringArray, UInt32Array};
+use rhpipe_engine::arrow::array::{Array, ArrayRef, BinaryArray, Float64Array, UInt32Array};
 use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::{Item, RunContext, ShardContext, ShardOutput, Stage, StageError, StageKind};
@@ -196,28 +196,31 @@ fn publish(path: &std::path::Path, weights: &[u8], curve: &[(u32, f64)]) -> Resu
     rhpipe_engine::store::write_atomic(&path.with_extension("loss.png"), &png)
 }
 
+/// The little-endian bytes of 4-byte values, as Arrow stores them.
+fn le_bytes(values: impl Iterator<Item = [u8; 4]>) -> Vec<u8> {
+    values.flatten().collect()
+}
+
 /// BLAKE3 of the training identities' meshes and voxel tokens: a resumed run must train on
 /// the same data as the one it continues.
 fn data_digest(align: &[RecordBatch], voxelize: &[RecordBatch], wanted: &BTreeSet<&str>) -> Result<String, table::TableError> {
     let mut hasher = blake3::Hasher::new();
-    for b in align {
-        let (ids, meshes) = (column::<StringArray>(b, "identity")?, column::<BinaryArray>(b, "mesh")?);
-        for i in (0..b.num_rows()).filter(|&i| wanted.contains(ids.value(i)) && meshes.is_valid(i)) {
-            hasher.update(meshes.value(i));
-        }
+    for row in crate::align::read(align)?.iter().filter(|r| wanted.contains(r.identity)) {
+        hasher.update(row.mesh);
     }
-    for b in voxelize {
-        let ids = column::<StringArray>(b, "identity")?;
-        for name in ["voxels", "features", "seg"] {
-            let list = column::<ListArray>(b, name)?;
-            for i in (0..b.num_rows()).filter(|&i| wanted.contains(ids.value(i))) {
-                let values = list.value(i);
-                let data = values.to_data();
-                for buffer in data.buffers() {
-                    hasher.update(buffer.as_slice());
-                }
-            }
-        }
+    // Per batch, the voxels of its rows, then their features, then their regions.
+    for batch in voxelize {
+        let rows = crate::voxelize::read(std::slice::from_ref(batch))?;
+        let rows: Vec<_> = rows.iter().filter(|r| wanted.contains(r.identity)).collect();
+        rows.iter().for_each(|r| {
+            hasher.update(&le_bytes(r.voxels.iter().map(|v| v.to_le_bytes())));
+        });
+        rows.iter().for_each(|r| {
+            hasher.update(&le_bytes(r.features.iter().map(|v| v.to_le_bytes())));
+        });
+        rows.iter().for_each(|r| {
+            hasher.update(&le_bytes(r.seg.iter().map(|v| v.to_le_bytes())));
+        });
     }
     Ok(hasher.finalize().to_hex()[..16].to_string())
 }

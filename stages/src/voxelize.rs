@@ -42,10 +42,13 @@
 //!
 //! `rhpipe_geometry::voxel::VoxelField` samples `features` (or `seg`) trilinearly anywhere.
 
+use crate::rejection_codes::RejectionCode as Code;
 use crate::segment::unpack_bits;
 use crate::table::{self, column};
 use rayon::prelude::*;
-use rhpipe_engine::arrow::array::{ArrayRef, BinaryArray, Float32Array, Float32Builder, ListBuilder, StringArray, UInt32Array, UInt32Builder};
+use rhpipe_engine::arrow::array::{ArrayRef, Float32Builder, ListArray, ListBuilder, StringArray, UInt32Array, UInt32Builder};
+use rhpipe_engine::arrow::datatypes::{Float32Type, UInt32Type};
+use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use rhpipe_engine::{Item, Rejection, ShardContext, ShardOutput, Stage, StageError};
 use rhpipe_geometry::mesh::{cross, dot, normalize, sub};
@@ -102,6 +105,40 @@ pub fn output_schema() -> SchemaRef {
         Field::new("features", table::list_of(DataType::Float32), false),
         Field::new("seg", table::list_of(DataType::Float32), false),
     ]))
+}
+
+/// A row of `voxelize`'s table as its consumers read it, borrowed from the batch.
+pub struct VoxelRow<'a> {
+    pub identity: &'a str,
+    pub expression: &'a str,
+    /// `geometry` or the name of the latent the features came from.
+    pub feature_source: &'a str,
+    /// Occupied voxel indices (`x * 64² + y * 64 + z`), ascending.
+    pub voxels: &'a [u32],
+    /// 8 features per voxel.
+    pub features: &'a [f32],
+    /// 2 region probabilities per voxel (`segment::REGIONS` order).
+    pub seg: &'a [f32],
+}
+
+/// The one reader of `voxelize`'s table.
+pub fn read(batches: &[RecordBatch]) -> Result<Vec<VoxelRow<'_>>, table::TableError> {
+    let mut rows = Vec::new();
+    for b in batches {
+        let (ids, exprs, sources) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?, column::<StringArray>(b, "feature_source")?);
+        let (voxels, features, seg) = (column::<ListArray>(b, "voxels")?, column::<ListArray>(b, "features")?, column::<ListArray>(b, "seg")?);
+        for i in 0..b.num_rows() {
+            rows.push(VoxelRow {
+                identity: ids.value(i),
+                expression: exprs.value(i),
+                feature_source: sources.value(i),
+                voxels: table::list_values::<UInt32Type>(voxels, "voxels", i)?,
+                features: table::list_values::<Float32Type>(features, "features", i)?,
+                seg: table::list_values::<Float32Type>(seg, "seg", i)?,
+            });
+        }
+    }
+    Ok(rows)
 }
 
 /// Occupied voxels and their 8 geometry features.
@@ -332,25 +369,14 @@ struct Row {
 fn views_of(batches: &[rhpipe_engine::arrow::record_batch::RecordBatch]) -> Result<BTreeMap<(String, String), Vec<View>>, crate::table::TableError> {
     // (identity, expression) -> view name -> (camera, region masks in REGIONS order).
     let mut by_item: BTreeMap<(String, String), BTreeMap<String, (Camera, [Option<Vec<bool>>; 2])>> = BTreeMap::new();
-    for b in batches {
-        let ids = column::<StringArray>(b, "identity")?;
-        let exprs = column::<StringArray>(b, "expression")?;
-        let views = column::<StringArray>(b, "view")?;
-        let regions = column::<StringArray>(b, "region")?;
-        let yaws = column::<Float32Array>(b, "yaw_deg")?;
-        let pitches = column::<Float32Array>(b, "pitch_deg")?;
-        let widths = column::<UInt32Array>(b, "width")?;
-        let heights = column::<UInt32Array>(b, "height")?;
-        let masks = column::<BinaryArray>(b, "mask")?;
-        for i in 0..b.num_rows() {
-            let (w, h) = (widths.value(i), heights.value(i));
-            let entry = by_item.entry((ids.value(i).to_string(), exprs.value(i).to_string())).or_default();
-            let (_, slots) = entry.entry(views.value(i).to_string()).or_insert_with(|| {
-                (Camera::orbit(yaws.value(i), pitches.value(i), rhpipe_geometry::camera::CAMERA_RADIUS, rhpipe_geometry::camera::CAMERA_VFOV_DEG, w, h), [None, None])
-            });
-            if let Some(slot) = crate::segment::REGIONS.iter().position(|(name, _)| *name == regions.value(i)) {
-                slots[slot] = Some(unpack_bits(masks.value(i), (w * h) as usize));
-            }
+    for row in crate::segment::read(batches)? {
+        let (w, h) = (row.width, row.height);
+        let entry = by_item.entry((row.identity.to_string(), row.expression.to_string())).or_default();
+        let (_, slots) = entry.entry(row.view.to_string()).or_insert_with(|| {
+            (Camera::orbit(row.yaw_deg, row.pitch_deg, rhpipe_geometry::camera::CAMERA_RADIUS, rhpipe_geometry::camera::CAMERA_VFOV_DEG, w, h), [None, None])
+        });
+        if let Some(slot) = crate::segment::REGIONS.iter().position(|(name, _)| *name == row.region) {
+            slots[slot] = Some(unpack_bits(row.mask, (w * h) as usize));
         }
     }
     Ok(by_item
@@ -389,8 +415,8 @@ impl Stage for Voxelize {
     fn run_shard(&self, ctx: &ShardContext, config: &VoxelizeConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
         let device = Device::new("verbose=0").map_err(VoxelizeError::from)?;
         let mut meshes: BTreeMap<(String, String), Vec<u8>> = BTreeMap::new();
-        for (identity, expression, bytes) in table::mesh_rows(ctx.upstream("align")?)? {
-            meshes.insert((identity, expression), bytes);
+        for row in crate::align::read(ctx.upstream("align")?)? {
+            meshes.insert((row.identity.to_string(), row.expression.to_string()), row.mesh.to_vec());
         }
         let views = views_of(ctx.upstream("segment")?)?;
         let results: Vec<Vec<Result<Row, Rejection>>> = items
@@ -401,25 +427,25 @@ impl Stage for Voxelize {
                     .iter()
                     .map(|e| {
                         let key = (item.identity.clone(), e.clone());
-                        let reject = |code: &str, message: String| Rejection::expression(&item.identity, e, code, format!("identity {}, expression {e}: {message}", item.identity)).whole_identity();
-                        let bytes = meshes.get(&key).ok_or_else(|| reject("missing_mesh", "no aligned mesh".into()))?;
-                        let mesh = encode::decode(bytes).map_err(|err| reject("corrupt_mesh_row", err.to_string()))?;
+                        let reject = |code: Code, message: String| Rejection::expression(&item.identity, e, code, format!("identity {}, expression {e}: {message}", item.identity)).whole_identity();
+                        let bytes = meshes.get(&key).ok_or_else(|| reject(Code::MissingMesh, "no aligned mesh".into()))?;
+                        let mesh = encode::decode(bytes).map_err(|err| reject(Code::CorruptMeshRow, err.to_string()))?;
                         let (voxels, geometry) = geometry_features(&mesh);
                         if voxels.is_empty() {
-                            return Err(reject("empty_voxels", "the mesh occupies no voxel of [-0.5, 0.5]^3".into()));
+                            return Err(reject(Code::EmptyVoxels, "the mesh occupies no voxel of [-0.5, 0.5]^3".into()));
                         }
                         let features = match config.features {
                             Features::Geometry => geometry,
                             Features::Latent => {
                                 let stem = config.latent_root.join(&item.identity).join(e);
                                 let Some(path) = ["npz", "npy"].iter().map(|ext| stem.with_extension(ext)).find(|p| p.is_file()) else {
-                                    return Err(reject("missing_latent", format!("no TRELLIS latent at {}.npz or .npy (voxelize.features=latent)", stem.display())));
+                                    return Err(reject(Code::MissingLatent, format!("no TRELLIS latent at {}.npz or .npy (voxelize.features=latent)", stem.display())));
                                 };
-                                latent_features(&path, &voxels).map_err(|m| reject("bad_latent", m))?
+                                latent_features(&path, &voxels).map_err(|m| reject(Code::BadLatent, m))?
                             }
                         };
                         let item_views = views.get(&key).map(Vec::as_slice).unwrap_or(&[]);
-                        let seg = unproject(&device, &mesh, &voxels, item_views, config.unproject_visibility).map_err(|err| reject("render_error", err.to_string()))?;
+                        let seg = unproject(&device, &mesh, &voxels, item_views, config.unproject_visibility).map_err(|err| reject(Code::RenderError, err.to_string()))?;
                         Ok(Row { identity: item.identity.clone(), expression: e.clone(), voxels, features, seg })
                     })
                     .collect();

@@ -106,18 +106,18 @@ pub struct Rejection {
 
 impl Rejection {
     /// Rejects the whole identity.
-    pub fn identity(identity: impl Into<String>, code: &str, message: impl Into<String>) -> Self {
+    pub fn identity(identity: impl Into<String>, code: impl Into<String>, message: impl Into<String>) -> Self {
         Rejection {
             identity: identity.into(),
             expression: None,
             whole_identity: true,
-            code: code.to_string(),
+            code: code.into(),
             message: message.into(),
             source: None,
         }
     }
     /// Rejects one expression of an identity (see [`Rejection::whole_identity`] to escalate).
-    pub fn expression(identity: impl Into<String>, expression: impl Into<String>, code: &str, message: impl Into<String>) -> Self {
+    pub fn expression(identity: impl Into<String>, expression: impl Into<String>, code: impl Into<String>, message: impl Into<String>) -> Self {
         Rejection { expression: Some(expression.into()), whole_identity: false, ..Rejection::identity(identity, code, message) }
     }
     /// The expression is at fault, and the identity cannot go on without it.
