@@ -43,16 +43,7 @@ pub fn bench_evaluate(engine: &Engine, lpips: Option<std::path::PathBuf>, python
     // The floor: the same primary rays on the same meshes, first hits only (Embree's
     // `rtcIntersect16` on coherent 4x4 packets, no shading, no buffers); the scenes and
     // rays are built before the clock starts.
-    let rays: Vec<Vec<rhpipe_render::Ray>> = cameras.iter().map(|c| rhpipe_render::camera_rays(c).0).collect();
-    let mut casting = 0.0;
-    for mesh in without.3.iter().flat_map(|(t, p)| [t, p]) {
-        let scene = device.scene(mesh)?;
-        let started = Instant::now();
-        for camera_rays in &rays {
-            std::hint::black_box(rhpipe_render::cast_rays_packets(&scene, camera_rays, true));
-        }
-        casting += started.elapsed().as_secs_f64();
-    }
+    let casting = ray_casting_seconds(&device, without.3.iter().flat_map(|(t, p)| [t, p]), &cameras)?;
     println!("{:<64} {:>9.2}", format!("pure ray casting, the same {} views (rtcIntersect16)", without.3.len() * 2 * cameras.len()), casting);
     println!("{:<64} {:>9.2}", "  whole stage / ray casting", without.2 / casting.max(1e-9));
     let metrics_config = EvaluateConfig { lpips_weights: lpips.clone(), ..config.clone() };
@@ -79,7 +70,29 @@ pub fn bench_evaluate(engine: &Engine, lpips: Option<std::path::PathBuf>, python
     for (what, seconds) in parts {
         println!("{what:<64} {seconds:>9.2}");
     }
-    let Some(python) = python else { return Ok(()) };
+    match python {
+        Some(python) => python_reference(&python, &frames, size, lpips.as_deref()),
+        None => Ok(()),
+    }
+}
+
+/// The seconds `rtcIntersect16` takes for the primary rays of `cameras` on each mesh.
+fn ray_casting_seconds<'a>(device: &rhpipe_render::Device, meshes: impl Iterator<Item = &'a rhpipe_geometry::Mesh>, cameras: &[rhpipe_geometry::Camera]) -> anyhow::Result<f64> {
+    let rays: Vec<Vec<rhpipe_render::Ray>> = cameras.iter().map(|c| rhpipe_render::camera_rays(c).0).collect();
+    let mut casting = 0.0;
+    for mesh in meshes {
+        let scene = device.scene(mesh)?;
+        let started = Instant::now();
+        for camera_rays in &rays {
+            std::hint::black_box(rhpipe_render::cast_rays_packets(&scene, camera_rays, true));
+        }
+        casting += started.elapsed().as_secs_f64();
+    }
+    Ok(casting)
+}
+
+/// Runs `bench/evaluate_reference.py` on the same (target, prediction) frames; prints its table.
+fn python_reference(python: &std::path::Path, frames: &[(rhpipe_render::Frame, rhpipe_render::Frame)], size: u32, lpips: Option<&std::path::Path>) -> anyhow::Result<()> {
     let work = tempfile::tempdir()?;
     for (i, (t, p)) in frames.iter().enumerate() {
         for (side, f) in [("target", t), ("pred", p)] {
@@ -89,9 +102,9 @@ pub fn bench_evaluate(engine: &Engine, lpips: Option<std::path::PathBuf>, python
             write_f32(&work.path().join(format!("{i:03}_{side}_position.bin")), f.position.iter().flatten().copied())?;
         }
     }
-    let mut command = std::process::Command::new(&python);
+    let mut command = std::process::Command::new(python);
     command.arg("bench/evaluate_reference.py").arg(work.path()).arg(frames.len().to_string()).arg(size.to_string());
-    if let Some(w) = &lpips {
+    if let Some(w) = lpips {
         command.arg(w);
     }
     let out = command.output().with_context(|| format!("{} bench/evaluate_reference.py", python.display()))?;

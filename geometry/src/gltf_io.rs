@@ -62,7 +62,8 @@ fn check_container(path: &Path) -> Result<(), MeshError> {
     Ok(())
 }
 
-pub fn read_gltf(path: &Path) -> Result<(Mesh, MeshReport), MeshError> {
+/// The document, buffers and images of a glTF / GLB file, every failure a [`MeshError`].
+fn import(path: &Path) -> Result<(gltf::Document, Vec<gltf::buffer::Data>, Vec<gltf::image::Data>), MeshError> {
     check_container(path)?;
     // gltf-json 1.4 indexes accessors unchecked while validating (a POSITION attribute naming
     // an accessor that does not exist panics): a malformed file must be an error, not a crash.
@@ -70,12 +71,29 @@ pub fn read_gltf(path: &Path) -> Result<(Mesh, MeshReport), MeshError> {
         path: path.to_path_buf(),
         message: "malformed glTF: an attribute or index refers to an accessor, buffer view or buffer that does not exist".to_string(),
     })?;
-    let (document, buffers, images) = imported.map_err(|e| match e {
+    imported.map_err(|e| match e {
         gltf::Error::Io(io) if io.kind() == std::io::ErrorKind::NotFound && path.exists() => {
             MeshError::Read { path: path.to_path_buf(), message: format!("a buffer or image it refers to is missing ({io})") }
         }
         other => MeshError::Read { path: path.to_path_buf(), message: other.to_string() },
+    })
+}
+
+/// The primitive's `_LABEL` (or `LABEL`) attribute: one unsigned byte per vertex.
+fn vertex_labels(primitive: &gltf::Primitive, buffers: &[gltf::buffer::Data], path: &Path, warnings: &mut Vec<String>) -> Option<Vec<u8>> {
+    let accessor = primitive.attributes().find_map(|(semantic, accessor)| match semantic {
+        gltf::Semantic::Extras(name) if name.trim_start_matches('_') == "LABEL" => Some(accessor),
+        _ => None,
     })?;
+    if accessor.data_type() != gltf::accessor::DataType::U8 {
+        warnings.push(format!("{}: _LABEL must be unsigned bytes; ignored", path.display()));
+        return None;
+    }
+    gltf::accessor::Iter::<u8>::new(accessor, |b: gltf::Buffer| buffers.get(b.index()).map(|d| &d.0[..])).map(|it| it.collect())
+}
+
+pub fn read_gltf(path: &Path) -> Result<(Mesh, MeshReport), MeshError> {
+    let (document, buffers, images) = import(path)?;
     let mut warnings = Vec::new();
     let mut mesh = Mesh::default();
     let scene = document.default_scene().or_else(|| document.scenes().next());
@@ -111,17 +129,7 @@ pub fn read_gltf(path: &Path) -> Result<(Mesh, MeshReport), MeshError> {
                 // A mirroring transform flips the winding; keep the faces pointing outwards.
                 triangles.iter_mut().for_each(|t| t.swap(1, 2));
             }
-            let labels = primitive.attributes().find_map(|(semantic, accessor)| match semantic {
-                gltf::Semantic::Extras(name) if name.trim_start_matches('_') == "LABEL" => Some(accessor),
-                _ => None,
-            });
-            let vertex_labels = labels.and_then(|accessor| {
-                if accessor.data_type() != gltf::accessor::DataType::U8 {
-                    warnings.push(format!("{}: _LABEL must be unsigned bytes; ignored", path.display()));
-                    return None;
-                }
-                gltf::accessor::Iter::<u8>::new(accessor, |b: gltf::Buffer| buffers.get(b.index()).map(|d| &d.0[..])).map(|it| it.collect())
-            });
+            let vertex_labels = vertex_labels(&primitive, &buffers, path, &mut warnings);
             if let Some(source) = primitive.material().pbr_metallic_roughness().base_color_texture().map(|t| t.texture().source().index()) {
                 match texture_source {
                     None => texture_source = Some(source),
@@ -166,6 +174,139 @@ pub struct MorphTarget {
 /// Deltas at most this long are written as zero (sparse accessors hold the others).
 pub const MORPH_DELTA_EPSILON: f32 = 1e-6;
 
+/// The glTF 2.0 enum values rhpipe writes (the spec's `target`, `componentType`, sampler
+/// filter and primitive `mode` codes, which are OpenGL's).
+mod gl {
+    pub const ARRAY_BUFFER: u32 = 34962;
+    pub const ELEMENT_ARRAY_BUFFER: u32 = 34963;
+    pub const UNSIGNED_BYTE: u32 = 5121;
+    pub const UNSIGNED_INT: u32 = 5125;
+    pub const FLOAT: u32 = 5126;
+    pub const LINEAR: u32 = 9729;
+    pub const TRIANGLES: u32 = 4;
+}
+
+/// The binary chunk of a GLB being written, with its buffer views and accessors.
+#[derive(Default)]
+struct GlbBuffers {
+    bin: Vec<u8>,
+    views: Vec<serde_json::Value>,
+    accessors: Vec<serde_json::Value>,
+}
+
+impl GlbBuffers {
+    /// Appends `bytes` (4-byte aligned) as a buffer view; its index.
+    fn view(&mut self, bytes: &[u8], target: Option<u32>, stride: Option<u32>) -> usize {
+        self.pad();
+        let mut view = serde_json::json!({"buffer": 0, "byteOffset": self.bin.len(), "byteLength": bytes.len()});
+        if let Some(t) = target {
+            view["target"] = t.into();
+        }
+        if let Some(stride) = stride {
+            view["byteStride"] = stride.into();
+        }
+        self.bin.extend_from_slice(bytes);
+        self.views.push(view);
+        self.views.len() - 1
+    }
+
+    fn accessor(&mut self, accessor: serde_json::Value) -> usize {
+        self.accessors.push(accessor);
+        self.accessors.len() - 1
+    }
+
+    /// A float vertex attribute (`VEC2` / `VEC3`) in its own view; its accessor's index.
+    fn float_attribute(&mut self, values: &mut dyn Iterator<Item = f32>, count: usize, kind: &str) -> usize {
+        let view = self.view(&f32_bytes(values), Some(gl::ARRAY_BUFFER), None);
+        self.accessor(serde_json::json!({"bufferView": view, "componentType": gl::FLOAT, "count": count, "type": kind}))
+    }
+
+    fn pad(&mut self) {
+        while self.bin.len() % 4 != 0 {
+            self.bin.push(0);
+        }
+    }
+}
+
+fn f32_bytes(values: &mut dyn Iterator<Item = f32>) -> Vec<u8> {
+    values.flat_map(f32::to_le_bytes).collect()
+}
+
+/// The accessors of one vertex attribute's morph deltas (`base` to `moved`): none stored when
+/// all are zero, sparse when most are, dense otherwise.
+fn morph_deltas(buffers: &mut GlbBuffers, base: &[crate::Vec3], moved: &[crate::Vec3]) -> usize {
+    let n = base.len();
+    let deltas: Vec<[f32; 3]> = base.iter().zip(moved).map(|(a, b)| [b[0] - a[0], b[1] - a[1], b[2] - a[2]]).map(|d| if d.iter().all(|c| c.abs() <= MORPH_DELTA_EPSILON) { [0.0; 3] } else { d }).collect();
+    let nonzero: Vec<u32> = (0..n as u32).filter(|&i| deltas[i as usize] != [0.0; 3]).collect();
+    let (mut lo, mut hi) = ([0.0f32; 3], [0.0f32; 3]);
+    for d in &deltas {
+        for k in 0..3 {
+            lo[k] = lo[k].min(d[k]);
+            hi[k] = hi[k].max(d[k]);
+        }
+    }
+    let mut accessor = serde_json::json!({"componentType": gl::FLOAT, "count": n, "type": "VEC3", "min": lo, "max": hi});
+    if nonzero.is_empty() {
+        // No bufferView and no sparse: all zeros.
+    } else if nonzero.len() * 2 < n {
+        let index_bytes: Vec<u8> = nonzero.iter().flat_map(|i| i.to_le_bytes()).collect();
+        let iv = buffers.view(&index_bytes, None, None);
+        let vv = buffers.view(&f32_bytes(&mut nonzero.iter().flat_map(|&i| deltas[i as usize])), None, None);
+        accessor["sparse"] = serde_json::json!({"count": nonzero.len(), "indices": {"bufferView": iv, "componentType": gl::UNSIGNED_INT}, "values": {"bufferView": vv}});
+    } else {
+        accessor["bufferView"] = buffers.view(&f32_bytes(&mut deltas.iter().flatten().copied()), Some(gl::ARRAY_BUFFER), None).into();
+    }
+    buffers.accessor(accessor)
+}
+
+/// The primitive of `mesh`: its vertex attributes and indices.
+fn primitive(buffers: &mut GlbBuffers, mesh: &Mesh) -> serde_json::Value {
+    let n = mesh.positions.len();
+    let (lo, hi) = mesh.bounds();
+    let mut attributes = serde_json::Map::new();
+    let v = buffers.view(&f32_bytes(&mut mesh.positions.iter().flatten().copied()), Some(gl::ARRAY_BUFFER), None);
+    let position = buffers.accessor(serde_json::json!({"bufferView": v, "componentType": gl::FLOAT, "count": n, "type": "VEC3", "min": lo, "max": hi}));
+    attributes.insert("POSITION".into(), position.into());
+    attributes.insert("NORMAL".into(), buffers.float_attribute(&mut mesh.normals.iter().flatten().copied(), n, "VEC3").into());
+    if let Some(uvs) = &mesh.uvs {
+        attributes.insert("TEXCOORD_0".into(), buffers.float_attribute(&mut uvs.iter().flatten().copied(), n, "VEC2").into());
+    }
+    if let Some(colors) = &mesh.colors {
+        attributes.insert("COLOR_0".into(), buffers.float_attribute(&mut colors.iter().flatten().copied(), n, "VEC3").into());
+    }
+    if let Some(labels) = &mesh.vertex_labels {
+        // Vertex attributes must be 4-byte aligned per element: one byte, three of padding.
+        let padded: Vec<u8> = labels.iter().flat_map(|&l| [l, 0, 0, 0]).collect();
+        let v = buffers.view(&padded, Some(gl::ARRAY_BUFFER), Some(4));
+        let labels = buffers.accessor(serde_json::json!({"bufferView": v, "componentType": gl::UNSIGNED_BYTE, "count": n, "type": "SCALAR"}));
+        attributes.insert("_LABEL".into(), labels.into());
+    }
+    let index_bytes: Vec<u8> = mesh.triangles.iter().flatten().flat_map(|i| i.to_le_bytes()).collect();
+    let v = buffers.view(&index_bytes, Some(gl::ELEMENT_ARRAY_BUFFER), None);
+    let indices = buffers.accessor(serde_json::json!({"bufferView": v, "componentType": gl::UNSIGNED_INT, "count": mesh.triangles.len() * 3, "type": "SCALAR"}));
+    serde_json::json!({"attributes": attributes, "indices": indices, "mode": gl::TRIANGLES})
+}
+
+/// The 12-byte header, the JSON chunk (space-padded) and the BIN chunk of a GLB.
+fn glb_container(root: &serde_json::Value, bin: &[u8]) -> Result<Vec<u8>, serde_json::Error> {
+    let mut json = serde_json::to_vec(root)?;
+    while json.len() % 4 != 0 {
+        json.push(b' ');
+    }
+    let total = 12 + 8 + json.len() + 8 + bin.len();
+    let mut glb = Vec::with_capacity(total);
+    glb.extend_from_slice(b"glTF");
+    glb.extend_from_slice(&2u32.to_le_bytes());
+    glb.extend_from_slice(&(total as u32).to_le_bytes());
+    glb.extend_from_slice(&(json.len() as u32).to_le_bytes());
+    glb.extend_from_slice(b"JSON");
+    glb.extend_from_slice(&json);
+    glb.extend_from_slice(&(bin.len() as u32).to_le_bytes());
+    glb.extend_from_slice(b"BIN\0");
+    glb.extend_from_slice(bin);
+    Ok(glb)
+}
+
 /// [`write_glb`] with morph targets: POSITION and NORMAL deltas against the base mesh,
 /// default weights 0, names in `mesh.extras.targetNames` (three.js, Blender, Babylon) and
 /// again in the node's `extras` (some converters drop the mesh's). A target whose deltas
@@ -173,86 +314,16 @@ pub const MORPH_DELTA_EPSILON: f32 = 1e-6;
 /// one as an accessor with no data (zeros by the spec).
 pub fn write_glb_with_targets(mesh: &Mesh, targets: &[MorphTarget], path: &Path) -> Result<(), MeshError> {
     let write_error = |message: String| MeshError::Write { path: path.to_path_buf(), message };
-    let mut bin: Vec<u8> = Vec::new();
-    let mut views = Vec::new();
-    let mut accessors = Vec::new();
-    let mut attributes = serde_json::Map::new();
-    let mut push_view = |bin: &mut Vec<u8>, bytes: &[u8], target: Option<u32>, stride: Option<u32>| -> usize {
-        while bin.len() % 4 != 0 {
-            bin.push(0);
-        }
-        let mut view = serde_json::json!({"buffer": 0, "byteOffset": bin.len(), "byteLength": bytes.len()});
-        if let Some(t) = target {
-            view["target"] = t.into();
-        }
-        if let Some(stride) = stride {
-            view["byteStride"] = stride.into();
-        }
-        bin.extend_from_slice(bytes);
-        views.push(view);
-        views.len() - 1
-    };
-    let f32_bytes = |values: &mut dyn Iterator<Item = f32>| -> Vec<u8> { values.flat_map(f32::to_le_bytes).collect() };
-    let n = mesh.positions.len();
-    let (lo, hi) = mesh.bounds();
-    let v = push_view(&mut bin, &f32_bytes(&mut mesh.positions.iter().flatten().copied()), Some(34962), None);
-    accessors.push(serde_json::json!({"bufferView": v, "componentType": 5126, "count": n, "type": "VEC3", "min": lo, "max": hi}));
-    attributes.insert("POSITION".into(), (accessors.len() - 1).into());
-    let v = push_view(&mut bin, &f32_bytes(&mut mesh.normals.iter().flatten().copied()), Some(34962), None);
-    accessors.push(serde_json::json!({"bufferView": v, "componentType": 5126, "count": n, "type": "VEC3"}));
-    attributes.insert("NORMAL".into(), (accessors.len() - 1).into());
-    if let Some(uvs) = &mesh.uvs {
-        let v = push_view(&mut bin, &f32_bytes(&mut uvs.iter().flatten().copied()), Some(34962), None);
-        accessors.push(serde_json::json!({"bufferView": v, "componentType": 5126, "count": n, "type": "VEC2"}));
-        attributes.insert("TEXCOORD_0".into(), (accessors.len() - 1).into());
-    }
-    if let Some(colors) = &mesh.colors {
-        let v = push_view(&mut bin, &f32_bytes(&mut colors.iter().flatten().copied()), Some(34962), None);
-        accessors.push(serde_json::json!({"bufferView": v, "componentType": 5126, "count": n, "type": "VEC3"}));
-        attributes.insert("COLOR_0".into(), (accessors.len() - 1).into());
-    }
-    if let Some(labels) = &mesh.vertex_labels {
-        // Vertex attributes must be 4-byte aligned per element: one byte, three of padding.
-        let padded: Vec<u8> = labels.iter().flat_map(|&l| [l, 0, 0, 0]).collect();
-        let v = push_view(&mut bin, &padded, Some(34962), Some(4));
-        accessors.push(serde_json::json!({"bufferView": v, "componentType": 5121, "count": n, "type": "SCALAR"}));
-        attributes.insert("_LABEL".into(), (accessors.len() - 1).into());
-    }
-    let index_bytes: Vec<u8> = mesh.triangles.iter().flatten().flat_map(|i| i.to_le_bytes()).collect();
-    let v = push_view(&mut bin, &index_bytes, Some(34963), None);
-    accessors.push(serde_json::json!({"bufferView": v, "componentType": 5125, "count": mesh.triangles.len() * 3, "type": "SCALAR"}));
-    let indices = accessors.len() - 1;
-    let mut primitive = serde_json::json!({"attributes": attributes, "indices": indices, "mode": 4});
-    let mut morphs = Vec::new();
-    for target in targets {
-        let mut attributes = serde_json::Map::new();
-        for (name, base, moved) in [("POSITION", &mesh.positions, &target.positions), ("NORMAL", &mesh.normals, &target.normals)] {
-            let deltas: Vec<[f32; 3]> = base.iter().zip(moved).map(|(a, b)| [b[0] - a[0], b[1] - a[1], b[2] - a[2]]).map(|d| if d.iter().all(|c| c.abs() <= MORPH_DELTA_EPSILON) { [0.0; 3] } else { d }).collect();
-            let nonzero: Vec<u32> = (0..n as u32).filter(|&i| deltas[i as usize] != [0.0; 3]).collect();
-            let mut lo = [0.0f32; 3];
-            let mut hi = [0.0f32; 3];
-            for d in &deltas {
-                for k in 0..3 {
-                    lo[k] = lo[k].min(d[k]);
-                    hi[k] = hi[k].max(d[k]);
-                }
-            }
-            let mut accessor = serde_json::json!({"componentType": 5126, "count": n, "type": "VEC3", "min": lo, "max": hi});
-            if nonzero.is_empty() {
-                // No bufferView and no sparse: all zeros.
-            } else if nonzero.len() * 2 < n {
-                let index_bytes: Vec<u8> = nonzero.iter().flat_map(|i| i.to_le_bytes()).collect();
-                let iv = push_view(&mut bin, &index_bytes, None, None);
-                let vv = push_view(&mut bin, &f32_bytes(&mut nonzero.iter().flat_map(|&i| deltas[i as usize])), None, None);
-                accessor["sparse"] = serde_json::json!({"count": nonzero.len(), "indices": {"bufferView": iv, "componentType": 5125}, "values": {"bufferView": vv}});
-            } else {
-                accessor["bufferView"] = push_view(&mut bin, &f32_bytes(&mut deltas.iter().flatten().copied()), Some(34962), None).into();
-            }
-            accessors.push(accessor);
-            attributes.insert(name.into(), (accessors.len() - 1).into());
-        }
-        morphs.push(serde_json::Value::Object(attributes));
-    }
+    let mut buffers = GlbBuffers::default();
+    let mut primitive = primitive(&mut buffers, mesh);
+    let morphs: Vec<serde_json::Value> = targets
+        .iter()
+        .map(|target| {
+            let position = morph_deltas(&mut buffers, &mesh.positions, &target.positions);
+            let normal = morph_deltas(&mut buffers, &mesh.normals, &target.normals);
+            serde_json::json!({"POSITION": position, "NORMAL": normal})
+        })
+        .collect();
     let names: Vec<&str> = targets.iter().map(|t| t.name.as_str()).collect();
     if !targets.is_empty() {
         primitive["targets"] = morphs.into();
@@ -267,39 +338,23 @@ pub fn write_glb_with_targets(mesh: &Mesh, targets: &[MorphTarget], path: &Path)
         let mut png = Vec::new();
         image::write_buffer_with_format(&mut std::io::Cursor::new(&mut png), &texture.rgba, texture.width, texture.height, image::ColorType::Rgba8, image::ImageFormat::Png)
             .map_err(|e| write_error(e.to_string()))?;
-        let v = push_view(&mut bin, &png, None, None);
+        let v = buffers.view(&png, None, None);
         root["images"] = serde_json::json!([{"bufferView": v, "mimeType": "image/png"}]);
-        root["samplers"] = serde_json::json!([{"magFilter": 9729, "minFilter": 9729}]);
+        root["samplers"] = serde_json::json!([{"magFilter": gl::LINEAR, "minFilter": gl::LINEAR}]);
         root["textures"] = serde_json::json!([{"source": 0, "sampler": 0}]);
         root["materials"] = serde_json::json!([{"pbrMetallicRoughness": {"baseColorTexture": {"index": 0}, "metallicFactor": 0.0}}]);
         primitive["material"] = 0.into();
     }
-    while bin.len() % 4 != 0 {
-        bin.push(0);
-    }
+    buffers.pad();
     root["meshes"] = if targets.is_empty() {
         serde_json::json!([{"primitives": [primitive]}])
     } else {
         root["nodes"][0]["extras"] = serde_json::json!({"targetNames": names});
         serde_json::json!([{"primitives": [primitive], "weights": vec![0.0; targets.len()], "extras": {"targetNames": names}}])
     };
-    root["bufferViews"] = views.into();
-    root["accessors"] = accessors.into();
-    root["buffers"] = serde_json::json!([{"byteLength": bin.len()}]);
-    let mut json = serde_json::to_vec(&root).map_err(|e| write_error(e.to_string()))?;
-    while json.len() % 4 != 0 {
-        json.push(b' ');
-    }
-    let total = 12 + 8 + json.len() + 8 + bin.len();
-    let mut glb = Vec::with_capacity(total);
-    glb.extend_from_slice(b"glTF");
-    glb.extend_from_slice(&2u32.to_le_bytes());
-    glb.extend_from_slice(&(total as u32).to_le_bytes());
-    glb.extend_from_slice(&(json.len() as u32).to_le_bytes());
-    glb.extend_from_slice(b"JSON");
-    glb.extend_from_slice(&json);
-    glb.extend_from_slice(&(bin.len() as u32).to_le_bytes());
-    glb.extend_from_slice(b"BIN\0");
-    glb.extend_from_slice(&bin);
+    root["bufferViews"] = std::mem::take(&mut buffers.views).into();
+    root["accessors"] = std::mem::take(&mut buffers.accessors).into();
+    root["buffers"] = serde_json::json!([{"byteLength": buffers.bin.len()}]);
+    let glb = glb_container(&root, &buffers.bin).map_err(|e| write_error(e.to_string()))?;
     std::fs::write(path, glb).map_err(|e| write_error(e.to_string()))
 }

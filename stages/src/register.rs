@@ -466,6 +466,22 @@ fn anchor_method<'a>(method: &Method, config: &'a RegisterConfig, neutral_name: 
     }))
 }
 
+/// The identity's ground truth (when configured and readable) and where the neutral's
+/// vertices lie on it.
+fn truth_of(config: &RegisterConfig, device: &rhpipe_render::Device, item: &Item, inputs: &Inputs, neutral_name: &str, neutral: &Mesh) -> Option<(Truth, Vec<Option<(u32, [f32; 3])>>)> {
+    let (root, transform) = (config.ground_truth.as_ref()?, inputs.neutral_transform.as_ref()?);
+    match Truth::load(device, root, &item.identity, &item.expressions, neutral_name, transform) {
+        Ok(t) => {
+            let located = t.locate(&neutral.positions);
+            Some((t, located))
+        }
+        Err(m) => {
+            tracing::warn!("identity {}: no ground-truth score: {m}", item.identity);
+            None
+        }
+    }
+}
+
 /// Every method's rows for one identity.
 fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_render::Device, item: &Item, inputs: &Inputs, reghead: Option<&rhpipe_reghead::Registrar>) -> Result<Vec<Row>, Rejection> {
     let reject = |code: Code, message: String| Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity));
@@ -475,19 +491,7 @@ fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_re
     let neutral = inputs.meshes.get(neutral_name).ok_or_else(|| reject(Code::MissingNeutral, format!("no aligned `{neutral_name}` mesh")))?;
     // The truth is a score, not an input: where it is missing or unreadable the rows have
     // no gt_error (and a warning says why); the registration itself goes on.
-    let truth = match (&config.ground_truth, &inputs.neutral_transform) {
-        (Some(root), Some(transform)) => match Truth::load(device, root, &item.identity, &item.expressions, neutral_name, transform) {
-            Ok(t) => {
-                let located = t.locate(&neutral.positions);
-                Some((t, located))
-            }
-            Err(m) => {
-                tracing::warn!("identity {}: no ground-truth score: {m}", item.identity);
-                None
-            }
-        },
-        _ => None,
-    };
+    let truth = truth_of(config, device, item, inputs, neutral_name, neutral);
     // OBJ reconstructions carry face labels only (the side-car): the score's regions then
     // come from the faces around each vertex.
     let labels = neutral.labels_per_vertex();

@@ -286,13 +286,9 @@ pub fn scan_release(
             if identities.is_empty() {
                 identities.extend(samples.iter().map(|s| s.key.clone()));
             }
-            for identity in identities {
-                index.rejections.push(
-                    Rejection::identity(&identity, Code::ChecksumMismatch, format!("{shown}: identity {identity}: {problem}")).with_source(&shown),
-                );
-            }
-            seen_keys.extend(samples.iter().map(|s| s.key.clone()));
-            seen_keys.extend(listed_here.iter().map(|r| r.sample_key.clone()));
+            let rejection = |identity: String| Rejection::identity(&identity, Code::ChecksumMismatch, format!("{shown}: identity {identity}: {problem}")).with_source(&shown);
+            index.rejections.extend(identities.into_iter().map(rejection));
+            seen_keys.extend(samples.iter().map(|s| s.key.clone()).chain(listed_here.iter().map(|r| r.sample_key.clone())));
             continue;
         }
 
@@ -327,14 +323,7 @@ pub fn scan_release(
             index.accept(identity, images, rejections, &format!("{shown}!{}.json", sample.key));
         }
         if let Some(error) = &scan_error {
-            let unreached: Vec<&&SamplesRow> = listed_here.iter().filter(|r| !seen_keys.contains(&r.sample_key)).collect();
-            for row in unreached {
-                seen_keys.insert(row.sample_key.clone());
-                index.rejections.push(
-                    Rejection::identity(&row.identity, Code::TruncatedTar, format!("{shown}: identity {} (sample {}) is past the point where the tar breaks: {error}", row.identity, row.sample_key))
-                        .with_source(&shown),
-                );
-            }
+            index.rejections.extend(unreached_samples(&listed_here, &mut seen_keys, &shown, error));
         }
     }
     for row in samples_rows.values().filter(|r| !seen_keys.contains(&r.sample_key)) {
@@ -345,6 +334,18 @@ pub fn scan_release(
         ));
     }
     Ok(index)
+}
+
+/// The samples `webdataset_samples.jsonl` lists in a tar that breaks before reaching them.
+fn unreached_samples(listed_here: &[&SamplesRow], seen_keys: &mut BTreeSet<String>, shown: &str, error: &str) -> Vec<Rejection> {
+    let unreached: Vec<&&SamplesRow> = listed_here.iter().filter(|r| !seen_keys.contains(&r.sample_key)).collect();
+    let mut rejections = Vec::new();
+    for row in unreached {
+        seen_keys.insert(row.sample_key.clone());
+        let message = format!("{shown}: identity {} (sample {}) is past the point where the tar breaks: {error}", row.identity, row.sample_key);
+        rejections.push(Rejection::identity(&row.identity, Code::TruncatedTar, message).with_source(shown));
+    }
+    rejections
 }
 
 fn read_samples_jsonl(root: &Path) -> BTreeMap<String, SamplesRow> {
@@ -445,32 +446,9 @@ fn check_sample(
     };
     identity = json.identity.clone();
     let json_name = &json_member.name;
-    if json.sample_key != *key {
-        problems.push(whole(&identity, Code::JsonMismatch, format!("{shown}!{json_name}: identity {identity}: sample_key is `{}` but the members say `{key}`", json.sample_key)));
-    }
-    if json.num_expressions != json.expressions.len() {
-        problems.push(whole(
-            &identity,
-            Code::JsonMismatch,
-            format!("{shown}!{json_name}: identity {identity}: num_expressions is {} but {} expressions are listed", json.num_expressions, json.expressions.len()),
-        ));
-    }
-    match listed {
-        Some(row) if row.identity != identity || row.shard != shard_name || row.num_expressions != json.num_expressions => problems.push(whole(
-            &identity,
-            Code::MetadataMismatch,
-            format!(
-                "{SAMPLES_JSONL}: sample {key} says identity {} in {} with {} expressions; the shard says identity {identity} in {shard_name} with {}",
-                row.identity, row.shard, row.num_expressions, json.num_expressions
-            ),
-        )),
-        None if have_listing => problems.push(whole(&identity, Code::MetadataMismatch, format!("{shown}: sample {key} (identity {identity}) is not listed in {SAMPLES_JSONL}"))),
-        _ => {}
-    }
-    let listed_fields: BTreeSet<&str> = json.expressions.iter().map(|e| e.field.as_str()).collect();
-    for field in fields.keys().filter(|f| **f != "json" && !listed_fields.contains(**f)) {
-        problems.push(whole(&identity, Code::JsonMismatch, format!("{shown}!{key}.{field}: identity {identity}: member is not listed in {json_name}")));
-    }
+    let whole = |code: Code, message: String| whole(&identity, code, message);
+    let site = SampleSite { shown: &shown, shard_name, key, listed, have_listing };
+    problems.extend(json_problems(&json, json_name, &fields, &site, whole));
     let mut found: BTreeMap<String, ImageRef> = BTreeMap::new();
     for entry in &json.expressions {
         let Some(member) = fields.get(entry.field.as_str()) else {
@@ -498,6 +476,49 @@ fn check_sample(
     problems.extend(missing.into_iter().filter(|m| !explained.contains(&m.expression)));
     let images = vocabulary.expressions.iter().filter_map(|e| found.remove(e)).collect();
     (identity, images, problems)
+}
+
+/// Where a sample is: its tar (as shown in messages), shard and key, and its row of
+/// `webdataset_samples.jsonl` (`have_listing`: whether the release has that file at all).
+#[derive(Clone, Copy)]
+struct SampleSite<'a> {
+    shown: &'a str,
+    shard_name: &'a str,
+    key: &'a str,
+    listed: Option<&'a SamplesRow>,
+    have_listing: bool,
+}
+
+/// The sample JSON's disagreements with its tar members and with `webdataset_samples.jsonl`.
+fn json_problems(json: &SampleJson, json_name: &str, fields: &BTreeMap<&str, &Member>, at: &SampleSite, whole: impl Fn(Code, String) -> Rejection) -> Vec<Rejection> {
+    let SampleSite { shown, shard_name, key, listed, have_listing } = *at;
+    let identity = &json.identity;
+    let mut problems = Vec::new();
+    if json.sample_key != *key {
+        problems.push(whole(Code::JsonMismatch, format!("{shown}!{json_name}: identity {identity}: sample_key is `{}` but the members say `{key}`", json.sample_key)));
+    }
+    if json.num_expressions != json.expressions.len() {
+        problems.push(whole(
+            Code::JsonMismatch,
+            format!("{shown}!{json_name}: identity {identity}: num_expressions is {} but {} expressions are listed", json.num_expressions, json.expressions.len()),
+        ));
+    }
+    match listed {
+        Some(row) if row.identity != *identity || row.shard != shard_name || row.num_expressions != json.num_expressions => problems.push(whole(
+            Code::MetadataMismatch,
+            format!(
+                "{SAMPLES_JSONL}: sample {key} says identity {} in {} with {} expressions; the shard says identity {identity} in {shard_name} with {}",
+                row.identity, row.shard, row.num_expressions, json.num_expressions
+            ),
+        )),
+        None if have_listing => problems.push(whole(Code::MetadataMismatch, format!("{shown}: sample {key} (identity {identity}) is not listed in {SAMPLES_JSONL}"))),
+        _ => {}
+    }
+    let listed_fields: BTreeSet<&str> = json.expressions.iter().map(|e| e.field.as_str()).collect();
+    for field in fields.keys().filter(|f| **f != "json" && !listed_fields.contains(**f)) {
+        problems.push(whole(Code::JsonMismatch, format!("{shown}!{key}.{field}: identity {identity}: member is not listed in {json_name}")));
+    }
+    problems
 }
 
 fn read_member(tar: &Path, member: &Member) -> std::io::Result<Vec<u8>> {

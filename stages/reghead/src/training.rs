@@ -76,6 +76,20 @@ pub struct Trainer<'a> {
     device: Device,
 }
 
+/// Isotropic Gaussians of the point-splat renderer: centres (P, 3), colours (P, 5: RGB and
+/// the two region probabilities) and widths.
+struct Splats<'a> {
+    points: &'a Tensor,
+    colours: &'a Tensor,
+    sigma: &'a Tensor,
+}
+
+impl Splats<'_> {
+    fn render(&self, camera: &Camera) -> Tensor {
+        splat::render(self.points, self.colours, self.sigma, camera)
+    }
+}
+
 impl<'a> Trainer<'a> {
     /// A fresh run, or the one checkpointed at `resume` when it exists and belongs to this
     /// run (same fingerprint: config and training identities).
@@ -119,6 +133,28 @@ impl<'a> Trainer<'a> {
         params::save(path, &self.model.params, Some(&self.optimiser), &self.meta())
     }
 
+    /// L_rend's terms, each the mean over `views` random cameras: RGB L2, segmentation L2,
+    /// and LPIPS (only when its network is configured).
+    fn rendering_terms(&self, predicted: &Splats, wanted: &Splats, rng: &mut Rng) -> Result<(Tensor, Tensor, Option<Tensor>), RegHeadError> {
+        let zero = || Tensor::zeros([], (Kind::Float, self.device));
+        let (mut rgb, mut seg, mut lpips) = (zero(), zero(), self.lpips.as_ref().map(|_| zero()));
+        for _ in 0..self.config.views {
+            let camera = Camera::orbit(rng.range(-60.0, 60.0), rng.range(-25.0, 25.0), self.config.image_size);
+            let (predicted, wanted) = (predicted.render(&camera), wanted.render(&camera));
+            if let (Some(network), Some(sum)) = (&self.lpips, lpips.as_mut()) {
+                // (size², 5) -> the RGB channels as a (1, 3, size, size) image.
+                let s = self.config.image_size as i64;
+                let image = |x: &Tensor| x.narrow(1, 0, 3).reshape([s, s, 3]).permute([2, 0, 1]).unsqueeze(0);
+                *sum = &*sum + network.f_distances(&image(&predicted), &image(&wanted), false)?.sum(Kind::Float);
+            }
+            let diff = (predicted - wanted).square();
+            rgb = rgb + diff.narrow(1, 0, 3).mean(Kind::Float);
+            seg = seg + diff.narrow(1, 3, 2).mean(Kind::Float);
+        }
+        let views = self.config.views.max(1) as f64;
+        Ok((rgb / views, seg / views, lpips.map(|l| l / views)))
+    }
+
     /// One optimiser step on `set`; the step's draws come from `(seed, step)`.
     pub fn step(&mut self, set: &[IdentityData]) -> Result<StepLoss, RegHeadError> {
         let started = std::time::Instant::now();
@@ -158,25 +194,9 @@ impl<'a> Trainer<'a> {
             let target_points = tensor(&samples.iter().flatten().copied().collect::<Vec<_>>(), &[p, 3], d);
             let target_colours = tensor(&splat_colours(field, &samples), &[p, 5], d);
             let target_sigma = splat::spacing(&samples, d);
-            let zero = || Tensor::zeros([], (Kind::Float, d));
-            // The LPIPS term exists only when its network is configured.
-            let (mut rgb, mut seg, mut lpips) = (zero(), zero(), self.lpips.as_ref().map(|_| zero()));
-            for _ in 0..self.config.views {
-                let camera = Camera::orbit(rng.range(-60.0, 60.0), rng.range(-25.0, 25.0), self.config.image_size);
-                let predicted = splat::render(&deformed, &query_colours, &query_sigma, &camera);
-                let wanted = splat::render(&target_points, &target_colours, &target_sigma, &camera);
-                if let (Some(network), Some(sum)) = (&self.lpips, lpips.as_mut()) {
-                    // (size², 5) -> the RGB channels as a (1, 3, size, size) image.
-                    let s = self.config.image_size as i64;
-                    let image = |x: &Tensor| x.narrow(1, 0, 3).reshape([s, s, 3]).permute([2, 0, 1]).unsqueeze(0);
-                    *sum = &*sum + network.f_distances(&image(&predicted), &image(&wanted), false)?.sum(Kind::Float);
-                }
-                let diff = (predicted - wanted).square();
-                rgb = rgb + diff.narrow(1, 0, 3).mean(Kind::Float);
-                seg = seg + diff.narrow(1, 3, 2).mean(Kind::Float);
-            }
-            let views = self.config.views.max(1) as f64;
-            let (rgb, seg, lpips) = (rgb / views, seg / views, lpips.map(|l| l / views));
+            let predicted = Splats { points: &deformed, colours: &query_colours, sigma: &query_sigma };
+            let wanted = Splats { points: &target_points, colours: &target_colours, sigma: &target_sigma };
+            let (rgb, seg, lpips) = self.rendering_terms(&predicted, &wanted, &mut rng)?;
             // L_coarse: the coarse anchors against as many target points, drawn uniformly.
             let picks: Vec<i64> = (0..k).map(|_| rng.below(samples.len()) as i64).collect();
             let subsample = target_points.index_select(0, &Tensor::from_slice(&picks).to_device(d));
