@@ -3,7 +3,7 @@
 use crate::cache_key::KEY_ALGORITHM_VERSION;
 use crate::config::ConfigTree;
 use crate::context::{RunContext, ShardContext};
-use crate::error::{ConfigError, EngineError};
+use crate::error::{ConfigError, EngineError, StageError, StagePhase};
 use crate::fingerprint::FingerprintMemo;
 use crate::plan::{compute_key, stale_causes, Freshness};
 use crate::registry::{DynStage, EngineConfig, Registry};
@@ -160,7 +160,7 @@ impl Engine {
             let bare = RunContext::new(self.config.vocabulary.clone());
             let files = stage
                 .input_files(&self.tree, &bare)
-                .map_err(|e| EngineError::StageFailed { stage: name.into(), shard: "-".into(), message: format!("listing inputs: {e}") })?;
+                .map_err(|error| EngineError::StageFailed { stage: name.into(), phase: StagePhase::ListingInputs, error })?;
             // A declared input that does not exist (yet) keys as `missing`: planning (and
             // `dag`) still works, and the stage that reads it fails naming the file.
             let hashes: Result<Vec<(String, String)>, EngineError> = files
@@ -254,7 +254,7 @@ impl Engine {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(self.config.threads)
             .build()
-            .map_err(|e| EngineError::StageFailed { stage: "-".into(), shard: "-".into(), message: format!("thread pool: {e}") })?;
+            .map_err(|e| EngineError::ThreadPool { threads: self.config.threads, message: e.to_string() })?;
         let mut reports = Vec::new();
         for stage_work in work {
             let plan = &plans[stage_work.index];
@@ -345,7 +345,7 @@ impl Engine {
         let ctx = self.run_context(&plan.info);
         let discovery = stage
             .discover(&self.tree, &ctx)
-            .map_err(|e| EngineError::StageFailed { stage: name.into(), shard: "-".into(), message: format!("discovering items: {e}") })?;
+            .map_err(|error| EngineError::StageFailed { stage: name.into(), phase: StagePhase::DiscoveringItems, error })?;
         let schema = stage.output_schema();
         let bar = self.progress.add(ProgressBar::new(0));
         bar.set_style(
@@ -385,7 +385,7 @@ impl Engine {
         let ShardJob { stage, plan, plans, ctx, discovery, schema, bar, forced } = *job;
         let started = Instant::now();
         let name = plan.name;
-        let failed = |message: String| EngineError::StageFailed { stage: name.into(), shard: shard.to_string(), message };
+        let failed = |error: StageError| EngineError::StageFailed { stage: name.into(), phase: StagePhase::Shard(shard.to_string()), error };
         let _lock = self.store.lock_shard(name, &plan.key, shard)?;
         if !forced && self.store.is_complete(name, &plan.key, shard) {
             tracing::info!(stage = name, shard = %shard, "computed meanwhile by another rhpipe process: kept");
@@ -413,13 +413,13 @@ impl Engine {
         bar.inc_length(items.len() as u64);
 
         let shard_ctx = ShardContext { run: ctx, shard, upstream, progress: bar };
-        let output = stage.run_shard(&self.tree, &shard_ctx, &items).map_err(|e| failed(e.to_string()))?;
+        let output = stage.run_shard(&self.tree, &shard_ctx, &items).map_err(failed)?;
         check_schema(schema, &output.table).map_err(|message| EngineError::SchemaMismatch { stage: name.into(), message })?;
         rejections.extend(output.rejections);
         rejections.sort();
         rejections.dedup();
-        let table = drop_rejected_rows(&output.table, &rejections).map_err(failed)?;
-        let rejected = rejections_table(name, &rejections).map_err(failed)?;
+        let table = drop_rejected_rows(&output.table, &rejections).map_err(|e| failed(e.into()))?;
+        let rejected = rejections_table(name, &rejections).map_err(|e| failed(e.into()))?;
 
         let record = CompletionRecord {
             format: crate::store::FORMAT_VERSION,
@@ -459,7 +459,7 @@ impl Engine {
         if shard.count == 1 {
             return Ok(batches);
         }
-        batches.iter().map(|b| filter_to_shard(b, shard)).collect()
+        batches.iter().map(|b| filter_to_shard(b, shard).map_err(|e| EngineError::StageFailed { stage: stage.into(), phase: StagePhase::Shard(shard.to_string()), error: Box::new(e) })).collect()
     }
 
     /// Deletes the cache of one stage (or all).
@@ -501,11 +501,10 @@ fn string_column<'a>(batch: &'a RecordBatch, name: &str) -> Option<&'a StringArr
     batch.column_by_name(name)?.as_any().downcast_ref::<StringArray>()
 }
 
-fn filter_to_shard(batch: &RecordBatch, shard: ShardSpec) -> Result<RecordBatch, EngineError> {
+fn filter_to_shard(batch: &RecordBatch, shard: ShardSpec) -> Result<RecordBatch, arrow::error::ArrowError> {
     let Some(ids) = string_column(batch, IDENTITY_COLUMN) else { return Ok(batch.clone()) };
     let mask: arrow::array::BooleanArray = (0..ids.len()).map(|i| Some(shard.contains(ids.value(i)))).collect();
     arrow::compute::filter_record_batch(batch, &mask)
-        .map_err(|e| EngineError::StageFailed { stage: "-".into(), shard: shard.to_string(), message: e.to_string() })
 }
 
 /// The items (identity with its expressions, in vocabulary order) present in `batches`.

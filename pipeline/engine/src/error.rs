@@ -22,6 +22,25 @@ pub enum ConfigError {
     Manifest { path: PathBuf, message: String },
 }
 
+/// What a stage was doing when it failed.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum StagePhase {
+    ListingInputs,
+    DiscoveringItems,
+    /// Running a shard (`i/n`), or reading its upstream rows.
+    Shard(String),
+}
+
+impl std::fmt::Display for StagePhase {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            StagePhase::ListingInputs => f.write_str("listing inputs"),
+            StagePhase::DiscoveringItems => f.write_str("discovering items"),
+            StagePhase::Shard(shard) => write!(f, "shard {shard}"),
+        }
+    }
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum EngineError {
     #[error(transparent)]
@@ -36,8 +55,11 @@ pub enum EngineError {
     UpstreamNotCached { stage: String, upstream: String, status: String },
     #[error("stage `{stage}` has no complete output for this config ({status})\nhint: run `rhpipe run stage={stage} ...` first")]
     NotCached { stage: String, status: String },
-    #[error("stage `{stage}`, shard {shard}: {message}")]
-    StageFailed { stage: String, shard: String, message: String },
+    /// The stage's own error, kept typed (`error` downcasts to the stage's error enum).
+    #[error("stage `{stage}`, {phase}: {error}")]
+    StageFailed { stage: String, phase: StagePhase, error: StageError },
+    #[error("cannot start {threads} worker threads: {message}")]
+    ThreadPool { threads: usize, message: String },
     #[error("stage `{stage}` returned a table whose schema differs from the one it declares: {message}")]
     SchemaMismatch { stage: String, message: String },
     #[error("bad shard selector `{text}`: expected I/N with 0 <= I < N (e.g. shard=0/4)")]

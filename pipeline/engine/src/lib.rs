@@ -35,7 +35,7 @@ pub use cache_key::{cache_digest, CacheKey, KeyHasher};
 pub use config::ConfigTree;
 pub use context::{RunContext, ShardContext, UndeclaredUpstream, Vocabulary};
 pub use engine::{Engine, PendingStage, RunOptions, StageOutcome, StagePlan, StageReport};
-pub use error::{ConfigError, EngineError, StageError};
+pub use error::{ConfigError, EngineError, StageError, StagePhase};
 pub use plan::{Freshness, StaleCause};
 pub use registry::{EngineConfig, Registry};
 pub use shard::{shard_of, ShardSpec};

@@ -417,8 +417,17 @@ fn careless_engine<const READ_TYPO: bool>(cache: &std::path::Path) -> Result<Eng
 #[test]
 fn reading_an_undeclared_upstream_is_an_error_naming_it() {
     let dir = tempfile::tempdir().unwrap();
-    let err = careless_engine::<true>(dir.path()).unwrap().run(&RunOptions::default()).unwrap_err().to_string();
-    assert!(err.contains("`careless`") && err.contains("reads upstream `sorce`, which the stage does not declare in UPSTREAM (declared: source)"), "{err}");
+    let error = careless_engine::<true>(dir.path()).unwrap().run(&RunOptions::default()).unwrap_err();
+    let text = error.to_string();
+    assert!(text.contains("stage `careless`, shard 0/1: ") && text.contains("reads upstream `sorce`, which the stage does not declare in UPSTREAM (declared: source)"), "{text}");
+    // The stage's error reaches the caller typed, not flattened to its message.
+    match error {
+        EngineError::StageFailed { stage, phase: StagePhase::Shard(shard), error } => {
+            assert_eq!((stage.as_str(), shard.as_str()), ("careless", "0/1"));
+            assert!(error.downcast_ref::<rhpipe_engine::UndeclaredUpstream>().is_some(), "{error:?}");
+        }
+        other => panic!("expected StageFailed, got {other:?}"),
+    }
 }
 
 #[test]
