@@ -258,7 +258,7 @@ pub(crate) fn run(engine: &Engine, control: &Control, command: &str, raw: &[Stri
     })?;
     let mut total_rejected = 0;
     if !options.dry_run {
-        println!("outputs: {}/<stage>-v{}/<key>/part-*.parquet (rhpipe show stage=NAME)", engine.store().root().display(), rhpipe_engine::store::FORMAT_VERSION);
+        println!("outputs: {} (rhpipe show stage=NAME)", engine.store().layout().outputs_pattern());
     }
     for report in &reports {
         let rejected: usize = report.rejected_by_code.values().sum();

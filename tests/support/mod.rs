@@ -153,7 +153,7 @@ pub fn resync_json(sample: &mut Sample) {
 
 /// A stage's folder in the cache (`<cache>/<stage>-v<format>`).
 pub fn stage_dir(cache: &Path, stage: &str) -> PathBuf {
-    cache.join(format!("{stage}-v{}", rhpipe_engine::store::FORMAT_VERSION))
+    rhpipe_engine::store::CacheLayout::new(cache).stage_dir(stage)
 }
 
 /// Reads every part of a stage's current output (or rejections) through the engine's reader.

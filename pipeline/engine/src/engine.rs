@@ -312,7 +312,7 @@ impl Engine {
             return Err(EngineError::NotCached { stage: stage.into(), status: plan.freshness.to_string() });
         };
         Ok(ShardSpec::all(count)
-            .map(|s| if rejections { self.store.rejections_path(stage, &plan.key, s) } else { self.store.part_path(stage, &plan.key, s) })
+            .map(|s| if rejections { self.store.layout().rejections_part(stage, &plan.key, s) } else { self.store.layout().part(stage, &plan.key, s) })
             .collect())
     }
 
@@ -338,9 +338,9 @@ impl Engine {
     fn execute(&self, stage: &dyn DynStage, plan: &StagePlan, plans: &[StagePlan], pending: &[ShardSpec], forced: bool) -> Result<(), EngineError> {
         let name = plan.name;
         self.store.write_key_info(&plan.key, &plan.info)?;
-        let key_dir = self.store.key_dir(name, &plan.key);
-        write_atomic(&key_dir.join("config.yaml"), self.tree.to_yaml().as_bytes())?;
-        write_atomic(&key_dir.join("overrides.yaml"), serde_yaml::to_string(&self.overrides).unwrap_or_default().as_bytes())?;
+
+        write_atomic(&self.store.layout().config(name, &plan.key), self.tree.to_yaml().as_bytes())?;
+        write_atomic(&self.store.layout().overrides(name, &plan.key), serde_yaml::to_string(&self.overrides).unwrap_or_default().as_bytes())?;
 
         let ctx = self.run_context(&plan.info);
         let discovery = stage
@@ -473,7 +473,7 @@ impl Engine {
         };
         let mut removed = Vec::new();
         for name in names {
-            let dir = self.store.stage_dir(name);
+            let dir = self.store.layout().stage_dir(name);
             if dir.exists() {
                 std::fs::remove_dir_all(&dir).map_err(|e| EngineError::io(&dir, e))?;
                 removed.push(dir);

@@ -14,7 +14,6 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
-const MEMO_FILE: &str = "fingerprints-v1.json";
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 struct MemoEntry {
@@ -32,7 +31,7 @@ pub struct FingerprintMemo {
 impl FingerprintMemo {
     /// Loads the memo of a cache root (a missing or unreadable memo is just empty).
     pub fn open(cache_root: &Path) -> Self {
-        let path = cache_root.join(MEMO_FILE);
+        let path = cache_root.join(crate::layout::FINGERPRINT_MEMO);
         let entries = std::fs::read(&path).ok().and_then(|bytes| serde_json::from_slice(&bytes).ok()).unwrap_or_default();
         FingerprintMemo { path, entries: Mutex::new(entries), dirty: Mutex::new(false) }
     }

@@ -22,6 +22,7 @@ pub mod context;
 pub mod engine;
 pub mod error;
 pub mod fingerprint;
+pub mod layout;
 pub mod names;
 pub mod overrides;
 pub mod plan;

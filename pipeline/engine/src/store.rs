@@ -1,20 +1,5 @@
-//! The on-disk cache.
+//! The on-disk cache (its naming: [`crate::layout`]).
 //!
-//! ```text
-//! <cache_root>/
-//!   fingerprints-v1.json                 memo of input-file hashes
-//!   <stage>-v<FORMAT_VERSION>/
-//!     LATEST                             key of the last completed run (for stale causes)
-//!     <key>/
-//!       key.json                         everything the key was computed from
-//!       config.yaml, overrides.yaml      the resolved config and the overrides of the run
-//!       part-<i>-of-<n>.parquet          output rows of shard i
-//!       rejections/part-<i>-of-<n>.parquet
-//!       part-<i>-of-<n>.done.json        completion record: written last, so its presence
-//!                                        is what makes a shard complete; it holds the
-//!                                        size and BLAKE3 hash of both tables
-//!       part-<i>-of-<n>.lock             advisory lock of the process computing the shard
-//! ```
 //! Every file is written to a temporary file in the same directory and renamed into
 //! place, so a killed run leaves either the old state or a `.tmp-*` file, never a torn
 //! file. A shard whose completion record is missing is redone; one that has it is never
@@ -46,9 +31,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
-/// Version of this layout and of the completion records; in every stage directory's name.
-/// 2: completion records carry the size and BLAKE3 hash of both tables.
-pub const FORMAT_VERSION: u32 = 2;
+pub use crate::layout::{CacheLayout, FORMAT_VERSION};
 
 /// Size and BLAKE3 hash of a published file. BLAKE3 rather than SHA-256 because every
 /// process verifies every shard it plans or reads: at SIMD speed (GB/s on one core) that
@@ -116,7 +99,7 @@ pub struct CompletionRecord {
 
 #[derive(Debug, Clone)]
 pub struct CacheStore {
-    root: PathBuf,
+    layout: CacheLayout,
     /// Completion records whose tables this process has verified (or written).
     verified: Arc<Mutex<BTreeSet<PathBuf>>>,
 }
@@ -129,38 +112,23 @@ pub struct ShardLock {
 
 impl CacheStore {
     pub fn new(root: impl Into<PathBuf>) -> Self {
-        CacheStore { root: root.into(), verified: Arc::default() }
+        CacheStore { layout: CacheLayout::new(root), verified: Arc::default() }
+    }
+    pub fn layout(&self) -> &CacheLayout {
+        &self.layout
     }
     pub fn root(&self) -> &Path {
-        &self.root
-    }
-    pub fn stage_dir(&self, stage: &str) -> PathBuf {
-        self.root.join(format!("{stage}-v{FORMAT_VERSION}"))
-    }
-    pub fn key_dir(&self, stage: &str, key: &str) -> PathBuf {
-        self.stage_dir(stage).join(key)
-    }
-    pub fn part_path(&self, stage: &str, key: &str, shard: ShardSpec) -> PathBuf {
-        self.key_dir(stage, key).join(format!("{}.parquet", shard.file_stem()))
-    }
-    pub fn rejections_path(&self, stage: &str, key: &str, shard: ShardSpec) -> PathBuf {
-        self.key_dir(stage, key).join("rejections").join(format!("{}.parquet", shard.file_stem()))
-    }
-    pub fn record_path(&self, stage: &str, key: &str, shard: ShardSpec) -> PathBuf {
-        self.key_dir(stage, key).join(format!("{}.done.json", shard.file_stem()))
-    }
-    fn lock_path(&self, stage: &str, key: &str, shard: ShardSpec) -> PathBuf {
-        self.key_dir(stage, key).join(format!("{}.lock", shard.file_stem()))
+        self.layout.root()
     }
 
     pub fn read_record(&self, stage: &str, key: &str, shard: ShardSpec) -> Option<CompletionRecord> {
-        let bytes = std::fs::read(self.record_path(stage, key, shard)).ok()?;
+        let bytes = std::fs::read(self.layout.record(stage, key, shard)).ok()?;
         serde_json::from_slice(&bytes).ok()
     }
 
     /// Whether the shard is published and intact (verified once per process, then memoized).
     pub fn shard_state(&self, stage: &str, key: &str, shard: ShardSpec) -> ShardState {
-        let record_path = self.record_path(stage, key, shard);
+        let record_path = self.layout.record(stage, key, shard);
         if self.is_verified(&record_path) {
             return ShardState::Complete;
         }
@@ -173,7 +141,7 @@ impl CacheStore {
             Ok(record) => record,
             Err(e) => return ShardState::Corrupt(format!("{}: unreadable completion record ({e})", record_path.display())),
         };
-        for (path, expected) in [(self.part_path(stage, key, shard), &record.table), (self.rejections_path(stage, key, shard), &record.rejections_table)] {
+        for (path, expected) in [(self.layout.part(stage, key, shard), &record.table), (self.layout.rejections_part(stage, key, shard), &record.rejections_table)] {
             if let Err(problem) = verify_file(&path, expected) {
                 return ShardState::Corrupt(problem);
             }
@@ -210,10 +178,10 @@ impl CacheStore {
 
     /// Every shard of this key with a completion record, intact or not.
     fn recorded_shards(&self, stage: &str, key: &str) -> Vec<ShardSpec> {
-        let Ok(entries) = std::fs::read_dir(self.key_dir(stage, key)) else { return Vec::new() };
+        let Ok(entries) = std::fs::read_dir(self.layout.key_dir(stage, key)) else { return Vec::new() };
         let mut shards: Vec<ShardSpec> = entries
             .flatten()
-            .filter_map(|entry| entry.file_name().to_string_lossy().strip_suffix(".done.json").and_then(parse_file_stem))
+            .filter_map(|entry| CacheLayout::record_shard(&entry.file_name().to_string_lossy()))
             .collect();
         shards.sort();
         shards
@@ -242,8 +210,8 @@ impl CacheStore {
 
     /// Takes the shard's lock, waiting while another live process holds it.
     pub fn lock_shard(&self, stage: &str, key: &str, shard: ShardSpec) -> Result<ShardLock, EngineError> {
-        let path = self.lock_path(stage, key, shard);
-        let dir = self.key_dir(stage, key);
+        let path = self.layout.lock(stage, key, shard);
+        let dir = self.layout.key_dir(stage, key);
         std::fs::create_dir_all(&dir).map_err(|e| EngineError::io(&dir, e))?;
         let file = std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(&path).map_err(|e| EngineError::io(&path, e))?;
         let unsupported = |e: &std::io::Error| matches!(e.raw_os_error(), Some(code) if code == ENOLCK || code == EOPNOTSUPP);
@@ -267,20 +235,18 @@ impl CacheStore {
     /// from scratch. Call it only while holding the shard's lock: then no live process is
     /// writing these files.
     pub fn discard_incomplete(&self, stage: &str, key: &str, shard: ShardSpec) -> Result<(), EngineError> {
-        let dir = self.key_dir(stage, key);
-        let stem = shard.file_stem();
-        for folder in [dir.clone(), dir.join("rejections")] {
+        for folder in [self.layout.key_dir(stage, key), self.layout.rejections_dir(stage, key)] {
             let Ok(entries) = std::fs::read_dir(&folder) else { continue };
             for entry in entries.flatten() {
                 let name = entry.file_name().to_string_lossy().into_owned();
-                if name.starts_with(".tmp-") && name.contains(&format!("{stem}.")) {
+                if CacheLayout::is_temp_of(&name, shard) {
                     std::fs::remove_file(entry.path()).map_err(|e| EngineError::io(entry.path(), e))?;
                 }
             }
         }
         if let ShardState::Corrupt(problem) = self.shard_state(stage, key, shard) {
             tracing::warn!(stage, shard = %shard, "recomputing a corrupt shard: {problem}");
-            let record = self.record_path(stage, key, shard);
+            let record = self.layout.record(stage, key, shard);
             std::fs::remove_file(&record).map_err(|e| EngineError::io(&record, e))?;
         }
         Ok(())
@@ -296,29 +262,29 @@ impl CacheStore {
         rejections: &RecordBatch,
         mut record: CompletionRecord,
     ) -> Result<CompletionRecord, EngineError> {
-        record.table = write_parquet_atomic(&self.part_path(stage, key, shard), table)?;
-        record.rejections_table = write_parquet_atomic(&self.rejections_path(stage, key, shard), rejections)?;
+        record.table = write_parquet_atomic(&self.layout.part(stage, key, shard), table)?;
+        record.rejections_table = write_parquet_atomic(&self.layout.rejections_part(stage, key, shard), rejections)?;
         let json = serde_json::to_vec_pretty(&record).unwrap_or_default();
-        let record_path = self.record_path(stage, key, shard);
+        let record_path = self.layout.record(stage, key, shard);
         write_atomic(&record_path, &json)?;
         self.mark_verified(record_path);
         Ok(record)
     }
 
     pub fn read_key_info(&self, stage: &str, key: &str) -> Option<KeyInfo> {
-        let bytes = std::fs::read(self.key_dir(stage, key).join("key.json")).ok()?;
+        let bytes = std::fs::read(self.layout.key_info(stage, key)).ok()?;
         serde_json::from_slice(&bytes).ok()
     }
     pub fn write_key_info(&self, key: &str, info: &KeyInfo) -> Result<(), EngineError> {
         let json = serde_json::to_vec_pretty(info).unwrap_or_default();
-        write_atomic(&self.key_dir(&info.stage, key).join("key.json"), &json)
+        write_atomic(&self.layout.key_info(&info.stage, key), &json)
     }
     pub fn latest(&self, stage: &str) -> Option<String> {
-        let text = std::fs::read_to_string(self.stage_dir(stage).join("LATEST")).ok()?;
+        let text = std::fs::read_to_string(self.layout.latest(stage)).ok()?;
         Some(text.trim().to_string()).filter(|k| !k.is_empty())
     }
     pub fn set_latest(&self, stage: &str, key: &str) -> Result<(), EngineError> {
-        write_atomic(&self.stage_dir(stage).join("LATEST"), format!("{key}\n").as_bytes())
+        write_atomic(&self.layout.latest(stage), format!("{key}\n").as_bytes())
     }
 
     /// Reads the complete shards of a key (for a shard count), optionally only some shards.
@@ -328,18 +294,11 @@ impl CacheStore {
             if let ShardState::Corrupt(problem) = self.shard_state(stage, key, *shard) {
                 return Err(EngineError::CorruptShard { stage: stage.into(), shard: shard.to_string(), problem });
             }
-            let path = if rejections { self.rejections_path(stage, key, *shard) } else { self.part_path(stage, key, *shard) };
+            let path = if rejections { self.layout.rejections_part(stage, key, *shard) } else { self.layout.part(stage, key, *shard) };
             batches.extend(read_parquet(&path)?);
         }
         Ok(batches)
     }
-}
-
-fn parse_file_stem(stem: &str) -> Option<ShardSpec> {
-    let rest = stem.strip_prefix("part-")?;
-    let (i, n) = rest.split_once("-of-")?;
-    let spec = ShardSpec { index: i.parse().ok()?, count: n.parse().ok()? };
-    (spec.index < spec.count).then_some(spec)
 }
 
 const ENOLCK: i32 = 37;
@@ -388,7 +347,7 @@ fn temp_beside(path: &Path) -> Result<(PathBuf, std::fs::File), EngineError> {
     static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
     let nonce = COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.subsec_nanos()).unwrap_or(0);
-    let tmp = dir.join(format!(".tmp-{name}.{}.{nanos}.{nonce}", std::process::id()));
+    let tmp = dir.join(CacheLayout::temp_name(&name, std::process::id(), nanos, nonce));
     let file = std::fs::File::create(&tmp).map_err(|e| EngineError::io(&tmp, e))?;
     Ok((tmp, file))
 }
