@@ -222,3 +222,98 @@ fn the_readme_layout_map_is_the_workspace() {
         }
     }
 }
+
+/// Lines of the longest function the project allows outside tests.
+const MAX_FUNCTION_LINES: usize = 80;
+
+/// No function of the crates' sources (tests and `#[cfg(test)]` modules aside) is longer than
+/// [`MAX_FUNCTION_LINES`]: a stage's logic stays readable one piece at a time.
+#[test]
+fn no_function_is_longer_than_80_lines() {
+    let root = repo_root();
+    let mut long = Vec::new();
+    for entry in walkdir::WalkDir::new(&root).sort_by_file_name().into_iter().filter_entry(|e| {
+        let name = e.file_name().to_string_lossy();
+        !(e.depth() > 0 && (name.starts_with('.') || name == "target" || name == "tests"))
+    }) {
+        let entry = entry.unwrap();
+        if entry.path().extension().is_none_or(|e| e != "rs") {
+            continue;
+        }
+        let text = std::fs::read_to_string(entry.path()).unwrap();
+        let source = text.split("#[cfg(test)]").next().unwrap_or_default();
+        for (name, start, lines) in function_lengths(source) {
+            if lines > MAX_FUNCTION_LINES {
+                long.push(format!("{}:{start} fn {name}: {lines} lines", entry.path().strip_prefix(&root).unwrap().display()));
+            }
+        }
+    }
+    assert!(long.is_empty(), "functions over {MAX_FUNCTION_LINES} lines:\n{}", long.join("\n"));
+}
+
+/// (name, first line, line count) of every `fn` with a body, by brace matching on the code
+/// with string and character literals and comments blanked out.
+fn function_lengths(source: &str) -> Vec<(String, usize, usize)> {
+    let code: Vec<String> = source.lines().map(code_only).collect();
+    let mut out = Vec::new();
+    for (i, line) in code.iter().enumerate() {
+        let Some(at) = line.find("fn ").filter(|&at| at == 0 || !line.as_bytes()[at - 1].is_ascii_alphanumeric() && line.as_bytes()[at - 1] != b'_') else { continue };
+        let name: String = line[at + 3..].chars().take_while(|c| c.is_alphanumeric() || *c == '_').collect();
+        if name.is_empty() {
+            continue;
+        }
+        let (mut depth, mut opened) = (0i64, false);
+        for (j, body) in code.iter().enumerate().skip(i) {
+            let from = if j == i { at } else { 0 };
+            for c in body[from..].chars() {
+                match c {
+                    '{' => (depth, opened) = (depth + 1, true),
+                    '}' => depth -= 1,
+                    ';' if !opened && depth == 0 => break,
+                    _ => {}
+                }
+            }
+            if !opened && body[from..].contains(';') {
+                break;
+            }
+            if opened && depth <= 0 {
+                out.push((name.clone(), i + 1, j - i + 1));
+                break;
+            }
+        }
+    }
+    out
+}
+
+/// A line with its comment, string literals and character literals removed.
+fn code_only(line: &str) -> String {
+    let mut out = String::new();
+    let mut chars = line.chars().peekable();
+    while let Some(c) = chars.next() {
+        match c {
+            '/' if chars.peek() == Some(&'/') => break,
+            '"' => {
+                while let Some(s) = chars.next() {
+                    match s {
+                        '\\' => {
+                            chars.next();
+                        }
+                        '"' => break,
+                        _ => {}
+                    }
+                }
+            }
+            '\'' => {
+                // A character literal ('x', '\n', '{'), not a lifetime ('a).
+                let rest: String = chars.clone().take(3).collect();
+                if rest.starts_with('\\') {
+                    chars.nth(2);
+                } else if rest.chars().nth(1) == Some('\'') {
+                    chars.nth(1);
+                }
+            }
+            _ => out.push(c),
+        }
+    }
+    out
+}
