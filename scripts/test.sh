@@ -10,10 +10,16 @@ eval "$(bash scripts/slurm.sh start)"
 trap 'bash scripts/slurm.sh stop' EXIT
 cargo test --locked --workspace "$@"
 # The orchestrator without libtorch (cargo feature `torch` off): it must build, link no
-# libtorch, and run; then the default binary is restored (cached: a relink).
+# libtorch, and run the fixture DAG through evaluate and the report (`identity` at 128 px:
+# ~1 min), whose LPIPS column says the build has none; then the default binary is restored
+# (cached: a relink).
 cargo build --locked --no-default-features --bin rhpipe
 if ldd target/debug/rhpipe | grep -q libtorch; then echo "test.sh: the no-torch build links libtorch" >&2; exit 1; fi
 notorch_cache="$(mktemp -d)"
-./target/debug/rhpipe run manifest=manifests/reghead-samples.yaml stage=catalog cache="$notorch_cache" >/dev/null
+notorch_out="$(./target/debug/rhpipe run stage=report cache="$notorch_cache" 'register.methods=[identity]' evaluate.image_size=128 2>&1)" \
+  || { echo "$notorch_out" >&2; echo "test.sh: the no-torch build failed on the fixture DAG" >&2; exit 1; }
+if ! grep -q 'LPIPS missing: this rhpipe was built without the `torch` feature' <<<"$notorch_out"; then
+  echo "$notorch_out" >&2; echo "test.sh: the no-torch build does not report LPIPS as unavailable" >&2; exit 1
+fi
 rm -rf "$notorch_cache"
 cargo build --locked --bin rhpipe
