@@ -22,7 +22,7 @@
 //! | channels | uint8, null | colour channels of the decoded image                       |
 
 use crate::rejection_codes::RejectionCode as Code;
-use crate::release::{self, ReleaseIndex};
+use crate::release::{self, ImageRef, ReleaseError, ReleaseIndex};
 use rhpipe_engine::arrow::array::{ArrayRef, StringArray, UInt32Array, UInt64Array, UInt8Array};
 use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use rhpipe_engine::arrow::record_batch::RecordBatch;
@@ -76,20 +76,10 @@ pub enum Layout {
 pub enum IngestError {
     #[error("dataset root {0} does not exist (set ingest.root=...)")]
     MissingRoot(PathBuf),
-    #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    #[error(transparent)]
+    Release(#[from] ReleaseError),
     #[error("cannot build the output table: {0}")]
     Table(String),
-}
-
-/// Where one expression image is.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ImageRef {
-    pub expression: String,
-    pub source: PathBuf,
-    pub member: Option<String>,
-    pub offset: u64,
-    pub length: u64,
 }
 
 #[derive(Default)]

@@ -6,7 +6,6 @@
 //! members with the same key.
 
 use crate::rejection_codes::RejectionCode as Code;
-use crate::ingest::ImageRef;
 use rhpipe_engine::error::did_you_mean;
 use rhpipe_engine::{Rejection, Vocabulary};
 use serde::Deserialize;
@@ -14,7 +13,6 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
-use crate::ingest::IngestError;
 
 #[derive(Debug, Default)]
 pub struct ReleaseIndex {
@@ -27,17 +25,34 @@ const SAMPLES_JSONL: &str = "metadata/webdataset_samples.jsonl";
 const RELEASE_MANIFEST: &str = "metadata/release_manifest.json";
 const SHA256SUMS: &str = "checksums/SHA256SUMS";
 
+/// A release layout that cannot be read.
+#[derive(Debug, thiserror::Error)]
+pub enum ReleaseError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+}
+
+/// Where one expression image is.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ImageRef {
+    pub expression: String,
+    pub source: PathBuf,
+    pub member: Option<String>,
+    pub offset: u64,
+    pub length: u64,
+}
+
 /// `<root>/data/*.tar`, sorted by name.
-pub fn tar_shards(root: &Path) -> Result<Vec<PathBuf>, IngestError> {
+pub fn tar_shards(root: &Path) -> Result<Vec<PathBuf>, ReleaseError> {
     let dir = root.join("data");
-    let entries = std::fs::read_dir(&dir).map_err(|source| IngestError::Io { path: dir.clone(), source })?;
+    let entries = std::fs::read_dir(&dir).map_err(|source| ReleaseError::Io { path: dir.clone(), source })?;
     let mut tars: Vec<PathBuf> = entries.flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|e| e == "tar")).collect();
     tars.sort();
     Ok(tars)
 }
 
 /// Every file of a release the outputs depend on.
-pub fn release_files(root: &Path) -> Result<Vec<PathBuf>, IngestError> {
+pub fn release_files(root: &Path) -> Result<Vec<PathBuf>, ReleaseError> {
     let mut files = tar_shards(root)?;
     files.extend([SAMPLES_JSONL, RELEASE_MANIFEST, SHA256SUMS].iter().map(|f| root.join(f)).filter(|p| p.is_file()));
     Ok(files)
@@ -60,7 +75,7 @@ fn has_extension(path: &Path, extensions: &[String]) -> bool {
     path.extension().and_then(|e| e.to_str()).is_some_and(|e| extensions.iter().any(|x| x.eq_ignore_ascii_case(e)))
 }
 
-pub fn scan_folder(root: &Path, extensions: &[String], vocabulary: &Vocabulary) -> Result<ReleaseIndex, IngestError> {
+pub fn scan_folder(root: &Path, extensions: &[String], vocabulary: &Vocabulary) -> Result<ReleaseIndex, ReleaseError> {
     let mut by_identity: BTreeMap<String, Vec<(String, PathBuf)>> = BTreeMap::new();
     for path in folder_images(root, extensions) {
         let identity = path.parent().and_then(|p| p.file_name()).map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
@@ -260,7 +275,7 @@ pub fn scan_release(
     verify_checksums: bool,
     vocabulary: &Vocabulary,
     known_sha256: impl Fn(&Path) -> Option<String>,
-) -> Result<ReleaseIndex, IngestError> {
+) -> Result<ReleaseIndex, ReleaseError> {
     let mut index = ReleaseIndex::default();
     let samples_rows = read_samples_jsonl(root);
     let sums = read_sha256sums(root);

@@ -436,7 +436,7 @@ fn without(batches: &[RecordBatch], identities: &BTreeSet<String>) -> Result<Vec
     }
     let mut out = Vec::new();
     for b in batches {
-        let ids = column::<StringArray>(b, "identity")?;
+        let ids = column::<StringArray>(b, rhpipe_engine::IDENTITY_COLUMN)?;
         let keep: rhpipe_engine::arrow::array::BooleanArray = (0..b.num_rows()).map(|i| Some(!identities.contains(ids.value(i)))).collect();
         out.push(rhpipe_engine::arrow::compute::filter_record_batch(b, &keep)?);
     }
