@@ -9,7 +9,7 @@ use rhpipe_geometry::gltf_io::write_glb;
 use rhpipe_geometry::obj::write_obj;
 use rhpipe_geometry::shapes::icosphere;
 use rhpipe_geometry::{Mesh, Similarity};
-use rhpipe_stages::align::{icp, normalization, transformed, AlignConfig};
+use rhpipe_stages::align::{icp, normalization, AlignConfig};
 use support::*;
 use std::path::Path;
 
@@ -61,11 +61,11 @@ fn drift(k: usize) -> Similarity {
 fn trimmed_icp_recovers_a_drift_despite_a_large_local_motion() {
     let neutral = head(1.0);
     let normalize = normalization(&neutral);
-    let canonical = transformed(&neutral, &normalize);
+    let canonical = neutral.transformed(&normalize);
     let device = rhpipe_render::Device::new("verbose=0").unwrap();
     let scene = device.scene(&canonical).unwrap();
     let truth = Similarity { scale: 1.0, rotation: rotation([0.2, 1.0, -0.4], 3.0), translation: [0.02, -0.015, 0.01] };
-    let moved = transformed(&transformed(&expression(&neutral, 6, 1.0), &normalize), &truth);
+    let moved = expression(&neutral, 6, 1.0).transformed(&normalize).transformed(&truth);
     let result = icp(&scene, &canonical, &moved, &AlignConfig::default());
     // The recovered transform is the inverse of the drift: compose and compare to identity.
     let residual = result.transform.after(&truth);
@@ -90,7 +90,7 @@ fn write_dataset(root: &Path) -> Vec<String> {
         }
         let neutral = head(size);
         for (k, expression) in order.iter().enumerate() {
-            let mut mesh = transformed(&expression_of(&neutral, k, size), &drift(k));
+            let mut mesh = expression_of(&neutral, k, size).transformed(&drift(k));
             mesh.colors = Some(vec![[0.8, 0.6, 0.4]; mesh.positions.len()]);
             let path = root.join("meshes").join(identity).join(expression);
             if glb {

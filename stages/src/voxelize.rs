@@ -113,7 +113,7 @@ pub struct VoxelRow<'a> {
     pub expression: &'a str,
     /// `geometry` or the name of the latent the features came from.
     pub feature_source: &'a str,
-    /// Occupied voxel indices (`x * 64² + y * 64 + z`), ascending.
+    /// Occupied voxel indices `i + 64 j + 4096 k`, ascending.
     pub voxels: &'a [u32],
     /// 8 features per voxel.
     pub features: &'a [f32],
