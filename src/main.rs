@@ -47,7 +47,7 @@ enum Command {
     Clean { args: Vec<String> },
     /// Cancel the jobs of the newest Slurm run
     Cancel { args: Vec<String> },
-    /// Benchmarks that print a table: `rhpipe bench ingest|render|import|voxelize|register|evaluate [...]`
+    /// Benchmarks that print a table: `rhpipe bench ingest|render|import|voxelize|fixture|release|register|evaluate [...]`
     Bench { what: String, args: Vec<String> },
     /// One GLB per identity with every expression as a morph target: `rhpipe export stage=register method=NAME out=DIR`
     Export { args: Vec<String> },

@@ -9,6 +9,7 @@ mod evaluate;
 mod fixture;
 mod ingest;
 mod register;
+mod release;
 mod render;
 
 use anyhow::bail;
@@ -18,7 +19,7 @@ use std::path::PathBuf;
 /// The benchmarks that take the run's config (the DAG's keys) rather than their own arguments.
 pub const ON_DAG: [&str; 2] = ["register", "evaluate"];
 
-/// A standalone benchmark: `ingest`, `render`, `import`, `voxelize`, `fixture`.
+/// A standalone benchmark: `ingest`, `render`, `import`, `voxelize`, `fixture`, `release`.
 pub fn run(what: &str, args: &[String]) -> anyhow::Result<()> {
     match what {
         "ingest" => ingest::bench_ingest(args),
@@ -26,7 +27,8 @@ pub fn run(what: &str, args: &[String]) -> anyhow::Result<()> {
         "import" => render::bench_import(args),
         "voxelize" => render::bench_voxelize(args),
         "fixture" => fixture::bench_fixture(args),
-        other => bail!("unknown benchmark `{other}`; benchmarks: ingest, render, import, voxelize, fixture, {}", ON_DAG.join(", ")),
+        "release" => release::bench_release(args),
+        other => bail!("unknown benchmark `{other}`; benchmarks: ingest, render, import, voxelize, fixture, release, {}", ON_DAG.join(", ")),
     }
 }
 
