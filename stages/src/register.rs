@@ -236,21 +236,50 @@ pub struct Prediction<'a> {
     pub mesh: Option<&'a [u8]>,
     /// The method's time for the whole identity.
     pub identity_seconds: f64,
+}
+
+/// A row's scores, as the summary and the report read them (no meshes).
+pub struct Score<'a> {
+    pub identity: &'a str,
+    pub expression: &'a str,
+    pub method: &'a str,
+    pub identity_seconds: f64,
     /// Mean distance to the ground truth: overall, eye, mouth (`gt_error*`; null without it).
     pub gt_error: [Option<f32>; 3],
     /// Whether a learned method was trained on this identity (null for the others).
     pub trained_on: Option<bool>,
 }
 
-/// The one reader of `register`'s table.
+/// The columns [`read_scores`] needs: a projection that skips the meshes.
+pub const SCORE_COLUMNS: &[&str] = &["identity", "expression", "method", "identity_seconds", "gt_error", "gt_error_eye", "gt_error_mouth", "trained_on"];
+
+/// The reader of `register`'s scores ([`SCORE_COLUMNS`] suffice).
+pub fn read_scores(batches: &[RecordBatch]) -> Result<Vec<Score<'_>>, table::TableError> {
+    let mut rows = Vec::new();
+    for b in batches {
+        let (ids, exprs, methods) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?, column::<StringArray>(b, "method")?);
+        let seconds = column::<Float64Array>(b, "identity_seconds")?;
+        let errors = [column::<Float32Array>(b, "gt_error")?, column::<Float32Array>(b, "gt_error_eye")?, column::<Float32Array>(b, "gt_error_mouth")?];
+        let trained = column::<BooleanArray>(b, "trained_on")?;
+        rows.extend((0..b.num_rows()).map(|i| Score {
+            identity: ids.value(i),
+            expression: exprs.value(i),
+            method: methods.value(i),
+            identity_seconds: seconds.value(i),
+            gt_error: errors.map(|e| e.is_valid(i).then(|| e.value(i))),
+            trained_on: trained.is_valid(i).then(|| trained.value(i)),
+        }));
+    }
+    Ok(rows)
+}
+
+/// The reader of `register`'s predictions (its meshes); [`read_scores`] reads its scores.
 pub fn read(batches: &[RecordBatch]) -> Result<Vec<Prediction<'_>>, table::TableError> {
     let mut rows = Vec::new();
     for b in batches {
         let (ids, exprs, methods) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?, column::<StringArray>(b, "method")?);
         let (corresponded, meshes) = (column::<BooleanArray>(b, "corresponded")?, column::<BinaryArray>(b, "mesh")?);
         let seconds = column::<Float64Array>(b, "identity_seconds")?;
-        let errors = [column::<Float32Array>(b, "gt_error")?, column::<Float32Array>(b, "gt_error_eye")?, column::<Float32Array>(b, "gt_error_mouth")?];
-        let trained = column::<BooleanArray>(b, "trained_on")?;
         rows.extend((0..b.num_rows()).map(|i| Prediction {
             identity: ids.value(i),
             expression: exprs.value(i),
@@ -258,8 +287,6 @@ pub fn read(batches: &[RecordBatch]) -> Result<Vec<Prediction<'_>>, table::Table
             corresponded: corresponded.value(i),
             mesh: meshes.is_valid(i).then(|| meshes.value(i)),
             identity_seconds: seconds.value(i),
-            gt_error: errors.map(|e| e.is_valid(i).then(|| e.value(i))),
-            trained_on: trained.is_valid(i).then(|| trained.value(i)),
         }));
     }
     Ok(rows)
@@ -629,6 +656,7 @@ impl Stage for Register {
     const NAME: &'static str = "register";
     const CODE_VERSION: u32 = 3;
     const HAS_SUMMARY: bool = true;
+    const SUMMARY_COLUMNS: &'static [&'static str] = SCORE_COLUMNS;
     /// Items and voxel tokens from `voxelize`, meshes and transforms from `align`.
     const UPSTREAM: &'static [&'static str] = &["voxelize", "align"];
     const GLOBAL_PARAMS: &'static [&'static str] = &["vocabulary.neutral"];
@@ -698,7 +726,7 @@ impl Stage for Register {
     /// the mean time per identity.
     fn summary(&self, _config: &RegisterConfig, output: &[RecordBatch]) -> Option<String> {
         let mut by_method: BTreeMap<String, ([f64; 3], [usize; 3], BTreeMap<String, f64>)> = BTreeMap::new();
-        for row in read(output).ok()? {
+        for row in read_scores(output).ok()? {
             let entry = by_method.entry(row.method.to_string()).or_default();
             entry.2.insert(row.identity.to_string(), row.identity_seconds);
             for (k, error) in row.gt_error.iter().enumerate() {

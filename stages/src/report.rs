@@ -356,7 +356,7 @@ fn amplitude_table(rows: &[EvalRow], config: &ReportConfig) -> Table {
 
 fn ground_truth_table(register: &[RecordBatch]) -> Option<Table> {
     let mut acc: BTreeMap<String, [(f64, usize); 3]> = BTreeMap::new();
-    let mut rows = crate::register::read(register).ok()?;
+    let mut rows = crate::register::read_scores(register).ok()?;
     rows.sort_by(|a, b| (a.identity, a.expression, a.method).cmp(&(b.identity, b.expression, b.method)));
     for row in &rows {
         for (k, v) in row.gt_error.iter().enumerate() {
@@ -425,7 +425,7 @@ fn contact_sheet(rows: &[&EvalRow], methods: &[String]) -> Result<Vec<u8>, Repor
 /// Identities a learned method was trained on (`register`'s `trained_on`): no table may
 /// score a model on its own training heads, so they are left out of every table.
 fn training_identities(register: &[RecordBatch]) -> BTreeSet<String> {
-    let rows = crate::register::read(register).unwrap_or_default();
+    let rows = crate::register::read_scores(register).unwrap_or_default();
     rows.iter().filter(|r| r.trained_on == Some(true)).map(|r| r.identity.to_string()).collect()
 }
 

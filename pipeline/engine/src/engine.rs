@@ -318,9 +318,14 @@ impl Engine {
 
     /// Every shard of the stage's complete output, in shard order.
     pub fn read_output(&self, stage: &str) -> Result<Vec<arrow::record_batch::RecordBatch>, EngineError> {
+        self.read_output_columns(stage, &[])
+    }
+
+    /// [`Engine::read_output`] with only `columns` decoded (empty: all).
+    pub fn read_output_columns(&self, stage: &str, columns: &[&str]) -> Result<Vec<arrow::record_batch::RecordBatch>, EngineError> {
         let mut batches = Vec::new();
         for part in self.output_parts(stage, false)? {
-            batches.extend(crate::store::read_parquet(&part)?);
+            batches.extend(crate::store::read_parquet_columns(&part, columns)?);
         }
         Ok(batches)
     }
@@ -332,7 +337,7 @@ impl Engine {
         if !dyn_stage.has_summary() {
             return Ok(None);
         }
-        Ok(dyn_stage.summary(&self.tree, &self.read_output(stage)?))
+        Ok(dyn_stage.summary(&self.tree, &self.read_output_columns(stage, dyn_stage.summary_columns())?))
     }
 
     fn execute(&self, stage: &dyn DynStage, plan: &StagePlan, plans: &[StagePlan], pending: &[ShardSpec], forced: bool) -> Result<(), EngineError> {

@@ -43,6 +43,7 @@ pub(crate) trait DynStage: Send + Sync {
     fn discover(&self, tree: &ConfigTree, ctx: &RunContext) -> Result<Option<Discovery>, StageError>;
     fn run_shard(&self, tree: &ConfigTree, ctx: &ShardContext, items: &[Item]) -> Result<ShardOutput, StageError>;
     fn has_summary(&self) -> bool;
+    fn summary_columns(&self) -> &'static [&'static str];
     fn summary(&self, tree: &ConfigTree, output: &[arrow::record_batch::RecordBatch]) -> Option<String>;
 }
 
@@ -95,6 +96,9 @@ impl<S: Stage> DynStage for S {
     }
     fn has_summary(&self) -> bool {
         S::HAS_SUMMARY
+    }
+    fn summary_columns(&self) -> &'static [&'static str] {
+        S::SUMMARY_COLUMNS
     }
     fn summary(&self, tree: &ConfigTree, output: &[arrow::record_batch::RecordBatch]) -> Option<String> {
         Stage::summary(self, &tree.section(S::NAME).ok()?, output)

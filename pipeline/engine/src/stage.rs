@@ -52,6 +52,11 @@ pub trait Stage: Send + Sync + 'static {
     /// so stages without a summary must not pay for that on every run.
     const HAS_SUMMARY: bool = false;
 
+    /// The output columns [`Stage::summary`] reads (empty: all). The engine reads only
+    /// these, so a summary over a few small columns stays cheap however large the other
+    /// columns (meshes) grow.
+    const SUMMARY_COLUMNS: &'static [&'static str] = &[];
+
     /// A few lines for the user after a run, computed from the whole output (every shard);
     /// `None` (the default) prints nothing beyond the row counts. Set `HAS_SUMMARY`.
     fn summary(&self, _config: &Self::Config, _output: &[RecordBatch]) -> Option<String> {

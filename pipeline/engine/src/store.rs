@@ -369,11 +369,22 @@ pub fn write_parquet_atomic(path: &Path, table: &RecordBatch) -> Result<FileDige
 }
 
 pub fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>, EngineError> {
+    read_parquet_columns(path, &[])
+}
+
+/// [`read_parquet`] decoding only the named top-level columns (empty: all); a name the
+/// file lacks is an error naming the file and the column.
+pub fn read_parquet_columns(path: &Path, columns: &[&str]) -> Result<Vec<RecordBatch>, EngineError> {
     let parquet_error = |message: String| EngineError::Parquet { path: path.to_path_buf(), message };
     let file = std::fs::File::open(path).map_err(|e| EngineError::io(path, e))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
-        .and_then(|b| b.build())
-        .map_err(|e| parquet_error(e.to_string()))?;
+    let mut builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| parquet_error(e.to_string()))?;
+    if !columns.is_empty() {
+        let schema = builder.schema().clone();
+        let indices: Vec<usize> = columns.iter().map(|c| schema.index_of(c).map_err(|_| parquet_error(format!("no column `{c}`")))).collect::<Result<_, _>>()?;
+        let mask = parquet::arrow::ProjectionMask::roots(builder.parquet_schema(), indices);
+        builder = builder.with_projection(mask);
+    }
+    let reader = builder.build().map_err(|e| parquet_error(e.to_string()))?;
     reader.map(|batch| batch.map_err(|e| parquet_error(e.to_string()))).collect()
 }
 
@@ -389,4 +400,27 @@ pub fn check_schema(declared: &SchemaRef, table: &RecordBatch) -> Result<(), Str
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use arrow::array::{BinaryArray, StringArray};
+    use arrow::datatypes::{DataType, Field, Schema};
+
+    #[test]
+    fn a_projection_decodes_only_its_columns() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("t.parquet");
+        let schema = Arc::new(Schema::new(vec![Field::new("identity", DataType::Utf8, false), Field::new("mesh", DataType::Binary, false)]));
+        let big = vec![7u8; 1 << 16];
+        let table = RecordBatch::try_new(schema, vec![Arc::new(StringArray::from(vec!["a", "b"])), Arc::new(BinaryArray::from(vec![big.as_slice(), big.as_slice()]))]).unwrap();
+        write_parquet_atomic(&path, &table).unwrap();
+        let projected = read_parquet_columns(&path, &["identity"]).unwrap();
+        assert_eq!(projected[0].schema().fields().len(), 1);
+        assert_eq!(projected[0].column(0).as_any().downcast_ref::<StringArray>().unwrap().value(1), "b");
+        assert_eq!(read_parquet_columns(&path, &[]).unwrap()[0].num_columns(), 2);
+        let err = read_parquet_columns(&path, &["idnetity"]).unwrap_err().to_string();
+        assert!(err.contains("t.parquet") && err.contains("no column `idnetity`"), "{err}");
+    }
 }
