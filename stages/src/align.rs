@@ -272,7 +272,7 @@ fn diagonal(mesh: &Mesh) -> f64 {
     f64::from(norm([hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]]))
 }
 
-fn align_identity(device: &Device, config: &AlignConfig, neutral_name: &str, identity: &str, meshes: &BTreeMap<String, Vec<u8>>, order: &[String]) -> Result<Vec<Row>, Rejection> {
+fn align_identity(device: &Device, config: &AlignConfig, neutral_name: &str, identity: &str, meshes: &BTreeMap<&str, &[u8]>, order: &[String]) -> Result<Vec<Row>, Rejection> {
     let decode = |expression: &str, bytes: &[u8]| {
         encode::decode(bytes).map_err(|e| Rejection::expression(identity, expression, Code::CorruptMeshRow, format!("identity {identity}, expression {expression}: {e}")).whole_identity())
     };
@@ -286,8 +286,8 @@ fn align_identity(device: &Device, config: &AlignConfig, neutral_name: &str, ide
         .scene(&canonical_neutral)
         .map_err(|e| Rejection::expression(identity, neutral_name, Code::RenderError, format!("identity {identity}: {e}")).whole_identity())?;
     let mut rows = Vec::new();
-    for expression in order.iter().filter(|e| meshes.contains_key(*e)) {
-        let mesh = decode(expression, &meshes[expression])?;
+    for (expression, bytes) in order.iter().filter_map(|e| Some((e, *meshes.get(e.as_str())?))) {
+        let mesh = decode(expression, bytes)?;
         let reject = |code: Code, message: String| Rejection::expression(identity, expression, code, format!("identity {identity}, expression {expression}: {message}")).whole_identity();
         let ratio = diagonal(&mesh) / diagonal(&neutral).max(f64::MIN_POSITIVE);
         if !(ratio <= config.max_extent_ratio && ratio * config.max_extent_ratio >= 1.0) {
@@ -335,16 +335,16 @@ impl Stage for Align {
 
     fn run_shard(&self, ctx: &ShardContext, config: &AlignConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
         let device = Device::new("verbose=0").map_err(AlignError::from)?;
-        let mut by_identity: BTreeMap<String, BTreeMap<String, Vec<u8>>> = BTreeMap::new();
+        let mut by_identity: BTreeMap<&str, BTreeMap<&str, &[u8]>> = BTreeMap::new();
         for row in crate::import::read(ctx.upstream("import")?)? {
-            by_identity.entry(row.identity.to_string()).or_default().insert(row.expression.to_string(), row.mesh.to_vec());
+            by_identity.entry(row.identity).or_default().insert(row.expression, row.mesh);
         }
         let neutral = &ctx.run.vocabulary.neutral;
         let results: Vec<Result<Vec<Row>, Rejection>> = items
             .par_iter()
             .map(|item| {
                 let empty = BTreeMap::new();
-                let meshes = by_identity.get(&item.identity).unwrap_or(&empty);
+                let meshes = by_identity.get(item.identity.as_str()).unwrap_or(&empty);
                 let out = align_identity(&device, config, neutral, &item.identity, meshes, &item.expressions);
                 ctx.tick(1);
                 out

@@ -302,8 +302,9 @@ fn gather(register: &[RecordBatch], align: &[RecordBatch], voxelize: &[RecordBat
     }
     for row in crate::register::read(register)? {
         if let Some(Ok(mesh)) = row.mesh.map(encode::decode) {
-            let by_method = out.entry(row.identity.to_string()).or_default().predictions.entry(row.method.to_string()).or_default();
-            by_method.insert(row.expression.to_string(), (mesh, row.corresponded, row.identity_seconds));
+            let score = &row.score;
+            let by_method = out.entry(score.identity.to_string()).or_default().predictions.entry(score.method.to_string()).or_default();
+            by_method.insert(score.expression.to_string(), (mesh, row.corresponded, score.identity_seconds));
         }
     }
     Ok(out)

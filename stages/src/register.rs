@@ -227,15 +227,12 @@ pub fn output_schema() -> SchemaRef {
 
 /// A row of `register`'s table as its consumers read it (the columns they use), borrowed.
 pub struct Prediction<'a> {
-    pub identity: &'a str,
-    pub expression: &'a str,
-    pub method: &'a str,
+    /// Which row it is, and its scores.
+    pub score: Score<'a>,
     /// Whether the mesh is in vertex correspondence with the method's neutral.
     pub corresponded: bool,
     /// `RHM1` encoding; `None` when the method produced nothing (see `problem`).
     pub mesh: Option<&'a [u8]>,
-    /// The method's time for the whole identity.
-    pub identity_seconds: f64,
 }
 
 /// A row's scores, as the summary and the report read them (no meshes).
@@ -243,6 +240,7 @@ pub struct Score<'a> {
     pub identity: &'a str,
     pub expression: &'a str,
     pub method: &'a str,
+    /// The method's time for the whole identity.
     pub identity_seconds: f64,
     /// Mean distance to the ground truth: overall, eye, mouth (`gt_error*`; null without it).
     pub gt_error: [Option<f32>; 3],
@@ -277,17 +275,9 @@ pub fn read_scores(batches: &[RecordBatch]) -> Result<Vec<Score<'_>>, table::Tab
 pub fn read(batches: &[RecordBatch]) -> Result<Vec<Prediction<'_>>, table::TableError> {
     let mut rows = Vec::new();
     for b in batches {
-        let (ids, exprs, methods) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?, column::<StringArray>(b, "method")?);
         let (corresponded, meshes) = (column::<BooleanArray>(b, "corresponded")?, column::<BinaryArray>(b, "mesh")?);
-        let seconds = column::<Float64Array>(b, "identity_seconds")?;
-        rows.extend((0..b.num_rows()).map(|i| Prediction {
-            identity: ids.value(i),
-            expression: exprs.value(i),
-            method: methods.value(i),
-            corresponded: corresponded.value(i),
-            mesh: meshes.is_valid(i).then(|| meshes.value(i)),
-            identity_seconds: seconds.value(i),
-        }));
+        let scores = read_scores(std::slice::from_ref(b))?.into_iter().enumerate();
+        rows.extend(scores.map(|(i, score)| Prediction { score, corresponded: corresponded.value(i), mesh: meshes.is_valid(i).then(|| meshes.value(i)) }));
     }
     Ok(rows)
 }
@@ -782,10 +772,11 @@ pub fn blendshape_sets(output: &[RecordBatch], method: &str, vocabulary: &rhpipe
     let mut by_identity: BTreeMap<String, BTreeMap<String, Mesh>> = BTreeMap::new();
     let mut methods = std::collections::BTreeSet::new();
     for row in read(output).map_err(|e| e.to_string())? {
-        methods.insert(row.method.to_string());
-        let Some(bytes) = row.mesh.filter(|_| row.method == method && row.corresponded) else { continue };
-        let mesh = encode::decode(bytes).map_err(|e| format!("identity {}, expression {}: {e}", row.identity, row.expression))?;
-        by_identity.entry(row.identity.to_string()).or_default().insert(row.expression.to_string(), mesh);
+        let Score { identity, expression, method: row_method, .. } = row.score;
+        methods.insert(row_method.to_string());
+        let Some(bytes) = row.mesh.filter(|_| row_method == method && row.corresponded) else { continue };
+        let mesh = encode::decode(bytes).map_err(|e| format!("identity {identity}, expression {expression}: {e}"))?;
+        by_identity.entry(identity.to_string()).or_default().insert(expression.to_string(), mesh);
     }
     if !methods.contains(method) {
         return Err(format!("register has no rows for method `{method}` (it has: {})", methods.into_iter().collect::<Vec<_>>().join(", ")));

@@ -282,17 +282,14 @@ impl Stage for Segment {
             .zip(ViewSet::Segmentation.cameras(config.image_size, config.image_size))
             .map(|((yaw, pitch), camera)| (camera, yaw, pitch))
             .collect();
-        let mut meshes: BTreeMap<(String, String), Vec<u8>> = BTreeMap::new();
-        for row in crate::align::read(ctx.upstream("align")?)? {
-            meshes.insert((row.identity.to_string(), row.expression.to_string()), row.mesh.to_vec());
-        }
+        let meshes: BTreeMap<(&str, &str), &[u8]> = crate::align::read(ctx.upstream("align")?)?.into_iter().map(|row| ((row.identity, row.expression), row.mesh)).collect();
         let results: Vec<Vec<Result<Vec<Row>, Rejection>>> = items
             .par_iter()
             .map(|item| {
                 let out = item
                     .expressions
                     .iter()
-                    .map(|e| match meshes.get(&(item.identity.clone(), e.clone())) {
+                    .map(|e| match meshes.get(&(item.identity.as_str(), e.as_str())) {
                         Some(bytes) => segment_expression(config, &device, &cameras, &item.identity, e, bytes),
                         None => Err(Rejection::expression(&item.identity, e, Code::MissingMesh, format!("identity {}, expression {e}: no aligned mesh", item.identity)).whole_identity()),
                     })

@@ -25,7 +25,7 @@
 use crate::register::{gather_inputs, Inputs};
 use crate::table::{self, column};
 use rhpipe_engine::arrow::array::{Array, ArrayRef, BinaryArray, Float64Array, UInt32Array};
-use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef, ToByteSlice};
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::{Item, RunContext, ShardContext, ShardOutput, Stage, StageError, StageKind};
 use rhpipe_reghead::TrainConfig;
@@ -196,11 +196,6 @@ fn publish(path: &std::path::Path, weights: &[u8], curve: &[(u32, f64)]) -> Resu
     rhpipe_engine::store::write_atomic(&path.with_extension("loss.png"), &png)
 }
 
-/// The little-endian bytes of 4-byte values, as Arrow stores them.
-fn le_bytes(values: impl Iterator<Item = [u8; 4]>) -> Vec<u8> {
-    values.flatten().collect()
-}
-
 /// BLAKE3 of the training identities' meshes and voxel tokens: a resumed run must train on
 /// the same data as the one it continues.
 fn data_digest(align: &[RecordBatch], voxelize: &[RecordBatch], wanted: &BTreeSet<&str>) -> Result<String, table::TableError> {
@@ -212,14 +207,15 @@ fn data_digest(align: &[RecordBatch], voxelize: &[RecordBatch], wanted: &BTreeSe
     for batch in voxelize {
         let rows = crate::voxelize::read(std::slice::from_ref(batch))?;
         let rows: Vec<_> = rows.iter().filter(|r| wanted.contains(r.identity)).collect();
+        // The values' bytes as Arrow stores them (no copy).
         rows.iter().for_each(|r| {
-            hasher.update(&le_bytes(r.voxels.iter().map(|v| v.to_le_bytes())));
+            hasher.update(r.voxels.to_byte_slice());
         });
         rows.iter().for_each(|r| {
-            hasher.update(&le_bytes(r.features.iter().map(|v| v.to_le_bytes())));
+            hasher.update(r.features.to_byte_slice());
         });
         rows.iter().for_each(|r| {
-            hasher.update(&le_bytes(r.seg.iter().map(|v| v.to_le_bytes())));
+            hasher.update(r.seg.to_byte_slice());
         });
     }
     Ok(hasher.finalize().to_hex()[..16].to_string())

@@ -366,13 +366,13 @@ struct Row {
     seg: Vec<f32>,
 }
 
-fn views_of(batches: &[rhpipe_engine::arrow::record_batch::RecordBatch]) -> Result<BTreeMap<(String, String), Vec<View>>, crate::table::TableError> {
+fn views_of(batches: &[RecordBatch]) -> Result<BTreeMap<(&str, &str), Vec<View>>, crate::table::TableError> {
     // (identity, expression) -> view name -> (camera, region masks in REGIONS order).
-    let mut by_item: BTreeMap<(String, String), BTreeMap<String, (Camera, [Option<Vec<bool>>; 2])>> = BTreeMap::new();
+    let mut by_item: BTreeMap<(&str, &str), BTreeMap<&str, (Camera, [Option<Vec<bool>>; 2])>> = BTreeMap::new();
     for row in crate::segment::read(batches)? {
         let (w, h) = (row.width, row.height);
-        let entry = by_item.entry((row.identity.to_string(), row.expression.to_string())).or_default();
-        let (_, slots) = entry.entry(row.view.to_string()).or_insert_with(|| {
+        let entry = by_item.entry((row.identity, row.expression)).or_default();
+        let (_, slots) = entry.entry(row.view).or_insert_with(|| {
             (Camera::orbit(row.yaw_deg, row.pitch_deg, rhpipe_geometry::camera::CAMERA_RADIUS, rhpipe_geometry::camera::CAMERA_VFOV_DEG, w, h), [None, None])
         });
         if let Some(slot) = crate::segment::REGIONS.iter().position(|(name, _)| *name == row.region) {
@@ -414,10 +414,7 @@ impl Stage for Voxelize {
 
     fn run_shard(&self, ctx: &ShardContext, config: &VoxelizeConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
         let device = Device::new("verbose=0").map_err(VoxelizeError::from)?;
-        let mut meshes: BTreeMap<(String, String), Vec<u8>> = BTreeMap::new();
-        for row in crate::align::read(ctx.upstream("align")?)? {
-            meshes.insert((row.identity.to_string(), row.expression.to_string()), row.mesh.to_vec());
-        }
+        let meshes: BTreeMap<(&str, &str), &[u8]> = crate::align::read(ctx.upstream("align")?)?.into_iter().map(|row| ((row.identity, row.expression), row.mesh)).collect();
         let views = views_of(ctx.upstream("segment")?)?;
         let results: Vec<Vec<Result<Row, Rejection>>> = items
             .par_iter()
@@ -426,7 +423,7 @@ impl Stage for Voxelize {
                     .expressions
                     .iter()
                     .map(|e| {
-                        let key = (item.identity.clone(), e.clone());
+                        let key = (item.identity.as_str(), e.as_str());
                         let reject = |code: Code, message: String| Rejection::expression(&item.identity, e, code, format!("identity {}, expression {e}: {message}", item.identity)).whole_identity();
                         let bytes = meshes.get(&key).ok_or_else(|| reject(Code::MissingMesh, "no aligned mesh".into()))?;
                         let mesh = encode::decode(bytes).map_err(|err| reject(Code::CorruptMeshRow, err.to_string()))?;

@@ -46,9 +46,6 @@ impl CacheLayout {
     pub fn outputs_pattern(&self) -> String {
         format!("{}/<stage>-v{FORMAT_VERSION}/<key>/part-*.parquet", self.root.display())
     }
-    pub fn fingerprint_memo(&self) -> PathBuf {
-        self.root.join(FINGERPRINT_MEMO)
-    }
     pub fn stage_dir(&self, stage: &str) -> PathBuf {
         self.root.join(format!("{stage}-v{FORMAT_VERSION}"))
     }
