@@ -446,7 +446,7 @@ fn same_topology(a: &Mesh, b: &Mesh) -> bool {
 
 /// Per target expression, the anchor transforms of `optim` or `reghead` for one identity
 /// (the rig and the per-identity set-up shared by its targets).
-type AnchorRegistration<'a> = Box<dyn Fn(&str) -> Result<Vec<PivotedSimilarity>, Rejection> + 'a>;
+type AnchorRegistration<'a> = Box<dyn Fn(&str) -> Result<Vec<PivotedSimilarity>, Rejection> + Sync + 'a>;
 
 fn anchor_method<'a>(method: &Method, config: &'a RegisterConfig, neutral_name: &str, item: &'a Item, inputs: &'a Inputs, rig: &'a Rig, reghead: Option<&'a rhpipe_reghead::Registrar>) -> Result<AnchorRegistration<'a>, Rejection> {
     let reject = |code: Code, message: String| Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity));
@@ -456,12 +456,13 @@ fn anchor_method<'a>(method: &Method, config: &'a RegisterConfig, neutral_name: 
         let Some(model) = reghead else { return Err(reject(Code::BadConfig, "reghead: no weights loaded".into())) };
         let tokens = |e: &str| inputs.fields.get(e).map(|(f, s)| TokenField::from_fields(f, s, model.segmentation()));
         let neutral_field = tokens(neutral_name).ok_or_else(|| reject(Code::MissingVoxels, format!("no voxel tokens of `{neutral_name}`")))?;
-        let session = model.session();
-        let graph = session.graph(&rig.anchors);
+        let graph = model.graph(&rig.anchors);
         return Ok(Box::new(move |e: &str| {
             target_mesh(e)?;
             let target = tokens(e).ok_or_else(|| Rejection::identity(&item.identity, Code::MissingVoxels, format!("identity {}: no voxel tokens of `{e}`", item.identity)))?;
-            Ok(session.register(&rig.anchors, &graph, &neutral_field, &target, &mut stream(e)))
+            // A network per target: libtorch tensors are not shared between threads (and
+            // building one from the loaded weights costs microseconds).
+            Ok(model.session().register(&rig.anchors, &graph, &neutral_field, &target, &mut stream(e)))
         }));
     }
     let channels = feature_channels_of(config, &inputs.feature_source).map_err(|m| reject(Code::BadConfig, m))?;
@@ -538,9 +539,20 @@ fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_re
                 let rig = rig_of(neutral, &item.identity, config, anchors, queries, fixed_anchors);
                 let anchors_flat: Vec<f32> = rig.anchors.iter().flatten().copied().collect();
                 let register_to = anchor_method(&method, config, neutral_name, item, inputs, &rig, reghead)?;
-                for e in &item.expressions {
-                    let t = Instant::now();
-                    let transforms = if e == neutral_name { vec![PivotedSimilarity::IDENTITY; rig.anchors.len()] } else { register_to(e)? };
+                // The targets are independent (each draws from its own stream): registered in
+                // parallel, collected in order — one identity alone (`bench register`, a
+                // shard's last identity) keeps every core busy.
+                let registered = item
+                    .expressions
+                    .par_iter()
+                    .map(|e| {
+                        let t = Instant::now();
+                        let transforms = if e == neutral_name { vec![PivotedSimilarity::IDENTITY; rig.anchors.len()] } else { register_to(e)? };
+                        Ok((transforms, t.elapsed()))
+                    })
+                    .collect::<Result<Vec<_>, Rejection>>()?;
+                for (e, (transforms, registering)) in item.expressions.iter().zip(registered) {
+                    let t = Instant::now() - registering;
                     let positions = deform(&neutral.positions, &rig.vertex_skinning, &rig.anchors, &transforms);
                     let flat: Vec<f32> = transforms.iter().flat_map(|t| t.to_row()).collect();
                     let error = gt(e, &positions);

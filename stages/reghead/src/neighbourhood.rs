@@ -7,6 +7,7 @@ use crate::config::{Neighbourhood, TOKEN_CHANNELS};
 use rhpipe_geometry::rng::Rng;
 use rhpipe_geometry::voxel::{self, VoxelField, GRID, VOXEL};
 use rhpipe_geometry::Vec3;
+use rayon::prelude::*;
 
 /// Slots per anchor: 8 + 26 + 26.
 pub const SLOTS: usize = 60;
@@ -72,6 +73,22 @@ impl TokenField {
         self.field.at(voxel)
     }
 
+    /// Per valid voxel, what a local slot on it carries: its tokens, then their difference to
+    /// the `neutral` field at the voxel's centre. Once per target voxel (~15k), not per slot
+    /// (180,000 per target at K = 3000, many on the same voxels).
+    pub fn slot_features(&self, neutral: &TokenField) -> VoxelField {
+        let voxels = self.field.voxels();
+        let rows: Vec<f32> = voxels
+            .par_iter()
+            .flat_map_iter(|v| {
+                let own = self.field.at(*v).unwrap_or(&[0.0; TOKEN_CHANNELS]);
+                let difference: Vec<f32> = own.iter().zip(neutral.query(voxel::centre(*v))).map(|(t, n)| t - n).collect();
+                own.iter().copied().chain(difference)
+            })
+            .collect();
+        VoxelField::new(&voxels, rows, 2 * TOKEN_CHANNELS)
+    }
+
     /// `count` distinct valid voxels drawn from `rng` (all of them when there are fewer),
     /// in draw order: the global tokens.
     pub fn draw_global(&self, count: usize, rng: &mut Rng) -> Vec<u32> {
@@ -85,27 +102,28 @@ impl TokenField {
         voxels
     }
 
-    /// The `SLOTS` voxels anchor position `p` (canonical frame) gathers; `None` = a masked
-    /// slot (no valid voxel there, even after snapping).
-    pub fn neighbourhood(&self, p: Vec3, kind: Neighbourhood, snap_radius: usize, offsets: &[[i32; 3]]) -> Vec<Option<u32>> {
-        let g = p.map(|x| (f64::from(x) + 0.5) / VOXEL);
-        let base = g.map(|c| c.floor() as i32);
-        match kind {
-            Neighbourhood::Stencil => offsets
-                .iter()
-                .map(|o| {
-                    let cell = [base[0] + o[0], base[1] + o[1], base[2] + o[2]];
-                    self.valid(cell).or_else(|| self.snap(cell, snap_radius as i32))
-                })
-                .collect(),
-            Neighbourhood::Knn => {
-                // Every valid voxel of the cube that holds the stencil (radius 3 + 1), by
-                // distance from the anchor; ties by index.
-                let mut found: Vec<(f64, u32)> = cube(base, 4).filter_map(|c| self.valid(c).map(|v| (distance2(g, c), v))).collect();
-                found.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-                (0..SLOTS).map(|m| found.get(m).map(|(_, v)| *v)).collect()
+    /// What a target offers each slot, built once per target (see `Slots`).
+    pub fn slots(&self, kind: Neighbourhood, snap_radius: usize) -> Slots<'_> {
+        let snapped = (kind == Neighbourhood::Stencil).then(|| self.snap_table(snap_radius as i32));
+        Slots { field: self, kind, snap_radius: snap_radius as i32, snapped }
+    }
+
+    /// Per in-grid cell, the (squared distance, index) of its nearest valid voxel within
+    /// `radius` (Chebyshev), packed so that the smaller key is the nearer voxel and, at equal
+    /// distance, the lower index — `snap`'s order. Spread from each valid voxel over its
+    /// cube: ~15k voxels x 27 cells, where searching a cube per slot costs 180,000 x 27
+    /// lookups per target at K = 3000. A valid cell is its own nearest (distance 0).
+    fn snap_table(&self, radius: i32) -> Vec<u64> {
+        let mut table = vec![u64::MAX; GRID * GRID * GRID];
+        for v in self.field.voxels() {
+            let centre = voxel::unlinear(v).map(|c| c as i32);
+            for cell in cube(centre, radius).filter(|c| c.iter().all(|x| (0..GRID as i32).contains(x))) {
+                let d2: i32 = (0..3).map(|k| (cell[k] - centre[k]).pow(2)).sum();
+                let slot = &mut table[voxel::linear(cell[0] as usize, cell[1] as usize, cell[2] as usize) as usize];
+                *slot = (*slot).min((d2 as u64) << 32 | u64::from(v));
             }
         }
+        table
     }
 
     fn valid(&self, cell: [i32; 3]) -> Option<u32> {
@@ -123,6 +141,46 @@ impl TokenField {
         }
         let centre = cell.map(|c| f64::from(c) + 0.5);
         cube(cell, radius).filter_map(|c| self.valid(c).map(|v| (distance2(centre, c), v))).min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1))).map(|(_, v)| v)
+    }
+}
+
+/// One target's slot lookup for the local matcher: the stencil's cells resolved through
+/// the target's snap table (cells outside the grid, which the table does not cover, are
+/// resolved as `snap` does), or the k-NN ablation's search.
+pub struct Slots<'a> {
+    field: &'a TokenField,
+    kind: Neighbourhood,
+    snap_radius: i32,
+    snapped: Option<Vec<u64>>,
+}
+
+impl Slots<'_> {
+    /// The `SLOTS` voxels anchor position `p` (canonical frame) gathers; `None` = a masked
+    /// slot (no valid voxel there, even after snapping).
+    pub fn of(&self, p: Vec3, offsets: &[[i32; 3]]) -> Vec<Option<u32>> {
+        let g = p.map(|x| (f64::from(x) + 0.5) / VOXEL);
+        let base = g.map(|c| c.floor() as i32);
+        match (&self.snapped, self.kind) {
+            (Some(table), Neighbourhood::Stencil) => offsets
+                .iter()
+                .map(|o| {
+                    let cell = [base[0] + o[0], base[1] + o[1], base[2] + o[2]];
+                    if cell.iter().all(|c| (0..GRID as i32).contains(c)) {
+                        let key = table[voxel::linear(cell[0] as usize, cell[1] as usize, cell[2] as usize) as usize];
+                        (key != u64::MAX).then_some(key as u32)
+                    } else {
+                        self.field.snap(cell, self.snap_radius)
+                    }
+                })
+                .collect(),
+            _ => {
+                // Every valid voxel of the cube that holds the stencil (radius 3 + 1), by
+                // distance from the anchor; ties by index.
+                let mut found: Vec<(f64, u32)> = cube(base, 4).filter_map(|c| self.field.valid(c).map(|v| (distance2(g, c), v))).collect();
+                found.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                (0..SLOTS).map(|m| found.get(m).map(|(_, v)| *v)).collect()
+            }
+        }
     }
 }
 
@@ -165,8 +223,8 @@ mod tests {
         let field = slab();
         let on = voxel::centre(voxel::linear(30, 30, 32));
         let offsets = stencil_offsets();
-        let masked = field.neighbourhood(on, Neighbourhood::Stencil, 0, &offsets);
-        let snapped = field.neighbourhood(on, Neighbourhood::Stencil, 1, &offsets);
+        let masked = field.slots(Neighbourhood::Stencil, 0).of(on, &offsets);
+        let snapped = field.slots(Neighbourhood::Stencil, 1).of(on, &offsets);
         // Without snapping only the in-plane offsets (dz = 0) are valid: 8 + 8 at r = 2, 3.
         assert_eq!(masked.iter().filter(|s| s.is_some()).count(), 16);
         // Offsets one voxel off the plane (the corners) snap onto it; r = 2, 3 off-plane
@@ -177,9 +235,47 @@ mod tests {
                 assert_eq!(m, s);
             }
         }
-        let knn = field.neighbourhood(on, Neighbourhood::Knn, 0, &offsets);
+        let knn = field.slots(Neighbourhood::Knn, 0).of(on, &offsets);
         assert!(knn.iter().all(|s| s.is_some()));
         assert_eq!(knn[0], Some(voxel::linear(30, 30, 32)));
+    }
+
+    #[test]
+    fn the_snap_table_resolves_slots_as_the_search_does() {
+        // A bumpy surface (two slabs and scattered voxels near the grid's faces, so that some
+        // stencil cells fall outside the grid) against the cube search, every radius.
+        let mut rng = Rng::new(5, 1);
+        let mut voxels: Vec<u32> = (20..44).flat_map(|j| (20..44).map(move |i| voxel::linear(i, j, 32 + (i + j) % 3))).collect();
+        voxels.extend((0..400).map(|_| voxel::linear(rng.below(GRID), rng.below(GRID), [0, 1, 62, 63][rng.below(4)])));
+        let features: Vec<f32> = voxels.iter().flat_map(|v| [*v as f32; 8]).collect();
+        let field = TokenField::new(&voxels, &features, &vec![0.0; voxels.len() * 2], true);
+        let offsets = stencil_offsets();
+        for radius in 0..3 {
+            let slots = field.slots(Neighbourhood::Stencil, radius);
+            for _ in 0..500 {
+                let p: Vec3 = [0, 1, 2].map(|_| (rng.below(1000) as f32 / 1000.0 - 0.5) * 1.02);
+                let g = p.map(|x| (f64::from(x) + 0.5) / VOXEL);
+                let base = g.map(|c| c.floor() as i32);
+                let searched: Vec<Option<u32>> = offsets.iter().map(|o| {
+                    let cell = [base[0] + o[0], base[1] + o[1], base[2] + o[2]];
+                    field.valid(cell).or_else(|| field.snap(cell, radius as i32))
+                }).collect();
+                assert_eq!(slots.of(p, &offsets), searched, "radius {radius} at {p:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn slot_features_are_the_tokens_and_their_difference_to_the_neutral() {
+        let target = slab();
+        let neutral = TokenField::new(&[voxel::linear(30, 30, 32)], &[1.0; 8], &[0.25, 0.5], true);
+        let features = target.slot_features(&neutral);
+        let v = voxel::linear(30, 30, 32);
+        let row = features.at(v).unwrap();
+        assert_eq!(&row[..TOKEN_CHANNELS], target.at(v).unwrap());
+        for c in 0..TOKEN_CHANNELS {
+            assert_eq!(row[TOKEN_CHANNELS + c], target.at(v).unwrap()[c] - neutral.query(voxel::centre(v))[c]);
+        }
     }
 
     #[test]

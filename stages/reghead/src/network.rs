@@ -296,7 +296,7 @@ impl RegHead {
         // The neighbourhoods are looked up where the coarse stage put the anchors (no
         // gradient through the lookup; the offsets below carry it).
         let warped_cpu = to_vec(&warped.detach());
-        let (kind, snap_radius, stencil) = (self.config.neighbourhood, self.config.snap_radius, &self.offsets);
+        let (slots, slot_features, stencil) = (target.slots(self.config.neighbourhood, self.config.snap_radius), target.slot_features(neutral.field), &self.offsets);
         // Per anchor, its SLOTS slots' voxel centres, validity and features (the target's
         // tokens, then their difference to the neutral field), written in place.
         let (mut centres, mut valid, mut features) = (vec![0.0f32; k as usize * SLOTS * 3], vec![false; k as usize * SLOTS], vec![0.0f32; k as usize * SLOTS * 2 * c]);
@@ -307,20 +307,16 @@ impl RegHead {
             .enumerate()
             .for_each(|(a, ((centres, valid), features))| {
                 let p = [warped_cpu[3 * a], warped_cpu[3 * a + 1], warped_cpu[3 * a + 2]];
-                let found = target.neighbourhood(p, kind, snap_radius, stencil);
-                for (slot, voxel) in found.into_iter().enumerate() {
-                    let (centre, feature) = (&mut centres[slot * 3..slot * 3 + 3], &mut features[slot * 2 * c..(slot + 1) * 2 * c]);
+                for (slot, voxel) in slots.of(p, stencil).into_iter().enumerate() {
+                    let centre = &mut centres[slot * 3..slot * 3 + 3];
                     match voxel {
                         Some(v) => {
-                            let x = voxel::centre(v);
-                            centre.copy_from_slice(&x);
+                            centre.copy_from_slice(&voxel::centre(v));
                             valid[slot] = true;
                             // A slot's voxel is one of the target's; zeros otherwise, as for a
                             // masked slot.
-                            let ft = target.at(v).unwrap_or(&[0.0; TOKEN_CHANNELS]);
-                            feature[..c].copy_from_slice(ft);
-                            for ((d, t), n) in feature[c..].iter_mut().zip(ft).zip(&neutral.field.query(x)) {
-                                *d = t - n;
+                            if let Some(row) = slot_features.at(v) {
+                                features[slot * 2 * c..(slot + 1) * 2 * c].copy_from_slice(row);
                             }
                         }
                         None => centre.copy_from_slice(&p),

@@ -22,11 +22,12 @@ pub struct Registrar {
     pub meta: crate::CheckpointMeta,
 }
 
-/// One thread's network, for one identity's targets.
-pub struct Session<'a> {
+/// One network, built from the loaded weights for one thread's work (a target).
+pub struct Session {
     #[cfg(feature = "torch")]
     model: crate::network::RegHead,
-    registrar: &'a Registrar,
+    #[cfg(not(feature = "torch"))]
+    never: std::convert::Infallible,
 }
 
 impl Registrar {
@@ -64,28 +65,28 @@ impl Registrar {
         self.meta.model.segmentation
     }
 
-    #[cfg(feature = "torch")]
-    pub fn session(&self) -> Session<'_> {
-        let tensors = self.weights.iter().map(|(n, shape, values)| (n.clone(), crate::network::tensor(values, shape, self.device))).collect();
-        Session { model: crate::network::RegHead::from_params(self.meta.model.clone(), crate::params::Params { tensors }), registrar: self }
-    }
-
-    #[cfg(not(feature = "torch"))]
-    pub fn session(&self) -> Session<'_> {
-        match self.never {}
-    }
-}
-
-impl Session<'_> {
     /// The anchor graph of a neutral's anchors (once per identity).
     #[cfg_attr(not(feature = "torch"), allow(unused_variables))]
     pub fn graph(&self, anchors: &[Vec3]) -> Vec<u32> {
         #[cfg(feature = "torch")]
-        return crate::network::anchor_graph(anchors, self.registrar.meta.model.graph_neighbours);
+        return crate::network::anchor_graph(anchors, self.meta.model.graph_neighbours);
         #[cfg(not(feature = "torch"))]
-        match self.registrar.never {}
+        match self.never {}
     }
 
+    #[cfg(feature = "torch")]
+    pub fn session(&self) -> Session {
+        let tensors = self.weights.iter().map(|(n, shape, values)| (n.clone(), crate::network::tensor(values, shape, self.device))).collect();
+        Session { model: crate::network::RegHead::from_params(self.meta.model.clone(), crate::params::Params { tensors }) }
+    }
+
+    #[cfg(not(feature = "torch"))]
+    pub fn session(&self) -> Session {
+        match self.never {}
+    }
+}
+
+impl Session {
     /// The transforms registering the neutral (its `anchors`, `graph`, token field) to one
     /// target; global tokens drawn from `rng`.
     #[cfg_attr(not(feature = "torch"), allow(unused_variables))]
@@ -93,6 +94,6 @@ impl Session<'_> {
         #[cfg(feature = "torch")]
         return crate::training::infer(&self.model, &crate::network::NeutralSide { anchors, field: neutral }, graph, target, rng);
         #[cfg(not(feature = "torch"))]
-        match self.registrar.never {}
+        match self.never {}
     }
 }
