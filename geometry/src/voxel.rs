@@ -170,8 +170,8 @@ impl VoxelField {
         VoxelField { occupied, before, features: sorted, given: rows.into_iter().map(|r| r.0).collect(), channels }
     }
 
-    /// The row of an occupied voxel.
-    fn row(&self, voxel: u32) -> Option<usize> {
+    /// The row of an occupied voxel in `values`.
+    pub fn row(&self, voxel: u32) -> Option<usize> {
         let (word, bit) = (voxel as usize / 64, voxel % 64);
         let bits = *self.occupied.get(word)?;
         (bits >> bit & 1 == 1).then(|| self.before[word] as usize + (bits & ((1u64 << bit) - 1)).count_ones() as usize)
@@ -180,6 +180,11 @@ impl VoxelField {
     /// The features stored at one voxel (linear index), if it is occupied.
     pub fn at(&self, voxel: u32) -> Option<&[f32]> {
         self.row(voxel).map(|row| &self.features[row * self.channels..(row + 1) * self.channels])
+    }
+
+    /// Every occupied voxel's features, `channels` per row, rows in voxel-index order.
+    pub fn values(&self) -> &[f32] {
+        &self.features
     }
 
     /// The occupied voxels, in the order they were given.

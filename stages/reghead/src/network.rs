@@ -119,6 +119,20 @@ pub struct RegHead {
     offsets: Vec<[i32; 3]>,
 }
 
+/// What a query attends over.
+enum Tokens<'a> {
+    /// (M, d), the same for every query (the global tokens).
+    Shared(&'a Tensor),
+    /// (B, M, d), each query its own.
+    Own(&'a Tensor),
+    /// Each query its own tokens `layer(hidden)` (`hidden` (B, M, ·), `layer` a linear's
+    /// name), never computed: the layer is folded into the attention.
+    Projected { hidden: &'a Tensor, layer: &'a str },
+}
+
+/// Anchors per pass through the local matcher's slot tokens (see `local_stage`).
+const LOCAL_CHUNK: i64 = 128;
+
 /// The per-stage weights' names (see `RegHead::layout`).
 const BLOCKS: [&str; 3] = ["global", "local", "graph"];
 
@@ -182,50 +196,96 @@ impl RegHead {
     }
 
     fn mlp(&self, name: &str, x: &Tensor) -> Tensor {
-        self.linear(&format!("{name}.1"), &self.linear(&format!("{name}.0"), x).gelu("none"))
+        self.mlp_after(name, self.linear(&format!("{name}.0"), x))
+    }
+
+    /// The MLP `name` from its first layer's output.
+    fn mlp_after(&self, name: &str, first: Tensor) -> Tensor {
+        self.linear(&format!("{name}.1"), &first.gelu("none"))
     }
 
     fn norm(&self, name: &str, x: &Tensor) -> Tensor {
         x.layer_norm([self.config.width as i64], Some(self.p(&format!("{name}.weight"))), Some(self.p(&format!("{name}.bias"))), 1e-5, false)
     }
 
-    fn encode(&self, x: &Tensor, octaves: usize) -> Tensor {
-        let mut parts = vec![x.shallow_clone()];
-        for l in 0..octaves {
-            let scaled = x * (std::f64::consts::PI * f64::from(1u32 << l));
-            parts.push(scaled.sin());
-            parts.push(scaled.cos());
+    /// The linear layer `name` of `[x, sin(2^0 pi x), cos(2^0 pi x), ..., cos(2^(L-1) pi x),
+    /// rest]` (the Fourier encoding of `x` (.., 3), L = `octaves`, then `rest`'s channels),
+    /// without building that concatenation: one product per part with the weight's columns
+    /// for it (the local matcher encodes 180,000 offsets per target, and concatenating
+    /// narrow channels costs more than the products).
+    fn encoded_linear(&self, name: &str, x: &Tensor, octaves: usize, rest: Option<&Tensor>) -> Tensor {
+        let weight = self.p(&format!("{name}.weight"));
+        let octaves = octaves as i64;
+        let scales: Vec<f32> = (0..octaves).map(|l| (std::f64::consts::PI * (1u64 << l) as f64) as f32).collect();
+        let scaled = (x.unsqueeze(-2) * tensor(&scales, &[octaves, 1], self.device)).flatten(-2, -1); // (.., L x 3), octave-major
+        // Octave l's sines are the encoding's channels 3 + 6l + (0..3), its cosines the 3 after.
+        let columns = |phase: i64| Tensor::from_slice(&(0..octaves).flat_map(|l| (0..3).map(move |j| 3 + 6 * l + 3 * phase + j)).collect::<Vec<i64>>()).to_device(self.device);
+        let mut out = x.linear(&weight.narrow(1, 0, 3), Some(self.p(&format!("{name}.bias"))));
+        out = out + scaled.sin().matmul(&weight.index_select(1, &columns(0)).tr()) + scaled.cos().matmul(&weight.index_select(1, &columns(1)).tr());
+        if let Some(rest) = rest {
+            out = out + self.rest_linear(name, octaves, rest);
         }
-        Tensor::cat(&parts, -1)
+        out
     }
 
-    /// Pre-norm cross-attention block: `query` (B, d) attends over its own `tokens`
-    /// (B, M, d) (`mask` (B, M) true = valid), or over tokens (M, d) shared by every query.
-    /// Returns the updated query and the head-averaged attention weights (B, M).
-    fn attend(&self, block: &str, query: &Tensor, tokens: &Tensor, mask: Option<&Tensor>) -> (Tensor, Tensor) {
+    /// The part of `encoded_linear` that `rest` adds (no bias).
+    fn rest_linear(&self, name: &str, octaves: i64, rest: &Tensor) -> Tensor {
+        rest.matmul(&self.p(&format!("{name}.weight")).narrow(1, 3 + 6 * octaves, rest.size()[rest.dim() - 1]).tr())
+    }
+
+    /// Pre-norm cross-attention block: `query` (B, d) attends over `tokens` (`mask` (B, M)
+    /// true = valid). Returns the updated query and, when given `carried` (a value per token:
+    /// (M, c) for shared tokens, (B, M, c) for own ones), its average under the head-averaged
+    /// attention weights (B, c) — taken per head, so that the (B, M) average is never formed.
+    fn attend(&self, block: &str, query: &Tensor, tokens: &Tokens, mask: Option<&Tensor>, carried: Option<&Tensor>) -> (Tensor, Option<Tensor>) {
         let (h, d) = (self.config.heads as i64, self.config.width as i64);
         let dh = d / h;
         let b = query.size()[0];
-        let m = tokens.size()[tokens.dim() - 2];
-        let q = self.linear(&format!("{block}.attention.q"), &self.norm(&format!("{block}.norm_query"), query));
-        let k = self.linear(&format!("{block}.attention.k"), tokens);
-        let v = self.linear(&format!("{block}.attention.v"), tokens);
         let scale = 1.0 / (dh as f64).sqrt();
-        let (attended, weights) = if tokens.dim() == 2 {
-            // Shared tokens: one (B x M) product per head (not B broadcast ones).
-            let q = q.view([b, h, dh]).permute([1, 0, 2]);
-            let (k, v) = (k.view([m, h, dh]).permute([1, 2, 0]), v.view([m, h, dh]).permute([1, 0, 2]));
-            let weights = (q.matmul(&k) * scale).softmax(-1, Kind::Float); // (h, B, M)
-            (weights.matmul(&v).permute([1, 0, 2]).reshape([b, d]), weights.mean_dim(0, false, Kind::Float))
-        } else {
-            let q = q.view([b, h, 1, dh]);
-            let (k, v) = (k.view([b, m, h, dh]).permute([0, 2, 3, 1]), v.view([b, m, h, dh]).permute([0, 2, 1, 3]));
-            let mut scores = q.matmul(&k) * scale; // (B, h, 1, M)
-            if let Some(mask) = mask {
-                scores = scores.masked_fill(&mask.logical_not().view([b, 1, 1, m]), -1e9);
+        let q = self.linear(&format!("{block}.attention.q"), &self.norm(&format!("{block}.norm_query"), query)) * scale;
+        let weight = |name: &str| self.p(&format!("{block}.attention.{name}.weight"));
+        let (attended, weights) = match tokens {
+            Tokens::Shared(tokens) => {
+                let m = tokens.size()[0];
+                let k = self.linear(&format!("{block}.attention.k"), tokens);
+                let v = self.linear(&format!("{block}.attention.v"), tokens);
+                // One (B x M) product per head (not B broadcast ones).
+                let q = q.view([b, h, dh]).permute([1, 0, 2]);
+                let (k, v) = (k.view([m, h, dh]).permute([1, 2, 0]), v.view([m, h, dh]).permute([1, 0, 2]));
+                let weights = q.matmul(&k).softmax(-1, Kind::Float); // (h, B, M)
+                (weights.matmul(&v).permute([1, 0, 2]).reshape([b, d]), carried.map(|c| weights.matmul(c).mean_dim(0, false, Kind::Float)))
             }
-            let weights = scores.softmax(-1, Kind::Float);
-            (weights.matmul(&v).reshape([b, d]), weights.mean_dim(1, false, Kind::Float).view([b, m]))
+            Tokens::Own(_) | Tokens::Projected { .. } => {
+                // Each query its own M tokens (B x M of them): the key and value projections
+                // (and a `Projected` token's last layer P t + p) move onto the queries' side,
+                // M times fewer. Per head, q.(K t + k) = (K^T q).t + q.k, whose last term is
+                // the same for every token and cancels in the softmax; sum_m w_m (V t_m + v)
+                // = V (sum_m w_m t_m) + v, the weights summing to 1. The tokens are read twice
+                // and never projected.
+                let (hidden, layer) = match tokens {
+                    Tokens::Projected { hidden, layer } => (*hidden, Some(*layer)),
+                    Tokens::Own(tokens) | Tokens::Shared(tokens) => (*tokens, None),
+                };
+                let m = hidden.size()[1];
+                let heads = |w: Tensor| w.view([h, dh, -1]); // each head's rows
+                let key = heads(match layer {
+                    Some(layer) => weight("k").matmul(self.p(&format!("{layer}.weight"))),
+                    None => weight("k").shallow_clone(),
+                });
+                let q = q.view([b, h, dh]).permute([1, 0, 2]).matmul(&key).permute([1, 0, 2]); // (B, h, width of hidden)
+                let mut scores = q.matmul(&hidden.transpose(1, 2)); // (B, h, M)
+                if let Some(mask) = mask {
+                    scores = scores.masked_fill(&mask.logical_not().view([b, 1, m]), -1e9);
+                }
+                let weights = scores.softmax(-1, Kind::Float);
+                let mut mixed = weights.matmul(hidden); // (B, h, width of hidden)
+                if let Some(layer) = layer {
+                    mixed = self.linear(layer, &mixed);
+                }
+                let value = heads(weight("v").shallow_clone());
+                let attended = mixed.permute([1, 0, 2]).matmul(&value.transpose(1, 2)).permute([1, 0, 2]).reshape([b, d]) + self.p(&format!("{block}.attention.v.bias"));
+                (attended, carried.map(|c| weights.matmul(c).mean_dim(1, false, Kind::Float)))
+            }
         };
         let mut attended = self.linear(&format!("{block}.attention.o"), &attended);
         if let Some(mask) = mask {
@@ -254,7 +314,7 @@ impl RegHead {
         let anchors = tensor(&flat(neutral.anchors), &[k, 3], self.device);
         let tokens: Vec<f32> = neutral.anchors.par_iter().flat_map_iter(|a| neutral.field.query(*a)).collect();
         let tokens = tensor(&tokens, &[k, TOKEN_CHANNELS as i64], self.device);
-        let h0 = self.mlp("anchor", &Tensor::cat(&[self.encode(&anchors, self.config.frequencies), tokens], 1));
+        let h0 = self.mlp_after("anchor", self.encoded_linear("anchor.0", &anchors, self.config.frequencies, Some(&tokens)));
         (anchors, h0)
     }
 
@@ -283,9 +343,10 @@ impl RegHead {
         let positions: Vec<f32> = global.iter().flat_map(|v| voxel::centre(*v)).collect();
         let features: Vec<f32> = global.iter().flat_map(|v| target.at(*v).map(<[f32]>::to_vec).unwrap_or_else(|| vec![0.0; TOKEN_CHANNELS])).collect();
         let positions = tensor(&positions, &[g, 3], self.device);
-        let tokens = self.mlp("global_token", &Tensor::cat(&[self.encode(&positions, self.config.frequencies), tensor(&features, &[g, TOKEN_CHANNELS as i64], self.device)], 1));
-        let (h, weights) = self.attend("global", h0, &tokens, None);
-        let soft = weights.matmul(&positions) - anchors;
+        let features = tensor(&features, &[g, TOKEN_CHANNELS as i64], self.device);
+        let tokens = self.mlp_after("global_token", self.encoded_linear("global_token.0", &positions, self.config.frequencies, Some(&features)));
+        let (h, carried) = self.attend("global", h0, &Tokens::Shared(&tokens), None, Some(&positions));
+        let soft = carried.expect("positions were carried") - anchors;
         let coarse = self.transforms("coarse_head", "coarse_gate", &h, &soft);
         (h, coarse)
     }
@@ -297,15 +358,16 @@ impl RegHead {
         // gradient through the lookup; the offsets below carry it).
         let warped_cpu = to_vec(&warped.detach());
         let (slots, slot_features, stencil) = (target.slots(self.config.neighbourhood, self.config.snap_radius), target.slot_features(neutral.field), &self.offsets);
-        // Per anchor, its SLOTS slots' voxel centres, validity and features (the target's
-        // tokens, then their difference to the neutral field), written in place.
-        let (mut centres, mut valid, mut features) = (vec![0.0f32; k as usize * SLOTS * 3], vec![false; k as usize * SLOTS], vec![0.0f32; k as usize * SLOTS * 2 * c]);
+        // Per anchor, its SLOTS slots' voxel centres, validity and row of `slot_features`
+        // (the last, a row of zeros, for a masked slot), written in place.
+        let zero_row = slot_features.values().len() / (2 * c);
+        let (mut centres, mut valid, mut rows) = (vec![0.0f32; k as usize * SLOTS * 3], vec![false; k as usize * SLOTS], vec![zero_row as i64; k as usize * SLOTS]);
         centres
             .par_chunks_mut(SLOTS * 3)
             .zip(valid.par_chunks_mut(SLOTS))
-            .zip(features.par_chunks_mut(SLOTS * 2 * c))
+            .zip(rows.par_chunks_mut(SLOTS))
             .enumerate()
-            .for_each(|(a, ((centres, valid), features))| {
+            .for_each(|(a, ((centres, valid), rows))| {
                 let p = [warped_cpu[3 * a], warped_cpu[3 * a + 1], warped_cpu[3 * a + 2]];
                 for (slot, voxel) in slots.of(p, stencil).into_iter().enumerate() {
                     let centre = &mut centres[slot * 3..slot * 3 + 3];
@@ -313,11 +375,8 @@ impl RegHead {
                         Some(v) => {
                             centre.copy_from_slice(&voxel::centre(v));
                             valid[slot] = true;
-                            // A slot's voxel is one of the target's; zeros otherwise, as for a
-                            // masked slot.
-                            if let Some(row) = slot_features.at(v) {
-                                features[slot * 2 * c..(slot + 1) * 2 * c].copy_from_slice(row);
-                            }
+                            // A slot's voxel is one of the target's (the zero row otherwise).
+                            rows[slot] = slot_features.row(v).map_or(zero_row as i64, |r| r as i64);
                         }
                         None => centre.copy_from_slice(&p),
                     }
@@ -326,11 +385,32 @@ impl RegHead {
         let m = SLOTS as i64;
         let centres = tensor(&centres, &[k, m, 3], self.device);
         let mask = Tensor::from_slice(&valid).view([k, m]).to_device(self.device);
-        let offsets = &centres - warped.unsqueeze(1);
-        let encoded = self.encode(&(&offsets * (voxel::GRID as f64 / 3.0)), 3);
-        let tokens = self.mlp("local_token", &Tensor::cat(&[encoded, tensor(&features, &[k, m, 2 * c as i64], self.device)], 2));
-        let (h, weights) = self.attend("local", h, &tokens, Some(&mask));
-        let soft = (weights.unsqueeze(-1) * (offsets * mask.unsqueeze(-1).to_kind(Kind::Float))).sum_dim_intlist(1, false, Kind::Float);
+        let rows = Tensor::from_slice(&rows).to_device(self.device);
+        // The token MLP's first layer on the slot features, per target voxel (~15k) rather
+        // than per slot (60 K): the layer is linear in the concatenation of the offset's
+        // encoding and the features, so each slot adds its voxel's row.
+        let table: Vec<f32> = slot_features.values().iter().copied().chain(std::iter::repeat_n(0.0, 2 * c)).collect();
+        let projected = self.rest_linear("local_token.0", 3, &tensor(&table, &[zero_row as i64 + 1, 2 * c as i64], self.device));
+        // Each anchor attends over its own slots: done LOCAL_CHUNK anchors at a time, so that
+        // the (anchors x 60, d) slot tensors stay in the core's cache instead of each op
+        // streaming ~23 MB through memory at K = 3000.
+        let chunks: Vec<(Tensor, Tensor)> = (0..k)
+            .step_by(LOCAL_CHUNK as usize)
+            .map(|start| {
+                let len = LOCAL_CHUNK.min(k - start);
+                let (mask, warped) = (mask.narrow(0, start, len), warped.narrow(0, start, len));
+                let offsets = centres.narrow(0, start, len) - warped.unsqueeze(1);
+                // The token MLP's last layer is folded into the attention (`attend`).
+                let features = projected.index_select(0, &rows.narrow(0, start * m, len * m)).view([len, m, -1]);
+                let hidden = (self.encoded_linear("local_token.0", &(&offsets * (voxel::GRID as f64 / 3.0)), 3, None) + features).gelu("none");
+                let masked_offsets = offsets * mask.unsqueeze(-1).to_kind(Kind::Float);
+                let (h, soft) = self.attend("local", &h.narrow(0, start, len), &Tokens::Projected { hidden: &hidden, layer: "local_token.1" }, Some(&mask), Some(&masked_offsets));
+                let soft = soft.expect("offsets were carried");
+                (h, soft)
+            })
+            .collect();
+        let (h, soft): (Vec<Tensor>, Vec<Tensor>) = chunks.into_iter().unzip();
+        let (h, soft) = (Tensor::cat(&h, 0), Tensor::cat(&soft, 0));
         // Anchor-graph self-attention: each anchor over its nearest anchors' tokens, with
         // their relative position.
         let n = self.config.graph_neighbours.min(graph.len() / k.max(1) as usize) as i64;
@@ -338,8 +418,8 @@ impl RegHead {
             let index = Tensor::from_slice(&graph.iter().map(|i| i64::from(*i)).collect::<Vec<_>>()).to_device(self.device);
             let neighbours = h.index_select(0, &index).view([k, n, -1]);
             let relative = anchors.index_select(0, &index).view([k, n, 3]) - anchors.unsqueeze(1);
-            let tokens = neighbours + self.linear("graph_position", &self.encode(&relative, self.config.frequencies));
-            self.attend("graph", &h, &tokens, None).0
+            let tokens = neighbours + self.encoded_linear("graph_position", &relative, self.config.frequencies, None);
+            self.attend("graph", &h, &Tokens::Own(&tokens), None, None).0
         } else {
             h
         };
