@@ -209,28 +209,40 @@ impl RegHead {
     }
 
     /// The linear layer `name` of `[x, sin(2^0 pi x), cos(2^0 pi x), ..., cos(2^(L-1) pi x),
-    /// rest]` (the Fourier encoding of `x` (.., 3), L = `octaves`, then `rest`'s channels),
-    /// without building that concatenation: one product per part with the weight's columns
-    /// for it (the local matcher encodes 180,000 offsets per target, and concatenating
-    /// narrow channels costs more than the products).
-    fn encoded_linear(&self, name: &str, x: &Tensor, octaves: usize, rest: Option<&Tensor>) -> Tensor {
+    /// rest]` (the Fourier encoding of `x` (.., 3), L = `octaves`, then the rest's channels),
+    /// without building that concatenation: each part's product with its weight columns is
+    /// accumulated in place into `rest` — what the rest's channels give, bias included
+    /// (`rest_linear`) — or into the bias alone (the local matcher encodes 180,000 offsets per
+    /// target, and concatenating narrow channels, or adding the parts, costs more than the
+    /// products).
+    fn encoded_linear(&self, name: &str, x: &Tensor, octaves: usize, rest: Option<Tensor>) -> Tensor {
         let weight = self.p(&format!("{name}.weight"));
-        let octaves = octaves as i64;
+        let (octaves, width) = (octaves as i64, weight.size()[0]);
+        let mut shape = x.size();
+        *shape.last_mut().expect("points have coordinates") = width;
+        let x = x.reshape([-1, 3]);
         let scales: Vec<f32> = (0..octaves).map(|l| (std::f64::consts::PI * (1u64 << l) as f64) as f32).collect();
-        let scaled = (x.unsqueeze(-2) * tensor(&scales, &[octaves, 1], self.device)).flatten(-2, -1); // (.., L x 3), octave-major
+        let scaled = (x.unsqueeze(1) * tensor(&scales, &[octaves, 1], self.device)).flatten(1, 2); // (n, L x 3), octave-major
         // Octave l's sines are the encoding's channels 3 + 6l + (0..3), its cosines the 3 after.
-        let columns = |phase: i64| Tensor::from_slice(&(0..octaves).flat_map(|l| (0..3).map(move |j| 3 + 6 * l + 3 * phase + j)).collect::<Vec<i64>>()).to_device(self.device);
-        let mut out = x.linear(&weight.narrow(1, 0, 3), Some(self.p(&format!("{name}.bias"))));
-        out = out + scaled.sin().matmul(&weight.index_select(1, &columns(0)).tr()) + scaled.cos().matmul(&weight.index_select(1, &columns(1)).tr());
-        if let Some(rest) = rest {
-            out = out + self.rest_linear(name, octaves, rest);
-        }
-        out
+        let columns = |phase: i64| weight.index_select(1, &Tensor::from_slice(&(0..octaves).flat_map(|l| (0..3).map(move |j| 3 + 6 * l + 3 * phase + j)).collect::<Vec<i64>>()).to_device(self.device)).tr();
+        let mut out = match rest {
+            Some(rest) => {
+                let mut out = rest.reshape([-1, width]);
+                let _ = out.addmm_(&x, &weight.narrow(1, 0, 3).tr());
+                out
+            }
+            None => x.linear(&weight.narrow(1, 0, 3), Some(self.p(&format!("{name}.bias")))),
+        };
+        let _ = out.addmm_(&scaled.sin(), &columns(0));
+        let _ = out.addmm_(&scaled.cos(), &columns(1));
+        out.view(shape.as_slice())
     }
 
-    /// The part of `encoded_linear` that `rest` adds (no bias).
-    fn rest_linear(&self, name: &str, octaves: i64, rest: &Tensor) -> Tensor {
-        rest.matmul(&self.p(&format!("{name}.weight")).narrow(1, 3 + 6 * octaves, rest.size()[rest.dim() - 1]).tr())
+    /// What the channels after the encoding (`rest`) give layer `name`, its bias included:
+    /// `encoded_linear`'s start.
+    fn rest_linear(&self, name: &str, octaves: usize, rest: &Tensor) -> Tensor {
+        let weight = self.p(&format!("{name}.weight")).narrow(1, 3 + 6 * octaves as i64, rest.size()[rest.dim() - 1]);
+        rest.linear(&weight, Some(self.p(&format!("{name}.bias"))))
     }
 
     /// Pre-norm cross-attention block: `query` (B, d) attends over `tokens` (`mask` (B, M)
@@ -314,7 +326,7 @@ impl RegHead {
         let anchors = tensor(&flat(neutral.anchors), &[k, 3], self.device);
         let tokens: Vec<f32> = neutral.anchors.par_iter().flat_map_iter(|a| neutral.field.query(*a)).collect();
         let tokens = tensor(&tokens, &[k, TOKEN_CHANNELS as i64], self.device);
-        let h0 = self.mlp_after("anchor", self.encoded_linear("anchor.0", &anchors, self.config.frequencies, Some(&tokens)));
+        let h0 = self.mlp_after("anchor", self.encoded_linear("anchor.0", &anchors, self.config.frequencies, Some(self.rest_linear("anchor.0", self.config.frequencies, &tokens))));
         (anchors, h0)
     }
 
@@ -344,7 +356,7 @@ impl RegHead {
         let features: Vec<f32> = global.iter().flat_map(|v| target.at(*v).map(<[f32]>::to_vec).unwrap_or_else(|| vec![0.0; TOKEN_CHANNELS])).collect();
         let positions = tensor(&positions, &[g, 3], self.device);
         let features = tensor(&features, &[g, TOKEN_CHANNELS as i64], self.device);
-        let tokens = self.mlp_after("global_token", self.encoded_linear("global_token.0", &positions, self.config.frequencies, Some(&features)));
+        let tokens = self.mlp_after("global_token", self.encoded_linear("global_token.0", &positions, self.config.frequencies, Some(self.rest_linear("global_token.0", self.config.frequencies, &features))));
         let (h, carried) = self.attend("global", h0, &Tokens::Shared(&tokens), None, Some(&positions));
         let soft = carried.expect("positions were carried") - anchors;
         let coarse = self.transforms("coarse_head", "coarse_gate", &h, &soft);
@@ -401,8 +413,8 @@ impl RegHead {
                 let (mask, warped) = (mask.narrow(0, start, len), warped.narrow(0, start, len));
                 let offsets = centres.narrow(0, start, len) - warped.unsqueeze(1);
                 // The token MLP's last layer is folded into the attention (`attend`).
-                let features = projected.index_select(0, &rows.narrow(0, start * m, len * m)).view([len, m, -1]);
-                let hidden = (self.encoded_linear("local_token.0", &(&offsets * (voxel::GRID as f64 / 3.0)), 3, None) + features).gelu("none");
+                let features = projected.index_select(0, &rows.narrow(0, start * m, len * m));
+                let hidden = self.encoded_linear("local_token.0", &(&offsets * (voxel::GRID as f64 / 3.0)), 3, Some(features)).gelu("none");
                 let masked_offsets = offsets * mask.unsqueeze(-1).to_kind(Kind::Float);
                 let (h, soft) = self.attend("local", &h.narrow(0, start, len), &Tokens::Projected { hidden: &hidden, layer: "local_token.1" }, Some(&mask), Some(&masked_offsets));
                 let soft = soft.expect("offsets were carried");
