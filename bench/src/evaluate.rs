@@ -64,7 +64,7 @@ pub fn bench_evaluate(engine: &Engine, lpips: Option<std::path::PathBuf>, python
     };
     let parts: [(&str, f64); 3] = [
         ("  of which SSIM", time(&|p, t| { std::hint::black_box(rhpipe_metrics::ssim(&p.rgb, &t.rgb, size as usize, size as usize, config.ssim_mode)); })),
-        ("  of which visible Chamfer", time(&|p, t| { std::hint::black_box(rhpipe_metrics::chamfer(&rhpipe_stages::evaluate::visible_points(p), &rhpipe_stages::evaluate::visible_points(t), config.chamfer_squared)); })),
+        ("  of which visible Chamfer", time(&|p, t| { std::hint::black_box(rhpipe_metrics::visible_chamfer((&p.position, &p.hit), (&t.position, &t.hit), t.width as usize, config.chamfer_squared)); })),
         ("  of which PSNR, D-Err, N-Cons, IoU", time(&|p, t| { std::hint::black_box((rhpipe_metrics::psnr(&p.rgb, &t.rgb), rhpipe_metrics::depth_error(&p.depth, &t.depth, &p.hit, &t.hit), rhpipe_metrics::normal_consistency(&p.normal, &t.normal, &p.hit, &t.hit, config.normals_signed), rhpipe_metrics::silhouette_iou(&p.hit, &t.hit))); })),
     ];
     for (what, seconds) in parts {

@@ -393,11 +393,6 @@ fn view_regions(frames: &[Frame], seg: Option<&VoxelField>) -> [Vec<Vec<bool>>; 
     [eye, mouth]
 }
 
-/// The first-hit points of a view (the visible Chamfer's point set).
-pub fn visible_points(frame: &Frame) -> Vec<Vec3> {
-    frame.position.iter().zip(&frame.hit).filter(|(_, h)| **h).map(|(p, _)| *p).collect()
-}
-
 /// The seven metrics of one view, in `METRIC_COLUMNS` order.
 pub fn view_metrics(pred: &Frame, target: &Frame, config: &EvaluateConfig, lpips: Option<&rhpipe_lpips::Lpips>) -> Result<[Option<f64>; 7], rhpipe_lpips::LpipsError> {
     let (w, h) = (target.width as usize, target.height as usize);
@@ -406,7 +401,7 @@ pub fn view_metrics(pred: &Frame, target: &Frame, config: &EvaluateConfig, lpips
         Some(rhpipe_metrics::psnr(&pred.rgb, &target.rgb)),
         Some(rhpipe_metrics::ssim(&pred.rgb, &target.rgb, w, h, config.ssim_mode)),
         lpips,
-        rhpipe_metrics::chamfer(&visible_points(pred), &visible_points(target), config.chamfer_squared),
+        rhpipe_metrics::visible_chamfer((&pred.position, &pred.hit), (&target.position, &target.hit), w, config.chamfer_squared),
         rhpipe_metrics::depth_error(&pred.depth, &target.depth, &pred.hit, &target.hit),
         rhpipe_metrics::normal_consistency(&pred.normal, &target.normal, &pred.hit, &target.hit, config.normals_signed),
         Some(rhpipe_metrics::silhouette_iou(&pred.hit, &target.hit)),

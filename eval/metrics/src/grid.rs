@@ -81,18 +81,55 @@ impl PointGrid {
         (c[2] as usize * self.dims[1] + c[1] as usize) * self.dims[0] + c[0] as usize
     }
 
+    /// With a bound: a point at most sqrt(bound) away exists, so the nearest is in the cells
+    /// that meet the box q ± sqrt(bound) — usually one to eight cells, where the shells
+    /// would visit 27. Every point strictly nearer lies inside the box on each axis, and
+    /// `cell_of` is monotone, so its cell is among them (the radius is widened by a hair for
+    /// the square root's rounding).
+    fn nearest_in_box(&self, q: [f64; 3], bound: f64) -> f64 {
+        let radius = bound.sqrt() * (1.0 + 1e-9);
+        let (lo, hi) = (self.cell_of([q[0] - radius, q[1] - radius, q[2] - radius]), self.cell_of([q[0] + radius, q[1] + radius, q[2] + radius]));
+        let range = |k: usize| lo[k].max(0)..=hi[k].min(self.dims[k] as i64 - 1);
+        let mut best = bound;
+        for z in range(2) {
+            for y in range(1) {
+                // One row of cells is one run of points (cells are sorted x-fastest).
+                let (x0, x1) = (*range(0).start(), *range(0).end());
+                if x0 > x1 {
+                    continue;
+                }
+                let (first, last) = (self.cell_index([x0, y, z]), self.cell_index([x1, y, z]));
+                for p in &self.points[self.start[first] as usize..self.start[last + 1] as usize] {
+                    best = best.min(squared(*p, q));
+                }
+            }
+        }
+        best
+    }
+
     /// The squared distance from `q` to the nearest point; `None` for an empty grid.
     pub fn nearest_squared(&self, q: Vec3) -> Option<f64> {
+        self.nearest_squared_within(q, f64::INFINITY)
+    }
+
+    /// The same, given `bound`: the squared distance from `q` to one of the points (as
+    /// `squared_distance` computes it), or infinity. The search then skips every cell
+    /// farther than it from the start and usually ends in the query's own cell; the answer
+    /// is the same.
+    pub fn nearest_squared_within(&self, q: Vec3, bound: f64) -> Option<f64> {
         if self.points.is_empty() {
             return None;
         }
         let q = q.map(f64::from);
+        if bound.is_finite() {
+            return Some(self.nearest_in_box(q, bound));
+        }
         let centre = self.cell_of(q);
         let dims = self.dims.map(|d| d as i64);
         // The first shell that meets the grid, and the last that can hold a point.
         let outside = (0..3).map(|k| (-centre[k]).max(centre[k] - (dims[k] - 1)).max(0)).max().unwrap_or(0);
         let last = (0..3).map(|k| centre[k].max(dims[k] - 1 - centre[k]).max(centre[k] - (dims[k] - 1))).max().unwrap_or(0);
-        let mut best = f64::INFINITY;
+        let mut best = bound;
         for r in outside..=last {
             let range = |k: usize| ((centre[k] - r).max(0), (centre[k] + r).min(dims[k] - 1));
             let ((x0, x1), (y0, y1), (z0, z1)) = (range(0), range(1), range(2));
@@ -107,7 +144,7 @@ impl PointGrid {
                 }
                 let c = self.cell_index([x, y, z]);
                 for p in &self.points[self.start[c] as usize..self.start[c + 1] as usize] {
-                    best = best.min((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2));
+                    best = best.min(squared(*p, q));
                 }
             };
             for z in z0..=z1 {
@@ -147,6 +184,16 @@ impl PointGrid {
     }
 }
 
+/// The squared distance of two points, in f64 from their f32 coordinates: the grid's
+/// measure, for the bounds given to `nearest_squared_within`.
+pub fn squared_distance(a: Vec3, b: Vec3) -> f64 {
+    squared(a.map(f64::from), b.map(f64::from))
+}
+
+fn squared(p: [f64; 3], q: [f64; 3]) -> f64 {
+    (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -176,8 +223,11 @@ mod tests {
             let p = sphere[(i * 7) % sphere.len()];
             [p[0] * scale + uniform() * 0.01, p[1] * scale, p[2] * scale - uniform() * 0.01]
         }).collect();
-        for q in queries {
+        for (i, q) in queries.into_iter().enumerate() {
             assert_eq!(grid.nearest_squared(q), Some(brute(&sphere, q)), "query {q:?}");
+            // A bound from any of the points (near or far) changes nothing.
+            let bound = squared_distance(sphere[(i * 13) % sphere.len()], q);
+            assert_eq!(grid.nearest_squared_within(q, bound), Some(brute(&sphere, q)), "query {q:?} within {bound}");
         }
         let flat: Vec<Vec3> = (0..100).map(|i| [i as f32 * 0.01, 0.5, 0.0]).collect();
         let grid = PointGrid::new(&flat);
@@ -185,5 +235,30 @@ mod tests {
         let same = vec![[0.25f32, 0.25, 0.25]; 10];
         assert_eq!(PointGrid::new(&same).nearest_squared([0.0; 3]), Some(brute(&same, [0.0; 3])));
         assert_eq!(PointGrid::new(&[]).nearest_squared([0.0; 3]), None);
+    }
+
+    #[test]
+    fn the_pixel_bounded_chamfer_is_the_chamfer_of_the_hit_points() {
+        // Two "renders" of a bumpy sheet, 64 x 64, each with its own holes.
+        let (w, h) = (64usize, 64usize);
+        let render = |phase: f32, hole: usize| -> (Vec<Vec3>, Vec<bool>) {
+            let position = (0..w * h).map(|i| {
+                let (x, y) = ((i % w) as f32 / w as f32, (i / w) as f32 / h as f32);
+                [x, y, 0.05 * (7.0 * x + phase).sin() * (5.0 * y).cos()]
+            }).collect();
+            (position, (0..w * h).map(|i| (i * 7 + hole) % 11 != 0 && i % w > 3).collect())
+        };
+        let (pred, target) = (render(0.3, 1), render(0.0, 4));
+        for squared in [false, true] {
+            let of_sets = crate::chamfer(&hits(&pred), &hits(&target), squared);
+            assert!(of_sets.is_some());
+            assert_eq!(crate::visible_chamfer((&pred.0, &pred.1), (&target.0, &target.1), w, squared), of_sets);
+        }
+        let none = vec![false; w * h];
+        assert_eq!(crate::visible_chamfer((&pred.0, &none), (&target.0, &target.1), w, false), None);
+    }
+
+    fn hits((position, hit): &(Vec<Vec3>, Vec<bool>)) -> Vec<Vec3> {
+        position.iter().zip(hit).filter(|(_, h)| **h).map(|(p, _)| *p).collect()
     }
 }

@@ -135,22 +135,57 @@ pub fn ssim(a: &[Vec3], b: &[Vec3], width: usize, height: usize, mode: SsimMode)
 
 /// Visible Chamfer distance between two point sets; `None` if either is empty.
 pub fn chamfer(p: &[Vec3], g: &[Vec3], squared: bool) -> Option<f64> {
+    let unbounded = |_: usize, _: Vec3| f64::INFINITY;
+    chamfer_bounded(p, g, &unbounded, &unbounded, squared)
+}
+
+/// The visible Chamfer distance of two renders of one view, `width` pixels wide: the hit
+/// pixels' surface points (`position` / `hit` of each frame, row-major, same size). Equal
+/// to `chamfer` of the two sets of hit points; faster, because the other render's points
+/// at and around the same pixel (3 x 3), where it hit, bound each search.
+pub fn visible_chamfer(pred: (&[Vec3], &[bool]), target: (&[Vec3], &[bool]), width: usize, squared: bool) -> Option<f64> {
+    let hits = |(position, hit): (&[Vec3], &[bool])| -> (Vec<Vec3>, Vec<usize>) { position.iter().zip(hit).enumerate().filter(|(_, (_, h))| **h).map(|(i, (p, _))| (*p, i)).unzip() };
+    let ((p, p_pixels), (g, g_pixels)) = (hits(pred), hits(target));
+    let height = pred.0.len() / width.max(1);
+    // The squared distance from q to the nearest of `other`'s points around `pixel`.
+    let around = |other: (&[Vec3], &[bool]), pixel: usize, q: Vec3| -> f64 {
+        let (x, y) = (pixel % width, pixel / width);
+        let mut best = f64::INFINITY;
+        for ny in y.saturating_sub(1)..(y + 2).min(height) {
+            for n in ny * width + x.saturating_sub(1)..ny * width + (x + 2).min(width) {
+                if other.1.get(n).copied().unwrap_or(false) {
+                    best = best.min(grid::squared_distance(other.0[n], q));
+                }
+            }
+        }
+        best
+    };
+    let (p_bound, g_bound) = (|i: usize, q: Vec3| around(target, p_pixels[i], q), |i: usize, q: Vec3| around(pred, g_pixels[i], q));
+    chamfer_bounded(&p, &g, &p_bound, &g_bound, squared)
+}
+
+/// A point's bound: the squared distance from point i (`q`) to some point of the other set.
+type Bound<'a> = dyn Fn(usize, Vec3) -> f64 + Sync + 'a;
+
+/// `chamfer`, each search bounded by `p_bound` / `g_bound`.
+fn chamfer_bounded(p: &[Vec3], g: &[Vec3], p_bound: &Bound, g_bound: &Bound, squared: bool) -> Option<f64> {
     use rayon::prelude::*;
     if p.is_empty() || g.is_empty() {
         return None;
     }
-    let one_way = |from: &[Vec3], to: &[Vec3]| -> f64 {
+    let one_way = |from: &[Vec3], to: &[Vec3], bound: &Bound| -> f64 {
         let grid = PointGrid::new(to);
         let distances: Vec<f64> = from
             .par_iter()
-            .map(|q| {
-                let d2 = grid.nearest_squared(*q).unwrap_or(0.0);
+            .enumerate()
+            .map(|(i, q)| {
+                let d2 = grid.nearest_squared_within(*q, bound(i, *q)).unwrap_or(0.0);
                 if squared { d2 } else { d2.sqrt() }
             })
             .collect();
         distances.iter().sum::<f64>() / from.len() as f64
     };
-    Some(one_way(p, g) + one_way(g, p))
+    Some(one_way(p, g, p_bound) + one_way(g, p, g_bound))
 }
 
 /// Mean |z_pred - z_target| over pixels hit in both; `None` if there are none.
