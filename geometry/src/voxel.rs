@@ -192,11 +192,21 @@ impl VoxelField {
         self.given.clone()
     }
 
+    /// The trilinear interpolation of the occupied voxels' features at `p` (world
+    /// coordinates), over the occupied corners only (renormalised); zeros where none is.
     pub fn query(&self, p: Vec3) -> Vec<f32> {
-        let g = p.map(|x| (f64::from(x) + 0.5) / VOXEL - 0.5); // in voxel-centre coordinates
-        let base = g.map(f64::floor);
-        let frac = [g[0] - base[0], g[1] - base[1], g[2] - base[2]];
         let mut out = vec![0.0f32; self.channels];
+        self.query_into(p, &mut out);
+        out
+    }
+
+    /// [`VoxelField::query`] into `out` (`channels` long), for callers that query millions
+    /// of points (a render's every hit pixel) and would otherwise allocate per point.
+    pub fn query_into(&self, p: Vec3, out: &mut [f32]) {
+        let g = p.map(|x| (f64::from(x) + 0.5) / VOXEL - 0.5); // in voxel-centre coordinates
+        let base = g.map(floor);
+        let frac = [g[0] - base[0], g[1] - base[1], g[2] - base[2]];
+        out.fill(0.0);
         let mut total = 0.0f64;
         for corner in 0..8 {
             let offset = [corner & 1, (corner >> 1) & 1, (corner >> 2) & 1];
@@ -218,8 +228,15 @@ impl VoxelField {
         if total > 0.0 {
             out.iter_mut().for_each(|o| *o = (f64::from(*o) / total) as f32);
         }
-        out
     }
+}
+
+/// `f64::floor` without the C library call the baseline x86-64 target makes for it (no
+/// SSE4.1 `roundsd`): the same value for every finite `x` below 2^63 in magnitude, which
+/// voxel coordinates are.
+fn floor(x: f64) -> f64 {
+    let t = x as i64 as f64;
+    if t > x { t - 1.0 } else { t }
 }
 
 #[cfg(test)]
