@@ -6,7 +6,7 @@
 use anyhow::Context;
 use rhpipe_engine::Engine;
 use rhpipe_geometry::ViewSet;
-use rhpipe_stages::evaluate::{bench_identity, render_all, EvaluateConfig};
+use rhpipe_stages::evaluate::{bench_identity, points, render_all, EvaluateConfig};
 use std::io::Write;
 use std::time::Instant;
 
@@ -49,23 +49,23 @@ pub fn bench_evaluate(engine: &Engine, lpips: Option<std::path::PathBuf>, python
     let metrics_config = EvaluateConfig { lpips_weights: lpips.clone(), ..config.clone() };
     let model = rhpipe_stages::evaluate::load_lpips(&metrics_config)?;
     let started = Instant::now();
-    for (t, p) in &frames {
-        rhpipe_stages::evaluate::view_metrics(p, t, &metrics_config, model.as_ref())?;
+    for (i, (t, p)) in frames.iter().enumerate() {
+        rhpipe_stages::evaluate::view_metrics(p, t, &cameras[i % cameras.len()], &metrics_config, model.as_ref())?;
     }
     let label = if model.is_some() { "rhpipe metrics only (PSNR, SSIM, LPIPS, CD, D-Err, N-Cons, IoU)" } else { "rhpipe metrics only (PSNR, SSIM, CD, D-Err, N-Cons, IoU)" };
     println!("{label:<64} {:>9.2}", started.elapsed().as_secs_f64());
     // Where the metrics' time goes (the same calls as view_metrics, one metric at a time).
-    let time = |f: &dyn Fn(&rhpipe_render::Frame, &rhpipe_render::Frame)| {
+    let time = |f: &dyn Fn(&rhpipe_render::Frame, &rhpipe_render::Frame, &rhpipe_geometry::Camera)| {
         let started = Instant::now();
-        for (t, p) in &frames {
-            f(p, t);
+        for (i, (t, p)) in frames.iter().enumerate() {
+            f(p, t, &cameras[i % cameras.len()]);
         }
         started.elapsed().as_secs_f64()
     };
     let parts: [(&str, f64); 3] = [
-        ("  of which SSIM", time(&|p, t| { std::hint::black_box(rhpipe_metrics::ssim(&p.rgb, &t.rgb, size as usize, size as usize, config.ssim_mode)); })),
-        ("  of which visible Chamfer", time(&|p, t| { std::hint::black_box(rhpipe_metrics::visible_chamfer((&p.position, &p.hit), (&t.position, &t.hit), t.width as usize, config.chamfer_squared)); })),
-        ("  of which PSNR, D-Err, N-Cons, IoU", time(&|p, t| { std::hint::black_box((rhpipe_metrics::psnr(&p.rgb, &t.rgb), rhpipe_metrics::depth_error(&p.depth, &t.depth, &p.hit, &t.hit), rhpipe_metrics::normal_consistency(&p.normal, &t.normal, &p.hit, &t.hit, config.normals_signed), rhpipe_metrics::silhouette_iou(&p.hit, &t.hit))); })),
+        ("  of which SSIM", time(&|p, t, _| { std::hint::black_box(rhpipe_metrics::ssim(&p.rgb, &t.rgb, size as usize, size as usize, config.ssim_mode)); })),
+        ("  of which visible Chamfer", time(&|p, t, camera| { std::hint::black_box(rhpipe_metrics::visible_chamfer(points(p), points(t), camera, config.chamfer_squared)); })),
+        ("  of which PSNR, D-Err, N-Cons, IoU", time(&|p, t, _| { std::hint::black_box((rhpipe_metrics::psnr(&p.rgb, &t.rgb), rhpipe_metrics::depth_error(&p.depth, &t.depth, &p.hit, &t.hit), rhpipe_metrics::normal_consistency(&p.normal, &t.normal, &p.hit, &t.hit, config.normals_signed), rhpipe_metrics::silhouette_iou(&p.hit, &t.hit))); })),
     ];
     for (what, seconds) in parts {
         println!("{what:<64} {seconds:>9.2}");

@@ -346,6 +346,11 @@ fn maps(f: &Frame) -> Maps<'_> {
     Maps { hit: &f.hit, depth: &f.depth, rgb: &f.rgb }
 }
 
+/// A frame's surface points, for the visible Chamfer.
+pub fn points(f: &Frame) -> rhpipe_metrics::Points<'_> {
+    rhpipe_metrics::Points { position: &f.position, hit: &f.hit }
+}
+
 fn png(frame: &Frame) -> Option<Vec<u8>> {
     let mut bytes = Vec::new();
     image::write_buffer_with_format(&mut std::io::Cursor::new(&mut bytes), &frame.rgb8(), frame.width, frame.height, image::ColorType::Rgb8, image::ImageFormat::Png).ok()?;
@@ -375,16 +380,23 @@ pub fn render_all_into(device: &Device, mesh: &Mesh, cameras: &[Camera], frames:
 /// Per view: the region masks (eye, mouth) where the target's first hits have seg > 0.5.
 fn region_masks(frame: &Frame, seg: Option<&VoxelField>) -> [Vec<bool>; 2] {
     let n = frame.hit.len();
-    let mut masks = [vec![false; n], vec![false; n]];
-    let Some(seg) = seg else { return masks };
-    let values: Vec<Option<Vec<f32>>> = frame.hit.par_iter().zip(&frame.position).map(|(hit, p)| hit.then(|| seg.query(*p))).collect();
-    for (i, v) in values.iter().enumerate() {
-        if let Some(v) = v {
-            masks[0][i] = v[0] > 0.5;
-            masks[1][i] = v[1] > 0.5;
-        }
-    }
-    masks
+    let Some(seg) = seg else { return [vec![false; n], vec![false; n]] };
+    let regions: Vec<[bool; 2]> = frame
+        .hit
+        .par_iter()
+        .zip(&frame.position)
+        .map_init(
+            || vec![0.0f32; seg.channels],
+            |value, (hit, p)| {
+                if !*hit {
+                    return [false; 2];
+                }
+                seg.query_into(*p, value);
+                [value[0] > 0.5, value[1] > 0.5]
+            },
+        )
+        .collect();
+    [regions.iter().map(|r| r[0]).collect(), regions.iter().map(|r| r[1]).collect()]
 }
 
 /// The region masks (eye, mouth) of every view of a target.
@@ -394,14 +406,15 @@ fn view_regions(frames: &[Frame], seg: Option<&VoxelField>) -> [Vec<Vec<bool>>; 
 }
 
 /// The seven metrics of one view, in `METRIC_COLUMNS` order.
-pub fn view_metrics(pred: &Frame, target: &Frame, config: &EvaluateConfig, lpips: Option<&rhpipe_lpips::Lpips>) -> Result<[Option<f64>; 7], rhpipe_lpips::LpipsError> {
+/// `camera` rendered both frames (the visible Chamfer searches along its pixels' rays).
+pub fn view_metrics(pred: &Frame, target: &Frame, camera: &Camera, config: &EvaluateConfig, lpips: Option<&rhpipe_lpips::Lpips>) -> Result<[Option<f64>; 7], rhpipe_lpips::LpipsError> {
     let (w, h) = (target.width as usize, target.height as usize);
     let lpips = lpips.map(|m| m.distance(&pred.rgb, &target.rgb, w, h, config.lpips_legacy_01_input)).transpose()?;
     Ok([
         Some(rhpipe_metrics::psnr(&pred.rgb, &target.rgb)),
         Some(rhpipe_metrics::ssim(&pred.rgb, &target.rgb, w, h, config.ssim_mode)),
         lpips,
-        rhpipe_metrics::visible_chamfer((&pred.position, &pred.hit), (&target.position, &target.hit), w, config.chamfer_squared),
+        rhpipe_metrics::visible_chamfer(points(pred), points(target), camera, config.chamfer_squared),
         rhpipe_metrics::depth_error(&pred.depth, &target.depth, &pred.hit, &target.hit),
         rhpipe_metrics::normal_consistency(&pred.normal, &target.normal, &pred.hit, &target.hit, config.normals_signed),
         Some(rhpipe_metrics::silhouette_iou(&pred.hit, &target.hit)),
@@ -411,7 +424,7 @@ pub fn view_metrics(pred: &Frame, target: &Frame, config: &EvaluateConfig, lpips
 /// One method's rows on one scored expression: one per view (metrics only), then `mean`
 /// with the views' mean metrics.
 fn view_rows(mean: Row, cameras: &[Camera], pred: &[Frame], target: &[Frame], config: &EvaluateConfig, lpips: Option<&rhpipe_lpips::Lpips>) -> Result<Vec<Row>, rhpipe_lpips::LpipsError> {
-    let per_view: Vec<[Option<f64>; 7]> = pred.iter().zip(target).map(|(p, t)| view_metrics(p, t, config, lpips)).collect::<Result<_, _>>()?;
+    let per_view: Vec<[Option<f64>; 7]> = pred.iter().zip(target).zip(cameras).map(|((p, t), camera)| view_metrics(p, t, camera, config, lpips)).collect::<Result<_, _>>()?;
     let mut rows: Vec<Row> = cameras.iter().zip(&per_view).map(|(camera, metrics)| Row { identity: mean.identity.clone(), expression: mean.expression.clone(), method: mean.method.clone(), view: camera.name.clone(), metrics: *metrics, seconds: mean.seconds, ..Row::default() }).collect();
     rows.push(Row { metrics: mean_metrics(&per_view), ..mean });
     Ok(rows)
@@ -632,8 +645,8 @@ mod tests {
         mesh.colors = Some(mesh.positions.iter().map(|p| [0.5 + p[0], 0.5, 0.5 - p[1]]).collect());
         let cameras = ViewSet::Evaluation.cameras(96, 96);
         let frames = render_all(&device, &mesh, &cameras).unwrap();
-        for f in &frames {
-            let m = view_metrics(f, f, &EvaluateConfig::default(), None).unwrap();
+        for (f, camera) in frames.iter().zip(&cameras) {
+            let m = view_metrics(f, f, camera, &EvaluateConfig::default(), None).unwrap();
             assert_eq!(m[0], Some(f64::INFINITY), "PSNR");
             assert!((m[1].unwrap() - 1.0).abs() < 1e-12, "SSIM");
             assert_eq!(m[2], None, "LPIPS is missing, not a number");
@@ -657,8 +670,8 @@ mod tests {
         b.positions.iter_mut().for_each(|p| p[0] += 0.05);
         let camera = [front(64)];
         let (fa, fb) = (render_all(&device, &a, &camera).unwrap(), render_all(&device, &b, &camera).unwrap());
-        assert_eq!(view_metrics(&fa[0], &fa[0], &config, Some(&model)).unwrap()[2], Some(0.0));
-        assert!(view_metrics(&fb[0], &fa[0], &config, Some(&model)).unwrap()[2].unwrap() > 0.0);
+        assert_eq!(view_metrics(&fa[0], &fa[0], &camera[0], &config, Some(&model)).unwrap()[2], Some(0.0));
+        assert!(view_metrics(&fb[0], &fa[0], &camera[0], &config, Some(&model)).unwrap()[2].unwrap() > 0.0);
         let cuda = EvaluateConfig { device: LpipsDevice::Cuda, ..config };
         if rhpipe_lpips::cuda_device().is_none() {
             assert!(load_lpips(&cuda).err().unwrap().to_string().contains("no CUDA device"));
@@ -673,7 +686,7 @@ mod tests {
         let (a, b) = (shapes::quad(-2.0, 2.0, -2.0, 2.0, 0.0), shapes::quad(-2.0, 2.0, -2.0, 2.0, 0.03));
         let camera = [front(64)];
         let (fa, fb) = (render_all(&device, &a, &camera).unwrap(), render_all(&device, &b, &camera).unwrap());
-        let m = view_metrics(&fb[0], &fa[0], &EvaluateConfig::default(), None).unwrap();
+        let m = view_metrics(&fb[0], &fa[0], &camera[0], &EvaluateConfig::default(), None).unwrap();
         assert!((m[4].unwrap() - 0.03).abs() < 1e-5, "{:?}", m[4]);
         assert_eq!(m[6], Some(1.0));
         assert!((m[5].unwrap() - 1.0).abs() < 1e-6);

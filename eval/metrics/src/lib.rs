@@ -8,13 +8,16 @@
 //! | [`psnr`] | `10 log10(1 / MSE)` over all pixels and 3 channels, data range 1; `inf` when equal | 3DGS `psnr`, skimage `peak_signal_noise_ratio(data_range=1)` |
 //! | [`ssim`] `Gs3d` | 11-tap Gaussian (sigma 1.5), zero padding 5 ("same" map), C1 = 0.01², C2 = 0.03², population covariance, mean over H W C | 3DGS `loss_utils.ssim` |
 //! | [`ssim`] `Skimage` | the same window, the 5-pixel border cropped (valid region) | skimage `structural_similarity(gaussian_weights=True, sigma=1.5, use_sample_covariance=False, data_range=1, channel_axis=-1)` |
-//! | [`chamfer`] | mean over P of the Euclidean distance to the nearest point of G, plus G to P; `squared`: squared distances | ActionMesh `chamfer.py`; PyTorch3D |
+//! | [`chamfer`], [`visible_chamfer`] | mean over P of the Euclidean distance to the nearest point of G, plus G to P; `squared`: squared distances | ActionMesh `chamfer.py`; PyTorch3D |
 //! | [`depth_error`] | mean abs z difference over pixels hit in both | numpy |
 //! | [`normal_consistency`] | mean abs cos (or signed) over pixels hit in both | numpy (Occupancy Networks) |
 //! | [`silhouette_iou`] | intersection over union of the hit masks (1 when both are empty) | numpy |
 
 pub mod amplitude;
 pub mod grid;
+pub mod visible;
+
+pub use visible::{visible_chamfer, Points};
 
 use grid::PointGrid;
 use rhpipe_geometry::Vec3;
@@ -65,11 +68,10 @@ fn gaussian_taps() -> [f32; 2 * SSIM_RADIUS + 1] {
 /// "zero outside the image", is then -0.5). Why centred: the variances are differences of
 /// window means (E[x²] - E[x]²), which lose digits to cancellation in f32 when the means are
 /// large; about 0.5 they are small. Each pass is a loop of contiguous multiply-adds over a
-/// row (vectorised), rows in parallel; every value is the same sequence of operations
-/// whatever the threads, and the row sums are added in order.
+/// row (vectorised: [`filter_rows`]), rows in parallel; every value is the same sequence of
+/// operations whatever the threads and the vector width, and the row sums are added in order.
 fn ssim_channel(a: &[Vec3], b: &[Vec3], channel: usize, width: usize, height: usize, rows: std::ops::Range<usize>, cols: std::ops::Range<usize>) -> f64 {
     use rayon::prelude::*;
-    let (c1, c2) = (0.01f64 * 0.01, 0.03f64 * 0.03);
     let taps = gaussian_taps();
     let (pw, ph) = (width + 2 * SSIM_RADIUS, height + 2 * SSIM_RADIUS);
     let centred = |image: &[Vec3]| -> Vec<f32> {
@@ -85,40 +87,75 @@ fn ssim_channel(a: &[Vec3], b: &[Vec3], channel: usize, width: usize, height: us
     let (x, y) = (centred(a), centred(b));
     // Horizontal pass: per padded row, the five moments side by side (5 x width).
     let mut horizontal = vec![0.0f32; ph * 5 * width];
-    horizontal.par_chunks_mut(5 * width).enumerate().for_each(|(row, out)| {
-        let (xs, ys) = (&x[row * pw..(row + 1) * pw], &y[row * pw..(row + 1) * pw]);
-        let products: [Vec<f32>; 3] = [xs.iter().map(|v| v * v).collect(), ys.iter().map(|v| v * v).collect(), xs.iter().zip(ys).map(|(u, v)| u * v).collect()];
-        let sources: [&[f32]; 5] = [xs, ys, &products[0], &products[1], &products[2]];
-        for (moment, src) in out.chunks_mut(width).zip(sources) {
-            for (k, t) in taps.iter().enumerate() {
-                for (o, v) in moment.iter_mut().zip(&src[k..k + width]) {
-                    *o += t * v;
-                }
+    horizontal.par_chunks_mut(5 * width).enumerate().for_each_init(
+        || vec![0.0f32; 3 * pw],
+        |products, (row, out)| {
+            let (xs, ys) = (&x[row * pw..(row + 1) * pw], &y[row * pw..(row + 1) * pw]);
+            let (xx, rest) = products.split_at_mut(pw);
+            let (yy, xy) = rest.split_at_mut(pw);
+            for i in 0..pw {
+                (xx[i], yy[i], xy[i]) = (xs[i] * xs[i], ys[i] * ys[i], xs[i] * ys[i]);
             }
-        }
-    });
+            let sources: [&[f32]; 5] = [xs, ys, xx, yy, xy];
+            for (moment, src) in out.chunks_mut(width).zip(sources) {
+                filter_rows(moment, &taps, |k| &src[k..k + width]);
+            }
+        },
+    );
     // Vertical pass and the SSIM map, one output row at a time.
     let row_sums: Vec<f64> = rows
         .into_par_iter()
-        .map(|row| {
-            let mut m = vec![0.0f32; 5 * width];
-            for (k, t) in taps.iter().enumerate() {
-                for (o, v) in m.iter_mut().zip(&horizontal[(row + k) * 5 * width..(row + k + 1) * 5 * width]) {
-                    *o += t * v;
-                }
-            }
-            let [mx, my, mxx, myy, mxy]: [&[f32]; 5] = std::array::from_fn(|p| &m[p * width..(p + 1) * width]);
-            let mut sum = 0.0f64;
-            for i in cols.clone() {
-                let (dx, dy) = (f64::from(mx[i]), f64::from(my[i]));
-                let (vx, vy, vxy) = (f64::from(mxx[i]) - dx * dx, f64::from(myy[i]) - dy * dy, f64::from(mxy[i]) - dx * dy);
-                let (ux, uy) = (dx + 0.5, dy + 0.5);
-                sum += ((2.0 * ux * uy + c1) * (2.0 * vxy + c2)) / ((ux * ux + uy * uy + c1) * (vx + vy + c2));
-            }
-            sum
-        })
+        .map_init(
+            || vec![0.0f32; 5 * width],
+            |m, row| {
+                m.fill(0.0);
+                filter_rows(m, &taps, |k| &horizontal[(row + k) * 5 * width..(row + k + 1) * 5 * width]);
+                ssim_row_sum(m, width, cols.clone())
+            },
+        )
         .collect();
     row_sums.iter().sum()
+}
+
+/// `out[i] += taps[k] * source(k)[i]` for k in tap order: a filter pass over one row.
+/// Compiled twice — for the baseline x86-64 target and with AVX2 (8 lanes), picked at run
+/// time. Both do the same multiplications and additions per element in the same order (no
+/// fused multiply-add), so the results are identical.
+fn filter_rows<'a>(out: &mut [f32], taps: &[f32; 2 * SSIM_RADIUS + 1], source: impl Fn(usize) -> &'a [f32]) {
+    #[inline(always)]
+    fn pass<'a>(out: &mut [f32], taps: &[f32; 2 * SSIM_RADIUS + 1], source: impl Fn(usize) -> &'a [f32]) {
+        for (k, t) in taps.iter().enumerate() {
+            for (o, v) in out.iter_mut().zip(source(k)) {
+                *o += t * v;
+            }
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2")]
+        unsafe fn pass_avx2<'a>(out: &mut [f32], taps: &[f32; 2 * SSIM_RADIUS + 1], source: impl Fn(usize) -> &'a [f32]) {
+            pass(out, taps, source)
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { pass_avx2(out, taps, source) };
+        }
+    }
+    pass(out, taps, source)
+}
+
+/// The SSIM map summed over `cols` of one row, from its five window means (centred).
+fn ssim_row_sum(m: &[f32], width: usize, cols: std::ops::Range<usize>) -> f64 {
+    let (c1, c2) = (0.01f64 * 0.01, 0.03f64 * 0.03);
+    let [mx, my, mxx, myy, mxy]: [&[f32]; 5] = std::array::from_fn(|p| &m[p * width..(p + 1) * width]);
+    let mut sum = 0.0f64;
+    for i in cols {
+        let (dx, dy) = (f64::from(mx[i]), f64::from(my[i]));
+        let (vx, vy, vxy) = (f64::from(mxx[i]) - dx * dx, f64::from(myy[i]) - dy * dy, f64::from(mxy[i]) - dx * dy);
+        let (ux, uy) = (dx + 0.5, dy + 0.5);
+        sum += ((2.0 * ux * uy + c1) * (2.0 * vxy + c2)) / ((ux * ux + uy * uy + c1) * (vx + vy + c2));
+    }
+    sum
 }
 
 /// SSIM of two RGB images of `width x height` (values in [0, 1]). The window means are
@@ -135,57 +172,22 @@ pub fn ssim(a: &[Vec3], b: &[Vec3], width: usize, height: usize, mode: SsimMode)
 
 /// Visible Chamfer distance between two point sets; `None` if either is empty.
 pub fn chamfer(p: &[Vec3], g: &[Vec3], squared: bool) -> Option<f64> {
-    let unbounded = |_: usize, _: Vec3| f64::INFINITY;
-    chamfer_bounded(p, g, &unbounded, &unbounded, squared)
-}
-
-/// The visible Chamfer distance of two renders of one view, `width` pixels wide: the hit
-/// pixels' surface points (`position` / `hit` of each frame, row-major, same size). Equal
-/// to `chamfer` of the two sets of hit points; faster, because the other render's points
-/// at and around the same pixel (3 x 3), where it hit, bound each search.
-pub fn visible_chamfer(pred: (&[Vec3], &[bool]), target: (&[Vec3], &[bool]), width: usize, squared: bool) -> Option<f64> {
-    let hits = |(position, hit): (&[Vec3], &[bool])| -> (Vec<Vec3>, Vec<usize>) { position.iter().zip(hit).enumerate().filter(|(_, (_, h))| **h).map(|(i, (p, _))| (*p, i)).unzip() };
-    let ((p, p_pixels), (g, g_pixels)) = (hits(pred), hits(target));
-    let height = pred.0.len() / width.max(1);
-    // The squared distance from q to the nearest of `other`'s points around `pixel`.
-    let around = |other: (&[Vec3], &[bool]), pixel: usize, q: Vec3| -> f64 {
-        let (x, y) = (pixel % width, pixel / width);
-        let mut best = f64::INFINITY;
-        for ny in y.saturating_sub(1)..(y + 2).min(height) {
-            for n in ny * width + x.saturating_sub(1)..ny * width + (x + 2).min(width) {
-                if other.1.get(n).copied().unwrap_or(false) {
-                    best = best.min(grid::squared_distance(other.0[n], q));
-                }
-            }
-        }
-        best
-    };
-    let (p_bound, g_bound) = (|i: usize, q: Vec3| around(target, p_pixels[i], q), |i: usize, q: Vec3| around(pred, g_pixels[i], q));
-    chamfer_bounded(&p, &g, &p_bound, &g_bound, squared)
-}
-
-/// A point's bound: the squared distance from point i (`q`) to some point of the other set.
-type Bound<'a> = dyn Fn(usize, Vec3) -> f64 + Sync + 'a;
-
-/// `chamfer`, each search bounded by `p_bound` / `g_bound`.
-fn chamfer_bounded(p: &[Vec3], g: &[Vec3], p_bound: &Bound, g_bound: &Bound, squared: bool) -> Option<f64> {
     use rayon::prelude::*;
     if p.is_empty() || g.is_empty() {
         return None;
     }
-    let one_way = |from: &[Vec3], to: &[Vec3], bound: &Bound| -> f64 {
+    let one_way = |from: &[Vec3], to: &[Vec3]| -> f64 {
         let grid = PointGrid::new(to);
         let distances: Vec<f64> = from
             .par_iter()
-            .enumerate()
-            .map(|(i, q)| {
-                let d2 = grid.nearest_squared_within(*q, bound(i, *q)).unwrap_or(0.0);
+            .map(|q| {
+                let d2 = grid.nearest_squared(*q).unwrap_or(0.0);
                 if squared { d2 } else { d2.sqrt() }
             })
             .collect();
         distances.iter().sum::<f64>() / from.len() as f64
     };
-    Some(one_way(p, g, p_bound) + one_way(g, p, g_bound))
+    Some(one_way(p, g) + one_way(g, p))
 }
 
 /// Mean |z_pred - z_target| over pixels hit in both; `None` if there are none.
