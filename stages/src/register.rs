@@ -500,6 +500,32 @@ fn truth_of(config: &RegisterConfig, device: &rhpipe_render::Device, item: &Item
     }
 }
 
+/// An imported method's rows: each expression's file read (a problem recorded in its row,
+/// not a rejection), scored where it shares the neutral's topology. `Err`: the method has no
+/// configured pattern.
+fn imported_rows(config: &RegisterConfig, name: &str, item: &Item, neutral: &Mesh, gt: &dyn Fn(&str, &[Vec3]) -> Option<[Option<f32>; 3]>) -> Result<Vec<Row>, String> {
+    let pattern = config.imported.get(name).ok_or_else(|| RegisterError::UnknownMethod(name.to_string()).to_string())?;
+    Ok(item
+        .expressions
+        .iter()
+        .map(|e| {
+            let t = Instant::now();
+            let row = match read_imported(pattern, &item.identity, e) {
+                Ok(mesh) => {
+                    let corresponded = same_topology(&mesh, neutral);
+                    let error = if corresponded { gt(e, &mesh.positions) } else { None };
+                    Row { corresponded, mesh: Some(mesh), gt: error, ..Row::default() }
+                }
+                Err(problem) => {
+                    tracing::warn!("{problem}");
+                    Row { problem: Some(problem), ..Row::default() }
+                }
+            };
+            Row { expression: e.clone(), method: name.to_string(), seconds: t.elapsed().as_secs_f64(), ..row }
+        })
+        .collect())
+}
+
 /// Every method's rows for one identity.
 fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_render::Device, item: &Item, inputs: &Inputs, reghead: Option<&rhpipe_reghead::Registrar>) -> Result<Vec<Row>, Rejection> {
     let reject = |code: Code, message: String| Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity));
@@ -560,24 +586,7 @@ fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_re
                     rows.push(Row { expression: e.clone(), method: method.name().to_string(), corresponded: true, mesh: Some(neutral.with_positions(positions)), anchors: Some(anchors_flat.clone()), transforms: Some(flat), seconds: t.elapsed().as_secs_f64(), gt: error, trained_on, ..Row::default() });
                 }
             }
-            Method::Imported(name) => {
-                let pattern = config.imported.get(name).ok_or_else(|| reject(Code::UnknownMethod, RegisterError::UnknownMethod(name.to_string()).to_string()))?;
-                for e in &item.expressions {
-                    let t = Instant::now();
-                    let row = match read_imported(pattern, &item.identity, e) {
-                        Ok(mesh) => {
-                            let corresponded = same_topology(&mesh, neutral);
-                            let error = if corresponded { gt(e, &mesh.positions) } else { None };
-                            Row { corresponded, mesh: Some(mesh), gt: error, ..Row::default() }
-                        }
-                        Err(problem) => {
-                            tracing::warn!("{problem}");
-                            Row { problem: Some(problem), ..Row::default() }
-                        }
-                    };
-                    rows.push(Row { expression: e.clone(), method: name.clone(), seconds: t.elapsed().as_secs_f64(), ..row });
-                }
-            }
+            Method::Imported(name) => rows.extend(imported_rows(config, name, item, neutral, &gt).map_err(|message| reject(Code::UnknownMethod, message))?),
         }
         let total = started.elapsed().as_secs_f64();
         let first = rows.len() - item.expressions.len();
