@@ -214,8 +214,12 @@ fn reghead_committed_trained_and_held_out(work: &Path, neutral: &BTreeMap<String
     let rows = read_output(&cache, "register", false);
     for (column, key) in [("gt_error", "overall"), ("gt_error_eye", "eye"), ("gt_error_mouth", "mouth")] {
         let (got, want) = (mean_gt(&rows, column)["reghead"], recorded["demo_gt_error"][key].as_f64().unwrap());
-        // libtorch may pick other CPU kernels on another machine: the last digits may move.
-        assert!((got - want).abs() <= 1e-4 * want.max(1e-3), "{column}: {got} vs recorded {want}");
+        // libtorch picks its CPU kernels by instruction set, and their rounding moves the
+        // coarse anchors by a few ulps, enough to send some stencil slots to a neighbouring
+        // voxel: on an AMD EPYC (AVX2, no AVX-512) the three means were 0.16%, 0.08% and
+        // 0.55% from the recording machine's. A network that did not load as trained
+        // (untrained: `identity`'s 0.0153, +78%) or computed another function is far outside.
+        assert!((got - want).abs() <= 0.01 * want, "{column}: {got} vs recorded {want}");
     }
 
     // A few training steps on the fixture, id000 held out.
