@@ -372,7 +372,8 @@ pub fn render_all_into(device: &Device, mesh: &Mesh, cameras: &[Camera], frames:
     frames.truncate(cameras.len());
     frames.resize_with(cameras.len(), || Frame::empty(0, 0));
     for (camera, frame) in cameras.iter().zip(frames.iter_mut()) {
-        rhpipe_render::render_into(&scene, mesh, camera, frame);
+        // The metrics, regions and amplitudes read the surface buffers only.
+        rhpipe_render::render_buffers_into(&scene, mesh, camera, frame, rhpipe_render::Buffers::Surface);
     }
     Ok(())
 }

@@ -1,4 +1,5 @@
-//! Exact nearest-neighbour distances for the visible Chamfer distance.
+//! Exact nearest-neighbour distances for the Chamfer distance: [`crate::chamfer`]'s search,
+//! and [`crate::visible_chamfer`]'s where its image window would be large.
 //!
 //! Why not the k-d tree of `rhpipe_geometry`: the Chamfer's point sets are a rendered
 //! view's visible surface points (~10⁵ at 512²), dense and surface-like, and each is queried

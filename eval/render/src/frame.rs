@@ -4,6 +4,17 @@ use crate::embree::INVALID_ID;
 use rhpipe_geometry::Vec3;
 use std::path::Path;
 
+/// Which buffers a render fills: a consumer that reads only the surface (the metrics) does
+/// not pay for writing the rest, ~25 of the ~70 bytes per pixel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Buffers {
+    /// Every buffer of [`Frame`].
+    All,
+    /// `hit`, `depth`, `position`, `normal` and `rgb`; `geometric_normal`, `triangle`,
+    /// `barycentric` and `label` are left empty.
+    Surface,
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct Frame {
     pub width: u32,
@@ -44,10 +55,12 @@ impl Frame {
         }
     }
 
-    /// All buffers zeroed (calloc'd lazily by the allocator, so the renderer's parallel bands
-    /// do the first touch); the renderer then writes every pixel, misses included.
-    pub(crate) fn zeroed(width: u32, height: u32) -> Frame {
+    /// The `buffers` zeroed (calloc'd lazily by the allocator, so the renderer's parallel
+    /// bands do the first touch), the others empty; the renderer then writes every pixel of
+    /// each, misses included.
+    pub(crate) fn zeroed(width: u32, height: u32, buffers: Buffers) -> Frame {
         let n = (width * height) as usize;
+        let all = if buffers == Buffers::All { n } else { 0 };
         Frame {
             width,
             height,
@@ -55,12 +68,22 @@ impl Frame {
             depth: vec![0.0; n],
             position: vec![[0.0; 3]; n],
             normal: vec![[0.0; 3]; n],
-            geometric_normal: vec![[0.0; 3]; n],
-            triangle: vec![0; n],
-            barycentric: vec![[0.0; 2]; n],
+            geometric_normal: vec![[0.0; 3]; all],
+            triangle: vec![0; all],
+            barycentric: vec![[0.0; 2]; all],
             rgb: vec![[0.0; 3]; n],
-            label: vec![0; n],
+            label: vec![0; all],
         }
+    }
+
+    /// Whether this frame holds `buffers` at `width x height` (a render into it then
+    /// reuses its memory).
+    pub(crate) fn holds(&self, width: u32, height: u32, buffers: Buffers) -> bool {
+        let n = (width * height) as usize;
+        let surface = [self.hit.len(), self.depth.len(), self.position.len(), self.normal.len(), self.rgb.len()].iter().all(|len| *len == n);
+        let rest = if buffers == Buffers::All { n } else { 0 };
+        let others = [self.geometric_normal.len(), self.triangle.len(), self.barycentric.len(), self.label.len()].iter().all(|len| *len == rest);
+        (self.width, self.height) == (width, height) && surface && others
     }
 
     /// The frame cut into bands of `rows` pixel rows, each with mutable views of every
@@ -83,11 +106,11 @@ impl Frame {
                 depth: depth.next().expect("same length"),
                 position: position.next().expect("same length"),
                 normal: normal.next().expect("same length"),
-                geometric_normal: geometric_normal.next().expect("same length"),
-                triangle: triangle.next().expect("same length"),
-                barycentric: barycentric.next().expect("same length"),
+                geometric_normal: geometric_normal.next().unwrap_or_default(),
+                triangle: triangle.next().unwrap_or_default(),
+                barycentric: barycentric.next().unwrap_or_default(),
                 rgb: rgb.next().expect("same length"),
-                label: label.next().expect("same length"),
+                label: label.next().unwrap_or_default(),
             });
         }
         bands
@@ -126,18 +149,21 @@ impl Frame {
 }
 
 impl Band<'_> {
-    /// Writes every buffer of pixel `i` of the band (a hit when `depth` is finite).
+    /// Writes every buffer of pixel `i` of the band (a hit when `depth` is finite); a band
+    /// of a [`Buffers::Surface`] frame has no geometric normal, triangle, barycentrics or label.
     #[allow(clippy::too_many_arguments)]
     pub fn set(&mut self, i: usize, position: Vec3, depth: f32, normal: Vec3, geometric_normal: Vec3, triangle: u32, barycentric: [f32; 2], rgb: Vec3, label: u8) {
         self.hit[i] = depth.is_finite();
         self.depth[i] = depth;
         self.position[i] = position;
         self.normal[i] = normal;
-        self.geometric_normal[i] = geometric_normal;
-        self.triangle[i] = triangle;
-        self.barycentric[i] = barycentric;
         self.rgb[i] = rgb;
-        self.label[i] = label;
+        if !self.triangle.is_empty() {
+            self.geometric_normal[i] = geometric_normal;
+            self.triangle[i] = triangle;
+            self.barycentric[i] = barycentric;
+            self.label[i] = label;
+        }
     }
 }
 

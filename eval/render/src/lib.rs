@@ -14,5 +14,5 @@ pub mod frame;
 pub mod raycast;
 
 pub use embree::{set_flush_denormals, Device, EmbreeError, Scene, INVALID_ID};
-pub use frame::Frame;
-pub use raycast::{camera_rays, cast_rays, cast_rays_packets, cast_rays_single, render, render_into, Ray, RayHit, UNTEXTURED_ALBEDO};
+pub use frame::{Buffers, Frame};
+pub use raycast::{camera_rays, cast_rays, cast_rays_packets, cast_rays_single, render, render_buffers_into, render_into, Ray, RayHit, UNTEXTURED_ALBEDO};

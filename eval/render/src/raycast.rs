@@ -1,7 +1,7 @@
 //! Batched ray casts and per-camera renders.
 
 use crate::embree::{set_flush_denormals, RtcRayHit, RtcRayHit16, Scene, Valid16, INVALID_ID};
-use crate::frame::Frame;
+use crate::frame::{Buffers, Frame};
 use rayon::prelude::*;
 use rhpipe_geometry::mesh::normalize;
 use rhpipe_geometry::{Camera, Mesh, Vec3};
@@ -162,7 +162,7 @@ pub fn camera_rays(camera: &Camera) -> (Vec<Ray>, Vec<usize>) {
 /// coherent 16-ray packet; bands of 4 rows are rendered in parallel, each writing straight
 /// into its rows of the frame (no intermediate ray or hit arrays).
 pub fn render(scene: &Scene, mesh: &Mesh, camera: &Camera) -> Frame {
-    let mut frame = Frame::zeroed(camera.width, camera.height);
+    let mut frame = Frame::zeroed(camera.width, camera.height, Buffers::All);
     render_into(scene, mesh, camera, &mut frame);
     frame
 }
@@ -170,9 +170,15 @@ pub fn render(scene: &Scene, mesh: &Mesh, camera: &Camera) -> Frame {
 /// [`render`] into an existing frame (every pixel is overwritten), so rendering many views
 /// reuses the buffers instead of faulting in ~70 bytes per pixel of fresh memory each time.
 pub fn render_into(scene: &Scene, mesh: &Mesh, camera: &Camera, frame: &mut Frame) {
+    render_buffers_into(scene, mesh, camera, frame, Buffers::All)
+}
+
+/// [`render_into`] filling only `buffers` (the frame is replaced unless it holds exactly
+/// those at the camera's size).
+pub fn render_buffers_into(scene: &Scene, mesh: &Mesh, camera: &Camera, frame: &mut Frame, buffers: Buffers) {
     let (w, h) = (camera.width as usize, camera.height as usize);
-    if (frame.width, frame.height) != (camera.width, camera.height) {
-        *frame = Frame::zeroed(camera.width, camera.height);
+    if !frame.holds(camera.width, camera.height, buffers) {
+        *frame = Frame::zeroed(camera.width, camera.height, buffers);
     }
     frame.bands(4).into_par_iter().enumerate().for_each(|(band_index, mut band)| {
         set_flush_denormals();

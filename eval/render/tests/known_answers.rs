@@ -193,3 +193,25 @@ fn closest_points_match_brute_force() {
     // Outside the search radius: nothing.
     assert!(scene.closest_point([0.0, 0.0, 3.0], 1.0).is_none());
 }
+
+#[test]
+fn a_surface_render_is_the_full_render_without_its_other_buffers() {
+    let device = device();
+    let mut mesh = icosphere([0.0; 3], 0.5, 3);
+    mesh.colors = Some(mesh.positions.iter().map(|p| [0.5 + p[0], 0.5, 0.5 - p[1]]).collect());
+    mesh.vertex_labels = Some((0..mesh.positions.len()).map(|i| (i % 3) as u8).collect());
+    let scene = device.scene(&mesh).unwrap();
+    let camera = Camera::orbit(30.0, -10.0, 2.0, 40.0, 37, 29);
+    let full = render(&scene, &mesh, &camera);
+    // Into a reused full frame of another size, then into its own reused frame again.
+    let mut surface = render(&scene, &mesh, &Camera::orbit(0.0, 0.0, 2.0, 40.0, 8, 8));
+    for _ in 0..2 {
+        render_buffers_into(&scene, &mesh, &camera, &mut surface, Buffers::Surface);
+        assert_eq!((surface.hit.clone(), surface.depth.clone(), surface.position.clone(), surface.normal.clone(), surface.rgb.clone()), (full.hit.clone(), full.depth.clone(), full.position.clone(), full.normal.clone(), full.rgb.clone()));
+        assert!(surface.geometric_normal.is_empty() && surface.triangle.is_empty() && surface.barycentric.is_empty() && surface.label.is_empty());
+    }
+    assert!(full.hit.iter().any(|h| *h) && full.label.iter().any(|l| *l == 2), "the view sees the sphere and its labels");
+    // Back to every buffer: the frame is rebuilt with them.
+    render_into(&scene, &mesh, &camera, &mut surface);
+    assert_eq!(surface, full);
+}
