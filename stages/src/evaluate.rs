@@ -409,23 +409,42 @@ fn view_regions(frames: &[Frame], seg: Option<&VoxelField>) -> [Vec<Vec<bool>>; 
 /// The seven metrics of one view, in `METRIC_COLUMNS` order.
 /// `camera` rendered both frames (the visible Chamfer searches along its pixels' rays).
 pub fn view_metrics(pred: &Frame, target: &Frame, camera: &Camera, config: &EvaluateConfig, lpips: Option<&rhpipe_lpips::Lpips>) -> Result<[Option<f64>; 7], rhpipe_lpips::LpipsError> {
+    let mut metrics = metrics_but_lpips(pred, target, camera, config);
+    metrics[LPIPS] = lpips_of(pred, target, config, lpips)?;
+    Ok(metrics)
+}
+
+/// The `lpips` column's index in `METRIC_COLUMNS`.
+const LPIPS: usize = 2;
+
+/// [`view_metrics`] with LPIPS left missing: these are plain functions of the frames, so
+/// views can run in parallel (the LPIPS network's tensors cannot be shared by threads).
+fn metrics_but_lpips(pred: &Frame, target: &Frame, camera: &Camera, config: &EvaluateConfig) -> [Option<f64>; 7] {
     let (w, h) = (target.width as usize, target.height as usize);
-    let lpips = lpips.map(|m| m.distance(&pred.rgb, &target.rgb, w, h, config.lpips_legacy_01_input)).transpose()?;
-    Ok([
+    [
         Some(rhpipe_metrics::psnr(&pred.rgb, &target.rgb)),
         Some(rhpipe_metrics::ssim(&pred.rgb, &target.rgb, w, h, config.ssim_mode)),
-        lpips,
+        None,
         rhpipe_metrics::visible_chamfer(points(pred), points(target), camera, config.chamfer_squared),
         rhpipe_metrics::depth_error(&pred.depth, &target.depth, &pred.hit, &target.hit),
         rhpipe_metrics::normal_consistency(&pred.normal, &target.normal, &pred.hit, &target.hit, config.normals_signed),
         Some(rhpipe_metrics::silhouette_iou(&pred.hit, &target.hit)),
-    ])
+    ]
+}
+
+fn lpips_of(pred: &Frame, target: &Frame, config: &EvaluateConfig, lpips: Option<&rhpipe_lpips::Lpips>) -> Result<Option<f64>, rhpipe_lpips::LpipsError> {
+    lpips.map(|m| m.distance(&pred.rgb, &target.rgb, target.width as usize, target.height as usize, config.lpips_legacy_01_input)).transpose()
 }
 
 /// One method's rows on one scored expression: one per view (metrics only), then `mean`
 /// with the views' mean metrics.
 fn view_rows(mean: Row, cameras: &[Camera], pred: &[Frame], target: &[Frame], config: &EvaluateConfig, lpips: Option<&rhpipe_lpips::Lpips>) -> Result<Vec<Row>, rhpipe_lpips::LpipsError> {
-    let per_view: Vec<[Option<f64>; 7]> = pred.iter().zip(target).zip(cameras).map(|((p, t), camera)| view_metrics(p, t, camera, config, lpips)).collect::<Result<_, _>>()?;
+    // The views in parallel too: each metric's own serial parts (the hit lists, the padded
+    // planes, the one-pass means) then overlap. Every view's numbers are the same.
+    let mut per_view: Vec<[Option<f64>; 7]> = pred.par_iter().zip(target).zip(cameras).map(|((p, t), camera)| metrics_but_lpips(p, t, camera, config)).collect();
+    for (metrics, (p, t)) in per_view.iter_mut().zip(pred.iter().zip(target)) {
+        metrics[LPIPS] = lpips_of(p, t, config, lpips)?;
+    }
     let mut rows: Vec<Row> = cameras.iter().zip(&per_view).map(|(camera, metrics)| Row { identity: mean.identity.clone(), expression: mean.expression.clone(), method: mean.method.clone(), view: camera.name.clone(), metrics: *metrics, seconds: mean.seconds, ..Row::default() }).collect();
     rows.push(Row { metrics: mean_metrics(&per_view), ..mean });
     Ok(rows)
@@ -632,6 +651,7 @@ mod tests {
             }
         }
         assert_eq!(AMPLITUDE_COLUMNS.len(), crate::segment::REGIONS.len() * Amplitude::ALL.len());
+        assert_eq!(METRIC_COLUMNS[LPIPS], "lpips");
     }
     use rhpipe_geometry::shapes;
 
