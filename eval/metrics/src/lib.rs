@@ -85,8 +85,14 @@ fn ssim_channel(a: &[Vec3], b: &[Vec3], channel: usize, width: usize, height: us
         plane
     };
     let (x, y) = (centred(a), centred(b));
+    // Where a window holds the background (white) alone in both images, its five means are
+    // known: the same multiply-adds on constant inputs give the same constants. Only the
+    // columns whose windows meet something else are filtered (`Spans`); the others get the
+    // constants, the very values the passes would compute there.
+    let [h_background, v_background] = background_moments(&taps);
     // Horizontal pass: per padded row, the five moments side by side (5 x width).
     let mut horizontal = vec![0.0f32; ph * 5 * width];
+    let spans: Vec<Spans> = (0..ph).map(|row| Spans::of_row(&x[row * pw..(row + 1) * pw], &y[row * pw..(row + 1) * pw], width)).collect();
     horizontal.par_chunks_mut(5 * width).enumerate().for_each_init(
         || vec![0.0f32; 3 * pw],
         |products, (row, out)| {
@@ -97,8 +103,12 @@ fn ssim_channel(a: &[Vec3], b: &[Vec3], channel: usize, width: usize, height: us
                 (xx[i], yy[i], xy[i]) = (xs[i] * xs[i], ys[i] * ys[i], xs[i] * ys[i]);
             }
             let sources: [&[f32]; 5] = [xs, ys, xx, yy, xy];
-            for (moment, src) in out.chunks_mut(width).zip(sources) {
-                filter_rows(moment, &taps, |k| &src[k..k + width]);
+            for ((moment, src), background) in out.chunks_mut(width).zip(sources).zip(h_background) {
+                moment.fill(background);
+                for span in spans[row].ranges() {
+                    moment[span.clone()].fill(0.0);
+                    filter_rows(&mut moment[span.clone()], &taps, |k| &src[k + span.start..k + span.end]);
+                }
             }
         },
     );
@@ -108,13 +118,82 @@ fn ssim_channel(a: &[Vec3], b: &[Vec3], channel: usize, width: usize, height: us
         .map_init(
             || vec![0.0f32; 5 * width],
             |m, row| {
-                m.fill(0.0);
-                filter_rows(m, &taps, |k| &horizontal[(row + k) * 5 * width..(row + k + 1) * 5 * width]);
+                let window = Spans::union(&spans[row..row + 2 * SSIM_RADIUS + 1]);
+                for (p, background) in v_background.iter().enumerate() {
+                    let moment = &mut m[p * width..(p + 1) * width];
+                    moment.fill(*background);
+                    for span in window.ranges() {
+                        moment[span.clone()].fill(0.0);
+                        filter_rows(&mut moment[span.clone()], &taps, |k| &horizontal[(row + k) * 5 * width + p * width + span.start..(row + k) * 5 * width + p * width + span.end]);
+                    }
+                }
                 ssim_row_sum(m, width, cols.clone())
             },
         )
         .collect();
     row_sums.iter().sum()
+}
+
+/// The centred value of the white background.
+const BACKGROUND: f32 = 0.5;
+
+/// The five moments (x, y, x², y², xy) of an all-background window after the horizontal
+/// pass, and after both passes, by the passes' own operations.
+fn background_moments(taps: &[f32; 2 * SSIM_RADIUS + 1]) -> [[f32; 5]; 2] {
+    let b = BACKGROUND;
+    let filtered = |value: f32| {
+        let mut out = [0.0f32];
+        filter_rows(&mut out, taps, |_| std::slice::from_ref(&value));
+        out[0]
+    };
+    let horizontal = [b, b, b * b, b * b, b * b].map(filtered);
+    [horizontal, horizontal.map(filtered)]
+}
+
+/// The output columns of one row of a pass whose windows (2 · SSIM_RADIUS + 1 wide) may
+/// meet a value other than the background: the border columns, whose windows reach the
+/// padding (not background), and those around the row's other content (`None`: none).
+#[derive(Clone)]
+struct Spans {
+    width: usize,
+    content: Option<std::ops::Range<usize>>,
+}
+
+impl Spans {
+    /// The spans of a padded row (`xs`, `ys`: the two centred images' rows, padding included).
+    fn of_row(xs: &[f32], ys: &[f32], width: usize) -> Spans {
+        let (r, reach) = (SSIM_RADIUS, 2 * SSIM_RADIUS);
+        let differs = |p: &usize| xs[*p] != BACKGROUND || ys[*p] != BACKGROUND;
+        let first = (r..r + width).find(differs);
+        let last = (r..r + width).rev().find(differs);
+        // A window starting at output column i covers padded columns i..=i + reach.
+        let content = first.zip(last).map(|(first, last)| first.saturating_sub(reach)..(last + 1).min(width));
+        Spans { width, content }
+    }
+
+    /// Spans covering those of every row in `rows` (the vertical pass's window).
+    fn union(rows: &[Spans]) -> Spans {
+        let width = rows.first().map_or(0, |s| s.width);
+        let content = rows.iter().filter_map(|s| s.content.clone()).reduce(|a, b| a.start.min(b.start)..a.end.max(b.end));
+        Spans { width, content }
+    }
+
+    /// The ranges to filter, sorted and disjoint: both borders and the content.
+    fn ranges(&self) -> Vec<std::ops::Range<usize>> {
+        let border = SSIM_RADIUS.min(self.width);
+        let mut ranges = vec![0..border];
+        ranges.extend(self.content.clone());
+        ranges.push(self.width - border..self.width);
+        ranges.sort_by_key(|r| r.start);
+        let mut merged: Vec<std::ops::Range<usize>> = Vec::new();
+        for r in ranges.into_iter().filter(|r| !r.is_empty()) {
+            match merged.last_mut() {
+                Some(last) if r.start <= last.end => last.end = last.end.max(r.end),
+                _ => merged.push(r),
+            }
+        }
+        merged
+    }
 }
 
 /// `out[i] += taps[k] * source(k)[i]` for k in tap order: a filter pass over one row.
@@ -222,4 +301,66 @@ pub fn silhouette_iou(a: &[bool], b: &[bool]) -> f64 {
         union += usize::from(*x || *y);
     }
     if union == 0 { 1.0 } else { inter as f64 / union as f64 }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Both passes over every column, as before the background's columns were skipped.
+    fn ssim_every_column(a: &[Vec3], b: &[Vec3], width: usize, height: usize) -> f64 {
+        let taps = gaussian_taps();
+        let (pw, ph) = (width + 2 * SSIM_RADIUS, height + 2 * SSIM_RADIUS);
+        let mut channels = Vec::new();
+        for channel in 0..3 {
+            let centred = |image: &[Vec3]| -> Vec<f32> {
+                let mut plane = vec![-0.5f32; pw * ph];
+                for row in 0..height {
+                    for col in 0..width {
+                        plane[(row + SSIM_RADIUS) * pw + SSIM_RADIUS + col] = image[row * width + col][channel] - 0.5;
+                    }
+                }
+                plane
+            };
+            let (x, y) = (centred(a), centred(b));
+            let mut horizontal = vec![0.0f32; ph * 5 * width];
+            for row in 0..ph {
+                let (xs, ys) = (&x[row * pw..(row + 1) * pw], &y[row * pw..(row + 1) * pw]);
+                let products: [Vec<f32>; 3] = [xs.iter().map(|v| v * v).collect(), ys.iter().map(|v| v * v).collect(), xs.iter().zip(ys).map(|(u, v)| u * v).collect()];
+                let sources: [&[f32]; 5] = [xs, ys, &products[0], &products[1], &products[2]];
+                for (moment, src) in horizontal[row * 5 * width..(row + 1) * 5 * width].chunks_mut(width).zip(sources) {
+                    filter_rows(moment, &taps, |k| &src[k..k + width]);
+                }
+            }
+            let mut row_sums = Vec::new();
+            for row in 0..height {
+                let mut m = vec![0.0f32; 5 * width];
+                filter_rows(&mut m, &taps, |k| &horizontal[(row + k) * 5 * width..(row + k + 1) * 5 * width]);
+                row_sums.push(ssim_row_sum(&m, width, 0..width));
+            }
+            channels.push(row_sums.iter().sum::<f64>() / (width * height) as f64);
+        }
+        channels.iter().sum::<f64>() / 3.0
+    }
+
+    #[test]
+    fn skipping_the_background_changes_no_bit() {
+        // Two renders on white: blobs of different sizes, a white pixel inside one, content
+        // touching the left border in one row, and an all-white image.
+        let (w, h) = (71usize, 53usize);
+        let blob = |cx: f32, cy: f32, r: f32, shade: f32| -> Vec<Vec3> {
+            (0..w * h)
+                .map(|i| {
+                    let (x, y) = ((i % w) as f32, (i / w) as f32);
+                    let inside = (x - cx).powi(2) + (y - cy).powi(2) < r * r && i != 30 * w + 35;
+                    let edge = i / w == 40 && i % w < 3;
+                    if inside || edge { [shade * (0.3 + 0.01 * x), 0.6 - 0.005 * y, shade] } else { [1.0; 3] }
+                })
+                .collect()
+        };
+        let (a, b, white) = (blob(35.0, 28.0, 14.0, 0.8), blob(37.0, 27.0, 11.0, 0.7), vec![[1.0f32; 3]; w * h]);
+        for (p, q) in [(&a, &b), (&b, &a), (&a, &white), (&white, &white)] {
+            assert_eq!(ssim(p, q, w, h, SsimMode::Gs3d).to_bits(), ssim_every_column(p, q, w, h).to_bits());
+        }
+    }
 }
