@@ -7,6 +7,8 @@
 //!   geometric normal; 16-ray packets (`rtcIntersect16`) on a rayon pool.
 //! - [`render`]: a [`Frame`] per camera: hit mask, z-buffer depth, world position,
 //!   interpolated shading normal, triangle id, barycentrics, unlit RGB on white, label.
+//!   [`render_into`] reuses a frame's buffers; [`render_buffers_into`] with
+//!   [`Buffers::Surface`] fills only hit, depth, position, normal and RGB (what the metrics read).
 //! - [`Scene::closest_point`]: closest point on the surface (`rtcPointQuery`).
 
 pub mod embree;
