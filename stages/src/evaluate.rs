@@ -56,9 +56,9 @@ use rhpipe_engine::arrow::array::{Array, ArrayRef, BinaryArray, Float64Array, St
 use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::{Item, Rejection, ShardContext, ShardOutput, Stage, StageError};
-use rhpipe_geometry::voxel::VoxelField;
+use rhpipe_geometry::voxel::{VoxelField, VOXEL};
 use rhpipe_geometry::{encode, Camera, Mesh, Similarity, Vec3, ViewSet};
-use rhpipe_metrics::amplitude::{amplitude, Change, Maps};
+use rhpipe_metrics::amplitude::{amplitude_at, Change, Maps};
 use rhpipe_metrics::SsimMode;
 use rhpipe_render::{Device, Frame};
 use serde::{Deserialize, Serialize};
@@ -281,27 +281,30 @@ pub fn read(batches: &[RecordBatch]) -> Result<Vec<EvaluatedRow<'_>>, table::Tab
     Ok(rows)
 }
 
-/// One identity's inputs from upstream.
+/// One identity's inputs from upstream, its meshes still encoded (`RHM1`, borrowed from
+/// the upstream tables): each is decoded when it is rendered, so an identity's decoded
+/// meshes do not pile up with its methods.
 #[derive(Default)]
-struct Inputs {
-    targets: BTreeMap<String, Mesh>,
+struct Inputs<'a> {
+    targets: BTreeMap<String, &'a [u8]>,
     seg: BTreeMap<String, VoxelField>,
-    /// method -> expression -> (prediction, corresponded, identity_seconds)
-    predictions: BTreeMap<String, BTreeMap<String, (Mesh, bool, f64)>>,
+    /// method -> its predictions
+    predictions: BTreeMap<String, Predictions<'a>>,
 }
 
-fn gather(register: &[RecordBatch], align: &[RecordBatch], voxelize: &[RecordBatch]) -> Result<BTreeMap<String, Inputs>, table::TableError> {
+/// A method's predictions: expression -> (prediction, corresponded, identity_seconds).
+type Predictions<'a> = BTreeMap<String, (&'a [u8], bool, f64)>;
+
+fn gather<'a>(register: &'a [RecordBatch], align: &'a [RecordBatch], voxelize: &'a [RecordBatch]) -> Result<BTreeMap<String, Inputs<'a>>, table::TableError> {
     let mut out: BTreeMap<String, Inputs> = BTreeMap::new();
     for row in crate::align::read(align)? {
-        if let Ok(mesh) = encode::decode(row.mesh) {
-            out.entry(row.identity.to_string()).or_default().targets.insert(row.expression.to_string(), mesh);
-        }
+        out.entry(row.identity.to_string()).or_default().targets.insert(row.expression.to_string(), row.mesh);
     }
     for row in crate::voxelize::read(voxelize)? {
         out.entry(row.identity.to_string()).or_default().seg.insert(row.expression.to_string(), VoxelField::new(row.voxels, row.seg.to_vec(), 2));
     }
     for row in crate::register::read(register)? {
-        if let Some(Ok(mesh)) = row.mesh.map(encode::decode) {
+        if let Some(mesh) = row.mesh {
             let score = &row.score;
             let by_method = out.entry(score.identity.to_string()).or_default().predictions.entry(score.method.to_string()).or_default();
             by_method.insert(score.expression.to_string(), (mesh, row.corresponded, score.identity_seconds));
@@ -406,6 +409,52 @@ fn view_regions(frames: &[Frame], seg: Option<&VoxelField>) -> [Vec<Vec<bool>>; 
     [eye, mouth]
 }
 
+/// Per view, the pixels that can be in a region mask of any of the identity's expressions
+/// (a superset, computed from the segmentation fields before anything is rendered). A
+/// point's region value is a weighted mean over the voxel centres around it, so it exceeds
+/// 0.5 only within one voxel (per axis) of a voxel above 0.5 — 0.45 here, so that float
+/// rounding in the mean cannot matter — and a pixel's first hit lies in such a box only if
+/// the pixel's ray meets it: its centre inside the box's projection, which its corners'
+/// bounding rectangle contains (a pixel of margin).
+fn region_candidates<'s>(seg: impl Iterator<Item = &'s VoxelField>, cameras: &[Camera]) -> Vec<Vec<bool>> {
+    let mut voxels: Vec<u32> = seg.flat_map(|field| field.voxels().into_iter().filter(|v| field.at(*v).is_some_and(|values| values.iter().any(|&x| x > 0.45)))).collect();
+    voxels.sort_unstable();
+    voxels.dedup();
+    let boxes: Vec<[Vec3; 8]> = voxels
+        .iter()
+        .map(|&v| {
+            let c = rhpipe_geometry::voxel::centre(v).map(f64::from);
+            std::array::from_fn(|corner| std::array::from_fn(|k| (c[k] + if corner >> k & 1 == 1 { VOXEL } else { -VOXEL }) as f32))
+        })
+        .collect();
+    cameras
+        .iter()
+        .map(|camera| {
+            let (w, h) = (camera.width as usize, camera.height as usize);
+            let mut mask = vec![false; w * h];
+            for corners in &boxes {
+                let Some(projected) = corners.iter().map(|p| camera.project(*p).map(|(px, _)| px)).collect::<Option<Vec<[f32; 2]>>>() else {
+                    // A corner behind the camera (not in the protocol's views): every pixel.
+                    mask.fill(true);
+                    break;
+                };
+                let span = |axis: usize, size: usize| {
+                    let (lo, hi) = projected.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), p| (lo.min(p[axis]), hi.max(p[axis])));
+                    // Pixel x's centre is x + 0.5.
+                    let first = ((lo - 0.5).floor() as i64 - 1).clamp(0, size as i64) as usize;
+                    let last = ((hi - 0.5).ceil() as i64 + 2).clamp(0, size as i64) as usize;
+                    first..last
+                };
+                let (xs, ys) = (span(0, w), span(1, h));
+                for y in ys {
+                    mask[y * w + xs.start..y * w + xs.end].fill(true);
+                }
+            }
+            mask
+        })
+        .collect()
+}
+
 /// The seven metrics of one view, in `METRIC_COLUMNS` order.
 /// `camera` rendered both frames (the visible Chamfer searches along its pixels' rays).
 pub fn view_metrics(pred: &Frame, target: &Frame, camera: &Camera, config: &EvaluateConfig, lpips: Option<&rhpipe_lpips::Lpips>) -> Result<[Option<f64>; 7], rhpipe_lpips::LpipsError> {
@@ -458,6 +507,80 @@ fn mean_metrics(rows: &[[Option<f64>; 7]]) -> [Option<f64>; 7] {
     })
 }
 
+/// Which of an identity's render buffers holds a mesh's renders.
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+enum Slot {
+    Target,
+    Prediction,
+    /// The target neutral's, kept for the identity once a prediction is that mesh.
+    Neutral,
+}
+
+/// An identity's renders: one set of buffers for the target expressions, one for the
+/// predictions (reused from mesh to mesh), and the target neutral's, rendered once and
+/// kept when a prediction is that very mesh — every prediction of `identity`, the neutral
+/// of `optim` — instead of once per expression. A prediction equal to its target is scored
+/// on the target's renders (the same mesh renders the same frames).
+struct Renders<'a> {
+    device: &'a Device,
+    /// The 8 evaluation views, then the front-view thumbnail.
+    passes: Vec<Camera>,
+    neutral: &'a Mesh,
+    frames: [Vec<Frame>; 3],
+    thumbnails: [Option<Vec<u8>>; 3],
+    neutral_rendered: bool,
+}
+
+impl<'a> Renders<'a> {
+    fn new(device: &'a Device, cameras: &[Camera], thumbnail: Camera, neutral: &'a Mesh) -> Self {
+        let passes = cameras.iter().cloned().chain([thumbnail]).collect();
+        Renders { device, passes, neutral, frames: Default::default(), thumbnails: Default::default(), neutral_rendered: false }
+    }
+
+    /// Renders a target expression's mesh; returns where its renders are.
+    fn target(&mut self, mesh: &Mesh) -> Result<Slot, String> {
+        if *mesh == *self.neutral {
+            return self.neutral().map(|()| Slot::Neutral);
+        }
+        self.render(Slot::Target, mesh).map(|()| Slot::Target)
+    }
+
+    /// Renders a prediction of the target `target` whose renders are in `target_slot`.
+    fn prediction(&mut self, mesh: &Mesh, target: &Mesh, target_slot: Slot) -> Result<Slot, String> {
+        if *mesh == *target {
+            return Ok(target_slot);
+        }
+        if *mesh == *self.neutral {
+            return self.neutral().map(|()| Slot::Neutral);
+        }
+        self.render(Slot::Prediction, mesh).map(|()| Slot::Prediction)
+    }
+
+    fn neutral(&mut self) -> Result<(), String> {
+        if !self.neutral_rendered {
+            self.render(Slot::Neutral, self.neutral)?;
+            self.neutral_rendered = true;
+        }
+        Ok(())
+    }
+
+    fn render(&mut self, slot: Slot, mesh: &Mesh) -> Result<(), String> {
+        let frames = &mut self.frames[slot as usize];
+        render_all_into(self.device, mesh, &self.passes, frames)?;
+        self.thumbnails[slot as usize] = frames.last().and_then(png);
+        Ok(())
+    }
+
+    /// The evaluation views of `slot`'s last render.
+    fn views(&self, slot: Slot) -> &[Frame] {
+        &self.frames[slot as usize][..self.passes.len() - 1]
+    }
+
+    fn thumbnail(&self, slot: Slot) -> Option<Vec<u8>> {
+        self.thumbnails[slot as usize].clone()
+    }
+}
+
 fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &EvaluateConfig, neutral_name: &str, item: &Item, inputs: &Inputs) -> Result<Vec<Row>, Rejection> {
     let reject = |code: Code, message: String| Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity));
     // Nothing registered (`register.held_out_only` skipped a training identity): nothing
@@ -466,123 +589,165 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
         return Ok(Vec::new());
     }
     let cameras = ViewSet::Evaluation.cameras(config.image_size, config.image_size);
-    let thumb_camera = [Camera::orbit(0.0, 0.0, rhpipe_geometry::camera::CAMERA_RADIUS, rhpipe_geometry::camera::CAMERA_VFOV_DEG, config.thumbnail_size, config.thumbnail_size)];
-    let target_neutral = inputs.targets.get(neutral_name).ok_or_else(|| reject(Code::MissingNeutral, format!("no aligned `{neutral_name}`")))?;
+    let thumb_camera = Camera::orbit(0.0, 0.0, rhpipe_geometry::camera::CAMERA_RADIUS, rhpipe_geometry::camera::CAMERA_VFOV_DEG, config.thumbnail_size, config.thumbnail_size);
     let expressions: Vec<&String> = item.expressions.iter().filter(|e| *e != neutral_name).collect();
     let reference = config.reference_expression.as_str();
     // The registration neutral is also a local-amplitude target (Table 5's open mouth, from
     // the closed-mouth reference): rendered for that alone, its row carries no metrics.
     let neutral_amplitude = reference != neutral_name && expressions.iter().any(|e| *e == reference);
-    // One render pass per mesh: the 8 evaluation views, then the front-view thumbnail, into
-    // `frames` (the views are `frames[..cameras.len()]`).
-    let passes: Vec<Camera> = cameras.iter().cloned().chain(thumb_camera).collect();
-    let views = cameras.len();
-    let render = |mesh: &Mesh, frames: &mut Vec<Frame>| -> Result<Option<Vec<u8>>, Rejection> {
-        render_all_into(device, mesh, &passes, frames).map_err(|m| reject(Code::RenderError, m))?;
-        Ok(frames.last().and_then(png))
-    };
     let rendered_targets: Vec<&str> = expressions.iter().map(|e| e.as_str()).chain(neutral_amplitude.then_some(neutral_name)).collect();
-    let target_of = |e: &str| inputs.targets.get(e).ok_or_else(|| reject(Code::MissingMesh, format!("expression {e}: no aligned mesh")));
-    rendered_targets.iter().try_for_each(|e| target_of(e).map(drop))?;
-    // Each method's similarity onto the target neutral, once.
-    let methods: Vec<_> = inputs
-        .predictions
-        .iter()
-        .filter_map(|(method, predictions)| predictions.get(neutral_name).map(|neutral_pred| (method, predictions, neutral_pred)))
-        .map(|(method, predictions, (neutral_pred, corresponded, _))| neutral_alignment(device, method, neutral_pred, *corresponded, target_neutral).map(|a| (method, predictions, a)).map_err(|m| reject(Code::AlignmentFailed, format!("method {method}: {m}"))))
-        .collect::<Result<_, _>>()?;
+    let target_bytes = |e: &str| inputs.targets.get(e).copied().ok_or_else(|| reject(Code::MissingMesh, format!("expression {e}: no aligned mesh")));
+    let target_of = |e: &str| encode::decode(target_bytes(e)?).map_err(|err| reject(Code::MissingMesh, format!("expression {e}: unreadable aligned mesh: {err}")));
+    let target_neutral = inputs.targets.get(neutral_name).and_then(|b| encode::decode(b).ok()).ok_or_else(|| reject(Code::MissingNeutral, format!("no aligned `{neutral_name}`")))?;
+    rendered_targets.iter().try_for_each(|e| target_bytes(e).map(drop))?;
+    let methods = method_alignments(device, neutral_name, &target_neutral, inputs).map_err(|(method, m)| reject(Code::AlignmentFailed, format!("method {method}: {m}")))?;
+    let mut renders = Renders::new(device, &cameras, thumb_camera, &target_neutral);
     // One expression at a time: its target's renders, then each method's, scored and
     // dropped, so memory does not grow with the expressions. Only the reference
-    // expression's renders are kept (their rgb, depth and hits), for every other
+    // expression's renders are kept (reduced, see `Reference`), for every other
     // expression's local amplitude: it goes first.
     let mut order: Vec<usize> = (0..rendered_targets.len()).collect();
     order.sort_by_key(|&i| rendered_targets[i] != reference);
-    let mut target_ref: Option<Vec<Frame>> = None;
-    let mut pred_ref: Vec<Option<Vec<Frame>>> = vec![None; methods.len()];
-    // The buffers every target and every prediction render into (the reference
-    // expression's are kept, reduced, and replaced).
-    let (mut target, mut pred): (Vec<Frame>, Vec<Frame>) = (Vec::new(), Vec::new());
+    let mut kept: Option<Reference> = None;
     // Rows per (method, expression), emitted method by method in expression order.
     let mut rows_of: BTreeMap<(usize, usize), Vec<Row>> = BTreeMap::new();
     for at in order {
         let e = rendered_targets[at];
-        let target_thumbnail = render(target_of(e)?, &mut target)?;
-        let regions = if e == reference { Default::default() } else { view_regions(&target[..views], inputs.seg.get(e)) };
+        let target = target_of(e)?;
+        let target_slot = renders.target(&target).map_err(|m| reject(Code::RenderError, m))?;
+        let regions = if e == reference { Default::default() } else { view_regions(renders.views(target_slot), inputs.seg.get(e)) };
+        if e == reference {
+            kept = Some(Reference::new(renders.views(target_slot), &region_candidates(inputs.seg.values(), &cameras), methods.len()));
+        }
         for (m, (method, predictions, alignment)) in methods.iter().enumerate() {
-            let Some((mesh, _, seconds)) = predictions.get(e) else { continue };
-            let pred_thumbnail = render(&mesh.transformed(alignment), &mut pred)?;
-            let (target_views, pred_views) = (&target[..views], &pred[..views]);
-            let amplitudes = match (&target_ref, &pred_ref[m]) {
-                (Some(target_ref), Some(pred_ref)) if e != reference => local_amplitudes(config, &regions, target_ref, target_views, pred_ref, pred_views),
+            let Some((Ok(mesh), seconds)) = predictions.get(e).map(|(bytes, _, seconds)| (encode::decode(bytes), seconds)) else { continue };
+            let pred_slot = renders.prediction(&mesh.transformed(alignment), &target, target_slot).map_err(|m| reject(Code::RenderError, m))?;
+            let (target_views, pred_views) = (renders.views(target_slot), renders.views(pred_slot));
+            let amplitudes = match &kept {
+                Some(kept) if e != reference => kept.local_amplitudes(config, m, &regions, target_views, pred_views).unwrap_or([None; 8]),
                 _ => [None; 8],
             };
             let mean = Row { identity: item.identity.clone(), expression: e.to_string(), method: (*method).clone(), view: "mean".into(), amplitudes, seconds: *seconds, ..Row::default() };
             // The neutral has its local-amplitude row only (no metrics).
             let rows = match e == neutral_name {
                 true => vec![mean],
-                false => view_rows(Row { thumbnails: target_thumbnail.clone().zip(pred_thumbnail), ..mean }, &cameras, pred_views, target_views, config, lpips).map_err(|err| reject(Code::LpipsFailed, format!("expression {e}: {err}")))?,
+                false => view_rows(Row { thumbnails: renders.thumbnail(target_slot).zip(renders.thumbnail(pred_slot)), ..mean }, &cameras, pred_views, target_views, config, lpips).map_err(|err| reject(Code::LpipsFailed, format!("expression {e}: {err}")))?,
             };
             rows_of.insert((m, at), rows);
-            if e == reference {
-                pred.truncate(views);
-                pred_ref[m] = Some(std::mem::take(&mut pred).into_iter().map(amplitude_maps).collect());
+            if let Some(kept) = kept.as_mut().filter(|_| e == reference) {
+                kept.keep_method(m, pred_views);
             }
-        }
-        if e == reference {
-            target.truncate(views);
-            target_ref = Some(std::mem::take(&mut target).into_iter().map(amplitude_maps).collect());
         }
     }
     let rows: Vec<Row> = rows_of.into_values().flatten().collect();
     Ok(rows)
 }
 
-/// A frame reduced to what local amplitude reads (hits, depth, rgb): the reference
-/// expression's renders are kept this way for the whole identity.
-fn amplitude_maps(frame: Frame) -> Frame {
-    Frame { position: Vec::new(), normal: Vec::new(), geometric_normal: Vec::new(), triangle: Vec::new(), barycentric: Vec::new(), label: Vec::new(), ..frame }
+/// A method's predictions with the similarity onto the target neutral: the methods with
+/// a (readable) neutral, each fitted once.
+type MethodInputs<'i, 'a> = (&'i String, &'i Predictions<'a>, Similarity);
+
+fn method_alignments<'i, 'a>(device: &Device, neutral_name: &str, target_neutral: &Mesh, inputs: &'i Inputs<'a>) -> Result<Vec<MethodInputs<'i, 'a>>, (String, String)> {
+    inputs
+        .predictions
+        .iter()
+        .filter_map(|(method, predictions)| predictions.get(neutral_name).and_then(|(bytes, corresponded, _)| Some((method, predictions, encode::decode(bytes).ok()?, *corresponded))))
+        .map(|(method, predictions, neutral_pred, corresponded)| neutral_alignment(device, method, &neutral_pred, corresponded, target_neutral).map(|a| (method, predictions, a)).map_err(|m| (method.clone(), m)))
+        .collect()
 }
 
-/// Local amplitude against the reference expression, per region and kind (the
-/// `AMPLITUDE_COLUMNS` order), pooled over the views: each view's means weighted by its
-/// active pixels.
-fn local_amplitudes(config: &EvaluateConfig, regions: &[Vec<Vec<bool>>; 2], target_ref: &[Frame], target: &[Frame], pred_ref: &[Frame], pred: &[Frame]) -> [Option<f64>; 8] {
-    let mut amplitudes = [None; 8];
-    for (r, region) in regions.iter().enumerate() {
-        let kinds = [(Change::Depth, config.amplitude_tau_depth, Amplitude::TargetDepth, Amplitude::PredDepth), (Change::Rgb, config.amplitude_tau_rgb, Amplitude::TargetRgb, Amplitude::PredRgb)];
-        for (kind, tau, target_slot, pred_slot) in kinds {
-            let (mut n, mut at, mut ap) = (0usize, 0.0f64, 0.0f64);
-            for v in 0..target.len() {
-                let a = amplitude(&region[v], &maps(&target_ref[v]), &maps(&target[v]), &maps(&pred_ref[v]), &maps(&pred[v]), kind, tau);
-                n += a.active_pixels;
-                at += a.target * a.active_pixels as f64;
-                ap += a.predicted * a.active_pixels as f64;
-            }
-            if n > 0 {
-                amplitudes[target_slot.slot(r)] = Some(at / n as f64);
-                amplitudes[pred_slot.slot(r)] = Some(ap / n as f64);
+/// A render kept at a few pixels: hits, depths and colours, what local amplitude reads.
+struct KeptMaps {
+    hit: Vec<bool>,
+    depth: Vec<f32>,
+    rgb: Vec<Vec3>,
+}
+
+impl KeptMaps {
+    fn of(frame: &Frame, pixels: &[u32]) -> KeptMaps {
+        let at = |i: &u32| *i as usize;
+        KeptMaps { hit: pixels.iter().map(|i| frame.hit[at(i)]).collect(), depth: pixels.iter().map(|i| frame.depth[at(i)]).collect(), rgb: pixels.iter().map(|i| frame.rgb[at(i)]).collect() }
+    }
+
+    fn maps(&self) -> Maps<'_> {
+        Maps { hit: &self.hit, depth: &self.depth, rgb: &self.rgb }
+    }
+}
+
+/// The reference expression's renders as every other expression's local amplitude reads
+/// them, kept for the whole identity: per view, only at the pixels the target's reference
+/// render hits that can be in a region ([`region_candidates`]) — no other pixel can be
+/// active (`amplitude_at`) — the target's and each method's hits, depths and colours (~17
+/// of a frame's ~41 bytes, at a few percent of its pixels), so what an identity keeps per
+/// method stays small.
+struct Reference {
+    /// Per view, the pixels the target's reference render hits that can be in a region.
+    pixels: Vec<Vec<u32>>,
+    target: Vec<KeptMaps>,
+    /// Per method (`None` until its reference render was scored).
+    methods: Vec<Option<Vec<KeptMaps>>>,
+}
+
+impl Reference {
+    fn new(target: &[Frame], candidates: &[Vec<bool>], methods: usize) -> Reference {
+        let pixels: Vec<Vec<u32>> = target.iter().zip(candidates).map(|(f, can)| (0..f.hit.len() as u32).filter(|&i| f.hit[i as usize] && can[i as usize]).collect()).collect();
+        let target = target.iter().zip(&pixels).map(|(f, p)| KeptMaps::of(f, p)).collect();
+        Reference { pixels, target, methods: (0..methods).map(|_| None).collect() }
+    }
+
+    fn keep_method(&mut self, method: usize, pred: &[Frame]) {
+        self.methods[method] = Some(pred.iter().zip(&self.pixels).map(|(f, p)| KeptMaps::of(f, p)).collect());
+    }
+
+    /// Local amplitude of `method` against the reference expression, per region and kind
+    /// (the `AMPLITUDE_COLUMNS` order), pooled over the views: each view's means weighted
+    /// by its active pixels. `None` when the method has no reference render.
+    fn local_amplitudes(&self, config: &EvaluateConfig, method: usize, regions: &[Vec<Vec<bool>>; 2], target: &[Frame], pred: &[Frame]) -> Option<[Option<f64>; 8]> {
+        let pred_ref = self.methods[method].as_ref()?;
+        let mut amplitudes = [None; 8];
+        for (r, region) in regions.iter().enumerate() {
+            let kinds = [(Change::Depth, config.amplitude_tau_depth, Amplitude::TargetDepth, Amplitude::PredDepth), (Change::Rgb, config.amplitude_tau_rgb, Amplitude::TargetRgb, Amplitude::PredRgb)];
+            for (kind, tau, target_slot, pred_slot) in kinds {
+                let (mut n, mut at, mut ap) = (0usize, 0.0f64, 0.0f64);
+                for v in 0..target.len() {
+                    let a = amplitude_at(&self.pixels[v], &region[v], &self.target[v].maps(), &maps(&target[v]), &pred_ref[v].maps(), &maps(&pred[v]), kind, tau);
+                    n += a.active_pixels;
+                    at += a.target * a.active_pixels as f64;
+                    ap += a.predicted * a.active_pixels as f64;
+                }
+                if n > 0 {
+                    amplitudes[target_slot.slot(r)] = Some(at / n as f64);
+                    amplitudes[pred_slot.slot(r)] = Some(ap / n as f64);
+                }
             }
         }
+        Some(amplitudes)
     }
-    amplitudes
 }
 
-/// The benchmark: `evaluate`'s whole work for one identity and one method (renders,
-/// metrics, amplitudes, thumbnails); returns the (target, prediction) meshes of its
-/// expressions too, so that a reference can be timed on the same renders.
-pub fn bench_identity(register: &[RecordBatch], align: &[RecordBatch], voxelize: &[RecordBatch], config: &EvaluateConfig, neutral: &str, method: &str) -> Result<(String, usize, f64, Vec<(Mesh, Mesh)>), String> {
+/// The benchmark: `evaluate`'s whole work for one identity and `methods` (renders,
+/// metrics, amplitudes, thumbnails); returns the (target, prediction) meshes of its scored
+/// expressions too, per method, so that a reference can be timed on the same renders.
+pub fn bench_identity(register: &[RecordBatch], align: &[RecordBatch], voxelize: &[RecordBatch], config: &EvaluateConfig, neutral: &str, methods: &[&str]) -> Result<(String, usize, f64, Vec<(Mesh, Mesh)>), String> {
     let device = Device::new("verbose=0").map_err(|e| e.to_string())?;
     let lpips = load_lpips(config).map_err(|e| e.to_string())?;
     let mut all = gather(register, align, voxelize).map_err(|e| e.to_string())?;
     let (identity, mut inputs) = all.pop_first().ok_or("no identity to evaluate")?;
-    inputs.predictions.retain(|m, _| m == method);
-    let predictions = inputs.predictions.get(method).ok_or_else(|| format!("no `{method}` predictions"))?;
-    let expressions: Vec<String> = predictions.keys().cloned().collect();
-    let pairs: Vec<(Mesh, Mesh)> = expressions.iter().filter(|e| *e != neutral).filter_map(|e| Some((inputs.targets.get(e)?.clone(), predictions.get(e)?.0.clone()))).collect();
+    inputs.predictions.retain(|m, _| methods.contains(&m.as_str()));
+    let decode = |bytes: &[u8]| encode::decode(bytes).map_err(|e| e.to_string());
+    let mut pairs = Vec::new();
+    for method in methods {
+        let predictions = inputs.predictions.get(*method).ok_or_else(|| format!("no `{method}` predictions"))?;
+        for (e, (bytes, _, _)) in predictions.iter().filter(|(e, _)| *e != neutral) {
+            let target = inputs.targets.get(e).ok_or_else(|| format!("no aligned `{e}`"))?;
+            pairs.push((decode(target)?, decode(bytes)?));
+        }
+    }
+    let expressions: Vec<String> = inputs.predictions.values().flat_map(|p| p.keys().cloned()).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
     let item = Item { identity: identity.clone(), expressions };
     let started = std::time::Instant::now();
     identity_rows(&device, lpips.as_ref(), config, neutral, &item, &inputs).map_err(|r| r.message)?;
-    Ok((identity, pairs.len(), started.elapsed().as_secs_f64(), pairs))
+    Ok((identity, pairs.len() / methods.len().max(1), started.elapsed().as_secs_f64(), pairs))
 }
 
 impl Stage for Evaluate {
@@ -697,6 +862,54 @@ mod tests {
         if rhpipe_lpips::cuda_device().is_none() {
             assert!(load_lpips(&cuda).err().unwrap().to_string().contains("no CUDA device"));
         }
+    }
+
+    /// A prediction that is the target neutral (every prediction of `identity`) or its own
+    /// target is not rendered again: it is scored on the renders of that same mesh.
+    #[test]
+    fn a_mesh_rendered_for_the_identity_is_rendered_once() {
+        let device = Device::new("verbose=0").unwrap();
+        let neutral = shapes::icosphere([0.0; 3], 0.4, 3);
+        let (smile, other) = (neutral.transformed(&Similarity { scale: 1.1, ..Similarity::IDENTITY }), shapes::icosphere([0.0; 3], 0.3, 2));
+        let cameras = ViewSet::Evaluation.cameras(32, 32);
+        let mut renders = Renders::new(&device, &cameras, front(16), &neutral);
+        let target = renders.target(&smile).unwrap();
+        assert_eq!(target, Slot::Target);
+        assert_eq!(renders.prediction(&smile, &smile, target).unwrap(), Slot::Target);
+        assert_eq!(renders.prediction(&neutral, &smile, target).unwrap(), Slot::Neutral);
+        assert_eq!(renders.prediction(&other, &smile, target).unwrap(), Slot::Prediction);
+        assert_eq!(renders.target(&neutral).unwrap(), Slot::Neutral);
+        // Each slot holds its mesh's renders (views and thumbnail).
+        for (slot, mesh) in [(Slot::Target, &smile), (Slot::Neutral, &neutral), (Slot::Prediction, &other)] {
+            let fresh = render_all(&device, mesh, &cameras).unwrap();
+            assert!(renders.views(slot).iter().zip(&fresh).all(|(a, b)| a.hit == b.hit && a.depth == b.depth && a.rgb == b.rgb), "{slot:?}");
+            assert_eq!(renders.thumbnail(slot), png(&render_all(&device, mesh, &[front(16)]).unwrap()[0]), "{slot:?}");
+        }
+    }
+
+    /// Every pixel of every region mask is a candidate, and the candidates are fewer than
+    /// the hits (what the reference keeps per method shrinks).
+    #[test]
+    fn region_candidates_contain_every_region_pixel() {
+        let device = Device::new("verbose=0").unwrap();
+        let mesh = shapes::icosphere([0.0; 3], 0.4, 4);
+        let mut voxels: Vec<u32> = rhpipe_geometry::voxel::voxelize(&mesh.positions, &mesh.triangles).into_iter().map(|(v, _)| v).collect();
+        voxels.dedup();
+        // Channel 0 on one side, channel 1 a band below, with values near the threshold.
+        let seg: Vec<f32> = voxels.iter().flat_map(|&v| { let c = rhpipe_geometry::voxel::centre(v); [if c[0] > 0.15 { 1.0 } else { 0.0 }, if c[1] < -0.2 { 0.55 } else { 0.3 }] }).collect();
+        let field = VoxelField::new(&voxels, seg, 2);
+        let cameras = ViewSet::Evaluation.cameras(96, 96);
+        let candidates = region_candidates(std::iter::once(&field), &cameras);
+        let (mut in_regions, mut hits, mut kept) = (0, 0, 0);
+        for ((frame, camera), can) in render_all(&device, &mesh, &cameras).unwrap().iter().zip(&cameras).zip(&candidates) {
+            for region in region_masks(frame, Some(&field)) {
+                assert!(region.iter().zip(can).all(|(r, c)| !r || *c), "{}", camera.name);
+                in_regions += region.iter().filter(|r| **r).count();
+            }
+            hits += frame.hit.iter().filter(|h| **h).count();
+            kept += frame.hit.iter().zip(can).filter(|(h, c)| **h && **c).count();
+        }
+        assert!(in_regions > 1000 && kept < hits * 3 / 4, "{in_regions} region pixels, {kept} of {hits} hits kept");
     }
 
     #[test]

@@ -42,26 +42,44 @@ pub enum Change {
     Rgb,
 }
 
-fn change(a: &Maps, b: &Maps, i: usize, kind: Change) -> f64 {
+/// The change at pixel `i` of `b` from entry `ka` of `a` (the same pixel, where `a` is kept
+/// at a few pixels only).
+fn change(a: &Maps, ka: usize, b: &Maps, i: usize, kind: Change) -> f64 {
     match kind {
-        Change::Depth => (f64::from(a.depth[i]) - f64::from(b.depth[i])).abs(),
-        Change::Rgb => (0..3).map(|c| (f64::from(a.rgb[i][c]) - f64::from(b.rgb[i][c])).abs()).sum::<f64>() / 3.0,
+        Change::Depth => (f64::from(a.depth[ka]) - f64::from(b.depth[i])).abs(),
+        Change::Rgb => (0..3).map(|c| (f64::from(a.rgb[ka][c]) - f64::from(b.rgb[i][c])).abs()).sum::<f64>() / 3.0,
     }
 }
 
 /// The amplitude of one (region, view) for one kind of change.
 pub fn amplitude(region: &[bool], truth_reference: &Maps, truth_target: &Maps, pred_reference: &Maps, pred_target: &Maps, kind: Change, tau: f64) -> Amplitude {
+    accumulate((0..region.len()).map(|i| (i, i)), region, truth_reference, truth_target, pred_reference, pred_target, kind, tau)
+}
+
+/// [`amplitude`] with both reference renders kept at `pixels` only (increasing; entry k of
+/// `truth_reference` and `pred_reference` is pixel `pixels[k]`). When `pixels` holds every
+/// pixel that can be active — in the region and hit by the ground-truth reference render —
+/// the value is [`amplitude`]'s, to the bit: the same pixels are summed in the same order.
+/// An evaluation keeps its reference expression's renders this way for all its expressions.
+#[allow(clippy::too_many_arguments)]
+pub fn amplitude_at(pixels: &[u32], region: &[bool], truth_reference: &Maps, truth_target: &Maps, pred_reference: &Maps, pred_target: &Maps, kind: Change, tau: f64) -> Amplitude {
+    accumulate(pixels.iter().enumerate().map(|(k, &i)| (k, i as usize)), region, truth_reference, truth_target, pred_reference, pred_target, kind, tau)
+}
+
+/// Sums over `(reference entry, pixel)` pairs in pixel order.
+#[allow(clippy::too_many_arguments)]
+fn accumulate(pixels: impl Iterator<Item = (usize, usize)>, region: &[bool], truth_reference: &Maps, truth_target: &Maps, pred_reference: &Maps, pred_target: &Maps, kind: Change, tau: f64) -> Amplitude {
     let (mut n, mut target, mut predicted) = (0usize, 0.0f64, 0.0f64);
-    for i in 0..region.len() {
-        if !(region[i] && truth_reference.hit[i] && truth_target.hit[i]) {
+    for (k, i) in pixels {
+        if !(region[i] && truth_reference.hit[k] && truth_target.hit[i]) {
             continue;
         }
-        let t = change(truth_reference, truth_target, i, kind);
+        let t = change(truth_reference, k, truth_target, i, kind);
         if t > tau {
             n += 1;
             target += t;
-            let both_hit = pred_reference.hit[i] && pred_target.hit[i];
-            predicted += if both_hit || kind == Change::Rgb { change(pred_reference, pred_target, i, kind) } else { 0.0 };
+            let both_hit = pred_reference.hit[k] && pred_target.hit[i];
+            predicted += if both_hit || kind == Change::Rgb { change(pred_reference, k, pred_target, i, kind) } else { 0.0 };
         }
     }
     let mean = |s: f64| if n > 0 { s / n as f64 } else { 0.0 };
@@ -123,5 +141,33 @@ mod tests {
         assert_eq!(rgb.active_pixels, 2);
         assert!((rgb.target - 0.3).abs() < 1e-6 && (rgb.predicted - 0.05).abs() < 1e-6, "{rgb:?}");
         assert!((rgb.percent().unwrap() - 100.0 * 0.05 / 0.3).abs() < 1e-4);
+    }
+
+    /// Kept at the pixels the ground-truth reference hits, the references give the same bits.
+    #[test]
+    fn references_kept_at_their_hits_give_the_same_bits() {
+        let n = 97;
+        let wave = |k: usize, a: f32| (k as f32 * a).sin() * 0.5 + 1.0;
+        let hit_ref: Vec<bool> = (0..n).map(|i| i % 3 != 0).collect();
+        let hit_other: Vec<bool> = (0..n).map(|i| i % 5 != 1).collect();
+        let region: Vec<bool> = (0..n).map(|i| i % 7 != 2).collect();
+        let depth = |a: f32| (0..n).map(|i| wave(i, a)).collect::<Vec<f32>>();
+        let rgb = |a: f32| (0..n).map(|i| [wave(i, a), wave(i, a + 0.3), wave(i, a * 2.0)]).collect::<Vec<Vec3>>();
+        let (dr, dt, dpr, dpt) = (depth(0.1), depth(0.37), depth(0.11), depth(0.29));
+        let (cr, ct, cpr, cpt) = (rgb(0.2), rgb(0.5), rgb(0.21), rgb(0.44));
+        let truth_ref = Maps { hit: &hit_ref, depth: &dr, rgb: &cr };
+        let truth_target = Maps { hit: &hit_other, depth: &dt, rgb: &ct };
+        let pred_ref = Maps { hit: &hit_other, depth: &dpr, rgb: &cpr };
+        let pred_target = Maps { hit: &hit_ref, depth: &dpt, rgb: &cpt };
+        let pixels: Vec<u32> = (0..n as u32).filter(|&i| hit_ref[i as usize]).collect();
+        let keep = |m: &Maps| -> (Vec<bool>, Vec<f32>, Vec<Vec3>) { (pixels.iter().map(|&i| m.hit[i as usize]).collect(), pixels.iter().map(|&i| m.depth[i as usize]).collect(), pixels.iter().map(|&i| m.rgb[i as usize]).collect()) };
+        let (kt, kp) = (keep(&truth_ref), keep(&pred_ref));
+        let (kept_truth, kept_pred) = (Maps { hit: &kt.0, depth: &kt.1, rgb: &kt.2 }, Maps { hit: &kp.0, depth: &kp.1, rgb: &kp.2 });
+        for kind in [Change::Depth, Change::Rgb] {
+            let full = amplitude(&region, &truth_ref, &truth_target, &pred_ref, &pred_target, kind, 0.05);
+            let kept = amplitude_at(&pixels, &region, &kept_truth, &truth_target, &kept_pred, &pred_target, kind, 0.05);
+            assert!(full.active_pixels > 10, "{full:?}");
+            assert_eq!((full.active_pixels, full.target.to_bits(), full.predicted.to_bits()), (kept.active_pixels, kept.target.to_bits(), kept.predicted.to_bits()));
+        }
     }
 }
