@@ -1,6 +1,6 @@
 //! `rhpipe bench evaluate [lpips=PATH] [python=PATH] [key=value ...]`: `evaluate`'s time for
-//! one identity (9 targets x 8 views x `evaluate.image_size`, `optim`), with and without
-//! LPIPS, beside the same metrics computed on the same renders by scikit-image + `lpips` +
+//! one identity (9 targets x 8 views x `evaluate.image_size`, the methods of
+//! `register.methods`: `identity` and `optim` on the fixture), with and without LPIPS, beside the same metrics computed on the same renders by scikit-image + `lpips` +
 //! scipy + numpy (`bench/evaluate_reference.py`) in one Python run.
 
 use anyhow::Context;
@@ -23,13 +23,15 @@ pub fn bench_evaluate(engine: &Engine, lpips: Option<std::path::PathBuf>, python
     let config: EvaluateConfig = engine.tree().section("evaluate")?;
     let (register, align, voxelize) = (engine.read_output("register")?, engine.read_output("align")?, engine.read_output("voxelize")?);
     let neutral = &engine.config().vocabulary.neutral;
-    let without = bench_identity(&register, &align, &voxelize, &EvaluateConfig { lpips_weights: None, ..config.clone() }, neutral, "optim").map_err(anyhow::Error::msg)?;
+    let methods: Vec<String> = engine.tree().section::<rhpipe_stages::register::RegisterConfig>("register")?.methods;
+    let methods: Vec<&str> = methods.iter().map(String::as_str).collect();
+    let without = bench_identity(&register, &align, &voxelize, &EvaluateConfig { lpips_weights: None, ..config.clone() }, neutral, &methods).map_err(anyhow::Error::msg)?;
     let size = config.image_size;
-    println!("evaluate benchmark: identity {}, {} targets x 8 views x {size}^2, method optim, {} threads", without.0, without.1, rayon::current_num_threads());
+    println!("evaluate benchmark: identity {}, {} targets x 8 views x {size}^2, methods {}, {} threads", without.0, without.1, methods.join(" + "), rayon::current_num_threads());
     println!("{:<64} {:>9}", "what", "seconds");
     println!("{:<64} {:>9.2}", "rhpipe evaluate (renders + all metrics + amplitude), no LPIPS", without.2);
     if let Some(weights) = &lpips {
-        let with = bench_identity(&register, &align, &voxelize, &EvaluateConfig { lpips_weights: Some(weights.clone()), ..config.clone() }, neutral, "optim").map_err(anyhow::Error::msg)?;
+        let with = bench_identity(&register, &align, &voxelize, &EvaluateConfig { lpips_weights: Some(weights.clone()), ..config.clone() }, neutral, &methods).map_err(anyhow::Error::msg)?;
         println!("{:<64} {:>9.2}", "rhpipe evaluate, with LPIPS (tch, CPU)", with.2);
     }
     // The renders, once more, for the metrics-only comparison.
@@ -40,11 +42,15 @@ pub fn bench_evaluate(engine: &Engine, lpips: Option<std::path::PathBuf>, python
         let (t, p) = (render_all(&device, target, &cameras).map_err(anyhow::Error::msg)?, render_all(&device, pred, &cameras).map_err(anyhow::Error::msg)?);
         frames.extend(t.into_iter().zip(p));
     }
-    // The floor: the same primary rays on the same meshes, first hits only (Embree's
-    // `rtcIntersect16` on coherent 4x4 packets, no shading, no buffers); the scenes and
-    // rays are built before the clock starts.
-    let casting = ray_casting_seconds(&device, without.3.iter().flat_map(|(t, p)| [t, p]), &cameras)?;
-    println!("{:<64} {:>9.2}", format!("pure ray casting, the same {} views (rtcIntersect16)", without.3.len() * 2 * cameras.len()), casting);
+    // The floor: the primary rays of every target and every prediction view on their
+    // meshes, first hits only (Embree's `rtcIntersect16` on coherent 4x4 packets, no
+    // shading, no buffers); the scenes and rays are built before the clock starts. The
+    // pairs are method after method over the same targets: the first method's hold each
+    // target once.
+    let targets = without.3.iter().take(without.1).map(|(t, _)| t);
+    let meshes: Vec<&rhpipe_geometry::Mesh> = targets.chain(without.3.iter().map(|(_, p)| p)).collect();
+    let casting = ray_casting_seconds(&device, meshes.iter().copied(), &cameras)?;
+    println!("{:<64} {:>9.2}", format!("pure ray casting, the same {} views (rtcIntersect16)", meshes.len() * cameras.len()), casting);
     println!("{:<64} {:>9.2}", "  whole stage / ray casting", without.2 / casting.max(1e-9));
     let metrics_config = EvaluateConfig { lpips_weights: lpips.clone(), ..config.clone() };
     let model = rhpipe_stages::evaluate::load_lpips(&metrics_config)?;
