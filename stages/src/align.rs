@@ -367,7 +367,7 @@ impl Stage for Align {
             Arc::new(rows.iter().map(|r| r.residual).collect::<Float32Array>()),
             Arc::new(rows.iter().map(|r| r.kept).collect::<UInt32Array>()),
             Arc::new(rows.iter().map(|r| r.iterations).collect::<UInt32Array>()),
-            table::binaries(rows.iter().map(|r| Some(r.mesh.as_slice()))),
+            table::binaries(rows.iter().map(|r| Some(r.mesh.as_slice())))?,
         ];
         Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections })
     }

@@ -797,8 +797,8 @@ impl Stage for Evaluate {
         columns.push(Arc::new(rows.iter().map(|r| r.seconds).collect::<Float64Array>()));
         columns.push(table::strings(rows.iter().map(|_| Some(status.as_str()))));
         columns.push(table::strings(rows.iter().map(|_| Some(protocol.as_str()))));
-        columns.push(table::binaries(rows.iter().map(|r| r.thumbnails.as_ref().map(|t| t.0.as_slice()))));
-        columns.push(table::binaries(rows.iter().map(|r| r.thumbnails.as_ref().map(|t| t.1.as_slice()))));
+        columns.push(table::binaries(rows.iter().map(|r| r.thumbnails.as_ref().map(|t| t.0.as_slice())))?);
+        columns.push(table::binaries(rows.iter().map(|r| r.thumbnails.as_ref().map(|t| t.1.as_slice())))?);
         Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections })
     }
 }

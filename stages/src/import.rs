@@ -245,7 +245,7 @@ impl Stage for Import {
             columns.push(Arc::new(rows.iter().map(|r| Some(r.flags[k])).collect::<BooleanArray>()));
         }
         columns.push(table::strings(rows.iter().map(|r| Some(r.warnings.as_str()))));
-        columns.push(table::binaries(rows.iter().map(|r| Some(r.mesh.as_slice()))));
+        columns.push(table::binaries(rows.iter().map(|r| Some(r.mesh.as_slice())))?);
         Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections })
     }
 }

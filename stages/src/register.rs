@@ -719,7 +719,7 @@ impl Stage for Register {
             table::strings(rows.iter().map(|(_, r)| Some(r.method.as_str()))),
             Arc::new(rows.iter().map(|(_, r)| Some(r.corresponded)).collect::<BooleanArray>()),
             Arc::new(rows.iter().map(|(_, r)| r.mesh.as_ref().map_or(0, |m| m.positions.len() as u32)).collect::<UInt32Array>()),
-            table::binaries(encoded.iter().map(|e| e.as_deref())),
+            table::binaries(encoded.iter().map(|e| e.as_deref()))?,
             f32_lists(&rows, |r| r.anchors.as_ref()),
             f32_lists(&rows, |r| r.transforms.as_ref()),
             Arc::new(rows.iter().map(|(_, r)| r.seconds).collect::<Float64Array>()),

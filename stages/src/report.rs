@@ -569,7 +569,7 @@ impl Stage for Report {
 
     fn run_shard(&self, ctx: &ShardContext, config: &ReportConfig, _items: &[Item]) -> Result<ShardOutput, StageError> {
         let files = build(ctx.upstream("evaluate")?, ctx.upstream("register")?, config)?;
-        let columns: Vec<ArrayRef> = vec![table::strings(files.iter().map(|(p, _)| Some(p.as_str()))), table::binaries(files.iter().map(|(_, b)| Some(b.as_slice())))];
+        let columns: Vec<ArrayRef> = vec![table::strings(files.iter().map(|(p, _)| Some(p.as_str()))), table::binaries(files.iter().map(|(_, b)| Some(b.as_slice())))?];
         Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections: Vec::new() })
     }
 
@@ -608,7 +608,7 @@ mod publish_tests {
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join("report");
         let batch = |path: &str| {
-            let columns: Vec<ArrayRef> = vec![table::strings(std::iter::once(Some(path))), table::binaries(std::iter::once(Some(b"x".as_slice())))];
+            let columns: Vec<ArrayRef> = vec![table::strings(std::iter::once(Some(path))), table::binaries(std::iter::once(Some(b"x".as_slice()))).unwrap()];
             table::batch(output_schema(), columns).unwrap()
         };
         assert!(publish(&[batch("sheets/id000.png")], &out).is_ok());

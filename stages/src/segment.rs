@@ -309,7 +309,7 @@ impl Stage for Segment {
             Arc::new(rows.iter().map(|r| r.camera.2).collect::<Float32Array>()),
             Arc::new(rows.iter().map(|r| r.size).collect::<UInt32Array>()),
             Arc::new(rows.iter().map(|r| r.size).collect::<UInt32Array>()),
-            table::binaries(packed.iter().map(|p| Some(p.as_slice()))),
+            table::binaries(packed.iter().map(|p| Some(p.as_slice())))?,
             Arc::new(rows.iter().map(|r| r.mask.iter().filter(|m| **m).count() as u32).collect::<UInt32Array>()),
         ];
         Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections })

@@ -26,8 +26,15 @@ pub fn strings<'a>(values: impl Iterator<Item = Option<&'a str>>) -> ArrayRef {
     Arc::new(values.collect::<StringArray>())
 }
 
-pub fn binaries<'a>(values: impl Iterator<Item = Option<&'a [u8]>>) -> ArrayRef {
-    Arc::new(values.collect::<BinaryArray>())
+/// A binary column. Arrow's binary arrays address their bytes with 32-bit offsets, so one
+/// column of one shard holds at most 2 GiB (about 2,000 identities' meshes): more is an
+/// error saying what to do, not the panic Arrow's builder would give.
+pub fn binaries<'a>(values: impl Iterator<Item = Option<&'a [u8]>> + Clone) -> Result<ArrayRef, TableError> {
+    let bytes: usize = values.clone().map(|v| v.map_or(0, <[u8]>::len)).sum();
+    if bytes > i32::MAX as usize {
+        return Err(TableError::Build(format!("a binary column of this shard would hold {:.2} GiB, over the 2 GiB an Arrow binary column can: run with more shards (`shards=N`, N above {})", bytes as f64 / (1u64 << 30) as f64, bytes / i32::MAX as usize)));
+    }
+    Ok(Arc::new(values.collect::<BinaryArray>()))
 }
 
 /// Splits per-item outcomes into the accepted rows (each outcome may hold several, e.g. a
@@ -54,4 +61,17 @@ pub fn list_values<'a, T: ArrowPrimitiveType>(list: &'a GenericListArray<i32>, n
     let values = list.values().as_any().downcast_ref::<PrimitiveArray<T>>().ok_or_else(|| TableError::MissingColumn(name.to_string()))?;
     let offsets = list.value_offsets();
     Ok(&values.values()[offsets[i] as usize..offsets[i + 1] as usize])
+}
+
+#[cfg(test)]
+mod tests {
+    /// Over 2 GiB in one binary column is an error naming the way out, not a panic (the
+    /// bytes are one shared buffer: nothing is allocated but the offsets' count).
+    #[test]
+    fn a_binary_column_over_two_gib_is_an_error() {
+        let chunk = vec![0u8; 1 << 28];
+        let err = super::binaries(std::iter::repeat_n(Some(chunk.as_slice()), 9)).err().expect("2.25 GiB must not fit");
+        assert!(err.to_string().contains("more shards (`shards=N`, N above 1)"), "{err}");
+        assert_eq!(super::binaries(std::iter::repeat_n(Some(chunk.as_slice()), 2)).unwrap().len(), 2);
+    }
 }

@@ -45,6 +45,8 @@ pub enum TrainError {
     NotGeometry { identity: String, features: String },
     #[error("{0}")]
     Model(#[from] rhpipe_reghead::RegHeadError),
+    #[error(transparent)]
+    Table(#[from] crate::table::TableError),
 }
 
 pub fn output_schema() -> SchemaRef {
@@ -279,7 +281,7 @@ fn run(config: &TrainConfig, identities: Vec<String>, digest: String, mut inputs
         f(|r| r.coarse),
         Arc::new(curve.iter().map(|r| r.lpips).collect::<Float64Array>()),
         f(|r| r.seconds),
-        table::binaries(curve.iter().enumerate().map(|(i, _)| (i == last).then_some(weights.as_slice()))),
+        table::binaries(curve.iter().enumerate().map(|(i, _)| (i == last).then_some(weights.as_slice())))?,
     ])
 }
 
