@@ -1,7 +1,8 @@
 //! `rhpipe bench evaluate [lpips=PATH] [python=PATH] [key=value ...]`: `evaluate`'s time for
 //! one identity (9 targets x 8 views x `evaluate.image_size`, the methods of
-//! `register.methods`: `identity` and `optim` on the fixture), with and without LPIPS, beside the same metrics computed on the same renders by scikit-image + `lpips` +
-//! scipy + numpy (`bench/evaluate_reference.py`) in one Python run.
+//! `register.methods`: `identity` and `optim` on the fixture), with and without LPIPS,
+//! beside the same metrics computed on the same renders by scikit-image + `lpips` + scipy +
+//! numpy (`bench/evaluate_reference.py`) in one Python run.
 
 use anyhow::Context;
 use rhpipe_engine::Engine;

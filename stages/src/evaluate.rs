@@ -528,13 +528,12 @@ struct Renders<'a> {
     neutral: &'a Mesh,
     frames: [Vec<Frame>; 3],
     thumbnails: [Option<Vec<u8>>; 3],
-    neutral_rendered: bool,
 }
 
 impl<'a> Renders<'a> {
     fn new(device: &'a Device, cameras: &[Camera], thumbnail: Camera, neutral: &'a Mesh) -> Self {
         let passes = cameras.iter().cloned().chain([thumbnail]).collect();
-        Renders { device, passes, neutral, frames: Default::default(), thumbnails: Default::default(), neutral_rendered: false }
+        Renders { device, passes, neutral, frames: Default::default(), thumbnails: Default::default() }
     }
 
     /// Renders a target expression's mesh; returns where its renders are.
@@ -557,11 +556,11 @@ impl<'a> Renders<'a> {
     }
 
     fn neutral(&mut self) -> Result<(), String> {
-        if !self.neutral_rendered {
-            self.render(Slot::Neutral, self.neutral)?;
-            self.neutral_rendered = true;
+        // Its frames are there once it has been rendered (a render fills one per pass).
+        match self.frames[Slot::Neutral as usize].is_empty() {
+            true => self.render(Slot::Neutral, self.neutral),
+            false => Ok(()),
         }
-        Ok(())
     }
 
     fn render(&mut self, slot: Slot, mesh: &Mesh) -> Result<(), String> {

@@ -27,7 +27,7 @@ pub fn strings<'a>(values: impl Iterator<Item = Option<&'a str>>) -> ArrayRef {
 }
 
 /// A binary column. Arrow's binary arrays address their bytes with 32-bit offsets, so one
-/// column of one shard holds at most 2 GiB (about 2,000 identities' meshes): more is an
+/// column of one shard holds at most 2 GiB (about 200 identities' meshes at ~1 MB each): more is an
 /// error saying what to do, not the panic Arrow's builder would give.
 pub fn binaries<'a>(values: impl Iterator<Item = Option<&'a [u8]>> + Clone) -> Result<ArrayRef, TableError> {
     let bytes: usize = values.clone().map(|v| v.map_or(0, <[u8]>::len)).sum();
