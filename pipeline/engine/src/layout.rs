@@ -13,6 +13,8 @@
 //!       part-<i>-of-<n>.done.json        completion record: written last, so its presence
 //!                                        is what makes a shard complete; it holds the
 //!                                        size and BLAKE3 hash of both tables
+//!       part-<i>-of-<n>.verified.json    memo of a passed check of both tables against
+//!                                        the record, by stat (`crate::verification`)
 //!       part-<i>-of-<n>.lock             advisory lock of the process computing the shard
 //! ```
 //! Temporary files are `.tmp-<final name>.<pid>.<nanos>.<n>` beside their final name.
@@ -27,7 +29,8 @@ pub const FORMAT_VERSION: u32 = 2;
 /// The memo of input-file hashes, at the cache root.
 pub const FINGERPRINT_MEMO: &str = "fingerprints-v1.json";
 
-const RECORD_SUFFIX: &str = ".done.json";
+pub(crate) const RECORD_SUFFIX: &str = ".done.json";
+pub(crate) const MEMO_SUFFIX: &str = ".verified.json";
 
 /// Where everything of a cache lives.
 #[derive(Debug, Clone)]

@@ -10,6 +10,7 @@
 //! | `overrides`   | the Hydra override grammar                                  |
 //! | `shard`       | the identity -> shard partition rule                        |
 //! | `store`       | the on-disk cache layout and atomic Parquet writes          |
+//! | `verification`| a shard's tables checked against its record, memoized       |
 //! | `fingerprint` | memoized SHA-256 of input files                             |
 //! | `plan`        | keys, freshness and stale causes                            |
 //! | `engine`      | running a plan on a rayon pool                              |
@@ -31,6 +32,7 @@ pub mod rejections;
 pub mod shard;
 pub mod stage;
 pub mod store;
+pub mod verification;
 
 pub use cache_key::{cache_digest, CacheKey, KeyHasher};
 pub use config::ConfigTree;

@@ -6,7 +6,8 @@
 //! rewritten (unless `force=true`) — as long as both tables still have the bytes the record
 //! says ([`ShardState`]). A table that was truncated, altered or lost since is *corrupt*: no
 //! reader uses it, `dag` / `status` show it, and the next run recomputes it. Each shard is
-//! verified (hashed) once per process.
+//! verified once per process, by hashing its tables or by the memo of an earlier process's
+//! check when neither table has changed since ([`crate::verification`]).
 //!
 //! Concurrent runs on one cache: a process computes a shard only while it holds the shard's
 //! `.lock` file (`flock`, exclusive). The OS releases it when the process exits, however it
@@ -19,6 +20,7 @@
 
 use crate::error::EngineError;
 use crate::shard::ShardSpec;
+use crate::verification;
 use arrow::datatypes::SchemaRef;
 use arrow::record_batch::RecordBatch;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
@@ -34,8 +36,9 @@ use std::sync::{Arc, Mutex};
 pub use crate::layout::{CacheLayout, FORMAT_VERSION};
 
 /// Size and BLAKE3 hash of a published file. BLAKE3 rather than SHA-256 because every
-/// process verifies every shard it plans or reads: at SIMD speed (GB/s on one core) that
-/// costs little next to reading the files at all.
+/// shard is hashed again after it is written (by the next process that plans or reads it,
+/// before its check is remembered): at SIMD speed (GB/s on one core) that costs little next
+/// to reading the files at all.
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct FileDigest {
     pub bytes: u64,
@@ -141,10 +144,10 @@ impl CacheStore {
             Ok(record) => record,
             Err(e) => return ShardState::Corrupt(format!("{}: unreadable completion record ({e})", record_path.display())),
         };
-        for (path, expected) in [(self.layout.part(stage, key, shard), &record.table), (self.layout.rejections_part(stage, key, shard), &record.rejections_table)] {
-            if let Err(problem) = verify_file(&path, expected) {
-                return ShardState::Corrupt(problem);
-            }
+        let tables = [(self.layout.part(stage, key, shard), &record.table), (self.layout.rejections_part(stage, key, shard), &record.rejections_table)];
+        let tables = tables.each_ref().map(|(path, digest)| (path.as_path(), *digest));
+        if let Err(problem) = verification::check_tables(&record_path, tables, verification::SETTLE) {
+            return ShardState::Corrupt(problem);
         }
         self.mark_verified(record_path);
         ShardState::Complete
@@ -248,6 +251,7 @@ impl CacheStore {
             tracing::warn!(stage, shard = %shard, "recomputing a corrupt shard: {problem}");
             let record = self.layout.record(stage, key, shard);
             std::fs::remove_file(&record).map_err(|e| EngineError::io(&record, e))?;
+            remove_if_present(&verification::memo_path(&record))?;
         }
         Ok(())
     }
@@ -262,10 +266,12 @@ impl CacheStore {
         rejections: &RecordBatch,
         mut record: CompletionRecord,
     ) -> Result<CompletionRecord, EngineError> {
+        let record_path = self.layout.record(stage, key, shard);
+        // A memo left by a deleted record would describe other files (a forced re-run).
+        remove_if_present(&verification::memo_path(&record_path))?;
         record.table = write_parquet_atomic(&self.layout.part(stage, key, shard), table)?;
         record.rejections_table = write_parquet_atomic(&self.layout.rejections_part(stage, key, shard), rejections)?;
         let json = serde_json::to_vec_pretty(&record).unwrap_or_default();
-        let record_path = self.layout.record(stage, key, shard);
         write_atomic(&record_path, &json)?;
         self.mark_verified(record_path);
         Ok(record)
@@ -309,20 +315,11 @@ fn unlocked(path: &Path, e: &std::io::Error) -> ShardLock {
     ShardLock { _file: None }
 }
 
-/// Checks a published file against its recorded size and hash.
-fn verify_file(path: &Path, expected: &FileDigest) -> Result<(), String> {
-    let file = std::fs::File::open(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let size = file.metadata().map(|m| m.len()).map_err(|e| format!("{}: {e}", path.display()))?;
-    if size != expected.bytes {
-        return Err(format!("{}: {size} bytes, but its completion record says {} (truncated or replaced)", path.display(), expected.bytes));
+fn remove_if_present(path: &Path) -> Result<(), EngineError> {
+    match std::fs::remove_file(path) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(EngineError::io(path, e)),
+        _ => Ok(()),
     }
-    let mut hasher = blake3::Hasher::new();
-    std::io::copy(&mut std::io::BufReader::with_capacity(1 << 20, file), &mut hasher).map_err(|e| format!("{}: {e}", path.display()))?;
-    let actual = hasher.finalize().to_hex().to_string();
-    if actual != expected.blake3 {
-        return Err(format!("{}: BLAKE3 {} differs from its completion record's {} (the file was altered)", path.display(), &actual[..12], expected.blake3.get(..12).unwrap_or("?")));
-    }
-    Ok(())
 }
 
 /// Writes bytes to `path` through a temp file in the same directory and a rename; on
