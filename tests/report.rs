@@ -141,6 +141,14 @@ fn the_report_is_complete_reproducible_and_linked() {
     let error = rhpipe_stages::report::build(&changed, &[], &rhpipe_stages::report::ReportConfig::default()).err().expect("mixed protocols are refused").to_string();
     assert!(error.contains("`resolution`") && error.contains("128") && error.contains("512"), "{error}");
 
+    // `report.sheets` bounds the contact sheets (the first identities), and says so.
+    let capped = rhpipe_stages::report::build(&evaluate, &[], &rhpipe_stages::report::ReportConfig { sheets: 1, ..Default::default() }).unwrap();
+    let sheets: Vec<&str> = capped.iter().map(|(p, _)| p.as_str()).filter(|p| p.starts_with("sheets/")).collect();
+    let all: Vec<&String> = first.keys().filter(|k| k.starts_with("sheets/")).collect();
+    assert!(all.len() > 1 && sheets == [all[0].as_str()], "{sheets:?} of {all:?}");
+    let html = String::from_utf8(capped.iter().find(|(p, _)| p == "index.html").unwrap().1.clone()).unwrap();
+    assert!(html.contains(&format!("Sheets of the first 1 of the {} identities (`report.sheets`).", all.len())) && html.matches("<img src=\"sheets/").count() == 1, "{html}");
+
     // With LPIPS weights (the parity fixture), the column has numbers and the note is gone.
     let weights = repo_root().join("tests/golden/lpips_alex_rand_seed0.safetensors");
     let lpips_weights = format!("evaluate.lpips_weights={}", weights.display());

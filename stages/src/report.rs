@@ -45,6 +45,11 @@ pub struct ReportConfig {
     pub runtime: bool,
     /// Rows of the local-amplitude table: region -> expressions (those evaluated are shown).
     pub amplitude_rows: BTreeMap<String, Vec<String>>,
+    /// Contact sheets for at most this many identities, the first in identity order (0: none).
+    /// Each is a PNG of ~0.2 MB held in the report's table and one `<img>` in `index.html`:
+    /// the release's 33,724 would make a 6 GB report (over the 2 GiB of one binary column)
+    /// that no browser opens.
+    pub sheets: usize,
 }
 
 impl Default for ReportConfig {
@@ -57,6 +62,7 @@ impl Default for ReportConfig {
                 ("eye".to_string(), rows(&["close_m_close_e", "close_m_0_25o_e", "close_m_halfo_e", "close_m_0_75o_e"])),
                 ("mouth".to_string(), rows(&["frown", "close_m_smile", "halfo_m_o_e", "open_m_open_e"])),
             ]),
+            sheets: 100,
         }
     }
 }
@@ -469,11 +475,13 @@ pub fn build(evaluate: &[RecordBatch], register: &[RecordBatch], config: &Report
         files.push((format!("{name}.tex"), t.latex().into_bytes()));
         files.push((format!("{name}.csv"), t.csv().into_bytes()));
     }
-    let identities: BTreeSet<&str> = rows.iter().map(|r| r.identity.as_str()).collect();
+    let mut by_identity: BTreeMap<&str, Vec<&EvalRow>> = BTreeMap::new();
+    for r in &rows {
+        by_identity.entry(r.identity.as_str()).or_default().push(r);
+    }
     let mut sheets = Vec::new();
-    for id in &identities {
-        let of: Vec<&EvalRow> = rows.iter().filter(|r| r.identity == *id).collect();
-        let png = contact_sheet(&of, &methods)?;
+    for (id, of) in by_identity.iter().take(config.sheets) {
+        let png = contact_sheet(of, &methods)?;
         if !png.is_empty() {
             files.push((format!("sheets/{id}.png"), png));
             sheets.push(*id);
@@ -485,6 +493,9 @@ pub fn build(evaluate: &[RecordBatch], register: &[RecordBatch], config: &Report
         html.push_str(&format!("<p>Files: <a href=\"{name}.md\">Markdown</a> · <a href=\"{name}.csv\">CSV</a> · <a href=\"{name}.tex\">LaTeX</a></p>\n"));
     }
     html.push_str(&format!("<h2>Contact sheets</h2>\n<p>Per expression (rows): the target, then for each method ({}) its prediction and the per-pixel error.</p>\n", methods.join(", ")));
+    if by_identity.len() > config.sheets {
+        html.push_str(&format!("<p>Sheets of the first {} of the {} identities (`report.sheets`).</p>\n", config.sheets, by_identity.len()));
+    }
     for id in &sheets {
         html.push_str(&format!("<h3>{id}</h3>\n<a href=\"sheets/{id}.png\"><img src=\"sheets/{id}.png\" alt=\"contact sheet {id}\"></a>\n"));
     }
@@ -561,6 +572,8 @@ impl Stage for Report {
     const CODE_VERSION: u32 = 2;
     const HAS_SUMMARY: bool = true;
     const UPSTREAM: &'static [&'static str] = &["evaluate", "register"];
+    /// `register`'s scores only: its meshes would be 360 MB per 64 identities.
+    const UPSTREAM_COLUMNS: &'static [(&'static str, &'static [&'static str])] = &[("register", crate::register::SCORE_COLUMNS)];
     const KIND: StageKind = StageKind::Global;
 
     fn output_schema(&self) -> SchemaRef {

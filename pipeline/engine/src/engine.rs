@@ -401,7 +401,7 @@ impl Engine {
         let mut upstream = BTreeMap::new();
         for up in plan.upstream {
             let up_plan = plans.iter().find(|p| p.name == *up).expect("upstream planned");
-            upstream.insert(up.to_string(), self.read_upstream_for(name, up_plan, shard)?);
+            upstream.insert(up.to_string(), self.read_upstream_for(name, up_plan, shard, stage.upstream_columns(up))?);
         }
         let (items, mut rejections) = match discovery {
             Some(found) => (
@@ -450,17 +450,17 @@ impl Engine {
     }
 
     /// The upstream rows of the identities in `shard` (all rows for a global shard).
-    fn read_upstream_for(&self, stage: &str, up: &StagePlan, shard: ShardSpec) -> Result<Vec<RecordBatch>, EngineError> {
+    fn read_upstream_for(&self, stage: &str, up: &StagePlan, shard: ShardSpec, columns: &[&str]) -> Result<Vec<RecordBatch>, EngineError> {
         // Same shard count: shard i needs exactly upstream part i (same partition rule).
         if shard.count > 1 && self.store.is_complete(up.name, &up.key, shard) {
-            return self.store.read_parts(up.name, &up.key, &[shard], false);
+            return self.store.read_parts(up.name, &up.key, &[shard], false, columns);
         }
         let count = self
             .store
             .complete_count(up.name, &up.key, shard.count)
             .ok_or_else(|| EngineError::UpstreamNotCached { stage: stage.into(), upstream: up.name.into(), status: up.freshness.to_string() })?;
         let all: Vec<ShardSpec> = ShardSpec::all(count).collect();
-        let batches = self.store.read_parts(up.name, &up.key, &all, false)?;
+        let batches = self.store.read_parts(up.name, &up.key, &all, false, columns)?;
         if shard.count == 1 {
             return Ok(batches);
         }

@@ -33,6 +33,8 @@ pub(crate) trait DynStage: Send + Sync {
     fn name(&self) -> &'static str;
     fn code_version(&self) -> u32;
     fn upstream(&self) -> &'static [&'static str];
+    /// The columns read of one upstream (empty: all), from [`Stage::UPSTREAM_COLUMNS`].
+    fn upstream_columns(&self, upstream: &str) -> &'static [&'static str];
     fn kind(&self) -> StageKind;
     fn runs_by_default(&self) -> bool;
     fn default_section(&self) -> Value;
@@ -56,6 +58,9 @@ impl<S: Stage> DynStage for S {
     }
     fn upstream(&self) -> &'static [&'static str] {
         S::UPSTREAM
+    }
+    fn upstream_columns(&self, upstream: &str) -> &'static [&'static str] {
+        S::UPSTREAM_COLUMNS.iter().find(|(name, _)| *name == upstream).map_or(&[], |(_, columns)| columns)
     }
     fn kind(&self) -> StageKind {
         S::KIND

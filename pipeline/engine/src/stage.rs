@@ -30,6 +30,13 @@ pub trait Stage: Send + Sync + 'static {
     /// Top-level config keys, besides the stage's own section, that its outputs depend on.
     const GLOBAL_PARAMS: &'static [&'static str] = &[];
 
+    /// Per upstream stage, the only columns [`Stage::run_shard`] reads of it (an upstream not
+    /// listed: all). The engine decodes just these, so a stage that needs a few small columns
+    /// of an upstream with meshes (the report of `register`'s scores) never holds the meshes.
+    /// Name `identity` (and `expression`) where the engine needs them: a sharded stage
+    /// reading another shard count, items taken from the first upstream.
+    const UPSTREAM_COLUMNS: &'static [(&'static str, &'static [&'static str])] = &[];
+
     fn output_schema(&self) -> SchemaRef;
 
     /// Files whose content the outputs depend on (for a source stage, the dataset). Their

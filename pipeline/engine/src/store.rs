@@ -293,15 +293,16 @@ impl CacheStore {
         write_atomic(&self.layout.latest(stage), format!("{key}\n").as_bytes())
     }
 
-    /// Reads the complete shards of a key (for a shard count), optionally only some shards.
-    pub fn read_parts(&self, stage: &str, key: &str, shards: &[ShardSpec], rejections: bool) -> Result<Vec<RecordBatch>, EngineError> {
+    /// Reads the complete shards of a key (for a shard count), optionally only some shards,
+    /// decoding only `columns` (empty: all).
+    pub fn read_parts(&self, stage: &str, key: &str, shards: &[ShardSpec], rejections: bool, columns: &[&str]) -> Result<Vec<RecordBatch>, EngineError> {
         let mut batches = Vec::new();
         for shard in shards {
             if let ShardState::Corrupt(problem) = self.shard_state(stage, key, *shard) {
                 return Err(EngineError::CorruptShard { stage: stage.into(), shard: shard.to_string(), problem });
             }
             let path = if rejections { self.layout.rejections_part(stage, key, *shard) } else { self.layout.part(stage, key, *shard) };
-            batches.extend(read_parquet(&path)?);
+            batches.extend(read_parquet_columns(&path, columns)?);
         }
         Ok(batches)
     }

@@ -436,3 +436,41 @@ fn a_misspelt_global_parameter_fails_at_start_up() {
     let err = careless_engine::<false>(dir.path()).err().expect("refused").to_string();
     assert!(err.contains("careless") && err.contains("`vocabulary.neutrl`") && err.contains("not a config key"), "{err}");
 }
+
+/// Declares that it reads only `identity` and `expression` of `double` (not `value`).
+struct Narrow;
+impl Stage for Narrow {
+    type Config = DoubleConfig;
+    const NAME: &'static str = "narrow";
+    const CODE_VERSION: u32 = 1;
+    const UPSTREAM: &'static [&'static str] = &["double"];
+    const UPSTREAM_COLUMNS: &'static [(&'static str, &'static [&'static str])] = &[("double", &["identity", "expression"])];
+    const KIND: StageKind = StageKind::Global;
+    fn output_schema(&self) -> SchemaRef {
+        schema()
+    }
+    fn run_shard(&self, ctx: &ShardContext, _config: &DoubleConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
+        let batches = ctx.upstream("double")?;
+        let columns: Vec<String> = batches.iter().flat_map(|b| b.schema().fields().iter().map(|f| f.name().clone()).collect::<Vec<_>>()).collect();
+        let rows = batches.iter().map(|b| b.num_rows() as u64).sum();
+        Ok(ShardOutput { table: table(&[(columns.join(","), format!("{} identities", items.len()), rows)]), rejections: Vec::new() })
+    }
+}
+
+#[test]
+fn a_stage_gets_only_the_upstream_columns_it_declares() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut registry = Registry::new();
+    registry.register(Source).register(Double).register(Narrow);
+    let mut tree = ConfigTree::new(registry.default_config());
+    let base: serde_yaml::Value = serde_yaml::from_str(&format!("{{cache: '{}', shards: 3, vocabulary: {{expressions: [a, b, c], neutral: a}}, source: {{identities: 5}}}}", dir.path().display())).unwrap();
+    tree.merge(&base, "test").unwrap();
+    let e = Engine::new(registry, tree, Vec::new()).unwrap();
+    e.run(&RunOptions::default()).unwrap();
+    let narrow = output(&e, "narrow");
+    // Every shard's batches hold just the two columns; items still come from them.
+    assert_eq!(narrow.len(), 1);
+    let (columns, items, rows) = &narrow[0];
+    assert!(columns.split(',').collect::<std::collections::BTreeSet<_>>() == ["expression", "identity"].into_iter().collect() && !columns.contains("value"), "{columns}");
+    assert_eq!((items.as_str(), *rows), ("5 identities", 15));
+}
