@@ -349,6 +349,9 @@ impl Stage for Filter {
     const NAME: &'static str = "filter";
     const CODE_VERSION: u32 = 1;
     const UPSTREAM: &'static [&'static str] = &["import"];
+    /// Only the items (identity, expression): the decisions come from the annotations, and
+    /// `import`'s meshes are ~1 MB a row.
+    const UPSTREAM_COLUMNS: &'static [(&'static str, &'static [&'static str])] = &[("import", &[rhpipe_engine::IDENTITY_COLUMN, rhpipe_engine::EXPRESSION_COLUMN])];
     const GLOBAL_PARAMS: &'static [&'static str] = &["vocabulary"];
 
     fn output_schema(&self) -> SchemaRef {
