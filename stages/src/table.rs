@@ -32,7 +32,7 @@ pub fn strings<'a>(values: impl Iterator<Item = Option<&'a str>>) -> ArrayRef {
 pub fn binaries<'a>(values: impl Iterator<Item = Option<&'a [u8]>> + Clone) -> Result<ArrayRef, TableError> {
     let bytes: usize = values.clone().map(|v| v.map_or(0, <[u8]>::len)).sum();
     if bytes > i32::MAX as usize {
-        return Err(TableError::Build(format!("a binary column of this shard would hold {:.2} GiB, over the 2 GiB an Arrow binary column can: run with at least {} times as many shards (`shards=N`)", bytes as f64 / (1u64 << 30) as f64, bytes.div_ceil(i32::MAX as usize))));
+        return Err(TableError::Build(format!("a binary column of this shard would hold {:.2} GiB, over the 2 GiB an Arrow binary column can: run with at least {} times as many shards (`shards=N`; a global stage has one shard: hold less in it, e.g. fewer `report.sheets`)", bytes as f64 / (1u64 << 30) as f64, bytes.div_ceil(i32::MAX as usize))));
     }
     Ok(Arc::new(values.collect::<BinaryArray>()))
 }
@@ -71,7 +71,7 @@ mod tests {
     fn a_binary_column_over_two_gib_is_an_error() {
         let chunk = vec![0u8; 1 << 28];
         let err = super::binaries(std::iter::repeat_n(Some(chunk.as_slice()), 9)).err().expect("2.25 GiB must not fit");
-        assert!(err.to_string().contains("at least 2 times as many shards (`shards=N`)"), "{err}");
+        assert!(err.to_string().contains("at least 2 times as many shards (`shards=N`; a global stage has one shard"), "{err}");
         assert_eq!(super::binaries(std::iter::repeat_n(Some(chunk.as_slice()), 2)).unwrap().len(), 2);
     }
 }
