@@ -29,8 +29,7 @@ pub const FORMAT_VERSION: u32 = 2;
 /// The memo of input-file hashes, at the cache root.
 pub const FINGERPRINT_MEMO: &str = "fingerprints-v1.json";
 
-pub(crate) const RECORD_SUFFIX: &str = ".done.json";
-pub(crate) const MEMO_SUFFIX: &str = ".verified.json";
+const RECORD_SUFFIX: &str = ".done.json";
 
 /// Where everything of a cache lives.
 #[derive(Debug, Clone)]
@@ -79,6 +78,9 @@ impl CacheLayout {
     pub fn record(&self, stage: &str, key: &str, shard: ShardSpec) -> PathBuf {
         self.key_dir(stage, key).join(format!("{}{RECORD_SUFFIX}", shard.file_stem()))
     }
+    pub fn verified(&self, stage: &str, key: &str, shard: ShardSpec) -> PathBuf {
+        self.key_dir(stage, key).join(format!("{}.verified.json", shard.file_stem()))
+    }
     pub fn lock(&self, stage: &str, key: &str, shard: ShardSpec) -> PathBuf {
         self.key_dir(stage, key).join(format!("{}.lock", shard.file_stem()))
     }
@@ -112,6 +114,7 @@ mod tests {
         let shard = ShardSpec { index: 1, count: 3 };
         let record = layout.record("align", "k", shard);
         assert_eq!(record, Path::new("/c/align-v2/k/part-1-of-3.done.json"));
+        assert_eq!(layout.verified("align", "k", shard), Path::new("/c/align-v2/k/part-1-of-3.verified.json"));
         assert_eq!(CacheLayout::record_shard(&record.file_name().unwrap().to_string_lossy()), Some(shard));
         assert_eq!(CacheLayout::record_shard("part-3-of-3.done.json"), None);
         let temp = CacheLayout::temp_name("part-1-of-3.parquet", 7, 8, 9);

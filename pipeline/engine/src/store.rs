@@ -146,7 +146,7 @@ impl CacheStore {
         };
         let tables = [(self.layout.part(stage, key, shard), &record.table), (self.layout.rejections_part(stage, key, shard), &record.rejections_table)];
         let tables = tables.each_ref().map(|(path, digest)| (path.as_path(), *digest));
-        if let Err(problem) = verification::check_tables(&record_path, tables, verification::SETTLE) {
+        if let Err(problem) = verification::check_tables(&self.layout.verified(stage, key, shard), tables, verification::SETTLE) {
             return ShardState::Corrupt(problem);
         }
         self.mark_verified(record_path);
@@ -251,7 +251,7 @@ impl CacheStore {
             tracing::warn!(stage, shard = %shard, "recomputing a corrupt shard: {problem}");
             let record = self.layout.record(stage, key, shard);
             std::fs::remove_file(&record).map_err(|e| EngineError::io(&record, e))?;
-            remove_if_present(&verification::memo_path(&record))?;
+            remove_if_present(&self.layout.verified(stage, key, shard))?;
         }
         Ok(())
     }
@@ -266,12 +266,12 @@ impl CacheStore {
         rejections: &RecordBatch,
         mut record: CompletionRecord,
     ) -> Result<CompletionRecord, EngineError> {
-        let record_path = self.layout.record(stage, key, shard);
         // A memo left by a deleted record would describe other files (a forced re-run).
-        remove_if_present(&verification::memo_path(&record_path))?;
+        remove_if_present(&self.layout.verified(stage, key, shard))?;
         record.table = write_parquet_atomic(&self.layout.part(stage, key, shard), table)?;
         record.rejections_table = write_parquet_atomic(&self.layout.rejections_part(stage, key, shard), rejections)?;
         let json = serde_json::to_vec_pretty(&record).unwrap_or_default();
+        let record_path = self.layout.record(stage, key, shard);
         write_atomic(&record_path, &json)?;
         self.mark_verified(record_path);
         Ok(record)

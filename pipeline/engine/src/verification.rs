@@ -18,7 +18,7 @@
 
 use crate::store::{write_atomic, FileDigest};
 use serde::{Deserialize, Serialize};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 /// How old a table's last change must be before its check is remembered.
@@ -61,19 +61,11 @@ impl FileStat {
     }
 }
 
-/// Where the memo of the shard whose completion record is `record` lives.
-pub fn memo_path(record: &Path) -> PathBuf {
-    let name = record.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let stem = name.strip_suffix(crate::layout::RECORD_SUFFIX).unwrap_or(&name);
-    record.with_file_name(format!("{stem}{}", crate::layout::MEMO_SUFFIX))
-}
-
-/// Checks `tables` (path, what the record says of it) of the shard whose record is `record`:
-/// by the memo when both are unchanged since an earlier check, else by hashing them (and
-/// then remembering the result if both have settled). The error says what is wrong, naming
-/// the file.
-pub fn check_tables(record: &Path, tables: [(&Path, &FileDigest); 2], settle: Duration) -> Result<Checked, String> {
-    let memo = memo_path(record);
+/// Checks `tables` (path, what the record says of it) of one shard: by its memo (at `memo`,
+/// [`crate::layout::CacheLayout::verified`]) when both are unchanged since an earlier check,
+/// else by hashing them (and then remembering the result if both have settled). The error
+/// says what is wrong, naming the file.
+pub fn check_tables(memo: &Path, tables: [(&Path, &FileDigest); 2], settle: Duration) -> Result<Checked, String> {
     let remembered: Option<[SeenTable; 2]> = std::fs::read(&memo).ok().and_then(|bytes| serde_json::from_slice(&bytes).ok());
     let mut seen = Vec::with_capacity(2);
     for (path, expected) in tables {
@@ -91,7 +83,7 @@ pub fn check_tables(record: &Path, tables: [(&Path, &FileDigest); 2], settle: Du
     }
     if settled {
         let json = serde_json::to_vec_pretty(&seen).unwrap_or_default();
-        if let Err(e) = write_atomic(&memo, &json) {
+        if let Err(e) = write_atomic(memo, &json) {
             tracing::debug!(memo = %memo.display(), "verification not remembered: {e}");
         }
     }
@@ -119,6 +111,7 @@ fn hash_file(path: &Path, expected: &FileDigest) -> Result<FileStat, String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::path::PathBuf;
 
     fn table(dir: &Path, name: &str, bytes: &[u8]) -> (PathBuf, FileDigest) {
         let path = dir.join(name);
@@ -129,16 +122,16 @@ mod tests {
     #[test]
     fn a_settled_check_is_remembered_until_a_table_changes() {
         let dir = tempfile::tempdir().unwrap();
-        let record = dir.path().join("part-0-of-1.done.json");
+        let memo = dir.path().join("part-0-of-1.verified.json");
         let (a, a_digest) = table(dir.path(), "a.parquet", b"first table");
         let (b, b_digest) = table(dir.path(), "b.parquet", b"second");
-        let check = |settle| check_tables(&record, [(&a, &a_digest), (&b, &b_digest)], settle);
+        let check = |settle| check_tables(&memo, [(&a, &a_digest), (&b, &b_digest)], settle);
 
         // Just written: hashed, and not remembered (the racy window).
         assert_eq!(check(SETTLE), Ok(Checked::Hashed));
-        assert!(!memo_path(&record).exists());
+        assert!(!memo.exists());
         assert_eq!(check(Duration::ZERO), Ok(Checked::Hashed));
-        assert!(memo_path(&record).ends_with("part-0-of-1.verified.json") && memo_path(&record).exists());
+        assert!(memo.exists());
         assert_eq!(check(SETTLE), Ok(Checked::Remembered));
 
         // The same size, another byte, and the mtime set back: the ctime still moved.
@@ -156,7 +149,7 @@ mod tests {
 
         // A record with other digests (a recomputed shard) is not vouched for by the memo.
         let other = FileDigest { bytes: 6, blake3: b_digest.blake3.replace(|c: char| c != '0', "0") };
-        let err = check_tables(&record, [(&a, &a_digest), (&b, &other)], Duration::ZERO).unwrap_err();
+        let err = check_tables(&memo, [(&a, &a_digest), (&b, &other)], Duration::ZERO).unwrap_err();
         assert!(err.contains("b.parquet") && err.contains("altered"), "{err}");
         std::fs::remove_file(&b).unwrap();
         assert!(check(Duration::ZERO).unwrap_err().contains("b.parquet"));
