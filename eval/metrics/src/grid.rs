@@ -79,7 +79,7 @@ impl PointGrid {
 
     /// The cell of a position (outside the grid for some queries).
     fn cell_of(&self, p: [f64; 3]) -> [i64; 3] {
-        std::array::from_fn(|k| (((p[k] - self.origin[k]) / self.cell).floor() as i64).clamp(i64::MIN / 4, i64::MAX / 4))
+        std::array::from_fn(|k| (floor((p[k] - self.origin[k]) / self.cell) as i64).clamp(i64::MIN / 4, i64::MAX / 4))
     }
 
     /// The index of a cell inside the grid.
@@ -106,7 +106,7 @@ impl PointGrid {
                 }
                 let (first, last) = (self.cell_index([x0, y, z]), self.cell_index([x1, y, z]));
                 for p in &self.points[self.start[first] as usize..self.start[last + 1] as usize] {
-                    best = best.min(squared(*p, q));
+                    best = nearer(best, squared(*p, q));
                 }
             }
         }
@@ -155,7 +155,7 @@ impl PointGrid {
                     return;
                 }
                 for p in &self.points[first..end] {
-                    *best = best.min(squared(*p, q));
+                    *best = nearer(*best, squared(*p, q));
                 }
             };
             for z in z0..=z1 {
@@ -209,6 +209,26 @@ pub fn squared_distance(a: Vec3, b: Vec3) -> f64 {
     squared(a.map(f64::from), b.map(f64::from))
 }
 
+/// The lesser of a best distance so far and a new one: `f64::min` for the distances here
+/// (never NaN), as a compare and select — `min`'s NaN handling cost a tenth of the search.
+#[inline(always)]
+pub(crate) fn nearer(best: f64, d: f64) -> f64 {
+    if d < best { d } else { best }
+}
+
+/// `x.floor()`, exactly, without the library call `f64::floor` is on the baseline x86-64
+/// target (no SSE4.1 `roundsd`): truncate, then step down where truncation rounded up.
+#[inline(always)]
+pub(crate) fn floor(x: f64) -> f64 {
+    // From 2^52 on every f64 is an integer (and NaN or infinity is its own floor).
+    if !(x.abs() < 4503599627370496.0) {
+        return x;
+    }
+    let t = x as i64 as f64;
+    // (copysign: -0.0's floor is -0.0)
+    if t > x { t - 1.0 } else { t.copysign(x) }
+}
+
 fn squared(p: [f64; 3], q: [f64; 3]) -> f64 {
     (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)
 }
@@ -219,6 +239,16 @@ mod tests {
 
     fn brute(points: &[Vec3], q: Vec3) -> f64 {
         points.iter().map(|p| (0..3).map(|k| (f64::from(p[k]) - f64::from(q[k])).powi(2)).sum::<f64>()).fold(f64::INFINITY, f64::min)
+    }
+
+    #[test]
+    fn floor_is_the_library_floor() {
+        let mut values = vec![0.0, -0.0, 0.5, -0.5, 1.0, -1.0, 2.999999999, -2.000000001, 1e15 + 0.5, -1e15 - 0.5, 4503599627370495.5, -4503599627370495.5, 4503599627370496.0, 1e300, -1e300, f64::INFINITY, f64::NEG_INFINITY, f64::MIN_POSITIVE, -f64::MIN_POSITIVE];
+        values.extend((-2000..2000).map(|i| i as f64 * 0.37 + 0.001));
+        for x in values {
+            assert_eq!(floor(x).to_bits(), x.floor().to_bits(), "floor({x})");
+        }
+        assert!(floor(f64::NAN).is_nan());
     }
 
     #[test]

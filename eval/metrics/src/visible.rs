@@ -10,7 +10,7 @@
 //! minimum, of the same f64 distances, as the grid search of [`crate::grid`], which is
 //! still used where the window would be large (a depth edge, no hit around the pixel).
 
-use crate::grid::{squared_distance, PointGrid};
+use crate::grid::{floor, nearer, squared_distance, PointGrid};
 use rhpipe_geometry::camera::Camera;
 use rhpipe_geometry::Vec3;
 use std::sync::OnceLock;
@@ -113,8 +113,8 @@ impl Window {
             let (lo, hi) = ratios.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), r| (lo.min(*r), hi.max(*r)));
             // Pixel i's centre is at ratio (i + 0.5 - principal) / focal.
             let to_pixel = |ratio: f64| ratio * f64::from(focal) + f64::from(principal) - 0.5;
-            let first = (to_pixel(lo).ceil() - 1.0).clamp(0.0, f64::from(size));
-            let last = (to_pixel(hi).floor() + 1.0).clamp(-1.0, f64::from(size) - 1.0);
+            let first = (-floor(-to_pixel(lo)) - 1.0).clamp(0.0, f64::from(size));
+            let last = (floor(to_pixel(hi)) + 1.0).clamp(-1.0, f64::from(size) - 1.0);
             first as usize..(last + 1.0).max(first) as usize
         };
         Some(Window { x: span(cx, camera.fx, camera.cx, camera.width), y: span(cy, camera.fy, camera.cy, camera.height) })
@@ -127,7 +127,7 @@ impl Window {
         for y in self.y.clone() {
             for n in y * width + self.x.start..y * width + self.x.end {
                 if render.hit[n] {
-                    best = best.min(squared_distance(render.position[n], q));
+                    best = nearer(best, squared_distance(render.position[n], q));
                 }
             }
         }
