@@ -52,9 +52,10 @@ use crate::rejection_codes::RejectionCode as Code;
 use crate::register::Method;
 use crate::table::{self, column};
 use rayon::prelude::*;
-use rhpipe_engine::arrow::array::{Array, ArrayRef, BinaryArray, Float64Array, StringArray};
+use rhpipe_engine::arrow::array::{Array, ArrayRef, BinaryArray, BooleanArray, Float64Array, StringArray};
 use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use rhpipe_engine::arrow::record_batch::RecordBatch;
+use rhpipe_engine::streamed::StreamedColumn;
 use rhpipe_engine::{Item, Rejection, ShardContext, ShardOutput, Stage, StageError};
 use rhpipe_geometry::voxel::{VoxelField, VOXEL};
 use rhpipe_geometry::{encode, Camera, Mesh, Similarity, Vec3, ViewSet};
@@ -281,33 +282,98 @@ pub fn read(batches: &[RecordBatch]) -> Result<Vec<EvaluatedRow<'_>>, table::Tab
     Ok(rows)
 }
 
-/// One identity's inputs from upstream, its meshes still encoded (`RHM1`, borrowed from
-/// the upstream tables): each is decoded when it is rendered, so an identity's decoded
-/// meshes do not pile up with its methods.
+/// One identity's inputs from upstream, its meshes not yet read or decoded ([`MeshAt`]):
+/// each is read and decoded when it is rendered, so an identity's meshes do not pile up
+/// with its methods, nor a shard's with its identities.
 #[derive(Default)]
 struct Inputs<'a> {
-    targets: BTreeMap<String, &'a [u8]>,
+    targets: BTreeMap<String, MeshAt<'a>>,
     seg: BTreeMap<String, VoxelField>,
     /// method -> its predictions
     predictions: BTreeMap<String, Predictions<'a>>,
 }
 
 /// A method's predictions: expression -> (prediction, corresponded, identity_seconds).
-type Predictions<'a> = BTreeMap<String, (&'a [u8], bool, f64)>;
+type Predictions<'a> = BTreeMap<String, (MeshAt<'a>, bool, f64)>;
 
-fn gather<'a>(register: &'a [RecordBatch], align: &'a [RecordBatch], voxelize: &'a [RecordBatch]) -> Result<BTreeMap<String, Inputs<'a>>, table::TableError> {
-    let mut out: BTreeMap<String, Inputs> = BTreeMap::new();
-    for row in crate::align::read(align)? {
-        out.entry(row.identity.to_string()).or_default().targets.insert(row.expression.to_string(), row.mesh);
+/// Where an upstream mesh (`RHM1`) is: in the batches at hand (the bench reads whole
+/// tables), or in a row of the stage's upstream batches whose `mesh` the engine reads when
+/// asked (`UPSTREAM_STREAMED`: a shard holds the mesh being rendered, not all of them).
+#[derive(Clone, Copy)]
+enum MeshAt<'a> {
+    Held(&'a [u8]),
+    /// The column, the batch and the row.
+    Streamed(&'a StreamedColumn, usize, usize),
+}
+
+impl<'a> MeshAt<'a> {
+    /// Each row's mesh of `batches`, in order: from their `mesh` column (`None` where it is
+    /// null), or from `streamed` (every row: the caller knows which rows have none).
+    fn of_rows(batches: &'a [RecordBatch], streamed: Option<&'a StreamedColumn>) -> Result<Vec<Option<MeshAt<'a>>>, table::TableError> {
+        let mut out = Vec::new();
+        for (b, batch) in batches.iter().enumerate() {
+            match streamed {
+                Some(column) => out.extend((0..batch.num_rows()).map(|row| Some(MeshAt::Streamed(column, b, row)))),
+                None => {
+                    let meshes = column::<BinaryArray>(batch, "mesh")?;
+                    out.extend((0..batch.num_rows()).map(|i| meshes.is_valid(i).then(|| MeshAt::Held(meshes.value(i)))));
+                }
+            }
+        }
+        Ok(out)
     }
-    for row in crate::voxelize::read(voxelize)? {
+
+    /// The encoded mesh; an error if the cache cannot be read.
+    fn bytes(self) -> Result<std::borrow::Cow<'a, [u8]>, String> {
+        match self {
+            MeshAt::Held(bytes) => Ok(bytes.into()),
+            MeshAt::Streamed(column, batch, row) => match column.value(batch, row) {
+                Ok(Some(bytes)) => Ok(bytes.into()),
+                Ok(None) => Err(format!("no `{}` in the cache's row", column.name())),
+                Err(e) => Err(format!("reading the cache: {e}")),
+            },
+        }
+    }
+
+    /// The mesh, read and decoded.
+    fn decode(self) -> Result<Mesh, String> {
+        self.bytes().and_then(|bytes| encode::decode(&bytes).map_err(|err| err.to_string()))
+    }
+}
+
+/// `evaluate`'s upstream tables, with `align`'s and `register`'s meshes streamed (the
+/// stage) or in the tables (`None`: the bench).
+struct Upstream<'a> {
+    register: &'a [RecordBatch],
+    align: &'a [RecordBatch],
+    voxelize: &'a [RecordBatch],
+    /// `register`'s and `align`'s `mesh`.
+    streamed: Option<[&'a StreamedColumn; 2]>,
+}
+
+fn gather<'a>(upstream: &Upstream<'a>) -> Result<BTreeMap<String, Inputs<'a>>, table::TableError> {
+    let mut out: BTreeMap<String, Inputs> = BTreeMap::new();
+    let mut targets = MeshAt::of_rows(upstream.align, upstream.streamed.map(|[_, align]| align))?.into_iter();
+    for b in upstream.align {
+        let (ids, exprs) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?);
+        for (i, mesh) in (0..b.num_rows()).zip(targets.by_ref()) {
+            if let Some(mesh) = mesh {
+                out.entry(ids.value(i).to_string()).or_default().targets.insert(exprs.value(i).to_string(), mesh);
+            }
+        }
+    }
+    for row in crate::voxelize::read(upstream.voxelize)? {
         out.entry(row.identity.to_string()).or_default().seg.insert(row.expression.to_string(), VoxelField::new(row.voxels, row.seg.to_vec(), 2));
     }
-    for row in crate::register::read(register)? {
-        if let Some(mesh) = row.mesh {
-            let score = &row.score;
-            let by_method = out.entry(score.identity.to_string()).or_default().predictions.entry(score.method.to_string()).or_default();
-            by_method.insert(score.expression.to_string(), (mesh, row.corresponded, score.identity_seconds));
+    let mut predictions = MeshAt::of_rows(upstream.register, upstream.streamed.map(|[register, _]| register))?.into_iter();
+    for b in upstream.register {
+        // A row has a mesh unless it has a `problem` (register's schema).
+        let (corresponded, problem) = (column::<BooleanArray>(b, "corresponded")?, column::<StringArray>(b, "problem")?);
+        for ((i, score), mesh) in crate::register::read_scores(std::slice::from_ref(b))?.into_iter().enumerate().zip(predictions.by_ref()) {
+            if let Some(mesh) = mesh.filter(|_| problem.is_null(i)) {
+                let by_method = out.entry(score.identity.to_string()).or_default().predictions.entry(score.method.to_string()).or_default();
+                by_method.insert(score.expression.to_string(), (mesh, corresponded.value(i), score.identity_seconds));
+            }
         }
     }
     Ok(out)
@@ -595,10 +661,13 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
     // the closed-mouth reference): rendered for that alone, its row carries no metrics.
     let neutral_amplitude = reference != neutral_name && expressions.iter().any(|e| *e == reference);
     let rendered_targets: Vec<&str> = expressions.iter().map(|e| e.as_str()).chain(neutral_amplitude.then_some(neutral_name)).collect();
-    let target_bytes = |e: &str| inputs.targets.get(e).copied().ok_or_else(|| reject(Code::MissingMesh, format!("expression {e}: no aligned mesh")));
-    let target_of = |e: &str| encode::decode(target_bytes(e)?).map_err(|err| reject(Code::MissingMesh, format!("expression {e}: unreadable aligned mesh: {err}")));
-    let target_neutral = inputs.targets.get(neutral_name).and_then(|b| encode::decode(b).ok()).ok_or_else(|| reject(Code::MissingNeutral, format!("no aligned `{neutral_name}`")))?;
-    rendered_targets.iter().try_for_each(|e| target_bytes(e).map(drop))?;
+    let target_at = |e: &str| inputs.targets.get(e).copied().ok_or_else(|| reject(Code::MissingMesh, format!("expression {e}: no aligned mesh")));
+    let target_of = |e: &str| target_at(e)?.decode().map_err(|err| reject(Code::MissingMesh, format!("expression {e}: unreadable aligned mesh: {err}")));
+    let target_neutral = match inputs.targets.get(neutral_name) {
+        None => Err(reject(Code::MissingNeutral, format!("no aligned `{neutral_name}`"))),
+        Some(at) => at.decode().map_err(|err| reject(Code::MissingNeutral, format!("aligned `{neutral_name}` unreadable: {err}"))),
+    }?;
+    rendered_targets.iter().try_for_each(|e| target_at(e).map(drop))?;
     let methods = method_alignments(device, neutral_name, &target_neutral, inputs).map_err(|(method, m)| reject(Code::AlignmentFailed, format!("method {method}: {m}")))?;
     let mut renders = Renders::new(device, &cameras, thumb_camera, &target_neutral);
     // One expression at a time: its target's renders, then each method's, scored and
@@ -619,7 +688,11 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
             kept = Some(Reference::new(renders.views(target_slot), &region_candidates(inputs.seg.values(), &cameras), methods.len()));
         }
         for (m, (method, predictions, alignment)) in methods.iter().enumerate() {
-            let Some((Ok(mesh), seconds)) = predictions.get(e).map(|(bytes, _, seconds)| (encode::decode(bytes), seconds)) else { continue };
+            let Some((prediction, _, seconds)) = predictions.get(e) else { continue };
+            let bytes = prediction.bytes().map_err(|err| reject(Code::MissingMesh, format!("method {method}, expression {e}: {err}")))?;
+            // An undecodable prediction is not scored; an unreadable cache rejects the identity.
+            let Ok(mesh) = encode::decode(&bytes) else { continue };
+            drop(bytes);
             let pred_slot = renders.prediction(&mesh.transformed(alignment), &target, target_slot).map_err(|m| reject(Code::RenderError, m))?;
             let (target_views, pred_views) = (renders.views(target_slot), renders.views(pred_slot));
             let amplitudes = match &kept {
@@ -650,8 +723,12 @@ fn method_alignments<'i, 'a>(device: &Device, neutral_name: &str, target_neutral
     inputs
         .predictions
         .iter()
-        .filter_map(|(method, predictions)| predictions.get(neutral_name).and_then(|(bytes, corresponded, _)| Some((method, predictions, encode::decode(bytes).ok()?, *corresponded))))
-        .map(|(method, predictions, neutral_pred, corresponded)| neutral_alignment(device, method, &neutral_pred, corresponded, target_neutral).map(|a| (method, predictions, a)).map_err(|m| (method.clone(), m)))
+        .filter_map(|(method, predictions)| predictions.get(neutral_name).map(|(at, corresponded, _)| (method, predictions, at, *corresponded)))
+        .filter_map(|(method, predictions, at, corresponded)| {
+            // A method without a readable neutral is not scored (as one without a neutral).
+            let neutral = at.bytes().map_err(|m| (method.clone(), m)).map(|bytes| encode::decode(&bytes).ok());
+            neutral.transpose().map(|neutral| neutral.and_then(|neutral| neutral_alignment(device, method, &neutral, corresponded, target_neutral).map(|a| (method, predictions, a)).map_err(|m| (method.clone(), m))))
+        })
         .collect()
 }
 
@@ -730,16 +807,15 @@ impl Reference {
 pub fn bench_identity(register: &[RecordBatch], align: &[RecordBatch], voxelize: &[RecordBatch], config: &EvaluateConfig, neutral: &str, methods: &[&str]) -> Result<(String, usize, f64, Vec<(Mesh, Mesh)>), String> {
     let device = Device::new("verbose=0").map_err(|e| e.to_string())?;
     let lpips = load_lpips(config).map_err(|e| e.to_string())?;
-    let mut all = gather(register, align, voxelize).map_err(|e| e.to_string())?;
+    let mut all = gather(&Upstream { register, align, voxelize, streamed: None }).map_err(|e| e.to_string())?;
     let (identity, mut inputs) = all.pop_first().ok_or("no identity to evaluate")?;
     inputs.predictions.retain(|m, _| methods.contains(&m.as_str()));
-    let decode = |bytes: &[u8]| encode::decode(bytes).map_err(|e| e.to_string());
     let mut pairs = Vec::new();
     for method in methods {
         let predictions = inputs.predictions.get(*method).ok_or_else(|| format!("no `{method}` predictions"))?;
-        for (e, (bytes, _, _)) in predictions.iter().filter(|(e, _)| *e != neutral) {
+        for (e, (at, _, _)) in predictions.iter().filter(|(e, _)| *e != neutral) {
             let target = inputs.targets.get(e).ok_or_else(|| format!("no aligned `{e}`"))?;
-            pairs.push((decode(target)?, decode(bytes)?));
+            pairs.push((target.decode()?, at.decode()?));
         }
     }
     let expressions: Vec<String> = inputs.predictions.values().flat_map(|p| p.keys().cloned()).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
@@ -756,6 +832,9 @@ impl Stage for Evaluate {
     /// Items and predictions from `register`, targets from `align`, regions from `voxelize`.
     const UPSTREAM: &'static [&'static str] = &["register", "align", "voxelize"];
     const GLOBAL_PARAMS: &'static [&'static str] = &["vocabulary.neutral"];
+    /// Meshes are read one at a time, when rendered: a shard holds one identity's renders,
+    /// not every mesh of its identities and methods.
+    const UPSTREAM_STREAMED: &'static [(&'static str, &'static str)] = &[("register", "mesh"), ("align", "mesh")];
 
     fn output_schema(&self) -> SchemaRef {
         output_schema()
@@ -768,7 +847,8 @@ impl Stage for Evaluate {
     fn run_shard(&self, ctx: &ShardContext, config: &EvaluateConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
         let device = Device::new("verbose=0").map_err(EvaluateError::from)?;
         let lpips = load_lpips(config)?;
-        let inputs = gather(ctx.upstream("register")?, ctx.upstream("align")?, ctx.upstream("voxelize")?)?;
+        let streamed = [ctx.streamed("register", "mesh")?, ctx.streamed("align", "mesh")?];
+        let inputs = gather(&Upstream { register: ctx.upstream("register")?, align: ctx.upstream("align")?, voxelize: ctx.upstream("voxelize")?, streamed: Some(streamed) })?;
         let empty = Inputs::default();
         let outcomes: Vec<Result<Vec<Row>, Rejection>> = items
             .iter()

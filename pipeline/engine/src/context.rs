@@ -7,6 +7,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use crate::shard::ShardSpec;
+use crate::streamed::StreamedColumn;
 
 /// `vocabulary:` — the expression names of the dataset and which one is the neutral.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -101,11 +102,22 @@ pub struct UndeclaredUpstream {
     pub declared: String,
 }
 
+/// A stage asked for a streamed column it does not declare in `UPSTREAM_STREAMED`.
+#[derive(Debug, thiserror::Error)]
+#[error("reads `{name}` value by value, which the stage does not declare in UPSTREAM_STREAMED (declared: {declared})")]
+pub struct UndeclaredStreamed {
+    /// `stage.column`
+    pub name: String,
+    pub declared: String,
+}
+
 /// One shard's view: its selector, the upstream rows of its identities, a progress ticker.
 pub struct ShardContext<'a> {
     pub run: &'a RunContext,
     pub shard: ShardSpec,
     pub(crate) upstream: BTreeMap<String, Vec<RecordBatch>>,
+    /// (upstream, column) -> the column read value by value.
+    pub(crate) streamed: BTreeMap<(String, String), StreamedColumn>,
     pub(crate) progress: &'a ProgressBar,
 }
 
@@ -117,6 +129,16 @@ impl ShardContext<'_> {
         self.upstream.get(stage).map(Vec::as_slice).ok_or_else(|| UndeclaredUpstream {
             name: stage.to_string(),
             declared: self.upstream.keys().cloned().collect::<Vec<_>>().join(", "),
+        })
+    }
+
+    /// A column of an upstream that the stage declares in `UPSTREAM_STREAMED`: its values by
+    /// the row of the upstream batches ([`ShardContext::upstream`]) they belong to. Any other
+    /// (stage, column) is an error.
+    pub fn streamed(&self, stage: &str, column: &str) -> Result<&StreamedColumn, UndeclaredStreamed> {
+        self.streamed.get(&(stage.to_string(), column.to_string())).ok_or_else(|| UndeclaredStreamed {
+            name: format!("{stage}.{column}"),
+            declared: self.streamed.keys().map(|(s, c)| format!("{s}.{c}")).collect::<Vec<_>>().join(", "),
         })
     }
 

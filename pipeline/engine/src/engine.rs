@@ -11,6 +11,7 @@ use crate::rejections::{drop_rejected_rows, rejections_table, summarize};
 use crate::shard::ShardSpec;
 use crate::stage::{Item, StageKind, EXPRESSION_COLUMN, IDENTITY_COLUMN};
 use crate::store::{check_schema, write_atomic, CacheStore, CompletionRecord, KeyInfo};
+use crate::streamed::UpstreamRead;
 use arrow::array::{Array, StringArray};
 use arrow::record_batch::RecordBatch;
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
@@ -398,10 +399,12 @@ impl Engine {
         }
         self.store.discard_incomplete(name, &plan.key, shard)?;
 
-        let mut upstream = BTreeMap::new();
+        let (mut upstream, mut streamed) = (BTreeMap::new(), BTreeMap::new());
         for up in plan.upstream {
             let up_plan = plans.iter().find(|p| p.name == *up).expect("upstream planned");
-            upstream.insert(up.to_string(), self.read_upstream_for(name, up_plan, shard, stage.upstream_columns(up))?);
+            let read = self.read_upstream_for(name, up_plan, shard, stage.upstream_columns(up), &stage.upstream_streamed(up))?;
+            upstream.insert(up.to_string(), read.batches);
+            streamed.extend(read.streamed.into_iter().map(|column| ((up.to_string(), column.name().to_string()), column)));
         }
         let (items, mut rejections) = match discovery {
             Some(found) => (
@@ -417,7 +420,7 @@ impl Engine {
         items.sort();
         bar.inc_length(items.len() as u64);
 
-        let shard_ctx = ShardContext { run: ctx, shard, upstream, progress: bar };
+        let shard_ctx = ShardContext { run: ctx, shard, upstream, streamed, progress: bar };
         let output = stage.run_shard(&self.tree, &shard_ctx, &items).map_err(failed)?;
         check_schema(schema, &output.table).map_err(|message| EngineError::SchemaMismatch { stage: name.into(), message })?;
         rejections.extend(output.rejections);
@@ -450,21 +453,26 @@ impl Engine {
     }
 
     /// The upstream rows of the identities in `shard` (all rows for a global shard).
-    fn read_upstream_for(&self, stage: &str, up: &StagePlan, shard: ShardSpec, columns: &[&str]) -> Result<Vec<RecordBatch>, EngineError> {
+    /// `columns` (empty: all) decoded, the `streamed` ones left to be read value by value.
+    fn read_upstream_for(&self, stage: &str, up: &StagePlan, shard: ShardSpec, columns: &[&str], streamed: &[&str]) -> Result<UpstreamRead, EngineError> {
+        let read = |shards: &[ShardSpec]| match streamed.is_empty() {
+            true => self.store.read_parts(up.name, &up.key, shards, false, columns).map(|batches| UpstreamRead { batches, streamed: Vec::new() }),
+            false => crate::streamed::read(&self.store.checked_parts(up.name, &up.key, shards, false)?, columns, streamed),
+        };
         // Same shard count: shard i needs exactly upstream part i (same partition rule).
         if shard.count > 1 && self.store.is_complete(up.name, &up.key, shard) {
-            return self.store.read_parts(up.name, &up.key, &[shard], false, columns);
+            return read(&[shard]);
         }
         let count = self
             .store
             .complete_count(up.name, &up.key, shard.count)
             .ok_or_else(|| EngineError::UpstreamNotCached { stage: stage.into(), upstream: up.name.into(), status: up.freshness.to_string() })?;
         let all: Vec<ShardSpec> = ShardSpec::all(count).collect();
-        let batches = self.store.read_parts(up.name, &up.key, &all, false, columns)?;
+        let read = read(&all)?;
         if shard.count == 1 {
-            return Ok(batches);
+            return Ok(read);
         }
-        batches.iter().map(|b| filter_to_shard(b, shard).map_err(|e| EngineError::StageFailed { stage: stage.into(), phase: StagePhase::Shard(shard.to_string()), error: Box::new(e) })).collect()
+        read.filter(|b| shard_mask(b, shard)).map_err(|e| EngineError::StageFailed { stage: stage.into(), phase: StagePhase::Shard(shard.to_string()), error: Box::new(e) })
     }
 
     /// Deletes the cache of one stage (or all).
@@ -506,10 +514,10 @@ fn string_column<'a>(batch: &'a RecordBatch, name: &str) -> Option<&'a StringArr
     batch.column_by_name(name)?.as_any().downcast_ref::<StringArray>()
 }
 
-fn filter_to_shard(batch: &RecordBatch, shard: ShardSpec) -> Result<RecordBatch, arrow::error::ArrowError> {
-    let Some(ids) = string_column(batch, IDENTITY_COLUMN) else { return Ok(batch.clone()) };
-    let mask: arrow::array::BooleanArray = (0..ids.len()).map(|i| Some(shard.contains(ids.value(i)))).collect();
-    arrow::compute::filter_record_batch(batch, &mask)
+/// The rows of `batch` whose identity is in `shard` (`None`: no identity column, all).
+fn shard_mask(batch: &RecordBatch, shard: ShardSpec) -> Option<arrow::array::BooleanArray> {
+    let ids = string_column(batch, IDENTITY_COLUMN)?;
+    Some((0..ids.len()).map(|i| Some(shard.contains(ids.value(i)))).collect())
 }
 
 /// The items (identity with its expressions, in vocabulary order) present in `batches`.

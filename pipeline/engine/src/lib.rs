@@ -10,6 +10,7 @@
 //! | `overrides`   | the Hydra override grammar                                  |
 //! | `shard`       | the identity -> shard partition rule                        |
 //! | `store`       | the on-disk cache layout and atomic Parquet writes          |
+//! | `streamed`    | upstream columns read one value at a time                   |
 //! | `verification`| a shard's tables checked against its record, memoized       |
 //! | `fingerprint` | memoized SHA-256 of input files                             |
 //! | `plan`        | keys, freshness and stale causes                            |
@@ -32,11 +33,12 @@ pub mod rejections;
 pub mod shard;
 pub mod stage;
 pub mod store;
+pub mod streamed;
 pub mod verification;
 
 pub use cache_key::{cache_digest, CacheKey, KeyHasher};
 pub use config::ConfigTree;
-pub use context::{RunContext, ShardContext, UndeclaredUpstream, Vocabulary};
+pub use context::{RunContext, ShardContext, UndeclaredStreamed, UndeclaredUpstream, Vocabulary};
 pub use engine::{Engine, PendingStage, RunOptions, StageOutcome, StagePlan, StageReport};
 pub use error::{ConfigError, EngineError, StageError, StagePhase};
 pub use plan::{Freshness, StaleCause};

@@ -35,6 +35,8 @@ pub(crate) trait DynStage: Send + Sync {
     fn upstream(&self) -> &'static [&'static str];
     /// The columns read of one upstream (empty: all), from [`Stage::UPSTREAM_COLUMNS`].
     fn upstream_columns(&self, upstream: &str) -> &'static [&'static str];
+    /// The columns of one upstream read value by value, from [`Stage::UPSTREAM_STREAMED`].
+    fn upstream_streamed(&self, upstream: &str) -> Vec<&'static str>;
     fn kind(&self) -> StageKind;
     fn runs_by_default(&self) -> bool;
     fn default_section(&self) -> Value;
@@ -61,6 +63,9 @@ impl<S: Stage> DynStage for S {
     }
     fn upstream_columns(&self, upstream: &str) -> &'static [&'static str] {
         S::UPSTREAM_COLUMNS.iter().find(|(name, _)| *name == upstream).map_or(&[], |(_, columns)| columns)
+    }
+    fn upstream_streamed(&self, upstream: &str) -> Vec<&'static str> {
+        S::UPSTREAM_STREAMED.iter().filter(|(name, _)| *name == upstream).map(|(_, column)| *column).collect()
     }
     fn kind(&self) -> StageKind {
         S::KIND

@@ -37,6 +37,13 @@ pub trait Stage: Send + Sync + 'static {
     /// reading another shard count, items taken from the first upstream.
     const UPSTREAM_COLUMNS: &'static [(&'static str, &'static [&'static str])] = &[];
 
+    /// (upstream stage, binary column) pairs that [`Stage::run_shard`] reads one value at a
+    /// time, through [`ShardContext::streamed`], instead of from the upstream batches: the
+    /// engine leaves them out of the batches and reads a value from the shard's Parquet file
+    /// when asked. A stage that uses one large value at a time (a mesh to render) then holds
+    /// one, not every value of its shard (`crate::streamed`).
+    const UPSTREAM_STREAMED: &'static [(&'static str, &'static str)] = &[];
+
     fn output_schema(&self) -> SchemaRef;
 
     /// Files whose content the outputs depend on (for a source stage, the dataset). Their

@@ -297,14 +297,22 @@ impl CacheStore {
     /// decoding only `columns` (empty: all).
     pub fn read_parts(&self, stage: &str, key: &str, shards: &[ShardSpec], rejections: bool, columns: &[&str]) -> Result<Vec<RecordBatch>, EngineError> {
         let mut batches = Vec::new();
-        for shard in shards {
-            if let ShardState::Corrupt(problem) = self.shard_state(stage, key, *shard) {
-                return Err(EngineError::CorruptShard { stage: stage.into(), shard: shard.to_string(), problem });
-            }
-            let path = if rejections { self.layout.rejections_part(stage, key, *shard) } else { self.layout.part(stage, key, *shard) };
+        for path in self.checked_parts(stage, key, shards, rejections)? {
             batches.extend(read_parquet_columns(&path, columns)?);
         }
         Ok(batches)
+    }
+
+    /// The table files of complete shards of a key, each checked against its record first.
+    pub fn checked_parts(&self, stage: &str, key: &str, shards: &[ShardSpec], rejections: bool) -> Result<Vec<PathBuf>, EngineError> {
+        shards
+            .iter()
+            .map(|shard| match self.shard_state(stage, key, *shard) {
+                ShardState::Corrupt(problem) => Err(EngineError::CorruptShard { stage: stage.into(), shard: shard.to_string(), problem }),
+                _ if rejections => Ok(self.layout.rejections_part(stage, key, *shard)),
+                _ => Ok(self.layout.part(stage, key, *shard)),
+            })
+            .collect()
     }
 }
 

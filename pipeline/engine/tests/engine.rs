@@ -474,3 +474,78 @@ fn a_stage_gets_only_the_upstream_columns_it_declares() {
     assert!(columns.split(',').collect::<std::collections::BTreeSet<_>>() == ["expression", "identity"].into_iter().collect() && !columns.contains("value"), "{columns}");
     assert_eq!((items.as_str(), *rows), ("5 identities", 15));
 }
+
+/// `source`'s rows with a binary `blob` (`identity/expression:value`, null for expression `b`).
+struct Blob;
+impl Stage for Blob {
+    type Config = DoubleConfig;
+    const NAME: &'static str = "blob";
+    const CODE_VERSION: u32 = 1;
+    const UPSTREAM: &'static [&'static str] = &["source"];
+    fn output_schema(&self) -> SchemaRef {
+        let mut fields = schema().fields().iter().map(|f| f.as_ref().clone()).collect::<Vec<_>>();
+        fields.push(Field::new("blob", DataType::Binary, true));
+        Arc::new(Schema::new(fields))
+    }
+    fn run_shard(&self, ctx: &ShardContext, _config: &DoubleConfig, _items: &[Item]) -> Result<ShardOutput, StageError> {
+        let rows = rows_of(ctx.upstream("source")?);
+        let blobs: Vec<Option<String>> = rows.iter().map(|(i, e, v)| (e != "b").then(|| format!("{i}/{e}:{v}"))).collect();
+        let base = table(&rows);
+        let mut columns = base.columns().to_vec();
+        columns.push(Arc::new(blobs.iter().map(|b| b.as_deref().map(str::as_bytes)).collect::<rhpipe_engine::arrow::array::BinaryArray>()));
+        Ok(ShardOutput { table: RecordBatch::try_new(self.output_schema(), columns).unwrap(), rejections: Vec::new() })
+    }
+}
+
+/// Reads `blob`'s `blob` value by value; a row's value is 1 if it found the blob its
+/// other columns name (0 for a null one), and `identity` holds the upstream's columns.
+struct Streaming;
+impl Stage for Streaming {
+    type Config = DoubleConfig;
+    const NAME: &'static str = "streaming";
+    const CODE_VERSION: u32 = 1;
+    const UPSTREAM: &'static [&'static str] = &["blob"];
+    const UPSTREAM_STREAMED: &'static [(&'static str, &'static str)] = &[("blob", "blob")];
+    fn output_schema(&self) -> SchemaRef {
+        schema()
+    }
+    fn run_shard(&self, ctx: &ShardContext, _config: &DoubleConfig, _items: &[Item]) -> Result<ShardOutput, StageError> {
+        let (batches, blobs) = (ctx.upstream("blob")?, ctx.streamed("blob", "blob")?);
+        assert!(ctx.streamed("blob", "value").is_err(), "only declared columns stream");
+        let mut rows = Vec::new();
+        for (b, batch) in batches.iter().enumerate() {
+            let columns: Vec<String> = batch.schema().fields().iter().map(|f| f.name().clone()).collect();
+            for (i, (identity, expression, value)) in rows_of(std::slice::from_ref(batch)).into_iter().enumerate() {
+                let found = blobs.value(b, i)?.map(|bytes| String::from_utf8(bytes).unwrap());
+                let expected = (expression != "b").then(|| format!("{identity}/{expression}:{value}"));
+                assert_eq!(found, expected);
+                rows.push((format!("{identity} {}", columns.join(",")), expression, u64::from(found.is_some())));
+            }
+        }
+        assert!(blobs.value(batches.len(), 0).is_err(), "a row that is not there is an error");
+        Ok(ShardOutput { table: table(&rows), rejections: Vec::new() })
+    }
+}
+
+#[test]
+fn a_streamed_column_is_read_value_by_value_at_the_same_and_another_shard_count() {
+    let dir = tempfile::tempdir().unwrap();
+    let engine = |shards: u32| {
+        let mut registry = Registry::new();
+        registry.register(Source).register(Blob).register(Streaming);
+        let mut tree = ConfigTree::new(registry.default_config());
+        let base: serde_yaml::Value = serde_yaml::from_str(&format!("{{cache: '{}', shards: {shards}, vocabulary: {{expressions: [a, b, c], neutral: a}}, source: {{identities: 7}}}}", dir.path().display())).unwrap();
+        tree.merge(&base, "test").unwrap();
+        Engine::new(registry, tree, Vec::new()).unwrap()
+    };
+    // `blob` at 2 shards, then `streaming` at 2 (part i read directly) and at 3 (every part
+    // read, rows filtered to the shard).
+    engine(2).run(&RunOptions { target: Some("blob".into()), ..Default::default() }).unwrap();
+    for shards in [2, 3] {
+        let e = engine(shards);
+        e.run(&RunOptions { target: Some("streaming".into()), only: true, force: true, ..Default::default() }).unwrap();
+        let rows = output(&e, "streaming");
+        assert_eq!(rows.len(), 21, "{shards} shards");
+        assert!(rows.iter().all(|(id, e, found)| id.ends_with(" identity,expression,value") && *found == u64::from(e != "b")), "{rows:?}");
+    }
+}
