@@ -49,6 +49,7 @@
 //! | thumbnail_target, thumbnail_pred | binary, null | `mean` rows: PNG of the front view (`thumbnail_size`), for the report's contact sheets |
 
 use crate::rejection_codes::RejectionCode as Code;
+use crate::mesh_rows::{self, MeshAt};
 use crate::register::Method;
 use crate::table::{self, column};
 use rayon::prelude::*;
@@ -296,51 +297,6 @@ struct Inputs<'a> {
 /// A method's predictions: expression -> (prediction, corresponded, identity_seconds).
 type Predictions<'a> = BTreeMap<String, (MeshAt<'a>, bool, f64)>;
 
-/// Where an upstream mesh (`RHM1`) is: in the batches at hand (the bench reads whole
-/// tables), or in a row of the stage's upstream batches whose `mesh` the engine reads when
-/// asked (`UPSTREAM_STREAMED`: a shard holds the mesh being rendered, not all of them).
-#[derive(Clone, Copy)]
-enum MeshAt<'a> {
-    Held(&'a [u8]),
-    /// The column, the batch and the row.
-    Streamed(&'a StreamedColumn, usize, usize),
-}
-
-impl<'a> MeshAt<'a> {
-    /// Each row's mesh of `batches`, in order: from their `mesh` column (`None` where it is
-    /// null), or from `streamed` (every row: the caller knows which rows have none).
-    fn of_rows(batches: &'a [RecordBatch], streamed: Option<&'a StreamedColumn>) -> Result<Vec<Option<MeshAt<'a>>>, table::TableError> {
-        let mut out = Vec::new();
-        for (b, batch) in batches.iter().enumerate() {
-            match streamed {
-                Some(column) => out.extend((0..batch.num_rows()).map(|row| Some(MeshAt::Streamed(column, b, row)))),
-                None => {
-                    let meshes = column::<BinaryArray>(batch, "mesh")?;
-                    out.extend((0..batch.num_rows()).map(|i| meshes.is_valid(i).then(|| MeshAt::Held(meshes.value(i)))));
-                }
-            }
-        }
-        Ok(out)
-    }
-
-    /// The encoded mesh; an error if the cache cannot be read.
-    fn bytes(self) -> Result<std::borrow::Cow<'a, [u8]>, String> {
-        match self {
-            MeshAt::Held(bytes) => Ok(bytes.into()),
-            MeshAt::Streamed(column, batch, row) => match column.value(batch, row) {
-                Ok(Some(bytes)) => Ok(bytes.into()),
-                Ok(None) => Err(format!("no `{}` in the cache's row", column.name())),
-                Err(e) => Err(format!("reading the cache: {e}")),
-            },
-        }
-    }
-
-    /// The mesh, read and decoded.
-    fn decode(self) -> Result<Mesh, String> {
-        self.bytes().and_then(|bytes| encode::decode(&bytes).map_err(|err| err.to_string()))
-    }
-}
-
 /// `evaluate`'s upstream tables, with `align`'s and `register`'s meshes streamed (the
 /// stage) or in the tables (`None`: the bench).
 struct Upstream<'a> {
@@ -353,14 +309,8 @@ struct Upstream<'a> {
 
 fn gather<'a>(upstream: &Upstream<'a>) -> Result<BTreeMap<String, Inputs<'a>>, table::TableError> {
     let mut out: BTreeMap<String, Inputs> = BTreeMap::new();
-    let mut targets = MeshAt::of_rows(upstream.align, upstream.streamed.map(|[_, align]| align))?.into_iter();
-    for b in upstream.align {
-        let (ids, exprs) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?);
-        for (i, mesh) in (0..b.num_rows()).zip(targets.by_ref()) {
-            if let Some(mesh) = mesh {
-                out.entry(ids.value(i).to_string()).or_default().targets.insert(exprs.value(i).to_string(), mesh);
-            }
-        }
+    for ((identity, expression), mesh) in mesh_rows::by_item(upstream.align, upstream.streamed.map(|[_, align]| align))? {
+        out.entry(identity.to_string()).or_default().targets.insert(expression.to_string(), mesh);
     }
     for row in crate::voxelize::read(upstream.voxelize)? {
         out.entry(row.identity.to_string()).or_default().seg.insert(row.expression.to_string(), VoxelField::new(row.voxels, row.seg.to_vec(), 2));

@@ -14,7 +14,8 @@
 //! | `report` (global) | `report.rs` | every `evaluate` and `register` shard | the metric tables (Markdown, CSV, LaTeX), contact sheets, `index.html` |
 //!
 //! `release.rs` knows the release's on-disk layouts (WebDataset shards, folders);
-//! `table.rs` has the column helpers the stages share.
+//! `table.rs` has the column helpers the stages share; `mesh_rows.rs` finds an upstream
+//! row's mesh, held or streamed from the cache.
 
 pub mod align;
 pub mod catalog;
@@ -22,6 +23,7 @@ pub mod evaluate;
 pub mod filter;
 pub mod import;
 pub mod ingest;
+pub mod mesh_rows;
 pub mod register;
 pub mod rejection_codes;
 pub mod release;

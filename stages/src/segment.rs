@@ -31,7 +31,6 @@ use rhpipe_engine::{Item, Rejection, ShardContext, ShardOutput, Stage, StageErro
 use rhpipe_geometry::{encode, Camera, ViewSet};
 use rhpipe_render::Device;
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -262,6 +261,8 @@ impl Stage for Segment {
     const NAME: &'static str = "segment";
     const CODE_VERSION: u32 = 1;
     const UPSTREAM: &'static [&'static str] = &["align"];
+    /// The meshes are read one at a time, when worked on (`crate::mesh_rows`).
+    const UPSTREAM_STREAMED: &'static [(&'static str, &'static str)] = &[("align", "mesh")];
 
     fn output_schema(&self) -> SchemaRef {
         output_schema()
@@ -282,7 +283,7 @@ impl Stage for Segment {
             .zip(ViewSet::Segmentation.cameras(config.image_size, config.image_size))
             .map(|((yaw, pitch), camera)| (camera, yaw, pitch))
             .collect();
-        let meshes: BTreeMap<(&str, &str), &[u8]> = crate::align::read(ctx.upstream("align")?)?.into_iter().map(|row| ((row.identity, row.expression), row.mesh)).collect();
+        let meshes = crate::mesh_rows::by_item(ctx.upstream("align")?, Some(ctx.streamed("align", "mesh")?))?;
         let results: Vec<Vec<Result<Vec<Row>, Rejection>>> = items
             .par_iter()
             .map(|item| {
@@ -290,7 +291,10 @@ impl Stage for Segment {
                     .expressions
                     .iter()
                     .map(|e| match meshes.get(&(item.identity.as_str(), e.as_str())) {
-                        Some(bytes) => segment_expression(config, &device, &cameras, &item.identity, e, bytes),
+                        Some(mesh) => match mesh.bytes() {
+                            Ok(bytes) => segment_expression(config, &device, &cameras, &item.identity, e, &bytes),
+                            Err(m) => Err(Rejection::expression(&item.identity, e, Code::CorruptMeshRow, format!("identity {}, expression {e}: {m}", item.identity)).whole_identity()),
+                        },
                         None => Err(Rejection::expression(&item.identity, e, Code::MissingMesh, format!("identity {}, expression {e}: no aligned mesh", item.identity)).whole_identity()),
                     })
                     .collect();

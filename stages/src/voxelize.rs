@@ -53,7 +53,7 @@ use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use rhpipe_engine::{Item, Rejection, ShardContext, ShardOutput, Stage, StageError};
 use rhpipe_geometry::mesh::{cross, dot, normalize, sub};
 use rhpipe_geometry::voxel::{centre, voxelize, VOXEL};
-use rhpipe_geometry::{encode, Camera, Mesh};
+use rhpipe_geometry::{Camera, Mesh};
 use rhpipe_render::Device;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -400,6 +400,8 @@ impl Stage for Voxelize {
     const CODE_VERSION: u32 = 1;
     /// Items and masks from `segment`, meshes from `align`.
     const UPSTREAM: &'static [&'static str] = &["segment", "align"];
+    /// The meshes are read one at a time, when worked on (`crate::mesh_rows`).
+    const UPSTREAM_STREAMED: &'static [(&'static str, &'static str)] = &[("align", "mesh")];
 
     fn output_schema(&self) -> SchemaRef {
         output_schema()
@@ -414,7 +416,7 @@ impl Stage for Voxelize {
 
     fn run_shard(&self, ctx: &ShardContext, config: &VoxelizeConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
         let device = Device::new("verbose=0").map_err(VoxelizeError::from)?;
-        let meshes: BTreeMap<(&str, &str), &[u8]> = crate::align::read(ctx.upstream("align")?)?.into_iter().map(|row| ((row.identity, row.expression), row.mesh)).collect();
+        let meshes = crate::mesh_rows::by_item(ctx.upstream("align")?, Some(ctx.streamed("align", "mesh")?))?;
         let views = views_of(ctx.upstream("segment")?)?;
         let results: Vec<Vec<Result<Row, Rejection>>> = items
             .par_iter()
@@ -425,8 +427,7 @@ impl Stage for Voxelize {
                     .map(|e| {
                         let key = (item.identity.as_str(), e.as_str());
                         let reject = |code: Code, message: String| Rejection::expression(&item.identity, e, code, format!("identity {}, expression {e}: {message}", item.identity)).whole_identity();
-                        let bytes = meshes.get(&key).ok_or_else(|| reject(Code::MissingMesh, "no aligned mesh".into()))?;
-                        let mesh = encode::decode(bytes).map_err(|err| reject(Code::CorruptMeshRow, err.to_string()))?;
+                        let mesh = meshes.get(&key).ok_or_else(|| reject(Code::MissingMesh, "no aligned mesh".into()))?.decode().map_err(|err| reject(Code::CorruptMeshRow, err))?;
                         let (voxels, geometry) = geometry_features(&mesh);
                         if voxels.is_empty() {
                             return Err(reject(Code::EmptyVoxels, "the mesh occupies no voxel of [-0.5, 0.5]^3".into()));

@@ -1,0 +1,71 @@
+//! Where a stage finds an upstream row's mesh (`RHM1`): in the batches at hand (a bench
+//! that read a whole table), or in the cache, read when the stage works on it — a stage
+//! that declares `("<upstream>", "mesh")` in `Stage::UPSTREAM_STREAMED` holds the meshes it
+//! is working on, not every mesh of its shard's identities (and methods).
+
+use crate::table::{self, column};
+use rhpipe_engine::arrow::array::{Array, BinaryArray, StringArray};
+use rhpipe_engine::arrow::record_batch::RecordBatch;
+use rhpipe_engine::streamed::StreamedColumn;
+use rhpipe_geometry::{encode, Mesh};
+use std::collections::BTreeMap;
+
+/// Where an upstream row's mesh is: in the batches at hand, or in the cache (the batch and
+/// row of the stage's upstream batches whose `mesh` the engine reads when asked).
+#[derive(Clone, Copy)]
+pub enum MeshAt<'a> {
+    Held(&'a [u8]),
+    /// The column, the batch and the row.
+    Streamed(&'a StreamedColumn, usize, usize),
+}
+
+impl<'a> MeshAt<'a> {
+    /// Each row's mesh of `batches`, in order: from their `mesh` column (`None` where it is
+    /// null), or from `streamed` (every row: the caller knows which rows have none).
+    pub fn of_rows(batches: &'a [RecordBatch], streamed: Option<&'a StreamedColumn>) -> Result<Vec<Option<MeshAt<'a>>>, table::TableError> {
+        let mut out = Vec::new();
+        for (b, batch) in batches.iter().enumerate() {
+            match streamed {
+                Some(column) => out.extend((0..batch.num_rows()).map(|row| Some(MeshAt::Streamed(column, b, row)))),
+                None => {
+                    let meshes = column::<BinaryArray>(batch, "mesh")?;
+                    out.extend((0..batch.num_rows()).map(|i| meshes.is_valid(i).then(|| MeshAt::Held(meshes.value(i)))));
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// The encoded mesh; an error if the cache cannot be read.
+    pub fn bytes(self) -> Result<std::borrow::Cow<'a, [u8]>, String> {
+        match self {
+            MeshAt::Held(bytes) => Ok(bytes.into()),
+            MeshAt::Streamed(column, batch, row) => match column.value(batch, row) {
+                Ok(Some(bytes)) => Ok(bytes.into()),
+                Ok(None) => Err(format!("no `{}` in the cache's row", column.name())),
+                Err(e) => Err(format!("reading the cache: {e}")),
+            },
+        }
+    }
+
+    /// The mesh, read and decoded.
+    pub fn decode(self) -> Result<Mesh, String> {
+        self.bytes().and_then(|bytes| encode::decode(&bytes).map_err(|err| err.to_string()))
+    }
+}
+
+/// Each (identity, expression)'s mesh of a table with `identity`, `expression` and a
+/// non-null `mesh` (`align`'s), held or `streamed`.
+pub fn by_item<'a>(batches: &'a [RecordBatch], streamed: Option<&'a StreamedColumn>) -> Result<BTreeMap<(&'a str, &'a str), MeshAt<'a>>, table::TableError> {
+    let mut meshes = MeshAt::of_rows(batches, streamed)?.into_iter();
+    let mut out = BTreeMap::new();
+    for b in batches {
+        let (ids, exprs) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?);
+        for (i, mesh) in (0..b.num_rows()).zip(meshes.by_ref()) {
+            if let Some(mesh) = mesh {
+                out.insert((ids.value(i), exprs.value(i)), mesh);
+            }
+        }
+    }
+    Ok(out)
+}
