@@ -224,15 +224,41 @@ fn filter_rows<'a>(out: &mut [f32], taps: &[f32; 2 * SSIM_RADIUS + 1], source: i
 }
 
 /// The SSIM map summed over `cols` of one row, from its five window means (centred).
+///
+/// The map's values are computed first, side by side (independent f64 lanes: vectorised,
+/// AVX2 where the CPU has it, the division included), then added in column order — the
+/// same operations on each value and the same sum as one loop doing both.
 fn ssim_row_sum(m: &[f32], width: usize, cols: std::ops::Range<usize>) -> f64 {
-    let (c1, c2) = (0.01f64 * 0.01, 0.03f64 * 0.03);
-    let [mx, my, mxx, myy, mxy]: [&[f32]; 5] = std::array::from_fn(|p| &m[p * width..(p + 1) * width]);
+    #[inline(always)]
+    fn map_values(m: &[f32], width: usize, cols: std::ops::Range<usize>, out: &mut [f64]) {
+        let (c1, c2) = (0.01f64 * 0.01, 0.03f64 * 0.03);
+        let [mx, my, mxx, myy, mxy]: [&[f32]; 5] = std::array::from_fn(|p| &m[p * width + cols.start..p * width + cols.end]);
+        for i in 0..out.len() {
+            let (dx, dy) = (f64::from(mx[i]), f64::from(my[i]));
+            let (vx, vy, vxy) = (f64::from(mxx[i]) - dx * dx, f64::from(myy[i]) - dy * dy, f64::from(mxy[i]) - dx * dy);
+            let (ux, uy) = (dx + 0.5, dy + 0.5);
+            out[i] = ((2.0 * ux * uy + c1) * (2.0 * vxy + c2)) / ((ux * ux + uy * uy + c1) * (vx + vy + c2));
+        }
+    }
+    let mut values = vec![0.0f64; cols.len()];
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2")]
+        unsafe fn map_values_avx2(m: &[f32], width: usize, cols: std::ops::Range<usize>, out: &mut [f64]) {
+            map_values(m, width, cols, out)
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            unsafe { map_values_avx2(m, width, cols.clone(), &mut values) };
+        } else {
+            map_values(m, width, cols.clone(), &mut values);
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    map_values(m, width, cols.clone(), &mut values);
     let mut sum = 0.0f64;
-    for i in cols {
-        let (dx, dy) = (f64::from(mx[i]), f64::from(my[i]));
-        let (vx, vy, vxy) = (f64::from(mxx[i]) - dx * dx, f64::from(myy[i]) - dy * dy, f64::from(mxy[i]) - dx * dy);
-        let (ux, uy) = (dx + 0.5, dy + 0.5);
-        sum += ((2.0 * ux * uy + c1) * (2.0 * vxy + c2)) / ((ux * ux + uy * uy + c1) * (vx + vy + c2));
+    for v in values {
+        sum += v;
     }
     sum
 }
