@@ -312,7 +312,7 @@ fn gather<'a>(upstream: &Upstream<'a>) -> Result<BTreeMap<String, Inputs<'a>>, t
     for ((identity, expression), mesh) in mesh_rows::by_item(upstream.align, upstream.streamed.map(|[_, align]| align))? {
         out.entry(identity.to_string()).or_default().targets.insert(expression.to_string(), mesh);
     }
-    for row in crate::voxelize::read(upstream.voxelize)? {
+    for row in crate::voxelize::read_regions(upstream.voxelize)? {
         out.entry(row.identity.to_string()).or_default().seg.insert(row.expression.to_string(), VoxelField::new(row.voxels, row.seg.to_vec(), 2));
     }
     let mut predictions = MeshAt::of_rows(upstream.register, upstream.streamed.map(|[register, _]| register))?.into_iter();
@@ -785,6 +785,8 @@ impl Stage for Evaluate {
     /// Meshes are read one at a time, when rendered: a shard holds one identity's renders,
     /// not every mesh of its identities and methods.
     const UPSTREAM_STREAMED: &'static [(&'static str, &'static str)] = &[("register", "mesh"), ("align", "mesh")];
+    /// Of `voxelize`, the segmentation (not the features).
+    const UPSTREAM_COLUMNS: &'static [(&'static str, &'static [&'static str])] = &[("voxelize", crate::voxelize::REGION_COLUMNS)];
 
     fn output_schema(&self) -> SchemaRef {
         output_schema()

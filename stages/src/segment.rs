@@ -159,7 +159,11 @@ struct Row {
     camera: (String, f32, f32),
     region: &'static str,
     size: u32,
-    mask: Vec<bool>,
+    /// Bit-packed as it is written ([`pack_bits`]): a shard's masks, held until its table
+    /// is built, take an eighth of their `bool`s.
+    mask: Vec<u8>,
+    /// Pixels inside the mask.
+    pixels: u32,
 }
 
 fn read_mask(path: &Path, size: u32) -> Result<Vec<bool>, String> {
@@ -212,7 +216,8 @@ fn segment_expression(config: &SegmentConfig, device: &Device, cameras: &[(Camer
     let scene = device.scene(&mesh).map_err(|e| reject(Code::RenderError, e.to_string()))?;
     let mut rows = Vec::new();
     let mut push = |camera: &(Camera, f32, f32), region: &'static str, mask: Vec<bool>| {
-        rows.push(Row { identity: identity.into(), expression: expression.into(), camera: (camera.0.name.clone(), camera.1, camera.2), region, size: config.image_size, mask });
+        let pixels = mask.iter().filter(|m| **m).count() as u32;
+        rows.push(Row { identity: identity.into(), expression: expression.into(), camera: (camera.0.name.clone(), camera.1, camera.2), region, size: config.image_size, mask: pack_bits(&mask), pixels });
     };
     match config.provider {
         Provider::Labels => {
@@ -303,7 +308,6 @@ impl Stage for Segment {
             })
             .collect();
         let (rows, rejections) = table::split_outcomes(results.into_iter().flatten());
-        let packed: Vec<Vec<u8>> = rows.iter().map(|r| pack_bits(&r.mask)).collect();
         let columns: Vec<ArrayRef> = vec![
             table::strings(rows.iter().map(|r| Some(r.identity.as_str()))),
             table::strings(rows.iter().map(|r| Some(r.expression.as_str()))),
@@ -313,8 +317,8 @@ impl Stage for Segment {
             Arc::new(rows.iter().map(|r| r.camera.2).collect::<Float32Array>()),
             Arc::new(rows.iter().map(|r| r.size).collect::<UInt32Array>()),
             Arc::new(rows.iter().map(|r| r.size).collect::<UInt32Array>()),
-            table::binaries(packed.iter().map(|p| Some(p.as_slice())))?,
-            Arc::new(rows.iter().map(|r| r.mask.iter().filter(|m| **m).count() as u32).collect::<UInt32Array>()),
+            table::binaries(rows.iter().map(|r| Some(r.mask.as_slice())))?,
+            Arc::new(rows.iter().map(|r| r.pixels).collect::<UInt32Array>()),
         ];
         Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections })
     }

@@ -141,6 +141,31 @@ pub fn read(batches: &[RecordBatch]) -> Result<Vec<VoxelRow<'_>>, table::TableEr
     Ok(rows)
 }
 
+/// The columns [`read_regions`] needs (not the features).
+pub const REGION_COLUMNS: &[&str] = &["identity", "expression", "voxels", "seg"];
+
+/// An expression's occupied voxels and their segmentation (eye, mouth), as read back.
+pub struct RegionRow<'a> {
+    pub identity: &'a str,
+    pub expression: &'a str,
+    pub voxels: &'a [u32],
+    pub seg: &'a [f32],
+}
+
+/// The reader of `voxelize`'s segmentation alone ([`REGION_COLUMNS`] suffice).
+pub fn read_regions(batches: &[RecordBatch]) -> Result<Vec<RegionRow<'_>>, table::TableError> {
+    let mut rows = Vec::new();
+    for b in batches {
+        let (ids, exprs) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?);
+        let (voxels, seg) = (column::<ListArray>(b, "voxels")?, column::<ListArray>(b, "seg")?);
+        for i in 0..b.num_rows() {
+            let (voxels, seg) = (table::list_values::<UInt32Type>(voxels, "voxels", i)?, table::list_values::<Float32Type>(seg, "seg", i)?);
+            rows.push(RegionRow { identity: ids.value(i), expression: exprs.value(i), voxels, seg });
+        }
+    }
+    Ok(rows)
+}
+
 /// Occupied voxels and their 8 geometry features.
 pub fn geometry_features(mesh: &Mesh) -> (Vec<u32>, Vec<f32>) {
     let pairs = voxelize(&mesh.positions, &mesh.triangles);
