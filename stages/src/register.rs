@@ -36,12 +36,14 @@
 //! | trained_on | bool (null unless `reghead`) | the network's weights were trained on this identity (its checkpoint says): `report` then leaves the identity out |
 //! | problem | utf8 (null if fine) | why an imported prediction is missing or unreadable |
 
+use crate::mesh_rows::MeshAt;
 use crate::rejection_codes::RejectionCode as Code;
 use crate::table::{self, column};
 use rayon::prelude::*;
-use rhpipe_engine::arrow::array::{Array, ArrayRef, BinaryArray, BooleanArray, Float32Array, Float32Builder, Float64Array, ListBuilder, StringArray, UInt32Array};
-use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rhpipe_engine::arrow::array::{Array, ArrayRef, BinaryArray, BooleanArray, Float32Array, Float32Builder, Float64Array, ListArray, ListBuilder, StringArray, UInt32Array};
+use rhpipe_engine::arrow::datatypes::{DataType, Field, Float64Type, Schema, SchemaRef};
 use rhpipe_engine::arrow::record_batch::RecordBatch;
+use rhpipe_engine::streamed::StreamedColumn;
 use rhpipe_engine::{Item, Rejection, RunContext, ShardContext, ShardOutput, Stage, StageError};
 use rhpipe_geometry::mesh::{norm, sub};
 use rhpipe_geometry::rng::Rng;
@@ -595,26 +597,63 @@ fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_re
     Ok(rows)
 }
 
-/// Gathers every identity's aligned meshes, transforms and voxel fields.
-pub(crate) fn gather_inputs(align: &[RecordBatch], voxelize: &[RecordBatch], neutral: &str) -> Result<BTreeMap<String, Inputs>, table::TableError> {
-    let mut by_identity: BTreeMap<String, Inputs> = BTreeMap::new();
-    for row in crate::align::read(align)? {
-        let inputs = by_identity.entry(row.identity.to_string()).or_default();
-        if let Ok(mesh) = encode::decode(row.mesh) {
-            inputs.meshes.insert(row.expression.to_string(), mesh);
+/// One identity's upstream rows, not yet decoded: [`Pending::decode`] makes its [`Inputs`]
+/// when the identity is worked on, so a shard holds the decoded meshes and voxel fields of
+/// the identities being registered, not all of its identities'.
+#[derive(Default)]
+pub(crate) struct Pending<'a> {
+    /// (expression, its aligned mesh)
+    meshes: Vec<(&'a str, MeshAt<'a>)>,
+    neutral_transform: Option<[f64; 16]>,
+    fields: Vec<crate::voxelize::VoxelRow<'a>>,
+    feature_source: &'a str,
+}
+
+impl Pending<'_> {
+    pub(crate) fn decode(&self) -> Inputs {
+        let mut inputs = Inputs { neutral_transform: self.neutral_transform, feature_source: self.feature_source.to_string(), ..Inputs::default() };
+        for (expression, mesh) in &self.meshes {
+            // An unreadable mesh is missing (the identity's rejection says so).
+            match mesh.decode() {
+                Ok(mesh) => _ = inputs.meshes.insert(expression.to_string(), mesh),
+                Err(e) => tracing::warn!(expression, "aligned mesh unreadable: {e}"),
+            }
         }
-        if row.expression == neutral {
-            inputs.neutral_transform = <[f64; 16]>::try_from(row.transform).ok();
+        for row in &self.fields {
+            inputs.fields.insert(row.expression.to_string(), (VoxelField::new(row.voxels, row.features.to_vec(), 8), VoxelField::new(row.voxels, row.seg.to_vec(), 2)));
+        }
+        inputs
+    }
+}
+
+/// Gathers every identity's aligned meshes (held in `align`, or `streamed`), transforms and
+/// voxel rows, undecoded.
+pub(crate) fn gather_inputs<'a>(align: &'a [RecordBatch], streamed: Option<&'a StreamedColumn>, voxelize: &'a [RecordBatch], neutral: &str) -> Result<BTreeMap<&'a str, Pending<'a>>, table::TableError> {
+    let mut by_identity: BTreeMap<&str, Pending> = BTreeMap::new();
+    let mut meshes = MeshAt::of_rows(align, streamed)?.into_iter();
+    for b in align {
+        let (ids, exprs, transforms) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?, column::<ListArray>(b, "transform")?);
+        for (i, mesh) in (0..b.num_rows()).zip(meshes.by_ref()) {
+            let pending = by_identity.entry(ids.value(i)).or_default();
+            pending.meshes.extend(mesh.map(|m| (exprs.value(i), m)));
+            if exprs.value(i) == neutral {
+                pending.neutral_transform = <[f64; 16]>::try_from(table::list_values::<Float64Type>(transforms, "transform", i)?).ok();
+            }
         }
     }
     for row in crate::voxelize::read(voxelize)? {
-        let Some(inputs) = by_identity.get_mut(row.identity) else { continue };
+        let Some(pending) = by_identity.get_mut(row.identity) else { continue };
         if row.expression == neutral {
-            inputs.feature_source = row.feature_source.to_string();
+            pending.feature_source = row.feature_source;
         }
-        inputs.fields.insert(row.expression.to_string(), (VoxelField::new(row.voxels, row.features.to_vec(), 8), VoxelField::new(row.voxels, row.seg.to_vec(), 2)));
+        pending.fields.push(row);
     }
     Ok(by_identity)
+}
+
+/// Every identity's [`Inputs`], decoded (training and the benchmark use them all).
+pub(crate) fn decoded_inputs(align: &[RecordBatch], voxelize: &[RecordBatch], neutral: &str) -> Result<BTreeMap<String, Inputs>, table::TableError> {
+    Ok(gather_inputs(align, None, voxelize, neutral)?.into_iter().map(|(identity, pending)| (identity.to_string(), pending.decode())).collect())
 }
 
 fn f32_lists(rows: &[(String, Row)], pick: impl Fn(&Row) -> Option<&Vec<f32>>) -> ArrayRef {
@@ -644,7 +683,7 @@ fn load_reghead(config: &RegisterConfig) -> Result<Option<rhpipe_reghead::Regist
 /// identity's whole registration (rig, every target, the LBS of the neutral's vertices).
 pub fn bench_methods(align: &[RecordBatch], voxelize: &[RecordBatch], config: &RegisterConfig, neutral: &str) -> Result<Vec<(String, String, usize, f64)>, String> {
     let device = rhpipe_render::Device::new("verbose=0").map_err(|e| e.to_string())?;
-    let inputs = gather_inputs(align, voxelize, neutral).map_err(|e| e.to_string())?;
+    let inputs = decoded_inputs(align, voxelize, neutral).map_err(|e| e.to_string())?;
     let methods: Vec<Method> = config.parsed_methods().map_err(|e| e.to_string())?.into_iter().filter(Method::is_anchor_method).collect();
     if methods.is_empty() {
         return Err("register.methods names neither `optim` nor `reghead`: nothing to time".into());
@@ -670,6 +709,8 @@ impl Stage for Register {
     const SUMMARY_COLUMNS: &'static [&'static str] = SCORE_COLUMNS;
     /// Items and voxel tokens from `voxelize`, meshes and transforms from `align`.
     const UPSTREAM: &'static [&'static str] = &["voxelize", "align"];
+    /// The aligned meshes are read per identity, when it is registered (`crate::mesh_rows`).
+    const UPSTREAM_STREAMED: &'static [(&'static str, &'static str)] = &[("align", "mesh")];
     const GLOBAL_PARAMS: &'static [&'static str] = &["vocabulary.neutral"];
 
     fn output_schema(&self) -> SchemaRef {
@@ -700,12 +741,13 @@ impl Stage for Register {
         // stage (a config error, not one identity's).
         let reghead = load_reghead(config)?;
         let device = rhpipe_render::Device::new("verbose=0").map_err(RegisterError::from)?;
-        let inputs = gather_inputs(ctx.upstream("align")?, ctx.upstream("voxelize")?, &ctx.run.vocabulary.neutral)?;
-        let empty = Inputs::default();
+        let pending = gather_inputs(ctx.upstream("align")?, Some(ctx.streamed("align", "mesh")?), ctx.upstream("voxelize")?, &ctx.run.vocabulary.neutral)?;
+        let empty = Pending::default();
         let outcomes: Vec<Result<Vec<(String, Row)>, Rejection>> = items
             .par_iter()
             .map(|item| {
-                let out = identity_rows(config, &ctx.run.vocabulary.neutral, &device, item, inputs.get(&item.identity).unwrap_or(&empty), reghead.as_ref());
+                let inputs = pending.get(item.identity.as_str()).unwrap_or(&empty).decode();
+                let out = identity_rows(config, &ctx.run.vocabulary.neutral, &device, item, &inputs, reghead.as_ref());
                 ctx.tick(1);
                 out.map(|rows| rows.into_iter().map(|r| (item.identity.clone(), r)).collect())
             })

@@ -22,7 +22,7 @@
 //! | seconds | float64 | wall time of the step (measured) |
 //! | weights | binary (null but on the last row) | the trained network: a safetensors file (parameters + `__meta__`), what `register.reghead.weights` reads |
 
-use crate::register::{gather_inputs, Inputs};
+use crate::register::{decoded_inputs, Inputs};
 use crate::table::{self, column};
 use rhpipe_engine::arrow::array::{Array, ArrayRef, BinaryArray, Float64Array, UInt32Array};
 use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef, ToByteSlice};
@@ -130,7 +130,7 @@ impl Stage for Train {
         let wanted: BTreeSet<&str> = identities.iter().map(String::as_str).collect();
         let (align, voxelize) = (ctx.upstream("align")?, ctx.upstream("voxelize")?);
         let digest = data_digest(align, voxelize, &wanted)?;
-        let inputs = gather_inputs(align, voxelize, neutral)?;
+        let inputs = decoded_inputs(align, voxelize, neutral)?;
         let steps = run(config, identities, digest, inputs, neutral)?;
         ctx.tick(items.len() as u64);
         Ok(ShardOutput { table: table::batch(output_schema(), steps)?, rejections: Vec::new() })
