@@ -290,6 +290,8 @@ struct Row {
     method: String,
     corresponded: bool,
     mesh: Option<Mesh>,
+    /// `mesh` as the table holds it, and its vertex count ([`Row::encoded`]).
+    encoded: Option<(Vec<u8>, u32)>,
     anchors: Option<Vec<f32>>,
     transforms: Option<Vec<f32>>,
     seconds: f64,
@@ -297,6 +299,16 @@ struct Row {
     gt: Option<[Option<f32>; 3]>,
     trained_on: Option<bool>,
     problem: Option<String>,
+}
+
+impl Row {
+    /// The row with its mesh encoded (`RHM1`) in place of the decoded one: done as each
+    /// identity finishes, a shard's predictions are held at their table's size until the
+    /// table is built (a decoded mesh carries the neutral's texture).
+    fn encoded(mut self) -> Row {
+        self.encoded = self.mesh.take().map(|m| (encode::encode(&m), m.positions.len() as u32));
+        self
+    }
 }
 
 /// One identity's aligned inputs.
@@ -749,19 +761,18 @@ impl Stage for Register {
                 let inputs = pending.get(item.identity.as_str()).unwrap_or(&empty).decode();
                 let out = identity_rows(config, &ctx.run.vocabulary.neutral, &device, item, &inputs, reghead.as_ref());
                 ctx.tick(1);
-                out.map(|rows| rows.into_iter().map(|r| (item.identity.clone(), r)).collect())
+                out.map(|rows| rows.into_iter().map(|r| (item.identity.clone(), r.encoded())).collect())
             })
             .collect();
         let (rows, rejections) = table::split_outcomes(outcomes);
-        let encoded: Vec<Option<Vec<u8>>> = rows.par_iter().map(|(_, r)| r.mesh.as_ref().map(encode::encode)).collect();
         let gt = |k: usize| -> ArrayRef { Arc::new(rows.iter().map(|(_, r)| r.gt.and_then(|g| g[k])).collect::<Float32Array>()) };
         let columns: Vec<ArrayRef> = vec![
             table::strings(rows.iter().map(|(id, _)| Some(id.as_str()))),
             table::strings(rows.iter().map(|(_, r)| Some(r.expression.as_str()))),
             table::strings(rows.iter().map(|(_, r)| Some(r.method.as_str()))),
             Arc::new(rows.iter().map(|(_, r)| Some(r.corresponded)).collect::<BooleanArray>()),
-            Arc::new(rows.iter().map(|(_, r)| r.mesh.as_ref().map_or(0, |m| m.positions.len() as u32)).collect::<UInt32Array>()),
-            table::binaries(encoded.iter().map(|e| e.as_deref()))?,
+            Arc::new(rows.iter().map(|(_, r)| r.encoded.as_ref().map_or(0, |(_, vertices)| *vertices)).collect::<UInt32Array>()),
+            table::binaries(rows.iter().map(|(_, r)| r.encoded.as_ref().map(|(bytes, _)| bytes.as_slice())))?,
             f32_lists(&rows, |r| r.anchors.as_ref()),
             f32_lists(&rows, |r| r.transforms.as_ref()),
             Arc::new(rows.iter().map(|(_, r)| r.seconds).collect::<Float64Array>()),
