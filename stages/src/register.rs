@@ -614,6 +614,7 @@ fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_re
 /// the identities being registered, not all of its identities'.
 #[derive(Default)]
 pub(crate) struct Pending<'a> {
+    identity: &'a str,
     /// (expression, its aligned mesh)
     meshes: Vec<(&'a str, MeshAt<'a>)>,
     neutral_transform: Option<[f64; 16]>,
@@ -628,7 +629,7 @@ impl Pending<'_> {
             // An unreadable mesh is missing (the identity's rejection says so).
             match mesh.decode() {
                 Ok(mesh) => _ = inputs.meshes.insert(expression.to_string(), mesh),
-                Err(e) => tracing::warn!(expression, "aligned mesh unreadable: {e}"),
+                Err(e) => tracing::warn!("identity {}, expression {expression}: aligned mesh unreadable: {e}", self.identity),
             }
         }
         for row in &self.fields {
@@ -646,7 +647,7 @@ pub(crate) fn gather_inputs<'a>(align: &'a [RecordBatch], streamed: Option<&'a S
     for b in align {
         let (ids, exprs, transforms) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?, column::<ListArray>(b, "transform")?);
         for (i, mesh) in (0..b.num_rows()).zip(meshes.by_ref()) {
-            let pending = by_identity.entry(ids.value(i)).or_default();
+            let pending = by_identity.entry(ids.value(i)).or_insert_with(|| Pending { identity: ids.value(i), ..Pending::default() });
             pending.meshes.extend(mesh.map(|m| (exprs.value(i), m)));
             if exprs.value(i) == neutral {
                 pending.neutral_transform = <[f64; 16]>::try_from(table::list_values::<Float64Type>(transforms, "transform", i)?).ok();
