@@ -210,7 +210,8 @@ impl Device {
             }
             rtcCommitScene(scene);
             self.check("building the scene")?;
-            Ok(Scene { raw: scene, positions: mesh.positions.clone(), triangles: mesh.triangles.clone() })
+            let bounds = (!mesh.triangles.is_empty()).then(|| bounding_box(&mesh.positions));
+            Ok(Scene { raw: scene, positions: mesh.positions.clone(), triangles: mesh.triangles.clone(), bounds })
         }
     }
 }
@@ -227,6 +228,12 @@ pub struct Scene {
     raw: RtcScene,
     positions: Vec<Vec3>,
     triangles: Vec<[u32; 3]>,
+    /// The (min, max) corners of the vertices; `None` for a scene without triangles.
+    bounds: Option<[Vec3; 2]>,
+}
+
+fn bounding_box(points: &[Vec3]) -> [Vec3; 2] {
+    points.iter().fold([[f32::INFINITY; 3], [f32::NEG_INFINITY; 3]], |[lo, hi], p| [std::array::from_fn(|k| lo[k].min(p[k])), std::array::from_fn(|k| hi[k].max(p[k]))])
 }
 
 // SAFETY: Embree permits concurrent intersect and point queries on a committed scene.
@@ -247,6 +254,11 @@ fn context(flags: u32) -> RtcIntersectContext {
 impl Scene {
     pub fn triangle_count(&self) -> usize {
         self.triangles.len()
+    }
+
+    /// The (min, max) corners of the scene's vertices; `None` without triangles.
+    pub fn bounds(&self) -> Option<[Vec3; 2]> {
+        self.bounds
     }
 
     pub(crate) fn intersect1(&self, ray: &mut RtcRayHit) {

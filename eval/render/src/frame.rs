@@ -165,6 +165,11 @@ impl Band<'_> {
             self.label[i] = label;
         }
     }
+
+    /// Writes pixel `i` as a miss: what [`Frame::empty`] holds there.
+    pub fn set_miss(&mut self, i: usize) {
+        self.set(i, [0.0; 3], f32::INFINITY, [0.0; 3], [0.0; 3], INVALID_ID, [0.0; 2], [1.0; 3], 0);
+    }
 }
 
 /// Mutable views of a band of rows of every buffer of a [`Frame`].

@@ -9,11 +9,14 @@
 //!   interpolated shading normal, triangle id, barycentrics, unlit RGB on white, label.
 //!   [`render_into`] reuses a frame's buffers; [`render_buffers_into`] with
 //!   [`Buffers::Surface`] fills only hit, depth, position, normal and RGB (what the metrics read).
+//!   Pixels outside the projection of the scene's bounding box are written as misses
+//!   without tracing (`reach`).
 //! - [`Scene::closest_point`]: closest point on the surface (`rtcPointQuery`).
 
 pub mod embree;
 pub mod frame;
 pub mod raycast;
+mod reach;
 
 pub use embree::{set_flush_denormals, Device, EmbreeError, Scene, INVALID_ID};
 pub use frame::{Buffers, Frame};

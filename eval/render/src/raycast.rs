@@ -2,6 +2,7 @@
 
 use crate::embree::{set_flush_denormals, RtcRayHit, RtcRayHit16, Scene, Valid16, INVALID_ID};
 use crate::frame::{Buffers, Frame};
+use crate::reach::reachable_pixels;
 use rayon::prelude::*;
 use rhpipe_geometry::mesh::normalize;
 use rhpipe_geometry::{Camera, Mesh, Vec3};
@@ -180,10 +181,19 @@ pub fn render_buffers_into(scene: &Scene, mesh: &Mesh, camera: &Camera, frame: &
     if !frame.holds(camera.width, camera.height, buffers) {
         *frame = Frame::zeroed(camera.width, camera.height, buffers);
     }
+    // Blocks outside the pixels that can hit the scene are written as misses untraced.
+    let reach = reachable_pixels(camera, scene.bounds());
     frame.bands(4).into_par_iter().enumerate().for_each(|(band_index, mut band)| {
         set_flush_denormals();
         let y0 = band_index * 4;
+        let rows = (h - y0).min(4);
         for x0 in (0..w).step_by(4) {
+            if !reach.meets(x0..x0 + 4, y0..y0 + 4) {
+                for row in 0..rows {
+                    (row * w + x0..row * w + (x0 + 4).min(w)).for_each(|i| band.set_miss(i));
+                }
+                continue;
+            }
             let mut packet = empty_packet();
             let mut valid = Valid16([0; 16]);
             for lane in 0..16 {
@@ -201,8 +211,7 @@ pub fn render_buffers_into(scene: &Scene, mesh: &Mesh, camera: &Camera, frame: &
                 let ray = Ray { origin: camera.position, direction: [packet.dir_x[lane], packet.dir_y[lane], packet.dir_z[lane]] };
                 match lane_hit(&packet, lane).map(|hit| shade(mesh, &ray, &hit)) {
                     Some(s) => band.set(i, s.position, s.depth, s.normal, s.geometric_normal, s.triangle, s.barycentric, s.rgb, s.label),
-                    // What `Frame::empty` holds for a miss.
-                    None => band.set(i, [0.0; 3], f32::INFINITY, [0.0; 3], [0.0; 3], INVALID_ID, [0.0; 2], [1.0; 3], 0),
+                    None => band.set_miss(i),
                 }
             }
         }

@@ -49,6 +49,9 @@ pub enum EngineError {
     Io { path: PathBuf, source: std::io::Error },
     #[error("{path}: {message}")]
     Parquet { path: PathBuf, message: String },
+    /// A stage asked a streamed column for a row of the upstream batches it was not handed.
+    #[error("streamed column `{column}` has no row {row} in upstream batch {batch}")]
+    NoStreamedRow { column: String, batch: usize, row: usize },
     #[error("unknown stage `{name}`{}; stages: {known}", suggestion.as_ref().map(|s| format!(" (did you mean `{s}`?)")).unwrap_or_default())]
     UnknownStage { name: String, suggestion: Option<String>, known: String },
     #[error("stage `{stage}` needs `{upstream}`, which is not cached for this config ({status})\nhint: drop `only=true` to compute it, or run `rhpipe run stage={upstream} ...` first")]

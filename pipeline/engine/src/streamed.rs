@@ -40,7 +40,7 @@ struct ShardFile {
 impl StreamedColumn {
     /// The value at `row` of the `batch`-th upstream batch (`None`: null).
     pub fn value(&self, batch: usize, row: usize) -> Result<Option<Vec<u8>>, EngineError> {
-        let missing = || EngineError::Parquet { path: PathBuf::from(&self.name), message: format!("no row {row} in upstream batch {batch}") };
+        let missing = || EngineError::NoStreamedRow { column: self.name.clone(), batch, row };
         let (source, rows) = self.batches.get(batch).ok_or_else(missing)?;
         let at = *rows.get(row).ok_or_else(missing)?;
         let (file, column) = &self.sources[*source];

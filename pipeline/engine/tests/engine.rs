@@ -522,7 +522,8 @@ impl Stage for Streaming {
                 rows.push((format!("{identity} {}", columns.join(",")), expression, u64::from(found.is_some())));
             }
         }
-        assert!(blobs.value(batches.len(), 0).is_err(), "a row that is not there is an error");
+        let missing = blobs.value(batches.len(), 0).expect_err("a row that is not there is an error").to_string();
+        assert_eq!(missing, format!("streamed column `blob` has no row 0 in upstream batch {}", batches.len()));
         Ok(ShardOutput { table: table(&rows), rejections: Vec::new() })
     }
 }
