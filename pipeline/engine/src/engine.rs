@@ -455,9 +455,12 @@ impl Engine {
     /// The upstream rows of the identities in `shard` (all rows for a global shard).
     /// `columns` (empty: all) decoded, the `streamed` ones left to be read value by value.
     fn read_upstream_for(&self, stage: &str, up: &StagePlan, shard: ShardSpec, columns: &[&str], streamed: &[&str]) -> Result<UpstreamRead, EngineError> {
-        let read = |shards: &[ShardSpec]| match streamed.is_empty() {
-            true => self.store.read_parts(up.name, &up.key, shards, false, columns).map(|batches| UpstreamRead { batches, streamed: Vec::new() }),
-            false => crate::streamed::read(&self.store.checked_parts(up.name, &up.key, shards, false)?, columns, streamed),
+        let read = |shards: &[ShardSpec]| {
+            if streamed.is_empty() {
+                self.store.read_parts(up.name, &up.key, shards, false, columns).map(|batches| UpstreamRead { batches, streamed: Vec::new() })
+            } else {
+                crate::streamed::read(&self.store.checked_parts(up.name, &up.key, shards, false)?, columns, streamed)
+            }
         };
         // Same shard count: shard i needs exactly upstream part i (same partition rule).
         if shard.count > 1 && self.store.is_complete(up.name, &up.key, shard) {

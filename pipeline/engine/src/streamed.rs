@@ -123,9 +123,10 @@ pub(crate) fn read(paths: &[PathBuf], columns: &[&str], streamed: &[&str]) -> Re
         let metadata = ArrowReaderMetadata::load(&file, ArrowReaderOptions::new().with_page_index_policy(PageIndexPolicy::Optional)).map_err(|e| parquet_error(e.to_string()))?;
         let schema = metadata.schema().clone();
         let index = |c: &str| schema.index_of(c).map_err(|_| parquet_error(format!("no column `{c}`")));
-        let decoded: Vec<usize> = match columns.is_empty() {
-            true => (0..schema.fields().len()).filter(|i| !streamed.contains(&schema.field(*i).name().as_str())).collect(),
-            false => columns.iter().filter(|c| !streamed.contains(c)).map(|c| index(c)).collect::<Result<_, _>>()?,
+        let decoded: Vec<usize> = if columns.is_empty() {
+            (0..schema.fields().len()).filter(|i| !streamed.contains(&schema.field(*i).name().as_str())).collect()
+        } else {
+            columns.iter().filter(|c| !streamed.contains(c)).map(|c| index(c)).collect::<Result<_, _>>()?
         };
         let mask = ProjectionMask::roots(metadata.metadata().file_metadata().schema_descr(), decoded);
         let input = file.try_clone().map_err(|e| EngineError::io(path, e))?;
