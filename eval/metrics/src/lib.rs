@@ -257,9 +257,12 @@ fn filter_rows<'a>(out: &mut [f32], taps: &[f32; 2 * SSIM_RADIUS + 1], source: i
         for (b, block) in (&mut blocks).enumerate() {
             let mut sums = [0.0f32; FILTER_BLOCK];
             for (t, src) in taps.iter().zip(&sources) {
+                // (Indexed over the block's constant length: the sums stay in registers; the
+                // iterator form of this loop ran ~30% slower.)
                 let src = &src[b * FILTER_BLOCK..(b + 1) * FILTER_BLOCK];
-                for (sum, v) in sums.iter_mut().zip(src) {
-                    *sum += t * v;
+                #[allow(clippy::needless_range_loop)]
+                for i in 0..FILTER_BLOCK {
+                    sums[i] += t * src[i];
                 }
             }
             block.copy_from_slice(&sums);
