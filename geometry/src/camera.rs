@@ -73,6 +73,14 @@ impl Camera {
         self.rotation.map(|row| row[0] * q[0] + row[1] * q[1] + row[2] * q[2])
     }
 
+    /// [`Camera::to_camera`] in f64 from the f32 point and camera: for the bounds that must
+    /// hold beyond f32 rounding (the renderer's reachable pixels, the visible Chamfer's
+    /// windows).
+    pub fn to_camera_wide(&self, p: Vec3) -> [f64; 3] {
+        let relative: [f64; 3] = std::array::from_fn(|k| f64::from(p[k]) - f64::from(self.position[k]));
+        self.rotation.map(|row| (0..3).map(|k| f64::from(row[k]) * relative[k]).sum::<f64>())
+    }
+
     /// Pixel coordinates (continuous; pixel centres at +0.5) and depth of a world point.
     pub fn project(&self, p: Vec3) -> Option<([f32; 2], f32)> {
         let c = self.to_camera(p);

@@ -103,8 +103,7 @@ impl Window {
     /// box's corners.
     fn of_ball(camera: &Camera, q: Vec3, radius: f64) -> Option<Window> {
         let radius = radius * (1.0 + 1e-6) + 1e-9;
-        let relative: [f64; 3] = std::array::from_fn(|k| f64::from(q[k]) - f64::from(camera.position[k]));
-        let [cx, cy, cz] = camera.rotation.map(|row| (0..3).map(|k| f64::from(row[k]) * relative[k]).sum::<f64>());
+        let [cx, cy, cz] = camera.to_camera_wide(q);
         if cz - radius <= 1e-6 {
             return None;
         }

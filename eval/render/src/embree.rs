@@ -210,7 +210,10 @@ impl Device {
             }
             rtcCommitScene(scene);
             self.check("building the scene")?;
-            let bounds = (!mesh.triangles.is_empty()).then(|| bounding_box(&mesh.positions));
+            let bounds = (!mesh.triangles.is_empty()).then(|| {
+                let (lo, hi) = mesh.bounds();
+                [lo, hi]
+            });
             Ok(Scene { raw: scene, positions: mesh.positions.clone(), triangles: mesh.triangles.clone(), bounds })
         }
     }
@@ -232,9 +235,6 @@ pub struct Scene {
     bounds: Option<[Vec3; 2]>,
 }
 
-fn bounding_box(points: &[Vec3]) -> [Vec3; 2] {
-    points.iter().fold([[f32::INFINITY; 3], [f32::NEG_INFINITY; 3]], |[lo, hi], p| [std::array::from_fn(|k| lo[k].min(p[k])), std::array::from_fn(|k| hi[k].max(p[k]))])
-}
 
 // SAFETY: Embree permits concurrent intersect and point queries on a committed scene.
 unsafe impl Send for Scene {}

@@ -41,8 +41,7 @@ pub(crate) fn reachable_pixels(camera: &Camera, bounds: Option<[Vec3; 2]>) -> Pi
     }
     let (mut u, mut v) = ((f64::INFINITY, f64::NEG_INFINITY), (f64::INFINITY, f64::NEG_INFINITY));
     for corner in 0..8 {
-        let p: [f64; 3] = std::array::from_fn(|k| f64::from(if corner >> k & 1 == 0 { lo[k] } else { hi[k] }) - f64::from(camera.position[k]));
-        let [x, y, z] = camera.rotation.map(|row| (0..3).map(|k| f64::from(row[k]) * p[k]).sum::<f64>());
+        let [x, y, z] = camera.to_camera_wide(std::array::from_fn(|k| if corner >> k & 1 == 0 { lo[k] } else { hi[k] }));
         if z <= 1e-6 {
             return everything;
         }
