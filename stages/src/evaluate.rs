@@ -26,7 +26,8 @@
 //! (`evaluate.lpips_weights`, a safetensors file from `scripts/export_lpips_weights.py`);
 //! rhpipe does not ship the ImageNet trunk. Without weights the column is null and
 //! `lpips_status` says why, never a number; `evaluate.device=cuda` runs it on the GPU when
-//! libtorch has CUDA (else the shard fails saying so).
+//! libtorch has CUDA (else the shard fails saying so). A target view's network features are
+//! computed once, with the first method scored on it, and compared with every method's.
 //!
 //! Output schema (per identity x expression x method: one row per view, then one `mean` row):
 //!
@@ -501,14 +502,22 @@ fn lpips_of(pred: &Frame, target: &Frame, config: &EvaluateConfig, lpips: Option
     lpips.map(|m| m.distance(&pred.rgb, &target.rgb, target.width as usize, target.height as usize, config.lpips_legacy_01_input)).transpose()
 }
 
+/// A render's LPIPS features (what [`lpips_of`] computes of each of its two frames).
+fn lpips_features(model: &rhpipe_lpips::Lpips, frame: &Frame, config: &EvaluateConfig) -> Result<rhpipe_lpips::Features, rhpipe_lpips::LpipsError> {
+    model.features(&frame.rgb, frame.width as usize, frame.height as usize, config.lpips_legacy_01_input)
+}
+
 /// One method's rows on one scored expression: one per view (metrics only), then `mean`
 /// with the views' mean metrics.
-fn view_rows(mean: Row, cameras: &[Camera], pred: &[Frame], target: &[Frame], config: &EvaluateConfig, lpips: Option<&rhpipe_lpips::Lpips>) -> Result<Vec<Row>, rhpipe_lpips::LpipsError> {
+/// `lpips`: the model and the target views' [`rhpipe_lpips::Lpips::features`].
+fn view_rows(mean: Row, cameras: &[Camera], pred: &[Frame], target: &[Frame], config: &EvaluateConfig, lpips: Option<(&rhpipe_lpips::Lpips, &[rhpipe_lpips::Features])>) -> Result<Vec<Row>, rhpipe_lpips::LpipsError> {
     // The views in parallel too: each metric's own serial parts (the hit lists, the padded
     // planes, the one-pass means) then overlap. Every view's numbers are the same.
     let mut per_view: Vec<[Option<f64>; 7]> = pred.par_iter().zip(target).zip(cameras).map(|((p, t), camera)| metrics_but_lpips(p, t, camera, config)).collect();
-    for (metrics, (p, t)) in per_view.iter_mut().zip(pred.iter().zip(target)) {
-        metrics[LPIPS] = lpips_of(p, t, config, lpips)?;
+    if let Some((model, target_features)) = lpips {
+        for ((metrics, p), t) in per_view.iter_mut().zip(pred).zip(target_features) {
+            metrics[LPIPS] = Some(model.distance_between(&lpips_features(model, p, config)?, t)?);
+        }
     }
     let mut rows: Vec<Row> = cameras.iter().zip(&per_view).map(|(camera, metrics)| Row { identity: mean.identity.clone(), expression: mean.expression.clone(), method: mean.method.clone(), view: camera.name.clone(), metrics: *metrics, seconds: mean.seconds, ..Row::default() }).collect();
     rows.push(Row { metrics: mean_metrics(&per_view), ..mean });
@@ -637,6 +646,9 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
         if e == reference {
             kept = Some(Reference::new(renders.views(target_slot), &region_candidates(inputs.seg.values(), &cameras), methods.len()));
         }
+        // The target views' LPIPS features: the network's pass over a target, once for every
+        // method scored on it (computed with the first).
+        let mut target_features: Option<Vec<rhpipe_lpips::Features>> = None;
         for (m, (method, predictions, alignment)) in methods.iter().enumerate() {
             let Some((prediction, _, seconds)) = predictions.get(e) else { continue };
             let bytes = prediction.bytes().map_err(|err| reject(Code::MissingMesh, format!("method {method}, expression {e}: {err}")))?;
@@ -653,7 +665,14 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
             // The neutral has its local-amplitude row only (no metrics).
             let rows = match e == neutral_name {
                 true => vec![mean],
-                false => view_rows(Row { thumbnails: renders.thumbnail(target_slot).zip(renders.thumbnail(pred_slot)), ..mean }, &cameras, pred_views, target_views, config, lpips).map_err(|err| reject(Code::LpipsFailed, format!("expression {e}: {err}")))?,
+                false => {
+                    let lpips_failed = |err: rhpipe_lpips::LpipsError| reject(Code::LpipsFailed, format!("expression {e}: {err}"));
+                    if let (Some(model), None) = (lpips, &target_features) {
+                        target_features = Some(target_views.iter().map(|t| lpips_features(model, t, config)).collect::<Result<_, _>>().map_err(lpips_failed)?);
+                    }
+                    let lpips = lpips.zip(target_features.as_deref());
+                    view_rows(Row { thumbnails: renders.thumbnail(target_slot).zip(renders.thumbnail(pred_slot)), ..mean }, &cameras, pred_views, target_views, config, lpips).map_err(lpips_failed)?
+                }
             };
             rows_of.insert((m, at), rows);
             if let Some(kept) = kept.as_mut().filter(|_| e == reference) {

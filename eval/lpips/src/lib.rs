@@ -24,12 +24,12 @@
 #[cfg(feature = "torch")]
 mod model;
 #[cfg(feature = "torch")]
-pub use model::{cuda_device, Device, Lpips};
+pub use model::{cuda_device, Device, Features, Lpips};
 
 #[cfg(not(feature = "torch"))]
 mod unavailable;
 #[cfg(not(feature = "torch"))]
-pub use unavailable::{cuda_device, Device, Lpips};
+pub use unavailable::{cuda_device, Device, Features, Lpips};
 
 /// Whether this build computes LPIPS (it was built with the `torch` feature).
 pub const AVAILABLE: bool = cfg!(feature = "torch");

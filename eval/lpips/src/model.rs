@@ -88,10 +88,20 @@ impl Lpips {
 
     /// The LPIPS distance of two RGB images (values in [0, 1], row-major HWC).
     pub fn distance(&self, a: &[Vec3], b: &[Vec3], width: usize, height: usize, legacy_01_input: bool) -> Result<f64, LpipsError> {
-        tch::no_grad(|| {
-            let total = self.f_distances(&self.image(a, width, height), &self.image(b, width, height), legacy_01_input)?;
-            Ok(f64::try_from(total.to_device(Device::Cpu).reshape([] as [i64; 0]))?)
-        })
+        self.distance_between(&self.features(a, width, height, legacy_01_input)?, &self.features(b, width, height, legacy_01_input)?)
+    }
+
+    /// What [`Lpips::distance`] computes of one image: its five feature maps, each of unit
+    /// length per pixel. For an image compared with several others (a target view with
+    /// every method's prediction), computed once: the network's forward pass is LPIPS's cost.
+    pub fn features(&self, rgb: &[Vec3], width: usize, height: usize, legacy_01_input: bool) -> Result<Features, LpipsError> {
+        tch::no_grad(|| Ok(Features(self.taps(&self.scaled(&self.image(rgb, width, height), legacy_01_input)).iter().map(unit).collect())))
+    }
+
+    /// The LPIPS distance of two images from their [`Lpips::features`]: the same value as
+    /// [`Lpips::distance`] of the images.
+    pub fn distance_between(&self, a: &Features, b: &Features) -> Result<f64, LpipsError> {
+        tch::no_grad(|| Ok(f64::try_from(self.scored(&a.0, &b.0, 1).to_device(Device::Cpu).reshape([] as [i64; 0]))?))
     }
 
     /// LPIPS of two batches of RGB images (B, 3, H, W) in [0, 1], per image (B): a loss.
@@ -102,14 +112,26 @@ impl Lpips {
         if batch.len() != 4 || batch[1] != 3 || batch != expected {
             return Err(LpipsError::Input { found: batch, expected });
         }
-        let (ta, tb) = (self.taps(&self.scaled(a, legacy_01_input)), self.taps(&self.scaled(b, legacy_01_input)));
-        let mut total = Tensor::zeros([batch[0]], (Kind::Float, self.device));
-        for ((fa, fb), lin) in ta.iter().zip(&tb).zip(&self.lins) {
-            let unit = |f: &Tensor| f / (f.square().sum_dim_intlist([1i64].as_slice(), true, Kind::Float).sqrt() + 1e-10);
-            let d = (unit(fa) - unit(fb)).square();
-            let scored = lin.forward(&d);
+        let unit_taps = |x: &Tensor| -> Vec<Tensor> { self.taps(&self.scaled(x, legacy_01_input)).iter().map(unit).collect() };
+        Ok(self.scored(&unit_taps(a), &unit_taps(b), batch[0]))
+    }
+
+    /// Per image of a batch of `batch`: the learned layers' weighted mean squared
+    /// differences of two images' unit feature maps, summed over the five taps.
+    fn scored(&self, a: &[Tensor], b: &[Tensor], batch: i64) -> Tensor {
+        let mut total = Tensor::zeros([batch], (Kind::Float, self.device));
+        for ((fa, fb), lin) in a.iter().zip(b).zip(&self.lins) {
+            let scored = lin.forward(&(fa - fb).square());
             total = total + scored.mean_dim([1i64, 2, 3].as_slice(), false, Kind::Float);
         }
-        Ok(total)
+        total
     }
 }
+
+/// A feature map scaled to unit length over its channels at each pixel.
+fn unit(f: &Tensor) -> Tensor {
+    f / (f.square().sum_dim_intlist([1i64].as_slice(), true, Kind::Float).sqrt() + 1e-10)
+}
+
+/// One image's unit feature maps ([`Lpips::features`]).
+pub struct Features(Vec<Tensor>);

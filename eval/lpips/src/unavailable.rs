@@ -29,4 +29,17 @@ impl Lpips {
     pub fn distance(&self, _a: &[Vec3], _b: &[Vec3], _width: usize, _height: usize, _legacy_01_input: bool) -> Result<f64, LpipsError> {
         match self.never {}
     }
+
+    pub fn features(&self, _rgb: &[Vec3], _width: usize, _height: usize, _legacy_01_input: bool) -> Result<Features, LpipsError> {
+        match self.never {}
+    }
+
+    pub fn distance_between(&self, a: &Features, _b: &Features) -> Result<f64, LpipsError> {
+        match a.never {}
+    }
+}
+
+/// Never constructed, like [`Lpips`].
+pub struct Features {
+    never: std::convert::Infallible,
 }
