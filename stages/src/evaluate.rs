@@ -499,10 +499,10 @@ fn metrics_but_lpips(pred: &Frame, target: &Frame, camera: &Camera, config: &Eva
 }
 
 fn lpips_of(pred: &Frame, target: &Frame, config: &EvaluateConfig, lpips: Option<&rhpipe_lpips::Lpips>) -> Result<Option<f64>, rhpipe_lpips::LpipsError> {
-    lpips.map(|m| m.distance(&pred.rgb, &target.rgb, target.width as usize, target.height as usize, config.lpips_legacy_01_input)).transpose()
+    lpips.map(|m| m.distance_between(&lpips_features(m, pred, config)?, &lpips_features(m, target, config)?)).transpose()
 }
 
-/// A render's LPIPS features (what [`lpips_of`] computes of each of its two frames).
+/// A render's LPIPS features (what [`lpips_of`] compares of its two frames).
 fn lpips_features(model: &rhpipe_lpips::Lpips, frame: &Frame, config: &EvaluateConfig) -> Result<rhpipe_lpips::Features, rhpipe_lpips::LpipsError> {
     model.features(&frame.rgb, frame.width as usize, frame.height as usize, config.lpips_legacy_01_input)
 }

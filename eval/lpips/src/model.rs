@@ -95,7 +95,7 @@ impl Lpips {
     /// length per pixel. For an image compared with several others (a target view with
     /// every method's prediction), computed once: the network's forward pass is LPIPS's cost.
     pub fn features(&self, rgb: &[Vec3], width: usize, height: usize, legacy_01_input: bool) -> Result<Features, LpipsError> {
-        tch::no_grad(|| Ok(Features(self.taps(&self.scaled(&self.image(rgb, width, height), legacy_01_input)).iter().map(unit).collect())))
+        tch::no_grad(|| Ok(Features(self.unit_taps(&self.image(rgb, width, height), legacy_01_input))))
     }
 
     /// The LPIPS distance of two images from their [`Lpips::features`]: the same value as
@@ -112,8 +112,12 @@ impl Lpips {
         if batch.len() != 4 || batch[1] != 3 || batch != expected {
             return Err(LpipsError::Input { found: batch, expected });
         }
-        let unit_taps = |x: &Tensor| -> Vec<Tensor> { self.taps(&self.scaled(x, legacy_01_input)).iter().map(unit).collect() };
-        Ok(self.scored(&unit_taps(a), &unit_taps(b), batch[0]))
+        Ok(self.scored(&self.unit_taps(a, legacy_01_input), &self.unit_taps(b, legacy_01_input), batch[0]))
+    }
+
+    /// A batch's five feature maps, each scaled to unit length over its channels per pixel.
+    fn unit_taps(&self, x: &Tensor, legacy_01_input: bool) -> Vec<Tensor> {
+        self.taps(&self.scaled(x, legacy_01_input)).iter().map(unit).collect()
     }
 
     /// Per image of a batch of `batch`: the learned layers' weighted mean squared
