@@ -4,13 +4,14 @@
 //! Why it can: both renders come from the same camera, and a render's point at pixel j lies
 //! on pixel j's ray. So the points of one render within a distance r of a point q of the
 //! other are among the pixels whose rays meet the ball of radius r around q — a small
-//! window around q's own pixel, computed from the camera (`window`). The other render's
-//! points at and around q's pixel (3 × 3) give r: one of them is at that distance. The
-//! nearest point is then the least distance over the window's hit pixels — the same set
-//! minimum, of the same f64 distances, as the grid search of [`crate::grid`], which is
-//! still used where the window would be large (a depth edge, no hit around the pixel).
+//! window around q's own pixel, computed from the camera (`ball_reach`). The other render's
+//! points at and around q's pixel (3 × 3) give r: one of them is at that distance. For most
+//! points the window is that 3 × 3 itself, and its nearest is the answer; otherwise the
+//! nearest point is the least distance over the window's hit pixels — the same set minimum,
+//! of the same f64 distances, as the grid search of [`crate::grid`], which is still used
+//! where the window would be large (a depth edge, no hit around the pixel).
 
-use crate::grid::{floor, nearer, squared_distance, PointGrid};
+use crate::grid::{nearer, squared_distance, PointGrid};
 use rhpipe_geometry::camera::Camera;
 use rhpipe_geometry::Vec3;
 use std::sync::OnceLock;
@@ -52,6 +53,7 @@ fn mean_nearest(pixels: &[usize], from: Points, to: Points, camera: &Camera, squ
         .map(|&pixel| {
             let q = from.position[pixel];
             let d2 = match search_window(camera, to, pixel, q) {
+                Some(Search::Found(d2)) => d2,
                 Some(Search::Window(bound, window)) => window.nearest(to, camera.width as usize, q, bound),
                 Some(Search::Grid(bound)) => grid().nearest_squared_within(q, bound).unwrap_or(0.0),
                 None => grid().nearest_squared(q).unwrap_or(0.0),
@@ -68,6 +70,8 @@ fn pixels_points(render: Points) -> Vec<Vec3> {
 
 /// How to find the nearest point of a render to `q` (the other render's point at `pixel`).
 enum Search {
+    /// The squared distance to the nearest point.
+    Found(f64),
     /// The squared distance to one point, and a window holding every nearer one.
     Window(f64, Window),
     /// The squared distance to one point, the window too large.
@@ -83,10 +87,48 @@ fn search_window(camera: &Camera, render: Points, pixel: usize, q: Vec3) -> Opti
     if !bound.is_finite() {
         return None;
     }
-    Some(match Window::of_ball(camera, q, bound.sqrt()) {
-        Some(window) if window.x.len() * window.y.len() <= MAX_WINDOW_PIXELS => Search::Window(bound, window),
-        _ => Search::Grid(bound),
+    let Some([rx, ry]) = ball_reach(camera, camera.to_camera_wide(q), bound.sqrt(), x, y) else {
+        return Some(Search::Grid(bound));
+    };
+    // |i - x| <= rx for every pixel i of the ball: within floor(rx) (truncation, the reaches
+    // being positive; saturating for a ball that reaches the camera's plane almost).
+    let (kx, ky) = (rx as usize, ry as usize);
+    Some(if kx <= 1 && ky <= 1 {
+        // The ball's pixels are among the 3 x 3 just searched (most points'): its nearest is the nearest.
+        Search::Found(bound)
+    } else if kx.saturating_mul(2).saturating_add(1).saturating_mul(ky.saturating_mul(2).saturating_add(1)) <= MAX_WINDOW_PIXELS {
+        Search::Window(bound, Window { x: x.saturating_sub(kx)..(x + kx + 1).min(w), y: y.saturating_sub(ky)..(y + ky + 1).min(h) })
+    } else {
+        Search::Grid(bound)
     })
+}
+
+/// How far, in pixels, the pixels whose rays meet the ball of `radius` around `centre`
+/// (camera coordinates) can lie from pixel (x, y): every such pixel (i, j) has |i - x| <=
+/// the first and |j - y| <= the second; `None` if the ball reaches the camera's plane.
+///
+/// A point on pixel i's ray has X / Z = (i + 0.5 - principal) / focal, i.e. pixel coordinate
+/// u = focal · X / Z + principal - 0.5 = i. Over the ball (inside the box of half-side r)
+/// X / Z differs from the centre's X_c / Z_c by at most r (Z_c + |X_c|) / (Z_c (Z_c - r)), so
+/// |i - x| <= |u_c - x| + focal · that, u_c being the centre's coordinate (for a query at
+/// pixel x, about x). The radius is widened by a hair for the rounding of the square root it
+/// comes from and of the camera transform, and the reach by a hundredth of a pixel for that
+/// of the renders' points, which lie on their pixels' rays only up to f32 rounding (~10⁻⁴
+/// px at 512²): one division where the corners' ratios took eight.
+fn ball_reach(camera: &Camera, [cx, cy, cz]: [f64; 3], radius: f64, x: usize, y: usize) -> Option<[f64; 2]> {
+    let radius = radius * (1.0 + 1e-6) + 1e-9;
+    let near = cz - radius;
+    if near <= 1e-6 {
+        return None;
+    }
+    let scale = 1.0 / (cz * near);
+    let axis = |c: f64, focal: f32, principal: f32, at: usize| {
+        let focal = f64::from(focal);
+        // (u_c - x) Z_c = focal X_c + (principal - 0.5 - x) Z_c.
+        let offset = (c * focal + (f64::from(principal) - 0.5 - at as f64) * cz).abs();
+        (offset * near + focal * radius * (cz + c.abs())) * scale + 0.01
+    };
+    Some([axis(cx, camera.fx, camera.cx, x), axis(cy, camera.fy, camera.cy, y)])
 }
 
 /// A rectangle of pixels (columns `x`, rows `y`).
@@ -96,29 +138,6 @@ struct Window {
 }
 
 impl Window {
-    /// The pixels whose rays can meet the ball of `radius` around `q`, with a pixel's margin
-    /// for rounding; `None` if the ball reaches the camera's plane. In camera coordinates a
-    /// point on pixel (x, y)'s ray has X / Z = (x + 0.5 - cx) / fx (and Y / Z likewise); over
-    /// the ball, inside the box of half-side `radius`, X / Z lies between the ratios of the
-    /// box's corners.
-    fn of_ball(camera: &Camera, q: Vec3, radius: f64) -> Option<Window> {
-        let radius = radius * (1.0 + 1e-6) + 1e-9;
-        let [cx, cy, cz] = camera.to_camera_wide(q);
-        if cz - radius <= 1e-6 {
-            return None;
-        }
-        let span = |c: f64, focal: f32, principal: f32, size: u32| -> std::ops::Range<usize> {
-            let ratios = [(c - radius) / (cz - radius), (c - radius) / (cz + radius), (c + radius) / (cz - radius), (c + radius) / (cz + radius)];
-            let (lo, hi) = ratios.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), r| (lo.min(*r), hi.max(*r)));
-            // Pixel i's centre is at ratio (i + 0.5 - principal) / focal.
-            let to_pixel = |ratio: f64| ratio * f64::from(focal) + f64::from(principal) - 0.5;
-            let first = (-floor(-to_pixel(lo)) - 1.0).clamp(0.0, f64::from(size));
-            let last = (floor(to_pixel(hi)) + 1.0).clamp(-1.0, f64::from(size) - 1.0);
-            first as usize..(last + 1.0).max(first) as usize
-        };
-        Some(Window { x: span(cx, camera.fx, camera.cx, camera.width), y: span(cy, camera.fy, camera.cy, camera.height) })
-    }
-
     /// The least squared distance from `q` to the render's hit points in the window, or
     /// `bound` if none is nearer.
     fn nearest(&self, render: Points, width: usize, q: Vec3, bound: f64) -> f64 {
@@ -174,27 +193,36 @@ mod tests {
     }
 
     #[test]
-    fn a_window_holds_every_pixel_whose_ray_meets_the_ball() {
+    fn the_reach_holds_every_pixel_whose_ray_meets_the_ball() {
         let camera = Camera::orbit(-35.0, 15.0, 2.5, 30.0, 96, 96);
-        let q = {
-            let d = camera.ray_direction(40, 57);
-            std::array::from_fn(|k| camera.position[k] + 2.4 * d[k])
-        };
-        let radius = 0.03f64;
-        let window = Window::of_ball(&camera, q, radius).expect("in front of the camera");
-        for y in 0..96u32 {
-            for x in 0..96u32 {
-                // The ray's closest approach to q.
-                let d = camera.ray_direction(x, y);
-                let rel: [f64; 3] = std::array::from_fn(|k| f64::from(q[k]) - f64::from(camera.position[k]));
-                let dd: f64 = d.iter().map(|c| f64::from(*c).powi(2)).sum();
-                let t = (0..3).map(|k| rel[k] * f64::from(d[k])).sum::<f64>() / dd;
-                let miss: f64 = (0..3).map(|k| (rel[k] - t * f64::from(d[k])).powi(2)).sum::<f64>().sqrt();
-                if miss <= radius {
-                    assert!(window.x.contains(&(x as usize)) && window.y.contains(&(y as usize)), "pixel ({x}, {y}) meets the ball, outside {:?} x {:?}", window.x, window.y);
+        // Queries at pixel centres (as a render's points are) near the middle and the edges,
+        // balls from a fraction of a pixel's footprint (~0.01 here) to several.
+        for (px, py) in [(40u32, 57u32), (2, 3), (93, 48), (70, 90)] {
+            let q: Vec3 = {
+                let d = camera.ray_direction(px, py);
+                std::array::from_fn(|k| camera.position[k] + 2.4 * d[k])
+            };
+            for radius in [0.002f64, 0.008, 0.015, 0.03, 0.06] {
+                let [rx, ry] = ball_reach(&camera, camera.to_camera_wide(q), radius, px as usize, py as usize).expect("in front of the camera");
+                let mut farthest = [0.0f64; 2];
+                for y in 0..96u32 {
+                    for x in 0..96u32 {
+                        // The ray's closest approach to q.
+                        let d = camera.ray_direction(x, y);
+                        let rel: [f64; 3] = std::array::from_fn(|k| f64::from(q[k]) - f64::from(camera.position[k]));
+                        let dd: f64 = d.iter().map(|c| f64::from(*c).powi(2)).sum();
+                        let t = (0..3).map(|k| rel[k] * f64::from(d[k])).sum::<f64>() / dd;
+                        let miss: f64 = (0..3).map(|k| (rel[k] - t * f64::from(d[k])).powi(2)).sum::<f64>().sqrt();
+                        if miss <= radius {
+                            let (dx, dy) = ((x as f64 - px as f64).abs(), (y as f64 - py as f64).abs());
+                            assert!(dx <= rx && dy <= ry, "pixel ({x}, {y}) meets the ball of {radius} around pixel ({px}, {py})'s point, beyond the reach {rx} x {ry}");
+                            farthest = [farthest[0].max(dx), farthest[1].max(dy)];
+                        }
+                    }
                 }
+                // Not much wider than it must be (the box around the ball, a pixel's rounding).
+                assert!(rx < farthest[0] + 2.0 && ry < farthest[1] + 2.0, "reach {rx} x {ry} for pixels at most {farthest:?} away");
             }
         }
-        assert!(window.x.len() * window.y.len() < 96 * 96 / 4, "the window is a small part of the image");
     }
 }
