@@ -40,41 +40,50 @@ pub struct PointGrid {
 
 impl PointGrid {
     pub fn new(points: &[Vec3]) -> PointGrid {
-        let wide: Vec<[f64; 3]> = points.iter().map(|p| p.map(f64::from)).collect();
-        let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-        for p in &wide {
+        // The bounding box in f32: that of the f64 coordinates (the widening is exact).
+        let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+        for p in points {
             for k in 0..3 {
                 lo[k] = lo[k].min(p[k]);
                 hi[k] = hi[k].max(p[k]);
             }
         }
-        if wide.is_empty() {
+        if points.is_empty() {
             return PointGrid { origin: [0.0; 3], cell: 1.0, dims: [1; 3], start: vec![0, 0], points: Vec::new() };
         }
+        let (lo, hi) = (lo.map(f64::from), hi.map(f64::from));
         let extent = (0..3).map(|k| hi[k] - lo[k]).fold(0.0f64, f64::max);
-        let per_axis = ((wide.len() as f64).sqrt() * CELLS_PER_SQRT_N).clamp(1.0, MAX_CELLS_PER_AXIS as f64);
+        let per_axis = ((points.len() as f64).sqrt() * CELLS_PER_SQRT_N).clamp(1.0, MAX_CELLS_PER_AXIS as f64);
         // A degenerate cloud (every point equal) still gets a positive cell.
         let cell = if extent > 0.0 { extent / per_axis } else { 1.0 };
         let dims: [usize; 3] = std::array::from_fn(|k| ((hi[k] - lo[k]) / cell).floor() as usize + 1);
-        let mut grid = PointGrid { origin: lo, cell, dims, start: Vec::new(), points: Vec::new() };
-        let cells: Vec<usize> = wide.iter().map(|p| grid.cell_index(grid.cell_of(*p))).collect();
+        // Each point's cell, as `cell_of` finds it: every point is at or above the origin,
+        // where its floor is a truncation. (At most MAX_CELLS_PER_AXIS³ cells: u32.)
+        let cells: Vec<u32> = points
+            .iter()
+            .map(|p| {
+                let c: [usize; 3] = std::array::from_fn(|k| (((f64::from(p[k]) - lo[k]) / cell) as usize).min(dims[k] - 1));
+                ((c[2] * dims[1] + c[1]) * dims[0] + c[0]) as u32
+            })
+            .collect();
+        // A counting sort: the cells' sizes, their starts, then each point at its cell's
+        // cursor (which ends at the next cell's start, so the starts are shifted back after).
         let total = dims[0] * dims[1] * dims[2];
         let mut start = vec![0u32; total + 1];
         for &c in &cells {
-            start[c + 1] += 1;
+            start[c as usize + 1] += 1;
         }
         for c in 0..total {
             start[c + 1] += start[c];
         }
-        let mut next: Vec<u32> = start[..total].to_vec();
-        let mut sorted = vec![[0.0f64; 3]; wide.len()];
-        for (p, &c) in wide.iter().zip(&cells) {
-            sorted[next[c] as usize] = *p;
-            next[c] += 1;
+        let mut sorted = vec![[0.0f64; 3]; points.len()];
+        for (p, &c) in points.iter().zip(&cells) {
+            sorted[start[c as usize] as usize] = p.map(f64::from);
+            start[c as usize] += 1;
         }
-        grid.start = start;
-        grid.points = sorted;
-        grid
+        start.copy_within(0..total - 1, 1);
+        start[0] = 0;
+        PointGrid { origin: lo, cell, dims, start, points: sorted }
     }
 
     /// The cell of a position (outside the grid for some queries).

@@ -14,10 +14,9 @@
 use crate::grid::{nearer, squared_distance, PointGrid};
 use rhpipe_geometry::camera::Camera;
 use rhpipe_geometry::Vec3;
-use std::sync::OnceLock;
 
 /// A window of more pixels than this is searched through the point grid instead (built
-/// once per render, and only if some point needs it).
+/// once per render).
 const MAX_WINDOW_PIXELS: usize = 121;
 
 /// One render's buffers that the distance reads: per pixel, the surface point and the hit.
@@ -35,7 +34,11 @@ pub fn visible_chamfer(pred: Points, target: Points, camera: &Camera, squared: b
     if p.is_empty() || g.is_empty() {
         return None;
     }
-    Some(mean_nearest(&p, pred, target, camera, squared) + mean_nearest(&g, target, pred, camera, squared))
+    // The point grids for the points a window cannot answer, both built at once on two
+    // threads before the searches: built lazily, the first far point's thread built one while
+    // the others waited on it (and all but a few pairs of real renders have far points).
+    let (pred_grid, target_grid) = rayon::join(|| PointGrid::new(&pixels_points(pred)), || PointGrid::new(&pixels_points(target)));
+    Some(mean_nearest(&p, pred, target, &target_grid, camera, squared) + mean_nearest(&g, target, pred, &pred_grid, camera, squared))
 }
 
 /// The hit pixels of a render, in pixel order.
@@ -44,10 +47,8 @@ fn hit_pixels(render: Points) -> Vec<usize> {
 }
 
 /// The mean over `from`'s hit pixels of the (squared) distance to `to`'s nearest point.
-fn mean_nearest(pixels: &[usize], from: Points, to: Points, camera: &Camera, squared: bool) -> f64 {
+fn mean_nearest(pixels: &[usize], from: Points, to: Points, grid: &PointGrid, camera: &Camera, squared: bool) -> f64 {
     use rayon::prelude::*;
-    let grid = OnceLock::new();
-    let grid = || grid.get_or_init(|| PointGrid::new(&pixels_points(to)));
     let distances: Vec<f64> = pixels
         .par_iter()
         .map(|&pixel| {
@@ -55,8 +56,8 @@ fn mean_nearest(pixels: &[usize], from: Points, to: Points, camera: &Camera, squ
             let d2 = match search_window(camera, to, pixel, q) {
                 Some(Search::Found(d2)) => d2,
                 Some(Search::Window(bound, window)) => window.nearest(to, camera.width as usize, q, bound),
-                Some(Search::Grid(bound)) => grid().nearest_squared_within(q, bound).unwrap_or(0.0),
-                None => grid().nearest_squared(q).unwrap_or(0.0),
+                Some(Search::Grid(bound)) => grid.nearest_squared_within(q, bound).unwrap_or(0.0),
+                None => grid.nearest_squared(q).unwrap_or(0.0),
             };
             if squared { d2 } else { d2.sqrt() }
         })
