@@ -57,14 +57,12 @@ impl PointGrid {
         // A degenerate cloud (every point equal) still gets a positive cell.
         let cell = if extent > 0.0 { extent / per_axis } else { 1.0 };
         let dims: [usize; 3] = std::array::from_fn(|k| ((hi[k] - lo[k]) / cell).floor() as usize + 1);
+        let mut grid = PointGrid { origin: lo, cell, dims, start: Vec::new(), points: Vec::new() };
         // Each point's cell, as `cell_of` finds it: every point is at or above the origin,
         // where its floor is a truncation. (At most MAX_CELLS_PER_AXIS³ cells: u32.)
         let cells: Vec<u32> = points
             .iter()
-            .map(|p| {
-                let c: [usize; 3] = std::array::from_fn(|k| (((f64::from(p[k]) - lo[k]) / cell) as usize).min(dims[k] - 1));
-                ((c[2] * dims[1] + c[1]) * dims[0] + c[0]) as u32
-            })
+            .map(|p| grid.cell_index(std::array::from_fn(|k| (((f64::from(p[k]) - lo[k]) / cell) as i64).min(dims[k] as i64 - 1))) as u32)
             .collect();
         // A counting sort: the cells' sizes, their starts, then each point at its cell's
         // cursor (which ends at the next cell's start, so the starts are shifted back after).
@@ -83,7 +81,9 @@ impl PointGrid {
         }
         start.copy_within(0..total - 1, 1);
         start[0] = 0;
-        PointGrid { origin: lo, cell, dims, start, points: sorted }
+        grid.start = start;
+        grid.points = sorted;
+        grid
     }
 
     /// The cell of a position (outside the grid for some queries).

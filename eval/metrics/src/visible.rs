@@ -37,7 +37,7 @@ pub fn visible_chamfer(pred: Points, target: Points, camera: &Camera, squared: b
     // The point grids for the points a window cannot answer, both built at once on two
     // threads before the searches: built lazily, the first far point's thread built one while
     // the others waited on it (and all but a few pairs of real renders have far points).
-    let (pred_grid, target_grid) = rayon::join(|| PointGrid::new(&pixels_points(pred)), || PointGrid::new(&pixels_points(target)));
+    let (pred_grid, target_grid) = rayon::join(|| PointGrid::new(&points_at(pred, &p)), || PointGrid::new(&points_at(target, &g)));
     Some(mean_nearest(&p, pred, target, &target_grid, camera, squared) + mean_nearest(&g, target, pred, &pred_grid, camera, squared))
 }
 
@@ -65,8 +65,9 @@ fn mean_nearest(pixels: &[usize], from: Points, to: Points, grid: &PointGrid, ca
     distances.iter().sum::<f64>() / pixels.len() as f64
 }
 
-fn pixels_points(render: Points) -> Vec<Vec3> {
-    render.position.iter().zip(render.hit).filter(|(_, h)| **h).map(|(p, _)| *p).collect()
+/// The render's points at `pixels`.
+fn points_at(render: Points, pixels: &[usize]) -> Vec<Vec3> {
+    pixels.iter().map(|&i| render.position[i]).collect()
 }
 
 /// How to find the nearest point of a render to `q` (the other render's point at `pixel`).
@@ -83,7 +84,7 @@ enum Search {
 fn search_window(camera: &Camera, render: Points, pixel: usize, q: Vec3) -> Option<Search> {
     let (w, h) = (camera.width as usize, camera.height as usize);
     let (x, y) = (pixel % w, pixel / w);
-    let around = Window { x: x.saturating_sub(1)..(x + 2).min(w), y: y.saturating_sub(1)..(y + 2).min(h) };
+    let around = Window::around(x, y, [1, 1], w, h);
     let bound = around.nearest(render, w, q, f64::INFINITY);
     if !bound.is_finite() {
         return None;
@@ -98,7 +99,7 @@ fn search_window(camera: &Camera, render: Points, pixel: usize, q: Vec3) -> Opti
         // The ball's pixels are among the 3 x 3 just searched (most points'): its nearest is the nearest.
         Search::Found(bound)
     } else if kx.saturating_mul(2).saturating_add(1).saturating_mul(ky.saturating_mul(2).saturating_add(1)) <= MAX_WINDOW_PIXELS {
-        Search::Window(bound, Window { x: x.saturating_sub(kx)..(x + kx + 1).min(w), y: y.saturating_sub(ky)..(y + ky + 1).min(h) })
+        Search::Window(bound, Window::around(x, y, [kx, ky], w, h))
     } else {
         Search::Grid(bound)
     })
@@ -139,6 +140,11 @@ struct Window {
 }
 
 impl Window {
+    /// The pixels within kx columns and ky rows of (x, y), clipped to a `w` × `h` image.
+    fn around(x: usize, y: usize, [kx, ky]: [usize; 2], w: usize, h: usize) -> Window {
+        Window { x: x.saturating_sub(kx)..(x + kx + 1).min(w), y: y.saturating_sub(ky)..(y + ky + 1).min(h) }
+    }
+
     /// The least squared distance from `q` to the render's hit points in the window, or
     /// `bound` if none is nearer.
     fn nearest(&self, render: Points, width: usize, q: Vec3, bound: f64) -> f64 {
@@ -185,7 +191,7 @@ mod tests {
         let pred = render(&camera, |u, v| 2.3 + 0.05 * (9.0 * u).sin() * (6.0 * v).cos() + if u > 0.6 { 0.3 } else { 0.0 }, |i| (i * 7 + 1) % 13 == 0);
         let target = render(&camera, |u, v| 2.32 + 0.04 * (8.0 * u + 0.5).sin() * (7.0 * v).cos(), |i| (i * 5 + 3) % 11 == 0 || i % 80 < 6);
         for squared in [false, true] {
-            let of_sets = crate::chamfer(&pixels_points(points(&pred)), &pixels_points(points(&target)), squared);
+            let of_sets = crate::chamfer(&points_at(points(&pred), &hit_pixels(points(&pred))), &points_at(points(&target), &hit_pixels(points(&target))), squared);
             assert!(of_sets.is_some());
             assert_eq!(visible_chamfer(points(&pred), points(&target), &camera, squared), of_sets);
         }
