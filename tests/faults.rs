@@ -100,11 +100,13 @@ fn write_corpus(root: &Path, broken: bool) -> Corpus {
     };
     if broken {
         type SampleCase = (&'static str, fn(&mut Sample));
-        let sample_cases: [SampleCase; 11] = [
+        let sample_cases: [SampleCase; 12] = [
             ("corrupt_image", |s| {
                 let bytes = member(s, ".frown.jpg");
                 bytes.truncate(bytes.len() / 3);
             }),
+            // A decompression bomb's header: refused before a pixel is decoded.
+            ("oversized_image", |s| *member(s, ".frown.jpg") = png_declaring(20000, 20000)),
             ("corrupt_image", |s| member(s, ".halfo_m_o_e.jpg")[..16].fill(0)),
             ("missing_expression", |s| {
                 s.members.retain(|(m, _)| !m.ends_with(".close_m_smile.jpg"));
@@ -316,6 +318,7 @@ fn every_malformed_input_gets_its_code_and_the_rest_completes() {
     assert!(message("alignment_failed").contains("frown.obj") && message("alignment_failed").contains("align.min_kept_pairs"));
     assert!(message("bad_annotation").contains("annotations.csv:") && got.iter().any(|(_, c, m)| c == "bad_annotation" && m.contains("unknown verdict `maybe`")));
     assert!(got.iter().any(|(_, c, m)| c == "invalid_mesh" && m.contains("not a GLB file")), "random bytes in a .glb say so");
+    assert!(message("oversized_image").contains(".frown.jpg") && message("oversized_image").contains("declares 20000 x 20000 pixels"), "{}", message("oversized_image"));
     assert!(got.iter().any(|(_, c, m)| c == "invalid_mesh" && m.contains("line 3 (`v` 3)")), "a NaN vertex is located as the file counts");
     // Every clean identity made it through align; nothing came from outside import.root.
     let aligned: BTreeSet<String> = column(&read_output(&cache, "align", false), "identity").into_iter().flatten().collect();

@@ -150,14 +150,15 @@ fn register_scores_methods_exports_and_blends() {
     let n_items = neutral.len() * 10;
     assert_eq!(per_method, BTreeMap::from([("identity".into(), n_items), ("optim".into(), n_items), ("truthcopy".into(), n_items)]));
 
-    // A corresponded method written as OBJ (the neutral's `v` order and triangles, as trimesh
-    // or Blender write it): every row is corresponded and scores exactly like `identity`,
-    // whose meshes it copies.
+    // A corresponded method written as OBJ (the neutral's `v` order, its faces regrouped as
+    // exporters do by material: in reverse order, each from its second corner): every row
+    // is corresponded and scores exactly like `identity`, whose meshes it copies.
     let obj_predictions = work.path().join("obj_predictions");
     for (identity, mesh) in &neutral {
         std::fs::create_dir_all(obj_predictions.join(identity)).unwrap();
+        let regrouped: Vec<[u32; 3]> = mesh.triangles.iter().rev().map(|&[a, b, c]| [b, c, a]).collect();
         for e in ["open_m_open_e", "halfo_m_o_e", "close_m_o_e", "close_m_halfo_e", "close_m_0_25o_e", "close_m_0_75o_e", "close_m_close_e", "close_m_smile", "raise_eyebrows", "frown"] {
-            let plain = rhpipe_geometry::Mesh { positions: mesh.positions.clone(), triangles: mesh.triangles.clone(), ..Default::default() };
+            let plain = rhpipe_geometry::Mesh { positions: mesh.positions.clone(), triangles: regrouped.clone(), ..Default::default() };
             rhpipe_geometry::obj::write_obj(&plain, &obj_predictions.join(identity).join(format!("{e}.obj"))).unwrap();
         }
     }

@@ -199,7 +199,7 @@ fn trellis_slat_npz_latents_are_read_at_their_coordinates() {
     // latent root per case: all good (compressed and stored archives alternating), and per
     // broken kind the same with the second identity's first file broken (a bad latent
     // rejects its whole identity).
-    let kinds = ["good", "float64", "shape", "outside"];
+    let kinds = ["good", "float64", "shape", "outside", "bomb"];
     let mut jobs = String::new();
     let mut items: Vec<(String, String)> = Vec::new();
     for b in &batches {
@@ -223,8 +223,11 @@ fn trellis_slat_npz_latents_are_read_at_their_coordinates() {
     let jobs_path = work.path().join("jobs.txt");
     std::fs::write(&jobs_path, jobs).unwrap();
     // Channel c of voxel (x, y, z) is c + x + y / 64; each broken kind breaks one rule.
+    // The bomb: a compressed `feats` declaring 10M x 8 float32 (320 MB of zeros, ~0.3 MB
+    // deflated) — numpy's own header, streamed into the archive.
+    let bomb = "import zipfile\ndef bomb(out, coords):\n    n = 10_000_000\n    header = \"{'descr': '<f4', 'fortran_order': False, 'shape': (%d, 8), }\" % n\n    header += ' ' * (63 - (10 + len(header)) % 64) + '\\n'\n    with zipfile.ZipFile(out, 'w', zipfile.ZIP_DEFLATED) as z:\n        with z.open('feats.npy', 'w', force_zip64=True) as f:\n            f.write(b'\\x93NUMPY\\x01\\x00' + len(header).to_bytes(2, 'little') + header.encode())\n            zeros = bytes(1 << 22)\n            for _ in range(n * 32 // len(zeros) + 1):\n                f.write(zeros)\n        with z.open('coords.npy', 'w') as f:\n            np.save(f, coords)\n";
     let script = format!(
-        "import numpy as np\nfor line in open('{}'):\n    src, out, kind = line.split()\n    v = np.load(src).astype(np.int64)\n    xyz = np.stack([v % 64, (v // 64) % 64, v // 4096], 1)\n    feats = (np.arange(8)[None, :] + xyz[:, :1] + xyz[:, 1:2] / 64.0).astype(np.float32)\n    coords = xyz.astype(np.uint8)\n    if kind == 'float64': feats = feats.astype(np.float64)\n    if kind == 'shape': feats = feats[:, :7]\n    if kind == 'outside': coords[0] = [70, 0, 0]\n    (np.savez if kind == 'stored' else np.savez_compressed)(out, feats=feats, coords=coords)\n",
+        "import numpy as np\n{bomb}for line in open('{}'):\n    src, out, kind = line.split()\n    v = np.load(src).astype(np.int64)\n    xyz = np.stack([v % 64, (v // 64) % 64, v // 4096], 1)\n    feats = (np.arange(8)[None, :] + xyz[:, :1] + xyz[:, 1:2] / 64.0).astype(np.float32)\n    coords = xyz.astype(np.uint8)\n    if kind == 'float64': feats = feats.astype(np.float64)\n    if kind == 'shape': feats = feats[:, :7]\n    if kind == 'outside': coords[0] = [70, 0, 0]\n    if kind == 'bomb':\n        bomb(out, coords)\n        continue\n    (np.savez if kind == 'stored' else np.savez_compressed)(out, feats=feats, coords=coords)\n",
         jobs_path.display()
     );
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
@@ -233,13 +236,26 @@ fn trellis_slat_npz_latents_are_read_at_their_coordinates() {
     let done = std::process::Command::new(&python).arg("-c").arg(script).output().unwrap();
     assert!(done.status.success(), "{}", String::from_utf8_lossy(&done.stderr));
 
-    for (kind, expected) in [("float64", "dtype '<f8'"), ("shape", "shape [") , ("outside", "outside the 64^3 grid")] {
-        run(&base_args(work.path(), "voxelize", &["voxelize.features=latent", &format!("voxelize.latent_root={}", work.path().join(format!("latents-{kind}")).display())]));
+    let latent_run = |kind: &str| -> u64 {
+        let args = base_args(work.path(), "voxelize", &["voxelize.features=latent", &format!("voxelize.latent_root={}", work.path().join(format!("latents-{kind}")).display())]);
+        let (out, peak_kib) = rhpipe_with_peak_rss(&args.iter().map(String::as_str).collect::<Vec<_>>());
+        assert!(out.status.success(), "{kind}: {}", stderr(&out));
+        peak_kib
+    };
+    let mut bomb_peak = 0;
+    for (kind, expected) in [("float64", "dtype '<f8'"), ("shape", "shape ["), ("outside", "outside the 64^3 grid"), ("bomb", "declares more than the 2097152 values a latent can hold")] {
+        let peak = latent_run(kind);
+        if kind == "bomb" {
+            bomb_peak = peak;
+        }
         let messages: Vec<String> = column(&read_output(&cache, "voxelize", true), "message").into_iter().flatten().collect();
         let m = messages.iter().find(|m| m.contains(&format!("{}/{}.npz", second.0, second.1))).unwrap_or_else(|| panic!("{kind}: no rejection in {messages:?}"));
         assert!(m.contains(expected), "{kind}: {m}");
     }
-    run(&base_args(work.path(), "voxelize", &["voxelize.features=latent", &format!("voxelize.latent_root={}", work.path().join("latents-good").display())]));
+    // The bomb is refused from its header: it costs no more memory than clean latents
+    // (it would add its 320 MB, twice, were it inflated).
+    let clean_peak = latent_run("good");
+    assert!(bomb_peak < clean_peak + 100 * 1024, "peak RSS {bomb_peak} KiB with the bomb, {clean_peak} KiB without");
     let latent = read_output(&cache, "voxelize", false);
     let mut checked = 0;
     for b in &latent {

@@ -31,16 +31,29 @@ fn determinant3(m: &Mat4) -> f32 {
     m[0][0] * (m[1][1] * m[2][2] - m[2][1] * m[1][2]) - m[1][0] * (m[0][1] * m[2][2] - m[2][1] * m[0][2]) + m[2][0] * (m[0][1] * m[1][2] - m[1][1] * m[0][2])
 }
 
-fn to_texture(data: &gltf::image::Data) -> Option<Texture> {
-    use gltf::image::Format;
-    let rgba = match data.format {
-        Format::R8G8B8A8 => data.pixels.clone(),
-        Format::R8G8B8 => data.pixels.chunks_exact(3).flat_map(|p| [p[0], p[1], p[2], 255]).collect(),
-        Format::R8 => data.pixels.iter().flat_map(|&g| [g, g, g, 255]).collect(),
-        Format::R8G8 => data.pixels.chunks_exact(2).flat_map(|p| [p[0], p[0], p[0], p[1]]).collect(),
-        _ => return None,
+/// The base-colour image `source` of the document, decoded within `crate::images`' limits
+/// (only the image the mesh uses: the gltf crate's import decodes every image, unbounded).
+fn texture(document: &gltf::Document, buffers: &[gltf::buffer::Data], path: &Path, source: usize) -> Result<Texture, String> {
+    let image = document.images().nth(source).ok_or_else(|| format!("no image {source}"))?;
+    let bytes: std::borrow::Cow<[u8]> = match image.source() {
+        gltf::image::Source::View { view, .. } => {
+            let buffer = buffers.get(view.buffer().index()).ok_or("its buffer view's buffer is missing")?;
+            buffer.0.get(view.offset()..view.offset() + view.length()).ok_or("its buffer view is outside its buffer")?.into()
+        }
+        gltf::image::Source::Uri { uri, .. } => match uri.strip_prefix("data:") {
+            Some(data) => {
+                let encoded = data.split_once(";base64,").map_or(data, |(_, b)| b);
+                base64::decode(encoded).map_err(|e| format!("its data URI: {e}"))?.into()
+            }
+            None => {
+                let relative = urlencoding::decode(uri).map_err(|e| format!("its URI {uri:?}: {e}"))?;
+                let file = path.parent().unwrap_or(Path::new(".")).join(&*relative);
+                std::fs::read(&file).map_err(|e| format!("{}: {e}", file.display()))?.into()
+            }
+        },
     };
-    Some(Texture { width: data.width, height: data.height, rgba })
+    let rgba = crate::images::decode(&bytes).map_err(|e| e.to_string())?.to_rgba8();
+    Ok(Texture { width: rgba.width(), height: rgba.height(), rgba: rgba.into_raw() })
 }
 
 /// Says what a file is when it is not what its extension claims: the gltf crate reads any
@@ -62,18 +75,26 @@ fn check_container(path: &Path) -> Result<(), MeshError> {
     Ok(())
 }
 
-/// The document, buffers and images of a glTF / GLB file, every failure a [`MeshError`].
-fn import(path: &Path) -> Result<(gltf::Document, Vec<gltf::buffer::Data>, Vec<gltf::image::Data>), MeshError> {
+/// The document and buffers of a glTF / GLB file (its images are decoded when used:
+/// `texture`), every failure a [`MeshError`].
+fn import(path: &Path) -> Result<(gltf::Document, Vec<gltf::buffer::Data>), MeshError> {
     check_container(path)?;
+    let base = path.parent().unwrap_or(Path::new("."));
     // gltf-json 1.4 indexes accessors unchecked while validating (a POSITION attribute naming
     // an accessor that does not exist panics): a malformed file must be an error, not a crash.
-    let imported = std::panic::catch_unwind(|| gltf::import(path)).map_err(|_| MeshError::Read {
+    let read = || -> Result<_, gltf::Error> {
+        let file = std::fs::File::open(path).map_err(gltf::Error::Io)?;
+        let gltf::Gltf { document, blob } = gltf::Gltf::from_reader(std::io::BufReader::new(file))?;
+        let buffers = gltf::import_buffers(&document, Some(base), blob)?;
+        Ok((document, buffers))
+    };
+    let imported = std::panic::catch_unwind(read).map_err(|_| MeshError::Read {
         path: path.to_path_buf(),
         message: "malformed glTF: an attribute or index refers to an accessor, buffer view or buffer that does not exist".to_string(),
     })?;
     imported.map_err(|e| match e {
         gltf::Error::Io(io) if io.kind() == std::io::ErrorKind::NotFound && path.exists() => {
-            MeshError::Read { path: path.to_path_buf(), message: format!("a buffer or image it refers to is missing ({io})") }
+            MeshError::Read { path: path.to_path_buf(), message: format!("a buffer it refers to is missing ({io})") }
         }
         other => MeshError::Read { path: path.to_path_buf(), message: other.to_string() },
     })
@@ -93,7 +114,7 @@ fn vertex_labels(primitive: &gltf::Primitive, buffers: &[gltf::buffer::Data], pa
 }
 
 pub fn read_gltf(path: &Path) -> Result<(Mesh, MeshReport), MeshError> {
-    let (document, buffers, images) = import(path)?;
+    let (document, buffers) = import(path)?;
     let mut warnings = Vec::new();
     let mut mesh = Mesh::default();
     let scene = document.default_scene().or_else(|| document.scenes().next());
@@ -148,9 +169,9 @@ pub fn read_gltf(path: &Path) -> Result<(Mesh, MeshReport), MeshError> {
         }
     }
     if let Some(source) = texture_source {
-        match images.get(source).and_then(to_texture) {
-            Some(texture) => mesh.texture = Some(texture),
-            None => warnings.push(format!("{}: base-colour image {source} has an unsupported pixel format; no texture", path.display())),
+        match texture(&document, &buffers, path, source) {
+            Ok(texture) => mesh.texture = Some(texture),
+            Err(e) => warnings.push(format!("{}: base-colour image {source} unreadable ({e}); no texture", path.display())),
         }
     }
     let (mesh, mut report) = mesh.validated(path)?;

@@ -9,6 +9,7 @@
 pub mod camera;
 pub mod encode;
 pub mod gltf_io;
+pub mod images;
 pub mod kdtree;
 pub mod mesh;
 pub mod obj;

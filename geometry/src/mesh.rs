@@ -228,6 +228,32 @@ impl Mesh {
         self.with_positions(self.positions.iter().map(|p| t.apply(*p)).collect())
     }
 
+    /// Whether `other` is a blendshape of this mesh: as many vertices, and the same
+    /// triangles, each with its winding (a rotation of its corners), in any order —
+    /// exporters regroup faces by material, which moves no vertex.
+    pub fn shares_topology_with(&self, other: &Mesh) -> bool {
+        if self.positions.len() != other.positions.len() || self.triangles.len() != other.triangles.len() {
+            return false;
+        }
+        if self.triangles == other.triangles {
+            return true;
+        }
+        // Each triangle from its smallest corner (the winding kept), then sorted.
+        let canonical = |triangles: &[[u32; 3]]| {
+            let mut out: Vec<[u32; 3]> = triangles
+                .iter()
+                .map(|&[a, b, c]| match (a <= b && a <= c, b <= c) {
+                    (true, _) => [a, b, c],
+                    (false, true) => [b, c, a],
+                    (false, false) => [c, a, b],
+                })
+                .collect();
+            out.sort_unstable();
+            out
+        };
+        canonical(&self.triangles) == canonical(&other.triangles)
+    }
+
     pub fn surface_area(&self) -> f64 {
         self.triangles.iter().map(|t| f64::from(self.triangle_area(*t))).sum()
     }
@@ -274,6 +300,24 @@ mod tests {
             triangles: vec![[0, 1, 2], [0, 2, 3]],
             ..Mesh::default()
         }
+    }
+
+    #[test]
+    fn topology_is_the_set_of_wound_triangles_in_any_order() {
+        let q = quad();
+        let mut shuffled = q.clone();
+        // Faces in another order, each from another corner: the same blendshape.
+        shuffled.triangles = vec![[2, 3, 0], [1, 2, 0]];
+        assert!(q.shares_topology_with(&shuffled));
+        let mut flipped = q.clone();
+        flipped.triangles[1] = [0, 3, 2];
+        assert!(!q.shares_topology_with(&flipped), "a flipped winding is another surface");
+        let mut other = q.clone();
+        other.triangles[1] = [1, 2, 3];
+        assert!(!q.shares_topology_with(&other));
+        let mut more = q.clone();
+        more.positions.push([0.0; 3]);
+        assert!(!q.shares_topology_with(&more));
     }
 
     #[test]

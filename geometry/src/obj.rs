@@ -143,7 +143,7 @@ pub fn read_obj(path: &Path) -> Result<(Mesh, MeshReport), MeshError> {
                 let chosen = parsed.material.as_ref().and_then(|m| names.get(m)).and_then(|i| materials.get(*i)).and_then(|m| m.diffuse_texture.clone());
                 if let Some(file) = chosen.or_else(|| materials.iter().find_map(|m| m.diffuse_texture.clone())) {
                     let texture_path = dir.join(&file);
-                    match image::open(&texture_path) {
+                    match crate::images::open(&texture_path) {
                         Ok(img) => {
                             let rgba = img.to_rgba8();
                             mesh.texture = Some(Texture { width: rgba.width(), height: rgba.height(), rgba: rgba.into_raw() });

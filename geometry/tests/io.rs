@@ -201,3 +201,43 @@ fn a_glb_naming_an_accessor_that_does_not_exist_is_an_error_not_a_panic() {
     let err = rhpipe_geometry::gltf_io::read_gltf(&path).unwrap_err().to_string();
     assert!(err.contains("m.glb") && err.contains("malformed glTF"), "{err}");
 }
+
+/// Rewrites the IHDR width and height of the PNG starting at `at` (bytes 16..24 after its
+/// signature) and the chunk's CRC-32 (over its type and data): a decompression bomb's
+/// header, on a few bytes of data.
+fn declare_png_size(bytes: &mut [u8], at: usize, width: u32, height: u32) {
+    let png = &mut bytes[at..];
+    png[16..20].copy_from_slice(&width.to_be_bytes());
+    png[20..24].copy_from_slice(&height.to_be_bytes());
+    let mut crc = !0u32;
+    for &byte in &png[12..29] {
+        crc ^= u32::from(byte);
+        for _ in 0..8 {
+            crc = if crc & 1 != 0 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
+        }
+    }
+    png[29..33].copy_from_slice(&(!crc).to_be_bytes());
+}
+
+#[test]
+fn a_texture_declaring_too_many_pixels_is_not_decoded() {
+    let dir = tempfile::tempdir().unwrap();
+    let mesh = textured_quad();
+    let glb = dir.path().join("bomb.glb");
+    write_glb(&mesh, &glb).unwrap();
+    let mut bytes = std::fs::read(&glb).unwrap();
+    let at = bytes.windows(8).position(|w| w == b"\x89PNG\r\n\x1a\n").expect("an embedded PNG");
+    declare_png_size(&mut bytes, at, 20000, 20000);
+    std::fs::write(&glb, &bytes).unwrap();
+    let obj = dir.path().join("bomb.obj");
+    write_obj(&mesh, &obj).unwrap();
+    let png = std::fs::read_dir(dir.path()).unwrap().flatten().map(|e| e.path()).find(|p| p.extension().is_some_and(|e| e == "png")).expect("the OBJ's texture");
+    let mut bytes = std::fs::read(&png).unwrap();
+    declare_png_size(&mut bytes, 0, 20000, 20000);
+    std::fs::write(&png, &bytes).unwrap();
+    for path in [glb, obj] {
+        let (read, report) = rhpipe_geometry::read_mesh(&path).unwrap();
+        assert!(read.texture.is_none(), "{}", path.display());
+        assert!(report.warnings.iter().any(|w| w.contains("declares 20000 x 20000 pixels")), "{}: {:?}", path.display(), report.warnings);
+    }
+}

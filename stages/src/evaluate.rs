@@ -35,7 +35,7 @@
 //! |---|---|---|
 //! | identity, expression, method | utf8 | the item |
 //! | view | utf8 | the camera (`yaw-45_pitch-10`, ...) or `mean` (over the views) |
-//! | psnr | float64 | dB; `inf` for identical renders |
+//! | psnr | float64 | dB, at most 80 (`rhpipe_metrics::PSNR_CEILING_DB`: identical renders) |
 //! | ssim | float64 | `ssim_mode` |
 //! | lpips | float64, null | null: see `lpips_status` |
 //! | chamfer | float64, null | visible Chamfer (null if a render is empty) |
@@ -488,7 +488,7 @@ const LPIPS: usize = 2;
 fn metrics_but_lpips(pred: &Frame, target: &Frame, camera: &Camera, config: &EvaluateConfig) -> [Option<f64>; 7] {
     let (w, h) = (target.width as usize, target.height as usize);
     [
-        Some(rhpipe_metrics::psnr(&pred.rgb, &target.rgb)),
+        Some(rhpipe_metrics::psnr_capped(&pred.rgb, &target.rgb)),
         Some(rhpipe_metrics::ssim(&pred.rgb, &target.rgb, w, h, config.ssim_mode)),
         None,
         rhpipe_metrics::visible_chamfer(points(pred), points(target), camera, config.chamfer_squared),
@@ -883,7 +883,7 @@ mod tests {
         let frames = render_all(&device, &mesh, &cameras).unwrap();
         for (f, camera) in frames.iter().zip(&cameras) {
             let m = view_metrics(f, f, camera, &EvaluateConfig::default(), None).unwrap();
-            assert_eq!(m[0], Some(f64::INFINITY), "PSNR");
+            assert_eq!(m[0], Some(rhpipe_metrics::PSNR_CEILING_DB), "PSNR: identical renders at the ceiling, not inf");
             assert!((m[1].unwrap() - 1.0).abs() < 1e-12, "SSIM");
             assert_eq!(m[2], None, "LPIPS is missing, not a number");
             assert_eq!(m[3], Some(0.0), "Chamfer");

@@ -259,8 +259,12 @@ fn ingest_identity(identity: &str, refs: &[ImageRef], decode: bool) -> (Vec<Row>
             continue;
         }
         let size = if decode {
-            match image::load_from_memory(&bytes) {
+            match rhpipe_geometry::images::decode(&bytes) {
                 Ok(img) => Some((img.width(), img.height(), img.color().channel_count())),
+                Err(e @ rhpipe_geometry::images::ImageError::TooLarge { .. }) => {
+                    rejections.push(reject(Code::OversizedImage, e.to_string()));
+                    continue;
+                }
                 Err(e) => {
                     rejections.push(reject(Code::CorruptImage, format!("cannot decode: {e}")));
                     continue;

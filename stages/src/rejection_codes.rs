@@ -42,6 +42,7 @@ rejection_codes! {
     ChecksumMismatch = "checksum_mismatch", "ingest", "the tar's SHA-256 differs from `SHA256SUMS` / the release manifest: every identity of that tar";
     TruncatedTar = "truncated_tar", "ingest", "the tar breaks before or inside the sample";
     CorruptImage = "corrupt_image", "ingest", "an image that does not decode, or a JPEG cut short";
+    OversizedImage = "oversized_image", "ingest", "an image whose header declares more than 4096 x 4096 pixels (not decoded: a compressed image can inflate a thousandfold)";
     UnreadableImage = "unreadable_image", "ingest", "an image file or member that cannot be read";
     UnsupportedImage = "unsupported_image", "ingest", "an image neither JPEG nor PNG";
     MissingExpression = "missing_expression", "ingest", "no image for a vocabulary expression";
@@ -104,7 +105,8 @@ mod tests {
         include_str!("align.rs"),
         include_str!("segment.rs"),
         include_str!("voxelize.rs"),
-        include_str!("register.rs"),
+        include_str!("register/mod.rs"),
+        include_str!("register/truth.rs"),
         include_str!("evaluate.rs"),
     ];
 

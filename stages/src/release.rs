@@ -543,6 +543,12 @@ fn read_member(tar: &Path, member: &Member) -> std::io::Result<Vec<u8>> {
 /// `length` bytes of `path` from `offset` (a tar member, or a whole image file).
 pub fn read_range(path: &Path, offset: u64, length: u64) -> std::io::Result<Vec<u8>> {
     let mut file = std::fs::File::open(path)?;
+    // The range comes from an index (the catalog's): checked against the file as it is now
+    // before anything is allocated for it.
+    let file_len = file.metadata()?.len();
+    if offset.checked_add(length).is_none_or(|end| end > file_len) {
+        return Err(std::io::Error::new(std::io::ErrorKind::UnexpectedEof, format!("bytes {offset}..{} asked of a {file_len}-byte file", offset.saturating_add(length))));
+    }
     file.seek(SeekFrom::Start(offset))?;
     let mut bytes = vec![0u8; usize::try_from(length).map_err(std::io::Error::other)?];
     file.read_exact(&mut bytes)?;

@@ -298,7 +298,7 @@ fn metric_table(title: &str, rows: &[EvalRow], keys: &[(Option<String>, String)]
     } else {
         mark_best(&mut body, &best);
     }
-    let mut notes = vec!["Means over the evaluation views, then over the (identity, expression) items; PSNR inf = identical renders.".to_string()];
+    let mut notes = vec!["Means over the evaluation views, then over the (identity, expression) items; PSNR is at most 80 dB per view (identical renders; piq's convention).".to_string()];
     if !lpips_status.starts_with("ok") {
         notes.push(format!("LPIPS {lpips_status}."));
     }

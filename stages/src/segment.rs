@@ -167,7 +167,7 @@ struct Row {
 }
 
 fn read_mask(path: &Path, size: u32) -> Result<Vec<bool>, String> {
-    let img = image::open(path).map_err(|e| format!("{}: {e}", path.display()))?.to_luma8();
+    let img = rhpipe_geometry::images::open(path)?.to_luma8();
     if img.dimensions() != (size, size) {
         return Err(format!("{}: {}x{} but the views are {size}x{size}", path.display(), img.width(), img.height()));
     }

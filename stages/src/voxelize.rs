@@ -57,6 +57,7 @@ use rhpipe_geometry::{Camera, Mesh};
 use rhpipe_render::Device;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
+use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -228,13 +229,43 @@ pub fn geometry_features(mesh: &Mesh) -> (Vec<u32>, Vec<f32>) {
     (voxels, features)
 }
 
-/// A `.npy` array's dtype (`descr`), shape and data bytes; `name` names it in errors.
-fn parse_npy<'a>(bytes: &'a [u8], name: &str) -> Result<(String, Vec<usize>, &'a [u8]), String> {
-    if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
+/// The most values a latent array can hold: 8 channels at every voxel of the 64^3 grid (a
+/// SLAT's `feats` has at most one row a voxel). A shape declaring more is refused from the
+/// header, before any data is read: a deflated `.npz` member inflates a thousandfold (a
+/// 1.7 MB file declaring 1.6 GB took voxelize from 398 MB to 2.46 GB before this check).
+const MAX_LATENT_VALUES: usize = 8 * 64 * 64 * 64;
+
+/// A `.npy` header longer than this is not numpy's (it pads to 64 bytes).
+const MAX_NPY_HEADER: usize = 1 << 16;
+
+/// A `.npy` array's dtype (`descr`) and shape, read from its header.
+struct NpyHeader {
+    descr: String,
+    shape: Vec<usize>,
+}
+
+/// Reads a `.npy` header from the start of `reader`; `name` names the array in errors.
+fn read_npy_header(reader: &mut impl Read, name: &str) -> Result<NpyHeader, String> {
+    let mut magic = [0u8; 8];
+    reader.read_exact(&mut magic).map_err(|_| format!("{name}: not a .npy file"))?;
+    if &magic[..6] != b"\x93NUMPY" {
         return Err(format!("{name}: not a .npy file"));
     }
-    let (header_len, start) = if bytes[6] == 1 { (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10) } else { (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12) };
-    let header = std::str::from_utf8(bytes.get(start..start + header_len).ok_or(format!("{name}: truncated header"))?).map_err(|e| format!("{name}: {e}"))?;
+    let header_len = if magic[6] == 1 {
+        let mut len = [0u8; 2];
+        reader.read_exact(&mut len).map_err(|_| format!("{name}: truncated header"))?;
+        usize::from(u16::from_le_bytes(len))
+    } else {
+        let mut len = [0u8; 4];
+        reader.read_exact(&mut len).map_err(|_| format!("{name}: truncated header"))?;
+        u32::from_le_bytes(len) as usize
+    };
+    if header_len > MAX_NPY_HEADER {
+        return Err(format!("{name}: a {header_len}-byte header (numpy writes under {MAX_NPY_HEADER})"));
+    }
+    let mut header = vec![0u8; header_len];
+    reader.read_exact(&mut header).map_err(|_| format!("{name}: truncated header"))?;
+    let header = std::str::from_utf8(&header).map_err(|e| format!("{name}: {e}"))?;
     let field = |key: &str| header.split(&format!("'{key}':")).nth(1).map(str::trim).unwrap_or_default().to_string();
     let descr = field("descr").trim_start_matches('\'').split('\'').next().unwrap_or_default().to_string();
     if field("fortran_order").starts_with("True") {
@@ -243,16 +274,39 @@ fn parse_npy<'a>(bytes: &'a [u8], name: &str) -> Result<(String, Vec<usize>, &'a
     let shape_text = field("shape");
     let inner = shape_text.trim_start_matches('(').split(')').next().unwrap_or_default();
     let shape: Vec<usize> = inner.split(',').filter(|s| !s.trim().is_empty()).map(|s| s.trim().parse().unwrap_or(0)).collect();
-    let data = &bytes[start + header_len..];
-    let size = match descr.as_str() {
+    Ok(NpyHeader { descr, shape })
+}
+
+/// The array's data after its header: exactly the bytes the shape declares, of `size`
+/// bytes a value. A shape over [`MAX_LATENT_VALUES`] is refused unread, and at most the
+/// declared bytes and one more are read (so a longer file is an error, not an allocation).
+fn read_npy_data(reader: &mut impl Read, header: &NpyHeader, size: usize, name: &str) -> Result<Vec<u8>, String> {
+    let NpyHeader { descr, shape } = header;
+    let values = shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d)).filter(|&n| n <= MAX_LATENT_VALUES);
+    let Some(values) = values else {
+        return Err(format!("{name}: shape {shape:?} declares more than the {MAX_LATENT_VALUES} values a latent can hold (8 channels x 64^3 voxels); not read"));
+    };
+    let expected = values * size;
+    let mut data = Vec::with_capacity(expected);
+    reader.take(expected as u64 + 1).read_to_end(&mut data).map_err(|e| format!("{name}: {e}"))?;
+    if data.len() != expected {
+        let found = if data.len() > expected { "more".to_string() } else { data.len().to_string() };
+        return Err(format!("{name}: {found} data bytes for shape {shape:?} of {descr}"));
+    }
+    Ok(data)
+}
+
+/// Reads one array: its header, then (for the dtypes latents use) its bounded data.
+fn read_npy(reader: &mut impl Read, name: &str) -> Result<(String, Vec<usize>, Vec<u8>), String> {
+    let header = read_npy_header(reader, name)?;
+    let size = match header.descr.as_str() {
         "<f4" => 4,
         "|u1" | "<u1" => 1,
-        _ => return Ok((descr, shape, data)),
+        // The caller refuses the dtype by name; its data is never needed.
+        _ => return Ok((header.descr, header.shape, Vec::new())),
     };
-    if data.len() != shape.iter().product::<usize>() * size {
-        return Err(format!("{name}: {} data bytes for shape {shape:?} of {descr}", data.len()));
-    }
-    Ok((descr, shape, data))
+    let data = read_npy_data(reader, &header, size, name)?;
+    Ok((header.descr, header.shape, data))
 }
 
 fn f32_values(data: &[u8]) -> Vec<f32> {
@@ -261,30 +315,29 @@ fn f32_values(data: &[u8]) -> Vec<f32> {
 
 /// Reads a float32 C-order `.npy`; returns (shape, values).
 pub fn read_npy_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>), String> {
-    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let (descr, shape, data) = parse_npy(&bytes, &path.display().to_string())?;
+    let name = path.display().to_string();
+    let file = std::fs::File::open(path).map_err(|e| format!("{name}: {e}"))?;
+    let (descr, shape, data) = read_npy(&mut std::io::BufReader::new(file), &name)?;
     if descr != "<f4" {
-        return Err(format!("{}: dtype '{descr}' (expected float32 '<f4')", path.display()));
+        return Err(format!("{name}: dtype '{descr}' (expected float32 '<f4')"));
     }
-    Ok((shape, f32_values(data)))
+    Ok((shape, f32_values(&data)))
 }
 
 /// Reads a TRELLIS structured latent (`dataset_toolkits/encode_latent.py`: `np.savez_compressed`
 /// of `feats`, float32 N x 8, and `coords`, uint8 N x 3, indices in the 64^3 grid; stored or
 /// deflated members) as a dense (8, 64, 64, 64) grid, zero where no coordinate is given.
+/// Each member is inflated only as far as its header declares, within the latent's bound.
 pub fn read_slat_npz(path: &Path) -> Result<Vec<f32>, String> {
     let name = path.display().to_string();
     let file = std::fs::File::open(path).map_err(|e| format!("{name}: {e}"))?;
     let mut archive = zip::ZipArchive::new(file).map_err(|e| format!("{name}: not an .npz (zip) archive: {e}"))?;
-    let mut member = |member: &str| -> Result<Vec<u8>, String> {
+    let mut member = |member: &str| -> Result<(String, Vec<usize>, Vec<u8>), String> {
         let mut entry = archive.by_name(&format!("{member}.npy")).map_err(|_| format!("{name}: no `{member}` array (a TRELLIS SLAT .npz has `feats` and `coords`)"))?;
-        let mut bytes = Vec::new();
-        std::io::Read::read_to_end(&mut entry, &mut bytes).map_err(|e| format!("{name}: `{member}`: {e}"))?;
-        Ok(bytes)
+        read_npy(&mut entry, &format!("{name} `{member}`"))
     };
-    let (feats, coords) = (member("feats")?, member("coords")?);
-    let (feats_descr, feats_shape, feats_data) = parse_npy(&feats, &format!("{name} `feats`"))?;
-    let (coords_descr, coords_shape, coords_data) = parse_npy(&coords, &format!("{name} `coords`"))?;
+    let (feats_descr, feats_shape, feats_data) = member("feats")?;
+    let (coords_descr, coords_shape, coords_data) = member("coords")?;
     if feats_descr != "<f4" {
         return Err(format!("{name}: `feats` dtype '{feats_descr}' (expected float32 '<f4')"));
     }
@@ -295,7 +348,7 @@ pub fn read_slat_npz(path: &Path) -> Result<Vec<f32>, String> {
         ([n, 8], [m, 3]) if n == m => *n,
         (f, c) => return Err(format!("{name}: `feats` shape {f:?} and `coords` shape {c:?} (expected (N, 8) and (N, 3))")),
     };
-    let values = f32_values(feats_data);
+    let values = f32_values(&feats_data);
     let mut dense = vec![0.0f32; 8 * 64 * 64 * 64];
     for row in 0..n {
         let [x, y, z] = [coords_data[row * 3], coords_data[row * 3 + 1], coords_data[row * 3 + 2]].map(usize::from);

@@ -200,3 +200,52 @@ pub fn ingested_identities(cache: &Path) -> Vec<String> {
     ids.dedup();
     ids
 }
+
+/// A 2 x 2 PNG whose IHDR declares `width` x `height` (its CRC-32 rewritten to match): the
+/// header of a decompression bomb, on a few bytes of data.
+pub fn png_declaring(width: u32, height: u32) -> Vec<u8> {
+    let mut png = Vec::new();
+    image::ImageEncoder::write_image(image::codecs::png::PngEncoder::new(&mut png), &[0u8; 12], 2, 2, image::ExtendedColorType::Rgb8).unwrap();
+    png[16..20].copy_from_slice(&width.to_be_bytes());
+    png[20..24].copy_from_slice(&height.to_be_bytes());
+    let mut crc = !0u32;
+    for &byte in &png[12..29] {
+        crc ^= u32::from(byte);
+        for _ in 0..8 {
+            crc = if crc & 1 != 0 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
+        }
+    }
+    png[29..33].copy_from_slice(&(!crc).to_be_bytes());
+    png
+}
+
+/// Runs `rhpipe <args>` like [`rhpipe`] and returns, with its output, its peak resident set
+/// in KiB: the kernel's `ru_maxrss` of that one child, from `wait4` (`getrusage` of the
+/// children would give the largest of every run of the test).
+pub fn rhpipe_with_peak_rss(args: &[&str]) -> (Output, u64) {
+    use std::io::Read;
+    use std::os::unix::process::ExitStatusExt;
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_rhpipe"))
+        .args(args)
+        .current_dir(repo_root())
+        .env("NO_COLOR", "1")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("run rhpipe");
+    let drain = |mut pipe: Box<dyn Read + Send>| {
+        std::thread::spawn(move || {
+            let mut bytes = Vec::new();
+            pipe.read_to_end(&mut bytes).expect("read rhpipe's output");
+            bytes
+        })
+    };
+    let (out, err) = (drain(Box::new(child.stdout.take().unwrap())), drain(Box::new(child.stderr.take().unwrap())));
+    let (mut status, mut usage) = (0, unsafe { std::mem::zeroed::<libc::rusage>() });
+    // SAFETY: `status` and `usage` are valid for writes; the child is ours and not yet
+    // waited for (std's `Child` never waits on its own).
+    let waited = unsafe { libc::wait4(child.id() as libc::pid_t, &mut status, 0, &mut usage) };
+    assert_eq!(waited, child.id() as libc::pid_t, "wait4: {}", std::io::Error::last_os_error());
+    let output = Output { status: std::process::ExitStatus::from_raw(status), stdout: out.join().unwrap(), stderr: err.join().unwrap() };
+    (output, usage.ru_maxrss as u64)
+}

@@ -6,6 +6,7 @@
 //! | metric | definition | reference |
 //! |---|---|---|
 //! | [`psnr`] | `10 log10(1 / MSE)` over all pixels and 3 channels, data range 1; `inf` when equal | 3DGS `psnr`, skimage `peak_signal_noise_ratio(data_range=1)` |
+//! | [`psnr_capped`] | [`psnr`], at most [`PSNR_CEILING_DB`] (what evaluation records, so a mean is finite) | piq `psnr` (MSE + 1e-8) on identical images |
 //! | [`ssim`] `Gs3d` | 11-tap Gaussian (sigma 1.5), zero padding 5 ("same" map), C1 = 0.01², C2 = 0.03², population covariance, mean over H W C | 3DGS `loss_utils.ssim` |
 //! | [`ssim`] `Skimage` | the same window, the 5-pixel border cropped (valid region) | skimage `structural_similarity(gaussian_weights=True, sigma=1.5, use_sample_covariance=False, data_range=1, channel_axis=-1)` |
 //! | [`chamfer`], [`visible_chamfer`] | mean over P of the Euclidean distance to the nearest point of G, plus G to P; `squared`: squared distances | ActionMesh `chamfer.py`; PyTorch3D |
@@ -30,6 +31,18 @@ pub enum SsimMode {
     #[serde(rename = "3dgs")]
     Gs3d,
     Skimage,
+}
+
+/// The most PSNR a view can score in evaluation: 80 dB, what piq's `psnr` (which adds 1e-8
+/// to the MSE) gives two identical images at data range 1. An identical render (an
+/// expression equal to its neutral, scored for `identity`) is then 80 dB, not `inf`, and
+/// one such view cannot make a method's mean `inf`. Below it (an RMS difference above 1e-4,
+/// a fortieth of one 8-bit step) PSNR is scikit-image's, unchanged.
+pub const PSNR_CEILING_DB: f64 = 80.0;
+
+/// [`psnr`] capped at [`PSNR_CEILING_DB`].
+pub fn psnr_capped(a: &[Vec3], b: &[Vec3]) -> f64 {
+    psnr(a, b).min(PSNR_CEILING_DB)
 }
 
 pub fn psnr(a: &[Vec3], b: &[Vec3]) -> f64 {

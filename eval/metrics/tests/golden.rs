@@ -40,6 +40,9 @@ fn psnr_matches_skimage() {
     close(psnr(&vec3s("pred_rgb"), &vec3s("target_rgb")), expect("psnr"), 1e-5);
     assert_eq!(json()["values"]["psnr_identical"], "inf");
     assert_eq!(psnr(&vec3s("target_rgb"), &vec3s("target_rgb")), f64::INFINITY);
+    // What evaluation records: identical renders at the ceiling, the rest as scikit-image.
+    assert_eq!(psnr_capped(&vec3s("target_rgb"), &vec3s("target_rgb")), PSNR_CEILING_DB);
+    assert_eq!(psnr_capped(&vec3s("pred_rgb"), &vec3s("target_rgb")), psnr(&vec3s("pred_rgb"), &vec3s("target_rgb")));
 }
 
 #[test]

@@ -10,7 +10,8 @@
 //!   `register.reghead.weights` (the `train` stage writes them); the same rig as `optim`.
 //! - any name in `register.imported` (ActionMesh, V2M4, T2Bs, a RegHead run, ...): one
 //!   prediction mesh per item read from the configured pattern, any topology; a mesh with
-//!   the neutral's vertex count and triangles is a corresponded blendshape, any other is
+//!   the neutral's vertex count and triangles (in any order, each keeping its winding) is a
+//!   corresponded blendshape, any other is
 //!   kept as a mesh (evaluation fits it to the target neutral first).
 //!
 //! With `register.ground_truth` (the fixture's `ground_truth/`: registered blendshapes in
@@ -18,7 +19,8 @@
 //! mean per-vertex error against the truth, in units of head size (the canonical frame's
 //! largest extent is 1), overall and inside the eye and mouth labels. Each neutral vertex
 //! is located on the truth's neutral (closest point, barycentric) and followed to the
-//! truth's expression.
+//! truth's expression. The truth must show it was made for the imported reconstructions
+//! (`provenance.json`, see `truth`), else its identity or expression has no score.
 //!
 //! Output schema (one row per identity x expression x method, the neutral included):
 //!
@@ -36,6 +38,8 @@
 //! | trained_on | bool (null unless `reghead`) | the network's weights were trained on this identity (its checkpoint says): `report` then leaves the identity out |
 //! | problem | utf8 (null if fine) | why an imported prediction is missing or unreadable |
 
+mod truth;
+
 use crate::mesh_rows::MeshAt;
 use crate::rejection_codes::RejectionCode as Code;
 use crate::table::{self, column};
@@ -45,7 +49,6 @@ use rhpipe_engine::arrow::datatypes::{DataType, Field, Float64Type, Schema, Sche
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::streamed::StreamedColumn;
 use rhpipe_engine::{Item, Rejection, RunContext, ShardContext, ShardOutput, Stage, StageError};
-use rhpipe_geometry::mesh::{norm, sub};
 use rhpipe_geometry::rng::Rng;
 use rhpipe_geometry::voxel::VoxelField;
 use rhpipe_geometry::{encode, Mesh, Vec3};
@@ -56,6 +59,7 @@ use rhpipe_reghead::neighbourhood::TokenField;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use truth::{Location, Truth};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -321,6 +325,9 @@ pub(crate) struct Inputs {
     pub(crate) fields: BTreeMap<String, (VoxelField, VoxelField)>,
     /// `voxelize`'s `feature_source` of the neutral: `geometry` or `latent`.
     pub(crate) feature_source: String,
+    /// Per expression, the SHA-256 of the imported reconstruction file (`import`'s
+    /// `sha256`): what a ground truth must have been made for.
+    pub(crate) reconstructions: BTreeMap<String, String>,
 }
 
 /// Matching features per point: segmentation eye, mouth, then the chosen voxel feature
@@ -358,11 +365,6 @@ fn stream_of(identity: &str) -> u64 {
     u64::from_le_bytes([digest[0], digest[1], digest[2], digest[3], digest[4], digest[5], digest[6], digest[7]])
 }
 
-fn apply_matrix(m: &[f64; 16], p: Vec3) -> Vec3 {
-    let [x, y, z] = p.map(f64::from);
-    std::array::from_fn(|r| (m[r] * x + m[4 + r] * y + m[8 + r] * z + m[12 + r]) as f32)
-}
-
 /// The neutral's `anchors` and `queries` for an identity (its own stream of `anchor_seed`).
 fn rig_of(neutral: &Mesh, identity: &str, config: &RegisterConfig, anchors: usize, queries: usize, fixed_anchors: bool) -> Rig {
     let rig = RigConfig {
@@ -374,77 +376,6 @@ fn rig_of(neutral: &Mesh, identity: &str, config: &RegisterConfig, anchors: usiz
     Rig::new(neutral, &rig, &mut Rng::new(config.anchor_seed, stream_of(identity)), stream_of(identity))
 }
 
-/// Per-vertex error of `predicted` (neutral topology) against the truth, overall and per
-/// label (1 eye, 2 mouth).
-struct Truth {
-    scene: rhpipe_render::Scene,
-    neutral: Mesh,
-    expressions: BTreeMap<String, Mesh>,
-}
-
-impl Truth {
-    fn load(device: &rhpipe_render::Device, root: &Path, identity: &str, expressions: &[String], neutral_name: &str, transform: &[f64; 16]) -> Result<Truth, String> {
-        let read = |e: &str| -> Result<Mesh, String> {
-            let path = root.join(identity).join(format!("{e}.glb"));
-            let (mut mesh, _) = rhpipe_geometry::read_mesh(&path).map_err(|err| err.to_string())?;
-            mesh.positions = mesh.positions.iter().map(|p| apply_matrix(transform, *p)).collect();
-            Ok(mesh)
-        };
-        let neutral = read(neutral_name)?;
-        let mut meshes = BTreeMap::new();
-        for e in expressions {
-            meshes.insert(e.clone(), read(e)?);
-        }
-        let scene = device.scene(&neutral).map_err(|e| e.to_string())?;
-        Ok(Truth { scene, neutral, expressions: meshes })
-    }
-
-    /// Where each neutral vertex is on the truth's neutral: (triangle, barycentric).
-    fn locate(&self, vertices: &[Vec3]) -> Vec<Option<(u32, [f32; 3])>> {
-        vertices
-            .par_iter()
-            .map(|v| {
-                let (p, t, _) = self.scene.closest_point(*v, f32::INFINITY)?;
-                let [a, b, c] = self.neutral.triangles[t as usize].map(|i| self.neutral.positions[i as usize]);
-                Some((t, barycentric(p, a, b, c)))
-            })
-            .collect()
-    }
-
-    fn errors(&self, expression: &str, located: &[Option<(u32, [f32; 3])>], predicted: &[Vec3], labels: Option<&[u8]>) -> [Option<f32>; 3] {
-        let Some(truth) = self.expressions.get(expression) else { return [None; 3] };
-        let mut sums = [(0.0f64, 0usize); 3];
-        for (i, (loc, p)) in located.iter().zip(predicted).enumerate() {
-            let Some((t, w)) = loc else { continue };
-            let [a, b, c] = truth.triangles[*t as usize].map(|v| truth.positions[v as usize]);
-            let g: Vec3 = std::array::from_fn(|k| w[0] * a[k] + w[1] * b[k] + w[2] * c[k]);
-            let e = f64::from(norm(sub(*p, g)));
-            sums[0].0 += e;
-            sums[0].1 += 1;
-            if let Some(label) = labels.map(|l| l[i]).filter(|l| (1..=2).contains(l)) {
-                sums[label as usize].0 += e;
-                sums[label as usize].1 += 1;
-            }
-        }
-        let mean = |(s, n): (f64, usize)| (n > 0).then(|| (s / n as f64) as f32);
-        [mean(sums[0]), if labels.is_some() { mean(sums[1]) } else { None }, if labels.is_some() { mean(sums[2]) } else { None }]
-    }
-}
-
-fn barycentric(p: Vec3, a: Vec3, b: Vec3, c: Vec3) -> [f32; 3] {
-    use rhpipe_geometry::mesh::dot;
-    let (v0, v1, v2) = (sub(b, a), sub(c, a), sub(p, a));
-    let (d00, d01, d11, d20, d21) = (dot(v0, v0), dot(v0, v1), dot(v1, v1), dot(v2, v0), dot(v2, v1));
-    let denom = d00 * d11 - d01 * d01;
-    if denom.abs() < 1e-20 {
-        return [1.0, 0.0, 0.0];
-    }
-    let v = (d11 * d20 - d01 * d21) / denom;
-    let w = (d00 * d21 - d01 * d20) / denom;
-    [1.0 - v - w, v, w]
-}
-
-
 /// Reads an imported prediction; `Err` is the row's `problem`.
 fn read_imported(pattern: &str, identity: &str, expression: &str) -> Result<Mesh, String> {
     let path = PathBuf::from(pattern.replace("{identity}", identity).replace("{expression}", expression));
@@ -452,10 +383,6 @@ fn read_imported(pattern: &str, identity: &str, expression: &str) -> Result<Mesh
         return Err(format!("identity {identity}, expression {expression}: no prediction at {}", path.display()));
     }
     rhpipe_geometry::read_mesh(&path).map(|(m, _)| m).map_err(|e| format!("identity {identity}, expression {expression}: {e}"))
-}
-
-fn same_topology(a: &Mesh, b: &Mesh) -> bool {
-    a.positions.len() == b.positions.len() && a.triangles == b.triangles
 }
 
 /// Per target expression, the anchor transforms of `optim` or `reghead` for one identity
@@ -498,11 +425,11 @@ fn anchor_method<'a>(method: &Method, config: &'a RegisterConfig, neutral_name: 
     }))
 }
 
-/// The identity's ground truth (when configured and readable) and where the neutral's
-/// vertices lie on it.
-fn truth_of(config: &RegisterConfig, device: &rhpipe_render::Device, item: &Item, inputs: &Inputs, neutral_name: &str, neutral: &Mesh) -> Option<(Truth, Vec<Option<(u32, [f32; 3])>>)> {
+/// The identity's ground truth (when configured, readable and made for these
+/// reconstructions: `truth`) and where the neutral's vertices lie on it.
+fn truth_of(config: &RegisterConfig, device: &rhpipe_render::Device, item: &Item, inputs: &Inputs, neutral_name: &str, neutral: &Mesh) -> Option<(Truth, Vec<Location>)> {
     let (root, transform) = (config.ground_truth.as_ref()?, inputs.neutral_transform.as_ref()?);
-    match Truth::load(device, root, &item.identity, &item.expressions, neutral_name, transform) {
+    match Truth::load(device, &root.join(&item.identity), &item.identity, &item.expressions, neutral_name, transform, &inputs.reconstructions) {
         Ok(t) => {
             let located = t.locate(&neutral.positions);
             Some((t, located))
@@ -512,6 +439,18 @@ fn truth_of(config: &RegisterConfig, device: &rhpipe_render::Device, item: &Item
             None
         }
     }
+}
+
+/// Per identity, per expression: the SHA-256 of the reconstruction `import` read.
+fn reconstruction_digests(import: &[RecordBatch]) -> Result<BTreeMap<String, BTreeMap<String, String>>, table::TableError> {
+    let mut out: BTreeMap<String, BTreeMap<String, String>> = BTreeMap::new();
+    for b in import {
+        let (ids, exprs, digests) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?, column::<StringArray>(b, "sha256")?);
+        for i in 0..b.num_rows() {
+            out.entry(ids.value(i).to_string()).or_default().insert(exprs.value(i).to_string(), digests.value(i).to_string());
+        }
+    }
+    Ok(out)
 }
 
 /// An imported method's rows: each expression's file read (a problem recorded in its row,
@@ -526,7 +465,7 @@ fn imported_rows(config: &RegisterConfig, name: &str, item: &Item, neutral: &Mes
             let t = Instant::now();
             let row = match read_imported(pattern, &item.identity, e) {
                 Ok(mesh) => {
-                    let corresponded = same_topology(&mesh, neutral);
+                    let corresponded = neutral.shares_topology_with(&mesh);
                     let error = if corresponded { gt(e, &mesh.positions) } else { None };
                     Row { corresponded, mesh: Some(mesh), gt: error, ..Row::default() }
                 }
@@ -720,8 +659,10 @@ impl Stage for Register {
     const CODE_VERSION: u32 = 3;
     const HAS_SUMMARY: bool = true;
     const SUMMARY_COLUMNS: &'static [&'static str] = SCORE_COLUMNS;
-    /// Items and voxel tokens from `voxelize`, meshes and transforms from `align`.
-    const UPSTREAM: &'static [&'static str] = &["voxelize", "align"];
+    /// Items and voxel tokens from `voxelize`, meshes and transforms from `align`, the
+    /// reconstructions' digests from `import` (what a ground truth must belong to).
+    const UPSTREAM: &'static [&'static str] = &["voxelize", "align", "import"];
+    const UPSTREAM_COLUMNS: &'static [(&'static str, &'static [&'static str])] = &[("import", &[rhpipe_engine::IDENTITY_COLUMN, rhpipe_engine::EXPRESSION_COLUMN, "sha256"])];
     /// The aligned meshes are read per identity, when it is registered (`crate::mesh_rows`).
     const UPSTREAM_STREAMED: &'static [(&'static str, &'static str)] = &[("align", "mesh")];
     const GLOBAL_PARAMS: &'static [&'static str] = &["vocabulary.neutral"];
@@ -755,11 +696,13 @@ impl Stage for Register {
         let reghead = load_reghead(config)?;
         let device = rhpipe_render::Device::new("verbose=0").map_err(RegisterError::from)?;
         let pending = gather_inputs(ctx.upstream("align")?, Some(ctx.streamed("align", "mesh")?), ctx.upstream("voxelize")?, &ctx.run.vocabulary.neutral)?;
+        let digests = reconstruction_digests(ctx.upstream("import")?)?;
         let empty = Pending::default();
         let outcomes: Vec<Result<Vec<(String, Row)>, Rejection>> = items
             .par_iter()
             .map(|item| {
-                let inputs = pending.get(item.identity.as_str()).unwrap_or(&empty).decode();
+                let mut inputs = pending.get(item.identity.as_str()).unwrap_or(&empty).decode();
+                inputs.reconstructions = digests.get(&item.identity).cloned().unwrap_or_default();
                 let out = identity_rows(config, &ctx.run.vocabulary.neutral, &device, item, &inputs, reghead.as_ref());
                 ctx.tick(1);
                 out.map(|rows| rows.into_iter().map(|r| (item.identity.clone(), r.encoded())).collect())
