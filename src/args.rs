@@ -82,7 +82,10 @@ impl CommandArgs {
                 "dry_run" => control.dry_run = flag()?,
                 "strict" => control.strict = flag()?,
                 "shard" => control.shard = Some(ShardSpec::parse(value)?),
-                "limit" => control.limit = Some(value.parse().map_err(|_| anyhow::anyhow!("limit={value}: expected a number of rows"))?),
+                "limit" => {
+                    control.limit =
+                        Some(value.parse().map_err(|_| anyhow::anyhow!("limit={value}: expected a number of rows"))?)
+                }
                 "table" => control.table = Some(value.to_string()),
                 "method" => control.method = Some(value.to_string()),
                 "out" => control.out = Some(PathBuf::from(value)),

@@ -23,11 +23,26 @@ pub fn export(engine: &Engine, control: &Control) -> anyhow::Result<()> {
     let sets = sets(engine, control)?;
     anyhow::ensure!(!sets.is_empty(), "no identity has corresponded blendshapes for this method");
     for set in &sets {
-        let targets: Vec<MorphTarget> = set.targets.iter().map(|(name, m)| MorphTarget { name: name.clone(), positions: m.positions.clone(), normals: m.normals.clone() }).collect();
-        let path = rhpipe_engine::names::join_under(&out, &format!("{}.glb", set.identity)).map_err(anyhow::Error::msg)?;
+        let targets: Vec<MorphTarget> = set
+            .targets
+            .iter()
+            .map(|(name, m)| MorphTarget {
+                name: name.clone(),
+                positions: m.positions.clone(),
+                normals: m.normals.clone(),
+            })
+            .collect();
+        let path =
+            rhpipe_engine::names::join_under(&out, &format!("{}.glb", set.identity)).map_err(anyhow::Error::msg)?;
         write_glb_with_targets(&set.neutral, &targets, &path)?;
         let size = std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
-        println!("{}  {} targets, {} vertices, {:.2} MB", path.display(), targets.len(), set.neutral.positions.len(), size as f64 / 1e6);
+        println!(
+            "{}  {} targets, {} vertices, {:.2} MB",
+            path.display(),
+            targets.len(),
+            set.neutral.positions.len(),
+            size as f64 / 1e6
+        );
     }
     Ok(())
 }
@@ -47,11 +62,23 @@ pub fn blend(engine: &Engine, control: &Control) -> anyhow::Result<()> {
         })
         .collect::<anyhow::Result<_>>()?;
     let sets = sets(engine, control)?;
-    let set = sets.iter().find(|s| s.identity == identity).with_context(|| format!("no blendshapes for identity {identity} (have: {})", sets.iter().map(|s| s.identity.as_str()).collect::<Vec<_>>().join(", ")))?;
+    let set = sets.iter().find(|s| s.identity == identity).with_context(|| {
+        format!(
+            "no blendshapes for identity {identity} (have: {})",
+            sets.iter().map(|s| s.identity.as_str()).collect::<Vec<_>>().join(", ")
+        )
+    })?;
     let mesh = set.blend(&weights).map_err(anyhow::Error::msg)?;
     let device = rhpipe_render::Device::new("verbose=0")?;
     let scene = device.scene(&mesh)?;
-    let camera = rhpipe_geometry::Camera::orbit(0.0, 0.0, rhpipe_geometry::camera::CAMERA_RADIUS, rhpipe_geometry::camera::CAMERA_VFOV_DEG, 512, 512);
+    let camera = rhpipe_geometry::Camera::orbit(
+        0.0,
+        0.0,
+        rhpipe_geometry::camera::CAMERA_RADIUS,
+        rhpipe_geometry::camera::CAMERA_VFOV_DEG,
+        512,
+        512,
+    );
     let frame = rhpipe_render::render(&scene, &mesh, &camera);
     let out = control.out.clone().unwrap_or_else(|| format!("{identity}_blend.png").into());
     frame.save_rgb_png(&out).with_context(|| out.display().to_string())?;

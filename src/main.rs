@@ -8,9 +8,9 @@ mod sweep;
 
 use anyhow::Context;
 use args::{Backend, CommandArgs, Control};
-use rhpipe_slurm::{ShardState, SlurmProfile};
 use clap::{Parser, Subcommand};
 use rhpipe_engine::{ConfigError, ConfigTree, Engine, EngineError, Freshness, RunOptions, StageOutcome};
+use rhpipe_slurm::{ShardState, SlurmProfile};
 use std::io::IsTerminal;
 use std::process::ExitCode;
 
@@ -101,7 +101,8 @@ fn main() -> ExitCode {
     // `rhpipe fixture out=DIR identities=N ...`: bare keys are the `fixture:` section's.
     let aliased: Vec<String>;
     let raw = if name == "fixture" {
-        const FIXTURE_KEYS: [&str; 7] = ["out", "identities", "seed", "resolution", "image_size", "texture_size", "test_fraction"];
+        const FIXTURE_KEYS: [&str; 7] =
+            ["out", "identities", "seed", "resolution", "image_size", "texture_size", "test_fraction"];
         aliased = raw
             .iter()
             .map(|a| match a.split_once('=') {
@@ -136,13 +137,17 @@ fn main() -> ExitCode {
         Command::Export { .. } => blendshapes::export(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
         Command::Blend { .. } => blendshapes::blend(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
         Command::Bench { what, .. } => fixture(&engine, false)
-            .and_then(|_| rhpipe_bench::run_on_dag(&what, &engine, parsed.control.lpips.clone(), parsed.control.python.clone()))
+            .and_then(|_| {
+                rhpipe_bench::run_on_dag(&what, &engine, parsed.control.lpips.clone(), parsed.control.python.clone())
+            })
             .map(|_| ExitCode::SUCCESS),
     };
     result.unwrap_or_else(|e| {
         let code = match e.downcast_ref::<EngineError>() {
             Some(EngineError::Interrupted) => EXIT_INTERRUPTED,
-            Some(EngineError::UnknownStage { .. } | EngineError::BadShardSelector { .. } | EngineError::Config(_)) => EXIT_USAGE,
+            Some(EngineError::UnknownStage { .. } | EngineError::BadShardSelector { .. } | EngineError::Config(_)) => {
+                EXIT_USAGE
+            }
             _ => EXIT_FAILURE,
         };
         fail(&e, code)
@@ -150,9 +155,15 @@ fn main() -> ExitCode {
 }
 
 fn init_logging() {
-    let filter = tracing_subscriber::EnvFilter::try_from_env("RHPIPE_LOG").unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let filter = tracing_subscriber::EnvFilter::try_from_env("RHPIPE_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     let ansi = std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none();
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi).with_target(false).init();
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(ansi)
+        .with_target(false)
+        .init();
 }
 
 fn fail(error: &anyhow::Error, code: u8) -> ExitCode {
@@ -169,7 +180,10 @@ pub(crate) fn build_engine(parsed: &CommandArgs) -> Result<Engine, EngineError> 
             let mut defaults = registry.default_config();
             if let serde_yaml::Value::Mapping(map) = &mut defaults {
                 map.insert("slurm".into(), SlurmProfile::default_section(&registry.names()));
-                map.insert("fixture".into(), serde_yaml::to_value(rhpipe_fixture::FixtureConfig::default()).unwrap_or_default());
+                map.insert(
+                    "fixture".into(),
+                    serde_yaml::to_value(rhpipe_fixture::FixtureConfig::default()).unwrap_or_default(),
+                );
             }
             ConfigTree::new(defaults)
         }
@@ -266,9 +280,14 @@ pub(crate) fn run(engine: &Engine, control: &Control, command: &str, raw: &[Stri
         let what = match &report.outcome {
             StageOutcome::Fresh => "fresh: nothing to do".to_string(),
             StageOutcome::WouldRun(why) => format!("would run ({why})"),
-            StageOutcome::Ran { shards_run, shards_cached } => format!("ran {shards_run} shard(s), {shards_cached} cached"),
+            StageOutcome::Ran { shards_run, shards_cached } => {
+                format!("ran {shards_run} shard(s), {shards_cached} cached")
+            }
         };
-        println!("{:<10} {:<40} {:>7} rows {:>5} rejected  key {}", report.name, what, report.rows, rejected, report.key);
+        println!(
+            "{:<10} {:<40} {:>7} rows {:>5} rejected  key {}",
+            report.name, what, report.rows, rejected, report.key
+        );
     }
     if total_rejected > 0 {
         println!("rejections by reason:");
@@ -304,7 +323,8 @@ fn dag(engine: &Engine) -> anyhow::Result<()> {
         let upstream = if plan.upstream.is_empty() { "-".to_string() } else { plan.upstream.join(",") };
         println!("{:<10} {:<24} {:<34} {}", plan.name, upstream, plan.key, plan.freshness);
     }
-    let edges: Vec<String> = plans.iter().flat_map(|p| p.upstream.iter().map(move |u| format!("{u} -> {}", p.name))).collect();
+    let edges: Vec<String> =
+        plans.iter().flat_map(|p| p.upstream.iter().map(move |u| format!("{u} -> {}", p.name))).collect();
     if !edges.is_empty() {
         println!("edges: {}", edges.join(", "));
     }
@@ -378,13 +398,20 @@ fn run_slurm(engine: &Engine, control: &Control, raw: &[String]) -> anyhow::Resu
         anyhow::bail!("backend=slurm: `sbatch` is not on PATH (is this a Slurm login node?)");
     }
     let profile = slurm_profile(engine)?;
-    let options = RunOptions { target: control.stage.clone(), only: control.only, shard: None, force: control.force, dry_run: false };
+    let options = RunOptions {
+        target: control.stage.clone(),
+        only: control.only,
+        shard: None,
+        force: control.force,
+        dry_run: false,
+    };
     let Some(record) = rhpipe_slurm::submit(engine, &options, &profile)? else {
         println!("every selected stage is fresh: nothing submitted");
         return Ok(ExitCode::SUCCESS);
     };
     for stage in &record.stages {
-        let after = if stage.depends_on.is_empty() { String::new() } else { format!(" after {}", stage.depends_on.join(",")) };
+        let after =
+            if stage.depends_on.is_empty() { String::new() } else { format!(" after {}", stage.depends_on.join(",")) };
         println!("submitted {:<10} job {} ({} shard(s){after})", stage.stage, stage.job_id, stage.shards.len());
     }
     println!("run folder: {}", record.folder.display());
@@ -445,7 +472,12 @@ fn show(engine: &Engine, control: &Control) -> anyhow::Result<()> {
         std::env::set_var("POLARS_TABLE_WIDTH", "400");
     }
     println!("{}", frame.head(Some(limit)));
-    println!("{} rows in {} part file(s) under {}", frame.height(), parts.len(), parts.first().and_then(|p| p.parent()).map(|p| p.display().to_string()).unwrap_or_default());
+    println!(
+        "{} rows in {} part file(s) under {}",
+        frame.height(),
+        parts.len(),
+        parts.first().and_then(|p| p.parent()).map(|p| p.display().to_string()).unwrap_or_default()
+    );
     Ok(())
 }
 

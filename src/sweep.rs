@@ -47,7 +47,10 @@ fn override_text(value: &serde_yaml::Value, variant: &str) -> anyhow::Result<Str
         serde_yaml::Value::Bool(b) => b.to_string(),
         serde_yaml::Value::Number(n) => n.to_string(),
         serde_yaml::Value::Null => "null".into(),
-        serde_yaml::Value::Sequence(items) => format!("[{}]", items.iter().map(|v| override_text(v, variant)).collect::<anyhow::Result<Vec<_>>>()?.join(",")),
+        serde_yaml::Value::Sequence(items) => format!(
+            "[{}]",
+            items.iter().map(|v| override_text(v, variant)).collect::<anyhow::Result<Vec<_>>>()?.join(",")
+        ),
         other => anyhow::bail!("a sweep override is a scalar or a list, not {other:?}"),
     })
 }
@@ -57,7 +60,11 @@ fn read_sweep_file(path: &Path) -> anyhow::Result<(Vec<(String, Vec<String>)>, V
     let text = std::fs::read_to_string(path).with_context(|| format!("sweep file {}", path.display()))?;
     let file: SweepFile = serde_yaml::from_str(&text).with_context(|| format!("sweep file {}", path.display()))?;
     anyhow::ensure!(!file.variants.is_empty(), "sweep file {}: no variants", path.display());
-    let text_of = |key: &serde_yaml::Value| key.as_str().map(str::to_string).with_context(|| format!("sweep file {}: {key:?} is not a name", path.display()));
+    let text_of = |key: &serde_yaml::Value| {
+        key.as_str()
+            .map(str::to_string)
+            .with_context(|| format!("sweep file {}: {key:?} is not a name", path.display()))
+    };
     let mut variants = Vec::new();
     for (name, own) in &file.variants {
         let name = text_of(name)?;
@@ -65,9 +72,17 @@ fn read_sweep_file(path: &Path) -> anyhow::Result<(Vec<(String, Vec<String>)>, V
         let own = match own {
             serde_yaml::Value::Mapping(m) => m,
             serde_yaml::Value::Null => &empty,
-            other => anyhow::bail!("sweep file {}, variant {name}: overrides are a mapping, not {other:?}", path.display()),
+            other => {
+                anyhow::bail!("sweep file {}, variant {name}: overrides are a mapping, not {other:?}", path.display())
+            }
         };
-        let overrides = file.overrides.iter().chain(own).map(|(k, v)| Ok(format!("{}={}", text_of(k)?, override_text(v, &name)?))).collect::<anyhow::Result<Vec<_>>>().with_context(|| format!("sweep file {}, variant {name}", path.display()))?;
+        let overrides = file
+            .overrides
+            .iter()
+            .chain(own)
+            .map(|(k, v)| Ok(format!("{}={}", text_of(k)?, override_text(v, &name)?)))
+            .collect::<anyhow::Result<Vec<_>>>()
+            .with_context(|| format!("sweep file {}, variant {name}", path.display()))?;
         variants.push((name, overrides));
     }
     Ok((variants, file.stages))
@@ -98,7 +113,10 @@ pub fn sweep(raw: &[String]) -> anyhow::Result<ExitCode> {
             None => fixed.push(arg.clone()),
         }
     }
-    anyhow::ensure!(!axes.is_empty() || named.len() > 1 || !named[0].0.is_empty(), "-m (multirun) needs at least one swept key, e.g. register.anchors=300,3000, or sweep=FILE");
+    anyhow::ensure!(
+        !axes.is_empty() || named.len() > 1 || !named[0].0.is_empty(),
+        "-m (multirun) needs at least one swept key, e.g. register.anchors=300,3000, or sweep=FILE"
+    );
     if stages[0].is_some() {
         fixed.retain(|a| !a.starts_with("stage="));
     }
@@ -138,7 +156,10 @@ pub fn sweep(raw: &[String]) -> anyhow::Result<ExitCode> {
             engine = Some(built);
         }
         let engine = engine.context("a sweep runs at least one stage")?;
-        results.push((label.clone(), engine.read_output("evaluate").context("the sweep compares the variants' evaluate results")?));
+        results.push((
+            label.clone(),
+            engine.read_output("evaluate").context("the sweep compares the variants' evaluate results")?,
+        ));
     }
     let files = rhpipe_stages::report::ablation(&results, &report).map_err(|e| anyhow::anyhow!("{e}"))?;
     for (name, bytes) in &files {
@@ -146,7 +167,11 @@ pub fn sweep(raw: &[String]) -> anyhow::Result<ExitCode> {
         std::fs::create_dir_all(&report.out).with_context(|| report.out.display().to_string())?;
         rhpipe_engine::store::write_atomic(&path, bytes)?;
     }
-    println!("\nablation: {}\n{}", report.out.join("ablation.md").display(), String::from_utf8_lossy(&files.iter().find(|f| f.0 == "ablation.md").map(|f| f.1.clone()).unwrap_or_default()));
+    println!(
+        "\nablation: {}\n{}",
+        report.out.join("ablation.md").display(),
+        String::from_utf8_lossy(&files.iter().find(|f| f.0 == "ablation.md").map(|f| f.1.clone()).unwrap_or_default())
+    );
     Ok(ExitCode::SUCCESS)
 }
 

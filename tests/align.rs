@@ -10,8 +10,8 @@ use rhpipe_geometry::obj::write_obj;
 use rhpipe_geometry::shapes::icosphere;
 use rhpipe_geometry::{Mesh, Similarity};
 use rhpipe_stages::align::{icp, normalization, AlignConfig};
-use support::*;
 use std::path::Path;
+use support::*;
 
 /// An egg with a snout and a brow: no rotational symmetry for ICP to slide along.
 fn head(size: f32) -> Mesh {
@@ -54,7 +54,11 @@ fn drift(k: usize) -> Similarity {
         return Similarity::IDENTITY;
     }
     let f = k as f64;
-    Similarity { scale: 1.0, rotation: rotation([0.3, 1.0, 0.2 * f], 0.4 * f), translation: [0.004 * f, -0.003 * f, 0.002 * f] }
+    Similarity {
+        scale: 1.0,
+        rotation: rotation([0.3, 1.0, 0.2 * f], 0.4 * f),
+        translation: [0.004 * f, -0.003 * f, 0.002 * f],
+    }
 }
 
 #[test]
@@ -79,14 +83,33 @@ fn trimmed_icp_recovers_a_drift_despite_a_large_local_motion() {
 }
 
 fn write_dataset(root: &Path) -> Vec<String> {
-    let vocabulary: Vec<String> = std::fs::read_dir(samples().join("images/id000")).unwrap().flatten().map(|e| e.path().file_stem().unwrap().to_string_lossy().into_owned()).collect();
-    let order = ["open_m_open_e", "halfo_m_o_e", "close_m_o_e", "close_m_halfo_e", "close_m_0_25o_e", "close_m_0_75o_e", "close_m_close_e", "close_m_smile", "raise_eyebrows", "frown"];
+    let vocabulary: Vec<String> = std::fs::read_dir(samples().join("images/id000"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.path().file_stem().unwrap().to_string_lossy().into_owned())
+        .collect();
+    let order = [
+        "open_m_open_e",
+        "halfo_m_o_e",
+        "close_m_o_e",
+        "close_m_halfo_e",
+        "close_m_0_25o_e",
+        "close_m_0_75o_e",
+        "close_m_close_e",
+        "close_m_smile",
+        "raise_eyebrows",
+        "frown",
+    ];
     assert_eq!(vocabulary.len(), order.len());
     for (identity, size, glb) in [("id000", 0.8f32, true), ("id001", 1.7f32, false)] {
         std::fs::create_dir_all(root.join("images").join(identity)).unwrap();
         std::fs::create_dir_all(root.join("meshes").join(identity)).unwrap();
         for expression in order {
-            std::fs::copy(samples().join("images").join(identity).join(format!("{expression}.jpg")), root.join("images").join(identity).join(format!("{expression}.jpg"))).unwrap();
+            std::fs::copy(
+                samples().join("images").join(identity).join(format!("{expression}.jpg")),
+                root.join("images").join(identity).join(format!("{expression}.jpg")),
+            )
+            .unwrap();
         }
         let neutral = head(size);
         for (k, expression) in order.iter().enumerate() {
@@ -130,8 +153,18 @@ fn import_and_align_stages_undo_the_drift_of_every_expression() {
     let exprs = column(&aligned, "expression");
     let mut row = 0;
     for batch in &aligned {
-        let transforms = batch.column_by_name("transform").unwrap().as_any().downcast_ref::<rhpipe_engine::arrow::array::ListArray>().unwrap();
-        let scales = batch.column_by_name("scale").unwrap().as_any().downcast_ref::<rhpipe_engine::arrow::array::Float64Array>().unwrap();
+        let transforms = batch
+            .column_by_name("transform")
+            .unwrap()
+            .as_any()
+            .downcast_ref::<rhpipe_engine::arrow::array::ListArray>()
+            .unwrap();
+        let scales = batch
+            .column_by_name("scale")
+            .unwrap()
+            .as_any()
+            .downcast_ref::<rhpipe_engine::arrow::array::Float64Array>()
+            .unwrap();
         for i in 0..batch.num_rows() {
             let identity = ids[row].clone().unwrap();
             let k = order.iter().position(|e| Some(e) == exprs[row].as_ref()).unwrap();
@@ -144,7 +177,9 @@ fn import_and_align_stages_undo_the_drift_of_every_expression() {
             let normalize = normalization(&neutral);
             for probe in [[0.1f32, 0.2, 0.3], [-0.3, 0.1, 0.05], [0.0, -0.2, 0.4]] {
                 let drifted = drift(k).apply(probe);
-                let got: Vec<f64> = (0..3).map(|r| (0..3).map(|c| m.value(c * 4 + r) * f64::from(drifted[c])).sum::<f64>() + m.value(12 + r)).collect();
+                let got: Vec<f64> = (0..3)
+                    .map(|r| (0..3).map(|c| m.value(c * 4 + r) * f64::from(drifted[c])).sum::<f64>() + m.value(12 + r))
+                    .collect();
                 let want = normalize.apply(probe);
                 let err = (0..3).map(|r| (got[r] - f64::from(want[r])).powi(2)).sum::<f64>().sqrt();
                 assert!(err < 1e-3 * normalize.scale.max(1.0), "{identity} {}: error {err}", order[k]);
@@ -181,7 +216,11 @@ fn missing_and_broken_meshes_are_rejected_by_import() {
     ];
     rhpipe_ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
     let rejected = read_output(&cache, "import", true);
-    let mut got: Vec<(String, String)> = column(&rejected, "identity").into_iter().zip(column(&rejected, "code")).map(|(i, c)| (i.unwrap(), c.unwrap())).collect();
+    let mut got: Vec<(String, String)> = column(&rejected, "identity")
+        .into_iter()
+        .zip(column(&rejected, "code"))
+        .map(|(i, c)| (i.unwrap(), c.unwrap()))
+        .collect();
     got.sort();
     assert_eq!(got, vec![("id000".into(), "missing_mesh".into()), ("id001".into(), "invalid_mesh".into())]);
     let messages = column(&rejected, "message");

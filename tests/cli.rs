@@ -3,8 +3,8 @@
 
 mod support;
 
-use support::*;
 use std::path::Path;
+use support::*;
 
 const MANIFEST: &str = "manifest=manifests/reghead-samples.yaml";
 
@@ -78,8 +78,19 @@ fn a_killed_shard_is_redone_and_completed_shards_are_kept() {
     assert!(!key_dir.join(".tmp-part-1-of-2.parquet.4242").exists(), "leftover temp file removed");
     assert_eq!(ingested_identities(&work.path().join("cache")).len(), 17);
     assert!(key_dir.join("config.yaml").is_file() && key_dir.join("overrides.yaml").is_file());
-    let record: serde_json::Value = serde_json::from_slice(&std::fs::read(key_dir.join("part-1-of-2.done.json")).unwrap()).unwrap();
-    for field in ["config", "upstream", "inputs_digest", "rows", "rejected", "wall_time_s", "rhpipe_version", "table", "rejections_table"] {
+    let record: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(key_dir.join("part-1-of-2.done.json")).unwrap()).unwrap();
+    for field in [
+        "config",
+        "upstream",
+        "inputs_digest",
+        "rows",
+        "rejected",
+        "wall_time_s",
+        "rhpipe_version",
+        "table",
+        "rejections_table",
+    ] {
         assert!(record.get(field).is_some(), "record lacks {field}: {record}");
     }
 }
@@ -111,8 +122,14 @@ fn a_misspelt_key_gets_a_suggestion_and_the_corrected_command() {
     let out = rhpipe(&["run", MANIFEST, "stage=ingest", "ingest.decod=false"]);
     assert_eq!(out.status.code(), Some(2));
     let err = stderr(&out);
-    assert!(err.contains("unknown config key `ingest.decod`") && err.contains("did you mean `ingest.decode`?"), "{err}");
-    assert!(err.contains("hint: rhpipe run manifest=manifests/reghead-samples.yaml stage=ingest ingest.decode=false"), "{err}");
+    assert!(
+        err.contains("unknown config key `ingest.decod`") && err.contains("did you mean `ingest.decode`?"),
+        "{err}"
+    );
+    assert!(
+        err.contains("hint: rhpipe run manifest=manifests/reghead-samples.yaml stage=ingest ingest.decode=false"),
+        "{err}"
+    );
 
     let out = rhpipe(&["run", MANIFEST, "stage=ingst"]);
     assert_eq!(out.status.code(), Some(2));
@@ -138,7 +155,10 @@ fn strict_fails_on_rejections_default_finishes() {
     let out = rhpipe(&["run", MANIFEST, &cache, &root_arg]);
     assert!(out.status.success());
     let text = stdout(&out);
-    assert!(text.contains("rejections by reason:") && text.contains("missing_expression") && text.contains("160 rows"), "{text}");
+    assert!(
+        text.contains("rejections by reason:") && text.contains("missing_expression") && text.contains("160 rows"),
+        "{text}"
+    );
     let strict = rhpipe(&["run", MANIFEST, &cache, &root_arg, "strict=true"]);
     assert_eq!(strict.status.code(), Some(3));
     let shown = rhpipe_ok(&["show", MANIFEST, &cache, &root_arg, "stage=ingest", "table=rejections"]);
@@ -164,8 +184,14 @@ fn show_status_and_clean() {
 
 #[test]
 fn outputs_open_in_pyarrow_polars_and_duckdb_unchanged() {
-    let python = std::env::var("RHPIPE_PYTHON").map(std::path::PathBuf::from).unwrap_or_else(|_| repo_root().join(".venv/bin/python"));
-    assert!(python.exists(), "{} not found: run `bash scripts/setup.sh` (or set RHPIPE_PYTHON) for the interoperability test", python.display());
+    let python = std::env::var("RHPIPE_PYTHON")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|_| repo_root().join(".venv/bin/python"));
+    assert!(
+        python.exists(),
+        "{} not found: run `bash scripts/setup.sh` (or set RHPIPE_PYTHON) for the interoperability test",
+        python.display()
+    );
     let work = tempfile::tempdir().unwrap();
     let cache = cache_arg(work.path());
     rhpipe_ok(&["run", MANIFEST, &cache]);
@@ -211,14 +237,20 @@ fn the_readme_layout_map_is_the_workspace() {
         let toml = std::fs::read_to_string(root.join(member).join("Cargo.toml")).unwrap();
         let name = toml.lines().find_map(|l| l.strip_prefix("name = \"")).map(|n| n.trim_end_matches('"')).unwrap();
         let dir = if *member == "." { "src" } else { member };
-        let row = rows.iter().find(|r| r.2 == name).unwrap_or_else(|| panic!("crate {name} ({member}) has no row in the README's layout map"));
+        let row = rows
+            .iter()
+            .find(|r| r.2 == name)
+            .unwrap_or_else(|| panic!("crate {name} ({member}) has no row in the README's layout map"));
         assert_eq!(row.1, dir, "README layout map: crate {name} lives in {dir}/");
         let layer = row.0.unwrap();
         let dependencies = toml.split("\n[").find(|s| s.starts_with("dependencies]")).unwrap_or("");
         for line in dependencies.lines().filter(|l| l.starts_with("rhpipe-")) {
             let dep = line.split(['.', ' ']).next().unwrap();
             let below = layer_of(dep).unwrap_or_else(|| panic!("{name} depends on {dep}, which the layout map lacks"));
-            assert!(below < layer, "{name} (layer {layer}) depends on {dep} (layer {below}): the layout map's layers are not bottom-up");
+            assert!(
+                below < layer,
+                "{name} (layer {layer}) depends on {dep} (layer {below}): the layout map's layers are not bottom-up"
+            );
         }
     }
 }
@@ -244,7 +276,10 @@ fn no_function_is_longer_than_80_lines() {
         let source = text.split("#[cfg(test)]").next().unwrap_or_default();
         for (name, start, lines) in function_lengths(source) {
             if lines > MAX_FUNCTION_LINES {
-                long.push(format!("{}:{start} fn {name}: {lines} lines", entry.path().strip_prefix(&root).unwrap().display()));
+                long.push(format!(
+                    "{}:{start} fn {name}: {lines} lines",
+                    entry.path().strip_prefix(&root).unwrap().display()
+                ));
             }
         }
     }
@@ -257,7 +292,11 @@ fn function_lengths(source: &str) -> Vec<(String, usize, usize)> {
     let code: Vec<String> = source.lines().map(code_only).collect();
     let mut out = Vec::new();
     for (i, line) in code.iter().enumerate() {
-        let Some(at) = line.find("fn ").filter(|&at| at == 0 || !line.as_bytes()[at - 1].is_ascii_alphanumeric() && line.as_bytes()[at - 1] != b'_') else { continue };
+        let Some(at) = line.find("fn ").filter(|&at| {
+            at == 0 || !line.as_bytes()[at - 1].is_ascii_alphanumeric() && line.as_bytes()[at - 1] != b'_'
+        }) else {
+            continue;
+        };
         let name: String = line[at + 3..].chars().take_while(|c| c.is_alphanumeric() || *c == '_').collect();
         if name.is_empty() {
             continue;

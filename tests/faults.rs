@@ -20,7 +20,18 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use support::*;
 
-const ORDER: [&str; 10] = ["open_m_open_e", "halfo_m_o_e", "close_m_o_e", "close_m_halfo_e", "close_m_0_25o_e", "close_m_0_75o_e", "close_m_close_e", "close_m_smile", "raise_eyebrows", "frown"];
+const ORDER: [&str; 10] = [
+    "open_m_open_e",
+    "halfo_m_o_e",
+    "close_m_o_e",
+    "close_m_halfo_e",
+    "close_m_0_25o_e",
+    "close_m_0_75o_e",
+    "close_m_close_e",
+    "close_m_smile",
+    "raise_eyebrows",
+    "frown",
+];
 
 /// An asymmetric head-like shape (no symmetry for ICP to slide along), small enough to be quick.
 fn head(size: f32) -> Mesh {
@@ -159,7 +170,10 @@ fn write_corpus(root: &Path, broken: bool) -> Corpus {
 
         let mesh_cases: Vec<(&'static str, BadMesh)> = vec![
             ("missing_mesh", BadMesh::Missing),
-            ("invalid_mesh", BadMesh::Bytes("glb", (0..600u32).map(|i| (i.wrapping_mul(2654435761) >> 13) as u8).collect())),
+            (
+                "invalid_mesh",
+                BadMesh::Bytes("glb", (0..600u32).map(|i| (i.wrapping_mul(2654435761) >> 13) as u8).collect()),
+            ),
             ("invalid_mesh", BadMesh::Obj("v 0 0 0\nv 1 0 0\nv nan 1 0\nf 1 2 3\n")),
             ("too_few_triangles", BadMesh::Obj("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nf 1 2 3\nf 2 4 3\n")),
             ("invalid_mesh", BadMesh::Obj("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 7\n")),
@@ -280,7 +294,8 @@ fn rejections(cache: &Path, stages: &[&str]) -> Vec<(String, String, String)> {
     let mut out = Vec::new();
     for stage in stages {
         let batches = read_output(cache, stage, true);
-        let (ids, codes, messages) = (column(&batches, "identity"), column(&batches, "code"), column(&batches, "message"));
+        let (ids, codes, messages) =
+            (column(&batches, "identity"), column(&batches, "code"), column(&batches, "message"));
         for ((i, c), m) in ids.into_iter().zip(codes).zip(messages) {
             out.push((i.unwrap(), c.unwrap(), m.unwrap()));
         }
@@ -293,7 +308,11 @@ fn parquet_files(cache: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
     walkdir::WalkDir::new(cache)
         .into_iter()
         .flatten()
-        .filter(|e| e.file_type().is_file() && e.path().extension().is_some_and(|x| x == "parquet") && !e.file_name().to_string_lossy().starts_with(".tmp-"))
+        .filter(|e| {
+            e.file_type().is_file()
+                && e.path().extension().is_some_and(|x| x == "parquet")
+                && !e.file_name().to_string_lossy().starts_with(".tmp-")
+        })
         .map(|e| (e.path().strip_prefix(cache).unwrap().to_path_buf(), std::fs::read(e.path()).unwrap()))
         .collect()
 }
@@ -309,24 +328,55 @@ fn every_malformed_input_gets_its_code_and_the_rest_completes() {
     let got = rejections(&cache, &["ingest", "import", "filter", "align"]);
     for (identity, code) in &corpus.expected {
         let hit = got.iter().find(|(i, c, _)| i == identity && c == code);
-        assert!(hit.is_some(), "{identity}: expected `{code}`; got {:?}", got.iter().filter(|(i, _, _)| i == identity).collect::<Vec<_>>());
+        assert!(
+            hit.is_some(),
+            "{identity}: expected `{code}`; got {:?}",
+            got.iter().filter(|(i, _, _)| i == identity).collect::<Vec<_>>()
+        );
     }
     // Messages name the file and the cause.
     let message = |code: &str| got.iter().find(|(_, c, _)| c == code).map(|(_, _, m)| m.clone()).unwrap();
-    assert!(message("too_few_triangles").contains("frown.obj") && message("too_few_triangles").contains("import.min_triangles"));
-    assert!(message("extent_mismatch").contains("frown.obj") && message("extent_mismatch").contains("align.max_extent_ratio"));
-    assert!(message("alignment_failed").contains("frown.obj") && message("alignment_failed").contains("align.min_kept_pairs"));
-    assert!(message("bad_annotation").contains("annotations.csv:") && got.iter().any(|(_, c, m)| c == "bad_annotation" && m.contains("unknown verdict `maybe`")));
-    assert!(got.iter().any(|(_, c, m)| c == "invalid_mesh" && m.contains("not a GLB file")), "random bytes in a .glb say so");
-    assert!(message("oversized_image").contains(".frown.jpg") && message("oversized_image").contains("declares 20000 x 20000 pixels"), "{}", message("oversized_image"));
-    assert!(got.iter().any(|(_, c, m)| c == "invalid_mesh" && m.contains("line 3 (`v` 3)")), "a NaN vertex is located as the file counts");
+    assert!(
+        message("too_few_triangles").contains("frown.obj")
+            && message("too_few_triangles").contains("import.min_triangles")
+    );
+    assert!(
+        message("extent_mismatch").contains("frown.obj")
+            && message("extent_mismatch").contains("align.max_extent_ratio")
+    );
+    assert!(
+        message("alignment_failed").contains("frown.obj")
+            && message("alignment_failed").contains("align.min_kept_pairs")
+    );
+    assert!(
+        message("bad_annotation").contains("annotations.csv:")
+            && got.iter().any(|(_, c, m)| c == "bad_annotation" && m.contains("unknown verdict `maybe`"))
+    );
+    assert!(
+        got.iter().any(|(_, c, m)| c == "invalid_mesh" && m.contains("not a GLB file")),
+        "random bytes in a .glb say so"
+    );
+    assert!(
+        message("oversized_image").contains(".frown.jpg")
+            && message("oversized_image").contains("declares 20000 x 20000 pixels"),
+        "{}",
+        message("oversized_image")
+    );
+    assert!(
+        got.iter().any(|(_, c, m)| c == "invalid_mesh" && m.contains("line 3 (`v` 3)")),
+        "a NaN vertex is located as the file counts"
+    );
     // Every clean identity made it through align; nothing came from outside import.root.
-    let aligned: BTreeSet<String> = column(&read_output(&cache, "align", false), "identity").into_iter().flatten().collect();
+    let aligned: BTreeSet<String> =
+        column(&read_output(&cache, "align", false), "identity").into_iter().flatten().collect();
     for identity in &corpus.clean {
         assert!(aligned.contains(identity), "{identity} did not reach align\n{out}");
     }
     let sources = column(&read_output(&cache, "import", false), "source");
-    assert!(sources.iter().flatten().all(|s| Path::new(s).starts_with(&corpus.meshes) && !s.contains("..")), "read outside import.root");
+    assert!(
+        sources.iter().flatten().all(|s| Path::new(s).starts_with(&corpus.meshes) && !s.contains("..")),
+        "read outside import.root"
+    );
     assert!(!aligned.iter().any(|i| i.contains("evil")));
 }
 
@@ -339,8 +389,16 @@ fn a_corrupt_or_truncated_shard_is_shown_and_recomputed_to_the_same_bytes() {
     rhpipe_ok(&as_strs(&args));
     let intact = parquet_files(&cache);
     let status_args: Vec<String> = std::iter::once("status".to_string()).chain(args[1..].iter().cloned()).collect();
-    let import_part = intact.keys().find(|p| p.starts_with(stage_dir(Path::new(""), "import")) && p.ends_with("part-1-of-2.parquet")).unwrap().clone();
-    let align_part = intact.keys().find(|p| p.starts_with(stage_dir(Path::new(""), "align")) && p.ends_with("part-0-of-2.parquet")).unwrap().clone();
+    let import_part = intact
+        .keys()
+        .find(|p| p.starts_with(stage_dir(Path::new(""), "import")) && p.ends_with("part-1-of-2.parquet"))
+        .unwrap()
+        .clone();
+    let align_part = intact
+        .keys()
+        .find(|p| p.starts_with(stage_dir(Path::new(""), "align")) && p.ends_with("part-0-of-2.parquet"))
+        .unwrap()
+        .clone();
 
     let mut bytes = intact[&import_part].clone();
     let at = bytes.len() / 2;

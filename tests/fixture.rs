@@ -4,8 +4,8 @@
 mod support;
 
 use rhpipe_geometry::{read_mesh, Similarity};
-use support::*;
 use std::path::Path;
+use support::*;
 
 fn generate(out: &Path, seed: u64) {
     rhpipe_ok(&[
@@ -45,7 +45,14 @@ fn same_seed_same_bytes_other_seed_other_heads() {
     assert_ne!(mesh_a.1, mesh_c.1, "another seed: other heads");
     // The release layout is the real one: ingest reads it with checksums verified.
     let cache = work.path().join("cache");
-    let out = rhpipe_ok(&["run", "manifest=manifests/fixture.yaml", "stage=ingest", "fixture.generate=false", &format!("cache={}", cache.display()), &format!("ingest.root={}", work.path().join("a/release").display())]);
+    let out = rhpipe_ok(&[
+        "run",
+        "manifest=manifests/fixture.yaml",
+        "stage=ingest",
+        "fixture.generate=false",
+        &format!("cache={}", cache.display()),
+        &format!("ingest.root={}", work.path().join("a/release").display()),
+    ]);
     assert!(out.contains("30 rows") && out.contains(" 0 rejected"), "{out}");
 }
 
@@ -60,13 +67,21 @@ fn ground_truth_vertices_lie_on_the_reconstructed_surface() {
     for (index, identity) in ["id000", "id002"].iter().enumerate() {
         let drifts = &truth["identities"][index * 2]["drift"];
         for expression in ["open_m_open_e", "close_m_close_e", "close_m_smile", "frown"] {
-            let (gt, _) = read_mesh(&out.join("ground_truth").join(identity).join(format!("{expression}.glb"))).unwrap();
+            let (gt, _) =
+                read_mesh(&out.join("ground_truth").join(identity).join(format!("{expression}.glb"))).unwrap();
             let (recon, _) = read_mesh(&out.join("meshes").join(identity).join(format!("{expression}.glb"))).unwrap();
-            let (neutral_gt, _) = read_mesh(&out.join("ground_truth").join(identity).join("open_m_open_e.glb")).unwrap();
+            let (neutral_gt, _) =
+                read_mesh(&out.join("ground_truth").join(identity).join("open_m_open_e.glb")).unwrap();
             assert_eq!(gt.positions.len(), neutral_gt.positions.len(), "ground truth has the neutral's topology");
             assert_eq!(gt.triangles, neutral_gt.triangles);
             // Undo the drift the generator applied (recorded in truth.json).
-            let m: Vec<f64> = drifts.as_array().unwrap().iter().find(|d| d["expression"] == expression).unwrap()["matrix"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+            let m: Vec<f64> = drifts.as_array().unwrap().iter().find(|d| d["expression"] == expression).unwrap()
+                ["matrix"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
             let drift = Similarity {
                 scale: 1.0,
                 rotation: [[m[0], m[4], m[8]], [m[1], m[5], m[9]], [m[2], m[6], m[10]]],
@@ -81,7 +96,12 @@ fn ground_truth_vertices_lie_on_the_reconstructed_surface() {
                 far += usize::from(d > 2.0 * step);
             }
             let mean = sum / gt.positions.len() as f64;
-            eprintln!("{identity} {expression}: mean {:.3} cells, worst {:.2} cells, {:.2}% beyond 2 cells", mean / f64::from(step), worst / step, 100.0 * far as f64 / gt.positions.len() as f64);
+            eprintln!(
+                "{identity} {expression}: mean {:.3} cells, worst {:.2} cells, {:.2}% beyond 2 cells",
+                mean / f64::from(step),
+                worst / step,
+                100.0 * far as f64 / gt.positions.len() as f64
+            );
             assert!(mean < 0.15 * f64::from(step), "{identity} {expression}: mean {mean} vs step {step}");
             // The re-meshing tolerance: both surfaces are surface-nets extractions (the ground
             // truth of the neutral's grid, moved by the field; the reconstruction of its own),
@@ -90,7 +110,10 @@ fn ground_truth_vertices_lie_on_the_reconstructed_surface() {
             // reconstruction's cell (lips pressed together over the emptied cavity, a lid over
             // the eyeball): there the reconstruction merges the two sides, as real ones do, and
             // the hidden ground-truth vertices lie inside it.
-            assert!(far as f64 / (gt.positions.len() as f64) < 0.03, "{identity} {expression}: {far} vertices beyond two cells");
+            assert!(
+                far as f64 / (gt.positions.len() as f64) < 0.03,
+                "{identity} {expression}: {far} vertices beyond two cells"
+            );
         }
     }
 }
@@ -121,7 +144,9 @@ fn default_fixture_dag_end_to_end_rejects_the_planted_mesh_and_reruns_nothing() 
     };
     let first = args(&[]);
     let out = rhpipe_ok(&first.iter().map(String::as_str).collect::<Vec<_>>());
-    for stage in ["ingest", "catalog", "import", "filter", "align", "segment", "voxelize", "register", "evaluate", "report"] {
+    for stage in
+        ["ingest", "catalog", "import", "filter", "align", "segment", "voxelize", "register", "evaluate", "report"]
+    {
         assert!(out.lines().any(|l| l.starts_with(stage) && l.contains("ran")), "{stage} ran: {out}");
     }
     let cache = work.path().join("cache");
@@ -151,9 +176,16 @@ fn default_fixture_dag_end_to_end_rejects_the_planted_mesh_and_reruns_nothing() 
     let both = format!("filter.annotations=[{},{}]", fixture.join("annotations.csv").display(), extra.display());
     rhpipe_ok(&args(&[&both, "stage=filter"]).iter().map(String::as_str).collect::<Vec<_>>());
     assert_eq!(ingested_identities_of(&cache, "filter"), ["id000", "id003", "id005"]);
-    rhpipe_ok(&args(&[&both, "stage=filter", "filter.require_complete=false"]).iter().map(String::as_str).collect::<Vec<_>>());
+    rhpipe_ok(
+        &args(&[&both, "stage=filter", "filter.require_complete=false"]).iter().map(String::as_str).collect::<Vec<_>>(),
+    );
     let lenient = read_output(&cache, "filter", false);
-    let id004: Vec<String> = column(&lenient, "identity").into_iter().zip(column(&lenient, "expression")).filter(|(i, _)| i.as_deref() == Some("id004")).filter_map(|(_, e)| e).collect();
+    let id004: Vec<String> = column(&lenient, "identity")
+        .into_iter()
+        .zip(column(&lenient, "expression"))
+        .filter(|(i, _)| i.as_deref() == Some("id004"))
+        .filter_map(|(_, e)| e)
+        .collect();
     assert_eq!(id004.len(), 9, "{id004:?}");
     assert!(!id004.contains(&"close_m_smile".to_string()));
 }

@@ -3,8 +3,8 @@
 
 mod support;
 
-use support::*;
 use std::path::Path;
+use support::*;
 
 const ALL: usize = 17;
 
@@ -13,7 +13,8 @@ fn ingest(root: &Path, work: &Path, extra: &[&str]) -> std::path::PathBuf {
     let cache = work.join("cache");
     let root_arg = format!("ingest.root={}", root.display());
     let cache_arg = format!("cache={}", cache.display());
-    let mut args = vec!["run", "manifest=manifests/reghead-samples.yaml", "stage=ingest", root_arg.as_str(), cache_arg.as_str()];
+    let mut args =
+        vec!["run", "manifest=manifests/reghead-samples.yaml", "stage=ingest", root_arg.as_str(), cache_arg.as_str()];
     args.extend_from_slice(extra);
     rhpipe_ok(&args);
     cache
@@ -112,7 +113,8 @@ fn truncated_tar_without_checksums_keeps_the_samples_before_the_cut() {
     write_release(&root, &groups);
     let tar = root.join("data/test-000001.tar");
     // Cut inside the 4th sample of the second tar (each sample is 11 members).
-    let sample_bytes: u64 = groups[1][..3].iter().flat_map(|s| &s.members).map(|(_, b)| 512 + (b.len() as u64).div_ceil(512) * 512).sum();
+    let sample_bytes: u64 =
+        groups[1][..3].iter().flat_map(|s| &s.members).map(|(_, b)| 512 + (b.len() as u64).div_ceil(512) * 512).sum();
     std::fs::OpenOptions::new().write(true).open(&tar).unwrap().set_len(sample_bytes + 512 * 40).unwrap();
     let cache = ingest(&root, work.path(), &["ingest.verify_checksums=false"]);
     let expected: Vec<(&str, &str)> = groups[1][3..].iter().map(|s| (s.identity.as_str(), "truncated_tar")).collect();
@@ -247,5 +249,8 @@ fn folder_with_unknown_expression_names_it_and_suggests() {
     assert_eq!(ingested.len(), ALL - 1);
     assert!(ingested.contains(&"id003".to_string()) && !ingested.contains(&"id005".to_string()));
     let messages = column(&read_output(&cache, "ingest", true), "message");
-    assert!(messages.iter().flatten().any(|m| m.contains("frwn") && m.contains("did you mean `frown`")), "{messages:?}");
+    assert!(
+        messages.iter().flatten().any(|m| m.contains("frwn") && m.contains("did you mean `frown`")),
+        "{messages:?}"
+    );
 }

@@ -89,7 +89,8 @@ fn without_timing(batches: &[RecordBatch]) -> Vec<RecordBatch> {
     batches
         .iter()
         .map(|b| {
-            let keep: Vec<usize> = (0..b.num_columns()).filter(|&i| !b.schema().field(i).name().contains("seconds")).collect();
+            let keep: Vec<usize> =
+                (0..b.num_columns()).filter(|&i| !b.schema().field(i).name().contains("seconds")).collect();
             b.project(&keep).unwrap()
         })
         .collect()
@@ -105,8 +106,14 @@ fn register_scores_methods_exports_and_blends() {
     copy_tree(&truth, &predictions);
     std::fs::remove_file(predictions.join("id000/frown.glb")).unwrap();
     let imported = format!("+register.imported.truthcopy='{}/{{identity}}/{{expression}}.glb'", predictions.display());
-    let out = run(&args(work.path(), &[imported.clone(), "register.methods=[identity,optim,truthcopy]".into(), FAST[0].into(), FAST[1].into()]));
-    assert!(out.contains("gt_error") && out.contains("optim"), "the stage summary prints the ground-truth table:\n{out}");
+    let out = run(&args(
+        work.path(),
+        &[imported.clone(), "register.methods=[identity,optim,truthcopy]".into(), FAST[0].into(), FAST[1].into()],
+    ));
+    assert!(
+        out.contains("gt_error") && out.contains("optim"),
+        "the stage summary prints the ground-truth table:\n{out}"
+    );
     let cache = work.path().join("cache");
     let rows = read_output(&cache, "register", false);
     let align = read_output(&cache, "align", false);
@@ -127,7 +134,9 @@ fn register_scores_methods_exports_and_blends() {
             *per_method.entry(methods.value(i).to_string()).or_default() += 1;
             let n = &neutral[ids.value(i)];
             match methods.value(i) {
-                "identity" => assert_eq!(rhpipe_geometry::encode::decode(meshes.value(i)).unwrap().positions, n.positions),
+                "identity" => {
+                    assert_eq!(rhpipe_geometry::encode::decode(meshes.value(i)).unwrap().positions, n.positions)
+                }
                 "optim" => {
                     let m = rhpipe_geometry::encode::decode(meshes.value(i)).unwrap();
                     assert!(corresponded.value(i) && m.triangles == n.triangles);
@@ -141,14 +150,21 @@ fn register_scores_methods_exports_and_blends() {
                     let missing = ids.value(i) == "id000" && exprs.value(i) == "frown";
                     assert_eq!(problem.is_valid(i), missing, "only the deleted prediction is a problem");
                     if missing {
-                        assert!(problem.value(i).contains("no prediction at") && meshes.is_null(i), "{}", problem.value(i));
+                        assert!(
+                            problem.value(i).contains("no prediction at") && meshes.is_null(i),
+                            "{}",
+                            problem.value(i)
+                        );
                     }
                 }
             }
         }
     }
     let n_items = neutral.len() * 10;
-    assert_eq!(per_method, BTreeMap::from([("identity".into(), n_items), ("optim".into(), n_items), ("truthcopy".into(), n_items)]));
+    assert_eq!(
+        per_method,
+        BTreeMap::from([("identity".into(), n_items), ("optim".into(), n_items), ("truthcopy".into(), n_items)])
+    );
 
     // A corresponded method written as OBJ (the neutral's `v` order, its faces regrouped as
     // exporters do by material: in reverse order, each from its second corner): every row
@@ -157,8 +173,23 @@ fn register_scores_methods_exports_and_blends() {
     for (identity, mesh) in &neutral {
         std::fs::create_dir_all(obj_predictions.join(identity)).unwrap();
         let regrouped: Vec<[u32; 3]> = mesh.triangles.iter().rev().map(|&[a, b, c]| [b, c, a]).collect();
-        for e in ["open_m_open_e", "halfo_m_o_e", "close_m_o_e", "close_m_halfo_e", "close_m_0_25o_e", "close_m_0_75o_e", "close_m_close_e", "close_m_smile", "raise_eyebrows", "frown"] {
-            let plain = rhpipe_geometry::Mesh { positions: mesh.positions.clone(), triangles: regrouped.clone(), ..Default::default() };
+        for e in [
+            "open_m_open_e",
+            "halfo_m_o_e",
+            "close_m_o_e",
+            "close_m_halfo_e",
+            "close_m_0_25o_e",
+            "close_m_0_75o_e",
+            "close_m_close_e",
+            "close_m_smile",
+            "raise_eyebrows",
+            "frown",
+        ] {
+            let plain = rhpipe_geometry::Mesh {
+                positions: mesh.positions.clone(),
+                triangles: regrouped.clone(),
+                ..Default::default()
+            };
             rhpipe_geometry::obj::write_obj(&plain, &obj_predictions.join(identity).join(format!("{e}.obj"))).unwrap();
         }
     }
@@ -168,7 +199,13 @@ fn register_scores_methods_exports_and_blends() {
     for b in &obj_rows {
         let corresponded = b.column_by_name("corresponded").unwrap().as_any().downcast_ref::<BooleanArray>().unwrap();
         for i in 0..b.num_rows() {
-            assert!(corresponded.value(i), "{} {} {}", strings(b, "method").value(i), strings(b, "identity").value(i), strings(b, "expression").value(i));
+            assert!(
+                corresponded.value(i),
+                "{} {} {}",
+                strings(b, "method").value(i),
+                strings(b, "identity").value(i),
+                strings(b, "expression").value(i)
+            );
         }
     }
     let obj_gt = mean_gt(&obj_rows, "gt_error");
@@ -184,20 +221,40 @@ fn register_scores_methods_exports_and_blends() {
 
     // Export: one GLB per identity, valid for the Khronos validator.
     let export_dir = work.path().join("export");
-    let mut export = args(work.path(), &[imported.clone(), "register.methods=[identity,optim,truthcopy]".into(), FAST[0].into(), FAST[1].into()]);
+    let mut export = args(
+        work.path(),
+        &[imported.clone(), "register.methods=[identity,optim,truthcopy]".into(), FAST[0].into(), FAST[1].into()],
+    );
     export[0] = "export".into();
     export.extend(["method=optim".to_string(), format!("out={}", export_dir.display())]);
     let listing = run(&export);
     assert_eq!(listing.lines().count(), neutral.len(), "{listing}");
     let first = export_dir.join(format!("{}.glb", neutral.keys().next().unwrap()));
-    let node = std::process::Command::new("node").arg(repo_root().join("scripts/validate_gltf.js")).arg(&first).output();
+    let node =
+        std::process::Command::new("node").arg(repo_root().join("scripts/validate_gltf.js")).arg(&first).output();
     match node {
-        Ok(o) => assert!(o.status.success(), "validator: {}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr)),
+        Ok(o) => assert!(
+            o.status.success(),
+            "validator: {}{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        ),
         Err(e) => panic!("node is needed for the glTF validator (scripts/setup.sh installs it): {e}"),
     }
     let doc = gltf::Gltf::open(&first).unwrap();
     let mesh = doc.meshes().next().unwrap();
-    let names: Vec<String> = mesh.extras().as_ref().map(|r| serde_json::from_str::<serde_json::Value>(r.get()).unwrap()["targetNames"].as_array().unwrap().iter().map(|v| v.as_str().unwrap().to_string()).collect()).unwrap();
+    let names: Vec<String> = mesh
+        .extras()
+        .as_ref()
+        .map(|r| {
+            serde_json::from_str::<serde_json::Value>(r.get()).unwrap()["targetNames"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_str().unwrap().to_string())
+                .collect()
+        })
+        .unwrap();
     assert_eq!(names.len(), 9);
     assert!(names.contains(&"frown".to_string()) && !names.contains(&"open_m_open_e".to_string()));
 
@@ -209,8 +266,14 @@ fn register_scores_methods_exports_and_blends() {
 /// weights that `reghead` uses; the report leaves the identities they were trained on out.
 fn reghead_committed_trained_and_held_out(work: &Path, neutral: &BTreeMap<String, rhpipe_geometry::Mesh>) {
     let cache = work.join("cache");
-    let recorded: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(repo_root().join("stages/reghead/weights/fixture.json")).unwrap()).unwrap();
-    let weights = format!("register.reghead.weights={}", repo_root().join("stages/reghead/weights/fixture.safetensors").display());
+    let recorded: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(repo_root().join("stages/reghead/weights/fixture.json")).unwrap(),
+    )
+    .unwrap();
+    let weights = format!(
+        "register.reghead.weights={}",
+        repo_root().join("stages/reghead/weights/fixture.safetensors").display()
+    );
     run(&args(work, &["register.methods=[identity,reghead]".into(), weights]));
     let rows = read_output(&cache, "register", false);
     for (column, key) in [("gt_error", "overall"), ("gt_error_eye", "eye"), ("gt_error_mouth", "mouth")] {
@@ -226,8 +289,22 @@ fn reghead_committed_trained_and_held_out(work: &Path, neutral: &BTreeMap<String
     // A few training steps on the fixture, id000 held out.
     let train_dir = work.join("train");
     let published = work.join("weights.safetensors");
-    let tiny = ["train.steps=4", "train.checkpoint_every=2", "train.anchors=200", "train.queries=1000", "train.target_points=1000", "train.views=1", "train.image_size=32", "train.model.global_tokens=128", "train.test_fraction=0", "train.held_out=[id000]"];
-    let mut train_args = args(work, &[format!("train.work_dir={}", train_dir.display()), format!("train.publish={}", published.display())]);
+    let tiny = [
+        "train.steps=4",
+        "train.checkpoint_every=2",
+        "train.anchors=200",
+        "train.queries=1000",
+        "train.target_points=1000",
+        "train.views=1",
+        "train.image_size=32",
+        "train.model.global_tokens=128",
+        "train.test_fraction=0",
+        "train.held_out=[id000]",
+    ];
+    let mut train_args = args(
+        work,
+        &[format!("train.work_dir={}", train_dir.display()), format!("train.publish={}", published.display())],
+    );
     train_args.retain(|a| a != "stage=register");
     train_args.push("stage=train".into());
     train_args.extend(tiny.iter().map(|s| s.to_string()));
@@ -239,11 +316,22 @@ fn reghead_committed_trained_and_held_out(work: &Path, neutral: &BTreeMap<String
     assert_eq!(std::fs::read_to_string(published.with_extension("loss.csv")).unwrap().lines().count(), 5);
     let meta = rhpipe_reghead::read_meta(&published).unwrap();
     assert_eq!(meta.step, 4);
-    assert!(!meta.training_identities.contains(&"id000".to_string()) && meta.training_identities.len() == neutral.len() - 1, "{:?}", meta.training_identities);
-    assert!(std::fs::read_dir(&train_dir).unwrap().flatten().any(|d| d.path().join("checkpoint.safetensors").is_file()));
+    assert!(
+        !meta.training_identities.contains(&"id000".to_string()) && meta.training_identities.len() == neutral.len() - 1,
+        "{:?}",
+        meta.training_identities
+    );
+    assert!(std::fs::read_dir(&train_dir)
+        .unwrap()
+        .flatten()
+        .any(|d| d.path().join("checkpoint.safetensors").is_file()));
 
     // Scored with those weights, the report keeps only id000.
-    let scored = [format!("register.reghead.weights={}", published.display()), "register.methods=[identity,reghead]".into(), "evaluate.image_size=64".into()];
+    let scored = [
+        format!("register.reghead.weights={}", published.display()),
+        "register.methods=[identity,reghead]".into(),
+        "evaluate.image_size=64".into(),
+    ];
     let mut report_args = args(work, &scored);
     report_args.retain(|a| a != "stage=register");
     report_args.extend(["stage=report".to_string(), format!("report.out={}", work.join("report").display())]);
@@ -251,20 +339,35 @@ fn reghead_committed_trained_and_held_out(work: &Path, neutral: &BTreeMap<String
     let trained_on: Vec<(String, bool)> = read_output(&cache, "register", false)
         .iter()
         .flat_map(|b| {
-            let flags = b.column_by_name("trained_on").unwrap().as_any().downcast_ref::<BooleanArray>().unwrap().clone();
+            let flags =
+                b.column_by_name("trained_on").unwrap().as_any().downcast_ref::<BooleanArray>().unwrap().clone();
             let (ids, methods) = (strings(b, "identity").clone(), strings(b, "method").clone());
-            (0..b.num_rows()).filter(move |&i| methods.value(i) == "reghead").map(move |i| (ids.value(i).to_string(), flags.value(i))).collect::<Vec<_>>()
+            (0..b.num_rows())
+                .filter(move |&i| methods.value(i) == "reghead")
+                .map(move |i| (ids.value(i).to_string(), flags.value(i)))
+                .collect::<Vec<_>>()
         })
         .collect();
     assert!(trained_on.iter().all(|(id, t)| *t == (id != "id000")), "{trained_on:?}");
     let table = std::fs::read_to_string(work.join("report/ground_truth.md")).unwrap();
     assert!(table.contains("Held-out identities only") && table.contains("reghead"), "{table}");
-    let per_identity = std::fs::read_dir(work.join("report/sheets")).unwrap().flatten().map(|e| e.file_name().to_string_lossy().to_string()).collect::<Vec<_>>();
+    let per_identity = std::fs::read_dir(work.join("report/sheets"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().to_string())
+        .collect::<Vec<_>>();
     assert_eq!(per_identity, vec!["id000.png".to_string()], "only the held-out identity is shown");
 
     // register.held_out_only: every method registers id000 alone.
     run(&[args(work, &scored), vec!["register.held_out_only=true".into()]].concat());
-    let registered: Vec<(String, String)> = read_output(&cache, "register", false).iter().flat_map(|b| (0..b.num_rows()).map(|i| (strings(b, "identity").value(i).to_string(), strings(b, "method").value(i).to_string())).collect::<Vec<_>>()).collect();
+    let registered: Vec<(String, String)> = read_output(&cache, "register", false)
+        .iter()
+        .flat_map(|b| {
+            (0..b.num_rows())
+                .map(|i| (strings(b, "identity").value(i).to_string(), strings(b, "method").value(i).to_string()))
+                .collect::<Vec<_>>()
+        })
+        .collect();
     assert!(!registered.is_empty() && registered.iter().all(|(id, _)| id == "id000"), "{registered:?}");
     assert!(["identity", "reghead"].iter().all(|m| registered.iter().any(|(_, method)| method == m)), "{registered:?}");
 }
@@ -287,7 +390,9 @@ fn anchor_draws_agree_and_threads_do_not_change_the_output() {
     assert!((a - b).abs() < 0.05 * a, "another anchor draw changes the error by < 5%: {a} vs {b}");
     assert_ne!(without_timing(&seed4), without_timing(&seed0), "the draw does change the anchors");
     // The ablation's fixed layout does not depend on the seed.
-    let anchors = |batches: &[RecordBatch]| batches.iter().map(|b| b.column_by_name("anchors").unwrap().clone()).collect::<Vec<_>>();
+    let anchors = |batches: &[RecordBatch]| {
+        batches.iter().map(|b| b.column_by_name("anchors").unwrap().clone()).collect::<Vec<_>>()
+    };
     let fixed4 = run_with(&["register.fixed_anchors=true"]);
     let fixed0 = run_with(&["register.fixed_anchors=true", "register.anchor_seed=0"]);
     assert_eq!(anchors(&fixed4), anchors(&fixed0));

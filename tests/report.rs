@@ -48,9 +48,21 @@ fn the_report_is_complete_reproducible_and_linked() {
     let out = run(args(work.path(), "cache1", "report1", &["shards=1"]));
     let index = work.path().join("report1/index.html");
     assert!(out.contains(&index.display().to_string()), "the run prints where index.html is:\n{out}");
-    assert!(out.contains("| Method | PSNR ↑ | SSIM ↑ | LPIPS ↓ | CD ↓ | D-Err. ↓ | N-Cons. ↑ | Sil. IoU ↑ |"), "and Table 1:\n{out}");
+    assert!(
+        out.contains("| Method | PSNR ↑ | SSIM ↑ | LPIPS ↓ | CD ↓ | D-Err. ↓ | N-Cons. ↑ | Sil. IoU ↑ |"),
+        "and Table 1:\n{out}"
+    );
     let first = files(&work.path().join("report1"));
-    for name in ["table1.md", "table1.csv", "table1.tex", "per_expression.md", "local_amplitude.md", "local_amplitude.csv", "ground_truth.md", "index.html"] {
+    for name in [
+        "table1.md",
+        "table1.csv",
+        "table1.tex",
+        "per_expression.md",
+        "local_amplitude.md",
+        "local_amplitude.csv",
+        "ground_truth.md",
+        "index.html",
+    ] {
         assert!(first.contains_key(name), "{name} missing: {:?}", first.keys().collect::<Vec<_>>());
     }
     // Local amplitude: every row of the paper's Table 5, the open mouth (the registration
@@ -60,8 +72,16 @@ fn the_report_is_complete_reproducible_and_linked() {
     for row in ["| eye | close_m_close_e |", "| mouth | open_m_open_e |", "| mouth | halfo_m_o_e |"] {
         assert!(amplitude.contains(row), "{row} missing:\n{amplitude}");
     }
-    assert!(amplitude.contains("optim depth %") && amplitude.contains("optim RGB %") && amplitude.contains("optim composite %"), "{amplitude}");
-    assert!(!String::from_utf8_lossy(&first["per_expression.md"]).contains("open_m_open_e"), "the neutral is not scored");
+    assert!(
+        amplitude.contains("optim depth %")
+            && amplitude.contains("optim RGB %")
+            && amplitude.contains("optim composite %"),
+        "{amplitude}"
+    );
+    assert!(
+        !String::from_utf8_lossy(&first["per_expression.md"]).contains("open_m_open_e"),
+        "the neutral is not scored"
+    );
     // A_target comes from the ground-truth pair alone: the same for every method of a row.
     let cache = work.path().join("cache1");
     let evaluated = read_output(&cache, "evaluate", false);
@@ -72,7 +92,10 @@ fn the_report_is_complete_reproducible_and_linked() {
         let mouth = b.column_by_name("mouth_target_depth").unwrap().as_any().downcast_ref::<Float64Array>().unwrap();
         for i in 0..b.num_rows() {
             if views.value(i) == "mean" {
-                targets.entry((ids.value(i).to_string(), exprs.value(i).to_string())).or_default().push(mouth.is_valid(i).then(|| mouth.value(i)));
+                targets
+                    .entry((ids.value(i).to_string(), exprs.value(i).to_string()))
+                    .or_default()
+                    .push(mouth.is_valid(i).then(|| mouth.value(i)));
             }
         }
     }
@@ -83,7 +106,10 @@ fn the_report_is_complete_reproducible_and_linked() {
     let table1 = String::from_utf8(first["table1.md"].clone()).unwrap();
     assert!(table1.contains("LPIPS missing: no LPIPS weights configured"), "the missing LPIPS says why:\n{table1}");
     assert!(table1.contains("| optim |") && table1.contains("| identity |"));
-    assert!(String::from_utf8_lossy(&first["table1.tex"]).contains("\\toprule") && String::from_utf8_lossy(&first["table1.tex"]).contains("\\textbf{"));
+    assert!(
+        String::from_utf8_lossy(&first["table1.tex"]).contains("\\toprule")
+            && String::from_utf8_lossy(&first["table1.tex"]).contains("\\textbf{")
+    );
 
     // Every link and image of index.html resolves (what a browser would fetch).
     let html = String::from_utf8(first["index.html"].clone()).unwrap();
@@ -101,7 +127,14 @@ fn the_report_is_complete_reproducible_and_linked() {
     let browse = |dir: &Path| -> String {
         std::fs::copy(repo_root().join("tests/data/check_report.html"), dir.join("check.html")).unwrap();
         let out = std::process::Command::new("chromium")
-            .args(["--headless", "--no-sandbox", "--disable-gpu", "--allow-file-access-from-files", "--virtual-time-budget=10000", "--dump-dom"])
+            .args([
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--allow-file-access-from-files",
+                "--virtual-time-budget=10000",
+                "--dump-dom",
+            ])
             .arg(format!("file://{}", dir.join("check.html").display()))
             .output()
             .expect("headless chromium (scripts/setup.sh installs Debian's chromium)");
@@ -114,7 +147,11 @@ fn the_report_is_complete_reproducible_and_linked() {
         std::fs::write(copy.join(name), bytes).unwrap();
     }
     let loaded = browse(&copy);
-    assert!(loaded.starts_with(&format!("images={} broken=0", first.keys().filter(|k| k.starts_with("sheets/")).count())) && loaded.contains("tables=4"), "{loaded}");
+    assert!(
+        loaded.starts_with(&format!("images={} broken=0", first.keys().filter(|k| k.starts_with("sheets/")).count()))
+            && loaded.contains("tables=4"),
+        "{loaded}"
+    );
     let sheet = first.keys().find(|k| k.starts_with("sheets/")).unwrap().clone();
     std::fs::remove_file(copy.join(&sheet)).unwrap();
     assert!(browse(&copy).contains(&format!("broken=1 {sheet}")), "the check sees a broken image");
@@ -134,34 +171,62 @@ fn the_report_is_complete_reproducible_and_linked() {
     let b = &changed[0];
     let index = b.schema().index_of("protocol").unwrap();
     let protocols = b.column(index).as_any().downcast_ref::<StringArray>().unwrap();
-    let other: StringArray = (0..b.num_rows()).map(|i| Some(if i == 0 { protocols.value(i).replace("\"resolution\":128", "\"resolution\":512") } else { protocols.value(i).to_string() })).collect();
+    let other: StringArray = (0..b.num_rows())
+        .map(|i| {
+            Some(if i == 0 {
+                protocols.value(i).replace("\"resolution\":128", "\"resolution\":512")
+            } else {
+                protocols.value(i).to_string()
+            })
+        })
+        .collect();
     let mut columns: Vec<ArrayRef> = b.columns().to_vec();
     columns[index] = Arc::new(other);
     changed[0] = RecordBatch::try_new(b.schema(), columns).unwrap();
-    let error = rhpipe_stages::report::build(&changed, &[], &rhpipe_stages::report::ReportConfig::default()).err().expect("mixed protocols are refused").to_string();
+    let error = rhpipe_stages::report::build(&changed, &[], &rhpipe_stages::report::ReportConfig::default())
+        .err()
+        .expect("mixed protocols are refused")
+        .to_string();
     assert!(error.contains("`resolution`") && error.contains("128") && error.contains("512"), "{error}");
 
     // `report.sheets` bounds the contact sheets (the first identities), and says so.
-    let capped = rhpipe_stages::report::build(&evaluate, &[], &rhpipe_stages::report::ReportConfig { sheets: 1, ..Default::default() }).unwrap();
+    let capped = rhpipe_stages::report::build(
+        &evaluate,
+        &[],
+        &rhpipe_stages::report::ReportConfig { sheets: 1, ..Default::default() },
+    )
+    .unwrap();
     let sheets: Vec<&str> = capped.iter().map(|(p, _)| p.as_str()).filter(|p| p.starts_with("sheets/")).collect();
     let all: Vec<&String> = first.keys().filter(|k| k.starts_with("sheets/")).collect();
     assert!(all.len() > 1 && sheets == [all[0].as_str()], "{sheets:?} of {all:?}");
     let html = String::from_utf8(capped.iter().find(|(p, _)| p == "index.html").unwrap().1.clone()).unwrap();
-    assert!(html.contains(&format!("Sheets of the first 1 of the {} identities (`report.sheets`).", all.len())) && html.matches("<img src=\"sheets/").count() == 1, "{html}");
+    assert!(
+        html.contains(&format!("Sheets of the first 1 of the {} identities (`report.sheets`).", all.len()))
+            && html.matches("<img src=\"sheets/").count() == 1,
+        "{html}"
+    );
 
     // With LPIPS weights (the parity fixture), the column has numbers and the note is gone.
     let weights = repo_root().join("tests/golden/lpips_alex_rand_seed0.safetensors");
     let lpips_weights = format!("evaluate.lpips_weights={}", weights.display());
     run(args(work.path(), "cache1", "lpips", &["shards=1", &lpips_weights]));
     let table1 = std::fs::read_to_string(work.path().join("lpips/table1.md")).unwrap();
-    assert!(!table1.contains("LPIPS missing") && !table1.lines().any(|l| l.starts_with("| optim |") && l.contains("—")), "{table1}");
+    assert!(
+        !table1.contains("LPIPS missing") && !table1.lines().any(|l| l.starts_with("| optim |") && l.contains("—")),
+        "{table1}"
+    );
 
     // A sweep: two variants, side by side; variants under different protocols are refused.
     let mut sweep = args(work.path(), "cache1", "sweep", &["shards=1", "register.optim.fine_iterations=1,2"]);
     sweep.insert(1, "-m".into());
     let printed = run(sweep);
     let ablation = std::fs::read_to_string(work.path().join("sweep/ablation.md")).unwrap();
-    assert!(printed.contains("ablation.md") && ablation.contains("| register.optim.fine_iterations=1 | optim |") && ablation.contains("| register.optim.fine_iterations=2 | optim |"), "{ablation}");
+    assert!(
+        printed.contains("ablation.md")
+            && ablation.contains("| register.optim.fine_iterations=1 | optim |")
+            && ablation.contains("| register.optim.fine_iterations=2 | optim |"),
+        "{ablation}"
+    );
     assert!(work.path().join("sweep/variants/register.optim.fine_iterations=2/index.html").is_file());
     let mut mixed = args(work.path(), "cache1", "mixed", &["shards=1", "evaluate.image_size=64,128"]);
     mixed.insert(1, "-m".into());

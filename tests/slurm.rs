@@ -5,15 +5,18 @@
 
 mod support;
 
-use support::*;
 use std::path::Path;
 use std::time::{Duration, Instant};
+use support::*;
 
 fn slurm_here() -> bool {
     if rhpipe_slurm::commands::available() {
         return true;
     }
-    assert!(std::env::var_os("CI").is_none(), "CI must run the Slurm tests: `sbatch` is not on PATH (scripts/test.sh starts a cluster)");
+    assert!(
+        std::env::var_os("CI").is_none(),
+        "CI must run the Slurm tests: `sbatch` is not on PATH (scripts/test.sh starts a cluster)"
+    );
     eprintln!("skipped: `sbatch` is not on PATH; start a cluster with `scripts/slurm.sh start` and export SLURM_CONF");
     false
 }
@@ -71,7 +74,12 @@ fn slurm_run_of_the_fixture_dag_gives_the_bytes_of_a_local_run() {
     args.extend(dag(&local));
     rhpipe_ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
     let slurm = work.path().join("slurm");
-    let mut args = vec!["run".to_string(), "backend=slurm".into(), "wait=true".into(), format!("slurm.run_dir={}", slurm.join("runs").display())];
+    let mut args = vec![
+        "run".to_string(),
+        "backend=slurm".into(),
+        "wait=true".into(),
+        format!("slurm.run_dir={}", slurm.join("runs").display()),
+    ];
     args.extend(["slurm.cpus_per_task=1", "slurm.mem=300M", "slurm.poll_interval_s=0.3"].map(String::from));
     args.extend(dag(&slurm.join("cache")));
     let out = rhpipe(&args.iter().map(String::as_str).collect::<Vec<_>>());
@@ -118,14 +126,20 @@ fn a_failed_shard_is_reported_with_its_log_and_a_resubmission_finishes_only_it()
     let log_text = std::fs::read_to_string(log).unwrap();
     assert!(log_text.contains("part-2-of-4.parquet"), "the log says what failed: {log_text}");
     let catalog = text.lines().find(|l| l.contains("shard 0/1")).unwrap_or_else(|| panic!("{text}"));
-    assert!(catalog.contains("CANCELLED") || catalog.contains("DependencyNeverSatisfied"), "dependant cancelled: {catalog}");
+    assert!(
+        catalog.contains("CANCELLED") || catalog.contains("DependencyNeverSatisfied"),
+        "dependant cancelled: {catalog}"
+    );
     assert!(stderr(&out).contains("hint: fix the cause, then resubmit"), "{}", stderr(&out));
 
     std::fs::remove_dir_all(&blocker).unwrap();
     let out = rhpipe(&args);
     assert!(out.status.success(), "{}\n{}", stdout(&out), stderr(&out));
     let text = stdout(&out);
-    assert!(text.contains("submitted ingest     job") && text.contains("(1 shard(s))"), "only the missing shard: {text}");
+    assert!(
+        text.contains("submitted ingest     job") && text.contains("(1 shard(s))"),
+        "only the missing shard: {text}"
+    );
     assert!(text.contains("1 done, 0 queued, 0 running, 0 failed"), "{text}");
     assert_eq!(ingested_identities(&work.path().join("cache")).len(), 17);
     let status = rhpipe_ok(&{
@@ -142,7 +156,12 @@ fn cancel_leaves_no_job() {
         return;
     }
     let work = tempfile::tempdir().unwrap();
-    let mut args = vec!["run".to_string(), "backend=slurm".into(), "wait=false".into(), "slurm.extra_args=[--begin=now+3600]".into()];
+    let mut args = vec![
+        "run".to_string(),
+        "backend=slurm".into(),
+        "wait=false".into(),
+        "slurm.extra_args=[--begin=now+3600]".into(),
+    ];
     args.extend(slurm_args(work.path()));
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
     let out = rhpipe(&args);

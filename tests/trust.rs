@@ -47,7 +47,10 @@ fn gt_errors(cache: &Path) -> BTreeMap<(String, String), Option<f32>> {
     for b in read_output(cache, "register", false) {
         let gt = b.column_by_name("gt_error").unwrap().as_any().downcast_ref::<Float32Array>().unwrap();
         for i in 0..b.num_rows() {
-            out.insert((strings(&b, "identity").value(i).to_string(), strings(&b, "expression").value(i).to_string()), gt.is_valid(i).then(|| gt.value(i)));
+            out.insert(
+                (strings(&b, "identity").value(i).to_string(), strings(&b, "expression").value(i).to_string()),
+                gt.is_valid(i).then(|| gt.value(i)),
+            );
         }
     }
     out
@@ -59,7 +62,11 @@ fn a_foreign_mesh_gets_no_ground_truth_score_and_an_exact_render_keeps_table_1_f
     let fixture_meshes = work.path().join("fx/meshes");
     rhpipe_ok(&args(work.path(), &fixture_meshes).iter().map(String::as_str).collect::<Vec<_>>());
     let clean = gt_errors(&work.path().join("cache"));
-    assert!(clean.keys().any(|(i, _)| i == REPLACED), "{REPLACED} reaches register: {:?}", clean.keys().collect::<Vec<_>>());
+    assert!(
+        clean.keys().any(|(i, _)| i == REPLACED),
+        "{REPLACED} reaches register: {:?}",
+        clean.keys().collect::<Vec<_>>()
+    );
     assert!(clean.values().all(Option::is_some), "every identity of the fixture has its truth: {clean:?}");
 
     // A third-party scan in place of one identity: another head's neutral for every
@@ -73,7 +80,12 @@ fn a_foreign_mesh_gets_no_ground_truth_score_and_an_exact_render_keeps_table_1_f
     let out = rhpipe(&args(work.path(), &meshes).iter().map(String::as_str).collect::<Vec<_>>());
     assert!(out.status.success(), "{}", stderr(&out));
     let log = stderr(&out);
-    assert!(log.contains(&format!("identity {REPLACED}: no ground-truth score: the truth was made for another `open_m_open_e` reconstruction")), "{log}");
+    assert!(
+        log.contains(&format!(
+            "identity {REPLACED}: no ground-truth score: the truth was made for another `open_m_open_e` reconstruction"
+        )),
+        "{log}"
+    );
 
     let replaced = gt_errors(&work.path().join("cache"));
     for (key, error) in &replaced {
@@ -90,8 +102,14 @@ fn a_foreign_mesh_gets_no_ground_truth_score_and_an_exact_render_keeps_table_1_f
     for b in &evaluate {
         let psnr = b.column_by_name("psnr").unwrap().as_any().downcast_ref::<Float64Array>().unwrap();
         for i in 0..b.num_rows() {
-            assert!(psnr.value(i).is_finite() && psnr.value(i) <= rhpipe_metrics::PSNR_CEILING_DB, "psnr {}", psnr.value(i));
-            exact += usize::from(strings(b, "identity").value(i) == REPLACED && psnr.value(i) == rhpipe_metrics::PSNR_CEILING_DB);
+            assert!(
+                psnr.value(i).is_finite() && psnr.value(i) <= rhpipe_metrics::PSNR_CEILING_DB,
+                "psnr {}",
+                psnr.value(i)
+            );
+            exact += usize::from(
+                strings(b, "identity").value(i) == REPLACED && psnr.value(i) == rhpipe_metrics::PSNR_CEILING_DB,
+            );
         }
     }
     assert!(exact > 0, "the replaced identity's renders are exact");

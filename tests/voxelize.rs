@@ -79,8 +79,15 @@ fn unprojected_eye_voxels_match_the_eye_labelled_triangles() {
             // Eye triangles: face label eye (OBJ side-car), or most vertices eye (GLB; the
             // renderer labels a pixel by the nearest vertex).
             let eye_tris: Vec<[u32; 3]> = match (&mesh.face_labels, &mesh.vertex_labels) {
-                (Some(faces), _) => mesh.triangles.iter().zip(faces).filter(|(_, l)| **l == 1).map(|(t, _)| *t).collect(),
-                (None, Some(labels)) => mesh.triangles.iter().copied().filter(|t| t.iter().filter(|&&x| labels[x as usize] == 1).count() >= 2).collect(),
+                (Some(faces), _) => {
+                    mesh.triangles.iter().zip(faces).filter(|(_, l)| **l == 1).map(|(t, _)| *t).collect()
+                }
+                (None, Some(labels)) => mesh
+                    .triangles
+                    .iter()
+                    .copied()
+                    .filter(|t| t.iter().filter(|&&x| labels[x as usize] == 1).count() >= 2)
+                    .collect(),
                 _ => panic!("fixture meshes are labelled"),
             };
             // Only voxels some segmentation view can see can be found by unprojection.
@@ -90,7 +97,8 @@ fn unprojected_eye_voxels_match_the_eye_labelled_triangles() {
                 .map(|camera| rhpipe_stages::voxelize::View { masks: vec![vec![true; 160 * 160]; 2], camera })
                 .collect();
             let seen = rhpipe_stages::voxelize::unproject(&device, &mesh, &v, &views, true).unwrap();
-            let observable: BTreeSet<u32> = v.iter().enumerate().filter(|(row, _)| seen[row * 2] > 0.0).map(|(_, v)| *v).collect();
+            let observable: BTreeSet<u32> =
+                v.iter().enumerate().filter(|(row, _)| seen[row * 2] > 0.0).map(|(_, v)| *v).collect();
             // A voxel is an eye voxel when most of the surface inside it is eye-labelled (its
             // triangles' areas shared among the voxels each touches, as in the features).
             let eye_set: BTreeSet<[u32; 3]> = eye_tris.iter().copied().collect();
@@ -107,11 +115,13 @@ fn unprojected_eye_voxels_match_the_eye_labelled_triangles() {
                     e.0 += w;
                 }
             }
-            let all_truth: BTreeSet<u32> = share.iter().filter(|(_, (eye, all))| *eye > 0.5 * *all).map(|(v, _)| *v).collect();
+            let all_truth: BTreeSet<u32> =
+                share.iter().filter(|(_, (eye, all))| *eye > 0.5 * *all).map(|(v, _)| *v).collect();
             unobservable += all_truth.difference(&observable).count();
             let truth: BTreeSet<u32> = all_truth.intersection(&observable).copied().collect();
 
-            let found: BTreeSet<u32> = v.iter().enumerate().filter(|(row, _)| s[row * 2] > 0.5).map(|(_, v)| *v).collect();
+            let found: BTreeSet<u32> =
+                v.iter().enumerate().filter(|(row, _)| s[row * 2] > 0.5).map(|(_, v)| *v).collect();
             tp += truth.intersection(&found).count();
             fp += found.difference(&truth).count();
             fn_ += truth.difference(&found).count();
@@ -126,7 +136,9 @@ fn unprojected_eye_voxels_match_the_eye_labelled_triangles() {
 }
 
 fn write_npy(path: &Path, shape: &[usize], values: &[f32], descr: &str) {
-    let shape_text = format!("({},)", shape.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(", ")).replace(",,", ",").replace(",)", if shape.len() == 1 { ",)" } else { ")" });
+    let shape_text = format!("({},)", shape.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(", "))
+        .replace(",,", ",")
+        .replace(",)", if shape.len() == 1 { ",)" } else { ")" });
     let mut header = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape_text}, }}");
     while (10 + header.len() + 1) % 64 != 0 {
         header.push(' ');
@@ -147,7 +159,11 @@ fn trellis_latents_are_imported_and_checked() {
     let cache = work.path().join("cache");
     let items: Vec<(String, String)> = {
         let b = read_output(&cache, "align", false);
-        column(&b, "identity").into_iter().zip(column(&b, "expression")).map(|(i, e)| (i.unwrap(), e.unwrap())).collect()
+        column(&b, "identity")
+            .into_iter()
+            .zip(column(&b, "expression"))
+            .map(|(i, e)| (i.unwrap(), e.unwrap()))
+            .collect()
     };
     let latents = work.path().join("latents");
     // Channel c of cell (x, y, z) = c + x: constant along y and z, so a voxel's sampled value
@@ -164,8 +180,17 @@ fn trellis_latents_are_imported_and_checked() {
         write_npy(&latents.join(identity).join(format!("{expression}.npy")), &[8, 16, 16, 16], &values, "<f4");
     }
     let (bad_identity, bad_expression) = items[0].clone();
-    write_npy(&latents.join(&bad_identity).join(format!("{bad_expression}.npy")), &[8, 16, 16], &values[..8 * 256], "<f4");
-    let out = run(&base_args(work.path(), "voxelize", &["voxelize.features=latent", &format!("voxelize.latent_root={}", latents.display())]));
+    write_npy(
+        &latents.join(&bad_identity).join(format!("{bad_expression}.npy")),
+        &[8, 16, 16],
+        &values[..8 * 256],
+        "<f4",
+    );
+    let out = run(&base_args(
+        work.path(),
+        "voxelize",
+        &["voxelize.features=latent", &format!("voxelize.latent_root={}", latents.display())],
+    ));
     assert!(out.contains("bad_latent"), "{out}");
     let rejected = read_output(&cache, "voxelize", true);
     let message = column(&rejected, "message").into_iter().flatten().find(|m| m.contains(&bad_expression)).unwrap();
@@ -180,7 +205,11 @@ fn trellis_latents_are_imported_and_checked() {
         let x = rhpipe_geometry::voxel::unlinear(*index)[0] as f32;
         let latent_x = ((x + 0.5) * 16.0 / 64.0 - 0.5).clamp(0.0, 15.0);
         for c in 0..8 {
-            assert!((f[row * 8 + c] - (c as f32 + latent_x)).abs() < 1e-4, "voxel {index} channel {c}: {}", f[row * 8 + c]);
+            assert!(
+                (f[row * 8 + c] - (c as f32 + latent_x)).abs() < 1e-4,
+                "voxel {index} channel {c}: {}",
+                f[row * 8 + c]
+            );
         }
     }
     assert_eq!(column(&batches, "feature_source")[0].as_deref(), Some("latent"));
@@ -203,7 +232,10 @@ fn trellis_slat_npz_latents_are_read_at_their_coordinates() {
     let mut jobs = String::new();
     let mut items: Vec<(String, String)> = Vec::new();
     for b in &batches {
-        let (ids, exprs) = (b.column_by_name("identity").unwrap().as_any().downcast_ref::<StringArray>().unwrap(), b.column_by_name("expression").unwrap().as_any().downcast_ref::<StringArray>().unwrap());
+        let (ids, exprs) = (
+            b.column_by_name("identity").unwrap().as_any().downcast_ref::<StringArray>().unwrap(),
+            b.column_by_name("expression").unwrap().as_any().downcast_ref::<StringArray>().unwrap(),
+        );
         let vox = b.column_by_name("voxels").unwrap().as_any().downcast_ref::<ListArray>().unwrap();
         for i in 0..b.num_rows() {
             let voxels: Vec<f32> = list_u32(vox, i).iter().map(|v| *v as f32).collect();
@@ -211,10 +243,21 @@ fn trellis_slat_npz_latents_are_read_at_their_coordinates() {
             write_npy(&input, &[voxels.len()], &voxels, "<f4");
             items.push((ids.value(i).to_string(), exprs.value(i).to_string()));
             for kind in kinds {
-                let out = work.path().join(format!("latents-{kind}")).join(ids.value(i)).join(format!("{}.npz", exprs.value(i)));
+                let out = work
+                    .path()
+                    .join(format!("latents-{kind}"))
+                    .join(ids.value(i))
+                    .join(format!("{}.npz", exprs.value(i)));
                 std::fs::create_dir_all(out.parent().unwrap()).unwrap();
-                let first_of_second = items.len() > 1 && items[items.len() - 2].0 != ids.value(i) && items[0].0 != ids.value(i);
-                let what = if first_of_second && kind != "good" { kind } else if items.len() % 2 == 0 { "stored" } else { "compressed" };
+                let first_of_second =
+                    items.len() > 1 && items[items.len() - 2].0 != ids.value(i) && items[0].0 != ids.value(i);
+                let what = if first_of_second && kind != "good" {
+                    kind
+                } else if items.len() % 2 == 0 {
+                    "stored"
+                } else {
+                    "compressed"
+                };
                 jobs.push_str(&format!("{} {} {what}\n", input.display(), out.display()));
             }
         }
@@ -231,25 +274,42 @@ fn trellis_slat_npz_latents_are_read_at_their_coordinates() {
         jobs_path.display()
     );
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
-    let python = std::env::var("RHPIPE_PYTHON").map(std::path::PathBuf::from).unwrap_or_else(|_| root.join(".venv/bin/python"));
+    let python =
+        std::env::var("RHPIPE_PYTHON").map(std::path::PathBuf::from).unwrap_or_else(|_| root.join(".venv/bin/python"));
     assert!(python.exists(), "{} not found: run `bash scripts/setup.sh`, or set RHPIPE_PYTHON", python.display());
     let done = std::process::Command::new(&python).arg("-c").arg(script).output().unwrap();
     assert!(done.status.success(), "{}", String::from_utf8_lossy(&done.stderr));
 
     let latent_run = |kind: &str| -> u64 {
-        let args = base_args(work.path(), "voxelize", &["voxelize.features=latent", &format!("voxelize.latent_root={}", work.path().join(format!("latents-{kind}")).display())]);
+        let args = base_args(
+            work.path(),
+            "voxelize",
+            &[
+                "voxelize.features=latent",
+                &format!("voxelize.latent_root={}", work.path().join(format!("latents-{kind}")).display()),
+            ],
+        );
         let (out, peak_kib) = rhpipe_with_peak_rss(&args.iter().map(String::as_str).collect::<Vec<_>>());
         assert!(out.status.success(), "{kind}: {}", stderr(&out));
         peak_kib
     };
     let mut bomb_peak = 0;
-    for (kind, expected) in [("float64", "dtype '<f8'"), ("shape", "shape ["), ("outside", "outside the 64^3 grid"), ("bomb", "declares more than the 2097152 values a latent can hold")] {
+    for (kind, expected) in [
+        ("float64", "dtype '<f8'"),
+        ("shape", "shape ["),
+        ("outside", "outside the 64^3 grid"),
+        ("bomb", "declares more than the 2097152 values a latent can hold"),
+    ] {
         let peak = latent_run(kind);
         if kind == "bomb" {
             bomb_peak = peak;
         }
-        let messages: Vec<String> = column(&read_output(&cache, "voxelize", true), "message").into_iter().flatten().collect();
-        let m = messages.iter().find(|m| m.contains(&format!("{}/{}.npz", second.0, second.1))).unwrap_or_else(|| panic!("{kind}: no rejection in {messages:?}"));
+        let messages: Vec<String> =
+            column(&read_output(&cache, "voxelize", true), "message").into_iter().flatten().collect();
+        let m = messages
+            .iter()
+            .find(|m| m.contains(&format!("{}/{}.npz", second.0, second.1)))
+            .unwrap_or_else(|| panic!("{kind}: no rejection in {messages:?}"));
         assert!(m.contains(expected), "{kind}: {m}");
     }
     // The bomb is refused from its header: it costs no more memory than clean latents
@@ -259,8 +319,14 @@ fn trellis_slat_npz_latents_are_read_at_their_coordinates() {
     let latent = read_output(&cache, "voxelize", false);
     let mut checked = 0;
     for b in &latent {
-        let (ids, exprs) = (b.column_by_name("identity").unwrap().as_any().downcast_ref::<StringArray>().unwrap(), b.column_by_name("expression").unwrap().as_any().downcast_ref::<StringArray>().unwrap());
-        let (vox, feats) = (b.column_by_name("voxels").unwrap().as_any().downcast_ref::<ListArray>().unwrap(), b.column_by_name("features").unwrap().as_any().downcast_ref::<ListArray>().unwrap());
+        let (ids, exprs) = (
+            b.column_by_name("identity").unwrap().as_any().downcast_ref::<StringArray>().unwrap(),
+            b.column_by_name("expression").unwrap().as_any().downcast_ref::<StringArray>().unwrap(),
+        );
+        let (vox, feats) = (
+            b.column_by_name("voxels").unwrap().as_any().downcast_ref::<ListArray>().unwrap(),
+            b.column_by_name("features").unwrap().as_any().downcast_ref::<ListArray>().unwrap(),
+        );
         for i in 0..b.num_rows() {
             if !items.iter().any(|(id, e)| id == ids.value(i) && e == exprs.value(i)) {
                 continue;
@@ -270,7 +336,11 @@ fn trellis_slat_npz_latents_are_read_at_their_coordinates() {
                 let [x, y, _] = rhpipe_geometry::voxel::unlinear(*index);
                 for c in 0..8 {
                     let expected = c as f32 + x as f32 + y as f32 / 64.0;
-                    assert!((f[row * 8 + c] - expected).abs() < 1e-5, "voxel {index} channel {c}: {} vs {expected}", f[row * 8 + c]);
+                    assert!(
+                        (f[row * 8 + c] - expected).abs() < 1e-5,
+                        "voxel {index} channel {c}: {} vs {expected}",
+                        f[row * 8 + c]
+                    );
                 }
             }
             checked += 1;
@@ -294,13 +364,25 @@ fn mask_providers_report_their_failures() {
     };
     let empty_masks = work.path().join("no-masks");
     std::fs::create_dir_all(&empty_masks).unwrap();
-    assert_eq!(codes(&["segment.provider=files", &format!("segment.masks={}", empty_masks.display())]), vec!["missing_mask"]);
+    assert_eq!(
+        codes(&["segment.provider=files", &format!("segment.masks={}", empty_masks.display())]),
+        vec!["missing_mask"]
+    );
     let work_dir = format!("segment.work_dir={}", work.path().join("seg-work").display());
-    assert_eq!(codes(&["segment.provider=command", "segment.command='echo broken >&2; exit 3'", &work_dir]), vec!["segmenter_failed"]);
+    assert_eq!(
+        codes(&["segment.provider=command", "segment.command='echo broken >&2; exit 3'", &work_dir]),
+        vec!["segmenter_failed"]
+    );
     let messages = column(&read_output(&cache, "segment", true), "message");
     assert!(messages.iter().flatten().any(|m| m.contains("broken") && m.contains("exit status: 3")), "{messages:?}");
-    assert_eq!(codes(&["segment.provider=command", "segment.command='true'", &work_dir]), vec!["segmenter_wrote_nothing"]);
-    assert_eq!(codes(&["segment.provider=command", "segment.command='sleep 5'", "segment.timeout_s=0.2", &work_dir]), vec!["segmenter_failed"]);
+    assert_eq!(
+        codes(&["segment.provider=command", "segment.command='true'", &work_dir]),
+        vec!["segmenter_wrote_nothing"]
+    );
+    assert_eq!(
+        codes(&["segment.provider=command", "segment.command='sleep 5'", "segment.timeout_s=0.2", &work_dir]),
+        vec!["segmenter_failed"]
+    );
     let messages = column(&read_output(&cache, "segment", true), "message");
     assert!(messages.iter().flatten().any(|m| m.contains("did not finish within")), "{messages:?}");
 }

@@ -19,20 +19,47 @@ fn write_f32(path: &std::path::Path, values: impl Iterator<Item = f32>) -> anyho
     Ok(())
 }
 
-pub fn bench_evaluate(engine: &Engine, lpips: Option<std::path::PathBuf>, python: Option<std::path::PathBuf>) -> anyhow::Result<()> {
+pub fn bench_evaluate(
+    engine: &Engine,
+    lpips: Option<std::path::PathBuf>,
+    python: Option<std::path::PathBuf>,
+) -> anyhow::Result<()> {
     engine.run(&rhpipe_engine::RunOptions { target: Some("register".into()), ..Default::default() })?;
     let config: EvaluateConfig = engine.tree().section("evaluate")?;
-    let (register, align, voxelize) = (engine.read_output("register")?, engine.read_output("align")?, engine.read_output("voxelize")?);
+    let (register, align, voxelize) =
+        (engine.read_output("register")?, engine.read_output("align")?, engine.read_output("voxelize")?);
     let neutral = &engine.config().vocabulary.neutral;
     let methods: Vec<String> = engine.tree().section::<rhpipe_stages::register::RegisterConfig>("register")?.methods;
     let methods: Vec<&str> = methods.iter().map(String::as_str).collect();
-    let without = bench_identity(&register, &align, &voxelize, &EvaluateConfig { lpips_weights: None, ..config.clone() }, neutral, &methods).map_err(anyhow::Error::msg)?;
+    let without = bench_identity(
+        &register,
+        &align,
+        &voxelize,
+        &EvaluateConfig { lpips_weights: None, ..config.clone() },
+        neutral,
+        &methods,
+    )
+    .map_err(anyhow::Error::msg)?;
     let size = config.image_size;
-    println!("evaluate benchmark: identity {}, {} targets x 8 views x {size}^2, methods {}, {} threads", without.0, without.1, methods.join(" + "), rayon::current_num_threads());
+    println!(
+        "evaluate benchmark: identity {}, {} targets x 8 views x {size}^2, methods {}, {} threads",
+        without.0,
+        without.1,
+        methods.join(" + "),
+        rayon::current_num_threads()
+    );
     println!("{:<64} {:>9}", "what", "seconds");
     println!("{:<64} {:>9.2}", "rhpipe evaluate (renders + all metrics + amplitude), no LPIPS", without.2);
     if let Some(weights) = &lpips {
-        let with = bench_identity(&register, &align, &voxelize, &EvaluateConfig { lpips_weights: Some(weights.clone()), ..config.clone() }, neutral, &methods).map_err(anyhow::Error::msg)?;
+        let with = bench_identity(
+            &register,
+            &align,
+            &voxelize,
+            &EvaluateConfig { lpips_weights: Some(weights.clone()), ..config.clone() },
+            neutral,
+            &methods,
+        )
+        .map_err(anyhow::Error::msg)?;
         println!("{:<64} {:>9.2}", "rhpipe evaluate, with LPIPS (tch, CPU)", with.2);
     }
     // The renders, once more, for the metrics-only comparison.
@@ -40,7 +67,10 @@ pub fn bench_evaluate(engine: &Engine, lpips: Option<std::path::PathBuf>, python
     let cameras = ViewSet::Evaluation.cameras(size, size);
     let mut frames = Vec::new();
     for (target, pred) in &without.3 {
-        let (t, p) = (render_all(&device, target, &cameras).map_err(anyhow::Error::msg)?, render_all(&device, pred, &cameras).map_err(anyhow::Error::msg)?);
+        let (t, p) = (
+            render_all(&device, target, &cameras).map_err(anyhow::Error::msg)?,
+            render_all(&device, pred, &cameras).map_err(anyhow::Error::msg)?,
+        );
         frames.extend(t.into_iter().zip(p));
     }
     // The floor: the primary rays of every target and every prediction view on their
@@ -51,7 +81,11 @@ pub fn bench_evaluate(engine: &Engine, lpips: Option<std::path::PathBuf>, python
     let targets = without.3.iter().take(without.1).map(|(t, _)| t);
     let meshes: Vec<&rhpipe_geometry::Mesh> = targets.chain(without.3.iter().map(|(_, p)| p)).collect();
     let casting = ray_casting_seconds(&device, meshes.iter().copied(), &cameras)?;
-    println!("{:<64} {:>9.2}", format!("pure ray casting, the same {} views (rtcIntersect16)", meshes.len() * cameras.len()), casting);
+    println!(
+        "{:<64} {:>9.2}",
+        format!("pure ray casting, the same {} views (rtcIntersect16)", meshes.len() * cameras.len()),
+        casting
+    );
     println!("{:<64} {:>9.2}", "  whole stage / ray casting", without.2 / casting.max(1e-9));
     let metrics_config = EvaluateConfig { lpips_weights: lpips.clone(), ..config.clone() };
     let model = rhpipe_stages::evaluate::load_lpips(&metrics_config)?;
@@ -59,7 +93,11 @@ pub fn bench_evaluate(engine: &Engine, lpips: Option<std::path::PathBuf>, python
     for (i, (t, p)) in frames.iter().enumerate() {
         rhpipe_stages::evaluate::view_metrics(p, t, &cameras[i % cameras.len()], &metrics_config, model.as_ref())?;
     }
-    let label = if model.is_some() { "rhpipe metrics only (PSNR, SSIM, LPIPS, CD, D-Err, N-Cons, IoU)" } else { "rhpipe metrics only (PSNR, SSIM, CD, D-Err, N-Cons, IoU)" };
+    let label = if model.is_some() {
+        "rhpipe metrics only (PSNR, SSIM, LPIPS, CD, D-Err, N-Cons, IoU)"
+    } else {
+        "rhpipe metrics only (PSNR, SSIM, CD, D-Err, N-Cons, IoU)"
+    };
     println!("{label:<64} {:>9.2}", started.elapsed().as_secs_f64());
     // Where the metrics' time goes (the same calls as view_metrics, one metric at a time).
     let time = |f: &dyn Fn(&rhpipe_render::Frame, &rhpipe_render::Frame, &rhpipe_geometry::Camera)| {
@@ -70,9 +108,40 @@ pub fn bench_evaluate(engine: &Engine, lpips: Option<std::path::PathBuf>, python
         started.elapsed().as_secs_f64()
     };
     let parts: [(&str, f64); 3] = [
-        ("  of which SSIM", time(&|p, t, _| { std::hint::black_box(rhpipe_metrics::ssim(&p.rgb, &t.rgb, size as usize, size as usize, config.ssim_mode)); })),
-        ("  of which visible Chamfer", time(&|p, t, camera| { std::hint::black_box(rhpipe_metrics::visible_chamfer(points(p), points(t), camera, config.chamfer_squared)); })),
-        ("  of which PSNR, D-Err, N-Cons, IoU", time(&|p, t, _| { std::hint::black_box((rhpipe_metrics::psnr(&p.rgb, &t.rgb), rhpipe_metrics::depth_error(&p.depth, &t.depth, &p.hit, &t.hit), rhpipe_metrics::normal_consistency(&p.normal, &t.normal, &p.hit, &t.hit, config.normals_signed), rhpipe_metrics::silhouette_iou(&p.hit, &t.hit))); })),
+        (
+            "  of which SSIM",
+            time(&|p, t, _| {
+                std::hint::black_box(rhpipe_metrics::ssim(
+                    &p.rgb,
+                    &t.rgb,
+                    size as usize,
+                    size as usize,
+                    config.ssim_mode,
+                ));
+            }),
+        ),
+        (
+            "  of which visible Chamfer",
+            time(&|p, t, camera| {
+                std::hint::black_box(rhpipe_metrics::visible_chamfer(
+                    points(p),
+                    points(t),
+                    camera,
+                    config.chamfer_squared,
+                ));
+            }),
+        ),
+        (
+            "  of which PSNR, D-Err, N-Cons, IoU",
+            time(&|p, t, _| {
+                std::hint::black_box((
+                    rhpipe_metrics::psnr(&p.rgb, &t.rgb),
+                    rhpipe_metrics::depth_error(&p.depth, &t.depth, &p.hit, &t.hit),
+                    rhpipe_metrics::normal_consistency(&p.normal, &t.normal, &p.hit, &t.hit, config.normals_signed),
+                    rhpipe_metrics::silhouette_iou(&p.hit, &t.hit),
+                ));
+            }),
+        ),
     ];
     for (what, seconds) in parts {
         println!("{what:<64} {seconds:>9.2}");
@@ -84,7 +153,11 @@ pub fn bench_evaluate(engine: &Engine, lpips: Option<std::path::PathBuf>, python
 }
 
 /// The seconds `rtcIntersect16` takes for the primary rays of `cameras` on each mesh.
-fn ray_casting_seconds<'a>(device: &rhpipe_render::Device, meshes: impl Iterator<Item = &'a rhpipe_geometry::Mesh>, cameras: &[rhpipe_geometry::Camera]) -> anyhow::Result<f64> {
+fn ray_casting_seconds<'a>(
+    device: &rhpipe_render::Device,
+    meshes: impl Iterator<Item = &'a rhpipe_geometry::Mesh>,
+    cameras: &[rhpipe_geometry::Camera],
+) -> anyhow::Result<f64> {
     let rays: Vec<Vec<rhpipe_render::Ray>> = cameras.iter().map(|c| rhpipe_render::camera_rays(c).0).collect();
     let mut casting = 0.0;
     for mesh in meshes {
@@ -99,7 +172,12 @@ fn ray_casting_seconds<'a>(device: &rhpipe_render::Device, meshes: impl Iterator
 }
 
 /// Runs `bench/evaluate_reference.py` on the same (target, prediction) frames; prints its table.
-fn python_reference(python: &std::path::Path, frames: &[(rhpipe_render::Frame, rhpipe_render::Frame)], size: u32, lpips: Option<&std::path::Path>) -> anyhow::Result<()> {
+fn python_reference(
+    python: &std::path::Path,
+    frames: &[(rhpipe_render::Frame, rhpipe_render::Frame)],
+    size: u32,
+    lpips: Option<&std::path::Path>,
+) -> anyhow::Result<()> {
     let work = tempfile::tempdir()?;
     for (i, (t, p)) in frames.iter().enumerate() {
         for (side, f) in [("target", t), ("pred", p)] {
@@ -115,7 +193,11 @@ fn python_reference(python: &std::path::Path, frames: &[(rhpipe_render::Frame, r
         command.arg(w);
     }
     let out = command.output().with_context(|| format!("{} bench/evaluate_reference.py", python.display()))?;
-    anyhow::ensure!(out.status.success(), "bench/evaluate_reference.py failed: {}", String::from_utf8_lossy(&out.stderr));
+    anyhow::ensure!(
+        out.status.success(),
+        "bench/evaluate_reference.py failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     print!("{}", String::from_utf8_lossy(&out.stdout));
     Ok(())
 }

@@ -31,7 +31,13 @@ pub fn bench_fixture(args: &[String]) -> anyhow::Result<()> {
             let vocabulary = rhpipe_engine::Vocabulary::default();
             let start = Instant::now();
             rhpipe_fixture::generate(&config, &vocabulary.expressions, &vocabulary.neutral)?;
-            println!("generated {} identities at resolution {} in {:.1} s ({} threads)", config.identities, config.resolution, start.elapsed().as_secs_f64(), crate::rayon_threads());
+            println!(
+                "generated {} identities at resolution {} in {:.1} s ({} threads)",
+                config.identities,
+                config.resolution,
+                start.elapsed().as_secs_f64(),
+                crate::rayon_threads()
+            );
             config.out.clone()
         }
     };
@@ -39,7 +45,13 @@ pub fn bench_fixture(args: &[String]) -> anyhow::Result<()> {
     let (eyes, mouths): (Vec<f64>, Vec<f64>) = stats.front_view.iter().map(|(_, e, m)| (*e, *m)).unzip();
     let least = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
-    println!("fixture {}: {} identities, grid cell {:.5}, {:.0} triangles per reconstruction", dir.display(), stats.identities, stats.cell, stats.mean_triangles);
+    println!(
+        "fixture {}: {} identities, grid cell {:.5}, {:.0} triangles per reconstruction",
+        dir.display(),
+        stats.identities,
+        stats.cell,
+        stats.mean_triangles
+    );
     println!("{:<34} {:>10} {:>10}", "front view (share of head pixels)", "eye", "mouth");
     println!("{:<34} {:>10.4} {:>10.4}", "  least over identities", least(&eyes), least(&mouths));
     println!("{:<34} {:>10.4} {:>10.4}", "  mean", mean(&eyes), mean(&mouths));

@@ -4,7 +4,6 @@
 //! default; the Python of `.venv`, which `scripts/setup.sh` fills) it also times `bench/ingest_reference.py`,
 //! the tarfile + hashlib + Pillow loop people write instead.
 
-
 use anyhow::{bail, Context};
 use rhpipe_engine::{ConfigTree, Engine, RunOptions};
 use std::path::{Path, PathBuf};
@@ -25,7 +24,11 @@ pub fn bench_ingest(args: &[String]) -> anyhow::Result<()> {
     let work = tempfile::tempdir()?;
     let release = work.path().join("release");
     let count = build_repeated_release(&source, &release, images)?;
-    println!("ingest benchmark: {count} images ({} identities x 10), 1 tar, {} threads", count / 10, crate::rayon_threads());
+    println!(
+        "ingest benchmark: {count} images ({} identities x 10), 1 tar, {} threads",
+        count / 10,
+        crate::rayon_threads()
+    );
     println!("{:<28} {:>10} {:>12}", "tool", "seconds", "images/s");
     for decode in [true, false] {
         let cache = work.path().join(format!("cache-{decode}"));
@@ -35,7 +38,12 @@ pub fn bench_ingest(args: &[String]) -> anyhow::Result<()> {
     if python {
         for decode in [true, false] {
             match time_python(&release, decode) {
-                Ok(seconds) => println!("{:<28} {:>10.3} {:>12.0}", format!("python reference decode={decode}"), seconds, count as f64 / seconds),
+                Ok(seconds) => println!(
+                    "{:<28} {:>10.3} {:>12.0}",
+                    format!("python reference decode={decode}"),
+                    seconds,
+                    count as f64 / seconds
+                ),
                 Err(e) => println!("python reference: not run ({e:#})"),
             }
         }
@@ -112,7 +120,9 @@ fn time_python(release: &Path, decode: bool) -> anyhow::Result<f64> {
         bail!("{} not found (run from the repository root)", script.display());
     }
     // The project's venv (scripts/setup.sh installs Pillow there), else `python3`.
-    let python = std::env::var("RHPIPE_PYTHON").ok().or_else(|| Path::new(".venv/bin/python").is_file().then(|| ".venv/bin/python".to_string()));
+    let python = std::env::var("RHPIPE_PYTHON")
+        .ok()
+        .or_else(|| Path::new(".venv/bin/python").is_file().then(|| ".venv/bin/python".to_string()));
     let output = std::process::Command::new(python.as_deref().unwrap_or("python3"))
         .arg(script)
         .arg(release.join("data/bench-000000.tar"))
@@ -123,5 +133,9 @@ fn time_python(release: &Path, decode: bool) -> anyhow::Result<f64> {
         bail!("{}", String::from_utf8_lossy(&output.stderr).trim());
     }
     let text = String::from_utf8_lossy(&output.stdout);
-    text.trim().lines().last().and_then(|l| l.trim().parse().ok()).context("the script prints its seconds on the last line")
+    text.trim()
+        .lines()
+        .last()
+        .and_then(|l| l.trim().parse().ok())
+        .context("the script prints its seconds on the last line")
 }

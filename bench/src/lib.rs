@@ -28,7 +28,10 @@ pub fn run(what: &str, args: &[String]) -> anyhow::Result<()> {
         "voxelize" => render::bench_voxelize(args),
         "fixture" => fixture::bench_fixture(args),
         "release" => release::bench_release(args),
-        other => bail!("unknown benchmark `{other}`; benchmarks: ingest, render, import, voxelize, fixture, release, {}", ON_DAG.join(", ")),
+        other => bail!(
+            "unknown benchmark `{other}`; benchmarks: ingest, render, import, voxelize, fixture, release, {}",
+            ON_DAG.join(", ")
+        ),
     }
 }
 

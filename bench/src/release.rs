@@ -15,7 +15,9 @@ pub fn bench_release(args: &[String]) -> anyhow::Result<()> {
     let (mut sizes, mut per_tar, mut out) = (vec![1000usize, 33_724], 400usize, None);
     for arg in args {
         match arg.split_once('=') {
-            Some(("identities", list)) => sizes = list.split(',').map(str::parse).collect::<Result<_, _>>().context("identities=N[,M...]")?,
+            Some(("identities", list)) => {
+                sizes = list.split(',').map(str::parse).collect::<Result<_, _>>().context("identities=N[,M...]")?
+            }
             Some(("per_tar", n)) => per_tar = n.parse().context("per_tar=N")?,
             Some(("out", p)) => out = Some(PathBuf::from(p)),
             _ => bail!("unknown argument `{arg}`; expected identities=N[,M...], per_tar=N, out=DIR"),
@@ -25,7 +27,11 @@ pub fn bench_release(args: &[String]) -> anyhow::Result<()> {
     let root = out.unwrap_or_else(|| work.path().to_path_buf());
     let vocabulary = rhpipe_engine::Vocabulary::default();
     let images = tiny_images(&vocabulary.expressions)?;
-    println!("release benchmark: tiny {}-byte JPEGs, {per_tar} identities per tar, {} threads", images[0].1.len(), crate::rayon_threads());
+    println!(
+        "release benchmark: tiny {}-byte JPEGs, {per_tar} identities per tar, {} threads",
+        images[0].1.len(),
+        crate::rayon_threads()
+    );
     println!("{:>10} {:<40} {:>9} {:>12} {:>10}", "identities", "command", "seconds", "images/s", "RSS MB");
     for identities in sizes {
         let release = root.join(format!("release-{identities}"));
@@ -76,7 +82,11 @@ fn measured(words: &[&str]) -> anyhow::Result<(f64, i64)> {
     let exe = std::env::current_exe()?;
     let started = Instant::now();
     // Warnings and errors only on stderr (inherited), so nothing can fill a pipe.
-    let mut child = std::process::Command::new(&exe).args(words).env("RHPIPE_LOG", "warn").stdout(std::process::Stdio::piped()).spawn()?;
+    let mut child = std::process::Command::new(&exe)
+        .args(words)
+        .env("RHPIPE_LOG", "warn")
+        .stdout(std::process::Stdio::piped())
+        .spawn()?;
     let mut stdout = String::new();
     child.stdout.take().map(|mut s| s.read_to_string(&mut stdout));
     let (status, rss) = wait_with_rusage(child.id())?;
@@ -98,4 +108,3 @@ fn wait_with_rusage(pid: u32) -> anyhow::Result<(i32, i64)> {
     }
     Ok((libc::WEXITSTATUS(status), usage.ru_maxrss))
 }
-

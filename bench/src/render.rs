@@ -40,7 +40,11 @@ fn best_of(repeats: usize, mut f: impl FnMut()) -> f64 {
 
 /// Writes a little-endian float32 or int32 `.npy` (so the Python side reads the same rays).
 fn write_npy(path: &Path, dtype: &str, shape: &[usize], bytes: &[u8]) -> anyhow::Result<()> {
-    let shape_text = if shape.len() == 1 { format!("({},)", shape[0]) } else { format!("({})", shape.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(", ")) };
+    let shape_text = if shape.len() == 1 {
+        format!("({},)", shape[0])
+    } else {
+        format!("({})", shape.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(", "))
+    };
     let mut header = format!("{{'descr': '{dtype}', 'fortran_order': False, 'shape': {shape_text}, }}");
     while (10 + header.len() + 1) % 64 != 0 {
         header.push(' ');
@@ -71,7 +75,11 @@ pub fn bench_render(args: &[String]) -> anyhow::Result<()> {
         rays.extend(camera_rays(camera).0);
     }
     let work = tempfile::tempdir()?;
-    println!("render benchmark: {} views at {size}x{size} = {} rays (padded to 4x4 blocks), best of 3", cameras.len(), rays.len());
+    println!(
+        "render benchmark: {} views at {size}x{size} = {} rays (padded to 4x4 blocks), best of 3",
+        cameras.len(),
+        rays.len()
+    );
     println!("{:<10} {:<40} {:>10} {:>10}", "triangles", "what", "seconds", "Mrays/s");
     for level in [6u32, 7] {
         let mesh = icosphere([0.0; 3], 0.45, level);
@@ -83,27 +91,55 @@ pub fn bench_render(args: &[String]) -> anyhow::Result<()> {
         for threads in [1usize, 2] {
             let p = pool(threads)?;
             let single = p.install(|| best_of(3, || drop(cast_rays_single(&scene, &rays))));
-            println!("{tris:<10} {:<40} {single:>10.4} {:>10.1}", format!("rtcIntersect1, {threads} thread(s)"), rays.len() as f64 / single / 1e6);
+            println!(
+                "{tris:<10} {:<40} {single:>10.4} {:>10.1}",
+                format!("rtcIntersect1, {threads} thread(s)"),
+                rays.len() as f64 / single / 1e6
+            );
             let packets = p.install(|| best_of(3, || drop(cast_rays_packets(&scene, &rays, true))));
-            println!("{tris:<10} {:<40} {packets:>10.4} {:>10.1}", format!("rtcIntersect16 coherent, {threads} thread(s)"), rays.len() as f64 / packets / 1e6);
+            println!(
+                "{tris:<10} {:<40} {packets:>10.4} {:>10.1}",
+                format!("rtcIntersect16 coherent, {threads} thread(s)"),
+                rays.len() as f64 / packets / 1e6
+            );
             let full = p.install(|| best_of(3, || cameras.iter().for_each(|c| drop(render(&scene, &mesh, c)))));
-            println!("{tris:<10} {:<40} {full:>10.4} {:>10.1}", format!("render, new frames, {threads} thread(s)"), rays.len() as f64 / full / 1e6);
+            println!(
+                "{tris:<10} {:<40} {full:>10.4} {:>10.1}",
+                format!("render, new frames, {threads} thread(s)"),
+                rays.len() as f64 / full / 1e6
+            );
             let mut frame = render(&scene, &mesh, &cameras[0]);
-            let reused = p.install(|| best_of(3, || cameras.iter().for_each(|c| render_into(&scene, &mesh, c, &mut frame))));
-            println!("{tris:<10} {:<40} {reused:>10.4} {:>10.1}", format!("render_into, reused frame, {threads} thread(s)"), rays.len() as f64 / reused / 1e6);
+            let reused =
+                p.install(|| best_of(3, || cameras.iter().for_each(|c| render_into(&scene, &mesh, c, &mut frame))));
+            println!(
+                "{tris:<10} {:<40} {reused:>10.4} {:>10.1}",
+                format!("render_into, reused frame, {threads} thread(s)"),
+                rays.len() as f64 / reused / 1e6
+            );
             if threads == 2 {
-                rhpipe_ids = p.install(|| cast_rays_packets(&scene, &rays, true)).iter().map(|h| if h.primitive == INVALID_ID { -1i32 } else { h.primitive as i32 }).collect();
+                rhpipe_ids = p
+                    .install(|| cast_rays_packets(&scene, &rays, true))
+                    .iter()
+                    .map(|h| if h.primitive == INVALID_ID { -1i32 } else { h.primitive as i32 })
+                    .collect();
             }
         }
         if python {
             let dir = work.path().join(format!("level{level}"));
             std::fs::create_dir_all(&dir)?;
             rhpipe_geometry::obj::write_obj(&mesh, &dir.join("mesh.obj"))?;
-            let ray_bytes: Vec<u8> = rays.iter().flat_map(|r| r.origin.iter().chain(r.direction.iter()).flat_map(|f| f.to_le_bytes())).collect();
+            let ray_bytes: Vec<u8> = rays
+                .iter()
+                .flat_map(|r| r.origin.iter().chain(r.direction.iter()).flat_map(|f| f.to_le_bytes()))
+                .collect();
             write_npy(&dir.join("rays.npy"), "<f4", &[rays.len(), 6], &ray_bytes)?;
             let id_bytes: Vec<u8> = rhpipe_ids.iter().flat_map(|i| i.to_le_bytes()).collect();
             write_npy(&dir.join("rhpipe_ids.npy"), "<i4", &[rhpipe_ids.len()], &id_bytes)?;
-            let out = std::process::Command::new(".venv-bench/bin/python").arg("bench/render_reference.py").arg(&dir).output().context("python")?;
+            let out = std::process::Command::new(".venv-bench/bin/python")
+                .arg("bench/render_reference.py")
+                .arg(&dir)
+                .output()
+                .context("python")?;
             if !out.status.success() {
                 println!("{tris:<10} python reference failed: {}", String::from_utf8_lossy(&out.stderr).trim());
             }
@@ -132,7 +168,11 @@ pub fn bench_import(_args: &[String]) -> anyhow::Result<()> {
             std::hint::black_box(rhpipe_geometry::encode::encode(&m));
         });
         let mb = std::fs::metadata(path)?.len() as f64 / 1e6;
-        println!("{:<8} {mb:>10.1} {seconds:>10.4} {:>10.1}", path.extension().unwrap_or_default().to_string_lossy(), 1.0 / seconds);
+        println!(
+            "{:<8} {mb:>10.1} {seconds:>10.4} {:>10.1}",
+            path.extension().unwrap_or_default().to_string_lossy(),
+            1.0 / seconds
+        );
     }
     Ok(())
 }
@@ -155,7 +195,11 @@ pub fn bench_voxelize(args: &[String]) -> anyhow::Result<()> {
     mesh.vertex_labels = Some(mesh.positions.iter().map(|p| u8::from(p[2] > 0.3 && p[1] > 0.0)).collect());
     let voxelize_time = best_of(3, || drop(rhpipe_stages::voxelize::geometry_features(&mesh)));
     let (voxels, _) = rhpipe_stages::voxelize::geometry_features(&mesh);
-    println!("voxelize benchmark: {} triangles, {} occupied voxels of 64^3, best of 3", mesh.triangles.len(), voxels.len());
+    println!(
+        "voxelize benchmark: {} triangles, {} occupied voxels of 64^3, best of 3",
+        mesh.triangles.len(),
+        voxels.len()
+    );
     println!("{:<58} {:>10}", "what", "seconds");
     println!("{:<58} {voxelize_time:>10.4}", "rhpipe exact voxelization + 8 geometry features");
     let device = Device::new("verbose=0")?;
@@ -181,7 +225,11 @@ pub fn bench_voxelize(args: &[String]) -> anyhow::Result<()> {
         rhpipe_geometry::obj::write_obj(&Mesh { vertex_labels: None, ..mesh.clone() }, &work.path().join("mesh.obj"))?;
         let bytes: Vec<u8> = voxels.iter().flat_map(|v| (*v as i32).to_le_bytes()).collect();
         write_npy(&work.path().join("rhpipe_voxels.npy"), "<i4", &[voxels.len()], &bytes)?;
-        let out = std::process::Command::new(".venv-bench/bin/python").arg("bench/voxel_reference.py").arg(work.path()).output().context("python")?;
+        let out = std::process::Command::new(".venv-bench/bin/python")
+            .arg("bench/voxel_reference.py")
+            .arg(work.path())
+            .output()
+            .context("python")?;
         if !out.status.success() {
             println!("python reference failed: {}", String::from_utf8_lossy(&out.stderr).trim());
         }

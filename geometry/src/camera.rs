@@ -55,7 +55,17 @@ impl Camera {
 
     /// Explicit intrinsics and extrinsics (OpenCV convention: `x_cam = R (x_world - C)`).
     #[allow(clippy::too_many_arguments)]
-    pub fn from_matrices(name: &str, width: u32, height: u32, fx: f32, fy: f32, cx: f32, cy: f32, rotation: [Vec3; 3], position: Vec3) -> Camera {
+    pub fn from_matrices(
+        name: &str,
+        width: u32,
+        height: u32,
+        fx: f32,
+        fy: f32,
+        cx: f32,
+        cy: f32,
+        rotation: [Vec3; 3],
+        position: Vec3,
+    ) -> Camera {
         Camera { name: name.to_string(), width, height, fx, fy, cx, cy, rotation, position }
     }
 
@@ -110,7 +120,10 @@ impl ViewSet {
     }
 
     pub fn cameras(self, width: u32, height: u32) -> Vec<Camera> {
-        self.angles().into_iter().map(|(y, p)| Camera::orbit(y, p, CAMERA_RADIUS, CAMERA_VFOV_DEG, width, height)).collect()
+        self.angles()
+            .into_iter()
+            .map(|(y, p)| Camera::orbit(y, p, CAMERA_RADIUS, CAMERA_VFOV_DEG, width, height))
+            .collect()
     }
 }
 

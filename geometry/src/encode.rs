@@ -32,7 +32,9 @@ pub fn encode(mesh: &Mesh) -> Vec<u8> {
     for v in [mesh.positions.len() as u32, mesh.triangles.len() as u32, flags, 0] {
         out.extend_from_slice(&v.to_le_bytes());
     }
-    let floats = |out: &mut Vec<u8>, values: &mut dyn Iterator<Item = f32>| values.for_each(|f| out.extend_from_slice(&f.to_le_bytes()));
+    let floats = |out: &mut Vec<u8>, values: &mut dyn Iterator<Item = f32>| {
+        values.for_each(|f| out.extend_from_slice(&f.to_le_bytes()))
+    };
     floats(&mut out, &mut mesh.positions.iter().flatten().copied());
     mesh.triangles.iter().flatten().for_each(|i| out.extend_from_slice(&i.to_le_bytes()));
     if let Some(colors) = &mesh.colors {
@@ -66,7 +68,11 @@ struct Reader<'a> {
 
 impl<'a> Reader<'a> {
     fn take(&mut self, n: usize) -> Result<&'a [u8], DecodeError> {
-        let end = self.pos.checked_add(n).filter(|e| *e <= self.bytes.len()).ok_or_else(|| DecodeError(format!("truncated at byte {}", self.pos)))?;
+        let end = self
+            .pos
+            .checked_add(n)
+            .filter(|e| *e <= self.bytes.len())
+            .ok_or_else(|| DecodeError(format!("truncated at byte {}", self.pos)))?;
         let slice = &self.bytes[self.pos..end];
         self.pos = end;
         Ok(slice)
@@ -76,7 +82,10 @@ impl<'a> Reader<'a> {
     }
     fn f32s<const N: usize>(&mut self, count: usize) -> Result<Vec<[f32; N]>, DecodeError> {
         let bytes = self.take(count * N * 4)?;
-        Ok(bytes.chunks_exact(N * 4).map(|c| std::array::from_fn(|k| f32::from_le_bytes(c[k * 4..k * 4 + 4].try_into().expect("4 bytes")))).collect())
+        Ok(bytes
+            .chunks_exact(N * 4)
+            .map(|c| std::array::from_fn(|k| f32::from_le_bytes(c[k * 4..k * 4 + 4].try_into().expect("4 bytes"))))
+            .collect())
     }
 }
 

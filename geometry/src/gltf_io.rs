@@ -28,17 +28,27 @@ fn transform_point(m: &Mat4, p: [f32; 3]) -> [f32; 3] {
 }
 
 fn determinant3(m: &Mat4) -> f32 {
-    m[0][0] * (m[1][1] * m[2][2] - m[2][1] * m[1][2]) - m[1][0] * (m[0][1] * m[2][2] - m[2][1] * m[0][2]) + m[2][0] * (m[0][1] * m[1][2] - m[1][1] * m[0][2])
+    m[0][0] * (m[1][1] * m[2][2] - m[2][1] * m[1][2]) - m[1][0] * (m[0][1] * m[2][2] - m[2][1] * m[0][2])
+        + m[2][0] * (m[0][1] * m[1][2] - m[1][1] * m[0][2])
 }
 
 /// The base-colour image `source` of the document, decoded within `crate::images`' limits
 /// (only the image the mesh uses: the gltf crate's import decodes every image, unbounded).
-fn texture(document: &gltf::Document, buffers: &[gltf::buffer::Data], path: &Path, source: usize) -> Result<Texture, String> {
+fn texture(
+    document: &gltf::Document,
+    buffers: &[gltf::buffer::Data],
+    path: &Path,
+    source: usize,
+) -> Result<Texture, String> {
     let image = document.images().nth(source).ok_or_else(|| format!("no image {source}"))?;
     let bytes: std::borrow::Cow<[u8]> = match image.source() {
         gltf::image::Source::View { view, .. } => {
             let buffer = buffers.get(view.buffer().index()).ok_or("its buffer view's buffer is missing")?;
-            buffer.0.get(view.offset()..view.offset() + view.length()).ok_or("its buffer view is outside its buffer")?.into()
+            buffer
+                .0
+                .get(view.offset()..view.offset() + view.length())
+                .ok_or("its buffer view is outside its buffer")?
+                .into()
         }
         gltf::image::Source::Uri { uri, .. } => match uri.strip_prefix("data:") {
             Some(data) => {
@@ -66,11 +76,16 @@ fn check_container(path: &Path) -> Result<(), MeshError> {
     let got = std::io::Read::read(&mut file, &mut head).map_err(|e| read(e.to_string()))?;
     let is_glb = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("glb"));
     if is_glb && (got < 12 || &head[..4] != b"glTF") {
-        return Err(read(format!("not a GLB file: it does not start with the `glTF` magic (first bytes {:02x?})", &head[..got.min(8)])));
+        return Err(read(format!(
+            "not a GLB file: it does not start with the `glTF` magic (first bytes {:02x?})",
+            &head[..got.min(8)]
+        )));
     }
     let text = head[..got].strip_prefix(b"\xEF\xBB\xBF").unwrap_or(&head[..got]);
     if !is_glb && !text.starts_with(b"glTF") && text.iter().find(|b| !b.is_ascii_whitespace()) != Some(&b'{') {
-        return Err(read("not a glTF JSON file: it does not start with `{` (nor with the GLB `glTF` magic)".to_string()));
+        return Err(read(
+            "not a glTF JSON file: it does not start with `{` (nor with the GLB `glTF` magic)".to_string(),
+        ));
     }
     Ok(())
 }
@@ -90,7 +105,9 @@ fn import(path: &Path) -> Result<(gltf::Document, Vec<gltf::buffer::Data>), Mesh
     };
     let imported = std::panic::catch_unwind(read).map_err(|_| MeshError::Read {
         path: path.to_path_buf(),
-        message: "malformed glTF: an attribute or index refers to an accessor, buffer view or buffer that does not exist".to_string(),
+        message:
+            "malformed glTF: an attribute or index refers to an accessor, buffer view or buffer that does not exist"
+                .to_string(),
     })?;
     imported.map_err(|e| match e {
         gltf::Error::Io(io) if io.kind() == std::io::ErrorKind::NotFound && path.exists() => {
@@ -101,7 +118,12 @@ fn import(path: &Path) -> Result<(gltf::Document, Vec<gltf::buffer::Data>), Mesh
 }
 
 /// The primitive's `_LABEL` (or `LABEL`) attribute: one unsigned byte per vertex.
-fn vertex_labels(primitive: &gltf::Primitive, buffers: &[gltf::buffer::Data], path: &Path, warnings: &mut Vec<String>) -> Option<Vec<u8>> {
+fn vertex_labels(
+    primitive: &gltf::Primitive,
+    buffers: &[gltf::buffer::Data],
+    path: &Path,
+    warnings: &mut Vec<String>,
+) -> Option<Vec<u8>> {
     let accessor = primitive.attributes().find_map(|(semantic, accessor)| match semantic {
         gltf::Semantic::Extras(name) if name.trim_start_matches('_') == "LABEL" => Some(accessor),
         _ => None,
@@ -110,7 +132,8 @@ fn vertex_labels(primitive: &gltf::Primitive, buffers: &[gltf::buffer::Data], pa
         warnings.push(format!("{}: _LABEL must be unsigned bytes; ignored", path.display()));
         return None;
     }
-    gltf::accessor::Iter::<u8>::new(accessor, |b: gltf::Buffer| buffers.get(b.index()).map(|d| &d.0[..])).map(|it| it.collect())
+    gltf::accessor::Iter::<u8>::new(accessor, |b: gltf::Buffer| buffers.get(b.index()).map(|d| &d.0[..]))
+        .map(|it| it.collect())
 }
 
 pub fn read_gltf(path: &Path) -> Result<(Mesh, MeshReport), MeshError> {
@@ -130,7 +153,12 @@ pub fn read_gltf(path: &Path) -> Result<(Mesh, MeshReport), MeshError> {
         let Some(gmesh) = node.mesh() else { continue };
         for primitive in gmesh.primitives() {
             if primitive.mode() != gltf::mesh::Mode::Triangles {
-                warnings.push(format!("{}: skipped a {:?} primitive of mesh {}", path.display(), primitive.mode(), gmesh.index()));
+                warnings.push(format!(
+                    "{}: skipped a {:?} primitive of mesh {}",
+                    path.display(),
+                    primitive.mode(),
+                    gmesh.index()
+                ));
                 continue;
             }
             let reader = primitive.reader(|b| buffers.get(b.index()).map(|d| &d.0[..]));
@@ -143,7 +171,9 @@ pub fn read_gltf(path: &Path) -> Result<(Mesh, MeshReport), MeshError> {
             let positions: Vec<[f32; 3]> = positions.into_iter().map(|p| transform_point(&world, p)).collect();
             let n = positions.len() as u32;
             let mut triangles: Vec<[u32; 3]> = match reader.read_indices() {
-                Some(indices) => indices.into_u32().collect::<Vec<_>>().chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+                Some(indices) => {
+                    indices.into_u32().collect::<Vec<_>>().chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
+                }
                 None => (0..n / 3).map(|i| [3 * i, 3 * i + 1, 3 * i + 2]).collect(),
             };
             if determinant3(&world) < 0.0 {
@@ -151,10 +181,13 @@ pub fn read_gltf(path: &Path) -> Result<(Mesh, MeshReport), MeshError> {
                 triangles.iter_mut().for_each(|t| t.swap(1, 2));
             }
             let vertex_labels = vertex_labels(&primitive, &buffers, path, &mut warnings);
-            if let Some(source) = primitive.material().pbr_metallic_roughness().base_color_texture().map(|t| t.texture().source().index()) {
+            if let Some(source) =
+                primitive.material().pbr_metallic_roughness().base_color_texture().map(|t| t.texture().source().index())
+            {
                 match texture_source {
                     None => texture_source = Some(source),
-                    Some(s) if s != source => warnings.push(format!("{}: more than one base-colour texture; only image {s} is used", path.display())),
+                    Some(s) if s != source => warnings
+                        .push(format!("{}: more than one base-colour texture; only image {s} is used", path.display())),
                     _ => {}
                 }
             }
@@ -171,7 +204,9 @@ pub fn read_gltf(path: &Path) -> Result<(Mesh, MeshReport), MeshError> {
     if let Some(source) = texture_source {
         match texture(&document, &buffers, path, source) {
             Ok(texture) => mesh.texture = Some(texture),
-            Err(e) => warnings.push(format!("{}: base-colour image {source} unreadable ({e}); no texture", path.display())),
+            Err(e) => {
+                warnings.push(format!("{}: base-colour image {source} unreadable ({e}); no texture", path.display()))
+            }
         }
     }
     let (mesh, mut report) = mesh.validated(path)?;
@@ -257,7 +292,12 @@ fn f32_bytes(values: &mut dyn Iterator<Item = f32>) -> Vec<u8> {
 /// all are zero, sparse when most are, dense otherwise.
 fn morph_deltas(buffers: &mut GlbBuffers, base: &[crate::Vec3], moved: &[crate::Vec3]) -> usize {
     let n = base.len();
-    let deltas: Vec<[f32; 3]> = base.iter().zip(moved).map(|(a, b)| [b[0] - a[0], b[1] - a[1], b[2] - a[2]]).map(|d| if d.iter().all(|c| c.abs() <= MORPH_DELTA_EPSILON) { [0.0; 3] } else { d }).collect();
+    let deltas: Vec<[f32; 3]> = base
+        .iter()
+        .zip(moved)
+        .map(|(a, b)| [b[0] - a[0], b[1] - a[1], b[2] - a[2]])
+        .map(|d| if d.iter().all(|c| c.abs() <= MORPH_DELTA_EPSILON) { [0.0; 3] } else { d })
+        .collect();
     let nonzero: Vec<u32> = (0..n as u32).filter(|&i| deltas[i as usize] != [0.0; 3]).collect();
     let (mut lo, mut hi) = ([0.0f32; 3], [0.0f32; 3]);
     for d in &deltas {
@@ -266,7 +306,8 @@ fn morph_deltas(buffers: &mut GlbBuffers, base: &[crate::Vec3], moved: &[crate::
             hi[k] = hi[k].max(d[k]);
         }
     }
-    let mut accessor = serde_json::json!({"componentType": gl::FLOAT, "count": n, "type": "VEC3", "min": lo, "max": hi});
+    let mut accessor =
+        serde_json::json!({"componentType": gl::FLOAT, "count": n, "type": "VEC3", "min": lo, "max": hi});
     if nonzero.is_empty() {
         // No bufferView and no sparse: all zeros.
     } else if nonzero.len() * 2 < n {
@@ -275,7 +316,8 @@ fn morph_deltas(buffers: &mut GlbBuffers, base: &[crate::Vec3], moved: &[crate::
         let vv = buffers.view(&f32_bytes(&mut nonzero.iter().flat_map(|&i| deltas[i as usize])), None, None);
         accessor["sparse"] = serde_json::json!({"count": nonzero.len(), "indices": {"bufferView": iv, "componentType": gl::UNSIGNED_INT}, "values": {"bufferView": vv}});
     } else {
-        accessor["bufferView"] = buffers.view(&f32_bytes(&mut deltas.iter().flatten().copied()), Some(gl::ARRAY_BUFFER), None).into();
+        accessor["bufferView"] =
+            buffers.view(&f32_bytes(&mut deltas.iter().flatten().copied()), Some(gl::ARRAY_BUFFER), None).into();
     }
     buffers.accessor(accessor)
 }
@@ -288,18 +330,25 @@ fn primitive(buffers: &mut GlbBuffers, mesh: &Mesh) -> serde_json::Value {
     let v = buffers.view(&f32_bytes(&mut mesh.positions.iter().flatten().copied()), Some(gl::ARRAY_BUFFER), None);
     let position = buffers.accessor(serde_json::json!({"bufferView": v, "componentType": gl::FLOAT, "count": n, "type": "VEC3", "min": lo, "max": hi}));
     attributes.insert("POSITION".into(), position.into());
-    attributes.insert("NORMAL".into(), buffers.float_attribute(&mut mesh.normals.iter().flatten().copied(), n, "VEC3").into());
+    attributes.insert(
+        "NORMAL".into(),
+        buffers.float_attribute(&mut mesh.normals.iter().flatten().copied(), n, "VEC3").into(),
+    );
     if let Some(uvs) = &mesh.uvs {
-        attributes.insert("TEXCOORD_0".into(), buffers.float_attribute(&mut uvs.iter().flatten().copied(), n, "VEC2").into());
+        attributes
+            .insert("TEXCOORD_0".into(), buffers.float_attribute(&mut uvs.iter().flatten().copied(), n, "VEC2").into());
     }
     if let Some(colors) = &mesh.colors {
-        attributes.insert("COLOR_0".into(), buffers.float_attribute(&mut colors.iter().flatten().copied(), n, "VEC3").into());
+        attributes
+            .insert("COLOR_0".into(), buffers.float_attribute(&mut colors.iter().flatten().copied(), n, "VEC3").into());
     }
     if let Some(labels) = &mesh.vertex_labels {
         // Vertex attributes must be 4-byte aligned per element: one byte, three of padding.
         let padded: Vec<u8> = labels.iter().flat_map(|&l| [l, 0, 0, 0]).collect();
         let v = buffers.view(&padded, Some(gl::ARRAY_BUFFER), Some(4));
-        let labels = buffers.accessor(serde_json::json!({"bufferView": v, "componentType": gl::UNSIGNED_BYTE, "count": n, "type": "SCALAR"}));
+        let labels = buffers.accessor(
+            serde_json::json!({"bufferView": v, "componentType": gl::UNSIGNED_BYTE, "count": n, "type": "SCALAR"}),
+        );
         attributes.insert("_LABEL".into(), labels.into());
     }
     let index_bytes: Vec<u8> = mesh.triangles.iter().flatten().flat_map(|i| i.to_le_bytes()).collect();
@@ -357,13 +406,21 @@ pub fn write_glb_with_targets(mesh: &Mesh, targets: &[MorphTarget], path: &Path)
     });
     if let Some(texture) = &mesh.texture {
         let mut png = Vec::new();
-        image::write_buffer_with_format(&mut std::io::Cursor::new(&mut png), &texture.rgba, texture.width, texture.height, image::ColorType::Rgba8, image::ImageFormat::Png)
-            .map_err(|e| write_error(e.to_string()))?;
+        image::write_buffer_with_format(
+            &mut std::io::Cursor::new(&mut png),
+            &texture.rgba,
+            texture.width,
+            texture.height,
+            image::ColorType::Rgba8,
+            image::ImageFormat::Png,
+        )
+        .map_err(|e| write_error(e.to_string()))?;
         let v = buffers.view(&png, None, None);
         root["images"] = serde_json::json!([{"bufferView": v, "mimeType": "image/png"}]);
         root["samplers"] = serde_json::json!([{"magFilter": gl::LINEAR, "minFilter": gl::LINEAR}]);
         root["textures"] = serde_json::json!([{"source": 0, "sampler": 0}]);
-        root["materials"] = serde_json::json!([{"pbrMetallicRoughness": {"baseColorTexture": {"index": 0}, "metallicFactor": 0.0}}]);
+        root["materials"] =
+            serde_json::json!([{"pbrMetallicRoughness": {"baseColorTexture": {"index": 0}, "metallicFactor": 0.0}}]);
         primitive["material"] = 0.into();
     }
     buffers.pad();

@@ -58,7 +58,14 @@ mod tests {
     #[test]
     fn an_image_within_the_limits_decodes() {
         let mut ok = Vec::new();
-        image::ImageEncoder::write_image(image::codecs::png::PngEncoder::new(&mut ok), &[7u8; 3 * 64 * 32], 64, 32, image::ExtendedColorType::Rgb8).unwrap();
+        image::ImageEncoder::write_image(
+            image::codecs::png::PngEncoder::new(&mut ok),
+            &[7u8; 3 * 64 * 32],
+            64,
+            32,
+            image::ExtendedColorType::Rgb8,
+        )
+        .unwrap();
         let img = decode(&ok).unwrap();
         assert_eq!((img.width(), img.height()), (64, 32));
     }

@@ -102,7 +102,11 @@ pub fn norm(a: Vec3) -> f32 {
 }
 pub fn normalize(a: Vec3) -> Vec3 {
     let n = norm(a);
-    if n > 0.0 { [a[0] / n, a[1] / n, a[2] / n] } else { [0.0; 3] }
+    if n > 0.0 {
+        [a[0] / n, a[1] / n, a[2] / n]
+    } else {
+        [0.0; 3]
+    }
 }
 
 impl Mesh {
@@ -114,8 +118,14 @@ impl Mesh {
         if vertices == 0 || self.triangles.is_empty() {
             return Err(MeshError::Empty { path: path_buf, vertices, triangles: self.triangles.len() });
         }
-        if let Some((vertex, position)) = self.positions.iter().enumerate().find(|(_, p)| p.iter().any(|c| !c.is_finite())) {
-            return Err(MeshError::NonFinite { path: path_buf, location: format!("vertex {vertex} (0-based)"), position: *position });
+        if let Some((vertex, position)) =
+            self.positions.iter().enumerate().find(|(_, p)| p.iter().any(|c| !c.is_finite()))
+        {
+            return Err(MeshError::NonFinite {
+                path: path_buf,
+                location: format!("vertex {vertex} (0-based)"),
+                position: *position,
+            });
         }
         for (triangle, tri) in self.triangles.iter().enumerate() {
             if let Some(&index) = tri.iter().find(|&&i| i as usize >= vertices) {
@@ -123,7 +133,13 @@ impl Mesh {
             }
         }
         let check = |attribute: &'static str, got: Option<usize>| match got {
-            Some(got) if got != vertices => Err(MeshError::AttributeLength { path: path.to_path_buf(), attribute, got, expected: vertices, of: "vertices" }),
+            Some(got) if got != vertices => Err(MeshError::AttributeLength {
+                path: path.to_path_buf(),
+                attribute,
+                got,
+                expected: vertices,
+                of: "vertices",
+            }),
             _ => Ok(()),
         };
         check("colors", self.colors.as_ref().map(Vec::len))?;
@@ -131,7 +147,13 @@ impl Mesh {
         check("vertex labels", self.vertex_labels.as_ref().map(Vec::len))?;
         if let Some(labels) = &self.face_labels {
             if labels.len() != self.triangles.len() {
-                return Err(MeshError::AttributeLength { path: path_buf, attribute: "face labels", got: labels.len(), expected: self.triangles.len(), of: "triangles" });
+                return Err(MeshError::AttributeLength {
+                    path: path_buf,
+                    attribute: "face labels",
+                    got: labels.len(),
+                    expected: self.triangles.len(),
+                    of: "triangles",
+                });
             }
         }
         let keep: Vec<bool> = self.triangles.iter().map(|t| self.triangle_area(*t) > 0.0).collect();
@@ -181,7 +203,12 @@ impl Mesh {
                 counts[*v as usize * kinds + usize::from(*label)] += 1;
             }
         }
-        Some(counts.chunks_exact(kinds).map(|c| (0..kinds).max_by_key(|l| (c[*l], std::cmp::Reverse(*l))).map_or(0, |l| l as u8)).collect())
+        Some(
+            counts
+                .chunks_exact(kinds)
+                .map(|c| (0..kinds).max_by_key(|l| (c[*l], std::cmp::Reverse(*l))).map_or(0, |l| l as u8))
+                .collect(),
+        )
     }
 
     pub fn compute_normals(&mut self) {
@@ -403,7 +430,12 @@ impl UnionFind {
 
 impl Mesh {
     pub fn topology(&self) -> Topology {
-        let mut edges: Vec<(u32, u32)> = self.triangles.iter().flat_map(|&[a, b, c]| [(a, b), (b, c), (c, a)]).map(|(x, y)| (x.min(y), x.max(y))).collect();
+        let mut edges: Vec<(u32, u32)> = self
+            .triangles
+            .iter()
+            .flat_map(|&[a, b, c]| [(a, b), (b, c), (c, a)])
+            .map(|(x, y)| (x.min(y), x.max(y)))
+            .collect();
         edges.sort_unstable();
         let mut topology = Topology::default();
         let mut boundary_vertices = UnionFind::new(self.positions.len());
@@ -427,7 +459,9 @@ impl Mesh {
             }
             i = j;
         }
-        topology.holes = (0..self.positions.len() as u32).filter(|&v| on_boundary[v as usize] && boundary_vertices.find(v) == v).count();
+        topology.holes = (0..self.positions.len() as u32)
+            .filter(|&v| on_boundary[v as usize] && boundary_vertices.find(v) == v)
+            .count();
         let mut parts = UnionFind::new(self.positions.len());
         for &[a, b, c] in &self.triangles {
             parts.union(a, b);
@@ -435,7 +469,8 @@ impl Mesh {
         }
         let mut used = vec![false; self.positions.len()];
         self.triangles.iter().flatten().for_each(|&v| used[v as usize] = true);
-        topology.components = (0..self.positions.len() as u32).filter(|&v| used[v as usize] && parts.find(v) == v).count();
+        topology.components =
+            (0..self.positions.len() as u32).filter(|&v| used[v as usize] && parts.find(v) == v).count();
         topology
     }
 }
@@ -445,7 +480,10 @@ mod topology_tests {
     #[test]
     fn sphere_is_closed_quad_has_one_hole_two_parts_count() {
         let sphere = crate::shapes::icosphere([0.0; 3], 1.0, 2);
-        assert_eq!(sphere.topology(), super::Topology { non_manifold_edges: 0, boundary_edges: 0, holes: 0, components: 1 });
+        assert_eq!(
+            sphere.topology(),
+            super::Topology { non_manifold_edges: 0, boundary_edges: 0, holes: 0, components: 1 }
+        );
         let mut two = crate::shapes::quad(0.0, 1.0, 0.0, 1.0, 0.0);
         two.append(crate::shapes::quad(2.0, 3.0, 0.0, 1.0, 0.0));
         let t = two.topology();

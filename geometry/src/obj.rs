@@ -30,9 +30,21 @@ struct Parsed {
 }
 
 fn parse(path: &Path, text: &str) -> Result<Parsed, MeshError> {
-    let error = |line: usize, message: String| MeshError::Read { path: path.to_path_buf(), message: format!("line {}: {message}", line + 1) };
-    let mut parsed = Parsed { positions: Vec::new(), colors: Vec::new(), texcoords: Vec::new(), triangles: Vec::new(), mtllib: None, material: None };
-    let floats = |line: usize, fields: &[&str]| -> Result<Vec<f32>, MeshError> { fields.iter().map(|f| f.parse::<f32>().map_err(|_| error(line, format!("`{f}` is not a number")))).collect() };
+    let error = |line: usize, message: String| MeshError::Read {
+        path: path.to_path_buf(),
+        message: format!("line {}: {message}", line + 1),
+    };
+    let mut parsed = Parsed {
+        positions: Vec::new(),
+        colors: Vec::new(),
+        texcoords: Vec::new(),
+        triangles: Vec::new(),
+        mtllib: None,
+        material: None,
+    };
+    let floats = |line: usize, fields: &[&str]| -> Result<Vec<f32>, MeshError> {
+        fields.iter().map(|f| f.parse::<f32>().map_err(|_| error(line, format!("`{f}` is not a number")))).collect()
+    };
     for (line, content) in text.lines().enumerate() {
         let fields: Vec<&str> = content.split('#').next().unwrap_or("").split_whitespace().collect();
         let Some((keyword, rest)) = fields.split_first() else { continue };
@@ -44,7 +56,11 @@ fn parse(path: &Path, text: &str) -> Result<Parsed, MeshError> {
                 }
                 if v[..3].iter().any(|c| !c.is_finite()) {
                     let location = format!("line {} (`v` {})", line + 1, parsed.positions.len() + 1);
-                    return Err(MeshError::NonFinite { path: path.to_path_buf(), location, position: [v[0], v[1], v[2]] });
+                    return Err(MeshError::NonFinite {
+                        path: path.to_path_buf(),
+                        location,
+                        position: [v[0], v[1], v[2]],
+                    });
                 }
                 parsed.positions.push([v[0], v[1], v[2]]);
                 if v.len() >= 6 {
@@ -56,7 +72,10 @@ fn parse(path: &Path, text: &str) -> Result<Parsed, MeshError> {
                 parsed.texcoords.push([t.first().copied().unwrap_or(0.0), t.get(1).copied().unwrap_or(0.0)]);
             }
             "f" => {
-                let corners = rest.iter().map(|c| corner(c, parsed.positions.len(), parsed.texcoords.len()).map_err(|m| error(line, m))).collect::<Result<Vec<Corner>, _>>()?;
+                let corners = rest
+                    .iter()
+                    .map(|c| corner(c, parsed.positions.len(), parsed.texcoords.len()).map_err(|m| error(line, m)))
+                    .collect::<Result<Vec<Corner>, _>>()?;
                 if corners.len() < 3 {
                     return Err(error(line, format!("a face needs 3 vertices, found {}", corners.len())));
                 }
@@ -128,10 +147,20 @@ pub fn read_obj(path: &Path) -> Result<(Mesh, MeshReport), MeshError> {
         }));
     }
     if !copies.is_empty() {
-        warnings.push(format!("{}: {} vertices split where faces give one `v` several `vt` (appended after the file's {n})", path.display(), copies.len()));
+        warnings.push(format!(
+            "{}: {} vertices split where faces give one `v` several `vt` (appended after the file's {n})",
+            path.display(),
+            copies.len()
+        ));
     }
     // OBJ's v points up, glTF's (ours) down. Unreferenced vertices get uv (0, 0).
-    let uvs = with_uvs.then(|| uv_of.iter().chain(&uv_index).map(|t| t.map_or([0.0, 0.0], |t| [parsed.texcoords[t][0], 1.0 - parsed.texcoords[t][1]])).collect());
+    let uvs = with_uvs.then(|| {
+        uv_of
+            .iter()
+            .chain(&uv_index)
+            .map(|t| t.map_or([0.0, 0.0], |t| [parsed.texcoords[t][0], 1.0 - parsed.texcoords[t][1]]))
+            .collect()
+    });
     if colors.as_ref().is_some_and(|c| c.len() != positions.len()) {
         colors = None;
     }
@@ -140,16 +169,28 @@ pub fn read_obj(path: &Path) -> Result<(Mesh, MeshReport), MeshError> {
     if let Some(library) = &parsed.mtllib {
         match tobj::load_mtl(dir.join(library)) {
             Ok((materials, names)) => {
-                let chosen = parsed.material.as_ref().and_then(|m| names.get(m)).and_then(|i| materials.get(*i)).and_then(|m| m.diffuse_texture.clone());
+                let chosen = parsed
+                    .material
+                    .as_ref()
+                    .and_then(|m| names.get(m))
+                    .and_then(|i| materials.get(*i))
+                    .and_then(|m| m.diffuse_texture.clone());
                 if let Some(file) = chosen.or_else(|| materials.iter().find_map(|m| m.diffuse_texture.clone())) {
                     let texture_path = dir.join(&file);
                     match crate::images::open(&texture_path) {
                         Ok(img) => {
                             let rgba = img.to_rgba8();
-                            mesh.texture = Some(Texture { width: rgba.width(), height: rgba.height(), rgba: rgba.into_raw() });
+                            mesh.texture =
+                                Some(Texture { width: rgba.width(), height: rgba.height(), rgba: rgba.into_raw() });
                         }
-                        Err(e) if texture_path.exists() => warnings.push(format!("{}: texture {} unreadable ({e}); no texture", path.display(), texture_path.display())),
-                        Err(_) => warnings.push(MeshError::MissingTexture { path: path.to_path_buf(), texture: texture_path }.to_string()),
+                        Err(e) if texture_path.exists() => warnings.push(format!(
+                            "{}: texture {} unreadable ({e}); no texture",
+                            path.display(),
+                            texture_path.display()
+                        )),
+                        Err(_) => warnings.push(
+                            MeshError::MissingTexture { path: path.to_path_buf(), texture: texture_path }.to_string(),
+                        ),
                     }
                 }
             }
@@ -158,11 +199,17 @@ pub fn read_obj(path: &Path) -> Result<(Mesh, MeshReport), MeshError> {
     }
     let labels_path = path.with_extension("labels");
     if labels_path.is_file() {
-        let text = std::fs::read_to_string(&labels_path).map_err(|e| read_error(format!("{}: {e}", labels_path.display())))?;
+        let text =
+            std::fs::read_to_string(&labels_path).map_err(|e| read_error(format!("{}: {e}", labels_path.display())))?;
         let labels: Result<Vec<u8>, _> = text.split_whitespace().map(str::parse::<u8>).collect();
         match labels {
             Ok(labels) if labels.len() == mesh.triangles.len() => mesh.face_labels = Some(labels),
-            Ok(labels) => warnings.push(format!("{}: {} labels for {} triangles; ignored", labels_path.display(), labels.len(), mesh.triangles.len())),
+            Ok(labels) => warnings.push(format!(
+                "{}: {} labels for {} triangles; ignored",
+                labels_path.display(),
+                labels.len(),
+                mesh.triangles.len()
+            )),
             Err(e) => warnings.push(format!("{}: not a list of 0-255 labels ({e}); ignored", labels_path.display())),
         }
     }
@@ -184,7 +231,11 @@ fn face_labels(mesh: &Mesh) -> Option<Vec<u8>> {
             .iter()
             .map(|t| {
                 let [a, b, c] = t.map(|v| vertex[v as usize]);
-                if b == c { b } else { a }
+                if b == c {
+                    b
+                } else {
+                    a
+                }
             })
             .collect(),
     )
@@ -203,7 +254,8 @@ pub fn write_obj(mesh: &Mesh, path: &Path) -> Result<(), MeshError> {
         let png = dir.join(format!("{stem}.png"));
         image::save_buffer(&png, &texture.rgba, texture.width, texture.height, image::ColorType::Rgba8)
             .map_err(|e| MeshError::Write { path: png.clone(), message: e.to_string() })?;
-        std::fs::write(dir.join(format!("{stem}.mtl")), format!("newmtl material0\nKd 1 1 1\nmap_Kd {stem}.png\n")).map_err(write_error)?;
+        std::fs::write(dir.join(format!("{stem}.mtl")), format!("newmtl material0\nKd 1 1 1\nmap_Kd {stem}.png\n"))
+            .map_err(write_error)?;
     }
     for (i, p) in mesh.positions.iter().enumerate() {
         match &mesh.colors {
@@ -226,12 +278,8 @@ pub fn write_obj(mesh: &Mesh, path: &Path) -> Result<(), MeshError> {
     }
     for t in &mesh.triangles {
         let [a, b, c] = t.map(|i| i + 1);
-        if mesh.uvs.is_some() {
-            writeln!(out, "f {a}/{a} {b}/{b} {c}/{c}")
-        } else {
-            writeln!(out, "f {a} {b} {c}")
-        }
-        .map_err(write_error)?;
+        if mesh.uvs.is_some() { writeln!(out, "f {a}/{a} {b}/{b} {c}/{c}") } else { writeln!(out, "f {a} {b} {c}") }
+            .map_err(write_error)?;
     }
     out.flush().map_err(write_error)
 }

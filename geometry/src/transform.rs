@@ -18,7 +18,8 @@ impl Default for Similarity {
 }
 
 impl Similarity {
-    pub const IDENTITY: Similarity = Similarity { scale: 1.0, rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], translation: [0.0; 3] };
+    pub const IDENTITY: Similarity =
+        Similarity { scale: 1.0, rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], translation: [0.0; 3] };
 
     /// Centres the box `(lo, hi)` at the origin and scales its largest side to `across` (a
     /// flat box is only centred).
@@ -104,7 +105,8 @@ impl Similarity {
             return None;
         }
         // Horn (1987): the rotation is the unit quaternion maximising q^T N q.
-        let (sxx, sxy, sxz, syx, syy, syz, szx, szy, szz) = (m[0][0], m[0][1], m[0][2], m[1][0], m[1][1], m[1][2], m[2][0], m[2][1], m[2][2]);
+        let (sxx, sxy, sxz, syx, syy, syz, szx, szy, szz) =
+            (m[0][0], m[0][1], m[0][2], m[1][0], m[1][1], m[1][2], m[2][0], m[2][1], m[2][2]);
         let nmat = [
             [sxx + syy + szz, syz - szy, szx - sxz, sxy - syx],
             [syz - szy, sxx - syy - szz, sxy + syx, szx + sxz],
@@ -199,10 +201,12 @@ mod tests {
             rotation: quaternion_to_matrix([0.9, 0.2, -0.3, 0.25]),
             translation: [0.1, -0.4, 0.25],
         };
-        let source: Vec<Vec3> = (0..50).map(|i| {
-            let f = i as f32;
-            [(f * 0.37).sin(), (f * 0.71).cos(), (f * 0.13).sin() * 0.5]
-        }).collect();
+        let source: Vec<Vec3> = (0..50)
+            .map(|i| {
+                let f = i as f32;
+                [(f * 0.37).sin(), (f * 0.71).cos(), (f * 0.13).sin() * 0.5]
+            })
+            .collect();
         let target: Vec<Vec3> = source.iter().map(|p| truth.apply(*p)).collect();
         let fit = Similarity::fit(&source, &target, None, true).unwrap();
         assert!((fit.scale - 1.3).abs() < 1e-5);
@@ -212,8 +216,17 @@ mod tests {
                 assert!((fit.rotation[i][j] - truth.rotation[i][j]).abs() < 1e-5);
             }
         }
-        let rigid = Similarity::fit(&source, &source.iter().map(|p| Similarity { scale: 1.0, ..truth }.apply(*p)).collect::<Vec<_>>(), None, false).unwrap();
-        assert!((rigid.scale - 1.0).abs() < 1e-12 && (rigid.rotation_angle_deg() - Similarity { scale: 1.0, ..truth }.rotation_angle_deg()).abs() < 1e-4);
+        let rigid = Similarity::fit(
+            &source,
+            &source.iter().map(|p| Similarity { scale: 1.0, ..truth }.apply(*p)).collect::<Vec<_>>(),
+            None,
+            false,
+        )
+        .unwrap();
+        assert!(
+            (rigid.scale - 1.0).abs() < 1e-12
+                && (rigid.rotation_angle_deg() - Similarity { scale: 1.0, ..truth }.rotation_angle_deg()).abs() < 1e-4
+        );
         let composed = truth.after(&Similarity::IDENTITY);
         assert_eq!(composed.apply([0.3, 0.2, 0.1]), truth.apply([0.3, 0.2, 0.1]));
     }

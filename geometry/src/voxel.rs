@@ -78,8 +78,10 @@ pub fn voxelize(positions: &[Vec3], triangles: &[[u32; 3]]) -> Vec<(u32, u32)> {
         .flat_map_iter(|(t, tri)| {
             let [a, b, c] = tri.map(|v| d3(positions[v as usize]));
             let cell = |x: f64| ((x + 0.5) / VOXEL).floor();
-            let lo: Vec<usize> = (0..3).map(|k| cell(a[k].min(b[k]).min(c[k])).clamp(0.0, GRID as f64 - 1.0) as usize).collect();
-            let hi: Vec<usize> = (0..3).map(|k| cell(a[k].max(b[k]).max(c[k])).clamp(0.0, GRID as f64 - 1.0) as usize).collect();
+            let lo: Vec<usize> =
+                (0..3).map(|k| cell(a[k].min(b[k]).min(c[k])).clamp(0.0, GRID as f64 - 1.0) as usize).collect();
+            let hi: Vec<usize> =
+                (0..3).map(|k| cell(a[k].max(b[k]).max(c[k])).clamp(0.0, GRID as f64 - 1.0) as usize).collect();
             let outside = (0..3).any(|k| a[k].max(b[k]).max(c[k]) < -0.5 || a[k].min(b[k]).min(c[k]) > 0.5);
             let mut found = Vec::new();
             if !outside {
@@ -150,7 +152,8 @@ impl VoxelField {
     /// voxel given twice keeps its last row; indices outside the grid are not stored (no
     /// cell can reach them).
     pub fn new(voxels: &[u32], features: Vec<f32>, channels: usize) -> VoxelField {
-        let mut rows: Vec<(u32, usize)> = voxels.iter().enumerate().filter(|(_, v)| (**v as usize) < WORDS * 64).map(|(row, v)| (*v, row)).collect();
+        let mut rows: Vec<(u32, usize)> =
+            voxels.iter().enumerate().filter(|(_, v)| (**v as usize) < WORDS * 64).map(|(row, v)| (*v, row)).collect();
         // By voxel, the last given row first: `dedup_by_key` then keeps it.
         rows.sort_unstable_by(|a, b| a.0.cmp(&b.0).then(b.1.cmp(&a.1)));
         rows.dedup_by_key(|r| r.0);
@@ -236,7 +239,11 @@ impl VoxelField {
 /// voxel coordinates are.
 fn floor(x: f64) -> f64 {
     let t = x as i64 as f64;
-    if t > x { t - 1.0 } else { t }
+    if t > x {
+        t - 1.0
+    } else {
+        t
+    }
 }
 
 #[cfg(test)]

@@ -22,8 +22,19 @@ fn check(result: Result<(Mesh, rhpipe_geometry::MeshReport), rhpipe_geometry::Me
 
 /// One OBJ-like line: keywords with numbers, indices (also negative, slashed), or junk.
 fn obj_line() -> impl Strategy<Value = String> {
-    let number = prop_oneof![(-1e3f32..1e3).prop_map(|f| f.to_string()), Just("nan".to_string()), Just("inf".to_string()), Just("1e40".to_string()), "[a-z]{1,3}"];
-    let index = prop_oneof![(-12i64..12).prop_map(|i| i.to_string()), (-12i64..12, -12i64..12).prop_map(|(a, b)| format!("{a}/{b}")), (-12i64..12).prop_map(|a| format!("{a}//1")), Just("/".to_string())];
+    let number = prop_oneof![
+        (-1e3f32..1e3).prop_map(|f| f.to_string()),
+        Just("nan".to_string()),
+        Just("inf".to_string()),
+        Just("1e40".to_string()),
+        "[a-z]{1,3}"
+    ];
+    let index = prop_oneof![
+        (-12i64..12).prop_map(|i| i.to_string()),
+        (-12i64..12, -12i64..12).prop_map(|(a, b)| format!("{a}/{b}")),
+        (-12i64..12).prop_map(|a| format!("{a}//1")),
+        Just("/".to_string())
+    ];
     prop_oneof![
         4 => prop::collection::vec(number.clone(), 0..7).prop_map(|v| format!("v {}", v.join(" "))),
         1 => prop::collection::vec(number, 0..3).prop_map(|v| format!("vt {}", v.join(" "))),

@@ -7,7 +7,11 @@ use rhpipe_geometry::{read_mesh, MeshError, Texture};
 
 fn textured_quad() -> rhpipe_geometry::Mesh {
     let mut mesh = quad(-0.5, 0.5, -0.5, 0.5, 0.1);
-    mesh.texture = Some(Texture { width: 2, height: 2, rgba: vec![255, 0, 0, 255, 0, 255, 0, 255, 0, 0, 255, 255, 255, 255, 255, 255] });
+    mesh.texture = Some(Texture {
+        width: 2,
+        height: 2,
+        rgba: vec![255, 0, 0, 255, 0, 255, 0, 255, 0, 0, 255, 255, 255, 255, 255, 255],
+    });
     mesh
 }
 
@@ -30,7 +34,10 @@ fn obj_round_trip_keeps_geometry_uvs_texture_and_colours() {
     write_obj(&coloured, &path).unwrap();
     let (back, _) = read_mesh(&path).unwrap();
     assert_eq!(back.positions.len(), coloured.positions.len());
-    assert_eq!((&back.positions, &back.colors, &back.triangles), (&coloured.positions, &coloured.colors, &coloured.triangles));
+    assert_eq!(
+        (&back.positions, &back.colors, &back.triangles),
+        (&coloured.positions, &coloured.colors, &coloured.triangles)
+    );
     assert!((back.surface_area() - coloured.surface_area()).abs() < 1e-5);
 }
 
@@ -104,10 +111,17 @@ fn bad_files_give_specific_errors_naming_the_file() {
     let err = read_obj(&out_of_range).unwrap_err().to_string();
     assert!(err.contains("range.obj"), "{err}");
     write("missing.mtl", "newmtl m\nmap_Kd nowhere.png\n");
-    let missing_texture = write("missing.obj", "mtllib missing.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 0 1\nusemtl m\nf 1/1 2/2 3/3\n");
+    let missing_texture = write(
+        "missing.obj",
+        "mtllib missing.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 0 1\nusemtl m\nf 1/1 2/2 3/3\n",
+    );
     let (mesh, report) = read_obj(&missing_texture).unwrap();
     assert!(mesh.texture.is_none());
-    assert!(report.warnings.iter().any(|w| w.contains("nowhere.png") && w.contains("missing")), "{:?}", report.warnings);
+    assert!(
+        report.warnings.iter().any(|w| w.contains("nowhere.png") && w.contains("missing")),
+        "{:?}",
+        report.warnings
+    );
     let garbage = write("garbage.glb", "not a glb");
     assert!(read_mesh(&garbage).unwrap_err().to_string().contains("garbage.glb"));
     assert!(matches!(read_mesh(&write("mesh.ply", "")), Err(MeshError::UnsupportedFormat { .. })));
@@ -123,7 +137,10 @@ fn obj_faces_out_of_order_keep_the_files_vertex_order() {
     std::fs::write(&path, "# by hand\nv 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nv 0.5 0.5 1\nvn 0 0 1\nf 5 3 2\nf -1 -2 -4\nf 4//1 1//1 2//1 3//1\n").unwrap();
     let (mesh, report) = read_obj(&path).unwrap();
     assert!(report.warnings.is_empty(), "{:?}", report.warnings);
-    assert_eq!(mesh.positions, vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0], [0.5, 0.5, 1.0]]);
+    assert_eq!(
+        mesh.positions,
+        vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0], [0.5, 0.5, 1.0]]
+    );
     assert_eq!(mesh.triangles, vec![[4, 2, 1], [4, 3, 1], [3, 0, 1], [3, 1, 2]]);
 }
 
@@ -151,7 +168,10 @@ fn obj_face_index_out_of_bounds_names_the_line() {
     let path = dir.path().join("bad.obj");
     std::fs::write(&path, "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\nf 1 2 9\n").unwrap();
     let message = read_obj(&path).unwrap_err().to_string();
-    assert!(message.contains("bad.obj") && message.contains("line 5") && message.contains("out of bounds"), "{message}");
+    assert!(
+        message.contains("bad.obj") && message.contains("line 5") && message.contains("out of bounds"),
+        "{message}"
+    );
     std::fs::write(&path, "v 0 0 zero\n").unwrap();
     let message = read_obj(&path).unwrap_err().to_string();
     assert!(message.contains("line 1") && message.contains("`zero` is not a number"), "{message}");
@@ -162,8 +182,13 @@ fn obj_face_index_out_of_bounds_names_the_line() {
 #[test]
 fn obj_written_by_trimesh_keeps_its_vertex_order() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let python = std::env::var("RHPIPE_PYTHON").map(std::path::PathBuf::from).unwrap_or_else(|_| root.join(".venv/bin/python"));
-    assert!(python.exists(), "{} not found: run `bash scripts/setup.sh` (it installs trimesh), or set RHPIPE_PYTHON", python.display());
+    let python =
+        std::env::var("RHPIPE_PYTHON").map(std::path::PathBuf::from).unwrap_or_else(|_| root.join(".venv/bin/python"));
+    assert!(
+        python.exists(),
+        "{} not found: run `bash scripts/setup.sh` (it installs trimesh), or set RHPIPE_PYTHON",
+        python.display()
+    );
     let dir = tempfile::tempdir().unwrap();
     let (obj, expected) = (dir.path().join("trimesh.obj"), dir.path().join("expected.txt"));
     // A shuffled icosphere: faces reference vertices in no particular order.
@@ -174,7 +199,8 @@ fn obj_written_by_trimesh_keeps_its_vertex_order() {
     );
     let out = std::process::Command::new(&python).arg("-c").arg(script).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let values: Vec<f64> = std::fs::read_to_string(&expected).unwrap().split_whitespace().map(|x| x.parse().unwrap()).collect();
+    let values: Vec<f64> =
+        std::fs::read_to_string(&expected).unwrap().split_whitespace().map(|x| x.parse().unwrap()).collect();
     let (mesh, _) = read_obj(&obj).unwrap();
     let n = mesh.positions.len();
     assert_eq!(n, 162);
@@ -231,13 +257,23 @@ fn a_texture_declaring_too_many_pixels_is_not_decoded() {
     std::fs::write(&glb, &bytes).unwrap();
     let obj = dir.path().join("bomb.obj");
     write_obj(&mesh, &obj).unwrap();
-    let png = std::fs::read_dir(dir.path()).unwrap().flatten().map(|e| e.path()).find(|p| p.extension().is_some_and(|e| e == "png")).expect("the OBJ's texture");
+    let png = std::fs::read_dir(dir.path())
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .find(|p| p.extension().is_some_and(|e| e == "png"))
+        .expect("the OBJ's texture");
     let mut bytes = std::fs::read(&png).unwrap();
     declare_png_size(&mut bytes, 0, 20000, 20000);
     std::fs::write(&png, &bytes).unwrap();
     for path in [glb, obj] {
         let (read, report) = rhpipe_geometry::read_mesh(&path).unwrap();
         assert!(read.texture.is_none(), "{}", path.display());
-        assert!(report.warnings.iter().any(|w| w.contains("declares 20000 x 20000 pixels")), "{}: {:?}", path.display(), report.warnings);
+        assert!(
+            report.warnings.iter().any(|w| w.contains("declares 20000 x 20000 pixels")),
+            "{}: {:?}",
+            path.display(),
+            report.warnings
+        );
     }
 }

@@ -50,7 +50,11 @@ fn voxelizer_matches_brute_force_clipping_on_random_meshes() {
             let base = [next() - 0.5, next() - 0.5, next() - 0.5];
             let size = if t % 5 == 0 { 0.4 } else { 0.06 };
             for _ in 0..3 {
-                positions.push([(base[0] + size * (next() - 0.5)) as f32, (base[1] + size * (next() - 0.5)) as f32, (base[2] + size * (next() - 0.5)) as f32]);
+                positions.push([
+                    (base[0] + size * (next() - 0.5)) as f32,
+                    (base[1] + size * (next() - 0.5)) as f32,
+                    (base[2] + size * (next() - 0.5)) as f32,
+                ]);
             }
             triangles.push([3 * t, 3 * t + 1, 3 * t + 2]);
         }

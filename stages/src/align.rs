@@ -27,10 +27,12 @@
 use crate::rejection_codes::RejectionCode as Code;
 use crate::table;
 use rayon::prelude::*;
-use rhpipe_engine::arrow::array::{ArrayRef, BinaryArray, Float32Array, Float64Array, Float64Builder, ListArray, ListBuilder, StringArray, UInt32Array};
+use rhpipe_engine::arrow::array::{
+    ArrayRef, BinaryArray, Float32Array, Float64Array, Float64Builder, ListArray, ListBuilder, StringArray, UInt32Array,
+};
 use rhpipe_engine::arrow::datatypes::Float64Type;
-use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::{Item, Rejection, ShardContext, ShardOutput, Stage, StageError};
 use rhpipe_geometry::mesh::norm;
 use rhpipe_geometry::{encode, Mesh, Similarity, Vec3};
@@ -64,7 +66,15 @@ pub struct AlignConfig {
 
 impl Default for AlignConfig {
     fn default() -> Self {
-        AlignConfig { iterations: 30, samples: 4000, trim_fraction: 0.6, max_distance: 0.2, tolerance: 1e-8, max_extent_ratio: 2.0, min_kept_pairs: 100 }
+        AlignConfig {
+            iterations: 30,
+            samples: 4000,
+            trim_fraction: 0.6,
+            max_distance: 0.2,
+            tolerance: 1e-8,
+            max_extent_ratio: 2.0,
+            min_kept_pairs: 100,
+        }
     }
 }
 
@@ -105,11 +115,18 @@ pub struct AlignedMesh<'a> {
 pub fn read(batches: &[RecordBatch]) -> Result<Vec<AlignedMesh<'_>>, table::TableError> {
     let mut rows = Vec::new();
     for b in batches {
-        let (ids, exprs) = (table::column::<StringArray>(b, "identity")?, table::column::<StringArray>(b, "expression")?);
-        let (transforms, meshes) = (table::column::<ListArray>(b, "transform")?, table::column::<BinaryArray>(b, "mesh")?);
+        let (ids, exprs) =
+            (table::column::<StringArray>(b, "identity")?, table::column::<StringArray>(b, "expression")?);
+        let (transforms, meshes) =
+            (table::column::<ListArray>(b, "transform")?, table::column::<BinaryArray>(b, "mesh")?);
         for i in 0..b.num_rows() {
             let transform = table::list_values::<Float64Type>(transforms, "transform", i)?;
-            rows.push(AlignedMesh { identity: ids.value(i), expression: exprs.value(i), transform, mesh: meshes.value(i) });
+            rows.push(AlignedMesh {
+                identity: ids.value(i),
+                expression: exprs.value(i),
+                transform,
+                mesh: meshes.value(i),
+            });
         }
     }
     Ok(rows)
@@ -138,7 +155,10 @@ pub fn icp(fixed_scene: &Scene, fixed_mesh: &Mesh, moving: &Mesh, config: &Align
     let samples: Vec<Vec3> = (0..count).map(|i| moving.positions[i * n / count]).collect();
     let face_normal = |t: u32| {
         let [a, b, c] = fixed_mesh.triangles[t as usize].map(|v| fixed_mesh.positions[v as usize]);
-        rhpipe_geometry::mesh::normalize(rhpipe_geometry::mesh::cross(rhpipe_geometry::mesh::sub(b, a), rhpipe_geometry::mesh::sub(c, a)))
+        rhpipe_geometry::mesh::normalize(rhpipe_geometry::mesh::cross(
+            rhpipe_geometry::mesh::sub(b, a),
+            rhpipe_geometry::mesh::sub(c, a),
+        ))
     };
     // Kept correspondences for a transform: (distance, sample, moved point, closest point, normal).
     let correspond = |current: &Similarity| {
@@ -155,7 +175,9 @@ pub fn icp(fixed_scene: &Scene, fixed_mesh: &Mesh, moving: &Mesh, config: &Align
         pairs.truncate(((pairs.len() as f64) * config.trim_fraction).ceil() as usize);
         pairs
     };
-    let rms = |pairs: &[(f32, usize, Vec3, Vec3, Vec3)]| (pairs.iter().map(|p| f64::from(p.0).powi(2)).sum::<f64>() / pairs.len().max(1) as f64).sqrt() as f32;
+    let rms = |pairs: &[(f32, usize, Vec3, Vec3, Vec3)]| {
+        (pairs.iter().map(|p| f64::from(p.0).powi(2)).sum::<f64>() / pairs.len().max(1) as f64).sqrt() as f32
+    };
     let mut current = Similarity::IDENTITY;
     let mut iterations = 0;
     for iteration in 1..=config.iterations {
@@ -163,7 +185,8 @@ pub fn icp(fixed_scene: &Scene, fixed_mesh: &Mesh, moving: &Mesh, config: &Align
         let pairs = correspond(&current);
         let Some(step) = point_to_plane_step(&pairs) else { break };
         current = step.after(&current);
-        let change = step.rotation_angle_deg().to_radians() + step.translation.iter().map(|t| t * t).sum::<f64>().sqrt();
+        let change =
+            step.rotation_angle_deg().to_radians() + step.translation.iter().map(|t| t * t).sum::<f64>().sqrt();
         if change < config.tolerance {
             break;
         }
@@ -252,7 +275,10 @@ struct Row {
 
 /// Puts the imported file of the expression at fault into each rejection (message and
 /// `source`): the user fixes files, not (identity, expression) pairs.
-fn name_the_mesh_files(rejections: &mut [Rejection], import: &[rhpipe_engine::arrow::record_batch::RecordBatch]) -> Result<(), table::TableError> {
+fn name_the_mesh_files(
+    rejections: &mut [Rejection],
+    import: &[rhpipe_engine::arrow::record_batch::RecordBatch],
+) -> Result<(), table::TableError> {
     let mut sources: BTreeMap<(String, String), String> = BTreeMap::new();
     for row in crate::import::read(import)? {
         sources.insert((row.identity.to_string(), row.expression.to_string()), row.source.to_string());
@@ -272,23 +298,53 @@ fn diagonal(mesh: &Mesh) -> f64 {
     f64::from(norm([hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]]))
 }
 
-fn align_identity(device: &Device, config: &AlignConfig, neutral_name: &str, identity: &str, meshes: &BTreeMap<&str, &[u8]>, order: &[String]) -> Result<Vec<Row>, Rejection> {
+fn align_identity(
+    device: &Device,
+    config: &AlignConfig,
+    neutral_name: &str,
+    identity: &str,
+    meshes: &BTreeMap<&str, &[u8]>,
+    order: &[String],
+) -> Result<Vec<Row>, Rejection> {
     let decode = |expression: &str, bytes: &[u8]| {
-        encode::decode(bytes).map_err(|e| Rejection::expression(identity, expression, Code::CorruptMeshRow, format!("identity {identity}, expression {expression}: {e}")).whole_identity())
+        encode::decode(bytes).map_err(|e| {
+            Rejection::expression(
+                identity,
+                expression,
+                Code::CorruptMeshRow,
+                format!("identity {identity}, expression {expression}: {e}"),
+            )
+            .whole_identity()
+        })
     };
     let Some(neutral_bytes) = meshes.get(neutral_name) else {
-        return Err(Rejection::expression(identity, neutral_name, Code::MissingNeutral, format!("identity {identity}: no imported mesh for the neutral expression {neutral_name}")).whole_identity());
+        return Err(Rejection::expression(
+            identity,
+            neutral_name,
+            Code::MissingNeutral,
+            format!("identity {identity}: no imported mesh for the neutral expression {neutral_name}"),
+        )
+        .whole_identity());
     };
     let neutral = decode(neutral_name, neutral_bytes)?;
     let normalize = normalization(&neutral);
     let canonical_neutral = neutral.transformed(&normalize);
-    let scene = device
-        .scene(&canonical_neutral)
-        .map_err(|e| Rejection::expression(identity, neutral_name, Code::RenderError, format!("identity {identity}: {e}")).whole_identity())?;
+    let scene = device.scene(&canonical_neutral).map_err(|e| {
+        Rejection::expression(identity, neutral_name, Code::RenderError, format!("identity {identity}: {e}"))
+            .whole_identity()
+    })?;
     let mut rows = Vec::new();
     for (expression, bytes) in order.iter().filter_map(|e| Some((e, *meshes.get(e.as_str())?))) {
         let mesh = decode(expression, bytes)?;
-        let reject = |code: Code, message: String| Rejection::expression(identity, expression, code, format!("identity {identity}, expression {expression}: {message}")).whole_identity();
+        let reject = |code: Code, message: String| {
+            Rejection::expression(
+                identity,
+                expression,
+                code,
+                format!("identity {identity}, expression {expression}: {message}"),
+            )
+            .whole_identity()
+        };
         let ratio = diagonal(&mesh) / diagonal(&neutral).max(f64::MIN_POSITIVE);
         if !(ratio <= config.max_extent_ratio && ratio * config.max_extent_ratio >= 1.0) {
             return Err(reject(Code::ExtentMismatch, format!("bounding-box diagonal {ratio:.3} x the neutral's ({neutral_name}), outside align.max_extent_ratio = {} (other units, or a fragment?)", config.max_extent_ratio)));

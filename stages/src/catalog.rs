@@ -11,9 +11,9 @@
 //! | formats     | utf8         | image formats, sorted, comma-separated                |
 //! | sources     | uint32       | distinct source files (tars or image files)           |
 
+use crate::table;
 use rhpipe_engine::arrow::array::{ArrayRef, StringArray, UInt32Array, UInt64Array};
 use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
-use crate::table;
 use rhpipe_engine::{Item, ShardContext, ShardOutput, Stage, StageError, StageKind};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet};
@@ -59,8 +59,14 @@ impl Stage for Catalog {
         output_schema()
     }
 
-    fn run_shard(&self, ctx: &ShardContext, _config: &CatalogConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
-        let mut summaries: BTreeMap<String, Summary> = items.iter().map(|i| (i.identity.clone(), Summary::default())).collect();
+    fn run_shard(
+        &self,
+        ctx: &ShardContext,
+        _config: &CatalogConfig,
+        items: &[Item],
+    ) -> Result<ShardOutput, StageError> {
+        let mut summaries: BTreeMap<String, Summary> =
+            items.iter().map(|i| (i.identity.clone(), Summary::default())).collect();
         for image in crate::ingest::read(ctx.upstream("ingest")?)? {
             let summary = summaries.entry(image.identity.to_string()).or_default();
             summary.expressions += 1;
@@ -71,7 +77,8 @@ impl Stage for Catalog {
             summary.sources.insert(image.source.to_string());
         }
         ctx.tick(summaries.len() as u64);
-        let common = |set: &BTreeSet<Option<u32>>| if set.len() == 1 { set.iter().next().copied().flatten() } else { None };
+        let common =
+            |set: &BTreeSet<Option<u32>>| if set.len() == 1 { set.iter().next().copied().flatten() } else { None };
         let rows: Vec<(&String, &Summary)> = summaries.iter().collect();
         let columns: Vec<ArrayRef> = vec![
             Arc::new(rows.iter().map(|(id, _)| Some(id.as_str())).collect::<StringArray>()),
@@ -79,7 +86,11 @@ impl Stage for Catalog {
             Arc::new(rows.iter().map(|(_, s)| s.bytes).collect::<UInt64Array>()),
             Arc::new(rows.iter().map(|(_, s)| common(&s.widths)).collect::<UInt32Array>()),
             Arc::new(rows.iter().map(|(_, s)| common(&s.heights)).collect::<UInt32Array>()),
-            Arc::new(rows.iter().map(|(_, s)| Some(s.formats.iter().cloned().collect::<Vec<_>>().join(","))).collect::<StringArray>()),
+            Arc::new(
+                rows.iter()
+                    .map(|(_, s)| Some(s.formats.iter().cloned().collect::<Vec<_>>().join(",")))
+                    .collect::<StringArray>(),
+            ),
             Arc::new(rows.iter().map(|(_, s)| s.sources.len() as u32).collect::<UInt32Array>()),
         ];
         Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections: Vec::new() })

@@ -49,9 +49,9 @@
 //! | protocol | utf8 | the protocol as JSON (views, resolution, background, SSIM mode, LPIPS, Chamfer, normals, alignment, amplitude) |
 //! | thumbnail_target, thumbnail_pred | binary, null | `mean` rows: PNG of the front view (`thumbnail_size`), for the report's contact sheets |
 
-use crate::rejection_codes::RejectionCode as Code;
 use crate::mesh_rows::{self, MeshAt};
 use crate::register::Method;
+use crate::rejection_codes::RejectionCode as Code;
 use crate::table::{self, column};
 use rayon::prelude::*;
 use rhpipe_engine::arrow::array::{Array, ArrayRef, BinaryArray, BooleanArray, Float64Array, StringArray};
@@ -126,7 +126,9 @@ pub enum EvaluateError {
     Embree(#[from] rhpipe_render::EmbreeError),
     #[error(transparent)]
     Lpips(#[from] rhpipe_lpips::LpipsError),
-    #[error("evaluate.device=cuda, but this libtorch sees no CUDA device (install a CUDA torch wheel, or use device=cpu)")]
+    #[error(
+        "evaluate.device=cuda, but this libtorch sees no CUDA device (install a CUDA torch wheel, or use device=cpu)"
+    )]
     NoCuda,
 }
 
@@ -162,7 +164,8 @@ pub enum Amplitude {
 }
 
 impl Amplitude {
-    pub const ALL: [Amplitude; 4] = [Amplitude::TargetDepth, Amplitude::PredDepth, Amplitude::TargetRgb, Amplitude::PredRgb];
+    pub const ALL: [Amplitude; 4] =
+        [Amplitude::TargetDepth, Amplitude::PredDepth, Amplitude::TargetRgb, Amplitude::PredRgb];
 
     /// Its place in a row's `amplitudes` and in [`AMPLITUDE_COLUMNS`]: regions in
     /// `segment::REGIONS` order, each with its four amplitudes in [`Amplitude::ALL`] order.
@@ -171,7 +174,8 @@ impl Amplitude {
     }
 }
 
-pub const METRIC_COLUMNS: [&str; 7] = ["psnr", "ssim", "lpips", "chamfer", "depth_error", "normal_consistency", "silhouette_iou"];
+pub const METRIC_COLUMNS: [&str; 7] =
+    ["psnr", "ssim", "lpips", "chamfer", "depth_error", "normal_consistency", "silhouette_iou"];
 
 pub fn output_schema() -> SchemaRef {
     let mut fields = vec![
@@ -215,8 +219,13 @@ pub fn protocol(config: &EvaluateConfig, lpips_status: &str) -> String {
 
 fn lpips_status(config: &EvaluateConfig) -> String {
     match &config.lpips_weights {
-        None if !rhpipe_lpips::AVAILABLE => "missing: this rhpipe was built without the `torch` feature, so it has no LPIPS".into(),
-        None => "missing: no LPIPS weights configured (evaluate.lpips_weights; scripts/export_lpips_weights.py writes them)".into(),
+        None if !rhpipe_lpips::AVAILABLE => {
+            "missing: this rhpipe was built without the `torch` feature, so it has no LPIPS".into()
+        }
+        None => {
+            "missing: no LPIPS weights configured (evaluate.lpips_weights; scripts/export_lpips_weights.py writes them)"
+                .into()
+        }
         Some(_) => "ok".into(),
     }
 }
@@ -262,8 +271,10 @@ pub fn read(batches: &[RecordBatch]) -> Result<Vec<EvaluatedRow<'_>>, table::Tab
     for b in batches {
         let (ids, exprs) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?);
         let (methods, views) = (column::<StringArray>(b, "method")?, column::<StringArray>(b, "view")?);
-        let metrics: Vec<&Float64Array> = METRIC_COLUMNS.iter().map(|c| column::<Float64Array>(b, c)).collect::<Result<_, _>>()?;
-        let amplitudes: Vec<&Float64Array> = AMPLITUDE_COLUMNS.iter().map(|c| column::<Float64Array>(b, c)).collect::<Result<_, _>>()?;
+        let metrics: Vec<&Float64Array> =
+            METRIC_COLUMNS.iter().map(|c| column::<Float64Array>(b, c)).collect::<Result<_, _>>()?;
+        let amplitudes: Vec<&Float64Array> =
+            AMPLITUDE_COLUMNS.iter().map(|c| column::<Float64Array>(b, c)).collect::<Result<_, _>>()?;
         let seconds = column::<Float64Array>(b, "method_seconds")?;
         let (protocols, status) = (column::<StringArray>(b, "protocol")?, column::<StringArray>(b, "lpips_status")?);
         let thumbs = (column::<BinaryArray>(b, "thumbnail_target")?, column::<BinaryArray>(b, "thumbnail_pred")?);
@@ -276,7 +287,8 @@ pub fn read(batches: &[RecordBatch]) -> Result<Vec<EvaluatedRow<'_>>, table::Tab
                 metrics: std::array::from_fn(|k| f64_at(metrics[k], i)),
                 amplitudes: std::array::from_fn(|k| f64_at(amplitudes[k], i)),
                 seconds: seconds.value(i),
-                thumbnails: (thumbs.0.is_valid(i) && thumbs.1.is_valid(i)).then(|| (thumbs.0.value(i).to_vec(), thumbs.1.value(i).to_vec())),
+                thumbnails: (thumbs.0.is_valid(i) && thumbs.1.is_valid(i))
+                    .then(|| (thumbs.0.value(i).to_vec(), thumbs.1.value(i).to_vec())),
             };
             rows.push(EvaluatedRow { row, protocol: protocols.value(i), lpips_status: status.value(i) });
         }
@@ -310,19 +322,32 @@ struct Upstream<'a> {
 
 fn gather<'a>(upstream: &Upstream<'a>) -> Result<BTreeMap<String, Inputs<'a>>, table::TableError> {
     let mut out: BTreeMap<String, Inputs> = BTreeMap::new();
-    for ((identity, expression), mesh) in mesh_rows::by_item(upstream.align, upstream.streamed.map(|[_, align]| align))? {
+    for ((identity, expression), mesh) in mesh_rows::by_item(upstream.align, upstream.streamed.map(|[_, align]| align))?
+    {
         out.entry(identity.to_string()).or_default().targets.insert(expression.to_string(), mesh);
     }
     for row in crate::voxelize::read_regions(upstream.voxelize)? {
-        out.entry(row.identity.to_string()).or_default().seg.insert(row.expression.to_string(), VoxelField::new(row.voxels, row.seg.to_vec(), 2));
+        out.entry(row.identity.to_string())
+            .or_default()
+            .seg
+            .insert(row.expression.to_string(), VoxelField::new(row.voxels, row.seg.to_vec(), 2));
     }
-    let mut predictions = MeshAt::of_rows(upstream.register, upstream.streamed.map(|[register, _]| register))?.into_iter();
+    let mut predictions =
+        MeshAt::of_rows(upstream.register, upstream.streamed.map(|[register, _]| register))?.into_iter();
     for b in upstream.register {
         // A row has a mesh unless it has a `problem` (register's schema).
-        let (corresponded, problem) = (column::<BooleanArray>(b, "corresponded")?, column::<StringArray>(b, "problem")?);
-        for ((i, score), mesh) in crate::register::read_scores(std::slice::from_ref(b))?.into_iter().enumerate().zip(predictions.by_ref()) {
+        let (corresponded, problem) =
+            (column::<BooleanArray>(b, "corresponded")?, column::<StringArray>(b, "problem")?);
+        for ((i, score), mesh) in
+            crate::register::read_scores(std::slice::from_ref(b))?.into_iter().enumerate().zip(predictions.by_ref())
+        {
             if let Some(mesh) = mesh.filter(|_| problem.is_null(i)) {
-                let by_method = out.entry(score.identity.to_string()).or_default().predictions.entry(score.method.to_string()).or_default();
+                let by_method = out
+                    .entry(score.identity.to_string())
+                    .or_default()
+                    .predictions
+                    .entry(score.method.to_string())
+                    .or_default();
                 by_method.insert(score.expression.to_string(), (mesh, corresponded.value(i), score.identity_seconds));
             }
         }
@@ -331,7 +356,13 @@ fn gather<'a>(upstream: &Upstream<'a>) -> Result<BTreeMap<String, Inputs<'a>>, t
 }
 
 /// The similarity taking a method's neutral onto the target neutral (see the module docs).
-fn neutral_alignment(device: &Device, method: &str, predicted: &Mesh, corresponded: bool, target: &Mesh) -> Result<Similarity, String> {
+fn neutral_alignment(
+    device: &Device,
+    method: &str,
+    predicted: &Mesh,
+    corresponded: bool,
+    target: &Mesh,
+) -> Result<Similarity, String> {
     // `identity` and `optim` are the aligned target neutral or deformations of it. (So are
     // `reghead`'s meshes; they go through the fit below, which finds the identity up to
     // rounding: kept so that its recorded numbers stay as they are.)
@@ -339,7 +370,8 @@ fn neutral_alignment(device: &Device, method: &str, predicted: &Mesh, correspond
         return Ok(Similarity::IDENTITY);
     }
     if corresponded && predicted.positions.len() == target.positions.len() {
-        return Similarity::fit(&predicted.positions, &target.positions, None, true).ok_or_else(|| "degenerate neutral".to_string());
+        return Similarity::fit(&predicted.positions, &target.positions, None, true)
+            .ok_or_else(|| "degenerate neutral".to_string());
     }
     // Similarity ICP: start from matching bounding boxes, then closest points.
     let ((lo_p, hi_p), (lo_t, hi_t)) = (predicted.bounds(), target.bounds());
@@ -347,20 +379,24 @@ fn neutral_alignment(device: &Device, method: &str, predicted: &Mesh, correspond
     let scale = f64::from(extent(lo_t, hi_t) / extent(lo_p, hi_p));
     let centre = |lo: Vec3, hi: Vec3| -> [f64; 3] { std::array::from_fn(|k| f64::from(lo[k] + hi[k]) / 2.0) };
     let (cp, ct) = (centre(lo_p, hi_p), centre(lo_t, hi_t));
-    let mut total = Similarity { scale, rotation: Similarity::IDENTITY.rotation, translation: std::array::from_fn(|k| ct[k] - scale * cp[k]) };
+    let mut total = Similarity {
+        scale,
+        rotation: Similarity::IDENTITY.rotation,
+        translation: std::array::from_fn(|k| ct[k] - scale * cp[k]),
+    };
     let scene = device.scene(target).map_err(|e| e.to_string())?;
     let stride = (predicted.positions.len() / 4000).max(1);
     let samples: Vec<Vec3> = predicted.positions.iter().step_by(stride).copied().collect();
     for _ in 0..30 {
         let moved: Vec<Vec3> = samples.iter().map(|p| total.apply(*p)).collect();
-        let pairs: Vec<(Vec3, Vec3)> = moved.par_iter().filter_map(|p| scene.closest_point(*p, f32::INFINITY).map(|(q, _, _)| (*p, q))).collect();
+        let pairs: Vec<(Vec3, Vec3)> =
+            moved.par_iter().filter_map(|p| scene.closest_point(*p, f32::INFINITY).map(|(q, _, _)| (*p, q))).collect();
         let (from, to): (Vec<Vec3>, Vec<Vec3>) = pairs.into_iter().unzip();
         let Some(step) = Similarity::fit(&from, &to, None, true) else { break };
         total = step.after(&total);
     }
     Ok(total)
 }
-
 
 fn maps(f: &Frame) -> Maps<'_> {
     Maps { hit: &f.hit, depth: &f.depth, rgb: &f.rgb }
@@ -373,7 +409,15 @@ pub fn points(f: &Frame) -> rhpipe_metrics::Points<'_> {
 
 fn png(frame: &Frame) -> Option<Vec<u8>> {
     let mut bytes = Vec::new();
-    image::write_buffer_with_format(&mut std::io::Cursor::new(&mut bytes), &frame.rgb8(), frame.width, frame.height, image::ColorType::Rgb8, image::ImageFormat::Png).ok()?;
+    image::write_buffer_with_format(
+        &mut std::io::Cursor::new(&mut bytes),
+        &frame.rgb8(),
+        frame.width,
+        frame.height,
+        image::ColorType::Rgb8,
+        image::ImageFormat::Png,
+    )
+    .ok()?;
     Some(bytes)
 }
 
@@ -387,7 +431,12 @@ pub fn render_all(device: &Device, mesh: &Mesh, cameras: &[Camera]) -> Result<Ve
 /// [`render_all`] into `frames` (one per camera, reused where they are already there): the
 /// stage renders every view of every mesh into a few sets of buffers instead of faulting in
 /// fresh memory for each (~70 bytes per pixel).
-pub fn render_all_into(device: &Device, mesh: &Mesh, cameras: &[Camera], frames: &mut Vec<Frame>) -> Result<(), String> {
+pub fn render_all_into(
+    device: &Device,
+    mesh: &Mesh,
+    cameras: &[Camera],
+    frames: &mut Vec<Frame>,
+) -> Result<(), String> {
     let scene = device.scene(mesh).map_err(|e| e.to_string())?;
     frames.truncate(cameras.len());
     frames.resize_with(cameras.len(), || Frame::empty(0, 0));
@@ -434,14 +483,20 @@ fn view_regions(frames: &[Frame], seg: Option<&VoxelField>) -> [Vec<Vec<bool>>; 
 /// the pixel's ray meets it: its centre inside the box's projection, which its corners'
 /// bounding rectangle contains (a pixel of margin).
 fn region_candidates<'s>(seg: impl Iterator<Item = &'s VoxelField>, cameras: &[Camera]) -> Vec<Vec<bool>> {
-    let mut voxels: Vec<u32> = seg.flat_map(|field| field.voxels().into_iter().filter(|v| field.at(*v).is_some_and(|values| values.iter().any(|&x| x > 0.45)))).collect();
+    let mut voxels: Vec<u32> = seg
+        .flat_map(|field| {
+            field.voxels().into_iter().filter(|v| field.at(*v).is_some_and(|values| values.iter().any(|&x| x > 0.45)))
+        })
+        .collect();
     voxels.sort_unstable();
     voxels.dedup();
     let boxes: Vec<[Vec3; 8]> = voxels
         .iter()
         .map(|&v| {
             let c = rhpipe_geometry::voxel::centre(v).map(f64::from);
-            std::array::from_fn(|corner| std::array::from_fn(|k| (c[k] + if corner >> k & 1 == 1 { VOXEL } else { -VOXEL }) as f32))
+            std::array::from_fn(|corner| {
+                std::array::from_fn(|k| (c[k] + if corner >> k & 1 == 1 { VOXEL } else { -VOXEL }) as f32)
+            })
         })
         .collect();
     cameras
@@ -450,13 +505,17 @@ fn region_candidates<'s>(seg: impl Iterator<Item = &'s VoxelField>, cameras: &[C
             let (w, h) = (camera.width as usize, camera.height as usize);
             let mut mask = vec![false; w * h];
             for corners in &boxes {
-                let Some(projected) = corners.iter().map(|p| camera.project(*p).map(|(px, _)| px)).collect::<Option<Vec<[f32; 2]>>>() else {
+                let Some(projected) =
+                    corners.iter().map(|p| camera.project(*p).map(|(px, _)| px)).collect::<Option<Vec<[f32; 2]>>>()
+                else {
                     // A corner behind the camera (not in the protocol's views): every pixel.
                     mask.fill(true);
                     break;
                 };
                 let span = |axis: usize, size: usize| {
-                    let (lo, hi) = projected.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), p| (lo.min(p[axis]), hi.max(p[axis])));
+                    let (lo, hi) = projected
+                        .iter()
+                        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), p| (lo.min(p[axis]), hi.max(p[axis])));
                     // Pixel x's centre is x + 0.5.
                     let first = ((lo - 0.5).floor() as i64 - 1).clamp(0, size as i64) as usize;
                     let last = ((hi - 0.5).ceil() as i64 + 2).clamp(0, size as i64) as usize;
@@ -474,7 +533,13 @@ fn region_candidates<'s>(seg: impl Iterator<Item = &'s VoxelField>, cameras: &[C
 
 /// The seven metrics of one view, in `METRIC_COLUMNS` order.
 /// `camera` rendered both frames (the visible Chamfer searches along its pixels' rays).
-pub fn view_metrics(pred: &Frame, target: &Frame, camera: &Camera, config: &EvaluateConfig, lpips: Option<&rhpipe_lpips::Lpips>) -> Result<[Option<f64>; 7], rhpipe_lpips::LpipsError> {
+pub fn view_metrics(
+    pred: &Frame,
+    target: &Frame,
+    camera: &Camera,
+    config: &EvaluateConfig,
+    lpips: Option<&rhpipe_lpips::Lpips>,
+) -> Result<[Option<f64>; 7], rhpipe_lpips::LpipsError> {
     let mut metrics = metrics_but_lpips(pred, target, camera, config);
     metrics[LPIPS] = lpips_of(pred, target, config, lpips)?;
     Ok(metrics)
@@ -498,28 +563,63 @@ fn metrics_but_lpips(pred: &Frame, target: &Frame, camera: &Camera, config: &Eva
     ]
 }
 
-fn lpips_of(pred: &Frame, target: &Frame, config: &EvaluateConfig, lpips: Option<&rhpipe_lpips::Lpips>) -> Result<Option<f64>, rhpipe_lpips::LpipsError> {
-    lpips.map(|m| m.distance_between(&lpips_features(m, pred, config)?, &lpips_features(m, target, config)?)).transpose()
+fn lpips_of(
+    pred: &Frame,
+    target: &Frame,
+    config: &EvaluateConfig,
+    lpips: Option<&rhpipe_lpips::Lpips>,
+) -> Result<Option<f64>, rhpipe_lpips::LpipsError> {
+    lpips
+        .map(|m| m.distance_between(&lpips_features(m, pred, config)?, &lpips_features(m, target, config)?))
+        .transpose()
 }
 
 /// A render's LPIPS features (what [`lpips_of`] compares of its two frames).
-fn lpips_features(model: &rhpipe_lpips::Lpips, frame: &Frame, config: &EvaluateConfig) -> Result<rhpipe_lpips::Features, rhpipe_lpips::LpipsError> {
+fn lpips_features(
+    model: &rhpipe_lpips::Lpips,
+    frame: &Frame,
+    config: &EvaluateConfig,
+) -> Result<rhpipe_lpips::Features, rhpipe_lpips::LpipsError> {
     model.features(&frame.rgb, frame.width as usize, frame.height as usize, config.lpips_legacy_01_input)
 }
 
 /// One method's rows on one scored expression: one per view (metrics only), then `mean`
 /// with the views' mean metrics.
 /// `lpips`: the model and the target views' [`rhpipe_lpips::Lpips::features`].
-fn view_rows(mean: Row, cameras: &[Camera], pred: &[Frame], target: &[Frame], config: &EvaluateConfig, lpips: Option<(&rhpipe_lpips::Lpips, &[rhpipe_lpips::Features])>) -> Result<Vec<Row>, rhpipe_lpips::LpipsError> {
+fn view_rows(
+    mean: Row,
+    cameras: &[Camera],
+    pred: &[Frame],
+    target: &[Frame],
+    config: &EvaluateConfig,
+    lpips: Option<(&rhpipe_lpips::Lpips, &[rhpipe_lpips::Features])>,
+) -> Result<Vec<Row>, rhpipe_lpips::LpipsError> {
     // The views in parallel too: each metric's own serial parts (the hit lists, the padded
     // planes, the one-pass means) then overlap. Every view's numbers are the same.
-    let mut per_view: Vec<[Option<f64>; 7]> = pred.par_iter().zip(target).zip(cameras).map(|((p, t), camera)| metrics_but_lpips(p, t, camera, config)).collect();
+    let mut per_view: Vec<[Option<f64>; 7]> = pred
+        .par_iter()
+        .zip(target)
+        .zip(cameras)
+        .map(|((p, t), camera)| metrics_but_lpips(p, t, camera, config))
+        .collect();
     if let Some((model, target_features)) = lpips {
         for ((metrics, p), t) in per_view.iter_mut().zip(pred).zip(target_features) {
             metrics[LPIPS] = Some(model.distance_between(&lpips_features(model, p, config)?, t)?);
         }
     }
-    let mut rows: Vec<Row> = cameras.iter().zip(&per_view).map(|(camera, metrics)| Row { identity: mean.identity.clone(), expression: mean.expression.clone(), method: mean.method.clone(), view: camera.name.clone(), metrics: *metrics, seconds: mean.seconds, ..Row::default() }).collect();
+    let mut rows: Vec<Row> = cameras
+        .iter()
+        .zip(&per_view)
+        .map(|(camera, metrics)| Row {
+            identity: mean.identity.clone(),
+            expression: mean.expression.clone(),
+            method: mean.method.clone(),
+            view: camera.name.clone(),
+            metrics: *metrics,
+            seconds: mean.seconds,
+            ..Row::default()
+        })
+        .collect();
     rows.push(Row { metrics: mean_metrics(&per_view), ..mean });
     Ok(rows)
 }
@@ -605,29 +705,59 @@ impl<'a> Renders<'a> {
     }
 }
 
-fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &EvaluateConfig, neutral_name: &str, item: &Item, inputs: &Inputs) -> Result<Vec<Row>, Rejection> {
-    let reject = |code: Code, message: String| Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity));
+fn identity_rows(
+    device: &Device,
+    lpips: Option<&rhpipe_lpips::Lpips>,
+    config: &EvaluateConfig,
+    neutral_name: &str,
+    item: &Item,
+    inputs: &Inputs,
+) -> Result<Vec<Row>, Rejection> {
+    let reject = |code: Code, message: String| {
+        Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity))
+    };
     // Nothing registered (`register.held_out_only` skipped a training identity): nothing
     // to score, so the targets are not rendered either.
     if inputs.predictions.is_empty() {
         return Ok(Vec::new());
     }
     let cameras = ViewSet::Evaluation.cameras(config.image_size, config.image_size);
-    let thumb_camera = Camera::orbit(0.0, 0.0, rhpipe_geometry::camera::CAMERA_RADIUS, rhpipe_geometry::camera::CAMERA_VFOV_DEG, config.thumbnail_size, config.thumbnail_size);
+    let thumb_camera = Camera::orbit(
+        0.0,
+        0.0,
+        rhpipe_geometry::camera::CAMERA_RADIUS,
+        rhpipe_geometry::camera::CAMERA_VFOV_DEG,
+        config.thumbnail_size,
+        config.thumbnail_size,
+    );
     let expressions: Vec<&String> = item.expressions.iter().filter(|e| *e != neutral_name).collect();
     let reference = config.reference_expression.as_str();
     // The registration neutral is also a local-amplitude target (Table 5's open mouth, from
     // the closed-mouth reference): rendered for that alone, its row carries no metrics.
     let neutral_amplitude = reference != neutral_name && expressions.iter().any(|e| *e == reference);
-    let rendered_targets: Vec<&str> = expressions.iter().map(|e| e.as_str()).chain(neutral_amplitude.then_some(neutral_name)).collect();
-    let target_at = |e: &str| inputs.targets.get(e).copied().ok_or_else(|| reject(Code::MissingMesh, format!("expression {e}: no aligned mesh")));
-    let target_of = |e: &str| target_at(e)?.decode().map_err(|err| reject(Code::MissingMesh, format!("expression {e}: unreadable aligned mesh: {err}")));
+    let rendered_targets: Vec<&str> =
+        expressions.iter().map(|e| e.as_str()).chain(neutral_amplitude.then_some(neutral_name)).collect();
+    let target_at = |e: &str| {
+        inputs
+            .targets
+            .get(e)
+            .copied()
+            .ok_or_else(|| reject(Code::MissingMesh, format!("expression {e}: no aligned mesh")))
+    };
+    let target_of = |e: &str| {
+        target_at(e)?
+            .decode()
+            .map_err(|err| reject(Code::MissingMesh, format!("expression {e}: unreadable aligned mesh: {err}")))
+    };
     let target_neutral = match inputs.targets.get(neutral_name) {
         None => Err(reject(Code::MissingNeutral, format!("no aligned `{neutral_name}`"))),
-        Some(at) => at.decode().map_err(|err| reject(Code::MissingNeutral, format!("aligned `{neutral_name}` unreadable: {err}"))),
+        Some(at) => at
+            .decode()
+            .map_err(|err| reject(Code::MissingNeutral, format!("aligned `{neutral_name}` unreadable: {err}"))),
     }?;
     rendered_targets.iter().try_for_each(|e| target_at(e).map(drop))?;
-    let methods = method_alignments(device, neutral_name, &target_neutral, inputs).map_err(|(method, m)| reject(Code::AlignmentFailed, format!("method {method}: {m}")))?;
+    let methods = method_alignments(device, neutral_name, &target_neutral, inputs)
+        .map_err(|(method, m)| reject(Code::AlignmentFailed, format!("method {method}: {m}")))?;
     let mut renders = Renders::new(device, &cameras, thumb_camera, &target_neutral);
     // One expression at a time: its target's renders, then each method's, scored and
     // dropped, so memory does not grow with the expressions. Only the reference
@@ -642,36 +772,73 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
         let e = rendered_targets[at];
         let target = target_of(e)?;
         let target_slot = renders.target(&target).map_err(|m| reject(Code::RenderError, m))?;
-        let regions = if e == reference { Default::default() } else { view_regions(renders.views(target_slot), inputs.seg.get(e)) };
+        let regions = if e == reference {
+            Default::default()
+        } else {
+            view_regions(renders.views(target_slot), inputs.seg.get(e))
+        };
         if e == reference {
-            kept = Some(Reference::new(renders.views(target_slot), &region_candidates(inputs.seg.values(), &cameras), methods.len()));
+            kept = Some(Reference::new(
+                renders.views(target_slot),
+                &region_candidates(inputs.seg.values(), &cameras),
+                methods.len(),
+            ));
         }
         // The target views' LPIPS features: the network's pass over a target, once for every
         // method scored on it (computed with the first).
         let mut target_features: Option<Vec<rhpipe_lpips::Features>> = None;
         for (m, (method, predictions, alignment)) in methods.iter().enumerate() {
             let Some((prediction, _, seconds)) = predictions.get(e) else { continue };
-            let bytes = prediction.bytes().map_err(|err| reject(Code::MissingMesh, format!("method {method}, expression {e}: {err}")))?;
+            let bytes = prediction
+                .bytes()
+                .map_err(|err| reject(Code::MissingMesh, format!("method {method}, expression {e}: {err}")))?;
             // An undecodable prediction is not scored; an unreadable cache rejects the identity.
             let Ok(mesh) = encode::decode(&bytes) else { continue };
             drop(bytes);
-            let pred_slot = renders.prediction(&mesh.transformed(alignment), &target, target_slot).map_err(|m| reject(Code::RenderError, m))?;
+            let pred_slot = renders
+                .prediction(&mesh.transformed(alignment), &target, target_slot)
+                .map_err(|m| reject(Code::RenderError, m))?;
             let (target_views, pred_views) = (renders.views(target_slot), renders.views(pred_slot));
             let amplitudes = match &kept {
-                Some(kept) if e != reference => kept.local_amplitudes(config, m, &regions, target_views, pred_views).unwrap_or([None; 8]),
+                Some(kept) if e != reference => {
+                    kept.local_amplitudes(config, m, &regions, target_views, pred_views).unwrap_or([None; 8])
+                }
                 _ => [None; 8],
             };
-            let mean = Row { identity: item.identity.clone(), expression: e.to_string(), method: (*method).clone(), view: "mean".into(), amplitudes, seconds: *seconds, ..Row::default() };
+            let mean = Row {
+                identity: item.identity.clone(),
+                expression: e.to_string(),
+                method: (*method).clone(),
+                view: "mean".into(),
+                amplitudes,
+                seconds: *seconds,
+                ..Row::default()
+            };
             // The neutral has its local-amplitude row only (no metrics).
             let rows = match e == neutral_name {
                 true => vec![mean],
                 false => {
-                    let lpips_failed = |err: rhpipe_lpips::LpipsError| reject(Code::LpipsFailed, format!("expression {e}: {err}"));
+                    let lpips_failed =
+                        |err: rhpipe_lpips::LpipsError| reject(Code::LpipsFailed, format!("expression {e}: {err}"));
                     if let (Some(model), None) = (lpips, &target_features) {
-                        target_features = Some(target_views.iter().map(|t| lpips_features(model, t, config)).collect::<Result<_, _>>().map_err(lpips_failed)?);
+                        target_features = Some(
+                            target_views
+                                .iter()
+                                .map(|t| lpips_features(model, t, config))
+                                .collect::<Result<_, _>>()
+                                .map_err(lpips_failed)?,
+                        );
                     }
                     let lpips = lpips.zip(target_features.as_deref());
-                    view_rows(Row { thumbnails: renders.thumbnail(target_slot).zip(renders.thumbnail(pred_slot)), ..mean }, &cameras, pred_views, target_views, config, lpips).map_err(lpips_failed)?
+                    view_rows(
+                        Row { thumbnails: renders.thumbnail(target_slot).zip(renders.thumbnail(pred_slot)), ..mean },
+                        &cameras,
+                        pred_views,
+                        target_views,
+                        config,
+                        lpips,
+                    )
+                    .map_err(lpips_failed)?
                 }
             };
             rows_of.insert((m, at), rows);
@@ -688,15 +855,28 @@ fn identity_rows(device: &Device, lpips: Option<&rhpipe_lpips::Lpips>, config: &
 /// a (readable) neutral, each fitted once.
 type MethodInputs<'i, 'a> = (&'i String, &'i Predictions<'a>, Similarity);
 
-fn method_alignments<'i, 'a>(device: &Device, neutral_name: &str, target_neutral: &Mesh, inputs: &'i Inputs<'a>) -> Result<Vec<MethodInputs<'i, 'a>>, (String, String)> {
+fn method_alignments<'i, 'a>(
+    device: &Device,
+    neutral_name: &str,
+    target_neutral: &Mesh,
+    inputs: &'i Inputs<'a>,
+) -> Result<Vec<MethodInputs<'i, 'a>>, (String, String)> {
     inputs
         .predictions
         .iter()
-        .filter_map(|(method, predictions)| predictions.get(neutral_name).map(|(at, corresponded, _)| (method, predictions, at, *corresponded)))
+        .filter_map(|(method, predictions)| {
+            predictions.get(neutral_name).map(|(at, corresponded, _)| (method, predictions, at, *corresponded))
+        })
         .filter_map(|(method, predictions, at, corresponded)| {
             // A method without a readable neutral is not scored (as one without a neutral).
             let neutral = at.bytes().map_err(|m| (method.clone(), m)).map(|bytes| encode::decode(&bytes).ok());
-            neutral.transpose().map(|neutral| neutral.and_then(|neutral| neutral_alignment(device, method, &neutral, corresponded, target_neutral).map(|a| (method, predictions, a)).map_err(|m| (method.clone(), m))))
+            neutral.transpose().map(|neutral| {
+                neutral.and_then(|neutral| {
+                    neutral_alignment(device, method, &neutral, corresponded, target_neutral)
+                        .map(|a| (method, predictions, a))
+                        .map_err(|m| (method.clone(), m))
+                })
+            })
         })
         .collect()
 }
@@ -711,7 +891,11 @@ struct KeptMaps {
 impl KeptMaps {
     fn of(frame: &Frame, pixels: &[u32]) -> KeptMaps {
         let at = |i: &u32| *i as usize;
-        KeptMaps { hit: pixels.iter().map(|i| frame.hit[at(i)]).collect(), depth: pixels.iter().map(|i| frame.depth[at(i)]).collect(), rgb: pixels.iter().map(|i| frame.rgb[at(i)]).collect() }
+        KeptMaps {
+            hit: pixels.iter().map(|i| frame.hit[at(i)]).collect(),
+            depth: pixels.iter().map(|i| frame.depth[at(i)]).collect(),
+            rgb: pixels.iter().map(|i| frame.rgb[at(i)]).collect(),
+        }
     }
 
     fn maps(&self) -> Maps<'_> {
@@ -735,7 +919,11 @@ struct Reference {
 
 impl Reference {
     fn new(target: &[Frame], candidates: &[Vec<bool>], methods: usize) -> Reference {
-        let pixels: Vec<Vec<u32>> = target.iter().zip(candidates).map(|(f, can)| (0..f.hit.len() as u32).filter(|&i| f.hit[i as usize] && can[i as usize]).collect()).collect();
+        let pixels: Vec<Vec<u32>> = target
+            .iter()
+            .zip(candidates)
+            .map(|(f, can)| (0..f.hit.len() as u32).filter(|&i| f.hit[i as usize] && can[i as usize]).collect())
+            .collect();
         let target = target.iter().zip(&pixels).map(|(f, p)| KeptMaps::of(f, p)).collect();
         Reference { pixels, target, methods: (0..methods).map(|_| None).collect() }
     }
@@ -747,15 +935,34 @@ impl Reference {
     /// Local amplitude of `method` against the reference expression, per region and kind
     /// (the `AMPLITUDE_COLUMNS` order), pooled over the views: each view's means weighted
     /// by its active pixels. `None` when the method has no reference render.
-    fn local_amplitudes(&self, config: &EvaluateConfig, method: usize, regions: &[Vec<Vec<bool>>; 2], target: &[Frame], pred: &[Frame]) -> Option<[Option<f64>; 8]> {
+    fn local_amplitudes(
+        &self,
+        config: &EvaluateConfig,
+        method: usize,
+        regions: &[Vec<Vec<bool>>; 2],
+        target: &[Frame],
+        pred: &[Frame],
+    ) -> Option<[Option<f64>; 8]> {
         let pred_ref = self.methods[method].as_ref()?;
         let mut amplitudes = [None; 8];
         for (r, region) in regions.iter().enumerate() {
-            let kinds = [(Change::Depth, config.amplitude_tau_depth, Amplitude::TargetDepth, Amplitude::PredDepth), (Change::Rgb, config.amplitude_tau_rgb, Amplitude::TargetRgb, Amplitude::PredRgb)];
+            let kinds = [
+                (Change::Depth, config.amplitude_tau_depth, Amplitude::TargetDepth, Amplitude::PredDepth),
+                (Change::Rgb, config.amplitude_tau_rgb, Amplitude::TargetRgb, Amplitude::PredRgb),
+            ];
             for (kind, tau, target_slot, pred_slot) in kinds {
                 let (mut n, mut at, mut ap) = (0usize, 0.0f64, 0.0f64);
                 for v in 0..target.len() {
-                    let a = amplitude_at(&self.pixels[v], &region[v], &self.target[v].maps(), &maps(&target[v]), &pred_ref[v].maps(), &maps(&pred[v]), kind, tau);
+                    let a = amplitude_at(
+                        &self.pixels[v],
+                        &region[v],
+                        &self.target[v].maps(),
+                        &maps(&target[v]),
+                        &pred_ref[v].maps(),
+                        &maps(&pred[v]),
+                        kind,
+                        tau,
+                    );
                     n += a.active_pixels;
                     at += a.target * a.active_pixels as f64;
                     ap += a.predicted * a.active_pixels as f64;
@@ -773,7 +980,14 @@ impl Reference {
 /// The benchmark: `evaluate`'s whole work for one identity and `methods` (renders,
 /// metrics, amplitudes, thumbnails); returns the (target, prediction) meshes of its scored
 /// expressions too, per method, so that a reference can be timed on the same renders.
-pub fn bench_identity(register: &[RecordBatch], align: &[RecordBatch], voxelize: &[RecordBatch], config: &EvaluateConfig, neutral: &str, methods: &[&str]) -> Result<(String, usize, f64, Vec<(Mesh, Mesh)>), String> {
+pub fn bench_identity(
+    register: &[RecordBatch],
+    align: &[RecordBatch],
+    voxelize: &[RecordBatch],
+    config: &EvaluateConfig,
+    neutral: &str,
+    methods: &[&str],
+) -> Result<(String, usize, f64, Vec<(Mesh, Mesh)>), String> {
     let device = Device::new("verbose=0").map_err(|e| e.to_string())?;
     let lpips = load_lpips(config).map_err(|e| e.to_string())?;
     let mut all = gather(&Upstream { register, align, voxelize, streamed: None }).map_err(|e| e.to_string())?;
@@ -787,7 +1001,13 @@ pub fn bench_identity(register: &[RecordBatch], align: &[RecordBatch], voxelize:
             pairs.push((target.decode()?, at.decode()?));
         }
     }
-    let expressions: Vec<String> = inputs.predictions.values().flat_map(|p| p.keys().cloned()).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
+    let expressions: Vec<String> = inputs
+        .predictions
+        .values()
+        .flat_map(|p| p.keys().cloned())
+        .collect::<std::collections::BTreeSet<_>>()
+        .into_iter()
+        .collect();
     let item = Item { identity: identity.clone(), expressions };
     let started = std::time::Instant::now();
     identity_rows(&device, lpips.as_ref(), config, neutral, &item, &inputs).map_err(|r| r.message)?;
@@ -805,26 +1025,48 @@ impl Stage for Evaluate {
     /// not every mesh of its identities and methods.
     const UPSTREAM_STREAMED: &'static [(&'static str, &'static str)] = &[("register", "mesh"), ("align", "mesh")];
     /// Of `voxelize`, the segmentation (not the features).
-    const UPSTREAM_COLUMNS: &'static [(&'static str, &'static [&'static str])] = &[("voxelize", crate::voxelize::REGION_COLUMNS)];
+    const UPSTREAM_COLUMNS: &'static [(&'static str, &'static [&'static str])] =
+        &[("voxelize", crate::voxelize::REGION_COLUMNS)];
 
     fn output_schema(&self) -> SchemaRef {
         output_schema()
     }
 
-    fn input_files(&self, _ctx: &rhpipe_engine::RunContext, config: &EvaluateConfig) -> Result<Vec<PathBuf>, StageError> {
+    fn input_files(
+        &self,
+        _ctx: &rhpipe_engine::RunContext,
+        config: &EvaluateConfig,
+    ) -> Result<Vec<PathBuf>, StageError> {
         Ok(config.lpips_weights.iter().filter(|p| p.is_file()).cloned().collect())
     }
 
-    fn run_shard(&self, ctx: &ShardContext, config: &EvaluateConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
+    fn run_shard(
+        &self,
+        ctx: &ShardContext,
+        config: &EvaluateConfig,
+        items: &[Item],
+    ) -> Result<ShardOutput, StageError> {
         let device = Device::new("verbose=0").map_err(EvaluateError::from)?;
         let lpips = load_lpips(config)?;
         let streamed = [ctx.streamed("register", "mesh")?, ctx.streamed("align", "mesh")?];
-        let inputs = gather(&Upstream { register: ctx.upstream("register")?, align: ctx.upstream("align")?, voxelize: ctx.upstream("voxelize")?, streamed: Some(streamed) })?;
+        let inputs = gather(&Upstream {
+            register: ctx.upstream("register")?,
+            align: ctx.upstream("align")?,
+            voxelize: ctx.upstream("voxelize")?,
+            streamed: Some(streamed),
+        })?;
         let empty = Inputs::default();
         let outcomes: Vec<Result<Vec<Row>, Rejection>> = items
             .iter()
             .map(|item| {
-                let out = identity_rows(&device, lpips.as_ref(), config, &ctx.run.vocabulary.neutral, item, inputs.get(&item.identity).unwrap_or(&empty));
+                let out = identity_rows(
+                    &device,
+                    lpips.as_ref(),
+                    config,
+                    &ctx.run.vocabulary.neutral,
+                    item,
+                    inputs.get(&item.identity).unwrap_or(&empty),
+                );
                 ctx.tick(1);
                 out
             })
@@ -871,7 +1113,14 @@ mod tests {
     use rhpipe_geometry::shapes;
 
     fn front(size: u32) -> Camera {
-        Camera::orbit(0.0, 0.0, rhpipe_geometry::camera::CAMERA_RADIUS, rhpipe_geometry::camera::CAMERA_VFOV_DEG, size, size)
+        Camera::orbit(
+            0.0,
+            0.0,
+            rhpipe_geometry::camera::CAMERA_RADIUS,
+            rhpipe_geometry::camera::CAMERA_VFOV_DEG,
+            size,
+            size,
+        )
     }
 
     #[test]
@@ -896,7 +1145,8 @@ mod tests {
     #[test]
     #[cfg(feature = "torch")]
     fn lpips_of_a_render_against_itself_is_zero_and_of_another_positive() {
-        let weights = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/golden/lpips_alex_rand_seed0.safetensors");
+        let weights =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/golden/lpips_alex_rand_seed0.safetensors");
         let config = EvaluateConfig { lpips_weights: Some(weights), ..EvaluateConfig::default() };
         let model = load_lpips(&config).unwrap().expect("weights configured");
         let device = Device::new("verbose=0").unwrap();
@@ -920,7 +1170,10 @@ mod tests {
     fn a_mesh_rendered_for_the_identity_is_rendered_once() {
         let device = Device::new("verbose=0").unwrap();
         let neutral = shapes::icosphere([0.0; 3], 0.4, 3);
-        let (smile, other) = (neutral.transformed(&Similarity { scale: 1.1, ..Similarity::IDENTITY }), shapes::icosphere([0.0; 3], 0.3, 2));
+        let (smile, other) = (
+            neutral.transformed(&Similarity { scale: 1.1, ..Similarity::IDENTITY }),
+            shapes::icosphere([0.0; 3], 0.3, 2),
+        );
         let cameras = ViewSet::Evaluation.cameras(32, 32);
         let mut renders = Renders::new(&device, &cameras, front(16), &neutral);
         let target = renders.target(&smile).unwrap();
@@ -932,7 +1185,14 @@ mod tests {
         // Each slot holds its mesh's renders (views and thumbnail).
         for (slot, mesh) in [(Slot::Target, &smile), (Slot::Neutral, &neutral), (Slot::Prediction, &other)] {
             let fresh = render_all(&device, mesh, &cameras).unwrap();
-            assert!(renders.views(slot).iter().zip(&fresh).all(|(a, b)| a.hit == b.hit && a.depth == b.depth && a.rgb == b.rgb), "{slot:?}");
+            assert!(
+                renders
+                    .views(slot)
+                    .iter()
+                    .zip(&fresh)
+                    .all(|(a, b)| a.hit == b.hit && a.depth == b.depth && a.rgb == b.rgb),
+                "{slot:?}"
+            );
             assert_eq!(renders.thumbnail(slot), png(&render_all(&device, mesh, &[front(16)]).unwrap()[0]), "{slot:?}");
         }
     }
@@ -943,15 +1203,24 @@ mod tests {
     fn region_candidates_contain_every_region_pixel() {
         let device = Device::new("verbose=0").unwrap();
         let mesh = shapes::icosphere([0.0; 3], 0.4, 4);
-        let mut voxels: Vec<u32> = rhpipe_geometry::voxel::voxelize(&mesh.positions, &mesh.triangles).into_iter().map(|(v, _)| v).collect();
+        let mut voxels: Vec<u32> =
+            rhpipe_geometry::voxel::voxelize(&mesh.positions, &mesh.triangles).into_iter().map(|(v, _)| v).collect();
         voxels.dedup();
         // Channel 0 on one side, channel 1 a band below, with values near the threshold.
-        let seg: Vec<f32> = voxels.iter().flat_map(|&v| { let c = rhpipe_geometry::voxel::centre(v); [if c[0] > 0.15 { 1.0 } else { 0.0 }, if c[1] < -0.2 { 0.55 } else { 0.3 }] }).collect();
+        let seg: Vec<f32> = voxels
+            .iter()
+            .flat_map(|&v| {
+                let c = rhpipe_geometry::voxel::centre(v);
+                [if c[0] > 0.15 { 1.0 } else { 0.0 }, if c[1] < -0.2 { 0.55 } else { 0.3 }]
+            })
+            .collect();
         let field = VoxelField::new(&voxels, seg, 2);
         let cameras = ViewSet::Evaluation.cameras(96, 96);
         let candidates = region_candidates(std::iter::once(&field), &cameras);
         let (mut in_regions, mut hits, mut kept) = (0, 0, 0);
-        for ((frame, camera), can) in render_all(&device, &mesh, &cameras).unwrap().iter().zip(&cameras).zip(&candidates) {
+        for ((frame, camera), can) in
+            render_all(&device, &mesh, &cameras).unwrap().iter().zip(&cameras).zip(&candidates)
+        {
             for region in region_masks(frame, Some(&field)) {
                 assert!(region.iter().zip(can).all(|(r, c)| !r || *c), "{}", camera.name);
                 in_regions += region.iter().filter(|r| **r).count();
@@ -981,7 +1250,11 @@ mod tests {
         let device = Device::new("verbose=0").unwrap();
         let target = shapes::icosphere([0.0; 3], 0.45, 3);
         let (s, c) = 0.2f64.sin_cos();
-        let frame = Similarity { scale: 2.0, rotation: [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], translation: [0.3, -0.1, 0.2] };
+        let frame = Similarity {
+            scale: 2.0,
+            rotation: [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]],
+            translation: [0.3, -0.1, 0.2],
+        };
         let predicted = target.transformed(&frame);
         // Corresponded: Procrustes on the shared vertices recovers the inverse exactly.
         let fit = neutral_alignment(&device, "imported", &predicted, true, &target).unwrap();

@@ -50,7 +50,14 @@ pub struct FilterConfig {
 
 impl Default for FilterConfig {
     fn default() -> Self {
-        FilterConfig { annotations: Vec::new(), policy: Policy::Majority, tie: Decision::Reject, min_votes: 2, unannotated: Decision::Accept, require_complete: true }
+        FilterConfig {
+            annotations: Vec::new(),
+            policy: Policy::Majority,
+            tie: Decision::Reject,
+            min_votes: 2,
+            unannotated: Decision::Accept,
+            require_complete: true,
+        }
     }
 }
 
@@ -115,11 +122,12 @@ pub struct Annotations {
 impl Annotations {
     fn push(&mut self, origin: String, fields: [String; 6], time: Result<i64, String>) {
         let [identity, expression, target, annotator, verdict, reason] = fields;
-        let missing: Vec<&str> = [("identity", &identity), ("target", &target), ("annotator", &annotator), ("verdict", &verdict)]
-            .iter()
-            .filter(|(_, v)| v.is_empty())
-            .map(|(name, _)| *name)
-            .collect();
+        let missing: Vec<&str> =
+            [("identity", &identity), ("target", &target), ("annotator", &annotator), ("verdict", &verdict)]
+                .iter()
+                .filter(|(_, v)| v.is_empty())
+                .map(|(name, _)| *name)
+                .collect();
         let problem = if !missing.is_empty() {
             Some(format!("missing field(s) {}", missing.join(", ")))
         } else if !VERDICTS.contains(&verdict.as_str()) {
@@ -130,8 +138,12 @@ impl Annotations {
             time.as_ref().err().cloned()
         };
         match (problem, time) {
-            (None, Ok(time)) => self.votes.push(Vote { identity, expression, target, annotator, verdict, reason, time, origin }),
-            (problem, _) => self.bad.push(BadRow { origin, identity, expression, problem: problem.unwrap_or_default() }),
+            (None, Ok(time)) => {
+                self.votes.push(Vote { identity, expression, target, annotator, verdict, reason, time, origin })
+            }
+            (problem, _) => {
+                self.bad.push(BadRow { origin, identity, expression, problem: problem.unwrap_or_default() })
+            }
         }
     }
 }
@@ -161,8 +173,12 @@ pub fn decide(config: &FilterConfig, counts: Counts) -> Option<(Decision, String
         Policy::Unanimous => (Decision::Reject, format!("not unanimous ({accept} accept, {reject} reject)")),
         Policy::AnyReject if reject > 0 => (Decision::Reject, format!("{reject} reject(s)")),
         Policy::AnyReject => (Decision::Accept, "no reject".to_string()),
-        Policy::MinVotes if accept >= config.min_votes && reject == 0 => (Decision::Accept, format!("{accept} >= {} accepts", config.min_votes)),
-        Policy::MinVotes => (Decision::Reject, format!("{accept} accepts, {reject} rejects (need {} and none)", config.min_votes)),
+        Policy::MinVotes if accept >= config.min_votes && reject == 0 => {
+            (Decision::Accept, format!("{accept} >= {} accepts", config.min_votes))
+        }
+        Policy::MinVotes => {
+            (Decision::Reject, format!("{accept} accepts, {reject} rejects (need {} and none)", config.min_votes))
+        }
     };
     Some((decision, if unsure > 0 { format!("{rule}, {unsure} unsure") } else { rule }))
 }
@@ -185,9 +201,12 @@ fn read_csv(path: &Path) -> Result<Annotations, FilterError> {
     let mut out = Annotations::default();
     for (line_no, line) in lines {
         let fields: Vec<&str> = line.split(',').map(str::trim).collect();
-        let get = |name: &str| index(name).and_then(|i| fields.get(i)).map(|s| s.trim_matches('"').to_string()).unwrap_or_default();
+        let get = |name: &str| {
+            index(name).and_then(|i| fields.get(i)).map(|s| s.trim_matches('"').to_string()).unwrap_or_default()
+        };
         let time = get("time");
-        let time = if time.is_empty() { Ok(0) } else { time.parse().map_err(|_| format!("time `{time}` is not an integer")) };
+        let time =
+            if time.is_empty() { Ok(0) } else { time.parse().map_err(|_| format!("time `{time}` is not an integer")) };
         out.push(format!("{}:{}", path.display(), line_no + 1), FIELDS.map(get), time);
     }
     Ok(out)
@@ -202,7 +221,12 @@ fn read_jsonl(path: &Path) -> Result<Annotations, FilterError> {
         let v: serde_json::Value = match serde_json::from_str(line) {
             Ok(v) => v,
             Err(e) => {
-                out.bad.push(BadRow { origin, identity: String::new(), expression: String::new(), problem: format!("not a JSON object: {e}") });
+                out.bad.push(BadRow {
+                    origin,
+                    identity: String::new(),
+                    expression: String::new(),
+                    problem: format!("not a JSON object: {e}"),
+                });
                 continue;
             }
         };
@@ -228,7 +252,9 @@ fn read_parquet(path: &Path) -> Result<Annotations, FilterError> {
             return Err(bad("needs utf8 columns identity, expression, target, annotator, verdict".into()));
         }
         let times = b.column_by_name("time").and_then(|c| c.as_any().downcast_ref::<Int64Array>().cloned());
-        let value = |c: &Option<StringArray>, i: usize| c.as_ref().filter(|a| a.is_valid(i)).map(|a| a.value(i).to_string()).unwrap_or_default();
+        let value = |c: &Option<StringArray>, i: usize| {
+            c.as_ref().filter(|a| a.is_valid(i)).map(|a| a.value(i).to_string()).unwrap_or_default()
+        };
         for i in 0..b.num_rows() {
             row += 1;
             let fields: [String; 6] = std::array::from_fn(|k| value(&cols[k], i));
@@ -244,7 +270,10 @@ pub fn read_annotations(path: &Path) -> Result<Annotations, FilterError> {
         Some("csv") => read_csv(path),
         Some("jsonl") => read_jsonl(path),
         Some("parquet") => read_parquet(path),
-        _ => Err(FilterError::Annotations { path: path.to_path_buf(), message: "expected a .csv, .jsonl or .parquet file".into() }),
+        _ => Err(FilterError::Annotations {
+            path: path.to_path_buf(),
+            message: "expected a .csv, .jsonl or .parquet file".into(),
+        }),
     }
 }
 
@@ -269,7 +298,8 @@ pub fn decide_item(config: &FilterConfig, votes: &[&Vote]) -> ItemDecision {
     for vote in sorted {
         if let Some(previous) = latest.insert((vote.target.clone(), vote.annotator.clone()), vote) {
             if previous.verdict != vote.verdict {
-                conflicts.push(format!("{} ({}): {} -> {}", vote.annotator, vote.target, previous.verdict, vote.verdict));
+                conflicts
+                    .push(format!("{} ({}): {} -> {}", vote.annotator, vote.target, previous.verdict, vote.verdict));
             }
         }
     }
@@ -351,7 +381,8 @@ impl Stage for Filter {
     const UPSTREAM: &'static [&'static str] = &["import"];
     /// Only the items (identity, expression): the decisions come from the annotations, and
     /// `import`'s meshes are ~1 MB a row.
-    const UPSTREAM_COLUMNS: &'static [(&'static str, &'static [&'static str])] = &[("import", &[rhpipe_engine::IDENTITY_COLUMN, rhpipe_engine::EXPRESSION_COLUMN])];
+    const UPSTREAM_COLUMNS: &'static [(&'static str, &'static [&'static str])] =
+        &[("import", &[rhpipe_engine::IDENTITY_COLUMN, rhpipe_engine::EXPRESSION_COLUMN])];
     const GLOBAL_PARAMS: &'static [&'static str] = &["vocabulary"];
 
     fn output_schema(&self) -> SchemaRef {
@@ -390,18 +421,35 @@ impl Stage for Filter {
                 if rejections.iter().any(|r: &Rejection| r.covers(&item.identity, Some(expression))) {
                     continue;
                 }
-                let votes: Vec<&Vote> = identity_votes.iter().filter(|v| v.expression.is_empty() || v.expression == *expression).copied().collect();
+                let votes: Vec<&Vote> = identity_votes
+                    .iter()
+                    .filter(|v| v.expression.is_empty() || v.expression == *expression)
+                    .copied()
+                    .collect();
                 let d = decide_item(config, &votes);
                 if d.decision == Decision::Accept {
                     kept.push(expression.clone());
                     rows.push((item.identity.clone(), expression.clone(), d));
                 } else {
-                    let reasons: BTreeSet<&str> = votes.iter().filter(|v| v.verdict == "reject" && !v.reason.is_empty()).map(|v| v.reason.as_str()).collect();
+                    let reasons: BTreeSet<&str> = votes
+                        .iter()
+                        .filter(|v| v.verdict == "reject" && !v.reason.is_empty())
+                        .map(|v| v.reason.as_str())
+                        .collect();
                     rejections.push(Rejection::expression(
                         &item.identity,
                         expression,
                         Code::AnnotatorReject,
-                        format!("identity {}, expression {expression}: rejected by annotators ({}){}", item.identity, d.rule, if reasons.is_empty() { String::new() } else { format!(": {}", reasons.into_iter().collect::<Vec<_>>().join(", ")) }),
+                        format!(
+                            "identity {}, expression {expression}: rejected by annotators ({}){}",
+                            item.identity,
+                            d.rule,
+                            if reasons.is_empty() {
+                                String::new()
+                            } else {
+                                format!(": {}", reasons.into_iter().collect::<Vec<_>>().join(", "))
+                            }
+                        ),
                     ));
                 }
             }
@@ -412,12 +460,18 @@ impl Stage for Filter {
                 rejections.push(Rejection::identity(
                     &item.identity,
                     Code::IncompleteIdentity,
-                    format!("identity {} lost {} ({why})", item.identity, lost.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", ")),
+                    format!(
+                        "identity {} lost {} ({why})",
+                        item.identity,
+                        lost.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", ")
+                    ),
                 ));
             }
             ctx.tick(1);
         }
-        let count = |f: &dyn Fn(&ItemDecision) -> u32| -> ArrayRef { Arc::new(rows.iter().map(|(_, _, d)| f(d)).collect::<UInt32Array>()) };
+        let count = |f: &dyn Fn(&ItemDecision) -> u32| -> ArrayRef {
+            Arc::new(rows.iter().map(|(_, _, d)| f(d)).collect::<UInt32Array>())
+        };
         let annotators: Vec<String> = rows.iter().map(|(_, _, d)| d.annotators.join(",")).collect();
         let conflicts: Vec<String> = rows.iter().map(|(_, _, d)| d.conflicts.join("; ")).collect();
         let columns: Vec<ArrayRef> = vec![
@@ -443,7 +497,16 @@ mod tests {
     use super::*;
 
     fn vote(annotator: &str, verdict: &str, time: i64) -> Vote {
-        Vote { identity: "id".into(), expression: "e".into(), target: "image".into(), annotator: annotator.into(), verdict: verdict.into(), reason: String::new(), time, origin: String::new() }
+        Vote {
+            identity: "id".into(),
+            expression: "e".into(),
+            target: "image".into(),
+            annotator: annotator.into(),
+            verdict: verdict.into(),
+            reason: String::new(),
+            time,
+            origin: String::new(),
+        }
     }
 
     #[test]
@@ -461,7 +524,9 @@ mod tests {
             (&[], [Accept, Accept, Accept, Accept]),
         ];
         for (votes, expected) in cases {
-            for (policy, want) in [Policy::Majority, Policy::Unanimous, Policy::AnyReject, Policy::MinVotes].iter().zip(expected) {
+            for (policy, want) in
+                [Policy::Majority, Policy::Unanimous, Policy::AnyReject, Policy::MinVotes].iter().zip(expected)
+            {
                 let config = FilterConfig { policy: *policy, ..FilterConfig::default() };
                 let owned: Vec<Vote> = votes.iter().enumerate().map(|(i, (a, v))| vote(a, v, i as i64)).collect();
                 let refs: Vec<&Vote> = owned.iter().collect();
@@ -472,8 +537,14 @@ mod tests {
         // Majority ties follow `tie`; unannotated items follow `unannotated`.
         let owned = [vote("a", "accept", 0), vote("b", "reject", 1)];
         let refs: Vec<&Vote> = owned.iter().collect();
-        assert_eq!(decide_item(&FilterConfig { tie: Decision::Accept, ..FilterConfig::default() }, &refs).decision, Decision::Accept);
-        assert_eq!(decide_item(&FilterConfig { unannotated: Decision::Reject, ..FilterConfig::default() }, &[]).decision, Decision::Reject);
+        assert_eq!(
+            decide_item(&FilterConfig { tie: Decision::Accept, ..FilterConfig::default() }, &refs).decision,
+            Decision::Accept
+        );
+        assert_eq!(
+            decide_item(&FilterConfig { unannotated: Decision::Reject, ..FilterConfig::default() }, &[]).decision,
+            Decision::Reject
+        );
     }
 
     #[test]
@@ -530,7 +601,8 @@ mod tests {
         .unwrap();
         let read = read_annotations(&csv).unwrap();
         assert_eq!(read.votes.len(), 1);
-        let problems: Vec<(String, &str)> = read.bad.iter().map(|b| (b.origin.rsplit(':').next().unwrap().to_string(), b.problem.as_str())).collect();
+        let problems: Vec<(String, &str)> =
+            read.bad.iter().map(|b| (b.origin.rsplit(':').next().unwrap().to_string(), b.problem.as_str())).collect();
         assert_eq!(
             problems,
             vec![
@@ -545,9 +617,19 @@ mod tests {
         let rejected = bad_row_rejections(&read.bad, &ids);
         assert_eq!(rejected.len(), 2);
         assert!(!rejected[0].whole_identity && rejected[0].expression.as_deref() == Some("frown"));
-        assert!(rejected[1].whole_identity && rejected[1].message.contains("a.csv:4") && rejected[1].message.contains("maybe"), "{}", rejected[1].message);
+        assert!(
+            rejected[1].whole_identity
+                && rejected[1].message.contains("a.csv:4")
+                && rejected[1].message.contains("maybe"),
+            "{}",
+            rejected[1].message
+        );
         let jsonl = dir.path().join("a.jsonl");
-        std::fs::write(&jsonl, "{\"identity\":\"id1\",\"target\":\"mesh\",\"annotator\":\"a\",\"verdict\":\"accept\"}\nnot json\n").unwrap();
+        std::fs::write(
+            &jsonl,
+            "{\"identity\":\"id1\",\"target\":\"mesh\",\"annotator\":\"a\",\"verdict\":\"accept\"}\nnot json\n",
+        )
+        .unwrap();
         let read = read_annotations(&jsonl).unwrap();
         assert_eq!((read.votes.len(), read.bad.len()), (1, 1));
         assert!(read.bad[0].origin.ends_with(":2") && read.bad[0].problem.starts_with("not a JSON object"));

@@ -25,8 +25,8 @@ use crate::rejection_codes::RejectionCode as Code;
 use crate::table::{self, column};
 use rayon::prelude::*;
 use rhpipe_engine::arrow::array::{ArrayRef, BinaryArray, BooleanArray, Float32Array, StringArray, UInt32Array};
-use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::names::join_under;
 use rhpipe_engine::{Item, Rejection, RunContext, ShardContext, ShardOutput, Stage, StageError};
 use rhpipe_geometry::{encode, read_mesh, Mesh};
@@ -98,7 +98,9 @@ pub fn output_schema() -> SchemaRef {
         Field::new("sha256", DataType::Utf8, false),
         Field::new("adapter", DataType::Utf8, false),
     ];
-    for name in ["vertices", "triangles", "degenerate_dropped", "non_manifold_edges", "boundary_edges", "holes", "components"] {
+    for name in
+        ["vertices", "triangles", "degenerate_dropped", "non_manifold_edges", "boundary_edges", "holes", "components"]
+    {
         fields.push(Field::new(name, DataType::UInt32, false));
     }
     for name in ["bbox_min_x", "bbox_min_y", "bbox_min_z", "bbox_max_x", "bbox_max_y", "bbox_max_z"] {
@@ -128,7 +130,12 @@ pub fn read(batches: &[RecordBatch]) -> Result<Vec<ImportedMesh<'_>>, table::Tab
     for b in batches {
         let (ids, exprs) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?);
         let (sources, meshes) = (column::<StringArray>(b, "source")?, column::<BinaryArray>(b, "mesh")?);
-        rows.extend((0..b.num_rows()).map(|i| ImportedMesh { identity: ids.value(i), expression: exprs.value(i), source: sources.value(i), mesh: meshes.value(i) }));
+        rows.extend((0..b.num_rows()).map(|i| ImportedMesh {
+            identity: ids.value(i),
+            expression: exprs.value(i),
+            source: sources.value(i),
+            mesh: meshes.value(i),
+        }));
     }
     Ok(rows)
 }
@@ -157,16 +164,44 @@ impl ImportConfig {
 
 fn import_one(config: &ImportConfig, identity: &str, expression: &str) -> Result<Row, Rejection> {
     let candidates = config.candidates(identity, expression).map_err(|why| {
-        Rejection::expression(identity, expression, Code::UnsafeName, format!("identity {identity:?}, expression {expression:?}: the mesh path {why}")).whole_identity()
+        Rejection::expression(
+            identity,
+            expression,
+            Code::UnsafeName,
+            format!("identity {identity:?}, expression {expression:?}: the mesh path {why}"),
+        )
+        .whole_identity()
     })?;
     let Some(path) = candidates.iter().find(|p| p.is_file()) else {
         let tried: Vec<String> = candidates.iter().map(|p| p.display().to_string()).collect();
-        return Err(Rejection::expression(identity, expression, Code::MissingMesh, format!("identity {identity}, expression {expression}: no mesh at {}", tried.join(" or "))).whole_identity());
+        return Err(Rejection::expression(
+            identity,
+            expression,
+            Code::MissingMesh,
+            format!("identity {identity}, expression {expression}: no mesh at {}", tried.join(" or ")),
+        )
+        .whole_identity());
     };
     let shown = path.display().to_string();
-    let bytes = std::fs::read(path).map_err(|e| Rejection::expression(identity, expression, Code::UnreadableMesh, format!("{shown}: identity {identity}, expression {expression}: {e}")).with_source(&shown).whole_identity())?;
+    let bytes = std::fs::read(path).map_err(|e| {
+        Rejection::expression(
+            identity,
+            expression,
+            Code::UnreadableMesh,
+            format!("{shown}: identity {identity}, expression {expression}: {e}"),
+        )
+        .with_source(&shown)
+        .whole_identity()
+    })?;
     let (mut mesh, report) = read_mesh(path).map_err(|e| {
-        Rejection::expression(identity, expression, Code::InvalidMesh, format!("identity {identity}, expression {expression}: {e}")).with_source(&shown).whole_identity()
+        Rejection::expression(
+            identity,
+            expression,
+            Code::InvalidMesh,
+            format!("identity {identity}, expression {expression}: {e}"),
+        )
+        .with_source(&shown)
+        .whole_identity()
     })?;
     if mesh.triangles.len() < config.min_triangles as usize {
         return Err(Rejection::expression(
@@ -197,7 +232,12 @@ fn import_one(config: &ImportConfig, identity: &str, expression: &str) -> Result
             topology.components as u32,
         ],
         bounds: [lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]],
-        flags: [mesh.uvs.is_some(), mesh.colors.is_some(), mesh.texture.is_some(), mesh.vertex_labels.is_some() || mesh.face_labels.is_some()],
+        flags: [
+            mesh.uvs.is_some(),
+            mesh.colors.is_some(),
+            mesh.texture.is_some(),
+            mesh.vertex_labels.is_some() || mesh.face_labels.is_some(),
+        ],
         warnings: report.warnings.join("; "),
         mesh: encode::encode(&mesh),
     })
@@ -215,7 +255,13 @@ impl Stage for Import {
 
     fn input_files(&self, _ctx: &RunContext, config: &ImportConfig) -> Result<Vec<PathBuf>, StageError> {
         // Every file under the root: meshes and what they refer to (MTL, textures, buffers).
-        Ok(walkdir::WalkDir::new(&config.root).sort_by_file_name().into_iter().flatten().filter(|e| e.file_type().is_file()).map(|e| e.into_path()).collect())
+        Ok(walkdir::WalkDir::new(&config.root)
+            .sort_by_file_name()
+            .into_iter()
+            .flatten()
+            .filter(|e| e.file_type().is_file())
+            .map(|e| e.into_path())
+            .collect())
     }
 
     fn run_shard(&self, ctx: &ShardContext, config: &ImportConfig, items: &[Item]) -> Result<ShardOutput, StageError> {

@@ -23,11 +23,11 @@
 
 use crate::rejection_codes::RejectionCode as Code;
 use crate::release::{self, ImageRef, ReleaseError, ReleaseIndex};
+use rayon::prelude::*;
 use rhpipe_engine::arrow::array::{ArrayRef, StringArray, UInt32Array, UInt64Array, UInt8Array};
 use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::{Discovery, Item, Rejection, RunContext, ShardContext, ShardOutput, Stage, StageError};
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
@@ -101,7 +101,9 @@ impl Ingest {
         }
         let index = Arc::new(match resolve_layout(config) {
             Layout::Folder => release::scan_folder(&config.root, &config.extensions, &ctx.vocabulary)?,
-            _ => release::scan_release(&config.root, config.verify_checksums, &ctx.vocabulary, |p| ctx.input_sha256(p).map(str::to_string))?,
+            _ => release::scan_release(&config.root, config.verify_checksums, &ctx.vocabulary, |p| {
+                ctx.input_sha256(p).map(str::to_string)
+            })?,
         });
         *cached = Some((config.clone(), index.clone()));
         Ok(index)
@@ -231,9 +233,14 @@ fn ingest_identity(identity: &str, refs: &[ImageRef], decode: bool) -> (Vec<Row>
     for image in refs {
         let where_ = describe(image);
         let reject = |code: Code, what: String| {
-            Rejection::expression(identity, &image.expression, code, format!("{where_}: identity {identity}, expression {}: {what}", image.expression))
-                .with_source(where_.clone())
-                .whole_identity()
+            Rejection::expression(
+                identity,
+                &image.expression,
+                code,
+                format!("{where_}: identity {identity}, expression {}: {what}", image.expression),
+            )
+            .with_source(where_.clone())
+            .whole_identity()
         };
         let bytes = match read_image_bytes(image) {
             Ok(bytes) => bytes,
@@ -246,7 +253,8 @@ fn ingest_identity(identity: &str, refs: &[ImageRef], decode: bool) -> (Vec<Row>
             Ok(image::ImageFormat::Jpeg) => "jpeg",
             Ok(image::ImageFormat::Png) => "png",
             Ok(other) => {
-                rejections.push(reject(Code::UnsupportedImage, format!("{other:?} images are not supported (JPEG or PNG)")));
+                rejections
+                    .push(reject(Code::UnsupportedImage, format!("{other:?} images are not supported (JPEG or PNG)")));
                 continue;
             }
             Err(_) => {
@@ -255,7 +263,10 @@ fn ingest_identity(identity: &str, refs: &[ImageRef], decode: bool) -> (Vec<Row>
             }
         };
         if format == "jpeg" && !jpeg_is_complete(&bytes) {
-            rejections.push(reject(Code::CorruptImage, "JPEG data ends before its end-of-image marker (truncated file)".to_string()));
+            rejections.push(reject(
+                Code::CorruptImage,
+                "JPEG data ends before its end-of-image marker (truncated file)".to_string(),
+            ));
             continue;
         }
         let size = if decode {
@@ -273,7 +284,13 @@ fn ingest_identity(identity: &str, refs: &[ImageRef], decode: bool) -> (Vec<Row>
         } else {
             None
         };
-        rows.push(Row { identity: identity.to_string(), image: image.clone(), sha256: hex::encode(Sha256::digest(&bytes)), format, size });
+        rows.push(Row {
+            identity: identity.to_string(),
+            image: image.clone(),
+            sha256: hex::encode(Sha256::digest(&bytes)),
+            format,
+            size,
+        });
     }
     (rows, rejections)
 }
@@ -303,7 +320,8 @@ fn read_image_bytes(image: &ImageRef) -> std::io::Result<Vec<u8>> {
 }
 
 fn rows_table(rows: &[Row]) -> Result<RecordBatch, IngestError> {
-    let text = |f: &dyn Fn(&Row) -> Option<String>| -> ArrayRef { Arc::new(rows.iter().map(f).collect::<StringArray>()) };
+    let text =
+        |f: &dyn Fn(&Row) -> Option<String>| -> ArrayRef { Arc::new(rows.iter().map(f).collect::<StringArray>()) };
     let source = |p: &Path| p.display().to_string();
     let columns: Vec<ArrayRef> = vec![
         text(&|r| Some(r.identity.clone())),

@@ -38,6 +38,17 @@ use rhpipe_engine::Registry;
 /// Every stage, in dependency order.
 pub fn registry() -> Registry {
     let mut registry = Registry::new();
-    registry.register(ingest::Ingest::default()).register(catalog::Catalog).register(import::Import).register(filter::Filter).register(align::Align).register(segment::Segment).register(voxelize::Voxelize).register(train::Train).register(register::Register).register(evaluate::Evaluate).register(report::Report);
+    registry
+        .register(ingest::Ingest::default())
+        .register(catalog::Catalog)
+        .register(import::Import)
+        .register(filter::Filter)
+        .register(align::Align)
+        .register(segment::Segment)
+        .register(voxelize::Voxelize)
+        .register(train::Train)
+        .register(register::Register)
+        .register(evaluate::Evaluate)
+        .register(report::Report);
     registry
 }

@@ -22,14 +22,19 @@ pub enum MeshAt<'a> {
 impl<'a> MeshAt<'a> {
     /// Each row's mesh of `batches`, in order: from their `mesh` column (`None` where it is
     /// null), or from `streamed` (every row: the caller knows which rows have none).
-    pub fn of_rows(batches: &'a [RecordBatch], streamed: Option<&'a StreamedColumn>) -> Result<Vec<Option<MeshAt<'a>>>, table::TableError> {
+    pub fn of_rows(
+        batches: &'a [RecordBatch],
+        streamed: Option<&'a StreamedColumn>,
+    ) -> Result<Vec<Option<MeshAt<'a>>>, table::TableError> {
         let mut out = Vec::new();
         for (b, batch) in batches.iter().enumerate() {
             match streamed {
                 Some(column) => out.extend((0..batch.num_rows()).map(|row| Some(MeshAt::Streamed(column, b, row)))),
                 None => {
                     let meshes = column::<BinaryArray>(batch, "mesh")?;
-                    out.extend((0..batch.num_rows()).map(|i| meshes.is_valid(i).then(|| MeshAt::Held(meshes.value(i)))));
+                    out.extend(
+                        (0..batch.num_rows()).map(|i| meshes.is_valid(i).then(|| MeshAt::Held(meshes.value(i)))),
+                    );
                 }
             }
         }
@@ -56,7 +61,10 @@ impl<'a> MeshAt<'a> {
 
 /// Each (identity, expression)'s mesh of a table with `identity`, `expression` and a
 /// non-null `mesh` (`align`'s), held or `streamed`.
-pub fn by_item<'a>(batches: &'a [RecordBatch], streamed: Option<&'a StreamedColumn>) -> Result<BTreeMap<(&'a str, &'a str), MeshAt<'a>>, table::TableError> {
+pub fn by_item<'a>(
+    batches: &'a [RecordBatch],
+    streamed: Option<&'a StreamedColumn>,
+) -> Result<BTreeMap<(&'a str, &'a str), MeshAt<'a>>, table::TableError> {
     let mut meshes = MeshAt::of_rows(batches, streamed)?.into_iter();
     let mut out = BTreeMap::new();
     for b in batches {

@@ -113,11 +113,18 @@ mod tests {
     #[test]
     fn the_readme_lists_every_code_and_every_code_is_used() {
         let readme = include_str!("../../README.md");
-        assert!(readme.contains(&markdown_table()), "README.md's rejection-code table differs from REJECTION_CODES; paste:\n{}", markdown_table());
+        assert!(
+            readme.contains(&markdown_table()),
+            "README.md's rejection-code table differs from REJECTION_CODES; paste:\n{}",
+            markdown_table()
+        );
         // Every code is written through the enum: no stage spells one as a string.
         for (code, _, _) in REJECTION_CODES {
             let literal = format!("\"{code}\"");
-            assert!(!SOURCES.iter().any(|s| s.contains(&literal)), "a stage writes `{code}` as a string literal: use RejectionCode");
+            assert!(
+                !SOURCES.iter().any(|s| s.contains(&literal)),
+                "a stage writes `{code}` as a string literal: use RejectionCode"
+            );
         }
         let variants = include_str!("rejection_codes.rs");
         let variants = &variants[variants.find("rejection_codes! {").unwrap()..];

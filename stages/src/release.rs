@@ -13,7 +13,6 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
-
 #[derive(Debug, Default)]
 pub struct ReleaseIndex {
     /// Accepted identities, each with one image per vocabulary expression, in vocabulary order.
@@ -46,7 +45,8 @@ pub struct ImageRef {
 pub fn tar_shards(root: &Path) -> Result<Vec<PathBuf>, ReleaseError> {
     let dir = root.join("data");
     let entries = std::fs::read_dir(&dir).map_err(|source| ReleaseError::Io { path: dir.clone(), source })?;
-    let mut tars: Vec<PathBuf> = entries.flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|e| e == "tar")).collect();
+    let mut tars: Vec<PathBuf> =
+        entries.flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|e| e == "tar")).collect();
     tars.sort();
     Ok(tars)
 }
@@ -78,7 +78,8 @@ fn has_extension(path: &Path, extensions: &[String]) -> bool {
 pub fn scan_folder(root: &Path, extensions: &[String], vocabulary: &Vocabulary) -> Result<ReleaseIndex, ReleaseError> {
     let mut by_identity: BTreeMap<String, Vec<(String, PathBuf)>> = BTreeMap::new();
     for path in folder_images(root, extensions) {
-        let identity = path.parent().and_then(|p| p.file_name()).map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let identity =
+            path.parent().and_then(|p| p.file_name()).map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
         let stem = path.file_stem().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
         by_identity.entry(identity).or_default().push((stem, path));
     }
@@ -126,7 +127,14 @@ impl ReleaseIndex {
     fn accept(&mut self, identity: String, images: Vec<ImageRef>, mut rejections: Vec<Rejection>, source: &str) {
         // The identity becomes a path part downstream (meshes, sheets, exports).
         if let Err(why) = rhpipe_engine::names::check_name(&identity) {
-            rejections.push(Rejection::identity(&identity, Code::UnsafeName, format!("{source}: identity {identity:?} is not a safe name: {why}")).with_source(source));
+            rejections.push(
+                Rejection::identity(
+                    &identity,
+                    Code::UnsafeName,
+                    format!("{source}: identity {identity:?} is not a safe name: {why}"),
+                )
+                .with_source(source),
+            );
         }
         let accepted = !rejections.iter().any(|r| r.whole_identity);
         self.rejections.extend(rejections);
@@ -149,15 +157,25 @@ fn unknown_expression(identity: &str, name: &str, shown: &str, vocabulary: &Voca
     .with_source(shown)
 }
 
-fn missing_expressions(identity: &str, shown: &str, present: &BTreeSet<String>, vocabulary: &Vocabulary) -> Vec<Rejection> {
+fn missing_expressions(
+    identity: &str,
+    shown: &str,
+    present: &BTreeSet<String>,
+    vocabulary: &Vocabulary,
+) -> Vec<Rejection> {
     vocabulary
         .expressions
         .iter()
         .filter(|e| !present.contains(*e))
         .map(|e| {
-            Rejection::expression(identity, e, Code::MissingExpression, format!("{shown}: identity {identity} has no image for expression {e}"))
-                .with_source(shown)
-                .whole_identity()
+            Rejection::expression(
+                identity,
+                e,
+                Code::MissingExpression,
+                format!("{shown}: identity {identity} has no image for expression {e}"),
+            )
+            .with_source(shown)
+            .whole_identity()
         })
         .collect()
 }
@@ -198,7 +216,13 @@ fn scan_members(path: &Path) -> (Vec<Member>, Option<String>) {
         };
         let (offset, size) = (entry.raw_file_position(), entry.size());
         if offset + size > file_len {
-            return (members, Some(format!("truncated: member {name} needs bytes up to {} but the file has {file_len}", offset + size)));
+            return (
+                members,
+                Some(format!(
+                    "truncated: member {name} needs bytes up to {} but the file has {file_len}",
+                    offset + size
+                )),
+            );
         }
         members.push(Member { name, offset, size });
     }
@@ -292,7 +316,8 @@ pub fn scan_release(
         let shown = tar.display().to_string();
         let (members, scan_error) = scan_members(&tar);
         let samples = group_samples(members);
-        let checksum_problem = if verify_checksums { checksum_problem(&tar, &shard_name, &sums, &manifest, &known_sha256) } else { None };
+        let checksum_problem =
+            if verify_checksums { checksum_problem(&tar, &shard_name, &sums, &manifest, &known_sha256) } else { None };
         let listed_here: Vec<&SamplesRow> = samples_rows.values().filter(|r| r.shard == shard_name).collect();
 
         if let Some(problem) = &checksum_problem {
@@ -301,15 +326,24 @@ pub fn scan_release(
             if identities.is_empty() {
                 identities.extend(samples.iter().map(|s| s.key.clone()));
             }
-            let rejection = |identity: String| Rejection::identity(&identity, Code::ChecksumMismatch, format!("{shown}: identity {identity}: {problem}")).with_source(&shown);
+            let rejection = |identity: String| {
+                Rejection::identity(
+                    &identity,
+                    Code::ChecksumMismatch,
+                    format!("{shown}: identity {identity}: {problem}"),
+                )
+                .with_source(&shown)
+            };
             index.rejections.extend(identities.into_iter().map(rejection));
-            seen_keys.extend(samples.iter().map(|s| s.key.clone()).chain(listed_here.iter().map(|r| r.sample_key.clone())));
+            seen_keys
+                .extend(samples.iter().map(|s| s.key.clone()).chain(listed_here.iter().map(|r| r.sample_key.clone())));
             continue;
         }
 
         let sample_count = samples.len();
         for (position, sample) in samples.into_iter().enumerate() {
-            let identity_hint = samples_rows.get(&sample.key).map(|r| r.identity.clone()).unwrap_or_else(|| sample.key.clone());
+            let identity_hint =
+                samples_rows.get(&sample.key).map(|r| r.identity.clone()).unwrap_or_else(|| sample.key.clone());
             if !seen_keys.insert(sample.key.clone()) {
                 index.rejections.push(Rejection::identity(
                     &identity_hint,
@@ -318,20 +352,38 @@ pub fn scan_release(
                 ).with_source(&shown));
                 continue;
             }
-            let (identity, images, mut rejections) =
-                check_sample(&tar, &shard_name, &sample, samples_rows.get(&sample.key), !samples_rows.is_empty(), vocabulary);
+            let (identity, images, mut rejections) = check_sample(
+                &tar,
+                &shard_name,
+                &sample,
+                samples_rows.get(&sample.key),
+                !samples_rows.is_empty(),
+                vocabulary,
+            );
             // The last sample before a scan error may be cut short: if it is incomplete, the
             // break in the tar is the reason, not the member that happens to be missing.
-            if let Some(error) = scan_error.as_deref().filter(|_| position + 1 == sample_count && !rejections.is_empty()) {
-                rejections = vec![Rejection::identity(&identity, Code::TruncatedTar, format!("{shown}: identity {identity} (sample {}): {error}", sample.key))
-                    .with_source(&shown)];
+            if let Some(error) =
+                scan_error.as_deref().filter(|_| position + 1 == sample_count && !rejections.is_empty())
+            {
+                rejections = vec![Rejection::identity(
+                    &identity,
+                    Code::TruncatedTar,
+                    format!("{shown}: identity {identity} (sample {}): {error}", sample.key),
+                )
+                .with_source(&shown)];
             }
             if let Some(first_key) = seen_identities.get(&identity) {
-                index.rejections.push(Rejection::identity(
-                    &identity,
-                    Code::DuplicateIdentity,
-                    format!("{shown}: identity {identity} in sample {} was already ingested from sample {first_key}", sample.key),
-                ).with_source(&shown));
+                index.rejections.push(
+                    Rejection::identity(
+                        &identity,
+                        Code::DuplicateIdentity,
+                        format!(
+                            "{shown}: identity {identity} in sample {} was already ingested from sample {first_key}",
+                            sample.key
+                        ),
+                    )
+                    .with_source(&shown),
+                );
                 continue;
             }
             seen_identities.insert(identity.clone(), sample.key.clone());
@@ -345,19 +397,33 @@ pub fn scan_release(
         index.rejections.push(Rejection::identity(
             &row.identity,
             Code::MissingSample,
-            format!("{}: identity {} (sample {}) is listed in {SAMPLES_JSONL} but shard {} has no such sample", root.display(), row.identity, row.sample_key, row.shard),
+            format!(
+                "{}: identity {} (sample {}) is listed in {SAMPLES_JSONL} but shard {} has no such sample",
+                root.display(),
+                row.identity,
+                row.sample_key,
+                row.shard
+            ),
         ));
     }
     Ok(index)
 }
 
 /// The samples `webdataset_samples.jsonl` lists in a tar that breaks before reaching them.
-fn unreached_samples(listed_here: &[&SamplesRow], seen_keys: &mut BTreeSet<String>, shown: &str, error: &str) -> Vec<Rejection> {
+fn unreached_samples(
+    listed_here: &[&SamplesRow],
+    seen_keys: &mut BTreeSet<String>,
+    shown: &str,
+    error: &str,
+) -> Vec<Rejection> {
     let unreached: Vec<&&SamplesRow> = listed_here.iter().filter(|r| !seen_keys.contains(&r.sample_key)).collect();
     let mut rejections = Vec::new();
     for row in unreached {
         seen_keys.insert(row.sample_key.clone());
-        let message = format!("{shown}: identity {} (sample {}) is past the point where the tar breaks: {error}", row.identity, row.sample_key);
+        let message = format!(
+            "{shown}: identity {} (sample {}) is past the point where the tar breaks: {error}",
+            row.identity, row.sample_key
+        );
         rejections.push(Rejection::identity(&row.identity, Code::TruncatedTar, message).with_source(shown));
     }
     rejections
@@ -429,12 +495,17 @@ fn check_sample(
     let key = &sample.key;
     let mut identity = listed.map(|r| r.identity.clone()).unwrap_or_else(|| key.clone());
     let mut problems = Vec::new();
-    let whole = |identity: &str, code: Code, message: String| Rejection::identity(identity, code, message).with_source(&shown);
+    let whole =
+        |identity: &str, code: Code, message: String| Rejection::identity(identity, code, message).with_source(&shown);
 
     let mut fields: BTreeMap<&str, &Member> = BTreeMap::new();
     for (field, member) in &sample.members {
         if fields.insert(field.as_str(), member).is_some() {
-            problems.push(whole(&identity, Code::DuplicateMember, format!("{shown}!{}: identity {identity}: field `{field}` appears twice in sample {key}", member.name)));
+            problems.push(whole(
+                &identity,
+                Code::DuplicateMember,
+                format!("{shown}!{}: identity {identity}: field `{field}` appears twice in sample {key}", member.name),
+            ));
         }
     }
     let Some(json_member) = fields.get("json") else {
@@ -455,7 +526,11 @@ fn check_sample(
     let json = match parsed {
         Ok(json) => json,
         Err(e) => {
-            problems.push(whole(&identity, Code::BadSampleJson, format!("{shown}!{}: identity {identity}: {e}", json_member.name)));
+            problems.push(whole(
+                &identity,
+                Code::BadSampleJson,
+                format!("{shown}!{}: identity {identity}: {e}", json_member.name),
+            ));
             return (identity, Vec::new(), problems);
         }
     };
@@ -481,13 +556,20 @@ fn check_sample(
         }
         found.insert(
             entry.expression.clone(),
-            ImageRef { expression: entry.expression.clone(), source: tar.to_path_buf(), member: Some(member.name.clone()), offset: member.offset, length: member.size },
+            ImageRef {
+                expression: entry.expression.clone(),
+                source: tar.to_path_buf(),
+                member: Some(member.name.clone()),
+                offset: member.offset,
+                length: member.size,
+            },
         );
     }
     let present: BTreeSet<String> = found.keys().cloned().collect();
     let missing = missing_expressions(&identity, &format!("{shown} (sample {key})"), &present, vocabulary);
     // A listed-but-absent member already explains its expression; don't report it twice.
-    let explained: BTreeSet<Option<String>> = problems.iter().filter(|p| p.code == Code::MissingMember).map(|p| p.expression.clone()).collect();
+    let explained: BTreeSet<Option<String>> =
+        problems.iter().filter(|p| p.code == Code::MissingMember).map(|p| p.expression.clone()).collect();
     problems.extend(missing.into_iter().filter(|m| !explained.contains(&m.expression)));
     let images = vocabulary.expressions.iter().filter_map(|e| found.remove(e)).collect();
     (identity, images, problems)
@@ -505,17 +587,33 @@ struct SampleSite<'a> {
 }
 
 /// The sample JSON's disagreements with its tar members and with `webdataset_samples.jsonl`.
-fn json_problems(json: &SampleJson, json_name: &str, fields: &BTreeMap<&str, &Member>, at: &SampleSite, whole: impl Fn(Code, String) -> Rejection) -> Vec<Rejection> {
+fn json_problems(
+    json: &SampleJson,
+    json_name: &str,
+    fields: &BTreeMap<&str, &Member>,
+    at: &SampleSite,
+    whole: impl Fn(Code, String) -> Rejection,
+) -> Vec<Rejection> {
     let SampleSite { shown, shard_name, key, listed, have_listing } = *at;
     let identity = &json.identity;
     let mut problems = Vec::new();
     if json.sample_key != *key {
-        problems.push(whole(Code::JsonMismatch, format!("{shown}!{json_name}: identity {identity}: sample_key is `{}` but the members say `{key}`", json.sample_key)));
+        problems.push(whole(
+            Code::JsonMismatch,
+            format!(
+                "{shown}!{json_name}: identity {identity}: sample_key is `{}` but the members say `{key}`",
+                json.sample_key
+            ),
+        ));
     }
     if json.num_expressions != json.expressions.len() {
         problems.push(whole(
             Code::JsonMismatch,
-            format!("{shown}!{json_name}: identity {identity}: num_expressions is {} but {} expressions are listed", json.num_expressions, json.expressions.len()),
+            format!(
+                "{shown}!{json_name}: identity {identity}: num_expressions is {} but {} expressions are listed",
+                json.num_expressions,
+                json.expressions.len()
+            ),
         ));
     }
     match listed {
@@ -531,7 +629,10 @@ fn json_problems(json: &SampleJson, json_name: &str, fields: &BTreeMap<&str, &Me
     }
     let listed_fields: BTreeSet<&str> = json.expressions.iter().map(|e| e.field.as_str()).collect();
     for field in fields.keys().filter(|f| **f != "json" && !listed_fields.contains(**f)) {
-        problems.push(whole(Code::JsonMismatch, format!("{shown}!{key}.{field}: identity {identity}: member is not listed in {json_name}")));
+        problems.push(whole(
+            Code::JsonMismatch,
+            format!("{shown}!{key}.{field}: identity {identity}: member is not listed in {json_name}"),
+        ));
     }
     problems
 }
@@ -547,7 +648,10 @@ pub fn read_range(path: &Path, offset: u64, length: u64) -> std::io::Result<Vec<
     // before anything is allocated for it.
     let file_len = file.metadata()?.len();
     if offset.checked_add(length).is_none_or(|end| end > file_len) {
-        return Err(std::io::Error::new(std::io::ErrorKind::UnexpectedEof, format!("bytes {offset}..{} asked of a {file_len}-byte file", offset.saturating_add(length))));
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::UnexpectedEof,
+            format!("bytes {offset}..{} asked of a {file_len}-byte file", offset.saturating_add(length)),
+        ));
     }
     file.seek(SeekFrom::Start(offset))?;
     let mut bytes = vec![0u8; usize::try_from(length).map_err(std::io::Error::other)?];

@@ -59,7 +59,10 @@ impl Default for ReportConfig {
             out: PathBuf::from(".rhpipe/report"),
             runtime: true,
             amplitude_rows: BTreeMap::from([
-                ("eye".to_string(), rows(&["close_m_close_e", "close_m_0_25o_e", "close_m_halfo_e", "close_m_0_75o_e"])),
+                (
+                    "eye".to_string(),
+                    rows(&["close_m_close_e", "close_m_0_25o_e", "close_m_halfo_e", "close_m_0_75o_e"]),
+                ),
                 ("mouth".to_string(), rows(&["frown", "close_m_smile", "halfo_m_o_e", "open_m_open_e"])),
             ]),
             sheets: 100,
@@ -110,9 +113,12 @@ fn read_rows(evaluate: &[RecordBatch]) -> Result<(Vec<EvalRow>, String, String),
         match &protocol {
             None => protocol = Some(p),
             Some(first) if *first != p => {
-                let (a, c) = (first.as_object().cloned().unwrap_or_default(), p.as_object().cloned().unwrap_or_default());
+                let (a, c) =
+                    (first.as_object().cloned().unwrap_or_default(), p.as_object().cloned().unwrap_or_default());
                 let field = a.keys().chain(c.keys()).find(|k| a.get(*k) != c.get(*k)).cloned().unwrap_or_default();
-                let show = |m: &serde_json::Map<String, serde_json::Value>| m.get(&field).map(|v| v.to_string()).unwrap_or_else(|| "absent".into());
+                let show = |m: &serde_json::Map<String, serde_json::Value>| {
+                    m.get(&field).map(|v| v.to_string()).unwrap_or_else(|| "absent".into())
+                };
                 return Err(ReportError::MixedProtocols { field: field.clone(), a: show(&a), b: show(&c) }.into());
             }
             _ => {}
@@ -138,7 +144,11 @@ pub struct Table {
 pub enum Cell {
     Text(String),
     /// A number, its formatted text, and whether it is the column's best.
-    Number { value: f64, text: String, best: bool },
+    Number {
+        value: f64,
+        text: String,
+        best: bool,
+    },
     Missing,
 }
 
@@ -154,7 +164,9 @@ impl Cell {
 
 fn number(value: Option<f64>, decimals: usize) -> Cell {
     match value {
-        Some(v) if v.is_infinite() => Cell::Number { value: v, text: if v > 0.0 { "inf".into() } else { "-inf".into() }, best: false },
+        Some(v) if v.is_infinite() => {
+            Cell::Number { value: v, text: if v > 0.0 { "inf".into() } else { "-inf".into() }, best: false }
+        }
         Some(v) if v.is_finite() => Cell::Number { value: v, text: format!("{v:.decimals$}"), best: false },
         _ => Cell::Missing,
     }
@@ -163,11 +175,20 @@ fn number(value: Option<f64>, decimals: usize) -> Cell {
 /// Marks the best number of each listed column (`true`: higher is better).
 fn mark_best(rows: &mut [Vec<Cell>], columns: &[(usize, bool)]) {
     for &(c, higher) in columns {
-        let values: Vec<f64> = rows.iter().filter_map(|r| if let Cell::Number { value, .. } = r[c] { Some(value) } else { None }).collect();
+        let values: Vec<f64> = rows
+            .iter()
+            .filter_map(|r| if let Cell::Number { value, .. } = r[c] { Some(value) } else { None })
+            .collect();
         if values.len() < 2 {
             continue;
         }
-        let best = values.iter().copied().fold(if higher { f64::NEG_INFINITY } else { f64::INFINITY }, |a, b| if higher { a.max(b) } else { a.min(b) });
+        let best = values.iter().copied().fold(if higher { f64::NEG_INFINITY } else { f64::INFINITY }, |a, b| {
+            if higher {
+                a.max(b)
+            } else {
+                a.min(b)
+            }
+        });
         for r in rows.iter_mut() {
             if let Cell::Number { value, best: b, .. } = &mut r[c] {
                 *b = *value == best;
@@ -178,9 +199,17 @@ fn mark_best(rows: &mut [Vec<Cell>], columns: &[(usize, bool)]) {
 
 impl Table {
     pub fn markdown(&self) -> String {
-        let mut out = format!("**{}**\n\n| {} |\n|{}|\n", self.title, self.header.join(" | "), self.header.iter().map(|_| "---").collect::<Vec<_>>().join("|"));
+        let mut out = format!(
+            "**{}**\n\n| {} |\n|{}|\n",
+            self.title,
+            self.header.join(" | "),
+            self.header.iter().map(|_| "---").collect::<Vec<_>>().join("|")
+        );
         for row in &self.rows {
-            let cells: Vec<String> = row.iter().map(|c| if let Cell::Number { text, best: true, .. } = c { format!("**{text}**") } else { c.plain() }).collect();
+            let cells: Vec<String> = row
+                .iter()
+                .map(|c| if let Cell::Number { text, best: true, .. } = c { format!("**{text}**") } else { c.plain() })
+                .collect();
             out.push_str(&format!("| {} |\n", cells.join(" | ")));
         }
         for n in &self.notes {
@@ -190,20 +219,55 @@ impl Table {
     }
 
     pub fn csv(&self) -> String {
-        let quote = |s: &str| if s.contains([',', '"', '\n']) { format!("\"{}\"", s.replace('"', "\"\"")) } else { s.to_string() };
+        let quote = |s: &str| {
+            if s.contains([',', '"', '\n']) {
+                format!("\"{}\"", s.replace('"', "\"\""))
+            } else {
+                s.to_string()
+            }
+        };
         let mut out = self.header.iter().map(|h| quote(h)).collect::<Vec<_>>().join(",") + "\n";
         for row in &self.rows {
-            out.push_str(&(row.iter().map(|c| if *c == Cell::Missing { String::new() } else { quote(&c.plain()) }).collect::<Vec<_>>().join(",") + "\n"));
+            out.push_str(
+                &(row
+                    .iter()
+                    .map(|c| if *c == Cell::Missing { String::new() } else { quote(&c.plain()) })
+                    .collect::<Vec<_>>()
+                    .join(",")
+                    + "\n"),
+            );
         }
         out
     }
 
     pub fn latex(&self) -> String {
-        let escape = |s: &str| s.replace('\\', "\\textbackslash{}").replace('_', "\\_").replace('%', "\\%").replace('&', "\\&").replace('#', "\\#").replace('↑', "$\\uparrow$").replace('↓', "$\\downarrow$").replace('—', "--");
-        let mut out = format!("% {}\n\\begin{{tabular}}{{l{}}}\n\\toprule\n", self.title, "c".repeat(self.header.len().saturating_sub(1)));
+        let escape = |s: &str| {
+            s.replace('\\', "\\textbackslash{}")
+                .replace('_', "\\_")
+                .replace('%', "\\%")
+                .replace('&', "\\&")
+                .replace('#', "\\#")
+                .replace('↑', "$\\uparrow$")
+                .replace('↓', "$\\downarrow$")
+                .replace('—', "--")
+        };
+        let mut out = format!(
+            "% {}\n\\begin{{tabular}}{{l{}}}\n\\toprule\n",
+            self.title,
+            "c".repeat(self.header.len().saturating_sub(1))
+        );
         out.push_str(&(self.header.iter().map(|h| escape(h)).collect::<Vec<_>>().join(" & ") + " \\\\\n\\midrule\n"));
         for row in &self.rows {
-            let cells: Vec<String> = row.iter().map(|c| if let Cell::Number { text, best: true, .. } = c { format!("\\textbf{{{}}}", escape(text)) } else { escape(&c.plain()) }).collect();
+            let cells: Vec<String> = row
+                .iter()
+                .map(|c| {
+                    if let Cell::Number { text, best: true, .. } = c {
+                        format!("\\textbf{{{}}}", escape(text))
+                    } else {
+                        escape(&c.plain())
+                    }
+                })
+                .collect();
             out.push_str(&(cells.join(" & ") + " \\\\\n"));
         }
         out.push_str("\\bottomrule\n\\end{tabular}\n");
@@ -212,7 +276,11 @@ impl Table {
 
     fn html(&self) -> String {
         let esc = |s: &str| s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;");
-        let mut out = format!("<h2>{}</h2>\n<table>\n<tr>{}</tr>\n", esc(&self.title), self.header.iter().map(|h| format!("<th>{}</th>", esc(h))).collect::<String>());
+        let mut out = format!(
+            "<h2>{}</h2>\n<table>\n<tr>{}</tr>\n",
+            esc(&self.title),
+            self.header.iter().map(|h| format!("<th>{}</th>", esc(h))).collect::<String>()
+        );
         for row in &self.rows {
             out.push_str("<tr>");
             for c in row {
@@ -251,7 +319,13 @@ fn runtime(rows: &[&EvalRow]) -> Option<f64> {
     mean(per_identity.values().map(|s| Some(*s)))
 }
 
-fn metric_table(title: &str, rows: &[EvalRow], keys: &[(Option<String>, String)], config: &ReportConfig, lpips_status: &str) -> Table {
+fn metric_table(
+    title: &str,
+    rows: &[EvalRow],
+    keys: &[(Option<String>, String)],
+    config: &ReportConfig,
+    lpips_status: &str,
+) -> Table {
     let mut header: Vec<String> = Vec::new();
     let by_expression = keys.iter().any(|(e, _)| e.is_some());
     if by_expression {
@@ -264,7 +338,10 @@ fn metric_table(title: &str, rows: &[EvalRow], keys: &[(Option<String>, String)]
     }
     let mut body = Vec::new();
     for (expression, method) in keys {
-        let selected: Vec<&EvalRow> = rows.iter().filter(|r| r.method == *method && expression.as_ref().is_none_or(|e| r.expression == *e)).collect();
+        let selected: Vec<&EvalRow> = rows
+            .iter()
+            .filter(|r| r.method == *method && expression.as_ref().is_none_or(|e| r.expression == *e))
+            .collect();
         let mut row = Vec::new();
         if let Some(e) = expression {
             row.push(Cell::Text(e.clone()));
@@ -282,7 +359,8 @@ fn metric_table(title: &str, rows: &[EvalRow], keys: &[(Option<String>, String)]
         body.push(row);
     }
     let offset = usize::from(by_expression) + 1;
-    let mut best: Vec<(usize, bool)> = METRICS.iter().enumerate().map(|(k, m)| (offset + k, m.higher_is_better)).collect();
+    let mut best: Vec<(usize, bool)> =
+        METRICS.iter().enumerate().map(|(k, m)| (offset + k, m.higher_is_better)).collect();
     if config.runtime {
         best.push((offset + METRICS.len(), false));
     }
@@ -314,7 +392,8 @@ fn amplitude_percents(depth: Option<(f64, f64)>, rgb: Option<(f64, f64)>) -> [Op
 
 fn amplitude_table(rows: &[EvalRow], config: &ReportConfig) -> Table {
     let methods = methods_of(rows);
-    let mut header = vec!["Region".to_string(), "Expression".into(), "Target amp. depth".into(), "Target amp. RGB".into()];
+    let mut header =
+        vec!["Region".to_string(), "Expression".into(), "Target amp. depth".into(), "Target amp. RGB".into()];
     for m in &methods {
         header.extend([format!("{m} depth %"), format!("{m} RGB %"), format!("{m} composite %")]);
     }
@@ -322,13 +401,30 @@ fn amplitude_table(rows: &[EvalRow], config: &ReportConfig) -> Table {
     for (region, expressions) in &config.amplitude_rows {
         let Some(region_index) = crate::segment::REGIONS.iter().position(|(name, _)| name == region) else { continue };
         for e in expressions {
-            let of = |m: &str, a: Amplitude| -> Option<f64> { mean(rows.iter().filter(|x| x.expression == *e && x.method == m).map(|x| x.amplitudes[a.slot(region_index)])) };
+            let of = |m: &str, a: Amplitude| -> Option<f64> {
+                mean(
+                    rows.iter()
+                        .filter(|x| x.expression == *e && x.method == m)
+                        .map(|x| x.amplitudes[a.slot(region_index)]),
+                )
+            };
             // A_target is the ground-truth pair's: the same for every method.
             let Some(first) = methods.first() else { continue };
-            let (Some(target_depth), target_rgb) = (of(first, Amplitude::TargetDepth), of(first, Amplitude::TargetRgb)) else { continue };
-            let mut row = vec![Cell::Text(region.clone()), Cell::Text(e.clone()), number(Some(target_depth), 4), number(target_rgb, 4)];
+            let (Some(target_depth), target_rgb) = (of(first, Amplitude::TargetDepth), of(first, Amplitude::TargetRgb))
+            else {
+                continue;
+            };
+            let mut row = vec![
+                Cell::Text(region.clone()),
+                Cell::Text(e.clone()),
+                number(Some(target_depth), 4),
+                number(target_rgb, 4),
+            ];
             for m in &methods {
-                let percents = amplitude_percents(of(m, Amplitude::TargetDepth).zip(of(m, Amplitude::PredDepth)), of(m, Amplitude::TargetRgb).zip(of(m, Amplitude::PredRgb)));
+                let percents = amplitude_percents(
+                    of(m, Amplitude::TargetDepth).zip(of(m, Amplitude::PredDepth)),
+                    of(m, Amplitude::TargetRgb).zip(of(m, Amplitude::PredRgb)),
+                );
                 row.extend(percents.map(|v| match v {
                     Some(v) => Cell::Number { value: -(v - 100.0).abs(), text: format!("{v:.1}%"), best: false },
                     None => Cell::Missing,
@@ -343,7 +439,10 @@ fn amplitude_table(rows: &[EvalRow], config: &ReportConfig) -> Table {
         for row in &mut body {
             for kind in 0..3 {
                 let cells: Vec<usize> = (0..methods.len()).map(|m| 4 + 3 * m + kind).collect();
-                let best = cells.iter().filter_map(|&c| if let Cell::Number { value, .. } = &row[c] { Some(*value) } else { None }).fold(f64::NEG_INFINITY, f64::max);
+                let best = cells
+                    .iter()
+                    .filter_map(|&c| if let Cell::Number { value, .. } = &row[c] { Some(*value) } else { None })
+                    .fold(f64::NEG_INFINITY, f64::max);
                 for &c in &cells {
                     if let Cell::Number { value, best: b, .. } = &mut row[c] {
                         *b = *value == best;
@@ -377,11 +476,14 @@ fn ground_truth_table(register: &[RecordBatch]) -> Option<Table> {
     if acc.is_empty() {
         return None;
     }
-    let mut body: Vec<Vec<Cell>> = acc.iter().map(|(m, v)| {
-        let mut row = vec![Cell::Text(m.clone())];
-        row.extend(v.iter().map(|(s, n)| number((*n > 0).then(|| s / *n as f64), 5)));
-        row
-    }).collect();
+    let mut body: Vec<Vec<Cell>> = acc
+        .iter()
+        .map(|(m, v)| {
+            let mut row = vec![Cell::Text(m.clone())];
+            row.extend(v.iter().map(|(s, n)| number((*n > 0).then(|| s / *n as f64), 5)));
+            row
+        })
+        .collect();
     mark_best(&mut body, &[(1, false), (2, false), (3, false)]);
     Some(Table {
         title: "Ground-truth correspondence error".into(),
@@ -400,11 +502,18 @@ fn heat(e: f32) -> [u8; 3] {
 
 /// Per expression a row: target, then per method prediction and error heatmap.
 fn contact_sheet(rows: &[&EvalRow], methods: &[String]) -> Result<Vec<u8>, ReportError> {
-    let decode = |b: &[u8]| image::load_from_memory(b).map(|i| i.to_rgb8()).map_err(|e| ReportError::Image(e.to_string()));
-    let expressions: Vec<&str> = rows.iter().map(|r| r.expression.as_str()).collect::<BTreeSet<_>>().into_iter().collect();
-    let Some(size) = rows.iter().find_map(|r| r.thumbnails.as_ref()).map(|t| decode(&t.0)).transpose()?.map(|i| i.width()) else { return Ok(Vec::new()) };
+    let decode =
+        |b: &[u8]| image::load_from_memory(b).map(|i| i.to_rgb8()).map_err(|e| ReportError::Image(e.to_string()));
+    let expressions: Vec<&str> =
+        rows.iter().map(|r| r.expression.as_str()).collect::<BTreeSet<_>>().into_iter().collect();
+    let Some(size) =
+        rows.iter().find_map(|r| r.thumbnails.as_ref()).map(|t| decode(&t.0)).transpose()?.map(|i| i.width())
+    else {
+        return Ok(Vec::new());
+    };
     let columns = 1 + 2 * methods.len() as u32;
-    let mut sheet = image::RgbImage::from_pixel(columns * size, expressions.len() as u32 * size, image::Rgb([255, 255, 255]));
+    let mut sheet =
+        image::RgbImage::from_pixel(columns * size, expressions.len() as u32 * size, image::Rgb([255, 255, 255]));
     for (y, e) in expressions.iter().enumerate() {
         for (m, method) in methods.iter().enumerate() {
             let Some(row) = rows.iter().find(|r| r.expression == *e && r.method == *method) else { continue };
@@ -424,7 +533,9 @@ fn contact_sheet(rows: &[&EvalRow], methods: &[String]) -> Result<Vec<u8>, Repor
         }
     }
     let mut bytes = Vec::new();
-    image::DynamicImage::ImageRgb8(sheet).write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png).map_err(|e| ReportError::Image(e.to_string()))?;
+    image::DynamicImage::ImageRgb8(sheet)
+        .write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)
+        .map_err(|e| ReportError::Image(e.to_string()))?;
     Ok(bytes)
 }
 
@@ -443,13 +554,18 @@ fn without(batches: &[RecordBatch], identities: &BTreeSet<String>) -> Result<Vec
     let mut out = Vec::new();
     for b in batches {
         let ids = column::<StringArray>(b, rhpipe_engine::IDENTITY_COLUMN)?;
-        let keep: rhpipe_engine::arrow::array::BooleanArray = (0..b.num_rows()).map(|i| Some(!identities.contains(ids.value(i)))).collect();
+        let keep: rhpipe_engine::arrow::array::BooleanArray =
+            (0..b.num_rows()).map(|i| Some(!identities.contains(ids.value(i)))).collect();
         out.push(rhpipe_engine::arrow::compute::filter_record_batch(b, &keep)?);
     }
     Ok(out)
 }
 
-pub fn build(evaluate: &[RecordBatch], register: &[RecordBatch], config: &ReportConfig) -> Result<Vec<(String, Vec<u8>)>, StageError> {
+pub fn build(
+    evaluate: &[RecordBatch],
+    register: &[RecordBatch],
+    config: &ReportConfig,
+) -> Result<Vec<(String, Vec<u8>)>, StageError> {
     let trained = training_identities(register);
     let (evaluate, register) = (without(evaluate, &trained)?, without(register, &trained)?);
     let (all_rows, protocol, lpips_status) = read_rows(&evaluate)?;
@@ -460,7 +576,8 @@ pub fn build(evaluate: &[RecordBatch], register: &[RecordBatch], config: &Report
     let keys: Vec<(Option<String>, String)> = methods.iter().map(|m| (None, m.clone())).collect();
     tables.push(("table1", metric_table("Table 1: quantitative comparison", &rows, &keys, config, &lpips_status)));
     let expressions: BTreeSet<&str> = rows.iter().map(|r| r.expression.as_str()).collect();
-    let keys: Vec<(Option<String>, String)> = expressions.iter().flat_map(|e| methods.iter().map(move |m| (Some(e.to_string()), m.clone()))).collect();
+    let keys: Vec<(Option<String>, String)> =
+        expressions.iter().flat_map(|e| methods.iter().map(move |m| (Some(e.to_string()), m.clone()))).collect();
     tables.push(("per_expression", metric_table("Per expression", &rows, &keys, config, &lpips_status)));
     tables.push(("local_amplitude", amplitude_table(&all_rows, config)));
     if let Some(t) = ground_truth_table(&register) {
@@ -494,12 +611,21 @@ pub fn build(evaluate: &[RecordBatch], register: &[RecordBatch], config: &Report
     }
     html.push_str(&format!("<h2>Contact sheets</h2>\n<p>Per expression (rows): the target, then for each method ({}) its prediction and the per-pixel error.</p>\n", methods.join(", ")));
     if by_identity.len() > config.sheets {
-        html.push_str(&format!("<p>Sheets of the first {} of the {} identities (`report.sheets`).</p>\n", config.sheets, by_identity.len()));
+        html.push_str(&format!(
+            "<p>Sheets of the first {} of the {} identities (`report.sheets`).</p>\n",
+            config.sheets,
+            by_identity.len()
+        ));
     }
     for id in &sheets {
-        html.push_str(&format!("<h3>{id}</h3>\n<a href=\"sheets/{id}.png\"><img src=\"sheets/{id}.png\" alt=\"contact sheet {id}\"></a>\n"));
+        html.push_str(&format!(
+            "<h3>{id}</h3>\n<a href=\"sheets/{id}.png\"><img src=\"sheets/{id}.png\" alt=\"contact sheet {id}\"></a>\n"
+        ));
     }
-    html.push_str(&format!("<h2>Protocol</h2>\n<pre>{}</pre>\n</body></html>\n", protocol.replace('&', "&amp;").replace('<', "&lt;")));
+    html.push_str(&format!(
+        "<h2>Protocol</h2>\n<pre>{}</pre>\n</body></html>\n",
+        protocol.replace('&', "&amp;").replace('<', "&lt;")
+    ));
     files.push(("index.html".into(), html.into_bytes()));
     files.sort();
     Ok(files)
@@ -508,7 +634,10 @@ pub fn build(evaluate: &[RecordBatch], register: &[RecordBatch], config: &Report
 /// A sweep's variants side by side (the paper's ablation tables): Table 1 with a `Variant`
 /// column, the best value per column over every row in bold. `variants` are (label,
 /// that variant's `evaluate` output); they must share one protocol.
-pub fn ablation(variants: &[(String, Vec<RecordBatch>)], config: &ReportConfig) -> Result<Vec<(String, Vec<u8>)>, StageError> {
+pub fn ablation(
+    variants: &[(String, Vec<RecordBatch>)],
+    config: &ReportConfig,
+) -> Result<Vec<(String, Vec<u8>)>, StageError> {
     let mut header = Vec::new();
     let mut body = Vec::new();
     let mut first_protocol: Option<(String, String)> = None;
@@ -519,16 +648,30 @@ pub fn ablation(variants: &[(String, Vec<RecordBatch>)], config: &ReportConfig) 
         match &first_protocol {
             None => first_protocol = Some((label.clone(), protocol.clone())),
             Some((first, p)) if *p != protocol => {
-                let (a, b): (serde_json::Value, serde_json::Value) = (serde_json::from_str(p).unwrap_or_default(), serde_json::from_str(&protocol).unwrap_or_default());
-                let field = a.as_object().into_iter().flatten().find(|(k, v)| b.get(*k) != Some(*v)).map(|(k, _)| k.clone()).unwrap_or_default();
-                return Err(ReportError::MixedProtocols { field: field.clone(), a: format!("{} ({first})", a.get(&field).map(|v| v.to_string()).unwrap_or_default()), b: format!("{} ({label})", b.get(&field).map(|v| v.to_string()).unwrap_or_default()) }.into());
+                let (a, b): (serde_json::Value, serde_json::Value) =
+                    (serde_json::from_str(p).unwrap_or_default(), serde_json::from_str(&protocol).unwrap_or_default());
+                let field = a
+                    .as_object()
+                    .into_iter()
+                    .flatten()
+                    .find(|(k, v)| b.get(*k) != Some(*v))
+                    .map(|(k, _)| k.clone())
+                    .unwrap_or_default();
+                return Err(ReportError::MixedProtocols {
+                    field: field.clone(),
+                    a: format!("{} ({first})", a.get(&field).map(|v| v.to_string()).unwrap_or_default()),
+                    b: format!("{} ({label})", b.get(&field).map(|v| v.to_string()).unwrap_or_default()),
+                }
+                .into());
             }
             _ => {}
         }
         let keys: Vec<(Option<String>, String)> = methods_of(&rows).into_iter().map(|m| (None, m)).collect();
         let table = metric_table("", &rows, &keys, config, &lpips_status);
         header = std::iter::once("Variant".to_string()).chain(table.header).collect();
-        body.extend(table.rows.into_iter().map(|r| std::iter::once(Cell::Text(label.clone())).chain(r).collect::<Vec<_>>()));
+        body.extend(
+            table.rows.into_iter().map(|r| std::iter::once(Cell::Text(label.clone())).chain(r).collect::<Vec<_>>()),
+        );
         notes = table.notes;
     }
     for row in &mut body {
@@ -544,7 +687,11 @@ pub fn ablation(variants: &[(String, Vec<RecordBatch>)], config: &ReportConfig) 
     }
     mark_best(&mut body, &best);
     let table = Table { title: "Ablation: the sweep's variants".into(), header, rows: body, notes };
-    Ok(vec![("ablation.csv".into(), table.csv().into_bytes()), ("ablation.md".into(), table.markdown().into_bytes()), ("ablation.tex".into(), table.latex().into_bytes())])
+    Ok(vec![
+        ("ablation.csv".into(), table.csv().into_bytes()),
+        ("ablation.md".into(), table.markdown().into_bytes()),
+        ("ablation.tex".into(), table.latex().into_bytes()),
+    ])
 }
 
 /// Writes the report's files under `out` (each atomically); returns the index path.
@@ -573,7 +720,8 @@ impl Stage for Report {
     const HAS_SUMMARY: bool = true;
     const UPSTREAM: &'static [&'static str] = &["evaluate", "register"];
     /// `register`'s scores only: its meshes would be 360 MB per 64 identities.
-    const UPSTREAM_COLUMNS: &'static [(&'static str, &'static [&'static str])] = &[("register", crate::register::SCORE_COLUMNS)];
+    const UPSTREAM_COLUMNS: &'static [(&'static str, &'static [&'static str])] =
+        &[("register", crate::register::SCORE_COLUMNS)];
     const KIND: StageKind = StageKind::Global;
 
     fn output_schema(&self) -> SchemaRef {
@@ -582,7 +730,10 @@ impl Stage for Report {
 
     fn run_shard(&self, ctx: &ShardContext, config: &ReportConfig, _items: &[Item]) -> Result<ShardOutput, StageError> {
         let files = build(ctx.upstream("evaluate")?, ctx.upstream("register")?, config)?;
-        let columns: Vec<ArrayRef> = vec![table::strings(files.iter().map(|(p, _)| Some(p.as_str()))), table::binaries(files.iter().map(|(_, b)| Some(b.as_slice())))?];
+        let columns: Vec<ArrayRef> = vec![
+            table::strings(files.iter().map(|(p, _)| Some(p.as_str()))),
+            table::binaries(files.iter().map(|(_, b)| Some(b.as_slice())))?,
+        ];
         Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections: Vec::new() })
     }
 
@@ -605,7 +756,11 @@ mod amplitude_tests {
     fn depth_rgb_and_composite_percentages() {
         // A_target / A_pred: depth 0.2 / 0.15 (75%), RGB 0.1 / 0.12 (120%): composite 97.5%.
         let [depth, rgb, composite] = amplitude_percents(Some((0.2, 0.15)), Some((0.1, 0.12)));
-        assert!((depth.unwrap() - 75.0).abs() < 1e-9 && (rgb.unwrap() - 120.0).abs() < 1e-9 && (composite.unwrap() - 97.5).abs() < 1e-9);
+        assert!(
+            (depth.unwrap() - 75.0).abs() < 1e-9
+                && (rgb.unwrap() - 120.0).abs() < 1e-9
+                && (composite.unwrap() - 97.5).abs() < 1e-9
+        );
         // No RGB amplitude: no composite; a zero target: no percentage.
         assert_eq!(amplitude_percents(Some((0.2, 0.1)), None)[2], None);
         assert_eq!(amplitude_percents(Some((0.0, 0.1)), None)[0], None);
@@ -621,7 +776,10 @@ mod publish_tests {
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join("report");
         let batch = |path: &str| {
-            let columns: Vec<ArrayRef> = vec![table::strings(std::iter::once(Some(path))), table::binaries(std::iter::once(Some(b"x".as_slice()))).unwrap()];
+            let columns: Vec<ArrayRef> = vec![
+                table::strings(std::iter::once(Some(path))),
+                table::binaries(std::iter::once(Some(b"x".as_slice()))).unwrap(),
+            ];
             table::batch(output_schema(), columns).unwrap()
         };
         assert!(publish(&[batch("sheets/id000.png")], &out).is_ok());

@@ -25,8 +25,8 @@ use crate::rejection_codes::RejectionCode as Code;
 use crate::table;
 use rayon::prelude::*;
 use rhpipe_engine::arrow::array::{ArrayRef, BinaryArray, Float32Array, StringArray, UInt32Array};
-use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::{Item, Rejection, ShardContext, ShardOutput, Stage, StageError};
 use rhpipe_geometry::{encode, Camera, ViewSet};
 use rhpipe_render::Device;
@@ -176,7 +176,10 @@ fn read_mask(path: &Path, size: u32) -> Result<Vec<bool>, String> {
 
 /// Runs the external segmenter with a timeout.
 fn run_command(config: &SegmentConfig, input: &Path, output: &Path) -> Result<(), String> {
-    let line = config.command.replace("{input}", &input.display().to_string()).replace("{output}", &output.display().to_string());
+    let line = config
+        .command
+        .replace("{input}", &input.display().to_string())
+        .replace("{output}", &output.display().to_string());
     if line.trim().is_empty() {
         return Err("segment.provider=command but segment.command is empty".into());
     }
@@ -196,7 +199,8 @@ fn run_command(config: &SegmentConfig, input: &Path, output: &Path) -> Result<()
                 if let Some(mut pipe) = child.stderr.take() {
                     let _ = std::io::Read::read_to_string(&mut pipe, &mut stderr);
                 }
-                let tail: String = stderr.lines().rev().take(5).collect::<Vec<_>>().into_iter().rev().collect::<Vec<_>>().join(" | ");
+                let tail: String =
+                    stderr.lines().rev().take(5).collect::<Vec<_>>().into_iter().rev().collect::<Vec<_>>().join(" | ");
                 return Err(format!("`{line}` failed ({status}): {tail}"));
             }
             Ok(None) if Instant::now() > deadline => {
@@ -210,14 +214,37 @@ fn run_command(config: &SegmentConfig, input: &Path, output: &Path) -> Result<()
     }
 }
 
-fn segment_expression(config: &SegmentConfig, device: &Device, cameras: &[(Camera, f32, f32)], identity: &str, expression: &str, bytes: &[u8]) -> Result<Vec<Row>, Rejection> {
-    let reject = |code: Code, message: String| Rejection::expression(identity, expression, code, format!("identity {identity}, expression {expression}: {message}")).whole_identity();
+fn segment_expression(
+    config: &SegmentConfig,
+    device: &Device,
+    cameras: &[(Camera, f32, f32)],
+    identity: &str,
+    expression: &str,
+    bytes: &[u8],
+) -> Result<Vec<Row>, Rejection> {
+    let reject = |code: Code, message: String| {
+        Rejection::expression(
+            identity,
+            expression,
+            code,
+            format!("identity {identity}, expression {expression}: {message}"),
+        )
+        .whole_identity()
+    };
     let mesh = encode::decode(bytes).map_err(|e| reject(Code::CorruptMeshRow, e.to_string()))?;
     let scene = device.scene(&mesh).map_err(|e| reject(Code::RenderError, e.to_string()))?;
     let mut rows = Vec::new();
     let mut push = |camera: &(Camera, f32, f32), region: &'static str, mask: Vec<bool>| {
         let pixels = mask.iter().filter(|m| **m).count() as u32;
-        rows.push(Row { identity: identity.into(), expression: expression.into(), camera: (camera.0.name.clone(), camera.1, camera.2), region, size: config.image_size, mask: pack_bits(&mask), pixels });
+        rows.push(Row {
+            identity: identity.into(),
+            expression: expression.into(),
+            camera: (camera.0.name.clone(), camera.1, camera.2),
+            region,
+            size: config.image_size,
+            mask: pack_bits(&mask),
+            pixels,
+        });
     };
     match config.provider {
         Provider::Labels => {
@@ -235,12 +262,15 @@ fn segment_expression(config: &SegmentConfig, device: &Device, cameras: &[(Camer
                 let run = config.work_dir.join(format!("{identity}-{expression}-{}", std::process::id()));
                 let (input, output) = (run.join("renders"), run.join("masks"));
                 let folder = input.join(identity).join(expression);
-                std::fs::create_dir_all(&folder).and_then(|_| std::fs::create_dir_all(&output)).map_err(|e| reject(Code::SegmenterFailed, format!("{}: {e}", run.display())))?;
+                std::fs::create_dir_all(&folder)
+                    .and_then(|_| std::fs::create_dir_all(&output))
+                    .map_err(|e| reject(Code::SegmenterFailed, format!("{}: {e}", run.display())))?;
                 for camera in cameras {
                     let frame = rhpipe_render::render(&scene, &mesh, &camera.0);
                     let path = folder.join(format!("{}.png", camera.0.name));
                     let rgb: Vec<u8> = frame.rgb.iter().flat_map(|c| c.map(|x| (x * 255.0).round() as u8)).collect();
-                    image::save_buffer(&path, &rgb, frame.width, frame.height, image::ColorType::Rgb8).map_err(|e| reject(Code::SegmenterFailed, format!("{}: {e}", path.display())))?;
+                    image::save_buffer(&path, &rgb, frame.width, frame.height, image::ColorType::Rgb8)
+                        .map_err(|e| reject(Code::SegmenterFailed, format!("{}: {e}", path.display())))?;
                 }
                 run_command(config, &input, &output).map_err(|e| reject(Code::SegmenterFailed, e))?;
                 output
@@ -249,10 +279,16 @@ fn segment_expression(config: &SegmentConfig, device: &Device, cameras: &[(Camer
                 for (region, _) in REGIONS {
                     let path = root.join(identity).join(expression).join(format!("{}_{region}.png", camera.0.name));
                     if !path.is_file() {
-                        let code = if config.provider == Provider::Command { Code::SegmenterWroteNothing } else { Code::MissingMask };
-                        return Err(reject(code, format!("no mask at {}", path.display())).with_source(path.display().to_string()));
+                        let code = if config.provider == Provider::Command {
+                            Code::SegmenterWroteNothing
+                        } else {
+                            Code::MissingMask
+                        };
+                        return Err(reject(code, format!("no mask at {}", path.display()))
+                            .with_source(path.display().to_string()));
                     }
-                    let mask = read_mask(&path, config.image_size).map_err(|e| reject(Code::BadMask, e).with_source(path.display().to_string()))?;
+                    let mask = read_mask(&path, config.image_size)
+                        .map_err(|e| reject(Code::BadMask, e).with_source(path.display().to_string()))?;
                     push(camera, region, mask);
                 }
             }
@@ -273,9 +309,19 @@ impl Stage for Segment {
         output_schema()
     }
 
-    fn input_files(&self, _ctx: &rhpipe_engine::RunContext, config: &SegmentConfig) -> Result<Vec<PathBuf>, StageError> {
+    fn input_files(
+        &self,
+        _ctx: &rhpipe_engine::RunContext,
+        config: &SegmentConfig,
+    ) -> Result<Vec<PathBuf>, StageError> {
         Ok(match config.provider {
-            Provider::Files => walkdir::WalkDir::new(&config.masks).sort_by_file_name().into_iter().flatten().filter(|e| e.file_type().is_file()).map(|e| e.into_path()).collect(),
+            Provider::Files => walkdir::WalkDir::new(&config.masks)
+                .sort_by_file_name()
+                .into_iter()
+                .flatten()
+                .filter(|e| e.file_type().is_file())
+                .map(|e| e.into_path())
+                .collect(),
             _ => Vec::new(),
         })
     }
@@ -298,9 +344,21 @@ impl Stage for Segment {
                     .map(|e| match meshes.get(&(item.identity.as_str(), e.as_str())) {
                         Some(mesh) => match mesh.bytes() {
                             Ok(bytes) => segment_expression(config, &device, &cameras, &item.identity, e, &bytes),
-                            Err(m) => Err(Rejection::expression(&item.identity, e, Code::CorruptMeshRow, format!("identity {}, expression {e}: {m}", item.identity)).whole_identity()),
+                            Err(m) => Err(Rejection::expression(
+                                &item.identity,
+                                e,
+                                Code::CorruptMeshRow,
+                                format!("identity {}, expression {e}: {m}", item.identity),
+                            )
+                            .whole_identity()),
                         },
-                        None => Err(Rejection::expression(&item.identity, e, Code::MissingMesh, format!("identity {}, expression {e}: no aligned mesh", item.identity)).whole_identity()),
+                        None => Err(Rejection::expression(
+                            &item.identity,
+                            e,
+                            Code::MissingMesh,
+                            format!("identity {}, expression {e}: no aligned mesh", item.identity),
+                        )
+                        .whole_identity()),
                     })
                     .collect();
                 ctx.tick(1);

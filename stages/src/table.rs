@@ -1,6 +1,8 @@
 //! Small helpers for reading upstream columns and building output columns.
 
-use rhpipe_engine::arrow::array::{Array, ArrayRef, ArrowPrimitiveType, BinaryArray, GenericListArray, PrimitiveArray, StringArray};
+use rhpipe_engine::arrow::array::{
+    Array, ArrayRef, ArrowPrimitiveType, BinaryArray, GenericListArray, PrimitiveArray, StringArray,
+};
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use std::sync::Arc;
 
@@ -14,12 +16,17 @@ pub enum TableError {
 
 /// A typed column of an upstream batch.
 pub fn column<'a, T: 'static>(batch: &'a RecordBatch, name: &str) -> Result<&'a T, TableError> {
-    batch.column_by_name(name).and_then(|c| c.as_any().downcast_ref::<T>()).ok_or_else(|| TableError::MissingColumn(name.to_string()))
+    batch
+        .column_by_name(name)
+        .and_then(|c| c.as_any().downcast_ref::<T>())
+        .ok_or_else(|| TableError::MissingColumn(name.to_string()))
 }
 
 /// A list column type with nullable items (what pyarrow and polars write).
 pub fn list_of(item: rhpipe_engine::arrow::datatypes::DataType) -> rhpipe_engine::arrow::datatypes::DataType {
-    rhpipe_engine::arrow::datatypes::DataType::List(Arc::new(rhpipe_engine::arrow::datatypes::Field::new("item", item, true)))
+    rhpipe_engine::arrow::datatypes::DataType::List(Arc::new(rhpipe_engine::arrow::datatypes::Field::new(
+        "item", item, true,
+    )))
 }
 
 pub fn strings<'a>(values: impl Iterator<Item = Option<&'a str>>) -> ArrayRef {
@@ -39,7 +46,9 @@ pub fn binaries<'a>(values: impl Iterator<Item = Option<&'a [u8]>> + Clone) -> R
 
 /// Splits per-item outcomes into the accepted rows (each outcome may hold several, e.g. a
 /// `Vec` of rows or a single row) and the rejections, keeping their order.
-pub fn split_outcomes<R: IntoIterator>(outcomes: impl IntoIterator<Item = Result<R, rhpipe_engine::Rejection>>) -> (Vec<R::Item>, Vec<rhpipe_engine::Rejection>) {
+pub fn split_outcomes<R: IntoIterator>(
+    outcomes: impl IntoIterator<Item = Result<R, rhpipe_engine::Rejection>>,
+) -> (Vec<R::Item>, Vec<rhpipe_engine::Rejection>) {
     let mut rows = Vec::new();
     let mut rejections = Vec::new();
     for outcome in outcomes {
@@ -52,13 +61,24 @@ pub fn split_outcomes<R: IntoIterator>(outcomes: impl IntoIterator<Item = Result
 }
 
 /// `RecordBatch::try_new` with the stage's error type.
-pub fn batch(schema: rhpipe_engine::arrow::datatypes::SchemaRef, columns: Vec<ArrayRef>) -> Result<RecordBatch, TableError> {
+pub fn batch(
+    schema: rhpipe_engine::arrow::datatypes::SchemaRef,
+    columns: Vec<ArrayRef>,
+) -> Result<RecordBatch, TableError> {
     RecordBatch::try_new(schema, columns).map_err(|e| TableError::Build(e.to_string()))
 }
 
 /// The values of a list column's row `i`, borrowed from the batch (no copy).
-pub fn list_values<'a, T: ArrowPrimitiveType>(list: &'a GenericListArray<i32>, name: &str, i: usize) -> Result<&'a [T::Native], TableError> {
-    let values = list.values().as_any().downcast_ref::<PrimitiveArray<T>>().ok_or_else(|| TableError::MissingColumn(name.to_string()))?;
+pub fn list_values<'a, T: ArrowPrimitiveType>(
+    list: &'a GenericListArray<i32>,
+    name: &str,
+    i: usize,
+) -> Result<&'a [T::Native], TableError> {
+    let values = list
+        .values()
+        .as_any()
+        .downcast_ref::<PrimitiveArray<T>>()
+        .ok_or_else(|| TableError::MissingColumn(name.to_string()))?;
     let offsets = list.value_offsets();
     Ok(&values.values()[offsets[i] as usize..offsets[i + 1] as usize])
 }
@@ -71,7 +91,10 @@ mod tests {
     fn a_binary_column_over_two_gib_is_an_error() {
         let chunk = vec![0u8; 1 << 28];
         let err = super::binaries(std::iter::repeat_n(Some(chunk.as_slice()), 9)).err().expect("2.25 GiB must not fit");
-        assert!(err.to_string().contains("at least 2 times as many shards (`shards=N`; a global stage has one shard"), "{err}");
+        assert!(
+            err.to_string().contains("at least 2 times as many shards (`shards=N`; a global stage has one shard"),
+            "{err}"
+        );
         assert_eq!(super::binaries(std::iter::repeat_n(Some(chunk.as_slice()), 2)).unwrap().len(), 2);
     }
 }

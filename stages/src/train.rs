@@ -70,14 +70,22 @@ fn read_splits(path: &std::path::Path) -> Result<BTreeMap<String, String>, Train
     let mut splits = BTreeMap::new();
     for (n, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
         let row: serde_json::Value = serde_json::from_str(line).map_err(|e| bad(format!("line {}: {e}", n + 1)))?;
-        let field = |k: &str| row.get(k).and_then(|v| v.as_str()).map(str::to_string).ok_or_else(|| bad(format!("line {}: no string `{k}`", n + 1)));
+        let field = |k: &str| {
+            row.get(k)
+                .and_then(|v| v.as_str())
+                .map(str::to_string)
+                .ok_or_else(|| bad(format!("line {}: no string `{k}`", n + 1)))
+        };
         splits.insert(field("identity")?, field("split")?);
     }
     Ok(splits)
 }
 
 /// The training identities among `available`, sorted.
-pub fn training_identities(config: &TrainConfig, available: impl Iterator<Item = String>) -> Result<Vec<String>, TrainError> {
+pub fn training_identities(
+    config: &TrainConfig,
+    available: impl Iterator<Item = String>,
+) -> Result<Vec<String>, TrainError> {
     let splits = config.splits.as_deref().map(read_splits).transpose()?;
     let held_out: BTreeSet<&String> = config.held_out.iter().collect();
     let mut chosen: Vec<String> = available
@@ -140,7 +148,14 @@ impl Stage for Train {
         let mut last = None;
         let mut curve = Vec::new();
         for b in output {
-            let (Ok(steps), Ok(loss), Ok(secs), Ok(weights)) = (column::<UInt32Array>(b, "step"), column::<Float64Array>(b, "loss"), column::<Float64Array>(b, "seconds"), column::<BinaryArray>(b, "weights")) else { continue };
+            let (Ok(steps), Ok(loss), Ok(secs), Ok(weights)) = (
+                column::<UInt32Array>(b, "step"),
+                column::<Float64Array>(b, "loss"),
+                column::<Float64Array>(b, "seconds"),
+                column::<BinaryArray>(b, "weights"),
+            ) else {
+                continue;
+            };
             let total: f64 = secs.values().iter().sum();
             curve.extend((0..b.num_rows()).map(|i| (steps.value(i), loss.value(i))));
             for i in 0..b.num_rows() {
@@ -152,12 +167,20 @@ impl Stage for Train {
         let (step, loss, seconds, weights) = last?;
         let published = match &config.publish {
             Some(path) => match publish(path, &weights, &curve) {
-                Ok(()) => format!("weights: {} (use register.reghead.weights={}); loss curve: {}", path.display(), path.display(), path.with_extension("loss.png").display()),
+                Ok(()) => format!(
+                    "weights: {} (use register.reghead.weights={}); loss curve: {}",
+                    path.display(),
+                    path.display(),
+                    path.with_extension("loss.png").display()
+                ),
                 Err(e) => format!("could not write the weights to {}: {e}", path.display()),
             },
             None => "weights: in the cache (set train.publish=FILE to write them out)".to_string(),
         };
-        Some(format!("{step} steps, final loss {loss:.5}, {:.2} steps/s\n{published}", f64::from(step) / seconds.max(1e-9)))
+        Some(format!(
+            "{step} steps, final loss {loss:.5}, {:.2} steps/s\n{published}",
+            f64::from(step) / seconds.max(1e-9)
+        ))
     }
 }
 
@@ -165,7 +188,8 @@ impl Stage for Train {
 /// `<name>.loss.png` (each loss, and its 25-step running mean in black).
 fn publish(path: &std::path::Path, weights: &[u8], curve: &[(u32, f64)]) -> Result<(), rhpipe_engine::EngineError> {
     rhpipe_engine::store::write_atomic(path, weights)?;
-    let csv: String = std::iter::once("step,loss\n".to_string()).chain(curve.iter().map(|(s, l)| format!("{s},{l}\n"))).collect();
+    let csv: String =
+        std::iter::once("step,loss\n".to_string()).chain(curve.iter().map(|(s, l)| format!("{s},{l}\n"))).collect();
     rhpipe_engine::store::write_atomic(&path.with_extension("loss.csv"), csv.as_bytes())?;
     let (w, h, margin) = (640u32, 360u32, 30u32);
     let mut image = image::RgbImage::from_pixel(w, h, image::Rgb([255, 255, 255]));
@@ -194,13 +218,22 @@ fn publish(path: &std::path::Path, weights: &[u8], curve: &[(u32, f64)]) -> Resu
         }
     }
     let mut png = Vec::new();
-    image::DynamicImage::ImageRgb8(image).write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).map_err(|e| rhpipe_engine::EngineError::Io { path: path.with_extension("loss.png"), source: std::io::Error::other(e.to_string()) })?;
+    image::DynamicImage::ImageRgb8(image)
+        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .map_err(|e| rhpipe_engine::EngineError::Io {
+            path: path.with_extension("loss.png"),
+            source: std::io::Error::other(e.to_string()),
+        })?;
     rhpipe_engine::store::write_atomic(&path.with_extension("loss.png"), &png)
 }
 
 /// BLAKE3 of the training identities' meshes and voxel tokens: a resumed run must train on
 /// the same data as the one it continues.
-fn data_digest(align: &[RecordBatch], voxelize: &[RecordBatch], wanted: &BTreeSet<&str>) -> Result<String, table::TableError> {
+fn data_digest(
+    align: &[RecordBatch],
+    voxelize: &[RecordBatch],
+    wanted: &BTreeSet<&str>,
+) -> Result<String, table::TableError> {
     let mut hasher = blake3::Hasher::new();
     for row in crate::align::read(align)?.iter().filter(|r| wanted.contains(r.identity)) {
         hasher.update(row.mesh);
@@ -224,7 +257,13 @@ fn data_digest(align: &[RecordBatch], voxelize: &[RecordBatch], wanted: &BTreeSe
 }
 
 #[cfg(feature = "torch")]
-fn run(config: &TrainConfig, identities: Vec<String>, digest: String, mut inputs: BTreeMap<String, Inputs>, neutral: &str) -> Result<Vec<ArrayRef>, TrainError> {
+fn run(
+    config: &TrainConfig,
+    identities: Vec<String>,
+    digest: String,
+    mut inputs: BTreeMap<String, Inputs>,
+    neutral: &str,
+) -> Result<Vec<ArrayRef>, TrainError> {
     use rhpipe_reghead::neighbourhood::TokenField;
     use rhpipe_reghead::training::{checkpoint_path, IdentityData, Trainer};
     let device = rhpipe_reghead::training::device(&config.device)?;
@@ -234,10 +273,18 @@ fn run(config: &TrainConfig, identities: Vec<String>, digest: String, mut inputs
         if data.feature_source != "geometry" {
             return Err(TrainError::NotGeometry { identity: id.clone(), features: data.feature_source });
         }
-        let tokens = |fields: &(rhpipe_geometry::voxel::VoxelField, rhpipe_geometry::voxel::VoxelField)| TokenField::from_fields(&fields.0, &fields.1, config.model.segmentation);
-        let (Some(neutral_mesh), Some(neutral_fields)) = (data.meshes.remove(neutral), data.fields.get(neutral)) else { continue };
+        let tokens = |fields: &(rhpipe_geometry::voxel::VoxelField, rhpipe_geometry::voxel::VoxelField)| {
+            TokenField::from_fields(&fields.0, &fields.1, config.model.segmentation)
+        };
+        let (Some(neutral_mesh), Some(neutral_fields)) = (data.meshes.remove(neutral), data.fields.get(neutral)) else {
+            continue;
+        };
         let neutral_field = tokens(neutral_fields);
-        let targets = data.meshes.into_iter().filter_map(|(e, mesh)| data.fields.get(&e).map(|f| (e, mesh, tokens(f)))).collect::<Vec<_>>();
+        let targets = data
+            .meshes
+            .into_iter()
+            .filter_map(|(e, mesh)| data.fields.get(&e).map(|f| (e, mesh, tokens(f))))
+            .collect::<Vec<_>>();
         if !targets.is_empty() {
             set.push(IdentityData { identity: id.clone(), neutral: neutral_mesh, neutral_field, targets });
         }
@@ -248,18 +295,46 @@ fn run(config: &TrainConfig, identities: Vec<String>, digest: String, mut inputs
     let names: Vec<String> = set.iter().map(|d| d.identity.clone()).collect();
     // What shapes the result: the config but where it is kept, how often, and how long (a
     // step's draws depend on its number only, so a longer run continues a shorter one).
-    let shaping = TrainConfig { device: String::new(), checkpoint_every: 0, work_dir: PathBuf::new(), publish: None, steps: 0, ..config.clone() };
-    let fingerprint = blake3::hash(format!("{}|{}|{digest}", serde_json::to_string(&shaping).unwrap_or_default(), names.join(",")).as_bytes()).to_hex()[..16].to_string();
+    let shaping = TrainConfig {
+        device: String::new(),
+        checkpoint_every: 0,
+        work_dir: PathBuf::new(),
+        publish: None,
+        steps: 0,
+        ..config.clone()
+    };
+    let fingerprint = blake3::hash(
+        format!("{}|{}|{digest}", serde_json::to_string(&shaping).unwrap_or_default(), names.join(",")).as_bytes(),
+    )
+    .to_hex()[..16]
+        .to_string();
     let path = checkpoint_path(&config.work_dir, &fingerprint);
     let mut trainer = Trainer::new(config, names, fingerprint, &path, device)?;
-    tracing::info!("train: {} identities, {} parameters, steps {}..{}, checkpoints in {}", set.len(), trainer.model.params.count(), trainer.step_count(), config.steps, path.display());
+    tracing::info!(
+        "train: {} identities, {} parameters, steps {}..{}, checkpoints in {}",
+        set.len(),
+        trainer.model.params.count(),
+        trainer.step_count(),
+        config.steps,
+        path.display()
+    );
     let bar = indicatif::ProgressBar::new(config.steps as u64).with_position(trainer.step_count() as u64);
-    bar.set_style(indicatif::ProgressStyle::with_template("train {bar:30} {pos}/{len} steps  {msg}  [{elapsed_precise} < {eta}]").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("train {bar:30} {pos}/{len} steps  {msg}  [{elapsed_precise} < {eta}]")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
     while trainer.step_count() < config.steps {
         let record = trainer.step(&set)?;
         bar.set_position(record.step as u64);
         let lpips = record.lpips.map(|l| format!(" lpips {l:.5}")).unwrap_or_default();
-        bar.set_message(format!("loss {:.5} (rgb {:.5} seg {:.5} coarse {:.6}{lpips})  {:.2} steps/s", record.loss, record.rgb, record.seg, record.coarse, 1.0 / record.seconds.max(1e-9)));
+        bar.set_message(format!(
+            "loss {:.5} (rgb {:.5} seg {:.5} coarse {:.6}{lpips})  {:.2} steps/s",
+            record.loss,
+            record.rgb,
+            record.seg,
+            record.coarse,
+            1.0 / record.seconds.max(1e-9)
+        ));
         if record.step % config.checkpoint_every.max(1) == 0 || record.step == config.steps {
             trainer.checkpoint(&path)?;
         }
@@ -268,10 +343,15 @@ fn run(config: &TrainConfig, identities: Vec<String>, digest: String, mut inputs
     // The published weights: parameters and meta, no optimiser moments.
     let weights_path = path.with_file_name("weights.safetensors");
     rhpipe_reghead::params::save(&weights_path, &trainer.model.params, None, &trainer.meta())?;
-    let weights = std::fs::read(&weights_path).map_err(|e| rhpipe_reghead::RegHeadError::Checkpoint { path: weights_path.display().to_string(), message: e.to_string() })?;
+    let weights = std::fs::read(&weights_path).map_err(|e| rhpipe_reghead::RegHeadError::Checkpoint {
+        path: weights_path.display().to_string(),
+        message: e.to_string(),
+    })?;
     let curve = &trainer.curve;
     let last = curve.len().saturating_sub(1);
-    let f = |pick: fn(&rhpipe_reghead::training::StepLoss) -> f64| -> ArrayRef { Arc::new(curve.iter().map(pick).collect::<Float64Array>()) };
+    let f = |pick: fn(&rhpipe_reghead::training::StepLoss) -> f64| -> ArrayRef {
+        Arc::new(curve.iter().map(pick).collect::<Float64Array>())
+    };
     Ok(vec![
         table::strings(curve.iter().map(|_| Some("train"))),
         Arc::new(curve.iter().map(|r| r.step as u32).collect::<UInt32Array>()),
@@ -286,6 +366,12 @@ fn run(config: &TrainConfig, identities: Vec<String>, digest: String, mut inputs
 }
 
 #[cfg(not(feature = "torch"))]
-fn run(_: &TrainConfig, _: Vec<String>, _: String, _: BTreeMap<String, Inputs>, _: &str) -> Result<Vec<ArrayRef>, TrainError> {
+fn run(
+    _: &TrainConfig,
+    _: Vec<String>,
+    _: String,
+    _: BTreeMap<String, Inputs>,
+    _: &str,
+) -> Result<Vec<ArrayRef>, TrainError> {
     Err(rhpipe_reghead::RegHeadError::Unavailable(rhpipe_reghead::UNAVAILABLE).into())
 }

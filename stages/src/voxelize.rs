@@ -46,10 +46,12 @@ use crate::rejection_codes::RejectionCode as Code;
 use crate::segment::unpack_bits;
 use crate::table::{self, column};
 use rayon::prelude::*;
-use rhpipe_engine::arrow::array::{ArrayRef, Float32Builder, ListArray, ListBuilder, StringArray, UInt32Array, UInt32Builder};
+use rhpipe_engine::arrow::array::{
+    ArrayRef, Float32Builder, ListArray, ListBuilder, StringArray, UInt32Array, UInt32Builder,
+};
+use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use rhpipe_engine::arrow::datatypes::{Float32Type, UInt32Type};
 use rhpipe_engine::arrow::record_batch::RecordBatch;
-use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use rhpipe_engine::{Item, Rejection, ShardContext, ShardOutput, Stage, StageError};
 use rhpipe_geometry::mesh::{cross, dot, normalize, sub};
 use rhpipe_geometry::voxel::{centre, voxelize, VOXEL};
@@ -61,7 +63,8 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-pub const GEOMETRY_CHANNELS: [&str; 8] = ["density", "normal_x", "normal_y", "normal_z", "albedo_r", "albedo_g", "albedo_b", "offset"];
+pub const GEOMETRY_CHANNELS: [&str; 8] =
+    ["density", "normal_x", "normal_y", "normal_z", "albedo_r", "albedo_g", "albedo_b", "offset"];
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -83,7 +86,11 @@ pub struct VoxelizeConfig {
 
 impl Default for VoxelizeConfig {
     fn default() -> Self {
-        VoxelizeConfig { features: Features::Geometry, latent_root: PathBuf::from("latents"), unproject_visibility: true }
+        VoxelizeConfig {
+            features: Features::Geometry,
+            latent_root: PathBuf::from("latents"),
+            unproject_visibility: true,
+        }
     }
 }
 
@@ -126,8 +133,13 @@ pub struct VoxelRow<'a> {
 pub fn read(batches: &[RecordBatch]) -> Result<Vec<VoxelRow<'_>>, table::TableError> {
     let mut rows = Vec::new();
     for b in batches {
-        let (ids, exprs, sources) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?, column::<StringArray>(b, "feature_source")?);
-        let (voxels, features, seg) = (column::<ListArray>(b, "voxels")?, column::<ListArray>(b, "features")?, column::<ListArray>(b, "seg")?);
+        let (ids, exprs, sources) = (
+            column::<StringArray>(b, "identity")?,
+            column::<StringArray>(b, "expression")?,
+            column::<StringArray>(b, "feature_source")?,
+        );
+        let (voxels, features, seg) =
+            (column::<ListArray>(b, "voxels")?, column::<ListArray>(b, "features")?, column::<ListArray>(b, "seg")?);
         for i in 0..b.num_rows() {
             rows.push(VoxelRow {
                 identity: ids.value(i),
@@ -160,7 +172,10 @@ pub fn read_regions(batches: &[RecordBatch]) -> Result<Vec<RegionRow<'_>>, table
         let (ids, exprs) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?);
         let (voxels, seg) = (column::<ListArray>(b, "voxels")?, column::<ListArray>(b, "seg")?);
         for i in 0..b.num_rows() {
-            let (voxels, seg) = (table::list_values::<UInt32Type>(voxels, "voxels", i)?, table::list_values::<Float32Type>(seg, "seg", i)?);
+            let (voxels, seg) = (
+                table::list_values::<UInt32Type>(voxels, "voxels", i)?,
+                table::list_values::<Float32Type>(seg, "seg", i)?,
+            );
             rows.push(RegionRow { identity: ids.value(i), expression: exprs.value(i), voxels, seg });
         }
     }
@@ -273,7 +288,8 @@ fn read_npy_header(reader: &mut impl Read, name: &str) -> Result<NpyHeader, Stri
     }
     let shape_text = field("shape");
     let inner = shape_text.trim_start_matches('(').split(')').next().unwrap_or_default();
-    let shape: Vec<usize> = inner.split(',').filter(|s| !s.trim().is_empty()).map(|s| s.trim().parse().unwrap_or(0)).collect();
+    let shape: Vec<usize> =
+        inner.split(',').filter(|s| !s.trim().is_empty()).map(|s| s.trim().parse().unwrap_or(0)).collect();
     Ok(NpyHeader { descr, shape })
 }
 
@@ -333,7 +349,9 @@ pub fn read_slat_npz(path: &Path) -> Result<Vec<f32>, String> {
     let file = std::fs::File::open(path).map_err(|e| format!("{name}: {e}"))?;
     let mut archive = zip::ZipArchive::new(file).map_err(|e| format!("{name}: not an .npz (zip) archive: {e}"))?;
     let mut member = |member: &str| -> Result<(String, Vec<usize>, Vec<u8>), String> {
-        let mut entry = archive.by_name(&format!("{member}.npy")).map_err(|_| format!("{name}: no `{member}` array (a TRELLIS SLAT .npz has `feats` and `coords`)"))?;
+        let mut entry = archive
+            .by_name(&format!("{member}.npy"))
+            .map_err(|_| format!("{name}: no `{member}` array (a TRELLIS SLAT .npz has `feats` and `coords`)"))?;
         read_npy(&mut entry, &format!("{name} `{member}`"))
     };
     let (feats_descr, feats_shape, feats_data) = member("feats")?;
@@ -346,7 +364,9 @@ pub fn read_slat_npz(path: &Path) -> Result<Vec<f32>, String> {
     }
     let n = match (feats_shape.as_slice(), coords_shape.as_slice()) {
         ([n, 8], [m, 3]) if n == m => *n,
-        (f, c) => return Err(format!("{name}: `feats` shape {f:?} and `coords` shape {c:?} (expected (N, 8) and (N, 3))")),
+        (f, c) => {
+            return Err(format!("{name}: `feats` shape {f:?} and `coords` shape {c:?} (expected (N, 8) and (N, 3))"))
+        }
     };
     let values = f32_values(&feats_data);
     let mut dense = vec![0.0f32; 8 * 64 * 64 * 64];
@@ -364,11 +384,17 @@ pub fn read_slat_npz(path: &Path) -> Result<Vec<f32>, String> {
 
 /// Samples an (8, R, R, R) latent at the voxel centres (trilinear for R = 16).
 fn latent_features(path: &Path, voxels: &[u32]) -> Result<Vec<f32>, String> {
-    let (shape, values) = if path.extension().is_some_and(|e| e == "npz") { (vec![8, 64, 64, 64], read_slat_npz(path)?) } else { read_npy_f32(path)? };
+    let (shape, values) = if path.extension().is_some_and(|e| e == "npz") {
+        (vec![8, 64, 64, 64], read_slat_npz(path)?)
+    } else {
+        read_npy_f32(path)?
+    };
     let r = match shape.as_slice() {
         [8, 16, 16, 16] => 16usize,
         [8, 64, 64, 64] => 64,
-        other => return Err(format!("{}: shape {other:?} (expected (8, 16, 16, 16) or (8, 64, 64, 64))", path.display())),
+        other => {
+            return Err(format!("{}: shape {other:?} (expected (8, 16, 16, 16) or (8, 64, 64, 64))", path.display()))
+        }
     };
     let at = |c: usize, x: usize, y: usize, z: usize| values[((c * r + x) * r + y) * r + z];
     let mut out = Vec::with_capacity(voxels.len() * 8);
@@ -400,7 +426,13 @@ pub struct View {
 
 /// Unprojects the masks of every view into the voxels: per region the mean mask value over
 /// the views where the voxel centre is visible (or, without visibility, projects).
-pub fn unproject(device: &Device, mesh: &Mesh, voxels: &[u32], views: &[View], visibility: bool) -> Result<Vec<f32>, rhpipe_render::EmbreeError> {
+pub fn unproject(
+    device: &Device,
+    mesh: &Mesh,
+    voxels: &[u32],
+    views: &[View],
+    visibility: bool,
+) -> Result<Vec<f32>, rhpipe_render::EmbreeError> {
     let scene = device.scene(mesh)?;
     let regions = views.first().map(|v| v.masks.len()).unwrap_or(0);
     let mut sums = vec![0.0f32; voxels.len() * regions];
@@ -451,7 +483,17 @@ fn views_of(batches: &[RecordBatch]) -> Result<BTreeMap<(&str, &str), Vec<View>>
         let (w, h) = (row.width, row.height);
         let entry = by_item.entry((row.identity, row.expression)).or_default();
         let (_, slots) = entry.entry(row.view).or_insert_with(|| {
-            (Camera::orbit(row.yaw_deg, row.pitch_deg, rhpipe_geometry::camera::CAMERA_RADIUS, rhpipe_geometry::camera::CAMERA_VFOV_DEG, w, h), [None, None])
+            (
+                Camera::orbit(
+                    row.yaw_deg,
+                    row.pitch_deg,
+                    rhpipe_geometry::camera::CAMERA_RADIUS,
+                    rhpipe_geometry::camera::CAMERA_VFOV_DEG,
+                    w,
+                    h,
+                ),
+                [None, None],
+            )
         });
         if let Some(slot) = crate::segment::REGIONS.iter().position(|(name, _)| *name == row.region) {
             slots[slot] = Some(unpack_bits(row.mask, (w * h) as usize));
@@ -464,7 +506,11 @@ fn views_of(batches: &[RecordBatch]) -> Result<BTreeMap<(&str, &str), Vec<View>>
                 .into_values()
                 .filter_map(|(camera, slots)| {
                     let n = (camera.width * camera.height) as usize;
-                    Some(View { camera, masks: slots.into_iter().map(|m| m.unwrap_or_else(|| vec![false; n])).collect() }).filter(|v| !v.masks.is_empty())
+                    Some(View {
+                        camera,
+                        masks: slots.into_iter().map(|m| m.unwrap_or_else(|| vec![false; n])).collect(),
+                    })
+                    .filter(|v| !v.masks.is_empty())
                 })
                 .collect();
             (key, views)
@@ -485,14 +531,29 @@ impl Stage for Voxelize {
         output_schema()
     }
 
-    fn input_files(&self, _ctx: &rhpipe_engine::RunContext, config: &VoxelizeConfig) -> Result<Vec<PathBuf>, StageError> {
+    fn input_files(
+        &self,
+        _ctx: &rhpipe_engine::RunContext,
+        config: &VoxelizeConfig,
+    ) -> Result<Vec<PathBuf>, StageError> {
         Ok(match config.features {
-            Features::Latent => walkdir::WalkDir::new(&config.latent_root).sort_by_file_name().into_iter().flatten().filter(|e| e.file_type().is_file()).map(|e| e.into_path()).collect(),
+            Features::Latent => walkdir::WalkDir::new(&config.latent_root)
+                .sort_by_file_name()
+                .into_iter()
+                .flatten()
+                .filter(|e| e.file_type().is_file())
+                .map(|e| e.into_path())
+                .collect(),
             Features::Geometry => Vec::new(),
         })
     }
 
-    fn run_shard(&self, ctx: &ShardContext, config: &VoxelizeConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
+    fn run_shard(
+        &self,
+        ctx: &ShardContext,
+        config: &VoxelizeConfig,
+        items: &[Item],
+    ) -> Result<ShardOutput, StageError> {
         let device = Device::new("verbose=0").map_err(VoxelizeError::from)?;
         let meshes = crate::mesh_rows::by_item(ctx.upstream("align")?, Some(ctx.streamed("align", "mesh")?))?;
         let views = views_of(ctx.upstream("segment")?)?;
@@ -504,24 +565,48 @@ impl Stage for Voxelize {
                     .iter()
                     .map(|e| {
                         let key = (item.identity.as_str(), e.as_str());
-                        let reject = |code: Code, message: String| Rejection::expression(&item.identity, e, code, format!("identity {}, expression {e}: {message}", item.identity)).whole_identity();
-                        let mesh = meshes.get(&key).ok_or_else(|| reject(Code::MissingMesh, "no aligned mesh".into()))?.decode().map_err(|err| reject(Code::CorruptMeshRow, err))?;
+                        let reject = |code: Code, message: String| {
+                            Rejection::expression(
+                                &item.identity,
+                                e,
+                                code,
+                                format!("identity {}, expression {e}: {message}", item.identity),
+                            )
+                            .whole_identity()
+                        };
+                        let mesh = meshes
+                            .get(&key)
+                            .ok_or_else(|| reject(Code::MissingMesh, "no aligned mesh".into()))?
+                            .decode()
+                            .map_err(|err| reject(Code::CorruptMeshRow, err))?;
                         let (voxels, geometry) = geometry_features(&mesh);
                         if voxels.is_empty() {
-                            return Err(reject(Code::EmptyVoxels, "the mesh occupies no voxel of [-0.5, 0.5]^3".into()));
+                            return Err(reject(
+                                Code::EmptyVoxels,
+                                "the mesh occupies no voxel of [-0.5, 0.5]^3".into(),
+                            ));
                         }
                         let features = match config.features {
                             Features::Geometry => geometry,
                             Features::Latent => {
                                 let stem = config.latent_root.join(&item.identity).join(e);
-                                let Some(path) = ["npz", "npy"].iter().map(|ext| stem.with_extension(ext)).find(|p| p.is_file()) else {
-                                    return Err(reject(Code::MissingLatent, format!("no TRELLIS latent at {}.npz or .npy (voxelize.features=latent)", stem.display())));
+                                let Some(path) =
+                                    ["npz", "npy"].iter().map(|ext| stem.with_extension(ext)).find(|p| p.is_file())
+                                else {
+                                    return Err(reject(
+                                        Code::MissingLatent,
+                                        format!(
+                                            "no TRELLIS latent at {}.npz or .npy (voxelize.features=latent)",
+                                            stem.display()
+                                        ),
+                                    ));
                                 };
                                 latent_features(&path, &voxels).map_err(|m| reject(Code::BadLatent, m))?
                             }
                         };
                         let item_views = views.get(&key).map(Vec::as_slice).unwrap_or(&[]);
-                        let seg = unproject(&device, &mesh, &voxels, item_views, config.unproject_visibility).map_err(|err| reject(Code::RenderError, err.to_string()))?;
+                        let seg = unproject(&device, &mesh, &voxels, item_views, config.unproject_visibility)
+                            .map_err(|err| reject(Code::RenderError, err.to_string()))?;
                         Ok(Row { identity: item.identity.clone(), expression: e.clone(), voxels, features, seg })
                     })
                     .collect();

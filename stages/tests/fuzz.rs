@@ -15,7 +15,11 @@ fn write_tar(path: &Path) {
         let json = format!(
             "{{\"identity\": \"{identity}\", \"sample_key\": \"{key}\", \"num_expressions\": 2, \"expressions\": [{{\"expression\": \"a\", \"field\": \"a.png\"}}, {{\"expression\": \"b\", \"field\": \"b.png\"}}]}}"
         );
-        for (name, bytes) in [(format!("{key}.a.png"), b"\x89PNG\r\n\x1a\n....".to_vec()), (format!("{key}.b.png"), b"\x89PNG\r\n\x1a\n....".to_vec()), (format!("{key}.json"), json.into_bytes())] {
+        for (name, bytes) in [
+            (format!("{key}.a.png"), b"\x89PNG\r\n\x1a\n....".to_vec()),
+            (format!("{key}.b.png"), b"\x89PNG\r\n\x1a\n....".to_vec()),
+            (format!("{key}.json"), json.into_bytes()),
+        ] {
             let mut header = tar::Header::new_gnu();
             header.set_size(bytes.len() as u64);
             header.set_mode(0o644);

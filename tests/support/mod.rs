@@ -124,7 +124,8 @@ pub fn write_release(root: &Path, groups: &[Vec<Sample>]) {
     }
     std::fs::write(root.join("metadata/webdataset_samples.jsonl"), jsonl).unwrap();
     std::fs::write(root.join("checksums/SHA256SUMS"), sums).unwrap();
-    std::fs::write(root.join("metadata/release_manifest.json"), format!("{{\"shards\": [{}]}}", shards.join(", "))).unwrap();
+    std::fs::write(root.join("metadata/release_manifest.json"), format!("{{\"shards\": [{}]}}", shards.join(", ")))
+        .unwrap();
 }
 
 /// The 17 samples split into two tars (9 + 8).
@@ -165,7 +166,9 @@ pub fn read_output(cache: &Path, stage: &str, rejections: bool) -> Vec<RecordBat
         .unwrap()
         .flatten()
         .map(|e| e.path())
-        .filter(|p| p.extension().is_some_and(|e| e == "parquet") && !p.file_name().unwrap().to_string_lossy().starts_with('.'))
+        .filter(|p| {
+            p.extension().is_some_and(|e| e == "parquet") && !p.file_name().unwrap().to_string_lossy().starts_with('.')
+        })
         .collect();
     parts.sort();
     parts.iter().flat_map(|p| rhpipe_engine::store::read_parquet(p).unwrap()).collect()
@@ -205,7 +208,14 @@ pub fn ingested_identities(cache: &Path) -> Vec<String> {
 /// header of a decompression bomb, on a few bytes of data.
 pub fn png_declaring(width: u32, height: u32) -> Vec<u8> {
     let mut png = Vec::new();
-    image::ImageEncoder::write_image(image::codecs::png::PngEncoder::new(&mut png), &[0u8; 12], 2, 2, image::ExtendedColorType::Rgb8).unwrap();
+    image::ImageEncoder::write_image(
+        image::codecs::png::PngEncoder::new(&mut png),
+        &[0u8; 12],
+        2,
+        2,
+        image::ExtendedColorType::Rgb8,
+    )
+    .unwrap();
     png[16..20].copy_from_slice(&width.to_be_bytes());
     png[20..24].copy_from_slice(&height.to_be_bytes());
     let mut crc = !0u32;
@@ -246,6 +256,10 @@ pub fn rhpipe_with_peak_rss(args: &[&str]) -> (Output, u64) {
     // waited for (std's `Child` never waits on its own).
     let waited = unsafe { libc::wait4(child.id() as libc::pid_t, &mut status, 0, &mut usage) };
     assert_eq!(waited, child.id() as libc::pid_t, "wait4: {}", std::io::Error::last_os_error());
-    let output = Output { status: std::process::ExitStatus::from_raw(status), stdout: out.join().unwrap(), stderr: err.join().unwrap() };
+    let output = Output {
+        status: std::process::ExitStatus::from_raw(status),
+        stdout: out.join().unwrap(),
+        stderr: err.join().unwrap(),
+    };
     (output, usage.ru_maxrss as u64)
 }

@@ -3,8 +3,8 @@
 use crate::LpipsError;
 use rhpipe_geometry::Vec3;
 use std::path::Path;
-pub use tch::Device;
 use tch::nn::{self, Module};
+pub use tch::Device;
 use tch::{Kind, Tensor};
 
 /// The first CUDA device, when this libtorch has CUDA and sees one.
@@ -13,7 +13,8 @@ pub fn cuda_device() -> Option<Device> {
 }
 
 /// (out, in, kernel, stride, padding) of the AlexNet convolutions.
-const CONVS: [(i64, i64, i64, i64, i64); 5] = [(64, 3, 11, 4, 2), (192, 64, 5, 1, 2), (384, 192, 3, 1, 1), (256, 384, 3, 1, 1), (256, 256, 3, 1, 1)];
+const CONVS: [(i64, i64, i64, i64, i64); 5] =
+    [(64, 3, 11, 4, 2), (192, 64, 5, 1, 2), (384, 192, 3, 1, 1), (256, 384, 3, 1, 1), (256, 256, 3, 1, 1)];
 const SHIFT: [f32; 3] = [-0.030, -0.088, -0.188];
 const SCALE: [f32; 3] = [0.458, 0.448, 0.450];
 
@@ -31,21 +32,45 @@ impl Lpips {
     /// presence and shape in the file and copied in.
     pub fn load(path: &Path, device: Device) -> Result<Lpips, LpipsError> {
         let shown = path.display().to_string();
-        let tensors = Tensor::read_safetensors(path).map_err(|e| LpipsError::Read { path: shown.clone(), message: e.to_string() })?;
+        let tensors = Tensor::read_safetensors(path)
+            .map_err(|e| LpipsError::Read { path: shown.clone(), message: e.to_string() })?;
         let mut vars = nn::VarStore::new(device);
         let root = vars.root();
         let convs = CONVS
             .iter()
             .enumerate()
-            .map(|(k, &(out, inp, kernel, stride, padding))| nn::conv2d(&root / format!("conv{}", k + 1), inp, out, kernel, nn::ConvConfig { stride, padding, ..Default::default() }))
+            .map(|(k, &(out, inp, kernel, stride, padding))| {
+                nn::conv2d(
+                    &root / format!("conv{}", k + 1),
+                    inp,
+                    out,
+                    kernel,
+                    nn::ConvConfig { stride, padding, ..Default::default() },
+                )
+            })
             .collect();
-        let lins = CONVS.iter().enumerate().map(|(k, &(out, ..))| nn::conv2d(&root / format!("lin{k}"), out, 1, 1, nn::ConvConfig { bias: false, ..Default::default() })).collect();
+        let lins = CONVS
+            .iter()
+            .enumerate()
+            .map(|(k, &(out, ..))| {
+                nn::conv2d(&root / format!("lin{k}"), out, 1, 1, nn::ConvConfig { bias: false, ..Default::default() })
+            })
+            .collect();
         let mut parameters: Vec<(String, Tensor)> = vars.variables().into_iter().collect();
         parameters.sort_by(|a, b| a.0.cmp(&b.0));
         for (name, mut var) in parameters {
-            let source = tensors.iter().find(|(n, _)| *n == name).map(|(_, t)| t).ok_or_else(|| LpipsError::Missing { path: shown.clone(), name: name.clone() })?;
+            let source = tensors
+                .iter()
+                .find(|(n, _)| *n == name)
+                .map(|(_, t)| t)
+                .ok_or_else(|| LpipsError::Missing { path: shown.clone(), name: name.clone() })?;
             if source.size() != var.size() {
-                return Err(LpipsError::Shape { path: shown.clone(), name, found: source.size(), expected: var.size() });
+                return Err(LpipsError::Shape {
+                    path: shown.clone(),
+                    name,
+                    found: source.size(),
+                    expected: var.size(),
+                });
             }
             tch::no_grad(|| var.f_copy_(&source.to_kind(Kind::Float).to_device(device)))?;
         }
@@ -87,14 +112,30 @@ impl Lpips {
     }
 
     /// The LPIPS distance of two RGB images (values in [0, 1], row-major HWC).
-    pub fn distance(&self, a: &[Vec3], b: &[Vec3], width: usize, height: usize, legacy_01_input: bool) -> Result<f64, LpipsError> {
-        self.distance_between(&self.features(a, width, height, legacy_01_input)?, &self.features(b, width, height, legacy_01_input)?)
+    pub fn distance(
+        &self,
+        a: &[Vec3],
+        b: &[Vec3],
+        width: usize,
+        height: usize,
+        legacy_01_input: bool,
+    ) -> Result<f64, LpipsError> {
+        self.distance_between(
+            &self.features(a, width, height, legacy_01_input)?,
+            &self.features(b, width, height, legacy_01_input)?,
+        )
     }
 
     /// What [`Lpips::distance`] computes of one image: its five feature maps, each of unit
     /// length per pixel. For an image compared with several others (a target view with
     /// every method's prediction), computed once: the network's forward pass is LPIPS's cost.
-    pub fn features(&self, rgb: &[Vec3], width: usize, height: usize, legacy_01_input: bool) -> Result<Features, LpipsError> {
+    pub fn features(
+        &self,
+        rgb: &[Vec3],
+        width: usize,
+        height: usize,
+        legacy_01_input: bool,
+    ) -> Result<Features, LpipsError> {
         tch::no_grad(|| Ok(Features(self.unit_taps(&self.image(rgb, width, height), legacy_01_input))))
     }
 

@@ -26,11 +26,24 @@ impl Lpips {
         Err(LpipsError::Unavailable { path: path.display().to_string() })
     }
 
-    pub fn distance(&self, _a: &[Vec3], _b: &[Vec3], _width: usize, _height: usize, _legacy_01_input: bool) -> Result<f64, LpipsError> {
+    pub fn distance(
+        &self,
+        _a: &[Vec3],
+        _b: &[Vec3],
+        _width: usize,
+        _height: usize,
+        _legacy_01_input: bool,
+    ) -> Result<f64, LpipsError> {
         match self.never {}
     }
 
-    pub fn features(&self, _rgb: &[Vec3], _width: usize, _height: usize, _legacy_01_input: bool) -> Result<Features, LpipsError> {
+    pub fn features(
+        &self,
+        _rgb: &[Vec3],
+        _width: usize,
+        _height: usize,
+        _legacy_01_input: bool,
+    ) -> Result<Features, LpipsError> {
         match self.never {}
     }
 

@@ -14,12 +14,16 @@ fn golden() -> PathBuf {
 
 fn image(name: &str) -> Vec<Vec3> {
     let bytes = std::fs::read(golden().join("inputs").join(format!("{name}.bin"))).unwrap();
-    bytes.chunks_exact(12).map(|c| std::array::from_fn(|k| f32::from_le_bytes([c[4 * k], c[4 * k + 1], c[4 * k + 2], c[4 * k + 3]]))).collect()
+    bytes
+        .chunks_exact(12)
+        .map(|c| std::array::from_fn(|k| f32::from_le_bytes([c[4 * k], c[4 * k + 1], c[4 * k + 2], c[4 * k + 3]])))
+        .collect()
 }
 
 #[test]
 fn lpips_matches_the_reference_package() {
-    let expected: serde_json::Value = serde_json::from_slice(&std::fs::read(golden().join("lpips.json")).unwrap()).unwrap();
+    let expected: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(golden().join("lpips.json")).unwrap()).unwrap();
     let model = Lpips::load(&golden().join("lpips_alex_rand_seed0.safetensors"), tch::Device::Cpu).unwrap();
     let (pred, target) = (image("pred_rgb"), image("target_rgb"));
     let (w, h) = (64, 48);
@@ -37,7 +41,12 @@ fn the_batched_distance_is_the_metric_and_has_a_gradient() {
     let model = Lpips::load(&golden().join("lpips_alex_rand_seed0.safetensors"), tch::Device::Cpu).unwrap();
     let (pred, target) = (image("pred_rgb"), image("target_rgb"));
     let (w, h) = (64, 48);
-    let chw = |rgb: &[Vec3]| tch::Tensor::from_slice(&rgb.iter().flatten().copied().collect::<Vec<f32>>()).view([h as i64, w as i64, 3]).permute([2, 0, 1]).unsqueeze(0);
+    let chw = |rgb: &[Vec3]| {
+        tch::Tensor::from_slice(&rgb.iter().flatten().copied().collect::<Vec<f32>>())
+            .view([h as i64, w as i64, 3])
+            .permute([2, 0, 1])
+            .unsqueeze(0)
+    };
     let a = tch::Tensor::cat(&[chw(&pred), chw(&target)], 0).set_requires_grad(true);
     let b = tch::Tensor::cat(&[chw(&target), chw(&target)], 0);
     let d = model.f_distances(&a, &b, false).unwrap();
@@ -66,7 +75,9 @@ fn bad_weight_files_are_named() {
 #[test]
 #[ignore = "needs the full torch install: set RHPIPE_TORCH_PYTHON and run with --ignored"]
 fn the_reference_script_reproduces_the_committed_values() {
-    let python = std::env::var("RHPIPE_TORCH_PYTHON").expect("RHPIPE_TORCH_PYTHON: a Python with tests/golden/requirements-lpips.txt");
-    let out = std::process::Command::new(python).arg(golden().join("make_lpips_golden.py")).arg("--check").output().unwrap();
+    let python = std::env::var("RHPIPE_TORCH_PYTHON")
+        .expect("RHPIPE_TORCH_PYTHON: a Python with tests/golden/requirements-lpips.txt");
+    let out =
+        std::process::Command::new(python).arg(golden().join("make_lpips_golden.py")).arg("--check").output().unwrap();
     assert!(out.status.success(), "{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
 }

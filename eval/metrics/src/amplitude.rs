@@ -52,8 +52,25 @@ fn change(a: &Maps, ka: usize, b: &Maps, i: usize, kind: Change) -> f64 {
 }
 
 /// The amplitude of one (region, view) for one kind of change.
-pub fn amplitude(region: &[bool], truth_reference: &Maps, truth_target: &Maps, pred_reference: &Maps, pred_target: &Maps, kind: Change, tau: f64) -> Amplitude {
-    accumulate((0..region.len()).map(|i| (i, i)), region, truth_reference, truth_target, pred_reference, pred_target, kind, tau)
+pub fn amplitude(
+    region: &[bool],
+    truth_reference: &Maps,
+    truth_target: &Maps,
+    pred_reference: &Maps,
+    pred_target: &Maps,
+    kind: Change,
+    tau: f64,
+) -> Amplitude {
+    accumulate(
+        (0..region.len()).map(|i| (i, i)),
+        region,
+        truth_reference,
+        truth_target,
+        pred_reference,
+        pred_target,
+        kind,
+        tau,
+    )
 }
 
 /// [`amplitude`] with both reference renders kept at `pixels` only (increasing; entry k of
@@ -62,13 +79,40 @@ pub fn amplitude(region: &[bool], truth_reference: &Maps, truth_target: &Maps, p
 /// the value is [`amplitude`]'s, to the bit: the same pixels are summed in the same order.
 /// An evaluation keeps its reference expression's renders this way for all its expressions.
 #[allow(clippy::too_many_arguments)]
-pub fn amplitude_at(pixels: &[u32], region: &[bool], truth_reference: &Maps, truth_target: &Maps, pred_reference: &Maps, pred_target: &Maps, kind: Change, tau: f64) -> Amplitude {
-    accumulate(pixels.iter().enumerate().map(|(k, &i)| (k, i as usize)), region, truth_reference, truth_target, pred_reference, pred_target, kind, tau)
+pub fn amplitude_at(
+    pixels: &[u32],
+    region: &[bool],
+    truth_reference: &Maps,
+    truth_target: &Maps,
+    pred_reference: &Maps,
+    pred_target: &Maps,
+    kind: Change,
+    tau: f64,
+) -> Amplitude {
+    accumulate(
+        pixels.iter().enumerate().map(|(k, &i)| (k, i as usize)),
+        region,
+        truth_reference,
+        truth_target,
+        pred_reference,
+        pred_target,
+        kind,
+        tau,
+    )
 }
 
 /// Sums over `(reference entry, pixel)` pairs in pixel order.
 #[allow(clippy::too_many_arguments)]
-fn accumulate(pixels: impl Iterator<Item = (usize, usize)>, region: &[bool], truth_reference: &Maps, truth_target: &Maps, pred_reference: &Maps, pred_target: &Maps, kind: Change, tau: f64) -> Amplitude {
+fn accumulate(
+    pixels: impl Iterator<Item = (usize, usize)>,
+    region: &[bool],
+    truth_reference: &Maps,
+    truth_target: &Maps,
+    pred_reference: &Maps,
+    pred_target: &Maps,
+    kind: Change,
+    tau: f64,
+) -> Amplitude {
     let (mut n, mut target, mut predicted) = (0usize, 0.0f64, 0.0f64);
     for (k, i) in pixels {
         if !(region[i] && truth_reference.hit[k] && truth_target.hit[i]) {
@@ -79,7 +123,8 @@ fn accumulate(pixels: impl Iterator<Item = (usize, usize)>, region: &[bool], tru
             n += 1;
             target += t;
             let both_hit = pred_reference.hit[k] && pred_target.hit[i];
-            predicted += if both_hit || kind == Change::Rgb { change(pred_reference, k, pred_target, i, kind) } else { 0.0 };
+            predicted +=
+                if both_hit || kind == Change::Rgb { change(pred_reference, k, pred_target, i, kind) } else { 0.0 };
         }
     }
     let mean = |s: f64| if n > 0 { s / n as f64 } else { 0.0 };
@@ -101,12 +146,36 @@ mod tests {
         fn m<'a>(d: &'a [f32], hit: &'a [bool], rgb: &'a [Vec3]) -> Maps<'a> {
             Maps { hit, depth: d, rgb }
         }
-        let full = amplitude(&region, &m(&r, &hit, &rgb), &m(&t, &hit, &rgb), &m(&r, &hit, &rgb), &m(&t, &hit, &rgb), Change::Depth, 0.05);
+        let full = amplitude(
+            &region,
+            &m(&r, &hit, &rgb),
+            &m(&t, &hit, &rgb),
+            &m(&r, &hit, &rgb),
+            &m(&t, &hit, &rgb),
+            Change::Depth,
+            0.05,
+        );
         assert_eq!(full.active_pixels, 2, "pixel 1 does not change, pixel 3 is outside the region");
         assert!((full.percent().unwrap() - 100.0).abs() < 1e-9);
-        let h = amplitude(&region, &m(&r, &hit, &rgb), &m(&t, &hit, &rgb), &m(&r, &hit, &rgb), &m(&half, &hit, &rgb), Change::Depth, 0.05);
+        let h = amplitude(
+            &region,
+            &m(&r, &hit, &rgb),
+            &m(&t, &hit, &rgb),
+            &m(&r, &hit, &rgb),
+            &m(&half, &hit, &rgb),
+            Change::Depth,
+            0.05,
+        );
         assert!((h.percent().unwrap() - 50.0).abs() < 1e-4);
-        let none = amplitude(&region, &m(&r, &hit, &rgb), &m(&r, &hit, &rgb), &m(&r, &hit, &rgb), &m(&t, &hit, &rgb), Change::Depth, 0.05);
+        let none = amplitude(
+            &region,
+            &m(&r, &hit, &rgb),
+            &m(&r, &hit, &rgb),
+            &m(&r, &hit, &rgb),
+            &m(&t, &hit, &rgb),
+            Change::Depth,
+            0.05,
+        );
         assert_eq!(none.percent(), None);
     }
 
@@ -134,7 +203,10 @@ mod tests {
         assert!((depth.target - 0.2).abs() < 1e-6 && (depth.predicted - 0.25 / 3.0).abs() < 1e-6, "{depth:?}");
         // The same truth against a prediction that renders every pixel: the same A_target.
         let all = Maps { hit: &hit, depth: &pred_t, rgb: &pred_rgb };
-        assert_eq!(amplitude(&region, &truth_ref, &truth_target, &pred_ref, &all, Change::Depth, 0.05).target, depth.target);
+        assert_eq!(
+            amplitude(&region, &truth_ref, &truth_target, &pred_ref, &all, Change::Depth, 0.05).target,
+            depth.target
+        );
         // RGB (mean |L1| over channels): truth 0.3 at pixel 0 and 0.3 at pixel 1, 0 elsewhere
         // (below tau); the prediction 0.1 at pixel 0 and 0 at pixel 1 (black background).
         let rgb = amplitude(&region, &truth_ref, &truth_target, &pred_ref, &pred_target, Change::Rgb, 0.05);
@@ -160,14 +232,24 @@ mod tests {
         let pred_ref = Maps { hit: &hit_other, depth: &dpr, rgb: &cpr };
         let pred_target = Maps { hit: &hit_ref, depth: &dpt, rgb: &cpt };
         let pixels: Vec<u32> = (0..n as u32).filter(|&i| hit_ref[i as usize]).collect();
-        let keep = |m: &Maps| -> (Vec<bool>, Vec<f32>, Vec<Vec3>) { (pixels.iter().map(|&i| m.hit[i as usize]).collect(), pixels.iter().map(|&i| m.depth[i as usize]).collect(), pixels.iter().map(|&i| m.rgb[i as usize]).collect()) };
+        let keep = |m: &Maps| -> (Vec<bool>, Vec<f32>, Vec<Vec3>) {
+            (
+                pixels.iter().map(|&i| m.hit[i as usize]).collect(),
+                pixels.iter().map(|&i| m.depth[i as usize]).collect(),
+                pixels.iter().map(|&i| m.rgb[i as usize]).collect(),
+            )
+        };
         let (kt, kp) = (keep(&truth_ref), keep(&pred_ref));
-        let (kept_truth, kept_pred) = (Maps { hit: &kt.0, depth: &kt.1, rgb: &kt.2 }, Maps { hit: &kp.0, depth: &kp.1, rgb: &kp.2 });
+        let (kept_truth, kept_pred) =
+            (Maps { hit: &kt.0, depth: &kt.1, rgb: &kt.2 }, Maps { hit: &kp.0, depth: &kp.1, rgb: &kp.2 });
         for kind in [Change::Depth, Change::Rgb] {
             let full = amplitude(&region, &truth_ref, &truth_target, &pred_ref, &pred_target, kind, 0.05);
             let kept = amplitude_at(&pixels, &region, &kept_truth, &truth_target, &kept_pred, &pred_target, kind, 0.05);
             assert!(full.active_pixels > 10, "{full:?}");
-            assert_eq!((full.active_pixels, full.target.to_bits(), full.predicted.to_bits()), (kept.active_pixels, kept.target.to_bits(), kept.predicted.to_bits()));
+            assert_eq!(
+                (full.active_pixels, full.target.to_bits(), full.predicted.to_bits()),
+                (kept.active_pixels, kept.target.to_bits(), kept.predicted.to_bits())
+            );
         }
     }
 }

@@ -62,7 +62,11 @@ impl PointGrid {
         // where its floor is a truncation. (At most MAX_CELLS_PER_AXIS³ cells: u32.)
         let cells: Vec<u32> = points
             .iter()
-            .map(|p| grid.cell_index(std::array::from_fn(|k| (((f64::from(p[k]) - lo[k]) / cell) as i64).min(dims[k] as i64 - 1))) as u32)
+            .map(|p| {
+                grid.cell_index(std::array::from_fn(|k| {
+                    (((f64::from(p[k]) - lo[k]) / cell) as i64).min(dims[k] as i64 - 1)
+                })) as u32
+            })
             .collect();
         // A counting sort: the cells' sizes, their starts, then each point at its cell's
         // cursor (which ends at the next cell's start, so the starts are shifted back after).
@@ -103,7 +107,10 @@ impl PointGrid {
     /// the square root's rounding).
     fn nearest_in_box(&self, q: [f64; 3], bound: f64) -> f64 {
         let radius = bound.sqrt() * (1.0 + 1e-9);
-        let (lo, hi) = (self.cell_of([q[0] - radius, q[1] - radius, q[2] - radius]), self.cell_of([q[0] + radius, q[1] + radius, q[2] + radius]));
+        let (lo, hi) = (
+            self.cell_of([q[0] - radius, q[1] - radius, q[2] - radius]),
+            self.cell_of([q[0] + radius, q[1] + radius, q[2] + radius]),
+        );
         let range = |k: usize| lo[k].max(0)..=hi[k].min(self.dims[k] as i64 - 1);
         let mut best = bound;
         for z in range(2) {
@@ -145,7 +152,8 @@ impl PointGrid {
         let dims = self.dims.map(|d| d as i64);
         // The first shell that meets the grid, and the last that can hold a point.
         let outside = (0..3).map(|k| (-centre[k]).max(centre[k] - (dims[k] - 1)).max(0)).max().unwrap_or(0);
-        let last = (0..3).map(|k| centre[k].max(dims[k] - 1 - centre[k]).max(centre[k] - (dims[k] - 1))).max().unwrap_or(0);
+        let last =
+            (0..3).map(|k| centre[k].max(dims[k] - 1 - centre[k]).max(centre[k] - (dims[k] - 1))).max().unwrap_or(0);
         let mut best = bound;
         for r in outside..=last {
             let range = |k: usize| ((centre[k] - r).max(0), (centre[k] + r).min(dims[k] - 1));
@@ -222,7 +230,11 @@ pub fn squared_distance(a: Vec3, b: Vec3) -> f64 {
 /// (never NaN), as a compare and select — `min`'s NaN handling cost a tenth of the search.
 #[inline(always)]
 pub(crate) fn nearer(best: f64, d: f64) -> f64 {
-    if d < best { d } else { best }
+    if d < best {
+        d
+    } else {
+        best
+    }
 }
 
 /// `x.floor()`, exactly, without the library call `f64::floor` is on the baseline x86-64
@@ -235,7 +247,11 @@ pub(crate) fn floor(x: f64) -> f64 {
     }
     let t = x as i64 as f64;
     // (copysign: -0.0's floor is -0.0)
-    if t > x { t - 1.0 } else { t.copysign(x) }
+    if t > x {
+        t - 1.0
+    } else {
+        t.copysign(x)
+    }
 }
 
 fn squared(p: [f64; 3], q: [f64; 3]) -> f64 {
@@ -247,12 +263,35 @@ mod tests {
     use super::*;
 
     fn brute(points: &[Vec3], q: Vec3) -> f64 {
-        points.iter().map(|p| (0..3).map(|k| (f64::from(p[k]) - f64::from(q[k])).powi(2)).sum::<f64>()).fold(f64::INFINITY, f64::min)
+        points
+            .iter()
+            .map(|p| (0..3).map(|k| (f64::from(p[k]) - f64::from(q[k])).powi(2)).sum::<f64>())
+            .fold(f64::INFINITY, f64::min)
     }
 
     #[test]
     fn floor_is_the_library_floor() {
-        let mut values = vec![0.0, -0.0, 0.5, -0.5, 1.0, -1.0, 2.999999999, -2.000000001, 1e15 + 0.5, -1e15 - 0.5, 4503599627370495.5, -4503599627370495.5, 4503599627370496.0, 1e300, -1e300, f64::INFINITY, f64::NEG_INFINITY, f64::MIN_POSITIVE, -f64::MIN_POSITIVE];
+        let mut values = vec![
+            0.0,
+            -0.0,
+            0.5,
+            -0.5,
+            1.0,
+            -1.0,
+            2.999999999,
+            -2.000000001,
+            1e15 + 0.5,
+            -1e15 - 0.5,
+            4503599627370495.5,
+            -4503599627370495.5,
+            4503599627370496.0,
+            1e300,
+            -1e300,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::MIN_POSITIVE,
+            -f64::MIN_POSITIVE,
+        ];
         values.extend((-2000..2000).map(|i| i as f64 * 0.37 + 0.001));
         for x in values {
             assert_eq!(floor(x).to_bits(), x.floor().to_bits(), "floor({x})");
@@ -276,11 +315,13 @@ mod tests {
             })
             .collect();
         let grid = PointGrid::new(&sphere);
-        let queries: Vec<Vec3> = (0..2000).map(|i| {
-            let scale = [0.0, 0.5, 0.98, 1.02, 3.0][i % 5];
-            let p = sphere[(i * 7) % sphere.len()];
-            [p[0] * scale + uniform() * 0.01, p[1] * scale, p[2] * scale - uniform() * 0.01]
-        }).collect();
+        let queries: Vec<Vec3> = (0..2000)
+            .map(|i| {
+                let scale = [0.0, 0.5, 0.98, 1.02, 3.0][i % 5];
+                let p = sphere[(i * 7) % sphere.len()];
+                [p[0] * scale + uniform() * 0.01, p[1] * scale, p[2] * scale - uniform() * 0.01]
+            })
+            .collect();
         for (i, q) in queries.into_iter().enumerate() {
             assert_eq!(grid.nearest_squared(q), Some(brute(&sphere, q)), "query {q:?}");
             // A bound from any of the points (near or far) changes nothing.

@@ -91,11 +91,21 @@ fn gaussian_taps() -> [f32; 2 * SSIM_RADIUS + 1] {
 /// whole image's horizontal pass (5.3 MB a channel at 512 px, freshly allocated memory) was
 /// written out and read back from memory. A block recomputes the 2 · SSIM_RADIUS rows it
 /// shares with the one above it (+16% of the horizontal pass at 64 rows a block).
-fn ssim_channel(a: &[Vec3], b: &[Vec3], channel: usize, width: usize, height: usize, rows: std::ops::Range<usize>, cols: std::ops::Range<usize>) -> f64 {
+fn ssim_channel(
+    a: &[Vec3],
+    b: &[Vec3],
+    channel: usize,
+    width: usize,
+    height: usize,
+    rows: std::ops::Range<usize>,
+    cols: std::ops::Range<usize>,
+) -> f64 {
     use rayon::prelude::*;
-    let blocks: Vec<std::ops::Range<usize>> = rows.clone().step_by(SSIM_BLOCK_ROWS).map(|start| start..(start + SSIM_BLOCK_ROWS).min(rows.end)).collect();
+    let blocks: Vec<std::ops::Range<usize>> =
+        rows.clone().step_by(SSIM_BLOCK_ROWS).map(|start| start..(start + SSIM_BLOCK_ROWS).min(rows.end)).collect();
     let images = ChannelPair { a, b, channel, width, height };
-    let row_sums: Vec<Vec<f64>> = blocks.into_par_iter().map(|block| images.block_row_sums(block, cols.clone())).collect();
+    let row_sums: Vec<Vec<f64>> =
+        blocks.into_par_iter().map(|block| images.block_row_sums(block, cols.clone())).collect();
     row_sums.iter().flatten().sum()
 }
 
@@ -133,7 +143,13 @@ impl ChannelPair<'_> {
         let mut sums = Vec::with_capacity(block.len());
         for padded_row in block.start..block.end + reach - 1 {
             let slot = padded_row % reach;
-            ring_spans[slot] = self.horizontal_row(padded_row, &taps, &h_background, &mut padded, &mut ring[slot * 5 * width..(slot + 1) * 5 * width]);
+            ring_spans[slot] = self.horizontal_row(
+                padded_row,
+                &taps,
+                &h_background,
+                &mut padded,
+                &mut ring[slot * 5 * width..(slot + 1) * 5 * width],
+            );
             let Some(row) = (padded_row + 1).checked_sub(reach) else { continue };
             if row < block.start {
                 continue;
@@ -156,7 +172,14 @@ impl ChannelPair<'_> {
 
     /// Padded row `padded_row`'s horizontal pass into `out` (5 x width), with `buffers`
     /// (5 x padded width) for its centred values and products; returns the row's spans.
-    fn horizontal_row(&self, padded_row: usize, taps: &[f32; 2 * SSIM_RADIUS + 1], background: &[f32; 5], buffers: &mut [f32], out: &mut [f32]) -> Spans {
+    fn horizontal_row(
+        &self,
+        padded_row: usize,
+        taps: &[f32; 2 * SSIM_RADIUS + 1],
+        background: &[f32; 5],
+        buffers: &mut [f32],
+        out: &mut [f32],
+    ) -> Spans {
         let (width, pw) = (self.width, self.width + 2 * SSIM_RADIUS);
         let (xs, rest) = buffers.split_at_mut(pw);
         let (ys, rest) = rest.split_at_mut(pw);
@@ -166,7 +189,11 @@ impl ChannelPair<'_> {
         ys.fill(-0.5);
         if let Some(row) = padded_row.checked_sub(SSIM_RADIUS).filter(|r| *r < self.height) {
             let pixels = row * width..(row + 1) * width;
-            for ((x, y), (p, q)) in xs[SSIM_RADIUS..SSIM_RADIUS + width].iter_mut().zip(&mut ys[SSIM_RADIUS..SSIM_RADIUS + width]).zip(self.a[pixels.clone()].iter().zip(&self.b[pixels])) {
+            for ((x, y), (p, q)) in xs[SSIM_RADIUS..SSIM_RADIUS + width]
+                .iter_mut()
+                .zip(&mut ys[SSIM_RADIUS..SSIM_RADIUS + width])
+                .zip(self.a[pixels.clone()].iter().zip(&self.b[pixels]))
+            {
                 (*x, *y) = (p[self.channel] - 0.5, q[self.channel] - 0.5);
             }
         }
@@ -219,8 +246,14 @@ impl Spans {
         // Blocks of columns are tested without a branch per column (vectorised), then the
         // first (last) block that differs column by column: the same columns as testing
         // each one, at a fraction of the time on the rows that are background alone.
-        let block_differs = |b: &std::ops::Range<usize>| xs[b.clone()].iter().zip(&ys[b.clone()]).fold(false, |any, (x, y)| any | (*x != BACKGROUND) | (*y != BACKGROUND));
-        let blocks = (r..r + width).step_by(SPAN_TEST_COLUMNS).map(|start| start..(start + SPAN_TEST_COLUMNS).min(r + width));
+        let block_differs = |b: &std::ops::Range<usize>| {
+            xs[b.clone()]
+                .iter()
+                .zip(&ys[b.clone()])
+                .fold(false, |any, (x, y)| any | (*x != BACKGROUND) | (*y != BACKGROUND))
+        };
+        let blocks =
+            (r..r + width).step_by(SPAN_TEST_COLUMNS).map(|start| start..(start + SPAN_TEST_COLUMNS).min(r + width));
         let first = blocks.clone().find(block_differs).and_then(|b| b.into_iter().find(differs));
         let last = blocks.rev().find(block_differs).and_then(|b| b.into_iter().rev().find(differs));
         // A window starting at output column i covers padded columns i..=i + reach.
@@ -291,7 +324,11 @@ fn filter_rows<'a>(out: &mut [f32], taps: &[f32; 2 * SSIM_RADIUS + 1], source: i
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx2")]
-        unsafe fn pass_avx2<'a>(out: &mut [f32], taps: &[f32; 2 * SSIM_RADIUS + 1], source: impl Fn(usize) -> &'a [f32]) {
+        unsafe fn pass_avx2<'a>(
+            out: &mut [f32],
+            taps: &[f32; 2 * SSIM_RADIUS + 1],
+            source: impl Fn(usize) -> &'a [f32],
+        ) {
             pass(out, taps, source)
         }
         if std::arch::is_x86_feature_detected!("avx2") {
@@ -311,7 +348,8 @@ fn ssim_row_sum(m: &[f32], width: usize, cols: std::ops::Range<usize>) -> f64 {
     #[inline(always)]
     fn map_values(m: &[f32], width: usize, cols: std::ops::Range<usize>, out: &mut [f64]) {
         let (c1, c2) = (0.01f64 * 0.01, 0.03f64 * 0.03);
-        let [mx, my, mxx, myy, mxy]: [&[f32]; 5] = std::array::from_fn(|p| &m[p * width + cols.start..p * width + cols.end]);
+        let [mx, my, mxx, myy, mxy]: [&[f32]; 5] =
+            std::array::from_fn(|p| &m[p * width + cols.start..p * width + cols.end]);
         for i in 0..out.len() {
             let (dx, dy) = (f64::from(mx[i]), f64::from(my[i]));
             let (vx, vy, vxy) = (f64::from(mxx[i]) - dx * dx, f64::from(myy[i]) - dy * dy, f64::from(mxy[i]) - dx * dy);
@@ -348,7 +386,9 @@ fn ssim_row_sum(m: &[f32], width: usize, cols: std::ops::Range<usize>) -> f64 {
 pub fn ssim(a: &[Vec3], b: &[Vec3], width: usize, height: usize, mode: SsimMode) -> f64 {
     let (rows, cols) = match mode {
         SsimMode::Gs3d => (0..height, 0..width),
-        SsimMode::Skimage => (SSIM_RADIUS..height.saturating_sub(SSIM_RADIUS), SSIM_RADIUS..width.saturating_sub(SSIM_RADIUS)),
+        SsimMode::Skimage => {
+            (SSIM_RADIUS..height.saturating_sub(SSIM_RADIUS), SSIM_RADIUS..width.saturating_sub(SSIM_RADIUS))
+        }
     };
     let pixels = (rows.len() * cols.len()).max(1) as f64;
     (0..3).map(|c| ssim_channel(a, b, c, width, height, rows.clone(), cols.clone()) / pixels).sum::<f64>() / 3.0
@@ -366,7 +406,11 @@ pub fn chamfer(p: &[Vec3], g: &[Vec3], squared: bool) -> Option<f64> {
             .par_iter()
             .map(|q| {
                 let d2 = grid.nearest_squared(*q).unwrap_or(0.0);
-                if squared { d2 } else { d2.sqrt() }
+                if squared {
+                    d2
+                } else {
+                    d2.sqrt()
+                }
             })
             .collect();
         distances.iter().sum::<f64>() / from.len() as f64
@@ -380,10 +424,20 @@ pub fn depth_error(pred: &[f32], target: &[f32], hit_pred: &[bool], hit_target: 
 }
 
 /// Mean |cos| (or signed cos) between unit normals over pixels hit in both.
-pub fn normal_consistency(pred: &[Vec3], target: &[Vec3], hit_pred: &[bool], hit_target: &[bool], signed: bool) -> Option<f64> {
+pub fn normal_consistency(
+    pred: &[Vec3],
+    target: &[Vec3],
+    hit_pred: &[bool],
+    hit_target: &[bool],
+    signed: bool,
+) -> Option<f64> {
     mean_over_both(hit_pred, hit_target, |i| {
         let cos: f64 = (0..3).map(|k| f64::from(pred[i][k]) * f64::from(target[i][k])).sum();
-        if signed { cos } else { cos.abs() }
+        if signed {
+            cos
+        } else {
+            cos.abs()
+        }
     })
 }
 
@@ -405,7 +459,11 @@ pub fn silhouette_iou(a: &[bool], b: &[bool]) -> f64 {
         inter += usize::from(*x && *y);
         union += usize::from(*x || *y);
     }
-    if union == 0 { 1.0 } else { inter as f64 / union as f64 }
+    if union == 0 {
+        1.0
+    } else {
+        inter as f64 / union as f64
+    }
 }
 
 #[cfg(test)]
@@ -431,7 +489,11 @@ mod tests {
             let mut horizontal = vec![0.0f32; ph * 5 * width];
             for row in 0..ph {
                 let (xs, ys) = (&x[row * pw..(row + 1) * pw], &y[row * pw..(row + 1) * pw]);
-                let products: [Vec<f32>; 3] = [xs.iter().map(|v| v * v).collect(), ys.iter().map(|v| v * v).collect(), xs.iter().zip(ys).map(|(u, v)| u * v).collect()];
+                let products: [Vec<f32>; 3] = [
+                    xs.iter().map(|v| v * v).collect(),
+                    ys.iter().map(|v| v * v).collect(),
+                    xs.iter().zip(ys).map(|(u, v)| u * v).collect(),
+                ];
                 let sources: [&[f32]; 5] = [xs, ys, &products[0], &products[1], &products[2]];
                 for (moment, src) in horizontal[row * 5 * width..(row + 1) * 5 * width].chunks_mut(width).zip(sources) {
                     filter_rows(moment, &taps, |k| &src[k..k + width]);
@@ -460,7 +522,11 @@ mod tests {
                     let (x, y) = ((i % w) as f32, (i / w) as f32);
                     let inside = (x - cx).powi(2) + (y - cy).powi(2) < r * r && i != 70 * w + 35;
                     let edge = i / w == 40 && i % w < 3;
-                    if inside || edge { [shade * (0.3 + 0.01 * x), 0.6 - 0.005 * y, shade] } else { [1.0; 3] }
+                    if inside || edge {
+                        [shade * (0.3 + 0.01 * x), 0.6 - 0.005 * y, shade]
+                    } else {
+                        [1.0; 3]
+                    }
                 })
                 .collect()
         };

@@ -37,8 +37,12 @@ pub fn visible_chamfer(pred: Points, target: Points, camera: &Camera, squared: b
     // The point grids for the points a window cannot answer, both built at once on two
     // threads before the searches: built lazily, the first far point's thread built one while
     // the others waited on it (and all but a few pairs of real renders have far points).
-    let (pred_grid, target_grid) = rayon::join(|| PointGrid::new(&points_at(pred, &p)), || PointGrid::new(&points_at(target, &g)));
-    Some(mean_nearest(&p, pred, target, &target_grid, camera, squared) + mean_nearest(&g, target, pred, &pred_grid, camera, squared))
+    let (pred_grid, target_grid) =
+        rayon::join(|| PointGrid::new(&points_at(pred, &p)), || PointGrid::new(&points_at(target, &g)));
+    Some(
+        mean_nearest(&p, pred, target, &target_grid, camera, squared)
+            + mean_nearest(&g, target, pred, &pred_grid, camera, squared),
+    )
 }
 
 /// The hit pixels of a render, in pixel order.
@@ -59,7 +63,11 @@ fn mean_nearest(pixels: &[usize], from: Points, to: Points, grid: &PointGrid, ca
                 Some(Search::Grid(bound)) => grid.nearest_squared_within(q, bound).unwrap_or(0.0),
                 None => grid.nearest_squared(q).unwrap_or(0.0),
             };
-            if squared { d2 } else { d2.sqrt() }
+            if squared {
+                d2
+            } else {
+                d2.sqrt()
+            }
         })
         .collect();
     distances.iter().sum::<f64>() / pixels.len() as f64
@@ -98,7 +106,9 @@ fn search_window(camera: &Camera, render: Points, pixel: usize, q: Vec3) -> Opti
     Some(if kx <= 1 && ky <= 1 {
         // The ball's pixels are among the 3 x 3 just searched (most points'): its nearest is the nearest.
         Search::Found(bound)
-    } else if kx.saturating_mul(2).saturating_add(1).saturating_mul(ky.saturating_mul(2).saturating_add(1)) <= MAX_WINDOW_PIXELS {
+    } else if kx.saturating_mul(2).saturating_add(1).saturating_mul(ky.saturating_mul(2).saturating_add(1))
+        <= MAX_WINDOW_PIXELS
+    {
         Search::Window(bound, Window::around(x, y, [kx, ky], w, h))
     } else {
         Search::Grid(bound)
@@ -166,7 +176,11 @@ mod tests {
 
     /// A render of a height field by `camera`: pixel j's point on its ray at depth
     /// `depth(u, v)` (u, v in [0, 1) across the image), holes where `hole` says.
-    fn render(camera: &Camera, depth: impl Fn(f32, f32) -> f32, hole: impl Fn(usize) -> bool) -> (Vec<Vec3>, Vec<bool>) {
+    fn render(
+        camera: &Camera,
+        depth: impl Fn(f32, f32) -> f32,
+        hole: impl Fn(usize) -> bool,
+    ) -> (Vec<Vec3>, Vec<bool>) {
         let (w, h) = (camera.width as usize, camera.height as usize);
         let position = (0..w * h)
             .map(|i| {
@@ -188,10 +202,22 @@ mod tests {
         let camera = Camera::orbit(20.0, -10.0, 2.5, 30.0, 80, 64);
         // Smooth bumps, a depth step (a large window: the grid), sparse holes and a band
         // one render misses entirely (no hit around: the unbounded search).
-        let pred = render(&camera, |u, v| 2.3 + 0.05 * (9.0 * u).sin() * (6.0 * v).cos() + if u > 0.6 { 0.3 } else { 0.0 }, |i| (i * 7 + 1) % 13 == 0);
-        let target = render(&camera, |u, v| 2.32 + 0.04 * (8.0 * u + 0.5).sin() * (7.0 * v).cos(), |i| (i * 5 + 3) % 11 == 0 || i % 80 < 6);
+        let pred = render(
+            &camera,
+            |u, v| 2.3 + 0.05 * (9.0 * u).sin() * (6.0 * v).cos() + if u > 0.6 { 0.3 } else { 0.0 },
+            |i| (i * 7 + 1) % 13 == 0,
+        );
+        let target = render(
+            &camera,
+            |u, v| 2.32 + 0.04 * (8.0 * u + 0.5).sin() * (7.0 * v).cos(),
+            |i| (i * 5 + 3) % 11 == 0 || i % 80 < 6,
+        );
         for squared in [false, true] {
-            let of_sets = crate::chamfer(&points_at(points(&pred), &hit_pixels(points(&pred))), &points_at(points(&target), &hit_pixels(points(&target))), squared);
+            let of_sets = crate::chamfer(
+                &points_at(points(&pred), &hit_pixels(points(&pred))),
+                &points_at(points(&target), &hit_pixels(points(&target))),
+                squared,
+            );
             assert!(of_sets.is_some());
             assert_eq!(visible_chamfer(points(&pred), points(&target), &camera, squared), of_sets);
         }
@@ -210,7 +236,8 @@ mod tests {
                 std::array::from_fn(|k| camera.position[k] + 2.4 * d[k])
             };
             for radius in [0.002f64, 0.008, 0.015, 0.03, 0.06] {
-                let [rx, ry] = ball_reach(&camera, camera.to_camera_wide(q), radius, px as usize, py as usize).expect("in front of the camera");
+                let [rx, ry] = ball_reach(&camera, camera.to_camera_wide(q), radius, px as usize, py as usize)
+                    .expect("in front of the camera");
                 let mut farthest = [0.0f64; 2];
                 for y in 0..96u32 {
                     for x in 0..96u32 {
@@ -228,7 +255,10 @@ mod tests {
                     }
                 }
                 // Not much wider than it must be (the box around the ball, a pixel's rounding).
-                assert!(rx < farthest[0] + 2.0 && ry < farthest[1] + 2.0, "reach {rx} x {ry} for pixels at most {farthest:?} away");
+                assert!(
+                    rx < farthest[0] + 2.0 && ry < farthest[1] + 2.0,
+                    "reach {rx} x {ry} for pixels at most {farthest:?} away"
+                );
             }
         }
     }

@@ -14,7 +14,11 @@ fn json() -> serde_json::Value {
 }
 
 fn f32s(name: &str) -> Vec<f32> {
-    std::fs::read(golden_dir().join("inputs").join(format!("{name}.bin"))).unwrap().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+    std::fs::read(golden_dir().join("inputs").join(format!("{name}.bin")))
+        .unwrap()
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
 }
 fn vec3s(name: &str) -> Vec<Vec3> {
     f32s(name).chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
@@ -26,7 +30,12 @@ fn expect(name: &str) -> f64 {
     json()["values"][name].as_f64().unwrap()
 }
 fn size() -> (usize, usize) {
-    let shape = json()["inputs"]["target_rgb"]["shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect::<Vec<_>>();
+    let shape = json()["inputs"]["target_rgb"]["shape"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap() as usize)
+        .collect::<Vec<_>>();
     (shape[1], shape[0])
 }
 
@@ -77,7 +86,17 @@ fn depth_normal_and_iou_match_numpy() {
 fn the_reference_script_reproduces_the_committed_values() {
     let root = golden_dir().join("../..");
     let python = std::env::var("RHPIPE_PYTHON").map(PathBuf::from).unwrap_or_else(|_| root.join(".venv/bin/python"));
-    assert!(python.exists(), "{} not found: run `bash scripts/setup.sh` (it installs tests/golden/requirements.txt), or set RHPIPE_PYTHON", python.display());
-    let out = std::process::Command::new(&python).arg(golden_dir().join("make_golden.py")).arg("--check").output().unwrap();
-    assert!(out.status.success(), "make_golden.py --check: {}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(
+        python.exists(),
+        "{} not found: run `bash scripts/setup.sh` (it installs tests/golden/requirements.txt), or set RHPIPE_PYTHON",
+        python.display()
+    );
+    let out =
+        std::process::Command::new(&python).arg(golden_dir().join("make_golden.py")).arg("--check").output().unwrap();
+    assert!(
+        out.status.success(),
+        "make_golden.py --check: {}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
 }

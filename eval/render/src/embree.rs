@@ -127,13 +127,26 @@ unsafe extern "C" {
     fn rtcCommitScene(scene: RtcScene);
     fn rtcReleaseScene(scene: RtcScene);
     fn rtcNewGeometry(device: RtcDevice, kind: u32) -> RtcGeometry;
-    fn rtcSetNewGeometryBuffer(geometry: RtcGeometry, kind: u32, slot: u32, format: u32, stride: usize, count: usize) -> *mut c_void;
+    fn rtcSetNewGeometryBuffer(
+        geometry: RtcGeometry,
+        kind: u32,
+        slot: u32,
+        format: u32,
+        stride: usize,
+        count: usize,
+    ) -> *mut c_void;
     fn rtcCommitGeometry(geometry: RtcGeometry);
     fn rtcAttachGeometry(scene: RtcScene, geometry: RtcGeometry) -> u32;
     fn rtcReleaseGeometry(geometry: RtcGeometry);
     fn rtcIntersect1(scene: RtcScene, context: *mut RtcIntersectContext, rayhit: *mut RtcRayHit);
     fn rtcIntersect16(valid: *const i32, scene: RtcScene, context: *mut RtcIntersectContext, rayhit: *mut RtcRayHit16);
-    fn rtcPointQuery(scene: RtcScene, query: *mut RtcPointQuery, context: *mut RtcPointQueryContext, func: Option<RtcPointQueryFunction>, user_ptr: *mut c_void) -> bool;
+    fn rtcPointQuery(
+        scene: RtcScene,
+        query: *mut RtcPointQuery,
+        context: *mut RtcPointQueryContext,
+        func: Option<RtcPointQueryFunction>,
+        user_ptr: *mut c_void,
+    ) -> bool;
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -199,8 +212,22 @@ impl Device {
             rtcSetSceneBuildQuality(scene, RTC_BUILD_QUALITY_HIGH);
             if !mesh.triangles.is_empty() {
                 let geometry = rtcNewGeometry(self.raw, RTC_GEOMETRY_TYPE_TRIANGLE);
-                let vertices = rtcSetNewGeometryBuffer(geometry, RTC_BUFFER_TYPE_VERTEX, 0, RTC_FORMAT_FLOAT3, 12, mesh.positions.len()) as *mut f32;
-                let indices = rtcSetNewGeometryBuffer(geometry, RTC_BUFFER_TYPE_INDEX, 0, RTC_FORMAT_UINT3, 12, mesh.triangles.len()) as *mut u32;
+                let vertices = rtcSetNewGeometryBuffer(
+                    geometry,
+                    RTC_BUFFER_TYPE_VERTEX,
+                    0,
+                    RTC_FORMAT_FLOAT3,
+                    12,
+                    mesh.positions.len(),
+                ) as *mut f32;
+                let indices = rtcSetNewGeometryBuffer(
+                    geometry,
+                    RTC_BUFFER_TYPE_INDEX,
+                    0,
+                    RTC_FORMAT_UINT3,
+                    12,
+                    mesh.triangles.len(),
+                ) as *mut u32;
                 self.check("allocating geometry buffers")?;
                 ptr::copy_nonoverlapping(mesh.positions.as_ptr() as *const f32, vertices, mesh.positions.len() * 3);
                 ptr::copy_nonoverlapping(mesh.triangles.as_ptr() as *const u32, indices, mesh.triangles.len() * 3);
@@ -234,7 +261,6 @@ pub struct Scene {
     /// The (min, max) corners of the vertices; `None` for a scene without triangles.
     bounds: Option<[Vec3; 2]>,
 }
-
 
 // SAFETY: Embree permits concurrent intersect and point queries on a committed scene.
 unsafe impl Send for Scene {}
@@ -305,7 +331,12 @@ impl Scene {
         }
         let mut best = Best { scene: self, query: point, point: [0.0; 3], triangle: INVALID_ID };
         let mut query = RtcPointQuery { x: point[0], y: point[1], z: point[2], time: 0.0, radius: max_distance };
-        let mut ctx = RtcPointQueryContext { world2inst: [[0.0; 16]], inst2world: [[0.0; 16]], inst_id: [INVALID_ID], inst_stack_size: 0 };
+        let mut ctx = RtcPointQueryContext {
+            world2inst: [[0.0; 16]],
+            inst2world: [[0.0; 16]],
+            inst_id: [INVALID_ID],
+            inst_stack_size: 0,
+        };
         // SAFETY: valid scene, query, context and callback; `best` outlives the call.
         unsafe { rtcPointQuery(self.raw, &mut query, &mut ctx, Some(visit), &mut best as *mut Best as *mut c_void) };
         (best.triangle != INVALID_ID).then(|| (best.point, best.triangle, query.radius))

@@ -80,9 +80,13 @@ impl Frame {
     /// reuses its memory).
     pub(crate) fn holds(&self, width: u32, height: u32, buffers: Buffers) -> bool {
         let n = (width * height) as usize;
-        let surface = [self.hit.len(), self.depth.len(), self.position.len(), self.normal.len(), self.rgb.len()].iter().all(|len| *len == n);
+        let surface = [self.hit.len(), self.depth.len(), self.position.len(), self.normal.len(), self.rgb.len()]
+            .iter()
+            .all(|len| *len == n);
         let rest = if buffers == Buffers::All { n } else { 0 };
-        let others = [self.geometric_normal.len(), self.triangle.len(), self.barycentric.len(), self.label.len()].iter().all(|len| *len == rest);
+        let others = [self.geometric_normal.len(), self.triangle.len(), self.barycentric.len(), self.label.len()]
+            .iter()
+            .all(|len| *len == rest);
         (self.width, self.height) == (width, height) && surface && others
     }
 
@@ -138,12 +142,22 @@ impl Frame {
         let (w, h) = (self.width, self.height);
         let to8 = |v: f32| (v.clamp(0.0, 1.0) * 255.0).round() as u8;
         self.save_rgb_png(&dir.join(format!("{stem}_rgb.png")))?;
-        let normal: Vec<u8> = self.normal.iter().zip(&self.hit).flat_map(|(n, hit)| if *hit { n.map(|c| to8((c + 1.0) / 2.0)) } else { [255; 3] }).collect();
+        let normal: Vec<u8> = self
+            .normal
+            .iter()
+            .zip(&self.hit)
+            .flat_map(|(n, hit)| if *hit { n.map(|c| to8((c + 1.0) / 2.0)) } else { [255; 3] })
+            .collect();
         image::save_buffer(dir.join(format!("{stem}_normal.png")), &normal, w, h, image::ColorType::Rgb8)?;
         let mask: Vec<u8> = self.hit.iter().map(|&h| if h { 255 } else { 0 }).collect();
         image::save_buffer(dir.join(format!("{stem}_mask.png")), &mask, w, h, image::ColorType::L8)?;
-        let depth: Vec<u16> = self.depth.iter().map(|&d| if d.is_finite() { (d / depth_scale).round().clamp(0.0, 65535.0) as u16 } else { 0 }).collect();
-        let depth_image = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(w, h, depth).expect("buffer sized to the frame");
+        let depth: Vec<u16> = self
+            .depth
+            .iter()
+            .map(|&d| if d.is_finite() { (d / depth_scale).round().clamp(0.0, 65535.0) as u16 } else { 0 })
+            .collect();
+        let depth_image =
+            image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(w, h, depth).expect("buffer sized to the frame");
         depth_image.save(dir.join(format!("{stem}_depth.png")))
     }
 }
@@ -152,7 +166,18 @@ impl Band<'_> {
     /// Writes every buffer of pixel `i` of the band (a hit when `depth` is finite); a band
     /// of a [`Buffers::Surface`] frame has no geometric normal, triangle, barycentrics or label.
     #[allow(clippy::too_many_arguments)]
-    pub fn set(&mut self, i: usize, position: Vec3, depth: f32, normal: Vec3, geometric_normal: Vec3, triangle: u32, barycentric: [f32; 2], rgb: Vec3, label: u8) {
+    pub fn set(
+        &mut self,
+        i: usize,
+        position: Vec3,
+        depth: f32,
+        normal: Vec3,
+        geometric_normal: Vec3,
+        triangle: u32,
+        barycentric: [f32; 2],
+        rgb: Vec3,
+        label: u8,
+    ) {
         self.hit[i] = depth.is_finite();
         self.depth[i] = depth;
         self.position[i] = position;

@@ -20,4 +20,7 @@ mod reach;
 
 pub use embree::{set_flush_denormals, Device, EmbreeError, Scene, INVALID_ID};
 pub use frame::{Buffers, Frame};
-pub use raycast::{camera_rays, cast_rays, cast_rays_packets, cast_rays_single, render, render_buffers_into, render_into, Ray, RayHit, UNTEXTURED_ALBEDO};
+pub use raycast::{
+    camera_rays, cast_rays, cast_rays_packets, cast_rays_single, render, render_buffers_into, render_into, Ray, RayHit,
+    UNTEXTURED_ALBEDO,
+};

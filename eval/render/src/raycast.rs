@@ -199,7 +199,12 @@ pub fn render_buffers_into(scene: &Scene, mesh: &Mesh, camera: &Camera, frame: &
             for lane in 0..16 {
                 let (x, y) = (x0 + lane % 4, y0 + lane / 4);
                 if x < w && y < h {
-                    set_lane(&mut packet, &mut valid, lane, &Ray { origin: camera.position, direction: camera.ray_direction(x as u32, y as u32) });
+                    set_lane(
+                        &mut packet,
+                        &mut valid,
+                        lane,
+                        &Ray { origin: camera.position, direction: camera.ray_direction(x as u32, y as u32) },
+                    );
                 }
             }
             scene.intersect16(&valid, &mut packet, true);
@@ -208,9 +213,22 @@ pub fn render_buffers_into(scene: &Scene, mesh: &Mesh, camera: &Camera, frame: &
                     continue;
                 }
                 let i = (lane / 4) * w + x0 + lane % 4;
-                let ray = Ray { origin: camera.position, direction: [packet.dir_x[lane], packet.dir_y[lane], packet.dir_z[lane]] };
+                let ray = Ray {
+                    origin: camera.position,
+                    direction: [packet.dir_x[lane], packet.dir_y[lane], packet.dir_z[lane]],
+                };
                 match lane_hit(&packet, lane).map(|hit| shade(mesh, &ray, &hit)) {
-                    Some(s) => band.set(i, s.position, s.depth, s.normal, s.geometric_normal, s.triangle, s.barycentric, s.rgb, s.label),
+                    Some(s) => band.set(
+                        i,
+                        s.position,
+                        s.depth,
+                        s.normal,
+                        s.geometric_normal,
+                        s.triangle,
+                        s.barycentric,
+                        s.rgb,
+                        s.label,
+                    ),
                     None => band.set_miss(i),
                 }
             }
@@ -231,7 +249,11 @@ struct Sample {
 
 fn shade(mesh: &Mesh, ray: &Ray, hit: &RayHit) -> Sample {
     let t = hit.t_hit;
-    let position = [ray.origin[0] + t * ray.direction[0], ray.origin[1] + t * ray.direction[1], ray.origin[2] + t * ray.direction[2]];
+    let position = [
+        ray.origin[0] + t * ray.direction[0],
+        ray.origin[1] + t * ray.direction[1],
+        ray.origin[2] + t * ray.direction[2],
+    ];
     let tri = mesh.triangles[hit.primitive as usize];
     let [u, v] = hit.uv;
     let weights = [1.0 - u - v, u, v];
@@ -267,5 +289,14 @@ fn shade(mesh: &Mesh, ray: &Ray, hit: &RayHit) -> Sample {
         _ => 0,
     };
     // The camera's ray directions have unit camera depth, so t is the z-buffer depth.
-    Sample { position, depth: t, normal, geometric_normal: hit.normal, triangle: hit.primitive, barycentric: hit.uv, rgb: rgb.map(|c| c.clamp(0.0, 1.0)), label }
+    Sample {
+        position,
+        depth: t,
+        normal,
+        geometric_normal: hit.normal,
+        triangle: hit.primitive,
+        barycentric: hit.uv,
+        rgb: rgb.map(|c| c.clamp(0.0, 1.0)),
+        label,
+    }
 }

@@ -41,12 +41,16 @@ pub(crate) fn reachable_pixels(camera: &Camera, bounds: Option<[Vec3; 2]>) -> Pi
     }
     let (mut u, mut v) = ((f64::INFINITY, f64::NEG_INFINITY), (f64::INFINITY, f64::NEG_INFINITY));
     for corner in 0..8 {
-        let [x, y, z] = camera.to_camera_wide(std::array::from_fn(|k| if corner >> k & 1 == 0 { lo[k] } else { hi[k] }));
+        let [x, y, z] =
+            camera.to_camera_wide(std::array::from_fn(|k| if corner >> k & 1 == 0 { lo[k] } else { hi[k] }));
         if z <= 1e-6 {
             return everything;
         }
         // Pixel i's centre is at ratio (i + 0.5 - principal) / focal (Camera::ray_direction).
-        let (px, py) = (x / z * f64::from(camera.fx) + f64::from(camera.cx) - 0.5, y / z * f64::from(camera.fy) + f64::from(camera.cy) - 0.5);
+        let (px, py) = (
+            x / z * f64::from(camera.fx) + f64::from(camera.cx) - 0.5,
+            y / z * f64::from(camera.fy) + f64::from(camera.cy) - 0.5,
+        );
         u = (u.0.min(px), u.1.max(px));
         v = (v.0.min(py), v.1.max(py));
     }
@@ -64,10 +68,12 @@ pub(crate) fn reachable_pixels(camera: &Camera, bounds: Option<[Vec3; 2]>) -> Pi
 /// Whether the rows are orthonormal to within f32 rounding (the rectangle's margin assumes
 /// that camera coordinates are the rays' own).
 fn is_rotation(rows: &[Vec3; 3]) -> bool {
-    (0..3).all(|i| (0..3).all(|j| {
-        let dot: f64 = (0..3).map(|k| f64::from(rows[i][k]) * f64::from(rows[j][k])).sum();
-        (dot - if i == j { 1.0 } else { 0.0 }).abs() < 1e-4
-    }))
+    (0..3).all(|i| {
+        (0..3).all(|j| {
+            let dot: f64 = (0..3).map(|k| f64::from(rows[i][k]) * f64::from(rows[j][k])).sum();
+            (dot - if i == j { 1.0 } else { 0.0 }).abs() < 1e-4
+        })
+    })
 }
 
 #[cfg(test)]
@@ -85,7 +91,12 @@ mod tests {
         // sphere off-centre: from afar, partly out of the image, from close by, and from
         // inside its box (every pixel traced).
         let inside = Camera::look_at([0.3, -0.1, 0.05], [0.3, -0.1, 1.0], [0.0, 1.0, 0.0], 90.0, 32, 32);
-        let cameras = [Camera::orbit(0.0, 0.0, 4.0, 30.0, 64, 48), Camera::orbit(70.0, -20.0, 1.2, 40.0, 64, 64), Camera::orbit(-30.0, 10.0, 0.9, 60.0, 32, 32), inside];
+        let cameras = [
+            Camera::orbit(0.0, 0.0, 4.0, 30.0, 64, 48),
+            Camera::orbit(70.0, -20.0, 1.2, 40.0, 64, 64),
+            Camera::orbit(-30.0, 10.0, 0.9, 60.0, 32, 32),
+            inside,
+        ];
         for camera in &cameras {
             let reach = reachable_pixels(camera, scene.bounds());
             let frame = render(&scene, &mesh, camera);
@@ -98,7 +109,10 @@ mod tests {
                 hit[pixel] = true;
                 let (x, y) = (pixel % camera.width as usize, pixel / camera.width as usize);
                 assert!(reach.meets(x..x + 1, y..y + 1), "pixel ({x}, {y}) hits outside {reach:?}");
-                assert_eq!((frame.triangle[pixel], frame.depth[pixel].to_bits()), (ray_hit.primitive, ray_hit.t_hit.to_bits()));
+                assert_eq!(
+                    (frame.triangle[pixel], frame.depth[pixel].to_bits()),
+                    (ray_hit.primitive, ray_hit.t_hit.to_bits())
+                );
             }
             assert_eq!(frame.hit, hit);
             assert!(hit.iter().any(|h| *h));

@@ -61,7 +61,12 @@ fn sphere_depth_and_normals_match_the_closed_form() {
     assert!(worst_normal < 1e-4, "normal error {worst_normal}");
     // Misses: depth inf, invalid triangle, white.
     let corner = frame.index(0, 0);
-    assert!(!frame.hit[corner] && frame.depth[corner].is_infinite() && frame.triangle[corner] == INVALID_ID && frame.rgb[corner] == [1.0; 3]);
+    assert!(
+        !frame.hit[corner]
+            && frame.depth[corner].is_infinite()
+            && frame.triangle[corner] == INVALID_ID
+            && frame.rgb[corner] == [1.0; 3]
+    );
 }
 
 #[test]
@@ -69,13 +74,17 @@ fn one_triangle_edges_hit_and_miss_and_shared_edges_have_no_cracks() {
     let mesh = quad(0.0, 1.0, 0.0, 1.0, 0.0);
     let scene = device().scene(&mesh).unwrap();
     let down = |x: f32, y: f32| Ray { origin: [x, y, 1.0], direction: [0.0, 0.0, -1.0] };
-    let hits = cast_rays(&scene, &[down(0.5, 0.5), down(0.001, 0.5), down(-0.001, 0.5), down(0.5, 1.001), down(0.999, 0.999), down(1.001, 0.5)]);
+    let hits = cast_rays(
+        &scene,
+        &[down(0.5, 0.5), down(0.001, 0.5), down(-0.001, 0.5), down(0.5, 1.001), down(0.999, 0.999), down(1.001, 0.5)],
+    );
     let hit: Vec<bool> = hits.iter().map(|h| h.primitive != INVALID_ID).collect();
     assert_eq!(hit, vec![true, true, false, false, true, false]);
     assert!((hits[0].t_hit - 1.0).abs() < 1e-6 && (hits[0].normal[2] - 1.0).abs() < 1e-6);
     assert!(hits[2].t_hit.is_infinite());
     // Exactly on the diagonal shared by the two triangles: robust mode never misses.
-    let diagonal: Vec<Ray> = (0..=1000).map(|i| down(i as f32 / 1000.0 * 0.998 + 0.001, i as f32 / 1000.0 * 0.998 + 0.001)).collect();
+    let diagonal: Vec<Ray> =
+        (0..=1000).map(|i| down(i as f32 / 1000.0 * 0.998 + 0.001, i as f32 / 1000.0 * 0.998 + 0.001)).collect();
     assert!(cast_rays(&scene, &diagonal).iter().all(|h| h.primitive != INVALID_ID));
     // Barycentrics: hit = (1-u-v) p0 + u p1 + v p2.
     let h = cast_rays(&scene, &[down(0.7, 0.2)])[0];
@@ -131,7 +140,11 @@ fn textured_quad_shows_its_texture() {
             let i = frame.index(px[0] as u32, px[1] as u32);
             let expected = [0, 1, 2].map(|c| rgba[(ty * 4 + tx) * 4 + c] as f32 / 255.0);
             for c in 0..3 {
-                assert!((frame.rgb[i][c] - expected[c]).abs() < 0.03, "texel ({tx},{ty}) channel {c}: {:?} vs {expected:?}", frame.rgb[i]);
+                assert!(
+                    (frame.rgb[i][c] - expected[c]).abs() < 0.03,
+                    "texel ({tx},{ty}) channel {c}: {:?} vs {expected:?}",
+                    frame.rgb[i]
+                );
             }
         }
     }
@@ -207,10 +220,27 @@ fn a_surface_render_is_the_full_render_without_its_other_buffers() {
     let mut surface = render(&scene, &mesh, &Camera::orbit(0.0, 0.0, 2.0, 40.0, 8, 8));
     for _ in 0..2 {
         render_buffers_into(&scene, &mesh, &camera, &mut surface, Buffers::Surface);
-        assert_eq!((surface.hit.clone(), surface.depth.clone(), surface.position.clone(), surface.normal.clone(), surface.rgb.clone()), (full.hit.clone(), full.depth.clone(), full.position.clone(), full.normal.clone(), full.rgb.clone()));
-        assert!(surface.geometric_normal.is_empty() && surface.triangle.is_empty() && surface.barycentric.is_empty() && surface.label.is_empty());
+        assert_eq!(
+            (
+                surface.hit.clone(),
+                surface.depth.clone(),
+                surface.position.clone(),
+                surface.normal.clone(),
+                surface.rgb.clone()
+            ),
+            (full.hit.clone(), full.depth.clone(), full.position.clone(), full.normal.clone(), full.rgb.clone())
+        );
+        assert!(
+            surface.geometric_normal.is_empty()
+                && surface.triangle.is_empty()
+                && surface.barycentric.is_empty()
+                && surface.label.is_empty()
+        );
     }
-    assert!(full.hit.iter().any(|h| *h) && full.label.iter().any(|l| *l == 2), "the view sees the sphere and its labels");
+    assert!(
+        full.hit.iter().any(|h| *h) && full.label.iter().any(|l| *l == 2),
+        "the view sees the sphere and its labels"
+    );
     // Back to every buffer: the frame is rebuilt with them.
     render_into(&scene, &mesh, &camera, &mut surface);
     assert_eq!(surface, full);

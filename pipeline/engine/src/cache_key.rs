@@ -38,7 +38,13 @@ impl KeyHasher {
     pub fn write_f64(&mut self, value: f64) {
         self.tag(b'f');
         // -0.0 and 0.0 are the same parameter; NaN has one canonical bit pattern.
-        let canonical = if value == 0.0 { 0.0f64 } else if value.is_nan() { f64::NAN } else { value };
+        let canonical = if value == 0.0 {
+            0.0f64
+        } else if value.is_nan() {
+            f64::NAN
+        } else {
+            value
+        };
         self.0.update(canonical.to_bits().to_le_bytes());
     }
     pub fn write_bool(&mut self, value: bool) {
@@ -158,8 +164,7 @@ impl CacheKey for serde_yaml::Value {
             Value::String(s) => state.write_str(s),
             Value::Sequence(items) => items.as_slice().cache_key(state),
             Value::Mapping(map) => {
-                let mut entries: Vec<(String, &Value)> =
-                    map.iter().map(|(k, v)| (yaml_key_string(k), v)).collect();
+                let mut entries: Vec<(String, &Value)> = map.iter().map(|(k, v)| (yaml_key_string(k), v)).collect();
                 entries.sort_by(|a, b| a.0.cmp(&b.0));
                 state.tag(b'{');
                 state.write_seq_len(entries.len());

@@ -151,13 +151,21 @@ impl ConfigTree {
     /// unknown keys and wrong types; the error names the section.
     pub fn section<T: DeserializeOwned>(&self, name: &str) -> Result<T, ConfigError> {
         let value = self.get(&[name.to_string()]).cloned().unwrap_or(Value::Null);
-        serde_yaml::from_value(value).map_err(|e| ConfigError::Invalid { section: name.to_string(), message: format!("{e}{}", self.where_set(name)) })
+        serde_yaml::from_value(value).map_err(|e| ConfigError::Invalid {
+            section: name.to_string(),
+            message: format!("{e}{}", self.where_set(name)),
+        })
     }
 
     /// ` (set in m.yaml, command line)`: where the keys of a section were given, if not the defaults.
     fn where_set(&self, section: &str) -> String {
         let prefix = format!("{section}.");
-        let origins: BTreeSet<&str> = self.origins.iter().filter(|(k, _)| *k == section || k.starts_with(&prefix)).map(|(_, o)| o.as_str()).collect();
+        let origins: BTreeSet<&str> = self
+            .origins
+            .iter()
+            .filter(|(k, _)| *k == section || k.starts_with(&prefix))
+            .map(|(_, o)| o.as_str())
+            .collect();
         if origins.is_empty() {
             String::new()
         } else {
@@ -176,7 +184,11 @@ fn collect_leaves(layer: &Value) -> Vec<String> {
         match node {
             Value::Mapping(map) => {
                 for (key, value) in map {
-                    let dotted = if prefix.is_empty() { yaml_key_string(key) } else { format!("{prefix}.{}", yaml_key_string(key)) };
+                    let dotted = if prefix.is_empty() {
+                        yaml_key_string(key)
+                    } else {
+                        format!("{prefix}.{}", yaml_key_string(key))
+                    };
                     walk(value, &dotted, out);
                 }
             }
@@ -192,14 +204,21 @@ fn collect_leaves(layer: &Value) -> Vec<String> {
 fn collect_keys(node: &Value, prefix: &str, out: &mut Vec<String>) {
     if let Value::Mapping(map) = node {
         for (key, value) in map {
-            let dotted = if prefix.is_empty() { yaml_key_string(key) } else { format!("{prefix}.{}", yaml_key_string(key)) };
+            let dotted =
+                if prefix.is_empty() { yaml_key_string(key) } else { format!("{prefix}.{}", yaml_key_string(key)) };
             collect_keys(value, &dotted, out);
             out.push(dotted);
         }
     }
 }
 
-fn merge_into(base: &mut Value, layer: &Value, path: &mut Vec<String>, origin: &str, known: &[String]) -> Result<(), ConfigError> {
+fn merge_into(
+    base: &mut Value,
+    layer: &Value,
+    path: &mut Vec<String>,
+    origin: &str,
+    known: &[String],
+) -> Result<(), ConfigError> {
     match (base, layer) {
         (Value::Mapping(base_map), Value::Mapping(layer_map)) => {
             for (key, value) in layer_map {
@@ -233,7 +252,9 @@ mod tests {
     use crate::overrides::parse_override;
 
     fn tree() -> ConfigTree {
-        ConfigTree::new(serde_yaml::from_str("{cache: .rhpipe/cache, ingest: {root: x, decode: true, exts: [jpg]}}").unwrap())
+        ConfigTree::new(
+            serde_yaml::from_str("{cache: .rhpipe/cache, ingest: {root: x, decode: true, exts: [jpg]}}").unwrap(),
+        )
     }
 
     #[test]
@@ -242,7 +263,8 @@ mod tests {
         t.apply(&parse_override("ingest.decode=false").unwrap()).unwrap();
         t.apply(&parse_override("+ingest.extra=1").unwrap()).unwrap();
         t.apply(&parse_override("~ingest.exts").unwrap()).unwrap();
-        let expected: Value = serde_yaml::from_str("{cache: .rhpipe/cache, ingest: {root: x, decode: false, extra: 1}}").unwrap();
+        let expected: Value =
+            serde_yaml::from_str("{cache: .rhpipe/cache, ingest: {root: x, decode: false, extra: 1}}").unwrap();
         assert_eq!(t.as_value(), &expected);
     }
 

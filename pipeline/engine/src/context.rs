@@ -35,7 +35,10 @@ impl Default for Vocabulary {
             "raise_eyebrows",
             "frown",
         ];
-        Vocabulary { expressions: expressions.iter().map(|s| s.to_string()).collect(), neutral: "open_m_open_e".to_string() }
+        Vocabulary {
+            expressions: expressions.iter().map(|s| s.to_string()).collect(),
+            neutral: "open_m_open_e".to_string(),
+        }
     }
 }
 

@@ -69,7 +69,10 @@ pub enum StageOutcome {
     Fresh,
     /// `dry_run`: would run, because of this freshness.
     WouldRun(Freshness),
-    Ran { shards_run: usize, shards_cached: usize },
+    Ran {
+        shards_run: usize,
+        shards_cached: usize,
+    },
 }
 
 #[derive(Debug, Clone)]
@@ -102,7 +105,10 @@ impl Engine {
             threads: tree.section("threads")?,
             vocabulary: tree.section("vocabulary")?,
         };
-        config.vocabulary.validate().map_err(|message| ConfigError::Invalid { section: "vocabulary".into(), message })?;
+        config
+            .vocabulary
+            .validate()
+            .map_err(|message| ConfigError::Invalid { section: "vocabulary".into(), message })?;
         if config.shards == 0 {
             return Err(ConfigError::Invalid { section: "shards".into(), message: "must be at least 1".into() }.into());
         }
@@ -111,7 +117,16 @@ impl Engine {
         }
         let store = CacheStore::new(&config.cache);
         let memo = FingerprintMemo::open(store.root());
-        Ok(Engine { registry, tree, overrides, config, store, memo, cancel: Arc::new(AtomicBool::new(false)), progress: MultiProgress::new() })
+        Ok(Engine {
+            registry,
+            tree,
+            overrides,
+            config,
+            store,
+            memo,
+            cancel: Arc::new(AtomicBool::new(false)),
+            progress: MultiProgress::new(),
+        })
     }
 
     pub fn store(&self) -> &CacheStore {
@@ -159,16 +174,20 @@ impl Engine {
             let name = stage.name();
             let params = stage.params(&self.tree)?;
             let bare = RunContext::new(self.config.vocabulary.clone());
-            let files = stage
-                .input_files(&self.tree, &bare)
-                .map_err(|error| EngineError::StageFailed { stage: name.into(), phase: StagePhase::ListingInputs, error })?;
+            let files = stage.input_files(&self.tree, &bare).map_err(|error| EngineError::StageFailed {
+                stage: name.into(),
+                phase: StagePhase::ListingInputs,
+                error,
+            })?;
             // A declared input that does not exist (yet) keys as `missing`: planning (and
             // `dag`) still works, and the stage that reads it fails naming the file.
             let hashes: Result<Vec<(String, String)>, EngineError> = files
                 .par_iter()
                 .map(|f| match self.memo.sha256(f) {
                     Ok(hash) => Ok((f.display().to_string(), hash)),
-                    Err(EngineError::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => Ok((f.display().to_string(), MISSING_INPUT.to_string())),
+                    Err(EngineError::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => {
+                        Ok((f.display().to_string(), MISSING_INPUT.to_string()))
+                    }
                     Err(e) => Err(e),
                 })
                 .collect();
@@ -201,7 +220,9 @@ impl Engine {
         let wanted = self.shard_count(stage);
         let corrupt = self.store.corrupt_shards(name, key, wanted);
         if !corrupt.is_empty() {
-            return Freshness::Corrupt(corrupt.into_iter().map(|(shard, problem)| format!("shard {shard}: {problem}")).collect());
+            return Freshness::Corrupt(
+                corrupt.into_iter().map(|(shard, problem)| format!("shard {shard}: {problem}")).collect(),
+            );
         }
         if self.store.complete_count(name, key, wanted).is_some() {
             return Freshness::Fresh;
@@ -210,7 +231,12 @@ impl Engine {
         if done > 0 {
             return Freshness::Partial { done, total: wanted as usize };
         }
-        match self.store.latest(name).filter(|latest| latest != key).and_then(|latest| self.store.read_key_info(name, &latest)) {
+        match self
+            .store
+            .latest(name)
+            .filter(|latest| latest != key)
+            .and_then(|latest| self.store.read_key_info(name, &latest))
+        {
             Some(cached) => Freshness::Stale(stale_causes(&cached, info)),
             None => Freshness::Missing,
         }
@@ -230,7 +256,8 @@ impl Engine {
             let plan = &plans[index];
             let stage = self.registry.stages[index].as_ref();
             let forced = options.force && options.target.as_deref().is_none_or(|t| t == plan.name);
-            let shard_selected = |s: &ShardSpec| options.shard.is_none_or(|want| stage.kind() == StageKind::Global || *s == want);
+            let shard_selected =
+                |s: &ShardSpec| options.shard.is_none_or(|want| stage.kind() == StageKind::Global || *s == want);
             let shard_count = self.shard_count(stage);
             let selected: Vec<ShardSpec> = ShardSpec::all(shard_count).filter(shard_selected).collect();
             let pending: Vec<ShardSpec> = selected
@@ -244,7 +271,15 @@ impl Engine {
                 }
             }
             let cached = selected.len() - pending.len();
-            work.push(PendingStage { index, name: plan.name, key: plan.key.clone(), shard_count, pending, cached, forced });
+            work.push(PendingStage {
+                index,
+                name: plan.name,
+                key: plan.key.clone(),
+                shard_count,
+                pending,
+                cached,
+                forced,
+            });
         }
         Ok((plans, work))
     }
@@ -276,13 +311,23 @@ impl Engine {
         Ok(reports)
     }
 
-    fn check_upstream_ready(&self, plans: &[StagePlan], stage: &str, upstream: &str, pending: &[ShardSpec]) -> Result<(), EngineError> {
+    fn check_upstream_ready(
+        &self,
+        plans: &[StagePlan],
+        stage: &str,
+        upstream: &str,
+        pending: &[ShardSpec],
+    ) -> Result<(), EngineError> {
         let up = plans.iter().find(|p| p.name == upstream).expect("registered upstream has a plan");
         let ready = up.freshness.is_fresh() || pending.iter().all(|s| self.store.is_complete(up.name, &up.key, *s));
         if ready {
             Ok(())
         } else {
-            Err(EngineError::UpstreamNotCached { stage: stage.into(), upstream: upstream.into(), status: up.freshness.to_string() })
+            Err(EngineError::UpstreamNotCached {
+                stage: stage.into(),
+                upstream: upstream.into(),
+                status: up.freshness.to_string(),
+            })
         }
     }
 
@@ -313,7 +358,13 @@ impl Engine {
             return Err(EngineError::NotCached { stage: stage.into(), status: plan.freshness.to_string() });
         };
         Ok(ShardSpec::all(count)
-            .map(|s| if rejections { self.store.layout().rejections_part(stage, &plan.key, s) } else { self.store.layout().part(stage, &plan.key, s) })
+            .map(|s| {
+                if rejections {
+                    self.store.layout().rejections_part(stage, &plan.key, s)
+                } else {
+                    self.store.layout().part(stage, &plan.key, s)
+                }
+            })
             .collect())
     }
 
@@ -323,7 +374,11 @@ impl Engine {
     }
 
     /// [`Engine::read_output`] with only `columns` decoded (empty: all).
-    pub fn read_output_columns(&self, stage: &str, columns: &[&str]) -> Result<Vec<arrow::record_batch::RecordBatch>, EngineError> {
+    pub fn read_output_columns(
+        &self,
+        stage: &str,
+        columns: &[&str],
+    ) -> Result<Vec<arrow::record_batch::RecordBatch>, EngineError> {
         let mut batches = Vec::new();
         for part in self.output_parts(stage, false)? {
             batches.extend(crate::store::read_parquet_columns(&part, columns)?);
@@ -341,17 +396,29 @@ impl Engine {
         Ok(dyn_stage.summary(&self.tree, &self.read_output_columns(stage, dyn_stage.summary_columns())?))
     }
 
-    fn execute(&self, stage: &dyn DynStage, plan: &StagePlan, plans: &[StagePlan], pending: &[ShardSpec], forced: bool) -> Result<(), EngineError> {
+    fn execute(
+        &self,
+        stage: &dyn DynStage,
+        plan: &StagePlan,
+        plans: &[StagePlan],
+        pending: &[ShardSpec],
+        forced: bool,
+    ) -> Result<(), EngineError> {
         let name = plan.name;
         self.store.write_key_info(&plan.key, &plan.info)?;
 
         write_atomic(&self.store.layout().config(name, &plan.key), self.tree.to_yaml().as_bytes())?;
-        write_atomic(&self.store.layout().overrides(name, &plan.key), serde_yaml::to_string(&self.overrides).unwrap_or_default().as_bytes())?;
+        write_atomic(
+            &self.store.layout().overrides(name, &plan.key),
+            serde_yaml::to_string(&self.overrides).unwrap_or_default().as_bytes(),
+        )?;
 
         let ctx = self.run_context(&plan.info);
-        let discovery = stage
-            .discover(&self.tree, &ctx)
-            .map_err(|error| EngineError::StageFailed { stage: name.into(), phase: StagePhase::DiscoveringItems, error })?;
+        let discovery = stage.discover(&self.tree, &ctx).map_err(|error| EngineError::StageFailed {
+            stage: name.into(),
+            phase: StagePhase::DiscoveringItems,
+            error,
+        })?;
         let schema = stage.output_schema();
         let bar = self.progress.add(ProgressBar::new(0));
         bar.set_style(
@@ -362,7 +429,16 @@ impl Engine {
         bar.set_prefix(name);
         tracing::info!(stage = name, key = %plan.key, shards = pending.len(), "running");
 
-        let job = ShardJob { stage, plan, plans, ctx: &ctx, discovery: discovery.as_ref(), schema: &schema, bar: &bar, forced };
+        let job = ShardJob {
+            stage,
+            plan,
+            plans,
+            ctx: &ctx,
+            discovery: discovery.as_ref(),
+            schema: &schema,
+            bar: &bar,
+            forced,
+        };
         let failures: Vec<EngineError> = pending
             .par_iter()
             .filter_map(|&shard| {
@@ -391,7 +467,11 @@ impl Engine {
         let ShardJob { stage, plan, plans, ctx, discovery, schema, bar, forced } = *job;
         let started = Instant::now();
         let name = plan.name;
-        let failed = |error: StageError| EngineError::StageFailed { stage: name.into(), phase: StagePhase::Shard(shard.to_string()), error };
+        let failed = |error: StageError| EngineError::StageFailed {
+            stage: name.into(),
+            phase: StagePhase::Shard(shard.to_string()),
+            error,
+        };
         let _lock = self.store.lock_shard(name, &plan.key, shard)?;
         if !forced && self.store.is_complete(name, &plan.key, shard) {
             tracing::info!(stage = name, shard = %shard, "computed meanwhile by another rhpipe process: kept");
@@ -402,9 +482,11 @@ impl Engine {
         let (mut upstream, mut streamed) = (BTreeMap::new(), BTreeMap::new());
         for up in plan.upstream {
             let up_plan = plans.iter().find(|p| p.name == *up).expect("upstream planned");
-            let read = self.read_upstream_for(name, up_plan, shard, stage.upstream_columns(up), &stage.upstream_streamed(up))?;
+            let read =
+                self.read_upstream_for(name, up_plan, shard, stage.upstream_columns(up), &stage.upstream_streamed(up))?;
             upstream.insert(up.to_string(), read.batches);
-            streamed.extend(read.streamed.into_iter().map(|column| ((up.to_string(), column.name().to_string()), column)));
+            streamed
+                .extend(read.streamed.into_iter().map(|column| ((up.to_string(), column.name().to_string()), column)));
         }
         let (items, mut rejections) = match discovery {
             Some(found) => (
@@ -412,7 +494,8 @@ impl Engine {
                 found.rejections.iter().filter(|r| shard.contains(&r.identity)).cloned().collect::<Vec<_>>(),
             ),
             None => {
-                let first = plan.upstream.first().map(|u| upstream.get(*u).map(Vec::as_slice).unwrap_or(&[])).unwrap_or(&[]);
+                let first =
+                    plan.upstream.first().map(|u| upstream.get(*u).map(Vec::as_slice).unwrap_or(&[])).unwrap_or(&[]);
                 (items_of(first, &ctx.vocabulary), Vec::new())
             }
         };
@@ -422,7 +505,8 @@ impl Engine {
 
         let shard_ctx = ShardContext { run: ctx, shard, upstream, streamed, progress: bar };
         let output = stage.run_shard(&self.tree, &shard_ctx, &items).map_err(failed)?;
-        check_schema(schema, &output.table).map_err(|message| EngineError::SchemaMismatch { stage: name.into(), message })?;
+        check_schema(schema, &output.table)
+            .map_err(|message| EngineError::SchemaMismatch { stage: name.into(), message })?;
         rejections.extend(output.rejections);
         rejections.sort();
         rejections.dedup();
@@ -454,10 +538,19 @@ impl Engine {
 
     /// The upstream rows of the identities in `shard` (all rows for a global shard).
     /// `columns` (empty: all) decoded, the `streamed` ones left to be read value by value.
-    fn read_upstream_for(&self, stage: &str, up: &StagePlan, shard: ShardSpec, columns: &[&str], streamed: &[&str]) -> Result<UpstreamRead, EngineError> {
+    fn read_upstream_for(
+        &self,
+        stage: &str,
+        up: &StagePlan,
+        shard: ShardSpec,
+        columns: &[&str],
+        streamed: &[&str],
+    ) -> Result<UpstreamRead, EngineError> {
         let read = |shards: &[ShardSpec]| {
             if streamed.is_empty() {
-                self.store.read_parts(up.name, &up.key, shards, false, columns).map(|batches| UpstreamRead { batches, streamed: Vec::new() })
+                self.store
+                    .read_parts(up.name, &up.key, shards, false, columns)
+                    .map(|batches| UpstreamRead { batches, streamed: Vec::new() })
             } else {
                 crate::streamed::read(&self.store.checked_parts(up.name, &up.key, shards, false)?, columns, streamed)
             }
@@ -466,16 +559,22 @@ impl Engine {
         if shard.count > 1 && self.store.is_complete(up.name, &up.key, shard) {
             return read(&[shard]);
         }
-        let count = self
-            .store
-            .complete_count(up.name, &up.key, shard.count)
-            .ok_or_else(|| EngineError::UpstreamNotCached { stage: stage.into(), upstream: up.name.into(), status: up.freshness.to_string() })?;
+        let count =
+            self.store.complete_count(up.name, &up.key, shard.count).ok_or_else(|| EngineError::UpstreamNotCached {
+                stage: stage.into(),
+                upstream: up.name.into(),
+                status: up.freshness.to_string(),
+            })?;
         let all: Vec<ShardSpec> = ShardSpec::all(count).collect();
         let read = read(&all)?;
         if shard.count == 1 {
             return Ok(read);
         }
-        read.filter(|b| shard_mask(b, shard)).map_err(|e| EngineError::StageFailed { stage: stage.into(), phase: StagePhase::Shard(shard.to_string()), error: Box::new(e) })
+        read.filter(|b| shard_mask(b, shard)).map_err(|e| EngineError::StageFailed {
+            stage: stage.into(),
+            phase: StagePhase::Shard(shard.to_string()),
+            error: Box::new(e),
+        })
     }
 
     /// Deletes the cache of one stage (or all).

@@ -85,7 +85,17 @@ impl EngineError {
         use std::io::ErrorKind::*;
         match self {
             EngineError::Interrupted | EngineError::CorruptShard { .. } => true,
-            EngineError::Io { source, .. } => matches!(source.kind(), StorageFull | Interrupted | TimedOut | WouldBlock | ResourceBusy | QuotaExceeded | ConnectionReset | StaleNetworkFileHandle),
+            EngineError::Io { source, .. } => matches!(
+                source.kind(),
+                StorageFull
+                    | Interrupted
+                    | TimedOut
+                    | WouldBlock
+                    | ResourceBusy
+                    | QuotaExceeded
+                    | ConnectionReset
+                    | StaleNetworkFileHandle
+            ),
             _ => false,
         }
     }

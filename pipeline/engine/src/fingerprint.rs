@@ -14,7 +14,6 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
-
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 struct MemoEntry {
     size: u64,
@@ -32,7 +31,8 @@ impl FingerprintMemo {
     /// Loads the memo of a cache root (a missing or unreadable memo is just empty).
     pub fn open(cache_root: &Path) -> Self {
         let path = cache_root.join(crate::layout::FINGERPRINT_MEMO);
-        let entries = std::fs::read(&path).ok().and_then(|bytes| serde_json::from_slice(&bytes).ok()).unwrap_or_default();
+        let entries =
+            std::fs::read(&path).ok().and_then(|bytes| serde_json::from_slice(&bytes).ok()).unwrap_or_default();
         FingerprintMemo { path, entries: Mutex::new(entries), dirty: Mutex::new(false) }
     }
 

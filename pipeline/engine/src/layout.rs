@@ -118,6 +118,8 @@ mod tests {
         assert_eq!(CacheLayout::record_shard(&record.file_name().unwrap().to_string_lossy()), Some(shard));
         assert_eq!(CacheLayout::record_shard("part-3-of-3.done.json"), None);
         let temp = CacheLayout::temp_name("part-1-of-3.parquet", 7, 8, 9);
-        assert!(CacheLayout::is_temp_of(&temp, shard) && !CacheLayout::is_temp_of(&temp, ShardSpec { index: 0, count: 3 }));
+        assert!(
+            CacheLayout::is_temp_of(&temp, shard) && !CacheLayout::is_temp_of(&temp, ShardSpec { index: 0, count: 3 })
+        );
     }
 }

@@ -51,7 +51,9 @@ mod tests {
         for ok in ["id000", "fox_03", "A-1.b", "0"] {
             assert!(check_name(ok).is_ok(), "{ok}");
         }
-        for bad in ["", "../../../evil003", "..", ".hidden", "-rf", "a/b", "a\\b", "id 1", "ïd", "a\0b", &"x".repeat(129)] {
+        for bad in
+            ["", "../../../evil003", "..", ".hidden", "-rf", "a/b", "a\\b", "id 1", "ïd", "a\0b", &"x".repeat(129)]
+        {
             assert!(check_name(bad).is_err(), "{bad:?}");
         }
     }

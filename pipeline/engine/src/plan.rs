@@ -70,7 +70,8 @@ impl fmt::Display for StaleCause {
                 for (label, files) in [("changed", changed), ("added", added), ("removed", removed)] {
                     if !files.is_empty() {
                         let shown: Vec<&str> = files.iter().take(3).map(String::as_str).collect();
-                        let more = if files.len() > 3 { format!(" and {} more", files.len() - 3) } else { String::new() };
+                        let more =
+                            if files.len() > 3 { format!(" and {} more", files.len() - 3) } else { String::new() };
                         parts.push(format!("{label} {}{more}", shown.join(", ")));
                     }
                 }
@@ -127,7 +128,10 @@ pub fn stale_causes(cached: &KeyInfo, current: &KeyInfo) -> Vec<StaleCause> {
     causes
 }
 
-fn diff_maps(old: &BTreeMap<String, String>, new: &BTreeMap<String, String>) -> (Vec<String>, Vec<String>, Vec<String>) {
+fn diff_maps(
+    old: &BTreeMap<String, String>,
+    new: &BTreeMap<String, String>,
+) -> (Vec<String>, Vec<String>, Vec<String>) {
     let changed = new.iter().filter(|(k, v)| old.get(*k).is_some_and(|o| o != *v)).map(|(k, _)| k.clone()).collect();
     let added = new.keys().filter(|k| !old.contains_key(*k)).cloned().collect();
     let removed = old.keys().filter(|k| !new.contains_key(*k)).cloned().collect();
@@ -154,7 +158,11 @@ fn diff_json(prefix: &str, old: &serde_json::Value, new: &serde_json::Value, out
 
 fn compact(value: &serde_json::Value) -> String {
     let text = value.to_string();
-    if text.len() > 40 { format!("{}...", &text[..text.char_indices().nth(37).map(|(i, _)| i).unwrap_or(text.len())]) } else { text }
+    if text.len() > 40 {
+        format!("{}...", &text[..text.char_indices().nth(37).map(|(i, _)| i).unwrap_or(text.len())])
+    } else {
+        text
+    }
 }
 
 #[cfg(test)]
@@ -184,7 +192,13 @@ mod tests {
         let (e, pe) = info("{ingest: {root: x, decode: true}}", &[("f", "1")], &[("up", "k")]);
         let mut f = a.clone();
         f.code_version = 2;
-        let keys = [compute_key(&a, &pa), compute_key(&c, &pc), compute_key(&d, &pd), compute_key(&e, &pe), compute_key(&f, &pa)];
+        let keys = [
+            compute_key(&a, &pa),
+            compute_key(&c, &pc),
+            compute_key(&d, &pd),
+            compute_key(&e, &pe),
+            compute_key(&f, &pa),
+        ];
         let unique: std::collections::BTreeSet<_> = keys.iter().collect();
         assert_eq!(unique.len(), keys.len());
     }

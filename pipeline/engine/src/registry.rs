@@ -78,7 +78,8 @@ impl<S: Stage> DynStage for S {
     }
     fn params(&self, tree: &ConfigTree) -> Result<Value, ConfigError> {
         let typed: S::Config = tree.section(S::NAME)?;
-        let normalized = serde_yaml::to_value(&typed).map_err(|e| ConfigError::Invalid { section: S::NAME.to_string(), message: e.to_string() })?;
+        let normalized = serde_yaml::to_value(&typed)
+            .map_err(|e| ConfigError::Invalid { section: S::NAME.to_string(), message: e.to_string() })?;
         let mut params = Mapping::new();
         params.insert(Value::String(S::NAME.to_string()), normalized);
         for key in S::GLOBAL_PARAMS {
@@ -86,7 +87,9 @@ impl<S: Stage> DynStage for S {
             // A misspelt entry would key as `null` forever: a stale cache reused silently.
             let value = tree.get(&path).cloned().ok_or_else(|| ConfigError::Invalid {
                 section: S::NAME.to_string(),
-                message: format!("the stage declares global parameter `{key}` (GLOBAL_PARAMS), which is not a config key"),
+                message: format!(
+                    "the stage declares global parameter `{key}` (GLOBAL_PARAMS), which is not a config key"
+                ),
             })?;
             params.insert(Value::String(key.to_string()), value);
         }
@@ -129,7 +132,11 @@ impl Registry {
     /// registration order a topological order (and rules out cycles by construction).
     pub fn register<S: Stage>(&mut self, stage: S) -> &mut Self {
         for up in S::UPSTREAM {
-            assert!(self.stages.iter().any(|s| s.name() == *up), "stage `{}` registered before its upstream `{up}`", S::NAME);
+            assert!(
+                self.stages.iter().any(|s| s.name() == *up),
+                "stage `{}` registered before its upstream `{up}`",
+                S::NAME
+            );
         }
         assert!(self.stages.iter().all(|s| s.name() != S::NAME), "stage `{}` registered twice", S::NAME);
         self.stages.push(Box::new(stage));

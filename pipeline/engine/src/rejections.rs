@@ -61,7 +61,8 @@ pub fn drop_rejected_rows(table: &RecordBatch, rejections: &[Rejection]) -> Resu
     if rejections.is_empty() {
         return Ok(table.clone());
     }
-    let strings = |name: &str| table.column_by_name(name).and_then(|c| c.as_any().downcast_ref::<StringArray>().cloned());
+    let strings =
+        |name: &str| table.column_by_name(name).and_then(|c| c.as_any().downcast_ref::<StringArray>().cloned());
     let Some(ids) = strings(IDENTITY_COLUMN) else {
         return Err(format!("output table has no utf8 `{IDENTITY_COLUMN}` column"));
     };
@@ -98,7 +99,8 @@ mod tests {
             ],
         )
         .unwrap();
-        let rejections = vec![Rejection::identity("a", "bad", "a is bad"), Rejection::expression("b", "y", "bad", "b/y is bad")];
+        let rejections =
+            vec![Rejection::identity("a", "bad", "a is bad"), Rejection::expression("b", "y", "bad", "b/y is bad")];
         let kept = drop_rejected_rows(&table, &rejections).unwrap();
         let ids = kept.column(0).as_any().downcast_ref::<StringArray>().unwrap();
         let exprs = kept.column(1).as_any().downcast_ref::<StringArray>().unwrap();

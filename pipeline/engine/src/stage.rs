@@ -136,8 +136,17 @@ impl Rejection {
         }
     }
     /// Rejects one expression of an identity (see [`Rejection::whole_identity`] to escalate).
-    pub fn expression(identity: impl Into<String>, expression: impl Into<String>, code: impl Into<String>, message: impl Into<String>) -> Self {
-        Rejection { expression: Some(expression.into()), whole_identity: false, ..Rejection::identity(identity, code, message) }
+    pub fn expression(
+        identity: impl Into<String>,
+        expression: impl Into<String>,
+        code: impl Into<String>,
+        message: impl Into<String>,
+    ) -> Self {
+        Rejection {
+            expression: Some(expression.into()),
+            whole_identity: false,
+            ..Rejection::identity(identity, code, message)
+        }
     }
     /// The expression is at fault, and the identity cannot go on without it.
     pub fn whole_identity(mut self) -> Self {
@@ -151,6 +160,7 @@ impl Rejection {
     /// Whether this rejection covers the output row `(identity, expression)`; a row with
     /// no expression (a per-identity row) is covered only by a whole-identity rejection.
     pub fn covers(&self, identity: &str, expression: Option<&str>) -> bool {
-        self.identity == identity && (self.whole_identity || (expression.is_some() && self.expression.as_deref() == expression))
+        self.identity == identity
+            && (self.whole_identity || (expression.is_some() && self.expression.as_deref() == expression))
     }
 }

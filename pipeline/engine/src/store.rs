@@ -142,11 +142,18 @@ impl CacheStore {
         };
         let record: CompletionRecord = match serde_json::from_slice(&bytes) {
             Ok(record) => record,
-            Err(e) => return ShardState::Corrupt(format!("{}: unreadable completion record ({e})", record_path.display())),
+            Err(e) => {
+                return ShardState::Corrupt(format!("{}: unreadable completion record ({e})", record_path.display()))
+            }
         };
-        let tables = [(self.layout.part(stage, key, shard), &record.table), (self.layout.rejections_part(stage, key, shard), &record.rejections_table)];
+        let tables = [
+            (self.layout.part(stage, key, shard), &record.table),
+            (self.layout.rejections_part(stage, key, shard), &record.rejections_table),
+        ];
         let tables = tables.each_ref().map(|(path, digest)| (path.as_path(), *digest));
-        if let Err(problem) = verification::check_tables(&self.layout.verified(stage, key, shard), tables, verification::SETTLE) {
+        if let Err(problem) =
+            verification::check_tables(&self.layout.verified(stage, key, shard), tables, verification::SETTLE)
+        {
             return ShardState::Corrupt(problem);
         }
         self.mark_verified(record_path);
@@ -216,8 +223,14 @@ impl CacheStore {
         let path = self.layout.lock(stage, key, shard);
         let dir = self.layout.key_dir(stage, key);
         std::fs::create_dir_all(&dir).map_err(|e| EngineError::io(&dir, e))?;
-        let file = std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(&path).map_err(|e| EngineError::io(&path, e))?;
-        let unsupported = |e: &std::io::Error| matches!(e.raw_os_error(), Some(code) if code == ENOLCK || code == EOPNOTSUPP);
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&path)
+            .map_err(|e| EngineError::io(&path, e))?;
+        let unsupported =
+            |e: &std::io::Error| matches!(e.raw_os_error(), Some(code) if code == ENOLCK || code == EOPNOTSUPP);
         match file.try_lock() {
             Ok(()) => Ok(ShardLock { _file: Some(file) }),
             Err(std::fs::TryLockError::WouldBlock) => {
@@ -295,7 +308,14 @@ impl CacheStore {
 
     /// Reads the complete shards of a key (for a shard count), optionally only some shards,
     /// decoding only `columns` (empty: all).
-    pub fn read_parts(&self, stage: &str, key: &str, shards: &[ShardSpec], rejections: bool, columns: &[&str]) -> Result<Vec<RecordBatch>, EngineError> {
+    pub fn read_parts(
+        &self,
+        stage: &str,
+        key: &str,
+        shards: &[ShardSpec],
+        rejections: bool,
+        columns: &[&str],
+    ) -> Result<Vec<RecordBatch>, EngineError> {
         let mut batches = Vec::new();
         for path in self.checked_parts(stage, key, shards, rejections)? {
             batches.extend(read_parquet_columns(&path, columns)?);
@@ -304,11 +324,19 @@ impl CacheStore {
     }
 
     /// The table files of complete shards of a key, each checked against its record first.
-    pub fn checked_parts(&self, stage: &str, key: &str, shards: &[ShardSpec], rejections: bool) -> Result<Vec<PathBuf>, EngineError> {
+    pub fn checked_parts(
+        &self,
+        stage: &str,
+        key: &str,
+        shards: &[ShardSpec],
+        rejections: bool,
+    ) -> Result<Vec<PathBuf>, EngineError> {
         shards
             .iter()
             .map(|shard| match self.shard_state(stage, key, *shard) {
-                ShardState::Corrupt(problem) => Err(EngineError::CorruptShard { stage: stage.into(), shard: shard.to_string(), problem }),
+                ShardState::Corrupt(problem) => {
+                    Err(EngineError::CorruptShard { stage: stage.into(), shard: shard.to_string(), problem })
+                }
                 _ if rejections => Ok(self.layout.rejections_part(stage, key, *shard)),
                 _ => Ok(self.layout.part(stage, key, *shard)),
             })
@@ -352,7 +380,8 @@ fn temp_beside(path: &Path) -> Result<(PathBuf, std::fs::File), EngineError> {
     // write the same metadata file (key.json, the fingerprint memo) at the same moment.
     static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
     let nonce = COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.subsec_nanos()).unwrap_or(0);
+    let nanos =
+        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.subsec_nanos()).unwrap_or(0);
     let tmp = dir.join(CacheLayout::temp_name(&name, std::process::id(), nanos, nonce));
     let file = std::fs::File::create(&tmp).map_err(|e| EngineError::io(&tmp, e))?;
     Ok((tmp, file))
@@ -361,13 +390,18 @@ fn temp_beside(path: &Path) -> Result<(PathBuf, std::fs::File), EngineError> {
 fn writer_properties() -> WriterProperties {
     // Fixed properties (and parquet-rs's fixed `created_by`) keep files bit-identical for
     // identical tables. Snappy: readable by every Parquet reader, cheap to decode.
-    WriterProperties::builder().set_compression(Compression::SNAPPY).set_max_row_group_row_count(Some(64 * 1024)).build()
+    WriterProperties::builder()
+        .set_compression(Compression::SNAPPY)
+        .set_max_row_group_row_count(Some(64 * 1024))
+        .build()
 }
 
 /// Encodes `table` as Parquet and publishes it atomically at `path`; returns the file's digest.
 pub fn write_parquet_atomic(path: &Path, table: &RecordBatch) -> Result<FileDigest, EngineError> {
-    let parquet_error = |e: parquet::errors::ParquetError| EngineError::Parquet { path: path.to_path_buf(), message: e.to_string() };
-    let mut writer = ArrowWriter::try_new(Vec::new(), table.schema(), Some(writer_properties())).map_err(parquet_error)?;
+    let parquet_error =
+        |e: parquet::errors::ParquetError| EngineError::Parquet { path: path.to_path_buf(), message: e.to_string() };
+    let mut writer =
+        ArrowWriter::try_new(Vec::new(), table.schema(), Some(writer_properties())).map_err(parquet_error)?;
     writer.write(table).map_err(parquet_error)?;
     let bytes = writer.into_inner().map_err(parquet_error)?;
     write_atomic(path, &bytes)?;
@@ -386,7 +420,10 @@ pub fn read_parquet_columns(path: &Path, columns: &[&str]) -> Result<Vec<RecordB
     let mut builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| parquet_error(e.to_string()))?;
     if !columns.is_empty() {
         let schema = builder.schema().clone();
-        let indices: Vec<usize> = columns.iter().map(|c| schema.index_of(c).map_err(|_| parquet_error(format!("no column `{c}`")))).collect::<Result<_, _>>()?;
+        let indices: Vec<usize> = columns
+            .iter()
+            .map(|c| schema.index_of(c).map_err(|_| parquet_error(format!("no column `{c}`"))))
+            .collect::<Result<_, _>>()?;
         let mask = parquet::arrow::ProjectionMask::roots(builder.parquet_schema(), indices);
         builder = builder.with_projection(mask);
     }
@@ -402,7 +439,13 @@ pub fn check_schema(declared: &SchemaRef, table: &RecordBatch) -> Result<(), Str
     }
     for (g, d) in got.fields().iter().zip(declared.fields()) {
         if g.name() != d.name() || g.data_type() != d.data_type() || (g.is_nullable() && !d.is_nullable()) {
-            return Err(format!("column `{}` {:?} does not match declared `{}` {:?}", g.name(), g.data_type(), d.name(), d.data_type()));
+            return Err(format!(
+                "column `{}` {:?} does not match declared `{}` {:?}",
+                g.name(),
+                g.data_type(),
+                d.name(),
+                d.data_type()
+            ));
         }
     }
     Ok(())
@@ -418,9 +461,19 @@ mod tests {
     fn a_projection_decodes_only_its_columns() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("t.parquet");
-        let schema = Arc::new(Schema::new(vec![Field::new("identity", DataType::Utf8, false), Field::new("mesh", DataType::Binary, false)]));
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("identity", DataType::Utf8, false),
+            Field::new("mesh", DataType::Binary, false),
+        ]));
         let big = vec![7u8; 1 << 16];
-        let table = RecordBatch::try_new(schema, vec![Arc::new(StringArray::from(vec!["a", "b"])), Arc::new(BinaryArray::from(vec![big.as_slice(), big.as_slice()]))]).unwrap();
+        let table = RecordBatch::try_new(
+            schema,
+            vec![
+                Arc::new(StringArray::from(vec!["a", "b"])),
+                Arc::new(BinaryArray::from(vec![big.as_slice(), big.as_slice()])),
+            ],
+        )
+        .unwrap();
         write_parquet_atomic(&path, &table).unwrap();
         let projected = read_parquet_columns(&path, &["identity"]).unwrap();
         assert_eq!(projected[0].schema().fields().len(), 1);

@@ -12,7 +12,9 @@
 use crate::error::EngineError;
 use arrow::array::{Array, BinaryArray, BooleanArray};
 use arrow::record_batch::RecordBatch;
-use parquet::arrow::arrow_reader::{ArrowReaderMetadata, ArrowReaderOptions, ParquetRecordBatchReaderBuilder, RowSelection, RowSelector};
+use parquet::arrow::arrow_reader::{
+    ArrowReaderMetadata, ArrowReaderOptions, ParquetRecordBatchReaderBuilder, RowSelection, RowSelector,
+};
 use parquet::arrow::ProjectionMask;
 use parquet::file::metadata::PageIndexPolicy;
 use std::fs::File;
@@ -68,7 +70,11 @@ impl ShardFile {
             return Err(error(format!("no row {at} in this file")));
         };
         let skip = (at - first) as usize;
-        let selection = RowSelection::from(vec![RowSelector::skip(skip), RowSelector::select(1), RowSelector::skip(rows - skip - 1)]);
+        let selection = RowSelection::from(vec![
+            RowSelector::skip(skip),
+            RowSelector::select(1),
+            RowSelector::skip(rows - skip - 1),
+        ]);
         let file = self.file.lock().map_err(|_| error("a reader of this file panicked".into()))?;
         let input = file.try_clone().map_err(|e| error(e.to_string()))?;
         let mask = ProjectionMask::roots(self.metadata.metadata().file_metadata().schema_descr(), [column]);
@@ -83,7 +89,11 @@ impl ShardFile {
             if batch.num_rows() == 0 {
                 continue;
             }
-            let values = batch.column(0).as_any().downcast_ref::<BinaryArray>().ok_or_else(|| error(format!("column `{}` is not binary", batch.schema().field(0).name())))?;
+            let values = batch
+                .column(0)
+                .as_any()
+                .downcast_ref::<BinaryArray>()
+                .ok_or_else(|| error(format!("column `{}` is not binary", batch.schema().field(0).name())))?;
             return Ok(values.is_valid(0).then(|| values.value(0).to_vec()));
         }
         Err(error(format!("row {at} was not read")))
@@ -98,14 +108,36 @@ pub(crate) struct UpstreamRead {
 
 impl UpstreamRead {
     /// Keeps the rows `keep` selects of each batch (the streamed columns follow).
-    pub fn filter(self, keep: impl Fn(&RecordBatch) -> Option<BooleanArray>) -> Result<UpstreamRead, arrow::error::ArrowError> {
+    pub fn filter(
+        self,
+        keep: impl Fn(&RecordBatch) -> Option<BooleanArray>,
+    ) -> Result<UpstreamRead, arrow::error::ArrowError> {
         let masks: Vec<Option<BooleanArray>> = self.batches.iter().map(&keep).collect();
-        let batches = self.batches.iter().zip(&masks).map(|(b, m)| m.as_ref().map_or(Ok(b.clone()), |m| arrow::compute::filter_record_batch(b, m))).collect::<Result<_, _>>()?;
+        let batches = self
+            .batches
+            .iter()
+            .zip(&masks)
+            .map(|(b, m)| m.as_ref().map_or(Ok(b.clone()), |m| arrow::compute::filter_record_batch(b, m)))
+            .collect::<Result<_, _>>()?;
         let streamed = self
             .streamed
             .into_iter()
             .map(|column| {
-                let kept = column.batches.into_iter().zip(&masks).map(|((source, rows), mask)| (source, rows.into_iter().enumerate().filter(|(i, _)| mask.as_ref().is_none_or(|m| m.value(*i))).map(|(_, r)| r).collect())).collect();
+                let kept = column
+                    .batches
+                    .into_iter()
+                    .zip(&masks)
+                    .map(|((source, rows), mask)| {
+                        (
+                            source,
+                            rows.into_iter()
+                                .enumerate()
+                                .filter(|(i, _)| mask.as_ref().is_none_or(|m| m.value(*i)))
+                                .map(|(_, r)| r)
+                                .collect(),
+                        )
+                    })
+                    .collect();
                 StreamedColumn { batches: kept, ..column }
             })
             .collect();
@@ -116,11 +148,21 @@ impl UpstreamRead {
 /// Reads the shard files `paths` in order: `columns` (empty: all) but `streamed` decoded,
 /// the `streamed` ones left to [`StreamedColumn::value`].
 pub(crate) fn read(paths: &[PathBuf], columns: &[&str], streamed: &[&str]) -> Result<UpstreamRead, EngineError> {
-    let mut read = UpstreamRead { batches: Vec::new(), streamed: streamed.iter().map(|name| StreamedColumn { name: name.to_string(), sources: Vec::new(), batches: Vec::new() }).collect() };
+    let mut read = UpstreamRead {
+        batches: Vec::new(),
+        streamed: streamed
+            .iter()
+            .map(|name| StreamedColumn { name: name.to_string(), sources: Vec::new(), batches: Vec::new() })
+            .collect(),
+    };
     for path in paths {
         let parquet_error = |message: String| EngineError::Parquet { path: path.to_path_buf(), message };
         let file = File::open(path).map_err(|e| EngineError::io(path, e))?;
-        let metadata = ArrowReaderMetadata::load(&file, ArrowReaderOptions::new().with_page_index_policy(PageIndexPolicy::Optional)).map_err(|e| parquet_error(e.to_string()))?;
+        let metadata = ArrowReaderMetadata::load(
+            &file,
+            ArrowReaderOptions::new().with_page_index_policy(PageIndexPolicy::Optional),
+        )
+        .map_err(|e| parquet_error(e.to_string()))?;
         let schema = metadata.schema().clone();
         let index = |c: &str| schema.index_of(c).map_err(|_| parquet_error(format!("no column `{c}`")));
         let decoded: Vec<usize> = if columns.is_empty() {
@@ -130,7 +172,10 @@ pub(crate) fn read(paths: &[PathBuf], columns: &[&str], streamed: &[&str]) -> Re
         };
         let mask = ProjectionMask::roots(metadata.metadata().file_metadata().schema_descr(), decoded);
         let input = file.try_clone().map_err(|e| EngineError::io(path, e))?;
-        let reader = ParquetRecordBatchReaderBuilder::new_with_metadata(input, metadata.clone()).with_projection(mask).build().map_err(|e| parquet_error(e.to_string()))?;
+        let reader = ParquetRecordBatchReaderBuilder::new_with_metadata(input, metadata.clone())
+            .with_projection(mask)
+            .build()
+            .map_err(|e| parquet_error(e.to_string()))?;
         let mut first = 0u64;
         for batch in reader {
             let batch = batch.map_err(|e| parquet_error(e.to_string()))?;

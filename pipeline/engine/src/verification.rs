@@ -52,7 +52,12 @@ impl FileStat {
     fn of(meta: &std::fs::Metadata) -> Self {
         use std::os::unix::fs::MetadataExt;
         let ns = |s: i64, n: i64| s as i128 * 1_000_000_000 + n as i128;
-        FileStat { device: meta.dev(), inode: meta.ino(), mtime_ns: ns(meta.mtime(), meta.mtime_nsec()), ctime_ns: ns(meta.ctime(), meta.ctime_nsec()) }
+        FileStat {
+            device: meta.dev(),
+            inode: meta.ino(),
+            mtime_ns: ns(meta.mtime(), meta.mtime_nsec()),
+            ctime_ns: ns(meta.ctime(), meta.ctime_nsec()),
+        }
     }
     /// Whether the file's last change is at least `settle` older than the clock now.
     fn settled(&self, settle: Duration) -> bool {
@@ -66,7 +71,8 @@ impl FileStat {
 /// else by hashing them (and then remembering the result if both have settled). The error
 /// says what is wrong, naming the file.
 pub fn check_tables(memo: &Path, tables: [(&Path, &FileDigest); 2], settle: Duration) -> Result<Checked, String> {
-    let remembered: Option<[SeenTable; 2]> = std::fs::read(&memo).ok().and_then(|bytes| serde_json::from_slice(&bytes).ok());
+    let remembered: Option<[SeenTable; 2]> =
+        std::fs::read(&memo).ok().and_then(|bytes| serde_json::from_slice(&bytes).ok());
     let mut seen = Vec::with_capacity(2);
     for (path, expected) in tables {
         let meta = std::fs::metadata(path).map_err(|e| format!("{}: {e}", path.display()))?;
@@ -96,14 +102,23 @@ fn hash_file(path: &Path, expected: &FileDigest) -> Result<FileStat, String> {
     let file = std::fs::File::open(path).map_err(at)?;
     let size = file.metadata().map_err(at)?.len();
     if size != expected.bytes {
-        return Err(format!("{}: {size} bytes, but its completion record says {} (truncated or replaced)", path.display(), expected.bytes));
+        return Err(format!(
+            "{}: {size} bytes, but its completion record says {} (truncated or replaced)",
+            path.display(),
+            expected.bytes
+        ));
     }
     let mut reader = std::io::BufReader::with_capacity(1 << 20, file);
     let mut hasher = blake3::Hasher::new();
     std::io::copy(&mut reader, &mut hasher).map_err(at)?;
     let actual = hasher.finalize().to_hex().to_string();
     if actual != expected.blake3 {
-        return Err(format!("{}: BLAKE3 {} differs from its completion record's {} (the file was altered)", path.display(), &actual[..12], expected.blake3.get(..12).unwrap_or("?")));
+        return Err(format!(
+            "{}: BLAKE3 {} differs from its completion record's {} (the file was altered)",
+            path.display(),
+            &actual[..12],
+            expected.blake3.get(..12).unwrap_or("?")
+        ));
     }
     Ok(FileStat::of(&reader.into_inner().metadata().map_err(at)?))
 }

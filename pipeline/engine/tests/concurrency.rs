@@ -13,7 +13,10 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
 fn schema() -> SchemaRef {
-    Arc::new(Schema::new(vec![Field::new("identity", DataType::Utf8, false), Field::new("value", DataType::UInt64, false)]))
+    Arc::new(Schema::new(vec![
+        Field::new("identity", DataType::Utf8, false),
+        Field::new("value", DataType::UInt64, false),
+    ]))
 }
 
 /// (stage, shard index) -> times computed; and how many computations are in flight now.
@@ -30,7 +33,9 @@ fn compute(stage: &'static str, shard: ShardSpec, items: &[Item]) -> ShardOutput
     std::thread::sleep(std::time::Duration::from_millis(15));
     IN_FLIGHT[slot].fetch_sub(1, Ordering::SeqCst);
     let ids: ArrayRef = Arc::new(items.iter().map(|i| Some(i.identity.as_str())).collect::<StringArray>());
-    let values: ArrayRef = Arc::new(items.iter().map(|i| i.identity.len() as u64 * if stage == "source" { 1 } else { 2 }).collect::<UInt64Array>());
+    let values: ArrayRef = Arc::new(
+        items.iter().map(|i| i.identity.len() as u64 * if stage == "source" { 1 } else { 2 }).collect::<UInt64Array>(),
+    );
     ShardOutput { table: RecordBatch::try_new(schema(), vec![ids, values]).unwrap(), rejections: Vec::new() }
 }
 
@@ -48,7 +53,10 @@ impl Stage for Source {
         schema()
     }
     fn discover(&self, _ctx: &RunContext, _config: &NoConfig) -> Result<Option<Discovery>, StageError> {
-        Ok(Some(Discovery { items: (0..24).map(|n| Item { identity: format!("id{n:03}"), expressions: Vec::new() }).collect(), rejections: Vec::new() }))
+        Ok(Some(Discovery {
+            items: (0..24).map(|n| Item { identity: format!("id{n:03}"), expressions: Vec::new() }).collect(),
+            rejections: Vec::new(),
+        }))
     }
     fn run_shard(&self, ctx: &ShardContext, _config: &NoConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
         Ok(compute("source", ctx.shard, items))
@@ -73,14 +81,19 @@ fn engine(cache: &std::path::Path) -> Engine {
     let mut registry = Registry::new();
     registry.register(Source).register(Sink);
     let mut tree = ConfigTree::new(registry.default_config());
-    let base: serde_yaml::Value = serde_yaml::from_str(&format!("{{cache: '{}', shards: 4, threads: 2}}", cache.display())).unwrap();
+    let base: serde_yaml::Value =
+        serde_yaml::from_str(&format!("{{cache: '{}', shards: 4, threads: 2}}", cache.display())).unwrap();
     tree.merge(&base, "test").unwrap();
     Engine::new(registry, tree, Vec::new()).unwrap()
 }
 
 fn outputs(cache: &std::path::Path) -> Vec<Vec<u8>> {
     let e = engine(cache);
-    ["source", "sink"].iter().flat_map(|s| e.output_parts(s, false).unwrap()).map(|p| std::fs::read(p).unwrap()).collect()
+    ["source", "sink"]
+        .iter()
+        .flat_map(|s| e.output_parts(s, false).unwrap())
+        .map(|p| std::fs::read(p).unwrap())
+        .collect()
 }
 
 #[test]
@@ -93,7 +106,8 @@ fn concurrent_runs_on_one_empty_cache_compute_each_shard_once() {
             COMPUTED.lock().unwrap().clear();
             let dir = tempfile::tempdir().unwrap();
             let results: Vec<Result<Vec<StageReport>, EngineError>> = std::thread::scope(|scope| {
-                let handles: Vec<_> = (0..runs).map(|_| scope.spawn(|| engine(dir.path()).run(&RunOptions::default()))).collect();
+                let handles: Vec<_> =
+                    (0..runs).map(|_| scope.spawn(|| engine(dir.path()).run(&RunOptions::default()))).collect();
                 handles.into_iter().map(|h| h.join().unwrap()).collect()
             });
             for r in &results {
@@ -101,7 +115,10 @@ fn concurrent_runs_on_one_empty_cache_compute_each_shard_once() {
             }
             let computed = COMPUTED.lock().unwrap().clone();
             assert_eq!(computed.len(), 8, "{computed:?}");
-            assert!(computed.values().all(|n| *n == 1), "{runs} runs, trial {trial}: a shard computed twice: {computed:?}");
+            assert!(
+                computed.values().all(|n| *n == 1),
+                "{runs} runs, trial {trial}: a shard computed twice: {computed:?}"
+            );
             assert_eq!(outputs(dir.path()), expected);
             let leftovers: Vec<String> = walk(dir.path()).into_iter().filter(|n| n.starts_with(".tmp-")).collect();
             assert!(leftovers.is_empty(), "{leftovers:?}");

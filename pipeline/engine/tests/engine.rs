@@ -59,7 +59,11 @@ impl Stage for Source {
         for n in 0..config.identities {
             let identity = format!("id{n:03}");
             if config.reject.contains(&identity) {
-                found.rejections.push(Rejection::identity(&identity, "planted", format!("{identity} rejected on purpose")));
+                found.rejections.push(Rejection::identity(
+                    &identity,
+                    "planted",
+                    format!("{identity} rejected on purpose"),
+                ));
             } else {
                 found.items.push(Item { identity, expressions: ctx.vocabulary.expressions.clone() });
             }
@@ -128,7 +132,10 @@ impl Stage for Total {
         let sum: u64 = rows.iter().map(|r| r.2).sum();
         let count = rows.len() as u64;
         Ok(ShardOutput {
-            table: table(&[("all".into(), format!("{} identities", items.len()), sum), ("all".into(), "rows".into(), count)]),
+            table: table(&[
+                ("all".into(), format!("{} identities", items.len()), sum),
+                ("all".into(), "rows".into(), count),
+            ]),
             rejections: Vec::new(),
         })
     }
@@ -220,7 +227,12 @@ fn stage_target_runs_missing_upstream_and_only_refuses_without_it() {
 fn shard_selector_runs_one_shard_per_stage_like_a_cluster_task() {
     let dir = tempfile::tempdir().unwrap();
     let e = engine(dir.path(), &[]);
-    let one = |stage: &str, i: u32| RunOptions { target: Some(stage.into()), only: true, shard: Some(ShardSpec { index: i, count: 3 }), ..Default::default() };
+    let one = |stage: &str, i: u32| RunOptions {
+        target: Some(stage.into()),
+        only: true,
+        shard: Some(ShardSpec { index: i, count: 3 }),
+        ..Default::default()
+    };
     // Downstream shard 1 before upstream shard 1: refused.
     e.run(&one("source", 0)).unwrap();
     assert!(e.run(&one("double", 1)).is_err());
@@ -293,7 +305,12 @@ impl Stage for Reader {
     fn input_files(&self, _ctx: &RunContext, config: &ReaderConfig) -> Result<Vec<std::path::PathBuf>, StageError> {
         Ok(vec![config.file.clone().into()])
     }
-    fn run_shard(&self, _ctx: &ShardContext, config: &ReaderConfig, _items: &[Item]) -> Result<ShardOutput, StageError> {
+    fn run_shard(
+        &self,
+        _ctx: &ShardContext,
+        config: &ReaderConfig,
+        _items: &[Item],
+    ) -> Result<ShardOutput, StageError> {
         std::fs::read(&config.file).map_err(|e| format!("{}: {e}", config.file))?;
         Ok(ShardOutput { table: table(&[]), rejections: Vec::new() })
     }
@@ -306,7 +323,12 @@ fn a_missing_input_of_one_stage_does_not_stop_planning_or_other_stages() {
     registry.register(Source).register(Reader);
     let mut tree = ConfigTree::new(registry.default_config());
     let file = dir.path().join("later.csv");
-    let base: serde_yaml::Value = serde_yaml::from_str(&format!("{{cache: '{}', source: {{identities: 3}}, reader: {{file: '{}'}}}}", dir.path().join("c").display(), file.display())).unwrap();
+    let base: serde_yaml::Value = serde_yaml::from_str(&format!(
+        "{{cache: '{}', source: {{identities: 3}}, reader: {{file: '{}'}}}}",
+        dir.path().join("c").display(),
+        file.display()
+    ))
+    .unwrap();
     tree.merge(&base, "test").unwrap();
     let e = Engine::new(registry, tree, Vec::new()).unwrap();
     let plans = e.plan().unwrap();
@@ -356,14 +378,24 @@ fn a_flipped_byte_or_a_truncation_is_corrupt_and_the_next_run_recomputes_it() {
     match &states[1] {
         (name, Freshness::Corrupt(problems)) => {
             assert_eq!(name, "double");
-            assert!(problems.len() == 1 && problems[0].contains("shard 1/3") && problems[0].contains("part-1-of-3.parquet") && problems[0].contains("altered"), "{problems:?}");
+            assert!(
+                problems.len() == 1
+                    && problems[0].contains("shard 1/3")
+                    && problems[0].contains("part-1-of-3.parquet")
+                    && problems[0].contains("altered"),
+                "{problems:?}"
+            );
         }
         other => panic!("{other:?}"),
     }
     assert!(states[0].1.is_fresh() && states[2].1.is_fresh(), "{states:?}");
     assert!(e.read_output("double").is_err(), "a corrupt shard is never read");
     let reports = e.run(&RunOptions::default()).unwrap();
-    assert!(matches!(reports[1].outcome, StageOutcome::Ran { shards_run: 1, shards_cached: 2 }), "{:?}", reports[1].outcome);
+    assert!(
+        matches!(reports[1].outcome, StageOutcome::Ran { shards_run: 1, shards_cached: 2 }),
+        "{:?}",
+        reports[1].outcome
+    );
     assert_eq!(cache_files(dir.path()), intact, "recomputed bytes equal the originals");
 
     // Truncated: same, and the shard's own reader refuses it in the meantime.
@@ -395,11 +427,17 @@ impl<const READ_TYPO: bool> Stage for Careless<READ_TYPO> {
     const NAME: &'static str = "careless";
     const CODE_VERSION: u32 = 1;
     const UPSTREAM: &'static [&'static str] = &["source"];
-    const GLOBAL_PARAMS: &'static [&'static str] = if READ_TYPO { &["vocabulary.neutral"] } else { &["vocabulary.neutrl"] };
+    const GLOBAL_PARAMS: &'static [&'static str] =
+        if READ_TYPO { &["vocabulary.neutral"] } else { &["vocabulary.neutrl"] };
     fn output_schema(&self) -> SchemaRef {
         schema()
     }
-    fn run_shard(&self, ctx: &ShardContext, _config: &DoubleConfig, _items: &[Item]) -> Result<ShardOutput, StageError> {
+    fn run_shard(
+        &self,
+        ctx: &ShardContext,
+        _config: &DoubleConfig,
+        _items: &[Item],
+    ) -> Result<ShardOutput, StageError> {
         let rows = rows_of(ctx.upstream(if READ_TYPO { "sorce" } else { "source" })?);
         Ok(ShardOutput { table: table(&rows), rejections: Vec::new() })
     }
@@ -409,7 +447,9 @@ fn careless_engine<const READ_TYPO: bool>(cache: &std::path::Path) -> Result<Eng
     let mut registry = Registry::new();
     registry.register(Source).register(Careless::<READ_TYPO>);
     let mut tree = ConfigTree::new(registry.default_config());
-    let base: serde_yaml::Value = serde_yaml::from_str(&format!("{{cache: '{}', shards: 1, source: {{identities: 3}}}}", cache.display())).unwrap();
+    let base: serde_yaml::Value =
+        serde_yaml::from_str(&format!("{{cache: '{}', shards: 1, source: {{identities: 3}}}}", cache.display()))
+            .unwrap();
     tree.merge(&base, "test").unwrap();
     Engine::new(registry, tree, Vec::new())
 }
@@ -419,7 +459,11 @@ fn reading_an_undeclared_upstream_is_an_error_naming_it() {
     let dir = tempfile::tempdir().unwrap();
     let error = careless_engine::<true>(dir.path()).unwrap().run(&RunOptions::default()).unwrap_err();
     let text = error.to_string();
-    assert!(text.contains("stage `careless`, shard 0/1: ") && text.contains("reads upstream `sorce`, which the stage does not declare in UPSTREAM (declared: source)"), "{text}");
+    assert!(
+        text.contains("stage `careless`, shard 0/1: ")
+            && text.contains("reads upstream `sorce`, which the stage does not declare in UPSTREAM (declared: source)"),
+        "{text}"
+    );
     // The stage's error reaches the caller typed, not flattened to its message.
     match error {
         EngineError::StageFailed { stage, phase: StagePhase::Shard(shard), error } => {
@@ -434,7 +478,10 @@ fn reading_an_undeclared_upstream_is_an_error_naming_it() {
 fn a_misspelt_global_parameter_fails_at_start_up() {
     let dir = tempfile::tempdir().unwrap();
     let err = careless_engine::<false>(dir.path()).err().expect("refused").to_string();
-    assert!(err.contains("careless") && err.contains("`vocabulary.neutrl`") && err.contains("not a config key"), "{err}");
+    assert!(
+        err.contains("careless") && err.contains("`vocabulary.neutrl`") && err.contains("not a config key"),
+        "{err}"
+    );
 }
 
 /// Declares that it reads only `identity` and `expression` of `double` (not `value`).
@@ -444,16 +491,23 @@ impl Stage for Narrow {
     const NAME: &'static str = "narrow";
     const CODE_VERSION: u32 = 1;
     const UPSTREAM: &'static [&'static str] = &["double"];
-    const UPSTREAM_COLUMNS: &'static [(&'static str, &'static [&'static str])] = &[("double", &["identity", "expression"])];
+    const UPSTREAM_COLUMNS: &'static [(&'static str, &'static [&'static str])] =
+        &[("double", &["identity", "expression"])];
     const KIND: StageKind = StageKind::Global;
     fn output_schema(&self) -> SchemaRef {
         schema()
     }
     fn run_shard(&self, ctx: &ShardContext, _config: &DoubleConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
         let batches = ctx.upstream("double")?;
-        let columns: Vec<String> = batches.iter().flat_map(|b| b.schema().fields().iter().map(|f| f.name().clone()).collect::<Vec<_>>()).collect();
+        let columns: Vec<String> = batches
+            .iter()
+            .flat_map(|b| b.schema().fields().iter().map(|f| f.name().clone()).collect::<Vec<_>>())
+            .collect();
         let rows = batches.iter().map(|b| b.num_rows() as u64).sum();
-        Ok(ShardOutput { table: table(&[(columns.join(","), format!("{} identities", items.len()), rows)]), rejections: Vec::new() })
+        Ok(ShardOutput {
+            table: table(&[(columns.join(","), format!("{} identities", items.len()), rows)]),
+            rejections: Vec::new(),
+        })
     }
 }
 
@@ -463,7 +517,11 @@ fn a_stage_gets_only_the_upstream_columns_it_declares() {
     let mut registry = Registry::new();
     registry.register(Source).register(Double).register(Narrow);
     let mut tree = ConfigTree::new(registry.default_config());
-    let base: serde_yaml::Value = serde_yaml::from_str(&format!("{{cache: '{}', shards: 3, vocabulary: {{expressions: [a, b, c], neutral: a}}, source: {{identities: 5}}}}", dir.path().display())).unwrap();
+    let base: serde_yaml::Value = serde_yaml::from_str(&format!(
+        "{{cache: '{}', shards: 3, vocabulary: {{expressions: [a, b, c], neutral: a}}, source: {{identities: 5}}}}",
+        dir.path().display()
+    ))
+    .unwrap();
     tree.merge(&base, "test").unwrap();
     let e = Engine::new(registry, tree, Vec::new()).unwrap();
     e.run(&RunOptions::default()).unwrap();
@@ -471,7 +529,12 @@ fn a_stage_gets_only_the_upstream_columns_it_declares() {
     // Every shard's batches hold just the two columns; items still come from them.
     assert_eq!(narrow.len(), 1);
     let (columns, items, rows) = &narrow[0];
-    assert!(columns.split(',').collect::<std::collections::BTreeSet<_>>() == ["expression", "identity"].into_iter().collect() && !columns.contains("value"), "{columns}");
+    assert!(
+        columns.split(',').collect::<std::collections::BTreeSet<_>>()
+            == ["expression", "identity"].into_iter().collect()
+            && !columns.contains("value"),
+        "{columns}"
+    );
     assert_eq!((items.as_str(), *rows), ("5 identities", 15));
 }
 
@@ -487,12 +550,20 @@ impl Stage for Blob {
         fields.push(Field::new("blob", DataType::Binary, true));
         Arc::new(Schema::new(fields))
     }
-    fn run_shard(&self, ctx: &ShardContext, _config: &DoubleConfig, _items: &[Item]) -> Result<ShardOutput, StageError> {
+    fn run_shard(
+        &self,
+        ctx: &ShardContext,
+        _config: &DoubleConfig,
+        _items: &[Item],
+    ) -> Result<ShardOutput, StageError> {
         let rows = rows_of(ctx.upstream("source")?);
-        let blobs: Vec<Option<String>> = rows.iter().map(|(i, e, v)| (e != "b").then(|| format!("{i}/{e}:{v}"))).collect();
+        let blobs: Vec<Option<String>> =
+            rows.iter().map(|(i, e, v)| (e != "b").then(|| format!("{i}/{e}:{v}"))).collect();
         let base = table(&rows);
         let mut columns = base.columns().to_vec();
-        columns.push(Arc::new(blobs.iter().map(|b| b.as_deref().map(str::as_bytes)).collect::<rhpipe_engine::arrow::array::BinaryArray>()));
+        columns.push(Arc::new(
+            blobs.iter().map(|b| b.as_deref().map(str::as_bytes)).collect::<rhpipe_engine::arrow::array::BinaryArray>(),
+        ));
         Ok(ShardOutput { table: RecordBatch::try_new(self.output_schema(), columns).unwrap(), rejections: Vec::new() })
     }
 }
@@ -509,7 +580,12 @@ impl Stage for Streaming {
     fn output_schema(&self) -> SchemaRef {
         schema()
     }
-    fn run_shard(&self, ctx: &ShardContext, _config: &DoubleConfig, _items: &[Item]) -> Result<ShardOutput, StageError> {
+    fn run_shard(
+        &self,
+        ctx: &ShardContext,
+        _config: &DoubleConfig,
+        _items: &[Item],
+    ) -> Result<ShardOutput, StageError> {
         let (batches, blobs) = (ctx.upstream("blob")?, ctx.streamed("blob", "blob")?);
         assert!(ctx.streamed("blob", "value").is_err(), "only declared columns stream");
         let mut rows = Vec::new();
@@ -547,6 +623,10 @@ fn a_streamed_column_is_read_value_by_value_at_the_same_and_another_shard_count(
         e.run(&RunOptions { target: Some("streaming".into()), only: true, force: true, ..Default::default() }).unwrap();
         let rows = output(&e, "streaming");
         assert_eq!(rows.len(), 21, "{shards} shards");
-        assert!(rows.iter().all(|(id, e, found)| id.ends_with(" identity,expression,value") && *found == u64::from(e != "b")), "{rows:?}");
+        assert!(
+            rows.iter()
+                .all(|(id, e, found)| id.ends_with(" identity,expression,value") && *found == u64::from(e != "b")),
+            "{rows:?}"
+        );
     }
 }

@@ -13,12 +13,23 @@ fn defaults() -> ConfigTree {
 
 /// Override-like words: optional prefix, dotted key, `=`, a value with lists and quotes.
 fn override_word() -> impl Strategy<Value = String> {
-    let key = prop::collection::vec(prop_oneof!["[a-z_]{1,6}", Just("ingest".to_string()), Just("decode".to_string())], 1..4).prop_map(|p| p.join("."));
-    let value = prop_oneof!["[ -~]{0,12}", Just("[a,[b,c]]".to_string()), Just("'q,uo'te".to_string()), Just("\"x".to_string()), Just("null".to_string()), Just("[".to_string())];
-    (prop_oneof![Just(""), Just("+"), Just("++"), Just("~")], key, prop::option::of(value)).prop_map(|(p, k, v)| match v {
-        Some(v) => format!("{p}{k}={v}"),
-        None => format!("{p}{k}"),
-    })
+    let key =
+        prop::collection::vec(prop_oneof!["[a-z_]{1,6}", Just("ingest".to_string()), Just("decode".to_string())], 1..4)
+            .prop_map(|p| p.join("."));
+    let value = prop_oneof![
+        "[ -~]{0,12}",
+        Just("[a,[b,c]]".to_string()),
+        Just("'q,uo'te".to_string()),
+        Just("\"x".to_string()),
+        Just("null".to_string()),
+        Just("[".to_string())
+    ];
+    (prop_oneof![Just(""), Just("+"), Just("++"), Just("~")], key, prop::option::of(value)).prop_map(
+        |(p, k, v)| match v {
+            Some(v) => format!("{p}{k}={v}"),
+            None => format!("{p}{k}"),
+        },
+    )
 }
 
 #[path = "common/fixed_seed.rs"]

@@ -48,7 +48,11 @@ pub enum ShardState {
     Running,
     /// The task left the queue without a completion record: Slurm's state and reason
     /// (when it still remembers them) and the task's log.
-    Failed { state: String, reason: String, log: PathBuf },
+    Failed {
+        state: String,
+        reason: String,
+        log: PathBuf,
+    },
 }
 
 #[derive(Debug, Clone)]
@@ -99,7 +103,8 @@ pub fn submit(engine: &Engine, options: &RunOptions, profile: &SlurmProfile) -> 
 
     let rhpipe = match &profile.rhpipe {
         Some(path) => absolute(path),
-        None => std::env::current_exe().map_err(|e| folder_error(&folder, format!("cannot locate the rhpipe binary: {e}")))?,
+        None => std::env::current_exe()
+            .map_err(|e| folder_error(&folder, format!("cannot locate the rhpipe binary: {e}")))?,
     };
     let workdir = std::env::current_dir().map_err(|e| folder_error(&folder, e))?;
     let mut stages: Vec<SubmittedStage> = Vec::new();
@@ -146,7 +151,8 @@ pub fn submit(engine: &Engine, options: &RunOptions, profile: &SlurmProfile) -> 
             depends_on,
         });
         // Saved after every submission, so a crash mid-way still leaves the ids to cancel.
-        let record = RunRecord { run_id: run_id.clone(), folder: folder.clone(), cache: cache.clone(), stages: stages.clone() };
+        let record =
+            RunRecord { run_id: run_id.clone(), folder: folder.clone(), cache: cache.clone(), stages: stages.clone() };
         save_record(&run_dir, &record)?;
     }
     Ok(Some(RunRecord { run_id, folder, cache, stages }))
@@ -193,8 +199,15 @@ pub fn states(record: &RunRecord, queued: &BTreeMap<(String, u32), TaskState>) -
                         }
                     } else {
                         let known = remembered.get_or_insert_with(|| commands::scontrol_show_job(&stage.job_id));
-                        let task = known.get(&index).cloned().unwrap_or(TaskState { state: "UNKNOWN".into(), reason: "no longer known to Slurm".into() });
-                        ShardState::Failed { state: task.state, reason: task.reason, log: stage.log_path(&record.folder, index) }
+                        let task = known.get(&index).cloned().unwrap_or(TaskState {
+                            state: "UNKNOWN".into(),
+                            reason: "no longer known to Slurm".into(),
+                        });
+                        ShardState::Failed {
+                            state: task.state,
+                            reason: task.reason,
+                            log: stage.log_path(&record.folder, index),
+                        }
                     };
                     (spec, state)
                 })
@@ -210,7 +223,10 @@ pub fn wait_for(record: &RunRecord, profile: &SlurmProfile) -> Result<Vec<StageS
     let ids: Vec<String> = record.stages.iter().map(|s| s.job_id.clone()).collect();
     let total: usize = record.stages.iter().map(|s| s.shards.len()).sum();
     let bar = ProgressBar::new(total as u64);
-    bar.set_style(ProgressStyle::with_template("{prefix:>10} [{bar:30}] {pos}/{len} shards {elapsed} {msg}").unwrap_or_else(|_| ProgressStyle::default_bar()));
+    bar.set_style(
+        ProgressStyle::with_template("{prefix:>10} [{bar:30}] {pos}/{len} shards {elapsed} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
     bar.set_prefix("slurm");
     let interval = Duration::from_secs_f64(profile.poll_interval_s.max(0.2));
     let mut last_done = usize::MAX;

@@ -17,10 +17,10 @@ pub struct TaskState {
 }
 
 fn run(program: &str, args: &[String]) -> Result<String, SlurmError> {
-    let output = Command::new(program)
-        .args(args)
-        .output()
-        .map_err(|e| SlurmError::Command { command: format!("{program} {}", args.join(" ")), message: e.to_string() })?;
+    let output = Command::new(program).args(args).output().map_err(|e| SlurmError::Command {
+        command: format!("{program} {}", args.join(" ")),
+        message: e.to_string(),
+    })?;
     if !output.status.success() {
         return Err(SlurmError::Command {
             command: format!("{program} {}", args.join(" ")),
@@ -50,7 +50,10 @@ pub fn sbatch(args: &[String], tries: u32) -> Result<String, SlurmError> {
                 if id.chars().all(|c| c.is_ascii_digit()) && !id.is_empty() {
                     return Ok(id);
                 }
-                return Err(SlurmError::Command { command: "sbatch".into(), message: format!("unexpected output `{}`", out.trim()) });
+                return Err(SlurmError::Command {
+                    command: "sbatch".into(),
+                    message: format!("unexpected output `{}`", out.trim()),
+                });
             }
             Err(e) if attempt >= tries.max(1) => return Err(e),
             Err(e) => {
@@ -86,11 +89,16 @@ pub fn squeue(job_ids: &[String]) -> Result<BTreeMap<(String, u32), TaskState>, 
 /// Final states of a job's tasks while the controller still remembers them
 /// (`MinJobAge`, 300 s by default): array index -> state.
 pub fn scontrol_show_job(job_id: &str) -> BTreeMap<u32, TaskState> {
-    let Ok(out) = run("scontrol", &["show".into(), "job".into(), "-o".into(), job_id.into()]) else { return BTreeMap::new() };
+    let Ok(out) = run("scontrol", &["show".into(), "job".into(), "-o".into(), job_id.into()]) else {
+        return BTreeMap::new();
+    };
     let mut tasks = BTreeMap::new();
     for line in out.lines() {
         let field = |name: &str| {
-            line.split_whitespace().find_map(|kv| kv.strip_prefix(name).and_then(|rest| rest.strip_prefix('='))).unwrap_or_default().to_string()
+            line.split_whitespace()
+                .find_map(|kv| kv.strip_prefix(name).and_then(|rest| rest.strip_prefix('=')))
+                .unwrap_or_default()
+                .to_string()
         };
         let index = field("ArrayTaskId").parse().unwrap_or(0);
         tasks.insert(index, TaskState { state: field("JobState"), reason: field("Reason") });

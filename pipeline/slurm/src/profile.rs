@@ -151,7 +151,10 @@ mod tests {
         let register = profile.resources("register");
         assert_eq!(register.partition.as_deref(), Some("gpu"));
         assert_eq!(register.mem.as_deref(), Some("16G"));
-        assert_eq!(register.sbatch_args(), vec!["--partition=gpu", "--time=02:00:00", "--cpus-per-task=4", "--mem=16G", "--gres=gpu:1"]);
+        assert_eq!(
+            register.sbatch_args(),
+            vec!["--partition=gpu", "--time=02:00:00", "--cpus-per-task=4", "--mem=16G", "--gres=gpu:1"]
+        );
         assert_eq!(profile.resources("ingest").partition.as_deref(), Some("cpu"));
         assert!(serde_yaml::from_str::<SlurmProfile>("{stages: {x: {memory: 1G}}}").is_err());
     }

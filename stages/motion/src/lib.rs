@@ -35,12 +35,20 @@ pub struct PivotedSimilarity {
 }
 
 impl PivotedSimilarity {
-    pub const IDENTITY: PivotedSimilarity = PivotedSimilarity { scale: 1.0, rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], translation: [0.0; 3] };
+    pub const IDENTITY: PivotedSimilarity = PivotedSimilarity {
+        scale: 1.0,
+        rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        translation: [0.0; 3],
+    };
 
     /// A global similarity `x -> s R x + t` seen from the pivot `anchor`.
     pub fn from_global(global: &rhpipe_geometry::Similarity, anchor: Vec3) -> PivotedSimilarity {
         let moved = global.apply(anchor);
-        PivotedSimilarity { scale: global.scale, rotation: global.rotation, translation: std::array::from_fn(|k| f64::from(moved[k]) - f64::from(anchor[k])) }
+        PivotedSimilarity {
+            scale: global.scale,
+            rotation: global.rotation,
+            translation: std::array::from_fn(|k| f64::from(moved[k]) - f64::from(anchor[k])),
+        }
     }
 
     /// The displacement `phi(q) - q`, computed as `(s R - I)(q - a) + t` so that the
@@ -48,7 +56,8 @@ impl PivotedSimilarity {
     pub fn displacement(&self, anchor: Vec3, q: Vec3) -> [f64; 3] {
         let d: [f64; 3] = std::array::from_fn(|k| f64::from(q[k]) - f64::from(anchor[k]));
         std::array::from_fn(|r| {
-            let rotated = self.scale * (self.rotation[r][0] * d[0] + self.rotation[r][1] * d[1] + self.rotation[r][2] * d[2]);
+            let rotated =
+                self.scale * (self.rotation[r][0] * d[0] + self.rotation[r][1] * d[1] + self.rotation[r][2] * d[2]);
             (rotated - d[r]) + self.translation[r]
         })
     }
@@ -63,7 +72,11 @@ impl PivotedSimilarity {
                 *value = (0..3).map(|k| residual.rotation[r][k] * self.rotation[k][c]).sum();
             }
         }
-        PivotedSimilarity { scale: self.scale * residual.scale, rotation, translation: std::array::from_fn(|k| self.translation[k] + residual.translation[k]) }
+        PivotedSimilarity {
+            scale: self.scale * residual.scale,
+            rotation,
+            translation: std::array::from_fn(|k| self.translation[k] + residual.translation[k]),
+        }
     }
 
     /// 13 numbers: scale, the rotation row-major, the translation (the Parquet layout).
@@ -88,7 +101,12 @@ pub fn deform(points: &[Vec3], skinning: &Skinning, anchors: &[Vec3], transforms
 }
 
 /// One point of [`deform`]: `q` moved by its (anchor, weight) pairs.
-pub fn blend(q: Vec3, weights: impl Iterator<Item = (usize, f32)>, anchors: &[Vec3], transforms: &[PivotedSimilarity]) -> Vec3 {
+pub fn blend(
+    q: Vec3,
+    weights: impl Iterator<Item = (usize, f32)>,
+    anchors: &[Vec3],
+    transforms: &[PivotedSimilarity],
+) -> Vec3 {
     let mut d = [0.0f64; 3];
     for (k, w) in weights {
         let dk = transforms[k].displacement(anchors[k], q);
@@ -123,7 +141,11 @@ mod tests {
     fn one_global_motion_moves_the_mesh_rigidly() {
         let (mesh, anchors, skin) = setup();
         let (s, c) = 0.4f64.sin_cos();
-        let global = Similarity { scale: 1.0, rotation: [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], translation: [0.05, -0.02, 0.1] };
+        let global = Similarity {
+            scale: 1.0,
+            rotation: [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]],
+            translation: [0.05, -0.02, 0.1],
+        };
         let transforms: Vec<_> = anchors.iter().map(|a| PivotedSimilarity::from_global(&global, *a)).collect();
         let out = deform(&mesh.positions, &skin, &anchors, &transforms);
         for (p, q) in mesh.positions.iter().zip(&out) {
@@ -138,8 +160,16 @@ mod tests {
     fn coarse_then_residual_equals_applying_both() {
         let a = [0.2f32, 0.1, -0.3];
         let (s, c) = 0.3f64.sin_cos();
-        let coarse = PivotedSimilarity { scale: 1.1, rotation: [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], translation: [0.01, 0.02, -0.03] };
-        let residual = PivotedSimilarity { scale: 0.95, rotation: [[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]], translation: [-0.02, 0.0, 0.01] };
+        let coarse = PivotedSimilarity {
+            scale: 1.1,
+            rotation: [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]],
+            translation: [0.01, 0.02, -0.03],
+        };
+        let residual = PivotedSimilarity {
+            scale: 0.95,
+            rotation: [[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]],
+            translation: [-0.02, 0.0, 0.01],
+        };
         let q = [0.25f32, 0.0, -0.2];
         let step = coarse.displacement(a, q);
         let moved: Vec3 = std::array::from_fn(|k| (f64::from(q[k]) + step[k]) as f32);

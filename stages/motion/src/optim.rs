@@ -177,7 +177,13 @@ impl Matcher<'_> {
 /// Fits `target ≈ S(source)` and returns it pivoted about `pivot`; `None` when degenerate.
 /// The global stage fits rigid motions (over a large patch a slide along a smooth surface
 /// and a scale are hard to tell apart); the local residuals are similarities.
-fn fit_pivoted(source: &[Vec3], target: &[Vec3], weights: &[f64], pivot: Vec3, with_scale: bool) -> Option<PivotedSimilarity> {
+fn fit_pivoted(
+    source: &[Vec3],
+    target: &[Vec3],
+    weights: &[f64],
+    pivot: Vec3,
+    with_scale: bool,
+) -> Option<PivotedSimilarity> {
     let mut s = Similarity::fit(source, target, Some(weights), with_scale)?;
     if !(0.7..=1.4).contains(&s.scale) {
         // A patch this small or one-sided cannot tell scale: fall back to rigid.
@@ -215,7 +221,9 @@ fn smooth(transforms: &mut [PivotedSimilarity], anchors: &[Vec3], graph: &[Vec<u
                         mean[c] += d[c] / neighbours.len() as f64;
                     }
                 }
-                std::array::from_fn(|c| (1.0 - config.smoothness) * transforms[k].translation[c] + config.smoothness * mean[c])
+                std::array::from_fn(|c| {
+                    (1.0 - config.smoothness) * transforms[k].translation[c] + config.smoothness * mean[c]
+                })
             })
             .collect();
         for (t, u) in transforms.iter_mut().zip(updated) {
@@ -226,12 +234,19 @@ fn smooth(transforms: &mut [PivotedSimilarity], anchors: &[Vec3], graph: &[Vec<u
 
 /// LBS of the queries `subset` (indices into the source's queries) by `transforms`.
 fn deform_subset(source: &Source, subset: &[u32], transforms: &[PivotedSimilarity]) -> Vec<Vec3> {
-    subset.par_iter().map(|&j| crate::blend(source.queries[j as usize], source.skinning.of(j as usize), source.anchors, transforms)).collect()
+    subset
+        .par_iter()
+        .map(|&j| crate::blend(source.queries[j as usize], source.skinning.of(j as usize), source.anchors, transforms))
+        .collect()
 }
 
 /// The weighted (source, match) pairs of one anchor's fit: `entries` are (point index,
 /// weight) into `points` and `matches`; points without a match are left out.
-fn fit_pairs(entries: impl Iterator<Item = (u32, f64)>, points: &[Vec3], matches: &[(Vec3, f64)]) -> (Vec<Vec3>, Vec<Vec3>, Vec<f64>) {
+fn fit_pairs(
+    entries: impl Iterator<Item = (u32, f64)>,
+    points: &[Vec3],
+    matches: &[(Vec3, f64)],
+) -> (Vec<Vec3>, Vec<Vec3>, Vec<f64>) {
     let (mut src, mut dst, mut w) = (Vec::new(), Vec::new(), Vec::new());
     for (i, weight) in entries {
         let (y, c) = matches[i as usize];
@@ -264,7 +279,8 @@ pub fn register(source: &Source, target: &Target, config: &OptimConfig) -> Regis
             out.sort_unstable();
             out.iter()
                 .map(|&i| {
-                    let d = rhpipe_geometry::mesh::norm(rhpipe_geometry::mesh::sub(coarse_points[i as usize], *a)) / config.coarse_radius;
+                    let d = rhpipe_geometry::mesh::norm(rhpipe_geometry::mesh::sub(coarse_points[i as usize], *a))
+                        / config.coarse_radius;
                     (i, f64::from((1.0 - d * d).max(0.0).powi(2)))
                 })
                 .collect()
@@ -299,7 +315,9 @@ pub fn register(source: &Source, target: &Target, config: &OptimConfig) -> Regis
                 let (src, dst, w) = fit_pairs(driven[k].iter().map(|&(j, skin)| (j, f64::from(skin))), &base, &matches);
                 let c0 = coarse_transforms[k];
                 let pivot: Vec3 = std::array::from_fn(|i| (f64::from(anchors[k][i]) + c0.translation[i]) as f32);
-                fit_pivoted(&src, &dst, &w, pivot, config.fine_scale).map(|residual| c0.then(&residual)).unwrap_or(transforms[k])
+                fit_pivoted(&src, &dst, &w, pivot, config.fine_scale)
+                    .map(|residual| c0.then(&residual))
+                    .unwrap_or(transforms[k])
             })
             .collect();
         smooth(&mut transforms, anchors, &graph, config);
@@ -347,8 +365,21 @@ mod tests {
         let target_side = Target { points: &target.positions, normals: &target.normals, features: &[] };
         let vertex_skin = Skinning::new(&anchors, &neutral.positions, SkinningConfig::default());
         // Mean error over the vertices that move (> 5e-3).
-        let moving: Vec<usize> = (0..neutral.positions.len()).filter(|&i| rhpipe_geometry::mesh::norm(rhpipe_geometry::mesh::sub(motion(neutral.positions[i]), neutral.positions[i])) > 5e-3).collect();
-        let error = |a: &[Vec3]| moving.iter().map(|&i| rhpipe_geometry::mesh::norm(rhpipe_geometry::mesh::sub(a[i], motion(neutral.positions[i])))).sum::<f32>() / moving.len() as f32;
+        let moving: Vec<usize> = (0..neutral.positions.len())
+            .filter(|&i| {
+                rhpipe_geometry::mesh::norm(rhpipe_geometry::mesh::sub(
+                    motion(neutral.positions[i]),
+                    neutral.positions[i],
+                )) > 5e-3
+            })
+            .collect();
+        let error = |a: &[Vec3]| {
+            moving
+                .iter()
+                .map(|&i| rhpipe_geometry::mesh::norm(rhpipe_geometry::mesh::sub(a[i], motion(neutral.positions[i]))))
+                .sum::<f32>()
+                / moving.len() as f32
+        };
         let result = register(&source, &target_side, &OptimConfig::default());
         let moved = deform(&neutral.positions, &vertex_skin, &positions, &result.transforms);
         let (before, after) = (error(&neutral.positions), error(&moved));

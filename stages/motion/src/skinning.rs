@@ -66,7 +66,9 @@ impl Skinning {
                     .map(|&(a, _)| {
                         let anchor = &anchors[a as usize];
                         let d: [f64; 3] = std::array::from_fn(|c| f64::from(q[c]) - f64::from(anchor.position[c]));
-                        let along = d[0] * f64::from(anchor.normal[0]) + d[1] * f64::from(anchor.normal[1]) + d[2] * f64::from(anchor.normal[2]);
+                        let along = d[0] * f64::from(anchor.normal[0])
+                            + d[1] * f64::from(anchor.normal[1])
+                            + d[2] * f64::from(anchor.normal[2]);
                         let h = f64::from(spacing[a as usize]);
                         let tangential = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2] - along * along).max(0.0);
                         let rho = f64::from(config.normal_ratio);
@@ -78,7 +80,11 @@ impl Skinning {
                 (out.iter().map(|(a, _)| *a).collect(), inverse.iter().map(|w| (w / total) as f32).collect())
             })
             .collect();
-        let mut skinning = Skinning { neighbours_per_query: k, anchors: Vec::with_capacity(queries.len() * k), weights: Vec::with_capacity(queries.len() * k) };
+        let mut skinning = Skinning {
+            neighbours_per_query: k,
+            anchors: Vec::with_capacity(queries.len() * k),
+            weights: Vec::with_capacity(queries.len() * k),
+        };
         for (a, w) in per_query {
             skinning.anchors.extend(a);
             skinning.weights.extend(w);
@@ -127,7 +133,11 @@ mod tests {
         // along the normal. The one along the surface must weigh more against a far anchor.
         let a = SurfacePoint { position: [0.0; 3], normal: [0.0, 0.0, 1.0], triangle: 0, barycentric: [0.0; 2] };
         let b = SurfacePoint { position: [1.0, 1.0, 0.0], ..a };
-        let skin = Skinning::new(&[a, b], &[[0.1, 0.0, 0.0], [0.0, 0.0, 0.1]], SkinningConfig { neighbours: 2, ..SkinningConfig::default() });
+        let skin = Skinning::new(
+            &[a, b],
+            &[[0.1, 0.0, 0.0], [0.0, 0.0, 0.1]],
+            SkinningConfig { neighbours: 2, ..SkinningConfig::default() },
+        );
         let w_tangent = skin.of(0).find(|(k, _)| *k == 0).map(|(_, w)| w).unwrap_or(0.0);
         let w_normal = skin.of(1).find(|(k, _)| *k == 0).map(|(_, w)| w).unwrap_or(0.0);
         assert!(w_tangent > w_normal, "{w_tangent} {w_normal}");

@@ -4,10 +4,10 @@
 //! Pure Rust (no libtorch): the network calls it between its global and local stages.
 
 use crate::config::{Neighbourhood, TOKEN_CHANNELS};
+use rayon::prelude::*;
 use rhpipe_geometry::rng::Rng;
 use rhpipe_geometry::voxel::{self, VoxelField, GRID, VOXEL};
 use rhpipe_geometry::Vec3;
-use rayon::prelude::*;
 
 /// Slots per anchor: 8 + 26 + 26.
 pub const SLOTS: usize = 60;
@@ -18,7 +18,11 @@ pub const SLOTS: usize = 60;
 pub fn stencil_offsets() -> Vec<[i32; 3]> {
     let mut offsets = Vec::with_capacity(SLOTS);
     for corner in 0..8 {
-        offsets.push([if corner & 1 == 0 { -1 } else { 1 }, if corner & 2 == 0 { -1 } else { 1 }, if corner & 4 == 0 { -1 } else { 1 }]);
+        offsets.push([
+            if corner & 1 == 0 { -1 } else { 1 },
+            if corner & 2 == 0 { -1 } else { 1 },
+            if corner & 4 == 0 { -1 } else { 1 },
+        ]);
     }
     for radius in [2, 3] {
         for dz in -1..=1 {
@@ -82,7 +86,8 @@ impl TokenField {
             .par_iter()
             .flat_map_iter(|v| {
                 let own = self.field.at(*v).unwrap_or(&[0.0; TOKEN_CHANNELS]);
-                let difference: Vec<f32> = own.iter().zip(neutral.query(voxel::centre(*v))).map(|(t, n)| t - n).collect();
+                let difference: Vec<f32> =
+                    own.iter().zip(neutral.query(voxel::centre(*v))).map(|(t, n)| t - n).collect();
                 own.iter().copied().chain(difference)
             })
             .collect();
@@ -140,7 +145,10 @@ impl TokenField {
             return None;
         }
         let centre = cell.map(|c| f64::from(c) + 0.5);
-        cube(cell, radius).filter_map(|c| self.valid(c).map(|v| (distance2(centre, c), v))).min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1))).map(|(_, v)| v)
+        cube(cell, radius)
+            .filter_map(|c| self.valid(c).map(|v| (distance2(centre, c), v)))
+            .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)))
+            .map(|(_, v)| v)
     }
 }
 
@@ -176,7 +184,8 @@ impl Slots<'_> {
             _ => {
                 // Every valid voxel of the cube that holds the stencil (radius 3 + 1), by
                 // distance from the anchor; ties by index.
-                let mut found: Vec<(f64, u32)> = cube(base, 4).filter_map(|c| self.field.valid(c).map(|v| (distance2(g, c), v))).collect();
+                let mut found: Vec<(f64, u32)> =
+                    cube(base, 4).filter_map(|c| self.field.valid(c).map(|v| (distance2(g, c), v))).collect();
                 found.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
                 (0..SLOTS).map(|m| found.get(m).map(|(_, v)| *v)).collect()
             }
@@ -186,7 +195,10 @@ impl Slots<'_> {
 
 /// The cells of the cube `centre ± radius`.
 fn cube(centre: [i32; 3], radius: i32) -> impl Iterator<Item = [i32; 3]> {
-    (-radius..=radius).flat_map(move |dz| (-radius..=radius).flat_map(move |dy| (-radius..=radius).map(move |dx| [centre[0] + dx, centre[1] + dy, centre[2] + dz])))
+    (-radius..=radius).flat_map(move |dz| {
+        (-radius..=radius)
+            .flat_map(move |dy| (-radius..=radius).map(move |dx| [centre[0] + dx, centre[1] + dy, centre[2] + dz]))
+    })
 }
 
 /// Squared distance from a point in voxel coordinates to a cell's centre.
@@ -245,7 +257,8 @@ mod tests {
         // A bumpy surface (two slabs and scattered voxels near the grid's faces, so that some
         // stencil cells fall outside the grid) against the cube search, every radius.
         let mut rng = Rng::new(5, 1);
-        let mut voxels: Vec<u32> = (20..44).flat_map(|j| (20..44).map(move |i| voxel::linear(i, j, 32 + (i + j) % 3))).collect();
+        let mut voxels: Vec<u32> =
+            (20..44).flat_map(|j| (20..44).map(move |i| voxel::linear(i, j, 32 + (i + j) % 3))).collect();
         voxels.extend((0..400).map(|_| voxel::linear(rng.below(GRID), rng.below(GRID), [0, 1, 62, 63][rng.below(4)])));
         let features: Vec<f32> = voxels.iter().flat_map(|v| [*v as f32; 8]).collect();
         let field = TokenField::new(&voxels, &features, &vec![0.0; voxels.len() * 2], true);
@@ -256,10 +269,13 @@ mod tests {
                 let p: Vec3 = [0, 1, 2].map(|_| (rng.below(1000) as f32 / 1000.0 - 0.5) * 1.02);
                 let g = p.map(|x| (f64::from(x) + 0.5) / VOXEL);
                 let base = g.map(|c| c.floor() as i32);
-                let searched: Vec<Option<u32>> = offsets.iter().map(|o| {
-                    let cell = [base[0] + o[0], base[1] + o[1], base[2] + o[2]];
-                    field.valid(cell).or_else(|| field.snap(cell, radius as i32))
-                }).collect();
+                let searched: Vec<Option<u32>> = offsets
+                    .iter()
+                    .map(|o| {
+                        let cell = [base[0] + o[0], base[1] + o[1], base[2] + o[2]];
+                        field.valid(cell).or_else(|| field.snap(cell, radius as i32))
+                    })
+                    .collect();
                 assert_eq!(slots.of(p, &offsets), searched, "radius {radius} at {p:?}");
             }
         }

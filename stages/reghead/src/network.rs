@@ -59,7 +59,11 @@ impl Transforms {
 
     /// `residual ∘ self`, as `rhpipe_motion::PivotedSimilarity::then`.
     pub fn then(&self, residual: &Transforms) -> Transforms {
-        Transforms { scale: &self.scale * &residual.scale, rotation: residual.rotation.matmul(&self.rotation), translation: &self.translation + &residual.translation }
+        Transforms {
+            scale: &self.scale * &residual.scale,
+            rotation: residual.rotation.matmul(&self.rotation),
+            translation: &self.translation + &residual.translation,
+        }
     }
 
     /// Back to the motion crate's f64 transforms (row-major rotation).
@@ -81,7 +85,8 @@ impl Transforms {
         let flat = index.view([-1]);
         let d = queries.unsqueeze(1) - anchors.index_select(0, &flat).view([n, kk, 3]);
         let rotated = self.rotation.index_select(0, &flat).view([n, kk, 3, 3]).matmul(&d.unsqueeze(-1)).squeeze_dim(-1);
-        let moved = rotated * self.scale.index_select(0, &flat).view([n, kk, 1]) - &d + self.translation.index_select(0, &flat).view([n, kk, 3]);
+        let moved = rotated * self.scale.index_select(0, &flat).view([n, kk, 1]) - &d
+            + self.translation.index_select(0, &flat).view([n, kk, 3]);
         queries + (moved * weights.unsqueeze(-1)).sum_dim_intlist(1, false, Kind::Float)
     }
 }
@@ -178,7 +183,12 @@ impl RegHead {
 
     /// A fresh network from `seed`.
     pub fn new(config: ModelConfig, seed: u64, device: Device) -> RegHead {
-        RegHead { params: Params::initialised(&Self::layout(&config), seed, device), config, device, offsets: stencil_offsets() }
+        RegHead {
+            params: Params::initialised(&Self::layout(&config), seed, device),
+            config,
+            device,
+            offsets: stencil_offsets(),
+        }
     }
 
     /// A network around loaded parameters (checked against the layout by the caller).
@@ -205,7 +215,13 @@ impl RegHead {
     }
 
     fn norm(&self, name: &str, x: &Tensor) -> Tensor {
-        x.layer_norm([self.config.width as i64], Some(self.p(&format!("{name}.weight"))), Some(self.p(&format!("{name}.bias"))), 1e-5, false)
+        x.layer_norm(
+            [self.config.width as i64],
+            Some(self.p(&format!("{name}.weight"))),
+            Some(self.p(&format!("{name}.bias"))),
+            1e-5,
+            false,
+        )
     }
 
     /// The linear layer `name` of `[x, sin(2^0 pi x), cos(2^0 pi x), ..., cos(2^(L-1) pi x),
@@ -223,8 +239,20 @@ impl RegHead {
         let x = x.reshape([-1, 3]);
         let scales: Vec<f32> = (0..octaves).map(|l| (std::f64::consts::PI * (1u64 << l) as f64) as f32).collect();
         let scaled = (x.unsqueeze(1) * tensor(&scales, &[octaves, 1], self.device)).flatten(1, 2); // (n, L x 3), octave-major
-        // Octave l's sines are the encoding's channels 3 + 6l + (0..3), its cosines the 3 after.
-        let columns = |phase: i64| weight.index_select(1, &Tensor::from_slice(&(0..octaves).flat_map(|l| (0..3).map(move |j| 3 + 6 * l + 3 * phase + j)).collect::<Vec<i64>>()).to_device(self.device)).tr();
+                                                                                                   // Octave l's sines are the encoding's channels 3 + 6l + (0..3), its cosines the 3 after.
+        let columns = |phase: i64| {
+            weight
+                .index_select(
+                    1,
+                    &Tensor::from_slice(
+                        &(0..octaves)
+                            .flat_map(|l| (0..3).map(move |j| 3 + 6 * l + 3 * phase + j))
+                            .collect::<Vec<i64>>(),
+                    )
+                    .to_device(self.device),
+                )
+                .tr()
+        };
         let mut out = match rest {
             Some(rest) => {
                 let mut out = rest.reshape([-1, width]);
@@ -249,7 +277,14 @@ impl RegHead {
     /// true = valid). Returns the updated query and, when given `carried` (a value per token:
     /// (M, c) for shared tokens, (B, M, c) for own ones), its average under the head-averaged
     /// attention weights (B, c) — taken per head, so that the (B, M) average is never formed.
-    fn attend(&self, block: &str, query: &Tensor, tokens: &Tokens, mask: Option<&Tensor>, carried: Option<&Tensor>) -> (Tensor, Option<Tensor>) {
+    fn attend(
+        &self,
+        block: &str,
+        query: &Tensor,
+        tokens: &Tokens,
+        mask: Option<&Tensor>,
+        carried: Option<&Tensor>,
+    ) -> (Tensor, Option<Tensor>) {
         let (h, d) = (self.config.heads as i64, self.config.width as i64);
         let dh = d / h;
         let b = query.size()[0];
@@ -265,7 +300,10 @@ impl RegHead {
                 let q = q.view([b, h, dh]).permute([1, 0, 2]);
                 let (k, v) = (k.view([m, h, dh]).permute([1, 2, 0]), v.view([m, h, dh]).permute([1, 0, 2]));
                 let weights = q.matmul(&k).softmax(-1, Kind::Float); // (h, B, M)
-                (weights.matmul(&v).permute([1, 0, 2]).reshape([b, d]), carried.map(|c| weights.matmul(c).mean_dim(0, false, Kind::Float)))
+                (
+                    weights.matmul(&v).permute([1, 0, 2]).reshape([b, d]),
+                    carried.map(|c| weights.matmul(c).mean_dim(0, false, Kind::Float)),
+                )
             }
             Tokens::Own(_) | Tokens::Projected { .. } => {
                 // Each query its own M tokens (B x M of them): the key and value projections
@@ -295,7 +333,9 @@ impl RegHead {
                     mixed = self.linear(layer, &mixed);
                 }
                 let value = heads(weight("v").shallow_clone());
-                let attended = mixed.permute([1, 0, 2]).matmul(&value.transpose(1, 2)).permute([1, 0, 2]).reshape([b, d]) + self.p(&format!("{block}.attention.v.bias"));
+                let attended =
+                    mixed.permute([1, 0, 2]).matmul(&value.transpose(1, 2)).permute([1, 0, 2]).reshape([b, d])
+                        + self.p(&format!("{block}.attention.v.bias"));
                 (attended, carried.map(|c| weights.matmul(c).mean_dim(1, false, Kind::Float)))
             }
         };
@@ -326,7 +366,15 @@ impl RegHead {
         let anchors = tensor(&flat(neutral.anchors), &[k, 3], self.device);
         let tokens: Vec<f32> = neutral.anchors.par_iter().flat_map_iter(|a| neutral.field.query(*a)).collect();
         let tokens = tensor(&tokens, &[k, TOKEN_CHANNELS as i64], self.device);
-        let h0 = self.mlp_after("anchor", self.encoded_linear("anchor.0", &anchors, self.config.frequencies, Some(self.rest_linear("anchor.0", self.config.frequencies, &tokens))));
+        let h0 = self.mlp_after(
+            "anchor",
+            self.encoded_linear(
+                "anchor.0",
+                &anchors,
+                self.config.frequencies,
+                Some(self.rest_linear("anchor.0", self.config.frequencies, &tokens)),
+            ),
+        );
         (anchors, h0)
     }
 
@@ -353,27 +401,54 @@ impl RegHead {
     fn global_stage(&self, anchors: &Tensor, h0: &Tensor, target: &TokenField, global: &[u32]) -> (Tensor, Transforms) {
         let g = global.len() as i64;
         let positions: Vec<f32> = global.iter().flat_map(|v| voxel::centre(*v)).collect();
-        let features: Vec<f32> = global.iter().flat_map(|v| target.at(*v).map(<[f32]>::to_vec).unwrap_or_else(|| vec![0.0; TOKEN_CHANNELS])).collect();
+        let features: Vec<f32> = global
+            .iter()
+            .flat_map(|v| target.at(*v).map(<[f32]>::to_vec).unwrap_or_else(|| vec![0.0; TOKEN_CHANNELS]))
+            .collect();
         let positions = tensor(&positions, &[g, 3], self.device);
         let features = tensor(&features, &[g, TOKEN_CHANNELS as i64], self.device);
-        let tokens = self.mlp_after("global_token", self.encoded_linear("global_token.0", &positions, self.config.frequencies, Some(self.rest_linear("global_token.0", self.config.frequencies, &features))));
+        let tokens = self.mlp_after(
+            "global_token",
+            self.encoded_linear(
+                "global_token.0",
+                &positions,
+                self.config.frequencies,
+                Some(self.rest_linear("global_token.0", self.config.frequencies, &features)),
+            ),
+        );
         let (h, carried) = self.attend("global", h0, &Tokens::Shared(&tokens), None, Some(&positions));
         let soft = carried.expect("positions were carried") - anchors;
         let coarse = self.transforms("coarse_head", "coarse_gate", &h, &soft);
         (h, coarse)
     }
 
-    fn local_stage(&self, neutral: &NeutralSide, anchors: &Tensor, warped: &Tensor, h: &Tensor, target: &TokenField, graph: &[u32]) -> Transforms {
+    fn local_stage(
+        &self,
+        neutral: &NeutralSide,
+        anchors: &Tensor,
+        warped: &Tensor,
+        h: &Tensor,
+        target: &TokenField,
+        graph: &[u32],
+    ) -> Transforms {
         let k = anchors.size()[0];
         let c = TOKEN_CHANNELS;
         // The neighbourhoods are looked up where the coarse stage put the anchors (no
         // gradient through the lookup; the offsets below carry it).
         let warped_cpu = to_vec(&warped.detach());
-        let (slots, slot_features, stencil) = (target.slots(self.config.neighbourhood, self.config.snap_radius), target.slot_features(neutral.field), &self.offsets);
+        let (slots, slot_features, stencil) = (
+            target.slots(self.config.neighbourhood, self.config.snap_radius),
+            target.slot_features(neutral.field),
+            &self.offsets,
+        );
         // Per anchor, its SLOTS slots' voxel centres, validity and row of `slot_features`
         // (the last, a row of zeros, for a masked slot), written in place.
         let zero_row = slot_features.values().len() / (2 * c);
-        let (mut centres, mut valid, mut rows) = (vec![0.0f32; k as usize * SLOTS * 3], vec![false; k as usize * SLOTS], vec![zero_row as i64; k as usize * SLOTS]);
+        let (mut centres, mut valid, mut rows) = (
+            vec![0.0f32; k as usize * SLOTS * 3],
+            vec![false; k as usize * SLOTS],
+            vec![zero_row as i64; k as usize * SLOTS],
+        );
         centres
             .par_chunks_mut(SLOTS * 3)
             .zip(valid.par_chunks_mut(SLOTS))
@@ -402,7 +477,8 @@ impl RegHead {
         // than per slot (60 K): the layer is linear in the concatenation of the offset's
         // encoding and the features, so each slot adds its voxel's row.
         let table: Vec<f32> = slot_features.values().iter().copied().chain(std::iter::repeat_n(0.0, 2 * c)).collect();
-        let projected = self.rest_linear("local_token.0", 3, &tensor(&table, &[zero_row as i64 + 1, 2 * c as i64], self.device));
+        let projected =
+            self.rest_linear("local_token.0", 3, &tensor(&table, &[zero_row as i64 + 1, 2 * c as i64], self.device));
         // Each anchor attends over its own slots: done LOCAL_CHUNK anchors at a time, so that
         // the (anchors x 60, d) slot tensors stay in the core's cache instead of each op
         // streaming ~23 MB through memory at K = 3000.
@@ -414,9 +490,17 @@ impl RegHead {
                 let offsets = centres.narrow(0, start, len) - warped.unsqueeze(1);
                 // The token MLP's last layer is folded into the attention (`attend`).
                 let features = projected.index_select(0, &rows.narrow(0, start * m, len * m));
-                let hidden = self.encoded_linear("local_token.0", &(&offsets * (voxel::GRID as f64 / 3.0)), 3, Some(features)).gelu("none");
+                let hidden = self
+                    .encoded_linear("local_token.0", &(&offsets * (voxel::GRID as f64 / 3.0)), 3, Some(features))
+                    .gelu("none");
                 let masked_offsets = offsets * mask.unsqueeze(-1).to_kind(Kind::Float);
-                let (h, soft) = self.attend("local", &h.narrow(0, start, len), &Tokens::Projected { hidden: &hidden, layer: "local_token.1" }, Some(&mask), Some(&masked_offsets));
+                let (h, soft) = self.attend(
+                    "local",
+                    &h.narrow(0, start, len),
+                    &Tokens::Projected { hidden: &hidden, layer: "local_token.1" },
+                    Some(&mask),
+                    Some(&masked_offsets),
+                );
                 let soft = soft.expect("offsets were carried");
                 (h, soft)
             })
@@ -427,7 +511,8 @@ impl RegHead {
         // their relative position.
         let n = self.config.graph_neighbours.min(graph.len() / k.max(1) as usize) as i64;
         let h = if n > 0 {
-            let index = Tensor::from_slice(&graph.iter().map(|i| i64::from(*i)).collect::<Vec<_>>()).to_device(self.device);
+            let index =
+                Tensor::from_slice(&graph.iter().map(|i| i64::from(*i)).collect::<Vec<_>>()).to_device(self.device);
             let neighbours = h.index_select(0, &index).view([k, n, -1]);
             let relative = anchors.index_select(0, &index).view([k, n, 3]) - anchors.unsqueeze(1);
             let tokens = neighbours + self.encoded_linear("graph_position", &relative, self.config.frequencies, None);
@@ -465,7 +550,8 @@ pub fn anchor_graph(anchors: &[Vec3], k: usize) -> Vec<u32> {
         .par_iter()
         .map_init(Vec::new, |out, a| {
             tree.k_nearest(*a, k + 1, out);
-            let mut found: Vec<u32> = out.iter().map(|(i, _)| *i).filter(|i| anchors[*i as usize] != *a).take(k).collect();
+            let mut found: Vec<u32> =
+                out.iter().map(|(i, _)| *i).filter(|i| anchors[*i as usize] != *a).take(k).collect();
             while found.len() < k {
                 found.push(out.last().map_or(0, |(i, _)| *i));
             }

@@ -63,9 +63,20 @@ impl Params {
     pub fn check(&self, layout: &[(String, Vec<i64>, bool)], path: &Path) -> Result<(), RegHeadError> {
         for (name, shape, _) in layout {
             match self.tensors.get(name) {
-                None => return Err(RegHeadError::Checkpoint { path: path.display().to_string(), message: format!("no parameter `{name}` (another architecture?)") }),
+                None => {
+                    return Err(RegHeadError::Checkpoint {
+                        path: path.display().to_string(),
+                        message: format!("no parameter `{name}` (another architecture?)"),
+                    })
+                }
                 Some(t) if t.size() != *shape => {
-                    return Err(RegHeadError::Checkpoint { path: path.display().to_string(), message: format!("parameter `{name}` has shape {:?}, the model config needs {shape:?}", t.size()) })
+                    return Err(RegHeadError::Checkpoint {
+                        path: path.display().to_string(),
+                        message: format!(
+                            "parameter `{name}` has shape {:?}, the model config needs {shape:?}",
+                            t.size()
+                        ),
+                    })
                 }
                 Some(_) => {}
             }
@@ -121,8 +132,17 @@ fn meta_tensor(meta: &CheckpointMeta) -> Tensor {
 }
 
 /// Writes parameters (and the optimiser's moments, when given) atomically to `path`.
-pub fn save(path: &Path, params: &Params, optimiser: Option<&AdamW>, meta: &CheckpointMeta) -> Result<(), RegHeadError> {
-    let mut named: Vec<(String, Tensor)> = params.tensors.iter().map(|(n, t)| (format!("param.{n}"), t.detach().to_device(Device::Cpu).contiguous())).collect();
+pub fn save(
+    path: &Path,
+    params: &Params,
+    optimiser: Option<&AdamW>,
+    meta: &CheckpointMeta,
+) -> Result<(), RegHeadError> {
+    let mut named: Vec<(String, Tensor)> = params
+        .tensors
+        .iter()
+        .map(|(n, t)| (format!("param.{n}"), t.detach().to_device(Device::Cpu).contiguous()))
+        .collect();
     if let Some(adam) = optimiser {
         named.extend(adam.m.iter().map(|(n, t)| (format!("adam.m.{n}"), t.to_device(Device::Cpu).contiguous())));
         named.extend(adam.v.iter().map(|(n, t)| (format!("adam.v.{n}"), t.to_device(Device::Cpu).contiguous())));
@@ -134,7 +154,8 @@ pub fn save(path: &Path, params: &Params, optimiser: Option<&AdamW>, meta: &Chec
         std::fs::create_dir_all(parent).map_err(io)?;
     }
     let temp = path.with_extension(format!("tmp{}", std::process::id()));
-    let written = Tensor::write_safetensors(&named, &temp).map_err(|e| RegHeadError::Checkpoint { path: shown.clone(), message: e.to_string() });
+    let written = Tensor::write_safetensors(&named, &temp)
+        .map_err(|e| RegHeadError::Checkpoint { path: shown.clone(), message: e.to_string() });
     if written.is_err() {
         let _ = std::fs::remove_file(&temp);
         return written;
@@ -178,6 +199,7 @@ pub fn load(path: &Path, device: Device) -> Result<Loaded, RegHeadError> {
     }
     let params = Params { tensors: params };
     params.check(&crate::network::RegHead::layout(&meta.model), path)?;
-    let moments = (!m.is_empty() && m.len() == params.tensors.len() && v.len() == params.tensors.len()).then_some((m, v));
+    let moments =
+        (!m.is_empty() && m.len() == params.tensors.len() && v.len() == params.tensors.len()).then_some((m, v));
     Ok(Loaded { params, meta, moments })
 }

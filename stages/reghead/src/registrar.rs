@@ -40,7 +40,8 @@ impl Registrar {
         // (`optim`) needs — with its default threads `optim` ran 6x slower beside it.
         tch::set_num_threads(1);
         let loaded = crate::params::load(weights, tch::Device::Cpu)?;
-        let weights = loaded.params.tensors.iter().map(|(n, t)| (n.clone(), t.size(), crate::network::to_vec(t))).collect();
+        let weights =
+            loaded.params.tensors.iter().map(|(n, t)| (n.clone(), t.size(), crate::network::to_vec(t))).collect();
         Ok(Registrar { weights, device, meta: loaded.meta })
     }
 
@@ -76,8 +77,14 @@ impl Registrar {
 
     #[cfg(feature = "torch")]
     pub fn session(&self) -> Session {
-        let tensors = self.weights.iter().map(|(n, shape, values)| (n.clone(), crate::network::tensor(values, shape, self.device))).collect();
-        Session { model: crate::network::RegHead::from_params(self.meta.model.clone(), crate::params::Params { tensors }) }
+        let tensors = self
+            .weights
+            .iter()
+            .map(|(n, shape, values)| (n.clone(), crate::network::tensor(values, shape, self.device)))
+            .collect();
+        Session {
+            model: crate::network::RegHead::from_params(self.meta.model.clone(), crate::params::Params { tensors }),
+        }
     }
 
     #[cfg(not(feature = "torch"))]
@@ -90,9 +97,22 @@ impl Session {
     /// The transforms registering the neutral (its `anchors`, `graph`, token field) to one
     /// target; global tokens drawn from `rng`.
     #[cfg_attr(not(feature = "torch"), allow(unused_variables))]
-    pub fn register(&self, anchors: &[Vec3], graph: &[u32], neutral: &TokenField, target: &TokenField, rng: &mut Rng) -> Vec<PivotedSimilarity> {
+    pub fn register(
+        &self,
+        anchors: &[Vec3],
+        graph: &[u32],
+        neutral: &TokenField,
+        target: &TokenField,
+        rng: &mut Rng,
+    ) -> Vec<PivotedSimilarity> {
         #[cfg(feature = "torch")]
-        return crate::training::infer(&self.model, &crate::network::NeutralSide { anchors, field: neutral }, graph, target, rng);
+        return crate::training::infer(
+            &self.model,
+            &crate::network::NeutralSide { anchors, field: neutral },
+            graph,
+            target,
+            rng,
+        );
         #[cfg(not(feature = "torch"))]
         match self.never {}
     }

@@ -48,7 +48,8 @@ impl Camera {
 pub fn render(points: &Tensor, colours: &Tensor, sigma: &Tensor, camera: &Camera) -> Tensor {
     let device = points.device();
     let s = camera.size as i64;
-    let axes = Tensor::from_slice(&camera.axes.iter().flatten().copied().collect::<Vec<f32>>()).view([3, 3]).to_device(device);
+    let axes =
+        Tensor::from_slice(&camera.axes.iter().flatten().copied().collect::<Vec<f32>>()).view([3, 3]).to_device(device);
     let centre = Tensor::from_slice(&camera.centre).to_device(device);
     let local = (points - centre).matmul(&axes.tr());
     let (x, y, z) = (local.select(1, 0), local.select(1, 1), local.select(1, 2).clamp_min(1e-3));
@@ -62,19 +63,34 @@ pub fn render(points: &Tensor, colours: &Tensor, sigma: &Tensor, camera: &Camera
     let dv = steps.view([1, -1, 1]).expand([1, 2 * REACH + 1, 2 * REACH + 1], false).reshape([1, -1]);
     let px = u.detach().floor().unsqueeze(1) + du;
     let py = v.detach().floor().unsqueeze(1) + dv;
-    let inside = px.ge(0.0).logical_and(&px.lt(s as f64)).logical_and(&py.ge(0.0)).logical_and(&py.lt(s as f64)).to_kind(Kind::Float);
+    let inside = px
+        .ge(0.0)
+        .logical_and(&px.lt(s as f64))
+        .logical_and(&py.ge(0.0))
+        .logical_and(&py.lt(s as f64))
+        .to_kind(Kind::Float);
     let d2 = (&px + 0.5 - u.unsqueeze(1)).square() + (&py + 0.5 - v.unsqueeze(1)).square();
     let g = (-d2 / (sigma_px.square().unsqueeze(1) * 2.0)).exp() * &inside;
     let pixel = (py.clamp(0.0, (s - 1) as f64) * s as f64 + px.clamp(0.0, (s - 1) as f64)).to_kind(Kind::Int64);
     // Per pixel, the nearest depth among the points that reach it (a constant of the step).
     let depth = z.detach().unsqueeze(1).expand_as(&g).contiguous();
     let covered = inside.gt(0.0);
-    let nearest = Tensor::full([s * s], 1e9, (Kind::Float, device)).index_reduce(0, &pixel.masked_select(&covered), &depth.masked_select(&covered), "amin", true);
+    let nearest = Tensor::full([s * s], 1e9, (Kind::Float, device)).index_reduce(
+        0,
+        &pixel.masked_select(&covered),
+        &depth.masked_select(&covered),
+        "amin",
+        true,
+    );
     let behind = ((z.unsqueeze(1) - nearest.index_select(0, &pixel.view([-1])).view_as(&g)) / TAU).clamp(0.0, 50.0);
     let w = &g * (-behind).exp();
     let flat = pixel.view([-1]);
     let c = colours.size()[1];
-    let numerator = Tensor::zeros([s * s, c], (Kind::Float, device)).index_add(0, &flat, &(w.unsqueeze(-1) * colours.unsqueeze(1)).view([-1, c]));
+    let numerator = Tensor::zeros([s * s, c], (Kind::Float, device)).index_add(
+        0,
+        &flat,
+        &(w.unsqueeze(-1) * colours.unsqueeze(1)).view([-1, c]),
+    );
     let denominator = Tensor::zeros([s * s], (Kind::Float, device)).index_add(0, &flat, &w.view([-1]));
     let coverage = Tensor::zeros([s * s], (Kind::Float, device)).index_add(0, &flat, &g.view([-1]));
     numerator / (denominator + 1e-8).unsqueeze(1) * ((-coverage).exp() * -1.0 + 1.0).unsqueeze(1)

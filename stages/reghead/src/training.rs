@@ -93,7 +93,13 @@ impl Splats<'_> {
 impl<'a> Trainer<'a> {
     /// A fresh run, or the one checkpointed at `resume` when it exists and belongs to this
     /// run (same fingerprint: config and training identities).
-    pub fn new(config: &'a TrainConfig, identities: Vec<String>, fingerprint: String, resume: &Path, device: Device) -> Result<Trainer<'a>, RegHeadError> {
+    pub fn new(
+        config: &'a TrainConfig,
+        identities: Vec<String>,
+        fingerprint: String,
+        resume: &Path,
+        device: Device,
+    ) -> Result<Trainer<'a>, RegHeadError> {
         let lpips = config.lpips_weights.as_deref().map(|path| rhpipe_lpips::Lpips::load(path, device)).transpose()?;
         if resume.is_file() {
             let loaded = params::load(resume, device)?;
@@ -104,7 +110,8 @@ impl<'a> Trainer<'a> {
                     optimiser.step = loaded.meta.step;
                     optimiser.m = m;
                     optimiser.v = v;
-                    let curve = serde_json::from_value(loaded.meta.training.get("curve").cloned().unwrap_or_default()).unwrap_or_default();
+                    let curve = serde_json::from_value(loaded.meta.training.get("curve").cloned().unwrap_or_default())
+                        .unwrap_or_default();
                     tracing::info!("train: resuming from {} at step {}", resume.display(), loaded.meta.step);
                     return Ok(Trainer { config, model, optimiser, curve, identities, fingerprint, lpips, device });
                 }
@@ -125,7 +132,14 @@ impl<'a> Trainer<'a> {
         if let Some(map) = training.as_object_mut() {
             map.insert("curve".into(), serde_json::to_value(&self.curve).unwrap_or_default());
         }
-        CheckpointMeta { format: params::FORMAT.into(), model: self.config.model.clone(), step: self.optimiser.step, training_identities: self.identities.clone(), training, fingerprint: self.fingerprint.clone() }
+        CheckpointMeta {
+            format: params::FORMAT.into(),
+            model: self.config.model.clone(),
+            step: self.optimiser.step,
+            training_identities: self.identities.clone(),
+            training,
+            fingerprint: self.fingerprint.clone(),
+        }
     }
 
     /// Writes the training checkpoint (parameters + optimiser moments).
@@ -135,7 +149,12 @@ impl<'a> Trainer<'a> {
 
     /// L_rend's terms, each the mean over `views` random cameras: RGB L2, segmentation L2,
     /// and LPIPS (only when its network is configured).
-    fn rendering_terms(&self, predicted: &Splats, wanted: &Splats, rng: &mut Rng) -> Result<(Tensor, Tensor, Option<Tensor>), RegHeadError> {
+    fn rendering_terms(
+        &self,
+        predicted: &Splats,
+        wanted: &Splats,
+        rng: &mut Rng,
+    ) -> Result<(Tensor, Tensor, Option<Tensor>), RegHeadError> {
         let zero = || Tensor::zeros([], (Kind::Float, self.device));
         let (mut rgb, mut seg, mut lpips) = (zero(), zero(), self.lpips.as_ref().map(|_| zero()));
         for _ in 0..self.config.views {
@@ -161,9 +180,17 @@ impl<'a> Trainer<'a> {
         let step = self.optimiser.step;
         let mut rng = Rng::new(self.config.seed, 1 + step as u64);
         let data = &set[rng.below(set.len())];
-        let rig_config = RigConfig { anchors: self.config.anchors, queries: self.config.queries, fixed_anchors: self.config.fixed_anchors, skinning: SkinningConfig::default() };
+        let rig_config = RigConfig {
+            anchors: self.config.anchors,
+            queries: self.config.queries,
+            fixed_anchors: self.config.fixed_anchors,
+            skinning: SkinningConfig::default(),
+        };
         // The fixed-anchors ablation's layout depends on the identity only.
-        let fixed_stream = data.identity.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3));
+        let fixed_stream = data
+            .identity
+            .bytes()
+            .fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3));
         let rig = Rig::new(&data.neutral, &rig_config, &mut rng, fixed_stream);
         let graph = anchor_graph(&rig.anchors, self.config.model.graph_neighbours);
         let d = self.device;
@@ -171,7 +198,9 @@ impl<'a> Trainer<'a> {
         let anchors = tensor(&rig.anchors.iter().flatten().copied().collect::<Vec<_>>(), &[k, 3], d);
         let queries = tensor(&rig.queries.iter().flatten().copied().collect::<Vec<_>>(), &[n, 3], d);
         let kk = rig.query_skinning.neighbours_per_query as i64;
-        let index = Tensor::from_slice(&rig.query_skinning.anchors.iter().map(|a| i64::from(*a)).collect::<Vec<_>>()).view([n, kk]).to_device(d);
+        let index = Tensor::from_slice(&rig.query_skinning.anchors.iter().map(|a| i64::from(*a)).collect::<Vec<_>>())
+            .view([n, kk])
+            .to_device(d);
         let weights = tensor(&rig.query_skinning.weights, &[n, kk], d);
         let query_colours = tensor(&splat_colours(&data.neutral_field, &rig.queries), &[n, 5], d);
         let query_sigma = splat::spacing(&rig.queries, d);
@@ -189,7 +218,11 @@ impl<'a> Trainer<'a> {
             let global = field.draw_global(self.config.model.global_tokens, &mut rng);
             let prediction = self.model.forward(&neutral, field, &global, &graph);
             let deformed = prediction.transforms.deform(&anchors, &queries, &index, &weights);
-            let samples: Vec<Vec3> = SurfaceSampler::new(mesh).sample(self.config.target_points, &mut rng).iter().map(|s| s.position).collect();
+            let samples: Vec<Vec3> = SurfaceSampler::new(mesh)
+                .sample(self.config.target_points, &mut rng)
+                .iter()
+                .map(|s| s.position)
+                .collect();
             let p = samples.len() as i64;
             let target_points = tensor(&samples.iter().flatten().copied().collect::<Vec<_>>(), &[p, 3], d);
             let target_colours = tensor(&splat_colours(field, &samples), &[p, 5], d);
@@ -200,7 +233,11 @@ impl<'a> Trainer<'a> {
             // L_coarse: the coarse anchors against as many target points, drawn uniformly.
             let picks: Vec<i64> = (0..k).map(|_| rng.below(samples.len()) as i64).collect();
             let subsample = target_points.index_select(0, &Tensor::from_slice(&picks).to_device(d));
-            let coarse = if self.config.model.global_matcher { chamfer(&prediction.coarse_anchors, &subsample) } else { Tensor::zeros([], (Kind::Float, d)) };
+            let coarse = if self.config.model.global_matcher {
+                chamfer(&prediction.coarse_anchors, &subsample)
+            } else {
+                Tensor::zeros([], (Kind::Float, d))
+            };
             sums[0] += rgb.double_value(&[]);
             sums[1] += seg.double_value(&[]);
             sums[2] += coarse.double_value(&[]);
@@ -218,7 +255,15 @@ impl<'a> Trainer<'a> {
         }
         total.backward();
         self.optimiser.step(&mut self.model.params);
-        let record = StepLoss { step: step + 1, loss, rgb: sums[0] / scale, seg: sums[1] / scale, coarse: sums[2] / scale, lpips: self.lpips.as_ref().map(|_| sums[3] / scale), seconds: started.elapsed().as_secs_f64() };
+        let record = StepLoss {
+            step: step + 1,
+            loss,
+            rgb: sums[0] / scale,
+            seg: sums[1] / scale,
+            coarse: sums[2] / scale,
+            lpips: self.lpips.as_ref().map(|_| sums[3] / scale),
+            seconds: started.elapsed().as_secs_f64(),
+        };
         self.curve.push(record);
         Ok(record)
     }
@@ -231,7 +276,13 @@ pub fn checkpoint_path(work_dir: &Path, fingerprint: &str) -> PathBuf {
 
 /// Inference: the per-anchor transforms registering the neutral to one target, without
 /// gradients; the global tokens are drawn from `rng`.
-pub fn infer(model: &RegHead, neutral: &NeutralSide, graph: &[u32], target: &TokenField, rng: &mut Rng) -> Vec<rhpipe_motion::PivotedSimilarity> {
+pub fn infer(
+    model: &RegHead,
+    neutral: &NeutralSide,
+    graph: &[u32],
+    target: &TokenField,
+    rng: &mut Rng,
+) -> Vec<rhpipe_motion::PivotedSimilarity> {
     let global = target.draw_global(model.config.global_tokens, rng);
     tch::no_grad(|| model.forward(neutral, target, &global, graph).transforms.to_similarities())
 }

@@ -37,7 +37,12 @@ fn identity(name: &str, shift: Vec3) -> IdentityData {
     let neutral = shapes::icosphere([0.0; 3], 0.3, 3);
     let mut target = neutral.clone();
     target.positions.iter_mut().for_each(|p| *p = [p[0] + shift[0], p[1] + shift[1], p[2] + shift[2]]);
-    IdentityData { identity: name.into(), neutral_field: tokens(&neutral, [0.0; 3]), targets: vec![("moved".into(), target.clone(), tokens(&target, shift))], neutral }
+    IdentityData {
+        identity: name.into(),
+        neutral_field: tokens(&neutral, [0.0; 3]),
+        targets: vec![("moved".into(), target.clone(), tokens(&target, shift))],
+        neutral,
+    }
 }
 
 fn small() -> TrainConfig {
@@ -59,7 +64,8 @@ fn a_few_steps_lower_the_loss() {
     let set = vec![identity("a", [0.05, 0.02, 0.0])];
     let config = small();
     let dir = tempfile::tempdir().unwrap();
-    let mut trainer = Trainer::new(&config, vec!["a".into()], "test".into(), &dir.path().join("none"), Device::Cpu).unwrap();
+    let mut trainer =
+        Trainer::new(&config, vec!["a".into()], "test".into(), &dir.path().join("none"), Device::Cpu).unwrap();
     let first = trainer.step(&set).unwrap();
     let mut last = Vec::new();
     for _ in 1..config.steps {
@@ -86,7 +92,10 @@ fn a_resumed_run_takes_the_same_next_step() {
     let mut resumed = Trainer::new(&config, vec!["a".into(), "b".into()], "fp".into(), &path, Device::Cpu).unwrap();
     assert_eq!(resumed.step_count(), 3);
     let again = resumed.step(&set).unwrap();
-    assert_eq!((again.step, again.loss, again.rgb, again.coarse), (expected.step, expected.loss, expected.rgb, expected.coarse));
+    assert_eq!(
+        (again.step, again.loss, again.rgb, again.coarse),
+        (expected.step, expected.loss, expected.rgb, expected.coarse)
+    );
     assert_eq!(resumed.curve.len(), 4);
     // Another run's checkpoint (other fingerprint) is not resumed.
     let other = Trainer::new(&config, vec!["a".into()], "other".into(), &path, Device::Cpu).unwrap();
@@ -97,7 +106,11 @@ fn a_resumed_run_takes_the_same_next_step() {
 fn inference_is_deterministic_and_the_switches_do_what_they_say() {
     tch::set_num_threads(2);
     let data = identity("a", [0.05, 0.0, 0.0]);
-    let anchors: Vec<Vec3> = rhpipe_motion::SurfaceSampler::new(&data.neutral).sample(300, &mut rhpipe_geometry::rng::Rng::new(3, 0)).iter().map(|s| s.position).collect();
+    let anchors: Vec<Vec3> = rhpipe_motion::SurfaceSampler::new(&data.neutral)
+        .sample(300, &mut rhpipe_geometry::rng::Rng::new(3, 0))
+        .iter()
+        .map(|s| s.position)
+        .collect();
     let graph = anchor_graph(&anchors, 8);
     let neutral = NeutralSide { anchors: &anchors, field: &data.neutral_field };
     let target = &data.targets[0].2;
@@ -123,13 +136,26 @@ fn inference_is_deterministic_and_the_switches_do_what_they_say() {
     let (coarse, full) = run(&model);
     assert_eq!(run(&model), (coarse.clone(), full.clone()), "inference is deterministic on CPU");
     assert_ne!(coarse, full, "the local matcher adds a residual");
-    let no_local = RegHead::from_params(ModelConfig { local_matcher: false, ..model.config.clone() }, rhpipe_reghead::params::Params { tensors: model.params.tensors.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect() });
+    let no_local = RegHead::from_params(
+        ModelConfig { local_matcher: false, ..model.config.clone() },
+        rhpipe_reghead::params::Params {
+            tensors: model.params.tensors.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect(),
+        },
+    );
     let (c, f) = run(&no_local);
     assert_eq!(c, coarse);
     assert_eq!(f, c, "without the local matcher the residual is the identity");
-    let no_global = RegHead::from_params(ModelConfig { global_matcher: false, ..model.config.clone() }, rhpipe_reghead::params::Params { tensors: model.params.tensors.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect() });
+    let no_global = RegHead::from_params(
+        ModelConfig { global_matcher: false, ..model.config.clone() },
+        rhpipe_reghead::params::Params {
+            tensors: model.params.tensors.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect(),
+        },
+    );
     let (c, _) = run(&no_global);
-    assert!(c.iter().all(|t| *t == rhpipe_motion::PivotedSimilarity::IDENTITY), "without the global matcher the coarse transform is the identity");
+    assert!(
+        c.iter().all(|t| *t == rhpipe_motion::PivotedSimilarity::IDENTITY),
+        "without the global matcher the coarse transform is the identity"
+    );
 }
 
 /// `train.lpips_weights`: the LPIPS term joins the loss with its weight, its gradient moves
@@ -138,7 +164,8 @@ fn inference_is_deterministic_and_the_switches_do_what_they_say() {
 fn lpips_joins_the_training_loss_when_weights_are_set() {
     tch::set_num_threads(1);
     let set = vec![identity("a", [0.05, 0.02, 0.0])];
-    let weights = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/golden/lpips_alex_rand_seed0.safetensors");
+    let weights =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/golden/lpips_alex_rand_seed0.safetensors");
     let (plain, with) = (small(), TrainConfig { lpips_weights: Some(weights), lambda_lpips: 0.5, ..small() });
     let dir = tempfile::tempdir().unwrap();
     let none = dir.path().join("none");
@@ -147,11 +174,18 @@ fn lpips_joins_the_training_loss_when_weights_are_set() {
     let (first_a, first_b) = (a.step(&set).unwrap(), b.step(&set).unwrap());
     let lpips = first_b.lpips.expect("the term is recorded");
     assert!(first_a.lpips.is_none() && lpips > 0.0 && lpips.is_finite(), "{first_b:?}");
-    assert_eq!((first_a.rgb, first_a.seg, first_a.coarse), (first_b.rgb, first_b.seg, first_b.coarse), "same draws, same network");
+    assert_eq!(
+        (first_a.rgb, first_a.seg, first_a.coarse),
+        (first_b.rgb, first_b.seg, first_b.coarse),
+        "same draws, same network"
+    );
     assert!((first_b.loss - (first_a.loss + 0.5 * lpips)).abs() < 1e-6, "{first_a:?} {first_b:?}");
     let (second_a, second_b) = (a.step(&set).unwrap(), b.step(&set).unwrap());
     assert_ne!(second_a.rgb, second_b.rgb, "the LPIPS gradient changed the update");
     let broken = TrainConfig { lpips_weights: Some(dir.path().join("missing.safetensors")), ..small() };
-    let error = Trainer::new(&broken, vec!["a".into()], "c".into(), &none, Device::Cpu).err().expect("a missing file is an error").to_string();
+    let error = Trainer::new(&broken, vec!["a".into()], "c".into(), &none, Device::Cpu)
+        .err()
+        .expect("a missing file is an error")
+        .to_string();
     assert!(error.contains("train.lpips_weights") && error.contains("missing.safetensors"), "{error}");
 }

@@ -44,7 +44,10 @@ use crate::mesh_rows::MeshAt;
 use crate::rejection_codes::RejectionCode as Code;
 use crate::table::{self, column};
 use rayon::prelude::*;
-use rhpipe_engine::arrow::array::{Array, ArrayRef, BinaryArray, BooleanArray, Float32Array, Float32Builder, Float64Array, ListArray, ListBuilder, StringArray, UInt32Array};
+use rhpipe_engine::arrow::array::{
+    Array, ArrayRef, BinaryArray, BooleanArray, Float32Array, Float32Builder, Float64Array, ListArray, ListBuilder,
+    StringArray, UInt32Array,
+};
 use rhpipe_engine::arrow::datatypes::{DataType, Field, Float64Type, Schema, SchemaRef};
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::streamed::StreamedColumn;
@@ -59,9 +62,9 @@ use rhpipe_reghead::neighbourhood::TokenField;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use truth::{Location, Truth};
 use std::sync::Arc;
 use std::time::Instant;
+use truth::{Location, Truth};
 
 /// `register:` config section.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -139,7 +142,11 @@ pub struct RegheadMethodConfig {
 
 impl Default for RegheadMethodConfig {
     fn default() -> Self {
-        RegheadMethodConfig { weights: PathBuf::from("stages/reghead/weights/fixture.safetensors"), device: "cpu".into(), anchors: None }
+        RegheadMethodConfig {
+            weights: PathBuf::from("stages/reghead/weights/fixture.safetensors"),
+            device: "cpu".into(),
+            anchors: None,
+        }
     }
 }
 
@@ -201,7 +208,9 @@ impl RegisterConfig {
 pub enum RegisterError {
     #[error("register.methods names `{0}`: not `identity`, `optim`, `reghead` or a key of register.imported")]
     UnknownMethod(String),
-    #[error("register.held_out_only needs `reghead` in register.methods (its weights say which identities were trained on)")]
+    #[error(
+        "register.held_out_only needs `reghead` in register.methods (its weights say which identities were trained on)"
+    )]
     HeldOutWithoutReghead,
     #[error("register.reghead.weights: {0}")]
     Weights(#[from] rhpipe_reghead::RegHeadError),
@@ -255,15 +264,32 @@ pub struct Score<'a> {
 }
 
 /// The columns [`read_scores`] needs: a projection that skips the meshes.
-pub const SCORE_COLUMNS: &[&str] = &["identity", "expression", "method", "identity_seconds", "gt_error", "gt_error_eye", "gt_error_mouth", "trained_on"];
+pub const SCORE_COLUMNS: &[&str] = &[
+    "identity",
+    "expression",
+    "method",
+    "identity_seconds",
+    "gt_error",
+    "gt_error_eye",
+    "gt_error_mouth",
+    "trained_on",
+];
 
 /// The reader of `register`'s scores ([`SCORE_COLUMNS`] suffice).
 pub fn read_scores(batches: &[RecordBatch]) -> Result<Vec<Score<'_>>, table::TableError> {
     let mut rows = Vec::new();
     for b in batches {
-        let (ids, exprs, methods) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?, column::<StringArray>(b, "method")?);
+        let (ids, exprs, methods) = (
+            column::<StringArray>(b, "identity")?,
+            column::<StringArray>(b, "expression")?,
+            column::<StringArray>(b, "method")?,
+        );
         let seconds = column::<Float64Array>(b, "identity_seconds")?;
-        let errors = [column::<Float32Array>(b, "gt_error")?, column::<Float32Array>(b, "gt_error_eye")?, column::<Float32Array>(b, "gt_error_mouth")?];
+        let errors = [
+            column::<Float32Array>(b, "gt_error")?,
+            column::<Float32Array>(b, "gt_error_eye")?,
+            column::<Float32Array>(b, "gt_error_mouth")?,
+        ];
         let trained = column::<BooleanArray>(b, "trained_on")?;
         rows.extend((0..b.num_rows()).map(|i| Score {
             identity: ids.value(i),
@@ -283,7 +309,11 @@ pub fn read(batches: &[RecordBatch]) -> Result<Vec<Prediction<'_>>, table::Table
     for b in batches {
         let (corresponded, meshes) = (column::<BooleanArray>(b, "corresponded")?, column::<BinaryArray>(b, "mesh")?);
         let scores = read_scores(std::slice::from_ref(b))?.into_iter().enumerate();
-        rows.extend(scores.map(|(i, score)| Prediction { score, corresponded: corresponded.value(i), mesh: meshes.is_valid(i).then(|| meshes.value(i)) }));
+        rows.extend(scores.map(|(i, score)| Prediction {
+            score,
+            corresponded: corresponded.value(i),
+            mesh: meshes.is_valid(i).then(|| meshes.value(i)),
+        }));
     }
     Ok(rows)
 }
@@ -366,12 +396,23 @@ fn stream_of(identity: &str) -> u64 {
 }
 
 /// The neutral's `anchors` and `queries` for an identity (its own stream of `anchor_seed`).
-fn rig_of(neutral: &Mesh, identity: &str, config: &RegisterConfig, anchors: usize, queries: usize, fixed_anchors: bool) -> Rig {
+fn rig_of(
+    neutral: &Mesh,
+    identity: &str,
+    config: &RegisterConfig,
+    anchors: usize,
+    queries: usize,
+    fixed_anchors: bool,
+) -> Rig {
     let rig = RigConfig {
         anchors,
         queries,
         fixed_anchors,
-        skinning: SkinningConfig { neighbours: config.skinning_neighbours, normal_ratio: config.normal_ratio, ..SkinningConfig::default() },
+        skinning: SkinningConfig {
+            neighbours: config.skinning_neighbours,
+            normal_ratio: config.normal_ratio,
+            ..SkinningConfig::default()
+        },
     };
     Rig::new(neutral, &rig, &mut Rng::new(config.anchor_seed, stream_of(identity)), stream_of(identity))
 }
@@ -382,25 +423,52 @@ fn read_imported(pattern: &str, identity: &str, expression: &str) -> Result<Mesh
     if !path.is_file() {
         return Err(format!("identity {identity}, expression {expression}: no prediction at {}", path.display()));
     }
-    rhpipe_geometry::read_mesh(&path).map(|(m, _)| m).map_err(|e| format!("identity {identity}, expression {expression}: {e}"))
+    rhpipe_geometry::read_mesh(&path)
+        .map(|(m, _)| m)
+        .map_err(|e| format!("identity {identity}, expression {expression}: {e}"))
 }
 
 /// Per target expression, the anchor transforms of `optim` or `reghead` for one identity
 /// (the rig and the per-identity set-up shared by its targets).
 type AnchorRegistration<'a> = Box<dyn Fn(&str) -> Result<Vec<PivotedSimilarity>, Rejection> + Sync + 'a>;
 
-fn anchor_method<'a>(method: &Method, config: &'a RegisterConfig, neutral_name: &str, item: &'a Item, inputs: &'a Inputs, rig: &'a Rig, reghead: Option<&'a rhpipe_reghead::Registrar>) -> Result<AnchorRegistration<'a>, Rejection> {
-    let reject = |code: Code, message: String| Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity));
-    let target_mesh = move |e: &str| inputs.meshes.get(e).ok_or_else(|| Rejection::identity(&item.identity, Code::MissingMesh, format!("identity {}: no aligned `{e}` mesh", item.identity)));
+fn anchor_method<'a>(
+    method: &Method,
+    config: &'a RegisterConfig,
+    neutral_name: &str,
+    item: &'a Item,
+    inputs: &'a Inputs,
+    rig: &'a Rig,
+    reghead: Option<&'a rhpipe_reghead::Registrar>,
+) -> Result<AnchorRegistration<'a>, Rejection> {
+    let reject = |code: Code, message: String| {
+        Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity))
+    };
+    let target_mesh = move |e: &str| {
+        inputs.meshes.get(e).ok_or_else(|| {
+            Rejection::identity(
+                &item.identity,
+                Code::MissingMesh,
+                format!("identity {}: no aligned `{e}` mesh", item.identity),
+            )
+        })
+    };
     let stream = move |e: &str| Rng::new(config.anchor_seed, stream_of(&format!("{}/{e}", item.identity)));
     if *method == Method::Reghead {
         let Some(model) = reghead else { return Err(reject(Code::BadConfig, "reghead: no weights loaded".into())) };
         let tokens = |e: &str| inputs.fields.get(e).map(|(f, s)| TokenField::from_fields(f, s, model.segmentation()));
-        let neutral_field = tokens(neutral_name).ok_or_else(|| reject(Code::MissingVoxels, format!("no voxel tokens of `{neutral_name}`")))?;
+        let neutral_field = tokens(neutral_name)
+            .ok_or_else(|| reject(Code::MissingVoxels, format!("no voxel tokens of `{neutral_name}`")))?;
         let graph = model.graph(&rig.anchors);
         return Ok(Box::new(move |e: &str| {
             target_mesh(e)?;
-            let target = tokens(e).ok_or_else(|| Rejection::identity(&item.identity, Code::MissingVoxels, format!("identity {}: no voxel tokens of `{e}`", item.identity)))?;
+            let target = tokens(e).ok_or_else(|| {
+                Rejection::identity(
+                    &item.identity,
+                    Code::MissingVoxels,
+                    format!("identity {}: no voxel tokens of `{e}`", item.identity),
+                )
+            })?;
             // A network per target: libtorch tensors are not shared between threads (and
             // building one from the loaded weights costs microseconds).
             Ok(model.session().register(&rig.anchors, &graph, &neutral_field, &target, &mut stream(e)))
@@ -419,7 +487,12 @@ fn anchor_method<'a>(method: &Method, config: &'a RegisterConfig, neutral_name: 
         let points: Vec<Vec3> = samples.iter().map(|p| p.position).collect();
         let normals: Vec<Vec3> = samples.iter().map(|p| p.normal).collect();
         let target_features = features_at(inputs.fields.get(e), &points, &channels);
-        let source = optim::Source { anchors: &rig.anchors, queries: &rig.queries, query_features: &query_features, skinning: &rig.query_skinning };
+        let source = optim::Source {
+            anchors: &rig.anchors,
+            queries: &rig.queries,
+            query_features: &query_features,
+            skinning: &rig.query_skinning,
+        };
         let target_side = optim::Target { points: &points, normals: &normals, features: &target_features };
         Ok(optim::register(&source, &target_side, &config.optim).transforms)
     }))
@@ -427,9 +500,24 @@ fn anchor_method<'a>(method: &Method, config: &'a RegisterConfig, neutral_name: 
 
 /// The identity's ground truth (when configured, readable and made for these
 /// reconstructions: `truth`) and where the neutral's vertices lie on it.
-fn truth_of(config: &RegisterConfig, device: &rhpipe_render::Device, item: &Item, inputs: &Inputs, neutral_name: &str, neutral: &Mesh) -> Option<(Truth, Vec<Location>)> {
+fn truth_of(
+    config: &RegisterConfig,
+    device: &rhpipe_render::Device,
+    item: &Item,
+    inputs: &Inputs,
+    neutral_name: &str,
+    neutral: &Mesh,
+) -> Option<(Truth, Vec<Location>)> {
     let (root, transform) = (config.ground_truth.as_ref()?, inputs.neutral_transform.as_ref()?);
-    match Truth::load(device, &root.join(&item.identity), &item.identity, &item.expressions, neutral_name, transform, &inputs.reconstructions) {
+    match Truth::load(
+        device,
+        &root.join(&item.identity),
+        &item.identity,
+        &item.expressions,
+        neutral_name,
+        transform,
+        &inputs.reconstructions,
+    ) {
         Ok(t) => {
             let located = t.locate(&neutral.positions);
             Some((t, located))
@@ -442,12 +530,20 @@ fn truth_of(config: &RegisterConfig, device: &rhpipe_render::Device, item: &Item
 }
 
 /// Per identity, per expression: the SHA-256 of the reconstruction `import` read.
-fn reconstruction_digests(import: &[RecordBatch]) -> Result<BTreeMap<String, BTreeMap<String, String>>, table::TableError> {
+fn reconstruction_digests(
+    import: &[RecordBatch],
+) -> Result<BTreeMap<String, BTreeMap<String, String>>, table::TableError> {
     let mut out: BTreeMap<String, BTreeMap<String, String>> = BTreeMap::new();
     for b in import {
-        let (ids, exprs, digests) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?, column::<StringArray>(b, "sha256")?);
+        let (ids, exprs, digests) = (
+            column::<StringArray>(b, "identity")?,
+            column::<StringArray>(b, "expression")?,
+            column::<StringArray>(b, "sha256")?,
+        );
         for i in 0..b.num_rows() {
-            out.entry(ids.value(i).to_string()).or_default().insert(exprs.value(i).to_string(), digests.value(i).to_string());
+            out.entry(ids.value(i).to_string())
+                .or_default()
+                .insert(exprs.value(i).to_string(), digests.value(i).to_string());
         }
     }
     Ok(out)
@@ -456,8 +552,15 @@ fn reconstruction_digests(import: &[RecordBatch]) -> Result<BTreeMap<String, BTr
 /// An imported method's rows: each expression's file read (a problem recorded in its row,
 /// not a rejection), scored where it shares the neutral's topology. `Err`: the method has no
 /// configured pattern.
-fn imported_rows(config: &RegisterConfig, name: &str, item: &Item, neutral: &Mesh, gt: &dyn Fn(&str, &[Vec3]) -> Option<[Option<f32>; 3]>) -> Result<Vec<Row>, String> {
-    let pattern = config.imported.get(name).ok_or_else(|| RegisterError::UnknownMethod(name.to_string()).to_string())?;
+fn imported_rows(
+    config: &RegisterConfig,
+    name: &str,
+    item: &Item,
+    neutral: &Mesh,
+    gt: &dyn Fn(&str, &[Vec3]) -> Option<[Option<f32>; 3]>,
+) -> Result<Vec<Row>, String> {
+    let pattern =
+        config.imported.get(name).ok_or_else(|| RegisterError::UnknownMethod(name.to_string()).to_string())?;
     Ok(item
         .expressions
         .iter()
@@ -480,12 +583,24 @@ fn imported_rows(config: &RegisterConfig, name: &str, item: &Item, neutral: &Mes
 }
 
 /// Every method's rows for one identity.
-fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_render::Device, item: &Item, inputs: &Inputs, reghead: Option<&rhpipe_reghead::Registrar>) -> Result<Vec<Row>, Rejection> {
-    let reject = |code: Code, message: String| Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity));
+fn identity_rows(
+    config: &RegisterConfig,
+    neutral_name: &str,
+    device: &rhpipe_render::Device,
+    item: &Item,
+    inputs: &Inputs,
+    reghead: Option<&rhpipe_reghead::Registrar>,
+) -> Result<Vec<Row>, Rejection> {
+    let reject = |code: Code, message: String| {
+        Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity))
+    };
     if config.held_out_only && reghead.is_some_and(|m| m.meta.training_identities.contains(&item.identity)) {
         return Ok(Vec::new());
     }
-    let neutral = inputs.meshes.get(neutral_name).ok_or_else(|| reject(Code::MissingNeutral, format!("no aligned `{neutral_name}` mesh")))?;
+    let neutral = inputs
+        .meshes
+        .get(neutral_name)
+        .ok_or_else(|| reject(Code::MissingNeutral, format!("no aligned `{neutral_name}` mesh")))?;
     // The truth is a score, not an input: where it is missing or unreadable the rows have
     // no gt_error (and a warning says why); the registration itself goes on.
     let truth = truth_of(config, device, item, inputs, neutral_name, neutral);
@@ -493,7 +608,9 @@ fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_re
     // come from the faces around each vertex.
     let labels = neutral.labels_per_vertex();
     let labels = labels.as_deref();
-    let gt = |expression: &str, positions: &[Vec3]| truth.as_ref().map(|(t, located)| t.errors(expression, located, positions, labels));
+    let gt = |expression: &str, positions: &[Vec3]| {
+        truth.as_ref().map(|(t, located)| t.errors(expression, located, positions, labels))
+    };
     let mut rows = Vec::new();
     for method in config.parsed_methods().map_err(|e| reject(Code::UnknownMethod, e.to_string()))? {
         let started = Instant::now();
@@ -501,14 +618,25 @@ fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_re
             Method::Identity => {
                 for e in &item.expressions {
                     let t = Instant::now();
-                    rows.push(Row { expression: e.clone(), method: method.name().to_string(), corresponded: true, mesh: Some(neutral.clone()), seconds: t.elapsed().as_secs_f64(), gt: gt(e, &neutral.positions), ..Row::default() });
+                    rows.push(Row {
+                        expression: e.clone(),
+                        method: method.name().to_string(),
+                        corresponded: true,
+                        mesh: Some(neutral.clone()),
+                        seconds: t.elapsed().as_secs_f64(),
+                        gt: gt(e, &neutral.positions),
+                        ..Row::default()
+                    });
                 }
             }
             Method::Optim | Method::Reghead => {
                 // The network is run on the anchor distribution it was trained on.
                 let reghead = reghead.filter(|_| method == Method::Reghead);
                 let (anchors, fixed_anchors) = match reghead {
-                    Some(model) => (config.reghead.anchors.or(model.training_anchors()).unwrap_or(config.anchors), config.fixed_anchors || model.training_fixed_anchors()),
+                    Some(model) => (
+                        config.reghead.anchors.or(model.training_anchors()).unwrap_or(config.anchors),
+                        config.fixed_anchors || model.training_fixed_anchors(),
+                    ),
                     None => (config.anchors, config.fixed_anchors),
                 };
                 // The network predicts the anchors' transforms from voxel tokens alone: the
@@ -526,7 +654,11 @@ fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_re
                     .par_iter()
                     .map(|e| {
                         let t = Instant::now();
-                        let transforms = if e == neutral_name { vec![PivotedSimilarity::IDENTITY; rig.anchors.len()] } else { register_to(e)? };
+                        let transforms = if e == neutral_name {
+                            vec![PivotedSimilarity::IDENTITY; rig.anchors.len()]
+                        } else {
+                            register_to(e)?
+                        };
                         Ok((transforms, t.elapsed()))
                     })
                     .collect::<Result<Vec<_>, Rejection>>()?;
@@ -536,10 +668,24 @@ fn identity_rows(config: &RegisterConfig, neutral_name: &str, device: &rhpipe_re
                     let flat: Vec<f32> = transforms.iter().flat_map(|t| t.to_row()).collect();
                     let error = gt(e, &positions);
                     let trained_on = reghead.map(|m| m.meta.training_identities.contains(&item.identity));
-                    rows.push(Row { expression: e.clone(), method: method.name().to_string(), corresponded: true, mesh: Some(neutral.with_positions(positions)), anchors: Some(anchors_flat.clone()), transforms: Some(flat), seconds: t.elapsed().as_secs_f64(), gt: error, trained_on, ..Row::default() });
+                    rows.push(Row {
+                        expression: e.clone(),
+                        method: method.name().to_string(),
+                        corresponded: true,
+                        mesh: Some(neutral.with_positions(positions)),
+                        anchors: Some(anchors_flat.clone()),
+                        transforms: Some(flat),
+                        seconds: t.elapsed().as_secs_f64(),
+                        gt: error,
+                        trained_on,
+                        ..Row::default()
+                    });
                 }
             }
-            Method::Imported(name) => rows.extend(imported_rows(config, name, item, neutral, &gt).map_err(|message| reject(Code::UnknownMethod, message))?),
+            Method::Imported(name) => rows.extend(
+                imported_rows(config, name, item, neutral, &gt)
+                    .map_err(|message| reject(Code::UnknownMethod, message))?,
+            ),
         }
         let total = started.elapsed().as_secs_f64();
         let first = rows.len() - item.expressions.len();
@@ -563,16 +709,28 @@ pub(crate) struct Pending<'a> {
 
 impl Pending<'_> {
     pub(crate) fn decode(&self) -> Inputs {
-        let mut inputs = Inputs { neutral_transform: self.neutral_transform, feature_source: self.feature_source.to_string(), ..Inputs::default() };
+        let mut inputs = Inputs {
+            neutral_transform: self.neutral_transform,
+            feature_source: self.feature_source.to_string(),
+            ..Inputs::default()
+        };
         for (expression, mesh) in &self.meshes {
             // An unreadable mesh is missing (the identity's rejection says so).
             match mesh.decode() {
                 Ok(mesh) => _ = inputs.meshes.insert(expression.to_string(), mesh),
-                Err(e) => tracing::warn!("identity {}, expression {expression}: aligned mesh unreadable: {e}", self.identity),
+                Err(e) => {
+                    tracing::warn!("identity {}, expression {expression}: aligned mesh unreadable: {e}", self.identity)
+                }
             }
         }
         for row in &self.fields {
-            inputs.fields.insert(row.expression.to_string(), (VoxelField::new(row.voxels, row.features.to_vec(), 8), VoxelField::new(row.voxels, row.seg.to_vec(), 2)));
+            inputs.fields.insert(
+                row.expression.to_string(),
+                (
+                    VoxelField::new(row.voxels, row.features.to_vec(), 8),
+                    VoxelField::new(row.voxels, row.seg.to_vec(), 2),
+                ),
+            );
         }
         inputs
     }
@@ -580,16 +738,28 @@ impl Pending<'_> {
 
 /// Gathers every identity's aligned meshes (held in `align`, or `streamed`), transforms and
 /// voxel rows, undecoded.
-pub(crate) fn gather_inputs<'a>(align: &'a [RecordBatch], streamed: Option<&'a StreamedColumn>, voxelize: &'a [RecordBatch], neutral: &str) -> Result<BTreeMap<&'a str, Pending<'a>>, table::TableError> {
+pub(crate) fn gather_inputs<'a>(
+    align: &'a [RecordBatch],
+    streamed: Option<&'a StreamedColumn>,
+    voxelize: &'a [RecordBatch],
+    neutral: &str,
+) -> Result<BTreeMap<&'a str, Pending<'a>>, table::TableError> {
     let mut by_identity: BTreeMap<&str, Pending> = BTreeMap::new();
     let mut meshes = MeshAt::of_rows(align, streamed)?.into_iter();
     for b in align {
-        let (ids, exprs, transforms) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?, column::<ListArray>(b, "transform")?);
+        let (ids, exprs, transforms) = (
+            column::<StringArray>(b, "identity")?,
+            column::<StringArray>(b, "expression")?,
+            column::<ListArray>(b, "transform")?,
+        );
         for (i, mesh) in (0..b.num_rows()).zip(meshes.by_ref()) {
-            let pending = by_identity.entry(ids.value(i)).or_insert_with(|| Pending { identity: ids.value(i), ..Pending::default() });
+            let pending = by_identity
+                .entry(ids.value(i))
+                .or_insert_with(|| Pending { identity: ids.value(i), ..Pending::default() });
             pending.meshes.extend(mesh.map(|m| (exprs.value(i), m)));
             if exprs.value(i) == neutral {
-                pending.neutral_transform = <[f64; 16]>::try_from(table::list_values::<Float64Type>(transforms, "transform", i)?).ok();
+                pending.neutral_transform =
+                    <[f64; 16]>::try_from(table::list_values::<Float64Type>(transforms, "transform", i)?).ok();
             }
         }
     }
@@ -604,8 +774,15 @@ pub(crate) fn gather_inputs<'a>(align: &'a [RecordBatch], streamed: Option<&'a S
 }
 
 /// Every identity's [`Inputs`], decoded (training and the benchmark use them all).
-pub(crate) fn decoded_inputs(align: &[RecordBatch], voxelize: &[RecordBatch], neutral: &str) -> Result<BTreeMap<String, Inputs>, table::TableError> {
-    Ok(gather_inputs(align, None, voxelize, neutral)?.into_iter().map(|(identity, pending)| (identity.to_string(), pending.decode())).collect())
+pub(crate) fn decoded_inputs(
+    align: &[RecordBatch],
+    voxelize: &[RecordBatch],
+    neutral: &str,
+) -> Result<BTreeMap<String, Inputs>, table::TableError> {
+    Ok(gather_inputs(align, None, voxelize, neutral)?
+        .into_iter()
+        .map(|(identity, pending)| (identity.to_string(), pending.decode()))
+        .collect())
 }
 
 fn f32_lists(rows: &[(String, Row)], pick: impl Fn(&Row) -> Option<&Vec<f32>>) -> ArrayRef {
@@ -633,10 +810,16 @@ fn load_reghead(config: &RegisterConfig) -> Result<Option<rhpipe_reghead::Regist
 /// The benchmark: each anchor method of `register.methods` (`optim`, `reghead`) alone on
 /// every identity, one identity at a time; (identity, method, targets, seconds) — the
 /// identity's whole registration (rig, every target, the LBS of the neutral's vertices).
-pub fn bench_methods(align: &[RecordBatch], voxelize: &[RecordBatch], config: &RegisterConfig, neutral: &str) -> Result<Vec<(String, String, usize, f64)>, String> {
+pub fn bench_methods(
+    align: &[RecordBatch],
+    voxelize: &[RecordBatch],
+    config: &RegisterConfig,
+    neutral: &str,
+) -> Result<Vec<(String, String, usize, f64)>, String> {
     let device = rhpipe_render::Device::new("verbose=0").map_err(|e| e.to_string())?;
     let inputs = decoded_inputs(align, voxelize, neutral).map_err(|e| e.to_string())?;
-    let methods: Vec<Method> = config.parsed_methods().map_err(|e| e.to_string())?.into_iter().filter(Method::is_anchor_method).collect();
+    let methods: Vec<Method> =
+        config.parsed_methods().map_err(|e| e.to_string())?.into_iter().filter(Method::is_anchor_method).collect();
     if methods.is_empty() {
         return Err("register.methods names neither `optim` nor `reghead`: nothing to time".into());
     }
@@ -645,9 +828,20 @@ pub fn bench_methods(align: &[RecordBatch], voxelize: &[RecordBatch], config: &R
     for (identity, inputs) in &inputs {
         let item = Item { identity: identity.clone(), expressions: inputs.fields.keys().cloned().collect() };
         for method in &methods {
-            let config = RegisterConfig { methods: vec![method.name().to_string()], ground_truth: None, held_out_only: false, ..config.clone() };
-            let rows = identity_rows(&config, neutral, &device, &item, inputs, reghead.as_ref()).map_err(|r| r.message)?;
-            out.push((identity.clone(), method.name().to_string(), item.expressions.len().saturating_sub(1), rows.first().map_or(0.0, |r| r.identity_seconds)));
+            let config = RegisterConfig {
+                methods: vec![method.name().to_string()],
+                ground_truth: None,
+                held_out_only: false,
+                ..config.clone()
+            };
+            let rows =
+                identity_rows(&config, neutral, &device, &item, inputs, reghead.as_ref()).map_err(|r| r.message)?;
+            out.push((
+                identity.clone(),
+                method.name().to_string(),
+                item.expressions.len().saturating_sub(1),
+                rows.first().map_or(0.0, |r| r.identity_seconds),
+            ));
         }
     }
     Ok(out)
@@ -662,7 +856,8 @@ impl Stage for Register {
     /// Items and voxel tokens from `voxelize`, meshes and transforms from `align`, the
     /// reconstructions' digests from `import` (what a ground truth must belong to).
     const UPSTREAM: &'static [&'static str] = &["voxelize", "align", "import"];
-    const UPSTREAM_COLUMNS: &'static [(&'static str, &'static [&'static str])] = &[("import", &[rhpipe_engine::IDENTITY_COLUMN, rhpipe_engine::EXPRESSION_COLUMN, "sha256"])];
+    const UPSTREAM_COLUMNS: &'static [(&'static str, &'static [&'static str])] =
+        &[("import", &[rhpipe_engine::IDENTITY_COLUMN, rhpipe_engine::EXPRESSION_COLUMN, "sha256"])];
     /// The aligned meshes are read per identity, when it is registered (`crate::mesh_rows`).
     const UPSTREAM_STREAMED: &'static [(&'static str, &'static str)] = &[("align", "mesh")];
     const GLOBAL_PARAMS: &'static [&'static str] = &["vocabulary.neutral"];
@@ -672,7 +867,15 @@ impl Stage for Register {
     }
 
     fn input_files(&self, _ctx: &RunContext, config: &RegisterConfig) -> Result<Vec<PathBuf>, StageError> {
-        let walk = |root: &Path| -> Vec<PathBuf> { walkdir::WalkDir::new(root).sort_by_file_name().into_iter().flatten().filter(|e| e.file_type().is_file()).map(|e| e.into_path()).collect() };
+        let walk = |root: &Path| -> Vec<PathBuf> {
+            walkdir::WalkDir::new(root)
+                .sort_by_file_name()
+                .into_iter()
+                .flatten()
+                .filter(|e| e.file_type().is_file())
+                .map(|e| e.into_path())
+                .collect()
+        };
         let mut files: Vec<PathBuf> = config.ground_truth.as_deref().map(walk).unwrap_or_default();
         if config.runs(&Method::Reghead) {
             files.push(config.reghead.weights.clone());
@@ -680,13 +883,22 @@ impl Stage for Register {
         for pattern in config.imported.values() {
             // The folder above the first placeholder holds every prediction.
             let fixed = pattern.split('{').next().unwrap_or_default();
-            let root = if fixed.ends_with('/') { PathBuf::from(fixed) } else { PathBuf::from(fixed).parent().map(Path::to_path_buf).unwrap_or_default() };
+            let root = if fixed.ends_with('/') {
+                PathBuf::from(fixed)
+            } else {
+                PathBuf::from(fixed).parent().map(Path::to_path_buf).unwrap_or_default()
+            };
             files.extend(walk(&root));
         }
         Ok(files)
     }
 
-    fn run_shard(&self, ctx: &ShardContext, config: &RegisterConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
+    fn run_shard(
+        &self,
+        ctx: &ShardContext,
+        config: &RegisterConfig,
+        items: &[Item],
+    ) -> Result<ShardOutput, StageError> {
         config.parsed_methods()?;
         if config.held_out_only && !config.runs(&Method::Reghead) {
             return Err(RegisterError::HeldOutWithoutReghead.into());
@@ -695,7 +907,12 @@ impl Stage for Register {
         // stage (a config error, not one identity's).
         let reghead = load_reghead(config)?;
         let device = rhpipe_render::Device::new("verbose=0").map_err(RegisterError::from)?;
-        let pending = gather_inputs(ctx.upstream("align")?, Some(ctx.streamed("align", "mesh")?), ctx.upstream("voxelize")?, &ctx.run.vocabulary.neutral)?;
+        let pending = gather_inputs(
+            ctx.upstream("align")?,
+            Some(ctx.streamed("align", "mesh")?),
+            ctx.upstream("voxelize")?,
+            &ctx.run.vocabulary.neutral,
+        )?;
         let digests = reconstruction_digests(ctx.upstream("import")?)?;
         let empty = Pending::default();
         let outcomes: Vec<Result<Vec<(String, Row)>, Rejection>> = items
@@ -709,13 +926,19 @@ impl Stage for Register {
             })
             .collect();
         let (rows, rejections) = table::split_outcomes(outcomes);
-        let gt = |k: usize| -> ArrayRef { Arc::new(rows.iter().map(|(_, r)| r.gt.and_then(|g| g[k])).collect::<Float32Array>()) };
+        let gt = |k: usize| -> ArrayRef {
+            Arc::new(rows.iter().map(|(_, r)| r.gt.and_then(|g| g[k])).collect::<Float32Array>())
+        };
         let columns: Vec<ArrayRef> = vec![
             table::strings(rows.iter().map(|(id, _)| Some(id.as_str()))),
             table::strings(rows.iter().map(|(_, r)| Some(r.expression.as_str()))),
             table::strings(rows.iter().map(|(_, r)| Some(r.method.as_str()))),
             Arc::new(rows.iter().map(|(_, r)| Some(r.corresponded)).collect::<BooleanArray>()),
-            Arc::new(rows.iter().map(|(_, r)| r.encoded.as_ref().map_or(0, |(_, vertices)| *vertices)).collect::<UInt32Array>()),
+            Arc::new(
+                rows.iter()
+                    .map(|(_, r)| r.encoded.as_ref().map_or(0, |(_, vertices)| *vertices))
+                    .collect::<UInt32Array>(),
+            ),
             table::binaries(rows.iter().map(|(_, r)| r.encoded.as_ref().map(|(bytes, _)| bytes.as_slice())))?,
             f32_lists(&rows, |r| r.anchors.as_ref()),
             f32_lists(&rows, |r| r.transforms.as_ref()),
@@ -748,10 +971,16 @@ impl Stage for Register {
             return None;
         }
         let cell = |sum: f64, n: usize| if n == 0 { "-".to_string() } else { format!("{:.5}", sum / n as f64) };
-        let mut text = format!("{:<12} {:>10} {:>10} {:>10} {:>12}\n", "method", "gt_error", "eye", "mouth", "s/identity");
+        let mut text =
+            format!("{:<12} {:>10} {:>10} {:>10} {:>12}\n", "method", "gt_error", "eye", "mouth", "s/identity");
         for (method, (sums, counts, times)) in &by_method {
             let mean_time = times.values().sum::<f64>() / times.len().max(1) as f64;
-            text.push_str(&format!("{method:<12} {:>10} {:>10} {:>10} {mean_time:>12.3}\n", cell(sums[0], counts[0]), cell(sums[1], counts[1]), cell(sums[2], counts[2])));
+            text.push_str(&format!(
+                "{method:<12} {:>10} {:>10} {:>10} {mean_time:>12.3}\n",
+                cell(sums[0], counts[0]),
+                cell(sums[1], counts[1]),
+                cell(sums[2], counts[2])
+            ));
         }
         text.push_str("(gt_error: mean per-vertex distance to the ground-truth blendshape, head size = 1, every expression incl. the neutral)");
         Some(text)
@@ -772,7 +1001,11 @@ impl BlendshapeSet {
         let mut positions = self.neutral.positions.clone();
         for (name, w) in weights {
             let (_, target) = self.targets.iter().find(|(t, _)| t == name).ok_or_else(|| {
-                format!("identity {} has no blendshape `{name}` (it has: {})", self.identity, self.targets.iter().map(|(t, _)| t.as_str()).collect::<Vec<_>>().join(", "))
+                format!(
+                    "identity {} has no blendshape `{name}` (it has: {})",
+                    self.identity,
+                    self.targets.iter().map(|(t, _)| t.as_str()).collect::<Vec<_>>().join(", ")
+                )
             })?;
             for (p, (t, v0)) in positions.iter_mut().zip(target.positions.iter().zip(&self.neutral.positions)) {
                 for k in 0..3 {
@@ -786,7 +1019,11 @@ impl BlendshapeSet {
 
 /// The blendshape sets of `method` in `register`'s output (corresponded rows only),
 /// identities sorted, targets in `vocabulary` order.
-pub fn blendshape_sets(output: &[RecordBatch], method: &str, vocabulary: &rhpipe_engine::Vocabulary) -> Result<Vec<BlendshapeSet>, String> {
+pub fn blendshape_sets(
+    output: &[RecordBatch],
+    method: &str,
+    vocabulary: &rhpipe_engine::Vocabulary,
+) -> Result<Vec<BlendshapeSet>, String> {
     let mut by_identity: BTreeMap<String, BTreeMap<String, Mesh>> = BTreeMap::new();
     let mut methods = std::collections::BTreeSet::new();
     for row in read(output).map_err(|e| e.to_string())? {
@@ -797,7 +1034,10 @@ pub fn blendshape_sets(output: &[RecordBatch], method: &str, vocabulary: &rhpipe
         by_identity.entry(identity.to_string()).or_default().insert(expression.to_string(), mesh);
     }
     if !methods.contains(method) {
-        return Err(format!("register has no rows for method `{method}` (it has: {})", methods.into_iter().collect::<Vec<_>>().join(", ")));
+        return Err(format!(
+            "register has no rows for method `{method}` (it has: {})",
+            methods.into_iter().collect::<Vec<_>>().join(", ")
+        ));
     }
     let mut sets = Vec::new();
     for (identity, mut meshes) in by_identity {
@@ -829,7 +1069,8 @@ mod tests {
         let neutral = rhpipe_geometry::shapes::icosphere([0.0; 3], 0.5, 2);
         let mut up = neutral.clone();
         up.positions.iter_mut().for_each(|p| p[1] += 0.1);
-        let set = BlendshapeSet { identity: "x".into(), neutral: neutral.clone(), targets: vec![("up".into(), up.clone())] };
+        let set =
+            BlendshapeSet { identity: "x".into(), neutral: neutral.clone(), targets: vec![("up".into(), up.clone())] };
         assert_eq!(set.blend(&[]).unwrap().positions, neutral.positions);
         assert_eq!(set.blend(&[("up".into(), 1.0)]).unwrap().positions, up.positions);
         let half = set.blend(&[("up".into(), 0.5)]).unwrap();

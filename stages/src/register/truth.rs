@@ -52,15 +52,31 @@ pub(super) struct Truth {
 impl Truth {
     /// Reads and checks an identity's truth; `Err` says why the identity has no score.
     /// `reconstructions`: per expression, the imported file's SHA-256.
-    pub(super) fn load(device: &rhpipe_render::Device, folder: &Path, identity: &str, expressions: &[String], neutral_name: &str, transform: &[f64; 16], reconstructions: &BTreeMap<String, String>) -> Result<Truth, String> {
+    pub(super) fn load(
+        device: &rhpipe_render::Device,
+        folder: &Path,
+        identity: &str,
+        expressions: &[String],
+        neutral_name: &str,
+        transform: &[f64; 16],
+        reconstructions: &BTreeMap<String, String>,
+    ) -> Result<Truth, String> {
         let provenance_path = folder.join(PROVENANCE_FILE);
         let provenance: Provenance = std::fs::read(&provenance_path)
-            .map_err(|e| format!("{}: {e} (the truth must name the reconstructions it was made for)", provenance_path.display()))
-            .and_then(|bytes| serde_json::from_slice(&bytes).map_err(|e| format!("{}: {e}", provenance_path.display())))?;
+            .map_err(|e| {
+                format!("{}: {e} (the truth must name the reconstructions it was made for)", provenance_path.display())
+            })
+            .and_then(|bytes| {
+                serde_json::from_slice(&bytes).map_err(|e| format!("{}: {e}", provenance_path.display()))
+            })?;
         let belongs = |e: &str| -> Result<(), String> {
             match (provenance.reconstructions.get(e), reconstructions.get(e)) {
                 (Some(made_for), Some(imported)) if made_for == imported => Ok(()),
-                (Some(made_for), Some(imported)) => Err(format!("the truth was made for another `{e}` reconstruction (sha256 {}…, imported {}…)", short(made_for), short(imported))),
+                (Some(made_for), Some(imported)) => Err(format!(
+                    "the truth was made for another `{e}` reconstruction (sha256 {}…, imported {}…)",
+                    short(made_for),
+                    short(imported)
+                )),
                 (None, _) => Err(format!("{} names no `{e}` reconstruction", provenance_path.display())),
                 (_, None) => Err(format!("no imported `{e}` reconstruction to compare with")),
             }
@@ -69,7 +85,12 @@ impl Truth {
             let path = folder.join(format!("{e}.glb"));
             let (mut mesh, _) = rhpipe_geometry::read_mesh(&path).map_err(|err| err.to_string())?;
             if mesh.positions.len() != provenance.vertices {
-                return Err(format!("{}: {} vertices, the provenance says {}", path.display(), mesh.positions.len(), provenance.vertices));
+                return Err(format!(
+                    "{}: {} vertices, the provenance says {}",
+                    path.display(),
+                    mesh.positions.len(),
+                    provenance.vertices
+                ));
             }
             mesh.positions = mesh.positions.iter().map(|p| apply_matrix(transform, *p)).collect();
             Ok(mesh)
@@ -80,7 +101,10 @@ impl Truth {
         for e in expressions {
             let mesh = belongs(e).and_then(|()| read(e)).and_then(|m| match m.triangles == neutral.triangles {
                 true => Ok(m),
-                false => Err(format!("{}: other triangles than the truth's `{neutral_name}`", folder.join(format!("{e}.glb")).display())),
+                false => Err(format!(
+                    "{}: other triangles than the truth's `{neutral_name}`",
+                    folder.join(format!("{e}.glb")).display()
+                )),
             });
             match mesh {
                 Ok(mesh) => _ = meshes.insert(e.clone(), mesh),
@@ -105,7 +129,13 @@ impl Truth {
 
     /// Mean per-vertex error of `predicted` (neutral topology) against the truth of
     /// `expression`, overall and per label (1 eye, 2 mouth); `None` where there is no truth.
-    pub(super) fn errors(&self, expression: &str, located: &[Location], predicted: &[Vec3], labels: Option<&[u8]>) -> [Option<f32>; 3] {
+    pub(super) fn errors(
+        &self,
+        expression: &str,
+        located: &[Location],
+        predicted: &[Vec3],
+        labels: Option<&[u8]>,
+    ) -> [Option<f32>; 3] {
         let Some(truth) = self.expressions.get(expression) else { return [None; 3] };
         let mut sums = [(0.0f64, 0usize); 3];
         for (i, (loc, p)) in located.iter().zip(predicted).enumerate() {
@@ -121,7 +151,11 @@ impl Truth {
             }
         }
         let mean = |(s, n): (f64, usize)| (n > 0).then(|| (s / n as f64) as f32);
-        [mean(sums[0]), if labels.is_some() { mean(sums[1]) } else { None }, if labels.is_some() { mean(sums[2]) } else { None }]
+        [
+            mean(sums[0]),
+            if labels.is_some() { mean(sums[1]) } else { None },
+            if labels.is_some() { mean(sums[2]) } else { None },
+        ]
     }
 }
 

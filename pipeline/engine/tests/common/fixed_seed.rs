@@ -9,7 +9,11 @@ pub fn fixed_seed(cases: u32) -> Config {
     let from_env = Config::default();
     Config {
         cases: if std::env::var_os("PROPTEST_CASES").is_some() { from_env.cases } else { cases },
-        rng_seed: if std::env::var_os("PROPTEST_RNG_SEED").is_some() { from_env.rng_seed } else { RngSeed::Fixed(20_261_216) },
+        rng_seed: if std::env::var_os("PROPTEST_RNG_SEED").is_some() {
+            from_env.rng_seed
+        } else {
+            RngSeed::Fixed(20_261_216)
+        },
         failure_persistence: None,
         ..from_env
     }
