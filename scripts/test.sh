@@ -5,6 +5,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
+# Formatting (rustfmt.toml) and lints ([workspace.lints] in Cargo.toml): a warning fails.
+cargo fmt --all --check
+cargo clippy --locked --workspace --all-targets -- -D warnings
 export RHPIPE_PYTHON="$PWD/.venv/bin/python"
 eval "$(bash scripts/slurm.sh start)"
 trap 'bash scripts/slurm.sh stop' EXIT

@@ -184,8 +184,7 @@ fn the_report_is_complete_reproducible_and_linked() {
     columns[index] = Arc::new(other);
     changed[0] = RecordBatch::try_new(b.schema(), columns).unwrap();
     let error = rhpipe_stages::report::build(&changed, &[], &rhpipe_stages::report::ReportConfig::default())
-        .err()
-        .expect("mixed protocols are refused")
+        .expect_err("mixed protocols are refused")
         .to_string();
     assert!(error.contains("`resolution`") && error.contains("128") && error.contains("512"), "{error}");
 

@@ -253,7 +253,7 @@ fn trellis_slat_npz_latents_are_read_at_their_coordinates() {
                     items.len() > 1 && items[items.len() - 2].0 != ids.value(i) && items[0].0 != ids.value(i);
                 let what = if first_of_second && kind != "good" {
                     kind
-                } else if items.len() % 2 == 0 {
+                } else if items.len().is_multiple_of(2) {
                     "stored"
                 } else {
                     "compressed"
@@ -273,7 +273,7 @@ fn trellis_slat_npz_latents_are_read_at_their_coordinates() {
         "import numpy as np\n{bomb}for line in open('{}'):\n    src, out, kind = line.split()\n    v = np.load(src).astype(np.int64)\n    xyz = np.stack([v % 64, (v // 64) % 64, v // 4096], 1)\n    feats = (np.arange(8)[None, :] + xyz[:, :1] + xyz[:, 1:2] / 64.0).astype(np.float32)\n    coords = xyz.astype(np.uint8)\n    if kind == 'float64': feats = feats.astype(np.float64)\n    if kind == 'shape': feats = feats[:, :7]\n    if kind == 'outside': coords[0] = [70, 0, 0]\n    if kind == 'bomb':\n        bomb(out, coords)\n        continue\n    (np.savez if kind == 'stored' else np.savez_compressed)(out, feats=feats, coords=coords)\n",
         jobs_path.display()
     );
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let python =
         std::env::var("RHPIPE_PYTHON").map(std::path::PathBuf::from).unwrap_or_else(|_| root.join(".venv/bin/python"));
     assert!(python.exists(), "{} not found: run `bash scripts/setup.sh`, or set RHPIPE_PYTHON", python.display());

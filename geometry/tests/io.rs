@@ -218,13 +218,13 @@ fn a_glb_naming_an_accessor_that_does_not_exist_is_an_error_not_a_panic() {
     // Found by the GLB fuzz target: gltf-json 1.4 panics validating such a file.
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("m.glb");
-    rhpipe_geometry::gltf_io::write_glb(&rhpipe_geometry::shapes::icosphere([0.0; 3], 1.0, 1), &path).unwrap();
+    write_glb(&icosphere([0.0; 3], 1.0, 1), &path).unwrap();
     let mut bytes = std::fs::read(&path).unwrap();
     let needle = b"\"POSITION\":0";
     let at = bytes.windows(needle.len()).position(|w| w == needle).expect("the writer names POSITION accessor 0");
     bytes[at + needle.len() - 1] = b'9';
     std::fs::write(&path, &bytes).unwrap();
-    let err = rhpipe_geometry::gltf_io::read_gltf(&path).unwrap_err().to_string();
+    let err = read_gltf(&path).unwrap_err().to_string();
     assert!(err.contains("m.glb") && err.contains("malformed glTF"), "{err}");
 }
 
@@ -267,7 +267,7 @@ fn a_texture_declaring_too_many_pixels_is_not_decoded() {
     declare_png_size(&mut bytes, 0, 20000, 20000);
     std::fs::write(&png, &bytes).unwrap();
     for path in [glb, obj] {
-        let (read, report) = rhpipe_geometry::read_mesh(&path).unwrap();
+        let (read, report) = read_mesh(&path).unwrap();
         assert!(read.texture.is_none(), "{}", path.display());
         assert!(
             report.warnings.iter().any(|w| w.contains("declares 20000 x 20000 pixels")),

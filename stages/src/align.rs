@@ -275,10 +275,7 @@ struct Row {
 
 /// Puts the imported file of the expression at fault into each rejection (message and
 /// `source`): the user fixes files, not (identity, expression) pairs.
-fn name_the_mesh_files(
-    rejections: &mut [Rejection],
-    import: &[rhpipe_engine::arrow::record_batch::RecordBatch],
-) -> Result<(), table::TableError> {
+fn name_the_mesh_files(rejections: &mut [Rejection], import: &[RecordBatch]) -> Result<(), table::TableError> {
     let mut sources: BTreeMap<(String, String), String> = BTreeMap::new();
     for row in crate::import::read(import)? {
         sources.insert((row.identity.to_string(), row.expression.to_string()), row.source.to_string());

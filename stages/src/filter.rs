@@ -537,14 +537,8 @@ mod tests {
         // Majority ties follow `tie`; unannotated items follow `unannotated`.
         let owned = [vote("a", "accept", 0), vote("b", "reject", 1)];
         let refs: Vec<&Vote> = owned.iter().collect();
-        assert_eq!(
-            decide_item(&FilterConfig { tie: Decision::Accept, ..FilterConfig::default() }, &refs).decision,
-            Decision::Accept
-        );
-        assert_eq!(
-            decide_item(&FilterConfig { unannotated: Decision::Reject, ..FilterConfig::default() }, &[]).decision,
-            Decision::Reject
-        );
+        assert_eq!(decide_item(&FilterConfig { tie: Accept, ..FilterConfig::default() }, &refs).decision, Accept);
+        assert_eq!(decide_item(&FilterConfig { unannotated: Reject, ..FilterConfig::default() }, &[]).decision, Reject);
     }
 
     #[test]

@@ -554,9 +554,9 @@ fn without(batches: &[RecordBatch], identities: &BTreeSet<String>) -> Result<Vec
     let mut out = Vec::new();
     for b in batches {
         let ids = column::<StringArray>(b, rhpipe_engine::IDENTITY_COLUMN)?;
-        let keep: rhpipe_engine::arrow::array::BooleanArray =
+        let keep: arrow::array::BooleanArray =
             (0..b.num_rows()).map(|i| Some(!identities.contains(ids.value(i)))).collect();
-        out.push(rhpipe_engine::arrow::compute::filter_record_batch(b, &keep)?);
+        out.push(arrow::compute::filter_record_batch(b, &keep)?);
     }
     Ok(out)
 }

@@ -23,10 +23,8 @@ pub fn column<'a, T: 'static>(batch: &'a RecordBatch, name: &str) -> Result<&'a 
 }
 
 /// A list column type with nullable items (what pyarrow and polars write).
-pub fn list_of(item: rhpipe_engine::arrow::datatypes::DataType) -> rhpipe_engine::arrow::datatypes::DataType {
-    rhpipe_engine::arrow::datatypes::DataType::List(Arc::new(rhpipe_engine::arrow::datatypes::Field::new(
-        "item", item, true,
-    )))
+pub fn list_of(item: arrow::datatypes::DataType) -> arrow::datatypes::DataType {
+    arrow::datatypes::DataType::List(Arc::new(arrow::datatypes::Field::new("item", item, true)))
 }
 
 pub fn strings<'a>(values: impl Iterator<Item = Option<&'a str>>) -> ArrayRef {
@@ -61,10 +59,7 @@ pub fn split_outcomes<R: IntoIterator>(
 }
 
 /// `RecordBatch::try_new` with the stage's error type.
-pub fn batch(
-    schema: rhpipe_engine::arrow::datatypes::SchemaRef,
-    columns: Vec<ArrayRef>,
-) -> Result<RecordBatch, TableError> {
+pub fn batch(schema: arrow::datatypes::SchemaRef, columns: Vec<ArrayRef>) -> Result<RecordBatch, TableError> {
     RecordBatch::try_new(schema, columns).map_err(|e| TableError::Build(e.to_string()))
 }
 
@@ -90,7 +85,7 @@ mod tests {
     #[test]
     fn a_binary_column_over_two_gib_is_an_error() {
         let chunk = vec![0u8; 1 << 28];
-        let err = super::binaries(std::iter::repeat_n(Some(chunk.as_slice()), 9)).err().expect("2.25 GiB must not fit");
+        let err = super::binaries(std::iter::repeat_n(Some(chunk.as_slice()), 9)).expect_err("2.25 GiB must not fit");
         assert!(
             err.to_string().contains("at least 2 times as many shards (`shards=N`; a global stage has one shard"),
             "{err}"

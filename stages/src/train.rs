@@ -46,7 +46,7 @@ pub enum TrainError {
     #[error("{0}")]
     Model(#[from] rhpipe_reghead::RegHeadError),
     #[error(transparent)]
-    Table(#[from] crate::table::TableError),
+    Table(#[from] table::TableError),
 }
 
 pub fn output_schema() -> SchemaRef {

@@ -476,7 +476,7 @@ struct Row {
     seg: Vec<f32>,
 }
 
-fn views_of(batches: &[RecordBatch]) -> Result<BTreeMap<(&str, &str), Vec<View>>, crate::table::TableError> {
+fn views_of(batches: &[RecordBatch]) -> Result<BTreeMap<(&str, &str), Vec<View>>, table::TableError> {
     // (identity, expression) -> view name -> (camera, region masks in REGIONS order).
     let mut by_item: BTreeMap<(&str, &str), BTreeMap<&str, (Camera, [Option<Vec<bool>>; 2])>> = BTreeMap::new();
     for row in crate::segment::read(batches)? {

@@ -235,6 +235,8 @@ pub fn png_declaring(width: u32, height: u32) -> Vec<u8> {
 pub fn rhpipe_with_peak_rss(args: &[&str]) -> (Output, u64) {
     use std::io::Read;
     use std::os::unix::process::ExitStatusExt;
+    // Reaped by `wait4` below, which clippy does not know.
+    #[allow(clippy::zombie_processes)]
     let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_rhpipe"))
         .args(args)
         .current_dir(repo_root())

@@ -56,7 +56,7 @@ fn the_batched_distance_is_the_metric_and_has_a_gradient() {
     d.sum(tch::Kind::Float).backward();
     let grad = a.grad();
     assert!(f64::try_from(grad.get(0).abs().sum(tch::Kind::Float)).unwrap() > 0.0, "the prediction gets a gradient");
-    let error = model.f_distances(&a, &b.narrow(2, 0, 32), false).err().expect("shapes must agree").to_string();
+    let error = model.f_distances(&a, &b.narrow(2, 0, 32), false).expect_err("shapes must agree").to_string();
     assert!(error.contains("[2, 3, 48, 64]") && error.contains("[2, 3, 32, 64]"), "{error}");
 }
 

@@ -241,7 +241,9 @@ pub(crate) fn nearer(best: f64, d: f64) -> f64 {
 /// target (no SSE4.1 `roundsd`): truncate, then step down where truncation rounded up.
 #[inline(always)]
 pub(crate) fn floor(x: f64) -> f64 {
-    // From 2^52 on every f64 is an integer (and NaN or infinity is its own floor).
+    // From 2^52 on every f64 is an integer (and NaN or infinity is its own floor): the
+    // negated comparison is what sends NaN here too.
+    #[allow(clippy::neg_cmp_op_on_partial_ord)]
     if !(x.abs() < 4503599627370496.0) {
         return x;
     }

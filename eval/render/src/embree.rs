@@ -106,12 +106,12 @@ struct RtcPointQueryFunctionArguments {
 type RtcPointQueryFunction = unsafe extern "C" fn(args: *mut RtcPointQueryFunctionArguments) -> bool;
 
 // The sizes `sizeof` gives for these structs in Embree 3.13.5's headers.
-const _: () = assert!(std::mem::size_of::<RtcRayHit>() == 80 && std::mem::align_of::<RtcRayHit>() == 16);
-const _: () = assert!(std::mem::size_of::<RtcRayHit16>() == 1280 && std::mem::align_of::<RtcRayHit16>() == 64);
-const _: () = assert!(std::mem::size_of::<RtcIntersectContext>() == 24);
-const _: () = assert!(std::mem::size_of::<RtcPointQuery>() == 32);
-const _: () = assert!(std::mem::size_of::<RtcPointQueryContext>() == 144);
-const _: () = assert!(std::mem::size_of::<RtcPointQueryFunctionArguments>() == 48);
+const _: () = assert!(size_of::<RtcRayHit>() == 80 && align_of::<RtcRayHit>() == 16);
+const _: () = assert!(size_of::<RtcRayHit16>() == 1280 && align_of::<RtcRayHit16>() == 64);
+const _: () = assert!(size_of::<RtcIntersectContext>() == 24);
+const _: () = assert!(size_of::<RtcPointQuery>() == 32);
+const _: () = assert!(size_of::<RtcPointQueryContext>() == 144);
+const _: () = assert!(size_of::<RtcPointQueryFunctionArguments>() == 48);
 const _: () = assert!(std::mem::offset_of!(RtcPointQueryFunctionArguments, prim_id) == 16);
 const _: () = assert!(std::mem::offset_of!(RtcPointQueryFunctionArguments, context) == 24);
 const _: () = assert!(std::mem::offset_of!(RtcPointQueryFunctionArguments, similarity_scale) == 32);
@@ -339,7 +339,7 @@ impl Scene {
         };
         // SAFETY: valid scene, query, context and callback; `best` outlives the call.
         unsafe { rtcPointQuery(self.raw, &mut query, &mut ctx, Some(visit), &mut best as *mut Best as *mut c_void) };
-        (best.triangle != INVALID_ID).then(|| (best.point, best.triangle, query.radius))
+        (best.triangle != INVALID_ID).then_some((best.point, best.triangle, query.radius))
     }
 }
 

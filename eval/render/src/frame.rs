@@ -94,7 +94,7 @@ impl Frame {
     /// buffer, so bands can be rendered in parallel straight into the frame.
     pub(crate) fn bands(&mut self, rows: usize) -> Vec<Band<'_>> {
         let n = rows * self.width as usize;
-        let mut hit = self.hit.chunks_mut(n);
+        let hit = self.hit.chunks_mut(n);
         let mut depth = self.depth.chunks_mut(n);
         let mut position = self.position.chunks_mut(n);
         let mut normal = self.normal.chunks_mut(n);
@@ -104,7 +104,7 @@ impl Frame {
         let mut rgb = self.rgb.chunks_mut(n);
         let mut label = self.label.chunks_mut(n);
         let mut bands = Vec::new();
-        while let Some(h) = hit.next() {
+        for h in hit {
             bands.push(Band {
                 hit: h,
                 depth: depth.next().expect("same length"),

@@ -237,10 +237,7 @@ fn a_surface_render_is_the_full_render_without_its_other_buffers() {
                 && surface.label.is_empty()
         );
     }
-    assert!(
-        full.hit.iter().any(|h| *h) && full.label.iter().any(|l| *l == 2),
-        "the view sees the sphere and its labels"
-    );
+    assert!(full.hit.iter().any(|h| *h) && full.label.contains(&2), "the view sees the sphere and its labels");
     // Back to every buffer: the frame is rebuilt with them.
     render_into(&scene, &mesh, &camera, &mut surface);
     assert_eq!(surface, full);

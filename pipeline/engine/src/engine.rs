@@ -369,16 +369,12 @@ impl Engine {
     }
 
     /// Every shard of the stage's complete output, in shard order.
-    pub fn read_output(&self, stage: &str) -> Result<Vec<arrow::record_batch::RecordBatch>, EngineError> {
+    pub fn read_output(&self, stage: &str) -> Result<Vec<RecordBatch>, EngineError> {
         self.read_output_columns(stage, &[])
     }
 
     /// [`Engine::read_output`] with only `columns` decoded (empty: all).
-    pub fn read_output_columns(
-        &self,
-        stage: &str,
-        columns: &[&str],
-    ) -> Result<Vec<arrow::record_batch::RecordBatch>, EngineError> {
+    pub fn read_output_columns(&self, stage: &str, columns: &[&str]) -> Result<Vec<RecordBatch>, EngineError> {
         let mut batches = Vec::new();
         for part in self.output_parts(stage, false)? {
             batches.extend(crate::store::read_parquet_columns(&part, columns)?);

@@ -72,7 +72,7 @@ impl FileStat {
 /// says what is wrong, naming the file.
 pub fn check_tables(memo: &Path, tables: [(&Path, &FileDigest); 2], settle: Duration) -> Result<Checked, String> {
     let remembered: Option<[SeenTable; 2]> =
-        std::fs::read(&memo).ok().and_then(|bytes| serde_json::from_slice(&bytes).ok());
+        std::fs::read(memo).ok().and_then(|bytes| serde_json::from_slice(&bytes).ok());
     let mut seen = Vec::with_capacity(2);
     for (path, expected) in tables {
         let meta = std::fs::metadata(path).map_err(|e| format!("{}: {e}", path.display()))?;

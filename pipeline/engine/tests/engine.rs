@@ -468,7 +468,7 @@ fn reading_an_undeclared_upstream_is_an_error_naming_it() {
     match error {
         EngineError::StageFailed { stage, phase: StagePhase::Shard(shard), error } => {
             assert_eq!((stage.as_str(), shard.as_str()), ("careless", "0/1"));
-            assert!(error.downcast_ref::<rhpipe_engine::UndeclaredUpstream>().is_some(), "{error:?}");
+            assert!(error.downcast_ref::<UndeclaredUpstream>().is_some(), "{error:?}");
         }
         other => panic!("expected StageFailed, got {other:?}"),
     }
@@ -562,7 +562,7 @@ impl Stage for Blob {
         let base = table(&rows);
         let mut columns = base.columns().to_vec();
         columns.push(Arc::new(
-            blobs.iter().map(|b| b.as_deref().map(str::as_bytes)).collect::<rhpipe_engine::arrow::array::BinaryArray>(),
+            blobs.iter().map(|b| b.as_deref().map(str::as_bytes)).collect::<arrow::array::BinaryArray>(),
         ));
         Ok(ShardOutput { table: RecordBatch::try_new(self.output_schema(), columns).unwrap(), rejections: Vec::new() })
     }
