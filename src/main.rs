@@ -17,7 +17,7 @@ use std::process::ExitCode;
 /// The manifest used when the command line names none (the fixture DAG).
 const DEFAULT_MANIFEST: &str = "manifests/fixture.yaml";
 
-/// Exit codes (documented in the README).
+/// Exit codes (documented in the README, "Command line").
 const EXIT_FAILURE: u8 = 1;
 const EXIT_USAGE: u8 = 2;
 const EXIT_REJECTED_STRICT: u8 = 3;

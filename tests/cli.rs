@@ -207,12 +207,13 @@ fn outputs_open_in_pyarrow_polars_and_duckdb_unchanged() {
     assert!(stdout(&out).trim_end().ends_with("ok"));
 }
 
-/// The README's layout map is the workspace: one row per member crate with its folder, every
-/// folder it names exists, and each crate depends only on crates of lower layers.
+/// The layout map (docs/architecture.md) is the workspace: one row per member crate with
+/// its folder, every folder it names exists, and each crate depends only on crates of lower
+/// layers.
 #[test]
 fn the_readme_layout_map_is_the_workspace() {
     let root = repo_root();
-    let readme = std::fs::read_to_string(root.join("README.md")).unwrap();
+    let readme = std::fs::read_to_string(root.join("docs/architecture.md")).unwrap();
     let map = &readme[readme.find("## Layout\n").expect("a Layout section")..];
     // | layer | `path/` | `crate` | job |
     let rows: Vec<(Option<u32>, String, String)> = map
@@ -227,7 +228,10 @@ fn the_readme_layout_map_is_the_workspace() {
         })
         .collect();
     for (_, path, _) in &rows {
-        assert!(root.join(path).exists(), "README layout map names `{path}`, which is not in the tree");
+        assert!(
+            root.join(path).exists(),
+            "the layout map (docs/architecture.md) names `{path}`, which is not in the tree"
+        );
     }
     let manifest = std::fs::read_to_string(root.join("Cargo.toml")).unwrap();
     let members_line = manifest.lines().find(|l| l.starts_with("members = [")).expect("workspace members");
@@ -240,8 +244,8 @@ fn the_readme_layout_map_is_the_workspace() {
         let row = rows
             .iter()
             .find(|r| r.2 == name)
-            .unwrap_or_else(|| panic!("crate {name} ({member}) has no row in the README's layout map"));
-        assert_eq!(row.1, dir, "README layout map: crate {name} lives in {dir}/");
+            .unwrap_or_else(|| panic!("crate {name} ({member}) has no row in the layout map (docs/architecture.md)"));
+        assert_eq!(row.1, dir, "the layout map: crate {name} lives in {dir}/");
         let layer = row.0.unwrap();
         let dependencies = toml.split("\n[").find(|s| s.starts_with("dependencies]")).unwrap_or("");
         for line in dependencies.lines().filter(|l| l.starts_with("rhpipe-")) {

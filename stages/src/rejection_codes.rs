@@ -1,5 +1,5 @@
 //! Every rejection code a stage writes (the `code` column of the `rejections` tables), with
-//! the stages that write it and the cause. The README's table is this list (a test checks
+//! the stages that write it and the cause. The table in docs/schemas.md is this list (a test checks
 //! it, and that every code is used by a stage's source).
 
 /// Defines [`RejectionCode`] and [`REJECTION_CODES`] from one list, so that the enum and its
@@ -84,7 +84,7 @@ rejection_codes! {
     LpipsFailed = "lpips_failed", "evaluate", "LPIPS failed on a frame";
 }
 
-/// The README's table of [`REJECTION_CODES`].
+/// docs/schemas.md's table of [`REJECTION_CODES`].
 pub fn markdown_table() -> String {
     let mut out = String::from("| code | stage | cause |\n|---|---|---|\n");
     for (code, stages, cause) in REJECTION_CODES {
@@ -112,10 +112,10 @@ mod tests {
 
     #[test]
     fn the_readme_lists_every_code_and_every_code_is_used() {
-        let readme = include_str!("../../README.md");
+        let readme = include_str!("../../docs/schemas.md");
         assert!(
             readme.contains(&markdown_table()),
-            "README.md's rejection-code table differs from REJECTION_CODES; paste:\n{}",
+            "docs/schemas.md's rejection-code table differs from REJECTION_CODES; paste:\n{}",
             markdown_table()
         );
         // Every code is written through the enum: no stage spells one as a string.

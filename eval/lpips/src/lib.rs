@@ -16,6 +16,10 @@
 //! wheel's `alex.pth` (standard LPIPS), or from `lpips.LPIPS(pnet_rand=True)` with a seed
 //! (the parity fixture of the golden test: not standard LPIPS).
 
+// On tch tensors `a = a + b` makes a new tensor while `a += b` is an in-place `add_`, which
+// autograd refuses on a tensor saved for the backward pass: the loss sums keep the first form.
+#![allow(clippy::assign_op_pattern)]
+
 //!
 //! Everything that links libtorch is behind the `torch` feature (on by default). Without it
 //! the crate keeps its API so the rest of rhpipe builds unchanged: [`AVAILABLE`] is false,

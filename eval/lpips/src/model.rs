@@ -167,7 +167,7 @@ impl Lpips {
         let mut total = Tensor::zeros([batch], (Kind::Float, self.device));
         for ((fa, fb), lin) in a.iter().zip(b).zip(&self.lins) {
             let scored = lin.forward(&(fa - fb).square());
-            total += scored.mean_dim([1i64, 2, 3].as_slice(), false, Kind::Float);
+            total = total + scored.mean_dim([1i64, 2, 3].as_slice(), false, Kind::Float);
         }
         total
     }

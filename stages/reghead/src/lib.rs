@@ -12,6 +12,10 @@
 //! Built without the `torch` feature, [`AVAILABLE`] is false and the pipeline's `train`
 //! stage and `reghead` method say so instead of running.
 
+// On tch tensors `a = a + b` makes a new tensor while `a += b` is an in-place `add_`, which
+// autograd refuses on a tensor saved for the backward pass: the loss sums keep the first form.
+#![allow(clippy::assign_op_pattern)]
+
 pub mod checkpoint;
 pub mod config;
 pub mod neighbourhood;

@@ -342,7 +342,7 @@ impl RegHead {
         let mut attended = self.linear(&format!("{block}.attention.o"), &attended);
         if let Some(mask) = mask {
             // An anchor with no valid slot at all learns nothing from its neighbourhood.
-            attended *= mask.any_dim(1, true).to_kind(Kind::Float);
+            attended = attended * mask.any_dim(1, true).to_kind(Kind::Float);
         }
         let x = query + attended;
         let x = &x + self.mlp(&format!("{block}.ffn"), &self.norm(&format!("{block}.norm_ffn"), &x));

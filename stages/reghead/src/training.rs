@@ -167,8 +167,8 @@ impl<'a> Trainer<'a> {
                 *sum = &*sum + network.f_distances(&image(&predicted), &image(&wanted), false)?.sum(Kind::Float);
             }
             let diff = (predicted - wanted).square();
-            rgb += diff.narrow(1, 0, 3).mean(Kind::Float);
-            seg += diff.narrow(1, 3, 2).mean(Kind::Float);
+            rgb = rgb + diff.narrow(1, 0, 3).mean(Kind::Float);
+            seg = seg + diff.narrow(1, 3, 2).mean(Kind::Float);
         }
         let views = self.config.views.max(1) as f64;
         Ok((rgb / views, seg / views, lpips.map(|l| l / views)))
@@ -244,7 +244,7 @@ impl<'a> Trainer<'a> {
             total = total + rgb + seg * self.config.lambda_seg + coarse * self.config.lambda_coarse;
             if let Some(lpips) = lpips {
                 sums[3] += lpips.double_value(&[]);
-                total += lpips * self.config.lambda_lpips;
+                total = total + lpips * self.config.lambda_lpips;
             }
         }
         let scale = take.max(1) as f64;
