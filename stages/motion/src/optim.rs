@@ -76,7 +76,7 @@ impl Default for OptimConfig {
             // Tuned on fixture v3, whose lids and jaw travel 0.1-0.2 head sizes: the matches
             // must reach that far, slide along the surface (`fine_to_plane: false`) and
             // lean on the voxel tokens (the lid's skin vs the iris) to pick the right point.
-            // See BENCHMARKS.md for the sweep.
+            // The sweep: BENCHMARKS.md at commit 3dacd3f, "Registration".
             coarse_search_radius: 0.15,
             fine_search_radius: 0.04,
             feature_weight: 0.5,

@@ -69,7 +69,8 @@ pub struct TrainConfig {
     /// Optimiser steps (one identity each).
     pub steps: usize,
     /// AdamW learning rate. The paper's 1e-4 is for 2000 epochs of 10k identities on 32
-    /// GPUs; a few thousand CPU steps need 1e-3 to move (see BENCHMARKS.md).
+    /// GPUs; the committed CPU run used 1e-3 so that 600 steps move at all (no learning-rate
+    /// sweep is recorded).
     pub learning_rate: f64,
     pub weight_decay: f64,
     /// Targets per step ("randomly selecting three target expressions").
