@@ -664,6 +664,19 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_range_beyond_the_file_is_refused_before_it_is_allocated() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("ten.bin");
+        std::fs::write(&path, [7u8; 10]).unwrap();
+        assert_eq!(read_range(&path, 2, 8).unwrap(), vec![7u8; 8]);
+        // A terabyte asked of a ten-byte file: were it allocated first, the process would abort.
+        let err = read_range(&path, 0, 1 << 40).unwrap_err();
+        assert_eq!(err.kind(), std::io::ErrorKind::UnexpectedEof);
+        assert!(err.to_string().contains("of a 10-byte file"), "{err}");
+        assert!(read_range(&path, u64::MAX, 2).is_err());
+    }
+
+    #[test]
     fn base_plus_ext_splitting() {
         assert_eq!(split_member("00000000_id000.close_m_o_e.jpg"), ("00000000_id000".into(), "close_m_o_e.jpg".into()));
         assert_eq!(split_member("dir/a.b/k.x.y"), ("dir/a.b/k".into(), "x.y".into()));
