@@ -28,6 +28,11 @@ fn args(work: &Path, cache: &str, out: &str, extra: &[&str]) -> Vec<String> {
         "evaluate.image_size=128".into(),
         "report.runtime=false".into(),
     ];
+    // The manifest's real LPIPS weights only where a run names weights: the report's
+    // other checks include what a table says when LPIPS is missing.
+    if !extra.iter().any(|e| e.starts_with("evaluate.lpips_weights=")) {
+        a.push("evaluate.lpips_weights=null".into());
+    }
     a.extend(extra.iter().map(|s| s.to_string()));
     a
 }

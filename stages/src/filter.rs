@@ -37,6 +37,8 @@ use std::sync::Arc;
 pub struct FilterConfig {
     /// Annotation files (`.csv`, `.jsonl`, `.parquet`).
     pub annotations: Vec<PathBuf>,
+    /// How an item's votes decide: `majority` (more accepts than rejects), `unanimous`,
+    /// `any_reject`, `min_votes`.
     pub policy: Policy,
     /// `majority`: the decision when accepts and rejects tie.
     pub tie: Decision,

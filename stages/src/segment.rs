@@ -50,6 +50,8 @@ pub enum Provider {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SegmentConfig {
+    /// Where the eye and mouth masks come from: `labels` (rendered from the meshes' labels),
+    /// `files` (PNGs per view under `masks`) or `command` (a segmenter run per item).
     pub provider: Provider,
     /// Side of the renders and masks, pixels.
     pub image_size: u32,

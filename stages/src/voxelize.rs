@@ -77,6 +77,8 @@ pub enum Features {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct VoxelizeConfig {
+    /// The 8 channels per voxel: `geometry` (computed from the mesh) or `latent` (a TRELLIS
+    /// latent read from `latent_root`).
     pub features: Features,
     /// `latent`: root of the `.npy` latents.
     pub latent_root: PathBuf,

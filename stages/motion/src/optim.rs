@@ -43,6 +43,7 @@ pub struct OptimConfig {
     pub coarse_radius: f32,
     /// Every `coarse_stride`-th query takes part in the global stage.
     pub coarse_stride: usize,
+    /// Iterations of the global (rigid) stage and of the local (per-anchor) stage.
     pub coarse_iterations: usize,
     pub fine_iterations: usize,
     /// Matches are searched within this radius of the deformed query, per stage.

@@ -30,6 +30,8 @@ pub struct ModelConfig {
     pub global_tokens: usize,
     /// Neighbours of each anchor in the anchor-graph self-attention.
     pub graph_neighbours: usize,
+    /// The local matcher's neighbourhood: `stencil` (the paper's structured slots) or `knn`
+    /// (the ablation).
     pub neighbourhood: Neighbourhood,
     /// Invalid stencil slots snap to the nearest valid voxel within this many voxels
     /// (Chebyshev); 0 leaves them masked.

@@ -72,6 +72,7 @@ pub struct TrainConfig {
     /// GPUs; the committed CPU run used 1e-3 so that 600 steps move at all (no learning-rate
     /// sweep is recorded).
     pub learning_rate: f64,
+    /// AdamW's decoupled weight decay.
     pub weight_decay: f64,
     /// Targets per step ("randomly selecting three target expressions").
     pub targets_per_step: usize,
@@ -88,12 +89,16 @@ pub struct TrainConfig {
     /// Random cameras per target and their image side, pixels.
     pub views: usize,
     pub image_size: usize,
+    /// λ_seg: the weight of the segmentation splats' L2 in L_rend (the RGB L2's is 1).
     pub lambda_seg: f64,
+    /// λ_coarse: the weight of L_coarse, the Chamfer distance of the coarsely moved anchors
+    /// to the target's points.
     pub lambda_coarse: f64,
-    /// LPIPS weights (a safetensors file, `scripts/export_lpips_weights.py`; the paper's
-    /// "feature loss (LPIPS) on RGB rendering"): with them L_rend gains `lambda_lpips *
-    /// LPIPS(splatted prediction, splatted target)` per view. None (the default): the term
-    /// is off, since rhpipe ships no LPIPS weights (the torchvision AlexNet's licence).
+    /// LPIPS weights (a safetensors file: `scripts/setup.sh` writes the real ones to
+    /// `.tools/lpips/alex-v0.1.safetensors`; the paper's "feature loss (LPIPS) on RGB
+    /// rendering"): with them L_rend gains `lambda_lpips * LPIPS(splatted prediction,
+    /// splatted target)` per view. None (the default): the term is off, as it was for the
+    /// committed weights.
     pub lpips_weights: Option<PathBuf>,
     /// λ_lpips. The paper gives no value; 0.1 keeps the term below the RGB L2's scale at
     /// the start of training (LPIPS of two 64² splats of one head is ~0.1-0.3).
@@ -112,6 +117,7 @@ pub struct TrainConfig {
     /// release's `metadata/webdataset_samples.jsonl`, the fixture's `release/` copy).
     /// Without it, a hash split of the identities (`test_fraction` held out).
     pub splits: Option<PathBuf>,
+    /// Share of identities held out by the hash split (without `splits`).
     pub test_fraction: f64,
     /// Identities never trained on, whatever the split (e.g. the default 8-identity
     /// fixture's, so that its demo scores a network trained on a larger fixture fairly).
