@@ -117,7 +117,7 @@ fn write_corpus(root: &Path, broken: bool) -> Corpus {
                 bytes.truncate(bytes.len() / 3);
             }),
             // A decompression bomb's header: refused before a pixel is decoded.
-            ("oversized_image", |s| *member(s, ".frown.jpg") = png_declaring(20000, 20000)),
+            ("oversized_image", |s| *member(s, ".frown.jpg") = png::png_declaring(20000, 20000)),
             ("corrupt_image", |s| member(s, ".halfo_m_o_e.jpg")[..16].fill(0)),
             ("missing_expression", |s| {
                 s.members.retain(|(m, _)| !m.ends_with(".close_m_smile.jpg"));

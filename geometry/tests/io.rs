@@ -228,22 +228,9 @@ fn a_glb_naming_an_accessor_that_does_not_exist_is_an_error_not_a_panic() {
     assert!(err.contains("m.glb") && err.contains("malformed glTF"), "{err}");
 }
 
-/// Rewrites the IHDR width and height of the PNG starting at `at` (bytes 16..24 after its
-/// signature) and the chunk's CRC-32 (over its type and data): a decompression bomb's
-/// header, on a few bytes of data.
-fn declare_png_size(bytes: &mut [u8], at: usize, width: u32, height: u32) {
-    let png = &mut bytes[at..];
-    png[16..20].copy_from_slice(&width.to_be_bytes());
-    png[20..24].copy_from_slice(&height.to_be_bytes());
-    let mut crc = !0u32;
-    for &byte in &png[12..29] {
-        crc ^= u32::from(byte);
-        for _ in 0..8 {
-            crc = if crc & 1 != 0 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
-        }
-    }
-    png[29..33].copy_from_slice(&(!crc).to_be_bytes());
-}
+#[path = "../../tests/support/png.rs"]
+mod png;
+use png::declare_png_size;
 
 #[test]
 fn a_texture_declaring_too_many_pixels_is_not_decoded() {

@@ -8,6 +8,8 @@ use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
 use std::process::Output;
 
+pub mod png;
+
 pub fn repo_root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).canonicalize().expect("repository root")
 }
@@ -202,31 +204,6 @@ pub fn ingested_identities(cache: &Path) -> Vec<String> {
     ids.sort();
     ids.dedup();
     ids
-}
-
-/// A 2 x 2 PNG whose IHDR declares `width` x `height` (its CRC-32 rewritten to match): the
-/// header of a decompression bomb, on a few bytes of data.
-pub fn png_declaring(width: u32, height: u32) -> Vec<u8> {
-    let mut png = Vec::new();
-    image::ImageEncoder::write_image(
-        image::codecs::png::PngEncoder::new(&mut png),
-        &[0u8; 12],
-        2,
-        2,
-        image::ExtendedColorType::Rgb8,
-    )
-    .unwrap();
-    png[16..20].copy_from_slice(&width.to_be_bytes());
-    png[20..24].copy_from_slice(&height.to_be_bytes());
-    let mut crc = !0u32;
-    for &byte in &png[12..29] {
-        crc ^= u32::from(byte);
-        for _ in 0..8 {
-            crc = if crc & 1 != 0 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
-        }
-    }
-    png[29..33].copy_from_slice(&(!crc).to_be_bytes());
-    png
 }
 
 /// Runs `rhpipe <args>` like [`rhpipe`] and returns, with its output, its peak resident set
