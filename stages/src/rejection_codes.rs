@@ -107,7 +107,15 @@ mod tests {
         include_str!("voxelize.rs"),
         include_str!("register/mod.rs"),
         include_str!("register/truth.rs"),
-        include_str!("evaluate.rs"),
+        include_str!("evaluate/mod.rs"),
+        include_str!("evaluate/alignment.rs"),
+        include_str!("evaluate/amplitude.rs"),
+        include_str!("evaluate/config.rs"),
+        include_str!("evaluate/inputs.rs"),
+        include_str!("evaluate/regions.rs"),
+        include_str!("evaluate/renders.rs"),
+        include_str!("evaluate/schema.rs"),
+        include_str!("evaluate/views.rs"),
     ];
 
     #[test]

@@ -31,6 +31,11 @@ impl Lpips {
     /// has CUDA): the network is built with `tch::nn`, then every parameter is checked for
     /// presence and shape in the file and copied in.
     pub fn load(path: &Path, device: Device) -> Result<Lpips, LpipsError> {
+        // One libtorch thread: a convolution's reductions split by the thread count, so with
+        // libtorch's default (one per core) LPIPS differed in its last bit between a run that
+        // had loaded `reghead` (which sets one thread) and one that had not, and between
+        // machines. Evaluation parallelises over views and identities itself.
+        tch::set_num_threads(1);
         let shown = path.display().to_string();
         let tensors = Tensor::read_safetensors(path)
             .map_err(|e| LpipsError::Read { path: shown.clone(), message: e.to_string() })?;

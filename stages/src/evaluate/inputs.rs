@@ -1,0 +1,62 @@
+//! An identity's inputs from upstream, gathered undecoded (meshes are read when rendered).
+
+use super::*;
+
+/// One identity's inputs from upstream, its meshes not yet read or decoded ([`MeshAt`]):
+/// each is read and decoded when it is rendered, so an identity's meshes do not pile up
+/// with its methods, nor a shard's with its identities.
+#[derive(Default)]
+pub(super) struct Inputs<'a> {
+    pub(super) targets: BTreeMap<String, MeshAt<'a>>,
+    pub(super) seg: BTreeMap<String, VoxelField>,
+    /// method -> its predictions
+    pub(super) predictions: BTreeMap<String, Predictions<'a>>,
+}
+
+/// A method's predictions: expression -> (prediction, corresponded, identity_seconds).
+pub(super) type Predictions<'a> = BTreeMap<String, (MeshAt<'a>, bool, f64)>;
+
+/// `evaluate`'s upstream tables, with `align`'s and `register`'s meshes streamed (the
+/// stage) or in the tables (`None`: the bench).
+pub(super) struct Upstream<'a> {
+    pub(super) register: &'a [RecordBatch],
+    pub(super) align: &'a [RecordBatch],
+    pub(super) voxelize: &'a [RecordBatch],
+    /// `register`'s and `align`'s `mesh`.
+    pub(super) streamed: Option<[&'a StreamedColumn; 2]>,
+}
+
+pub(super) fn gather<'a>(upstream: &Upstream<'a>) -> Result<BTreeMap<String, Inputs<'a>>, table::TableError> {
+    let mut out: BTreeMap<String, Inputs> = BTreeMap::new();
+    for ((identity, expression), mesh) in mesh_rows::by_item(upstream.align, upstream.streamed.map(|[_, align]| align))?
+    {
+        out.entry(identity.to_string()).or_default().targets.insert(expression.to_string(), mesh);
+    }
+    for row in crate::voxelize::read_regions(upstream.voxelize)? {
+        out.entry(row.identity.to_string())
+            .or_default()
+            .seg
+            .insert(row.expression.to_string(), VoxelField::new(row.voxels, row.seg.to_vec(), 2));
+    }
+    let mut predictions =
+        MeshAt::of_rows(upstream.register, upstream.streamed.map(|[register, _]| register))?.into_iter();
+    for b in upstream.register {
+        // A row has a mesh unless it has a `problem` (register's schema).
+        let (corresponded, problem) =
+            (column::<BooleanArray>(b, "corresponded")?, column::<StringArray>(b, "problem")?);
+        for ((i, score), mesh) in
+            crate::register::read_scores(std::slice::from_ref(b))?.into_iter().enumerate().zip(predictions.by_ref())
+        {
+            if let Some(mesh) = mesh.filter(|_| problem.is_null(i)) {
+                let by_method = out
+                    .entry(score.identity.to_string())
+                    .or_default()
+                    .predictions
+                    .entry(score.method.to_string())
+                    .or_default();
+                by_method.insert(score.expression.to_string(), (mesh, corresponded.value(i), score.identity_seconds));
+            }
+        }
+    }
+    Ok(out)
+}
