@@ -1,0 +1,64 @@
+//! An identity's blendshape set (the neutral and each expression's positions) for export and blending.
+
+use super::*;
+
+/// One identity's corresponded blendshapes for a method: the neutral and, in vocabulary
+/// order, every other expression in the neutral's topology.
+pub struct BlendshapeSet {
+    pub identity: String,
+    pub neutral: Mesh,
+    pub targets: Vec<(String, Mesh)>,
+}
+
+impl BlendshapeSet {
+    /// `v(w) = v0 + sum_t w_t (v_t - v0)`, normals recomputed. Unknown names are an error.
+    pub fn blend(&self, weights: &[(String, f32)]) -> Result<Mesh, String> {
+        let mut positions = self.neutral.positions.clone();
+        for (name, w) in weights {
+            let (_, target) = self.targets.iter().find(|(t, _)| t == name).ok_or_else(|| {
+                format!(
+                    "identity {} has no blendshape `{name}` (it has: {})",
+                    self.identity,
+                    self.targets.iter().map(|(t, _)| t.as_str()).collect::<Vec<_>>().join(", ")
+                )
+            })?;
+            for (p, (t, v0)) in positions.iter_mut().zip(target.positions.iter().zip(&self.neutral.positions)) {
+                for k in 0..3 {
+                    p[k] += w * (t[k] - v0[k]);
+                }
+            }
+        }
+        Ok(self.neutral.with_positions(positions))
+    }
+}
+
+/// The blendshape sets of `method` in `register`'s output (corresponded rows only),
+/// identities sorted, targets in `vocabulary` order.
+pub fn blendshape_sets(
+    output: &[RecordBatch],
+    method: &str,
+    vocabulary: &rhpipe_engine::Vocabulary,
+) -> Result<Vec<BlendshapeSet>, String> {
+    let mut by_identity: BTreeMap<String, BTreeMap<String, Mesh>> = BTreeMap::new();
+    let mut methods = std::collections::BTreeSet::new();
+    for row in read(output).map_err(|e| e.to_string())? {
+        let Score { identity, expression, method: row_method, .. } = row.score;
+        methods.insert(row_method.to_string());
+        let Some(bytes) = row.mesh.filter(|_| row_method == method && row.corresponded) else { continue };
+        let mesh = encode::decode(bytes).map_err(|e| format!("identity {identity}, expression {expression}: {e}"))?;
+        by_identity.entry(identity.to_string()).or_default().insert(expression.to_string(), mesh);
+    }
+    if !methods.contains(method) {
+        return Err(format!(
+            "register has no rows for method `{method}` (it has: {})",
+            methods.into_iter().collect::<Vec<_>>().join(", ")
+        ));
+    }
+    let mut sets = Vec::new();
+    for (identity, mut meshes) in by_identity {
+        let Some(neutral) = meshes.remove(&vocabulary.neutral) else { continue };
+        let targets = vocabulary.expressions.iter().filter_map(|e| meshes.remove(e).map(|m| (e.clone(), m))).collect();
+        sets.push(BlendshapeSet { identity, neutral, targets });
+    }
+    Ok(sets)
+}

@@ -1,0 +1,155 @@
+//! `register:`'s config, the methods it names and its errors.
+
+use super::*;
+
+/// `register:` config section.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RegisterConfig {
+    /// Methods to run, each giving its own rows (`method` column): `identity`, `optim`,
+    /// `reghead`, or a name of `imported` ([`Method`]).
+    pub methods: Vec<String>,
+    /// K: anchors on the neutral.
+    pub anchors: usize,
+    /// N: dense query points on the neutral (the neutral's vertices are queries too).
+    pub queries: usize,
+    /// Seed of the anchor (and query) draw; each identity draws from its own stream.
+    pub anchor_seed: u64,
+    /// Ablation: a seed-free farthest-point anchor layout instead of the stochastic draw.
+    pub fixed_anchors: bool,
+    /// Points sampled on each target for matching (`optim`).
+    pub target_samples: usize,
+    /// K': anchors per query.
+    pub skinning_neighbours: usize,
+    /// Normal axis of the skinning covariance relative to the tangential ones.
+    pub normal_ratio: f32,
+    pub optim: OptimConfig,
+    pub reghead: RegheadMethodConfig,
+    /// Imported methods: name -> path pattern with `{identity}` and `{expression}`
+    /// (`.obj`, `.gltf`, `.glb`), e.g. `predictions/actionmesh/{identity}/{expression}.glb`.
+    pub imported: BTreeMap<String, String>,
+    /// Voxel feature channels the `optim` matcher compares, besides the segmentation (eye,
+    /// mouth). Default (unset): the albedo channels 4-6 of `voxelize.features=geometry`, and
+    /// none for a TRELLIS latent, whose channels have no fixed meaning (name them to use them).
+    pub feature_channels: Option<Vec<usize>>,
+    /// Ground-truth registered blendshapes `<root>/<identity>/<expression>.glb` (fixture).
+    pub ground_truth: Option<PathBuf>,
+    /// Register only the identities the `reghead` weights were not trained on (needs
+    /// `reghead` in `methods`): every method then scores the same held-out heads, and a
+    /// training fixture's held-out identities are scored without registering (and
+    /// evaluating) its training heads, which `report` would leave out anyway.
+    pub held_out_only: bool,
+}
+
+impl Default for RegisterConfig {
+    fn default() -> Self {
+        RegisterConfig {
+            methods: vec!["identity".into(), "optim".into()],
+            anchors: 3000,
+            queries: 30000,
+            anchor_seed: 4,
+            fixed_anchors: false,
+            target_samples: 60000,
+            skinning_neighbours: 10,
+            normal_ratio: 0.5,
+            optim: OptimConfig::default(),
+            reghead: RegheadMethodConfig::default(),
+            imported: BTreeMap::new(),
+            feature_channels: None,
+            ground_truth: None,
+            held_out_only: false,
+        }
+    }
+}
+
+/// `register.reghead:` — the learned method's weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RegheadMethodConfig {
+    /// A checkpoint written by the `train` stage (`train.publish`); the default is the
+    /// small network committed with rhpipe, trained on fixture identities (see its
+    /// `README.md`). Its content is part of `register`'s cache key.
+    pub weights: PathBuf,
+    /// `cpu` or `cuda`.
+    pub device: String,
+    /// K for this method; unset: the K the network was trained with (its checkpoint says).
+    pub anchors: Option<usize>,
+}
+
+impl Default for RegheadMethodConfig {
+    fn default() -> Self {
+        RegheadMethodConfig {
+            weights: PathBuf::from("stages/reghead/weights/fixture.safetensors"),
+            device: "cpu".into(),
+            anchors: None,
+        }
+    }
+}
+
+/// A registration method, as `register.methods` and the `method` column name it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Method {
+    /// The neutral itself for every expression: the do-nothing baseline.
+    Identity,
+    /// Anchors fitted to the target by optimisation (`rhpipe_motion::optim`).
+    Optim,
+    /// The learned feed-forward network (`rhpipe_reghead`).
+    Reghead,
+    /// Predictions read from files (`register.imported`).
+    Imported(String),
+}
+
+impl Method {
+    /// The method a `method` column value names (any other name is an imported one).
+    pub fn named(name: &str) -> Method {
+        match name {
+            "identity" => Method::Identity,
+            "optim" => Method::Optim,
+            "reghead" => Method::Reghead,
+            other => Method::Imported(other.to_string()),
+        }
+    }
+
+    pub fn name(&self) -> &str {
+        match self {
+            Method::Identity => "identity",
+            Method::Optim => "optim",
+            Method::Reghead => "reghead",
+            Method::Imported(name) => name,
+        }
+    }
+
+    /// Whether it moves anchors (and so has a rig, anchors and transforms in its rows).
+    pub fn is_anchor_method(&self) -> bool {
+        matches!(self, Method::Optim | Method::Reghead)
+    }
+}
+
+impl RegisterConfig {
+    /// `methods` parsed; an imported method must have its pattern in `imported`.
+    pub fn parsed_methods(&self) -> Result<Vec<Method>, RegisterError> {
+        let parse = |name: &String| match Method::named(name) {
+            Method::Imported(name) if !self.imported.contains_key(&name) => Err(RegisterError::UnknownMethod(name)),
+            method => Ok(method),
+        };
+        self.methods.iter().map(parse).collect()
+    }
+
+    pub(super) fn runs(&self, method: &Method) -> bool {
+        self.methods.iter().any(|m| Method::named(m) == *method)
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum RegisterError {
+    #[error("register.methods names `{0}`: not `identity`, `optim`, `reghead` or a key of register.imported")]
+    UnknownMethod(String),
+    #[error(
+        "register.held_out_only needs `reghead` in register.methods (its weights say which identities were trained on)"
+    )]
+    HeldOutWithoutReghead,
+    #[error("register.reghead.weights: {0}")]
+    Weights(#[from] rhpipe_reghead::RegHeadError),
+    #[error("Embree: {0}")]
+    Embree(#[from] rhpipe_render::EmbreeError),
+}

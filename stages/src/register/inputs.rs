@@ -1,0 +1,129 @@
+//! An identity's inputs from upstream (aligned meshes, voxel tokens, the reconstructions' digests), gathered undecoded.
+
+use super::*;
+
+/// One identity's aligned inputs.
+#[derive(Default)]
+pub(crate) struct Inputs {
+    pub(crate) meshes: BTreeMap<String, Mesh>,
+    /// The neutral's input -> canonical transform (column-major 4x4).
+    pub(crate) neutral_transform: Option<[f64; 16]>,
+    /// Per expression: the voxel features (8 channels) and segmentation (eye, mouth).
+    pub(crate) fields: BTreeMap<String, (VoxelField, VoxelField)>,
+    /// `voxelize`'s `feature_source` of the neutral: `geometry` or `latent`.
+    pub(crate) feature_source: String,
+    /// Per expression, the SHA-256 of the imported reconstruction file (`import`'s
+    /// `sha256`): what a ground truth must have been made for.
+    pub(crate) reconstructions: BTreeMap<String, String>,
+}
+
+/// Per identity, per expression: the SHA-256 of the reconstruction `import` read.
+pub(super) fn reconstruction_digests(
+    import: &[RecordBatch],
+) -> Result<BTreeMap<String, BTreeMap<String, String>>, table::TableError> {
+    let mut out: BTreeMap<String, BTreeMap<String, String>> = BTreeMap::new();
+    for b in import {
+        let (ids, exprs, digests) = (
+            column::<StringArray>(b, "identity")?,
+            column::<StringArray>(b, "expression")?,
+            column::<StringArray>(b, "sha256")?,
+        );
+        for i in 0..b.num_rows() {
+            out.entry(ids.value(i).to_string())
+                .or_default()
+                .insert(exprs.value(i).to_string(), digests.value(i).to_string());
+        }
+    }
+    Ok(out)
+}
+
+/// One identity's upstream rows, not yet decoded: [`Pending::decode`] makes its [`Inputs`]
+/// when the identity is worked on, so a shard holds the decoded meshes and voxel fields of
+/// the identities being registered, not all of its identities'.
+#[derive(Default)]
+pub(crate) struct Pending<'a> {
+    pub(super) identity: &'a str,
+    /// (expression, its aligned mesh)
+    pub(super) meshes: Vec<(&'a str, MeshAt<'a>)>,
+    pub(super) neutral_transform: Option<[f64; 16]>,
+    pub(super) fields: Vec<crate::voxelize::VoxelRow<'a>>,
+    pub(super) feature_source: &'a str,
+}
+
+impl Pending<'_> {
+    pub(crate) fn decode(&self) -> Inputs {
+        let mut inputs = Inputs {
+            neutral_transform: self.neutral_transform,
+            feature_source: self.feature_source.to_string(),
+            ..Inputs::default()
+        };
+        for (expression, mesh) in &self.meshes {
+            // An unreadable mesh is missing (the identity's rejection says so).
+            match mesh.decode() {
+                Ok(mesh) => _ = inputs.meshes.insert(expression.to_string(), mesh),
+                Err(e) => {
+                    tracing::warn!("identity {}, expression {expression}: aligned mesh unreadable: {e}", self.identity)
+                }
+            }
+        }
+        for row in &self.fields {
+            inputs.fields.insert(
+                row.expression.to_string(),
+                (
+                    VoxelField::new(row.voxels, row.features.to_vec(), 8),
+                    VoxelField::new(row.voxels, row.seg.to_vec(), 2),
+                ),
+            );
+        }
+        inputs
+    }
+}
+
+/// Gathers every identity's aligned meshes (held in `align`, or `streamed`), transforms and
+/// voxel rows, undecoded.
+pub(crate) fn gather_inputs<'a>(
+    align: &'a [RecordBatch],
+    streamed: Option<&'a StreamedColumn>,
+    voxelize: &'a [RecordBatch],
+    neutral: &str,
+) -> Result<BTreeMap<&'a str, Pending<'a>>, table::TableError> {
+    let mut by_identity: BTreeMap<&str, Pending> = BTreeMap::new();
+    let mut meshes = MeshAt::of_rows(align, streamed)?.into_iter();
+    for b in align {
+        let (ids, exprs, transforms) = (
+            column::<StringArray>(b, "identity")?,
+            column::<StringArray>(b, "expression")?,
+            column::<ListArray>(b, "transform")?,
+        );
+        for (i, mesh) in (0..b.num_rows()).zip(meshes.by_ref()) {
+            let pending = by_identity
+                .entry(ids.value(i))
+                .or_insert_with(|| Pending { identity: ids.value(i), ..Pending::default() });
+            pending.meshes.extend(mesh.map(|m| (exprs.value(i), m)));
+            if exprs.value(i) == neutral {
+                pending.neutral_transform =
+                    <[f64; 16]>::try_from(table::list_values::<Float64Type>(transforms, "transform", i)?).ok();
+            }
+        }
+    }
+    for row in crate::voxelize::read(voxelize)? {
+        let Some(pending) = by_identity.get_mut(row.identity) else { continue };
+        if row.expression == neutral {
+            pending.feature_source = row.feature_source;
+        }
+        pending.fields.push(row);
+    }
+    Ok(by_identity)
+}
+
+/// Every identity's [`Inputs`], decoded (training and the benchmark use them all).
+pub(crate) fn decoded_inputs(
+    align: &[RecordBatch],
+    voxelize: &[RecordBatch],
+    neutral: &str,
+) -> Result<BTreeMap<String, Inputs>, table::TableError> {
+    Ok(gather_inputs(align, None, voxelize, neutral)?
+        .into_iter()
+        .map(|(identity, pending)| (identity.to_string(), pending.decode()))
+        .collect())
+}
