@@ -321,7 +321,7 @@ fn dag(engine: &Engine) -> anyhow::Result<()> {
     println!("{:<10} {:<24} {:<34} status", "stage", "upstream", "key");
     for plan in &plans {
         let upstream = if plan.upstream.is_empty() { "-".to_string() } else { plan.upstream.join(",") };
-        println!("{:<10} {:<24} {:<34} {}", plan.name, upstream, plan.key, plan.freshness);
+        println!("{:<10} {:<24} {:<34} {}", plan.name, upstream, plan.key, plan.shown_freshness());
     }
     let edges: Vec<String> =
         plans.iter().flat_map(|p| p.upstream.iter().map(move |u| format!("{u} -> {}", p.name))).collect();
@@ -353,7 +353,7 @@ fn status(engine: &Engine) -> anyhow::Result<()> {
         };
         let state = match &plan.freshness {
             Freshness::Fresh => "done".to_string(),
-            other => other.to_string(),
+            _ => plan.shown_freshness(),
         };
         println!("{:<10} {:<12} {:>7} rows {:>5} rejected  {state}", plan.name, shards, rows, rejected);
     }

@@ -33,6 +33,19 @@ pub struct StagePlan {
     pub key: String,
     pub info: KeyInfo,
     pub freshness: Freshness,
+    /// The stage runs only when named (`Stage::RUNS_BY_DEFAULT` false): missing is its
+    /// normal state, not something a run left undone.
+    pub on_demand: bool,
+}
+
+impl StagePlan {
+    /// Its freshness as `dag` and `status` show it: an on-demand stage that never ran says so.
+    pub fn shown_freshness(&self) -> String {
+        match (&self.freshness, self.on_demand) {
+            (Freshness::Missing, true) => format!("missing (on demand: runs only as `stage={}`)", self.name),
+            (freshness, _) => freshness.to_string(),
+        }
+    }
 }
 
 /// What `run` should do (the run-control keys of the command line).
@@ -209,7 +222,15 @@ impl Engine {
             };
             let key = compute_key(&info, &params);
             let freshness = self.freshness(stage.as_ref(), &key, &info);
-            plans.push(StagePlan { name, upstream: stage.upstream(), kind: stage.kind(), key, info, freshness });
+            plans.push(StagePlan {
+                name,
+                upstream: stage.upstream(),
+                kind: stage.kind(),
+                key,
+                info,
+                freshness,
+                on_demand: !stage.runs_by_default(),
+            });
         }
         self.memo.save()?;
         Ok(plans)

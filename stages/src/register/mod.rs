@@ -386,7 +386,7 @@ impl Stage for Register {
 
     /// The ground-truth correspondence error per method (when the truth is configured), and
     /// the mean time per identity.
-    fn summary(&self, _config: &RegisterConfig, output: &[RecordBatch]) -> Option<String> {
+    fn summary(&self, config: &RegisterConfig, output: &[RecordBatch]) -> Option<String> {
         let mut by_method: BTreeMap<String, ([f64; 3], [usize; 3], BTreeMap<String, f64>)> = BTreeMap::new();
         for row in read_scores(output).ok()? {
             let entry = by_method.entry(row.method.to_string()).or_default();
@@ -414,6 +414,14 @@ impl Stage for Register {
             ));
         }
         text.push_str("(gt_error: mean per-vertex distance to the ground-truth blendshape, head size = 1, every expression incl. the neutral)");
+        if config.runs(&Method::Reghead) {
+            // `dag` and `status` list `train` as missing when it never ran: say where the
+            // network came from instead.
+            text.push_str(&format!(
+                "\nreghead's weights: {} (register.reghead.weights; the `train` stage writes others when run by name)",
+                config.reghead.weights.display()
+            ));
+        }
         Some(text)
     }
 }
