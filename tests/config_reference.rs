@@ -83,19 +83,19 @@ fn sections() -> Vec<Section> {
         Section {
             key: "register",
             root: "RegisterConfig",
-            sources: &["stages/src/register/mod.rs", "stages/motion/src/optim.rs"],
+            sources: &["stages/src/register/config.rs", "stages/motion/src/optim.rs"],
             default: yaml(register::RegisterConfig::default()),
         },
         Section {
             key: "evaluate",
             root: "EvaluateConfig",
-            sources: &["stages/src/evaluate.rs"],
+            sources: &["stages/src/evaluate/config.rs"],
             default: yaml(evaluate::EvaluateConfig::default()),
         },
         Section {
             key: "report",
             root: "ReportConfig",
-            sources: &["stages/src/report.rs"],
+            sources: &["stages/src/report/config.rs"],
             default: yaml(report::ReportConfig::default()),
         },
     ]
