@@ -71,14 +71,7 @@ pub fn blend(engine: &Engine, control: &Control) -> anyhow::Result<()> {
     let mesh = set.blend(&weights).map_err(anyhow::Error::msg)?;
     let device = rhpipe_render::Device::new("verbose=0")?;
     let scene = device.scene(&mesh)?;
-    let camera = rhpipe_geometry::Camera::orbit(
-        0.0,
-        0.0,
-        rhpipe_geometry::camera::CAMERA_RADIUS,
-        rhpipe_geometry::camera::CAMERA_VFOV_DEG,
-        512,
-        512,
-    );
+    let camera = rhpipe_geometry::Camera::front(512);
     let frame = rhpipe_render::render(&scene, &mesh, &camera);
     let out = control.out.clone().unwrap_or_else(|| format!("{identity}_blend.png").into());
     frame.save_rgb_png(&out).with_context(|| out.display().to_string())?;

@@ -26,7 +26,19 @@ pub struct Camera {
 }
 
 impl Camera {
-    /// The protocol's orbit camera (angles in degrees).
+    /// The protocol's camera at (yaw, pitch) in degrees: the orbit of radius
+    /// [`CAMERA_RADIUS`] with a [`CAMERA_VFOV_DEG`] vertical field of view.
+    pub fn protocol(yaw_deg: f32, pitch_deg: f32, width: u32, height: u32) -> Camera {
+        Camera::orbit(yaw_deg, pitch_deg, CAMERA_RADIUS, CAMERA_VFOV_DEG, width, height)
+    }
+
+    /// The protocol's front view (yaw 0, pitch 0), `size` pixels square: the fixture's
+    /// release images, thumbnails, contact sheets and `blend`.
+    pub fn front(size: u32) -> Camera {
+        Camera::protocol(0.0, 0.0, size, size)
+    }
+
+    /// An orbit camera looking at the origin (angles in degrees).
     pub fn orbit(yaw_deg: f32, pitch_deg: f32, radius: f32, vfov_deg: f32, width: u32, height: u32) -> Camera {
         let (a, b) = (yaw_deg.to_radians(), pitch_deg.to_radians());
         let position = [radius * a.sin() * b.cos(), radius * b.sin(), radius * a.cos() * b.cos()];
@@ -120,10 +132,7 @@ impl ViewSet {
     }
 
     pub fn cameras(self, width: u32, height: u32) -> Vec<Camera> {
-        self.angles()
-            .into_iter()
-            .map(|(y, p)| Camera::orbit(y, p, CAMERA_RADIUS, CAMERA_VFOV_DEG, width, height))
-            .collect()
+        self.angles().into_iter().map(|(y, p)| Camera::protocol(y, p, width, height)).collect()
     }
 }
 

@@ -484,19 +484,8 @@ fn views_of(batches: &[RecordBatch]) -> Result<BTreeMap<(&str, &str), Vec<View>>
     for row in crate::segment::read(batches)? {
         let (w, h) = (row.width, row.height);
         let entry = by_item.entry((row.identity, row.expression)).or_default();
-        let (_, slots) = entry.entry(row.view).or_insert_with(|| {
-            (
-                Camera::orbit(
-                    row.yaw_deg,
-                    row.pitch_deg,
-                    rhpipe_geometry::camera::CAMERA_RADIUS,
-                    rhpipe_geometry::camera::CAMERA_VFOV_DEG,
-                    w,
-                    h,
-                ),
-                [None, None],
-            )
-        });
+        let (_, slots) =
+            entry.entry(row.view).or_insert_with(|| (Camera::protocol(row.yaw_deg, row.pitch_deg, w, h), [None, None]));
         if let Some(slot) = crate::segment::REGIONS.iter().position(|(name, _)| *name == row.region) {
             slots[slot] = Some(unpack_bits(row.mask, (w * h) as usize));
         }

@@ -113,14 +113,7 @@ fn identity_rows(
         return Ok(Vec::new());
     }
     let cameras = ViewSet::Evaluation.cameras(config.image_size, config.image_size);
-    let thumb_camera = Camera::orbit(
-        0.0,
-        0.0,
-        rhpipe_geometry::camera::CAMERA_RADIUS,
-        rhpipe_geometry::camera::CAMERA_VFOV_DEG,
-        config.thumbnail_size,
-        config.thumbnail_size,
-    );
+    let thumb_camera = Camera::front(config.thumbnail_size);
     let expressions: Vec<&String> = item.expressions.iter().filter(|e| *e != neutral_name).collect();
     let reference = config.reference_expression.as_str();
     // The registration neutral is also a local-amplitude target (Table 5's open mouth, from

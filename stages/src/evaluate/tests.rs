@@ -16,14 +16,7 @@ fn amplitude_slots_name_their_columns() {
 use rhpipe_geometry::shapes;
 
 fn front(size: u32) -> Camera {
-    Camera::orbit(
-        0.0,
-        0.0,
-        rhpipe_geometry::camera::CAMERA_RADIUS,
-        rhpipe_geometry::camera::CAMERA_VFOV_DEG,
-        size,
-        size,
-    )
+    Camera::front(size)
 }
 
 #[test]
