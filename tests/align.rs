@@ -88,23 +88,13 @@ fn write_dataset(root: &Path) -> Vec<String> {
         .flatten()
         .map(|e| e.path().file_stem().unwrap().to_string_lossy().into_owned())
         .collect();
-    let order = [
-        "open_m_open_e",
-        "halfo_m_o_e",
-        "close_m_o_e",
-        "close_m_halfo_e",
-        "close_m_0_25o_e",
-        "close_m_0_75o_e",
-        "close_m_close_e",
-        "close_m_smile",
-        "raise_eyebrows",
-        "frown",
-    ];
+    // The release vocabulary, in its order.
+    let order = rhpipe_engine::Vocabulary::default().expressions;
     assert_eq!(vocabulary.len(), order.len());
     for (identity, size, glb) in [("id000", 0.8f32, true), ("id001", 1.7f32, false)] {
         std::fs::create_dir_all(root.join("images").join(identity)).unwrap();
         std::fs::create_dir_all(root.join("meshes").join(identity)).unwrap();
-        for expression in order {
+        for expression in &order {
             std::fs::copy(
                 samples().join("images").join(identity).join(format!("{expression}.jpg")),
                 root.join("images").join(identity).join(format!("{expression}.jpg")),
@@ -123,7 +113,7 @@ fn write_dataset(root: &Path) -> Vec<String> {
             }
         }
     }
-    order.iter().map(|s| s.to_string()).collect()
+    order
 }
 
 fn expression_of(neutral: &Mesh, k: usize, size: f32) -> Mesh {

@@ -20,19 +20,6 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use support::*;
 
-const ORDER: [&str; 10] = [
-    "open_m_open_e",
-    "halfo_m_o_e",
-    "close_m_o_e",
-    "close_m_halfo_e",
-    "close_m_0_25o_e",
-    "close_m_0_75o_e",
-    "close_m_close_e",
-    "close_m_smile",
-    "raise_eyebrows",
-    "frown",
-];
-
 /// An asymmetric head-like shape (no symmetry for ICP to slide along), small enough to be quick.
 fn head(size: f32) -> Mesh {
     let mut mesh = icosphere([0.0; 3], 1.0, 3);
@@ -239,7 +226,7 @@ fn write_meshes(meshes: &Path, identity: &str, bad: Option<&BadMesh>) {
     std::fs::create_dir_all(&dir).unwrap();
     let size = 0.6 + (identity.len() % 5) as f32 * 0.2;
     let neutral = head(size);
-    for (k, expression) in ORDER.iter().enumerate() {
+    for (k, expression) in rhpipe_engine::Vocabulary::default().expressions.iter().enumerate() {
         let mut mesh = neutral.clone();
         for p in &mut mesh.positions {
             if p[1] < -0.2 * size && p[2] > 0.1 * size {

@@ -173,18 +173,7 @@ fn register_scores_methods_exports_and_blends() {
     for (identity, mesh) in &neutral {
         std::fs::create_dir_all(obj_predictions.join(identity)).unwrap();
         let regrouped: Vec<[u32; 3]> = mesh.triangles.iter().rev().map(|&[a, b, c]| [b, c, a]).collect();
-        for e in [
-            "open_m_open_e",
-            "halfo_m_o_e",
-            "close_m_o_e",
-            "close_m_halfo_e",
-            "close_m_0_25o_e",
-            "close_m_0_75o_e",
-            "close_m_close_e",
-            "close_m_smile",
-            "raise_eyebrows",
-            "frown",
-        ] {
+        for e in &rhpipe_engine::Vocabulary::default().expressions {
             let plain = rhpipe_geometry::Mesh {
                 positions: mesh.positions.clone(),
                 triangles: regrouped.clone(),
