@@ -9,7 +9,7 @@
 //! reconstruction methods rhpipe imports (1024-4096); a larger texture must be downscaled
 //! before import.
 
-use image::{DynamicImage, ImageReader, Limits};
+use image::{DynamicImage, ImageDecoder, ImageReader, Limits};
 use std::io::Cursor;
 
 /// The largest width and height decoded.
@@ -30,9 +30,12 @@ pub enum ImageError {
 /// Decodes a PNG or JPEG (any format the `image` build has) within the limits above; the
 /// error says what the file declared.
 pub fn decode(bytes: &[u8]) -> Result<DynamicImage, ImageError> {
-    let failed = |e: std::io::Error| ImageError::Decode(e.to_string());
-    let reader = || ImageReader::new(Cursor::new(bytes)).with_guessed_format().map_err(failed);
-    let (width, height) = reader()?.into_dimensions().map_err(|e| ImageError::Decode(e.to_string()))?;
+    let failed = |e: image::ImageError| ImageError::Decode(e.to_string());
+    let reader =
+        ImageReader::new(Cursor::new(bytes)).with_guessed_format().map_err(|e| ImageError::Decode(e.to_string()))?;
+    // The header is read once: its size is checked, then the same decoder decodes.
+    let mut decoder = reader.into_decoder().map_err(failed)?;
+    let (width, height) = decoder.dimensions();
     if width > MAX_IMAGE_SIDE || height > MAX_IMAGE_SIDE {
         return Err(ImageError::TooLarge { width, height });
     }
@@ -40,9 +43,8 @@ pub fn decode(bytes: &[u8]) -> Result<DynamicImage, ImageError> {
     limits.max_image_width = Some(MAX_IMAGE_SIDE);
     limits.max_image_height = Some(MAX_IMAGE_SIDE);
     limits.max_alloc = Some(MAX_DECODE_BYTES);
-    let mut reader = reader()?;
-    reader.limits(limits);
-    reader.decode().map_err(|e| ImageError::Decode(e.to_string()))
+    decoder.set_limits(limits).map_err(failed)?;
+    DynamicImage::from_decoder(decoder).map_err(failed)
 }
 
 /// [`decode`] of a file.

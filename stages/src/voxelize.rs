@@ -315,16 +315,16 @@ fn read_npy_data(reader: &mut impl Read, header: &NpyHeader, size: usize, name: 
 }
 
 /// Reads one array: its header, then (for the dtypes latents use) its bounded data.
-fn read_npy(reader: &mut impl Read, name: &str) -> Result<(String, Vec<usize>, Vec<u8>), String> {
+fn read_npy(reader: &mut impl Read, name: &str) -> Result<(NpyHeader, Vec<u8>), String> {
     let header = read_npy_header(reader, name)?;
     let size = match header.descr.as_str() {
         "<f4" => 4,
         "|u1" | "<u1" => 1,
         // The caller refuses the dtype by name; its data is never needed.
-        _ => return Ok((header.descr, header.shape, Vec::new())),
+        _ => return Ok((header, Vec::new())),
     };
     let data = read_npy_data(reader, &header, size, name)?;
-    Ok((header.descr, header.shape, data))
+    Ok((header, data))
 }
 
 fn f32_values(data: &[u8]) -> Vec<f32> {
@@ -335,7 +335,7 @@ fn f32_values(data: &[u8]) -> Vec<f32> {
 pub fn read_npy_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>), String> {
     let name = path.display().to_string();
     let file = std::fs::File::open(path).map_err(|e| format!("{name}: {e}"))?;
-    let (descr, shape, data) = read_npy(&mut std::io::BufReader::new(file), &name)?;
+    let (NpyHeader { descr, shape }, data) = read_npy(&mut std::io::BufReader::new(file), &name)?;
     if descr != "<f4" {
         return Err(format!("{name}: dtype '{descr}' (expected float32 '<f4')"));
     }
@@ -350,14 +350,14 @@ pub fn read_slat_npz(path: &Path) -> Result<Vec<f32>, String> {
     let name = path.display().to_string();
     let file = std::fs::File::open(path).map_err(|e| format!("{name}: {e}"))?;
     let mut archive = zip::ZipArchive::new(file).map_err(|e| format!("{name}: not an .npz (zip) archive: {e}"))?;
-    let mut member = |member: &str| -> Result<(String, Vec<usize>, Vec<u8>), String> {
+    let mut member = |member: &str| -> Result<(NpyHeader, Vec<u8>), String> {
         let mut entry = archive
             .by_name(&format!("{member}.npy"))
             .map_err(|_| format!("{name}: no `{member}` array (a TRELLIS SLAT .npz has `feats` and `coords`)"))?;
         read_npy(&mut entry, &format!("{name} `{member}`"))
     };
-    let (feats_descr, feats_shape, feats_data) = member("feats")?;
-    let (coords_descr, coords_shape, coords_data) = member("coords")?;
+    let (NpyHeader { descr: feats_descr, shape: feats_shape }, feats_data) = member("feats")?;
+    let (NpyHeader { descr: coords_descr, shape: coords_shape }, coords_data) = member("coords")?;
     if feats_descr != "<f4" {
         return Err(format!("{name}: `feats` dtype '{feats_descr}' (expected float32 '<f4')"));
     }

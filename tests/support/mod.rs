@@ -18,14 +18,16 @@ pub fn samples() -> PathBuf {
     repo_root().join("tests/data/reghead-samples")
 }
 
+/// `rhpipe <args>` from the repository root, without colour.
+fn command(args: &[&str]) -> std::process::Command {
+    let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_rhpipe"));
+    command.args(args).current_dir(repo_root()).env("NO_COLOR", "1");
+    command
+}
+
 /// Runs `rhpipe <args>` from the repository root.
 pub fn rhpipe(args: &[&str]) -> Output {
-    std::process::Command::new(env!("CARGO_BIN_EXE_rhpipe"))
-        .args(args)
-        .current_dir(repo_root())
-        .env("NO_COLOR", "1")
-        .output()
-        .expect("run rhpipe")
+    command(args).output().expect("run rhpipe")
 }
 
 pub fn stdout(out: &Output) -> String {
@@ -214,10 +216,7 @@ pub fn rhpipe_with_peak_rss(args: &[&str]) -> (Output, u64) {
     use std::os::unix::process::ExitStatusExt;
     // Reaped by `wait4` below, which clippy does not know.
     #[allow(clippy::zombie_processes)]
-    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_rhpipe"))
-        .args(args)
-        .current_dir(repo_root())
-        .env("NO_COLOR", "1")
+    let mut child = command(args)
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()

@@ -97,7 +97,10 @@ pub(super) fn metric_table(
     } else {
         mark_best(&mut body, &best);
     }
-    let mut notes = vec!["Means over the evaluation views, then over the (identity, expression) items; PSNR is at most 80 dB per view (identical renders; piq's convention).".to_string()];
+    let mut notes = vec![format!(
+        "Means over the evaluation views, then over the (identity, expression) items; PSNR is at most {} dB per view (identical renders; piq's convention).",
+        rhpipe_metrics::PSNR_CEILING_DB
+    )];
     if !lpips_status.starts_with("ok") {
         notes.push(format!("LPIPS {lpips_status}."));
     }
