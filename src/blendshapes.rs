@@ -8,11 +8,24 @@ use rhpipe_geometry::gltf_io::{write_glb_with_targets, MorphTarget};
 use rhpipe_stages::register::{blendshape_sets, BlendshapeSet};
 
 fn sets(engine: &Engine, control: &Control) -> anyhow::Result<Vec<BlendshapeSet>> {
+    sets_of(engine, control, "optim")
+}
+
+/// The blendshape sets of `method=` (else `default_method`) in `register`'s output.
+pub fn sets_of(engine: &Engine, control: &Control, default_method: &str) -> anyhow::Result<Vec<BlendshapeSet>> {
     let stage = control.stage.as_deref().unwrap_or("register");
     anyhow::ensure!(stage == "register", "stage={stage}: blendshapes come from stage=register");
-    let method = control.method.as_deref().unwrap_or("optim");
+    let method = control.method.as_deref().unwrap_or(default_method);
     let output = engine.read_output(stage)?;
     blendshape_sets(&output, method, &engine.config().vocabulary).map_err(anyhow::Error::msg)
+}
+
+/// The set's expressions as glTF morph targets (vocabulary order).
+pub fn morph_targets(set: &BlendshapeSet) -> Vec<MorphTarget> {
+    set.targets
+        .iter()
+        .map(|(name, m)| MorphTarget { name: name.clone(), positions: m.positions.clone(), normals: m.normals.clone() })
+        .collect()
 }
 
 /// One `<out>/<identity>.glb` per identity: the neutral as the base mesh (with its
@@ -23,15 +36,7 @@ pub fn export(engine: &Engine, control: &Control) -> anyhow::Result<()> {
     let sets = sets(engine, control)?;
     anyhow::ensure!(!sets.is_empty(), "no identity has corresponded blendshapes for this method");
     for set in &sets {
-        let targets: Vec<MorphTarget> = set
-            .targets
-            .iter()
-            .map(|(name, m)| MorphTarget {
-                name: name.clone(),
-                positions: m.positions.clone(),
-                normals: m.normals.clone(),
-            })
-            .collect();
+        let targets = morph_targets(set);
         let path =
             rhpipe_engine::names::join_under(&out, &format!("{}.glb", set.identity)).map_err(anyhow::Error::msg)?;
         write_glb_with_targets(&set.neutral, &targets, &path)?;

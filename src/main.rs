@@ -4,6 +4,7 @@
 
 mod args;
 mod blendshapes;
+mod retarget;
 mod sweep;
 
 use anyhow::Context;
@@ -53,6 +54,12 @@ enum Command {
     Export { args: Vec<String> },
     /// Render an identity's blended mesh to a PNG: `rhpipe blend identity=ID weights=frown:0.7,close_m_close_e:1 [method=optim] [out=FILE.png]`
     Blend { args: Vec<String> },
+    /// Drive registered blendshapes with face tracking: `rhpipe retarget input=TAKE.csv|TAKE.jsonl [identity=ID|all] [method=reghead] [fps=60] [mapping=FILE] [model=FILE|none] [smoothing=SECONDS] [pose_zero=FRAME] [frames=8] [size=192] out=DIR`
+    Retarget { args: Vec<String> },
+    /// Train g_ψ (needs `torch`): `rhpipe retarget-train [out=FILE] [takes=A.csv,B.jsonl] [seed=7] [steps=4000] [hidden=64] [consistency_weight=1] [mapping=FILE] [rig=FILE.glb]`
+    RetargetTrain { args: Vec<String> },
+    /// Write the built-in synthetic take: `rhpipe retarget-take out=FILE.csv|FILE.jsonl`
+    RetargetTake { args: Vec<String> },
     /// Write the built-in fixture: `rhpipe fixture [out=DIR] [identities=N] [seed=S] [resolution=R] [image_size=P] [texture_size=T] [test_fraction=F]` (the `fixture.*` keys)
     Fixture { args: Vec<String> },
 }
@@ -84,6 +91,9 @@ fn main() -> ExitCode {
         Command::Fixture { args } => ("fixture", args),
         Command::Export { args } => ("export", args),
         Command::Blend { args } => ("blend", args),
+        Command::Retarget { args } => ("retarget", args),
+        Command::RetargetTrain { args } => ("retarget-train", args),
+        Command::RetargetTake { args } => ("retarget-take", args),
         // The registration and evaluation benchmarks run the fixture DAG first: they take
         // the run's keys.
         Command::Bench { what, args } if rhpipe_bench::ON_DAG.contains(&what.as_str()) => ("bench", args),
@@ -114,6 +124,13 @@ fn main() -> ExitCode {
     } else {
         raw
     };
+    // The retarget commands' own keys (`input=`, `fps=`, ...) never reach the config.
+    let (retarget_keys, rest) = if name.starts_with("retarget") {
+        retarget::RetargetKeys::split(raw)
+    } else {
+        (retarget::RetargetKeys::default(), raw.to_vec())
+    };
+    let raw = &rest;
     let parsed = match CommandArgs::parse(raw) {
         Ok(parsed) => parsed,
         Err(e) => return fail(&e, EXIT_USAGE),
@@ -136,6 +153,14 @@ fn main() -> ExitCode {
         Command::Clean { .. } => clean(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
         Command::Export { .. } => blendshapes::export(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
         Command::Blend { .. } => blendshapes::blend(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
+        Command::Retarget { .. } => {
+            retarget::retarget(&engine, &parsed.control, &retarget_keys).map(|_| ExitCode::SUCCESS)
+        }
+        Command::RetargetTrain { .. } => {
+            let command_line = std::env::args().skip(1).collect::<Vec<_>>().join(" ");
+            retarget::train(&engine, &parsed.control, &retarget_keys, &command_line).map(|_| ExitCode::SUCCESS)
+        }
+        Command::RetargetTake { .. } => retarget::write_take(&parsed.control).map(|_| ExitCode::SUCCESS),
         Command::Bench { what, .. } => fixture(&engine, false)
             .and_then(|_| {
                 rhpipe_bench::run_on_dag(&what, &engine, parsed.control.lpips.clone(), parsed.control.python.clone())

@@ -214,6 +214,62 @@ pub fn read_gltf(path: &Path) -> Result<(Mesh, MeshReport), MeshError> {
     Ok((mesh, report))
 }
 
+/// A rig read from a glTF / GLB: the first triangle mesh of the default scene (node transforms
+/// not applied: morph targets live in the mesh's own frame) with its morph targets, named by
+/// `mesh.extras.targetNames` (three.js, Blender) — what ARKit-named face rigs carry.
+pub struct MorphRig {
+    pub base: Mesh,
+    /// `(name, POSITION delta per vertex)`, in the file's target order; sparse and
+    /// buffer-less (all-zero) accessors read as the spec says.
+    pub targets: Vec<(String, Vec<crate::Vec3>)>,
+}
+
+/// Reads a [`MorphRig`]: an error when the file has no triangle mesh, a target has no
+/// POSITION delta, or the targets are unnamed.
+pub fn read_morph_rig(path: &Path) -> Result<MorphRig, MeshError> {
+    let (document, buffers) = import(path)?;
+    let read = |message: String| MeshError::Read { path: path.to_path_buf(), message };
+    let gmesh = document.meshes().next().ok_or_else(|| read("no mesh".to_string()))?;
+    let primitive = gmesh
+        .primitives()
+        .find(|p| p.mode() == gltf::mesh::Mode::Triangles)
+        .ok_or_else(|| read("its first mesh has no triangle primitive".to_string()))?;
+    let names: Vec<String> = gmesh
+        .extras()
+        .as_ref()
+        .and_then(|raw| serde_json::from_str::<serde_json::Value>(raw.get()).ok())
+        .and_then(|extras| serde_json::from_value(extras["targetNames"].clone()).ok())
+        .ok_or_else(|| read("its first mesh names no morph targets (`extras.targetNames`)".to_string()))?;
+    let reader = primitive.reader(|b| buffers.get(b.index()).map(|d| &d.0[..]));
+    let positions: Vec<crate::Vec3> =
+        reader.read_positions().ok_or_else(|| read("its first primitive has no POSITION".to_string()))?.collect();
+    let triangles = match reader.read_indices() {
+        Some(indices) => indices.into_u32().collect::<Vec<_>>().chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+        None => (0..positions.len() as u32 / 3).map(|i| [3 * i, 3 * i + 1, 3 * i + 2]).collect(),
+    };
+    let mut targets = Vec::new();
+    for (i, morph) in reader.read_morph_targets().enumerate() {
+        let name = names.get(i).cloned().ok_or_else(|| read(format!("morph target {i} has no name")))?;
+        let deltas: Vec<crate::Vec3> = match morph.0 {
+            Some(deltas) => deltas.collect(),
+            None => return Err(read(format!("morph target {i} (`{name}`) has no POSITION delta"))),
+        };
+        if deltas.len() != positions.len() {
+            return Err(read(format!(
+                "morph target `{name}` has {} deltas for {} vertices",
+                deltas.len(),
+                positions.len()
+            )));
+        }
+        targets.push((name, deltas));
+    }
+    if targets.len() != names.len() {
+        return Err(read(format!("{} target names for {} morph targets", names.len(), targets.len())));
+    }
+    let (base, _) = Mesh { positions, triangles, ..Mesh::default() }.validated(path)?;
+    Ok(MorphRig { base, targets })
+}
+
 /// Writes a GLB: POSITION, NORMAL, TEXCOORD_0, COLOR_0 and `_LABEL` when present, u32
 /// indices, and the texture as an embedded PNG.
 pub fn write_glb(mesh: &Mesh, path: &Path) -> Result<(), MeshError> {
@@ -383,6 +439,80 @@ fn glb_container(root: &serde_json::Value, bin: &[u8]) -> Result<Vec<u8>, serde_
 /// are mostly zero (a localized expression) is written as a sparse accessor; an all-zero
 /// one as an accessor with no data (zeros by the spec).
 pub fn write_glb_with_targets(mesh: &Mesh, targets: &[MorphTarget], path: &Path) -> Result<(), MeshError> {
+    write_glb_document(mesh, targets, None, path)
+}
+
+/// A performance of a mesh's morph targets: per frame the targets' weights and, optionally,
+/// the rotation of the whole head about a pivot (the neck).
+pub struct WeightsAnimation {
+    /// Seconds, strictly increasing.
+    pub times: Vec<f32>,
+    /// One row per frame, one weight per morph target.
+    pub weights: Vec<Vec<f32>>,
+    /// Unit quaternions `[x, y, z, w]` (glTF's order), one per frame.
+    pub rotations: Option<Vec<[f32; 4]>>,
+    /// The point the head turns about, in the mesh's coordinates.
+    pub pivot: crate::Vec3,
+}
+
+/// [`write_glb_with_targets`] plus one animation: a `weights` channel on the mesh's node and
+/// a `rotation` channel on its parent, a node at the pivot (the mesh node is translated by
+/// minus the pivot, so at rotation identity the mesh is where it was). Linear interpolation:
+/// three.js's AnimationMixer, Blender and the validator read both channels.
+pub fn write_animated_glb(
+    mesh: &Mesh,
+    targets: &[MorphTarget],
+    animation: &WeightsAnimation,
+    path: &Path,
+) -> Result<(), MeshError> {
+    let bad = |message: String| MeshError::Write { path: path.to_path_buf(), message };
+    let frames = animation.times.len();
+    if frames == 0 || animation.times.windows(2).any(|w| w[1].partial_cmp(&w[0]) != Some(std::cmp::Ordering::Greater)) {
+        return Err(bad("an animation needs one or more frames at strictly increasing times".to_string()));
+    }
+    if let Some(row) = animation.weights.iter().position(|w| w.len() != targets.len()) {
+        return Err(bad(format!(
+            "frame {row} has {} weights for {} targets",
+            animation.weights[row].len(),
+            targets.len()
+        )));
+    }
+    if animation.weights.len() != frames || animation.rotations.as_ref().is_some_and(|r| r.len() != frames) {
+        return Err(bad(format!("{frames} times but a channel with another number of frames")));
+    }
+    write_glb_document(mesh, targets, Some(animation), path)
+}
+
+/// The input and output accessors of the animation's samplers, and the animation object.
+fn animation_json(buffers: &mut GlbBuffers, animation: &WeightsAnimation) -> serde_json::Value {
+    let frames = animation.times.len();
+    let times = buffers.view(&f32_bytes(&mut animation.times.iter().copied()), None, None);
+    let (first, last) = (animation.times[0], animation.times[frames - 1]);
+    let input = buffers.accessor(serde_json::json!({"bufferView": times, "componentType": gl::FLOAT, "count": frames, "type": "SCALAR", "min": [first], "max": [last]}));
+    let values: Vec<f32> = animation.weights.iter().flatten().copied().collect();
+    let view = buffers.view(&f32_bytes(&mut values.iter().copied()), None, None);
+    let weights = buffers.accessor(
+        serde_json::json!({"bufferView": view, "componentType": gl::FLOAT, "count": values.len(), "type": "SCALAR"}),
+    );
+    let mut samplers = vec![serde_json::json!({"input": input, "output": weights, "interpolation": "LINEAR"})];
+    let mut channels = vec![serde_json::json!({"sampler": 0, "target": {"node": 1, "path": "weights"}})];
+    if let Some(rotations) = &animation.rotations {
+        let view = buffers.view(&f32_bytes(&mut rotations.iter().flatten().copied()), None, None);
+        let output = buffers.accessor(
+            serde_json::json!({"bufferView": view, "componentType": gl::FLOAT, "count": frames, "type": "VEC4"}),
+        );
+        samplers.push(serde_json::json!({"input": input, "output": output, "interpolation": "LINEAR"}));
+        channels.push(serde_json::json!({"sampler": 1, "target": {"node": 0, "path": "rotation"}}));
+    }
+    serde_json::json!({"name": "retargeted", "samplers": samplers, "channels": channels})
+}
+
+fn write_glb_document(
+    mesh: &Mesh,
+    targets: &[MorphTarget],
+    animation: Option<&WeightsAnimation>,
+    path: &Path,
+) -> Result<(), MeshError> {
     let write_error = |message: String| MeshError::Write { path: path.to_path_buf(), message };
     let mut buffers = GlbBuffers::default();
     let mut primitive = primitive(&mut buffers, mesh);
@@ -423,11 +553,20 @@ pub fn write_glb_with_targets(mesh: &Mesh, targets: &[MorphTarget], path: &Path)
             serde_json::json!([{"pbrMetallicRoughness": {"baseColorTexture": {"index": 0}, "metallicFactor": 0.0}}]);
         primitive["material"] = 0.into();
     }
+    if let Some(animation) = animation {
+        let p = animation.pivot;
+        root["nodes"] = serde_json::json!([
+            {"name": "head", "translation": p, "children": [1]},
+            {"name": "face", "mesh": 0, "translation": [-p[0], -p[1], -p[2]]},
+        ]);
+        root["animations"] = serde_json::json!([animation_json(&mut buffers, animation)]);
+    }
+    let mesh_node = if animation.is_some() { 1 } else { 0 };
     buffers.pad();
     root["meshes"] = if targets.is_empty() {
         serde_json::json!([{"primitives": [primitive]}])
     } else {
-        root["nodes"][0]["extras"] = serde_json::json!({"targetNames": names});
+        root["nodes"][mesh_node]["extras"] = serde_json::json!({"targetNames": names});
         serde_json::json!([{"primitives": [primitive], "weights": vec![0.0; targets.len()], "extras": {"targetNames": names}}])
     };
     root["bufferViews"] = std::mem::take(&mut buffers.views).into();

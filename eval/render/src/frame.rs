@@ -129,6 +129,23 @@ impl Frame {
         self.rgb.iter().flat_map(|c| c.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)).collect()
     }
 
+    /// The colour lit for people to look at (the metrics use the unlit `rgb`): Lambert
+    /// shading of the albedo by one directional light `towards_light` (unit, world space)
+    /// plus a fourth of ambient light; misses stay white.
+    pub fn shaded_rgb8(&self, towards_light: Vec3) -> Vec<u8> {
+        let to8 = |v: f32| (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+        (0..self.rgb.len())
+            .flat_map(|i| {
+                if !self.hit[i] {
+                    return [255; 3];
+                }
+                let n = self.normal[i];
+                let lambert = (n[0] * towards_light[0] + n[1] * towards_light[1] + n[2] * towards_light[2]).max(0.0);
+                self.rgb[i].map(|c| to8(c * (0.25 + 0.75 * lambert)))
+            })
+            .collect()
+    }
+
     /// Writes the colour buffer as an 8-bit RGB PNG.
     pub fn save_rgb_png(&self, path: &Path) -> Result<(), image::ImageError> {
         image::save_buffer(path, &self.rgb8(), self.width, self.height, image::ColorType::Rgb8)

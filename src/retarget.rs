@@ -1,0 +1,372 @@
+//! `rhpipe retarget`, `rhpipe retarget-train` and `rhpipe retarget-take`: human face tracking
+//! drives the registered blendshapes (paper Sec. 3.5; the library is `retarget/`).
+
+use crate::args::Control;
+use crate::blendshapes::{morph_targets, sets_of};
+use anyhow::Context;
+use rhpipe_engine::Engine;
+use rhpipe_geometry::gltf_io::{write_animated_glb, WeightsAnimation};
+use rhpipe_geometry::{Camera, Mesh, Vec3};
+use rhpipe_retarget::mlp::{bundled_model_path, Mlp};
+use rhpipe_retarget::pose::{self, Quat};
+use rhpipe_retarget::{mapping, perform, read_take, synthetic, Options, Performance, Weighting};
+use rhpipe_stages::register::BlendshapeSet;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+
+/// The keys only the retarget commands take (the rest are the usual control keys and
+/// config overrides).
+pub const KEYS: [&str; 14] = [
+    "input",
+    "fps",
+    "mapping",
+    "model",
+    "smoothing",
+    "pose_zero",
+    "frames",
+    "size",
+    "takes",
+    "seed",
+    "steps",
+    "consistency_weight",
+    "hidden",
+    "rig",
+];
+
+/// A retarget command's own `key=value`s.
+#[derive(Default)]
+pub struct RetargetKeys(BTreeMap<String, String>);
+
+impl RetargetKeys {
+    /// Splits `raw` into the retarget keys and the rest.
+    pub fn split(raw: &[String]) -> (RetargetKeys, Vec<String>) {
+        let mut keys = BTreeMap::new();
+        let mut rest = Vec::new();
+        for arg in raw {
+            match arg.split_once('=') {
+                Some((k, v)) if KEYS.contains(&k) => {
+                    keys.insert(k.to_string(), v.to_string());
+                }
+                _ => rest.push(arg.clone()),
+            }
+        }
+        (RetargetKeys(keys), rest)
+    }
+
+    fn text(&self, key: &str) -> Option<&str> {
+        self.0.get(key).map(String::as_str)
+    }
+
+    fn path(&self, key: &str) -> Option<PathBuf> {
+        self.text(key).map(PathBuf::from)
+    }
+
+    fn number<T: FromStr>(&self, key: &str) -> anyhow::Result<Option<T>> {
+        self.text(key).map(|v| v.parse::<T>().map_err(|_| anyhow::anyhow!("{key}={v}: expected a number"))).transpose()
+    }
+}
+
+/// Where a file was written, atomically (a temporary file beside it, then renamed).
+fn write_atomically(path: &Path, write: impl FnOnce(&Path) -> anyhow::Result<()>) -> anyhow::Result<()> {
+    let temporary =
+        path.with_extension(format!("{}.partial", path.extension().and_then(|e| e.to_str()).unwrap_or_default()));
+    write(&temporary)?;
+    std::fs::rename(&temporary, path).with_context(|| path.display().to_string())
+}
+
+/// `rhpipe retarget-take out=FILE.csv|FILE.jsonl`: the built-in synthetic performance.
+pub fn write_take(control: &Control) -> anyhow::Result<()> {
+    let out = control
+        .out
+        .clone()
+        .context("retarget-take needs out=FILE.csv (Live Link Face) or out=FILE.jsonl (MediaPipe)")?;
+    let frames = synthetic::frames();
+    match out.extension().and_then(|e| e.to_str()) {
+        Some("csv") => synthetic::write_live_link_csv(&out, synthetic::FPS, frames),
+        Some("jsonl") => synthetic::write_mediapipe_jsonl(&out, frames),
+        _ => anyhow::bail!("out={}: expected a .csv or .jsonl file", out.display()),
+    }
+    .with_context(|| out.display().to_string())?;
+    println!("{}", out.display());
+    Ok(())
+}
+
+/// What turns the take's coefficients into weights: `model=none` the mapping alone, else g_ψ
+/// (the committed one unless `model=FILE`).
+fn weighting(engine: &Engine, keys: &RetargetKeys) -> anyhow::Result<(Weighting, String)> {
+    let vocabulary = &engine.config().vocabulary;
+    let mapping_file = keys.path("mapping");
+    let mapping = mapping::load(mapping_file.as_ref(), &vocabulary.expressions, &vocabulary.neutral)?;
+    Ok(match keys.text("model") {
+        Some("none") => (Weighting::Mapping(mapping), "none (the mapping alone)".to_string()),
+        other => {
+            let path = other.map(PathBuf::from).unwrap_or_else(bundled_model_path);
+            let mlp = Mlp::load(&path, &mapping.targets)?;
+            (Weighting::Model { mapping, mlp }, path.display().to_string())
+        }
+    })
+}
+
+/// The head's pivot: the bottom centre of the neutral's bounding box (where the neck is on a
+/// canonically aligned head).
+fn neck_pivot(mesh: &Mesh) -> Vec3 {
+    let (lo, hi) = mesh.bounds();
+    [0.5 * (lo[0] + hi[0]), lo[1], 0.5 * (lo[2] + hi[2])]
+}
+
+/// `rhpipe retarget input=TAKE identity=ID|all [method=reghead] ... out=DIR`.
+pub fn retarget(engine: &Engine, control: &Control, keys: &RetargetKeys) -> anyhow::Result<()> {
+    let input =
+        keys.path("input").context("retarget needs input=TAKE.csv (Live Link Face) or input=TAKE.jsonl (MediaPipe)")?;
+    let out = control.out.clone().context("retarget needs out=DIR")?;
+    let take = read_take(&input, keys.number("fps")?)?;
+    let (weighting, model) = weighting(engine, keys)?;
+    let options = Options {
+        pose_zero: keys.number("pose_zero")?.unwrap_or(0),
+        smoothing: keys.number("smoothing")?.unwrap_or(0.0),
+    };
+    anyhow::ensure!(options.smoothing >= 0.0, "smoothing={}: seconds, 0 or more", options.smoothing);
+    let started = std::time::Instant::now();
+    let performance = perform(&take, &weighting, options).map_err(anyhow::Error::msg)?;
+    let latency = started.elapsed().as_secs_f64() / take.frames.len() as f64;
+    let sets = identities(engine, control, &performance.targets)?;
+    std::fs::create_dir_all(&out).with_context(|| out.display().to_string())?;
+    write_atomically(&out.join("weights.parquet"), |p| write_weights_parquet(&performance, p))?;
+    write_atomically(&out.join("weights.csv"), |p| write_weights_csv(&performance, p))?;
+    let mut pivots = BTreeMap::new();
+    for set in &sets {
+        let pivot = neck_pivot(&set.neutral);
+        let animation = WeightsAnimation {
+            times: performance.times.clone(),
+            weights: performance.weights.clone(),
+            rotations: performance.rotations.clone(),
+            pivot,
+        };
+        let path =
+            rhpipe_engine::names::join_under(&out, &format!("{}.glb", set.identity)).map_err(anyhow::Error::msg)?;
+        write_atomically(&path, |p| Ok(write_animated_glb(&set.neutral, &morph_targets(set), &animation, p)?))?;
+        println!("{}  {} frames, {} targets", path.display(), performance.times.len(), performance.targets.len());
+        pivots.insert(set.identity.clone(), pivot);
+    }
+    let frames: usize = keys.number("frames")?.unwrap_or(8);
+    let size: u32 = keys.number("size")?.unwrap_or(192);
+    let shown = strip_frames(performance.times.len(), frames);
+    let strip = out.join("strip.png");
+    write_atomically(&strip, |p| render_strip(&sets, &performance, &shown, size, p))?;
+    let summary = serde_json::json!({
+        "input": input.display().to_string(),
+        "fps": take.fps,
+        "frames": take.frames.len(),
+        "seconds": performance.times.last().copied().unwrap_or(0.0),
+        "method": control.method.as_deref().unwrap_or("reghead"),
+        "mapping": keys.text("mapping").unwrap_or("(built-in default)"),
+        "model": model,
+        "targets": performance.targets,
+        "pose": performance.rotations.is_some(),
+        "pose_zero": options.pose_zero,
+        "smoothing_seconds": options.smoothing,
+        "pivots": pivots,
+        "strip_frames": shown,
+        "weights_microseconds_per_frame": latency * 1e6,
+    });
+    let summary_path = out.join("retarget.json");
+    write_atomically(&summary_path, |p| Ok(std::fs::write(p, serde_json::to_string_pretty(&summary)? + "\n")?))?;
+    println!(
+        "{}  ({} identities x {} frames; weights {:.1} µs a frame)",
+        strip.display(),
+        sets.len(),
+        shown.len(),
+        latency * 1e6
+    );
+    println!("{}", summary_path.display());
+    Ok(())
+}
+
+/// The identities to drive (`identity=ID`, or `all`: every identity with every target).
+fn identities(engine: &Engine, control: &Control, targets: &[String]) -> anyhow::Result<Vec<BlendshapeSet>> {
+    let all = sets_of(engine, control, "reghead")?;
+    let complete = |s: &BlendshapeSet| targets.iter().all(|t| s.targets.iter().any(|(n, _)| n == t));
+    match control.identity.as_deref().unwrap_or("all") {
+        "all" => {
+            let (keep, partial): (Vec<_>, Vec<_>) = all.into_iter().partition(complete);
+            for set in &partial {
+                tracing::warn!(
+                    "identity {}: not every vocabulary target is corresponded; not retargeted",
+                    set.identity
+                );
+            }
+            anyhow::ensure!(!keep.is_empty(), "no identity has every vocabulary target");
+            // Sorted by identity (blendshape_sets' order), so the strip's rows are stable.
+            Ok(keep)
+        }
+        id => {
+            let names: Vec<String> = all.iter().map(|s| s.identity.clone()).collect();
+            let set = all
+                .into_iter()
+                .find(|s| s.identity == id)
+                .with_context(|| format!("no blendshapes for identity {id} (have: {})", names.join(", ")))?;
+            anyhow::ensure!(complete(&set), "identity {id}: not every vocabulary target is corresponded");
+            Ok(vec![set])
+        }
+    }
+}
+
+/// `count` frame indices spread over `frames` (first and last included).
+fn strip_frames(frames: usize, count: usize) -> Vec<usize> {
+    let count = count.clamp(1, frames);
+    if count == 1 {
+        return vec![0];
+    }
+    (0..count).map(|k| (k * (frames - 1) + (count - 1) / 2) / (count - 1)).collect()
+}
+
+/// The set at frame `frame` of the performance: blended, then turned about the pivot.
+pub fn posed_mesh(set: &BlendshapeSet, performance: &Performance, frame: usize, pivot: Vec3) -> anyhow::Result<Mesh> {
+    let weights: Vec<(String, f32)> =
+        performance.targets.iter().cloned().zip(performance.weights[frame].iter().copied()).collect();
+    let mesh = set.blend(&weights).map_err(anyhow::Error::msg)?;
+    let Some(rotation) = performance.rotations.as_ref().map(|r| r[frame]) else { return Ok(mesh) };
+    let turned = |q: Quat, p: Vec3| {
+        let r = pose::rotate(q, [p[0] - pivot[0], p[1] - pivot[1], p[2] - pivot[2]]);
+        [r[0] + pivot[0], r[1] + pivot[1], r[2] + pivot[2]]
+    };
+    let positions = mesh.positions.iter().map(|&p| turned(rotation, p)).collect();
+    Ok(mesh.with_positions(positions))
+}
+
+/// One row per identity, one column per shown frame: each the posed mesh from the front,
+/// shaded by a light above the camera.
+fn render_strip(
+    sets: &[BlendshapeSet],
+    performance: &Performance,
+    shown: &[usize],
+    size: u32,
+    path: &Path,
+) -> anyhow::Result<()> {
+    let device = rhpipe_render::Device::new("verbose=0")?;
+    let camera = Camera::front(size);
+    let light = {
+        let l = [0.35f32, 0.5, 1.0];
+        let n = (l[0] * l[0] + l[1] * l[1] + l[2] * l[2]).sqrt();
+        l.map(|c| c / n)
+    };
+    let mut canvas =
+        image::RgbImage::from_pixel(size * shown.len() as u32, size * sets.len() as u32, image::Rgb([255; 3]));
+    for (row, set) in sets.iter().enumerate() {
+        let pivot = neck_pivot(&set.neutral);
+        for (column, &frame) in shown.iter().enumerate() {
+            let mesh = posed_mesh(set, performance, frame, pivot)?;
+            let scene = device.scene(&mesh)?;
+            let rendered = rhpipe_render::render(&scene, &mesh, &camera);
+            let cell = image::RgbImage::from_raw(size, size, rendered.shaded_rgb8(light)).context("a frame's size")?;
+            image::imageops::replace(&mut canvas, &cell, (column as u32 * size) as i64, (row as u32 * size) as i64);
+        }
+    }
+    canvas.save_with_format(path, image::ImageFormat::Png).with_context(|| path.display().to_string())
+}
+
+/// The weights' columns: `frame`, `time`, one per target, the head quaternion (null
+/// without a pose). docs/retargeting.md lists them.
+fn weight_columns(performance: &Performance) -> Vec<String> {
+    let mut names = vec!["frame".to_string(), "time".to_string()];
+    names.extend(performance.targets.iter().cloned());
+    names.extend(["head_x", "head_y", "head_z", "head_w"].map(String::from));
+    names
+}
+
+fn write_weights_parquet(performance: &Performance, path: &Path) -> anyhow::Result<()> {
+    use polars::prelude::*;
+    let names = weight_columns(performance);
+    let n = performance.times.len();
+    let mut columns: Vec<Column> = vec![
+        Column::new(names[0].as_str().into(), (0..n as u32).collect::<Vec<u32>>()),
+        Column::new(names[1].as_str().into(), performance.times.clone()),
+    ];
+    for (t, name) in performance.targets.iter().enumerate() {
+        columns.push(Column::new(name.as_str().into(), performance.weights.iter().map(|w| w[t]).collect::<Vec<f32>>()));
+    }
+    for (k, name) in names[names.len() - 4..].iter().enumerate() {
+        let values: Vec<Option<f32>> = match &performance.rotations {
+            Some(r) => r.iter().map(|q| Some(q[k])).collect(),
+            None => vec![None; n],
+        };
+        columns.push(Column::new(name.as_str().into(), values));
+    }
+    let mut frame = DataFrame::new(n, columns)?;
+    let file = std::fs::File::create(path).with_context(|| path.display().to_string())?;
+    ParquetWriter::new(file).finish(&mut frame)?;
+    Ok(())
+}
+
+fn write_weights_csv(performance: &Performance, path: &Path) -> anyhow::Result<()> {
+    use std::io::Write;
+    let mut out = std::io::BufWriter::new(std::fs::File::create(path).with_context(|| path.display().to_string())?);
+    writeln!(out, "{}", weight_columns(performance).join(","))?;
+    for (i, (time, weights)) in performance.times.iter().zip(&performance.weights).enumerate() {
+        write!(out, "{i},{time}")?;
+        for w in weights {
+            write!(out, ",{w}")?;
+        }
+        match performance.rotations.as_ref().map(|r| r[i]) {
+            Some(q) => write!(out, ",{},{},{},{}", q[0], q[1], q[2], q[3])?,
+            None => write!(out, ",,,,")?,
+        }
+        writeln!(out)?;
+    }
+    Ok(out.flush()?)
+}
+
+/// `rhpipe retarget-train [out=FILE] [takes=A.csv,B.jsonl] [seed=7] [steps=4000] ...`.
+#[cfg(feature = "torch")]
+pub fn train(engine: &Engine, control: &Control, keys: &RetargetKeys, command_line: &str) -> anyhow::Result<()> {
+    use rhpipe_retarget::rig::{bundled_rig_path, HumanRig};
+    use rhpipe_retarget::samples::{samples, HELD_OUT_STREAM};
+    use rhpipe_retarget::train::{train, TrainConfig};
+    let vocabulary = &engine.config().vocabulary;
+    let defaults = TrainConfig::default();
+    let config = TrainConfig {
+        seed: keys.number("seed")?.unwrap_or(defaults.seed),
+        steps: keys.number("steps")?.unwrap_or(defaults.steps),
+        hidden: keys.number("hidden")?.unwrap_or(defaults.hidden),
+        consistency_weight: keys.number("consistency_weight")?.unwrap_or(defaults.consistency_weight),
+        ..defaults
+    };
+    let rig_path = keys.path("rig").unwrap_or_else(bundled_rig_path);
+    let gram = HumanRig::load(&rig_path)?.gram();
+    let load_mapping = || mapping::load(keys.path("mapping").as_ref(), &vocabulary.expressions, &vocabulary.neutral);
+    let mapping = load_mapping()?;
+    let mut vectors = samples(config.seed, 0, config.sampled);
+    for take in keys.text("takes").unwrap_or_default().split(',').filter(|t| !t.is_empty()) {
+        let take = read_take(Path::new(take), None)?;
+        vectors.extend(take.frames.iter().map(|f| f.coefficients));
+    }
+    let started = std::time::Instant::now();
+    let mut file = train(&mapping, &gram, &vectors, &config)?;
+    let seconds = started.elapsed().as_secs_f64();
+    let held_out = samples(config.seed, HELD_OUT_STREAM, 4000);
+    let by_mapping = rhpipe_retarget::score(&Weighting::Mapping(load_mapping()?), &mapping, &gram, &held_out);
+    let mlp = Mlp::from_file(&file).map_err(anyhow::Error::msg)?;
+    let by_model =
+        rhpipe_retarget::score(&Weighting::Model { mapping: load_mapping()?, mlp }, &mapping, &gram, &held_out);
+    file.training = serde_json::json!({
+        "command": command_line,
+        "config": config,
+        "vectors": vectors.len(),
+        "seconds": (seconds * 10.0).round() / 10.0,
+        "held_out": {"vectors": held_out.len(), "mapping": by_mapping, "g_psi": by_model},
+    });
+    let out = control.out.clone().unwrap_or_else(bundled_model_path);
+    write_atomically(&out, |p| Ok(std::fs::write(p, serde_json::to_string(&file)? + "\n")?))?;
+    println!("held-out consistency (cm²): mapping {:.5}, g_psi {:.5}", by_mapping.consistency, by_model.consistency);
+    println!("held-out teacher MSE: g_psi {:.5}", by_model.teacher_mse);
+    println!("{}  ({:.1} s)", out.display(), seconds);
+    Ok(())
+}
+
+#[cfg(not(feature = "torch"))]
+pub fn train(_: &Engine, _: &Control, _: &RetargetKeys, _: &str) -> anyhow::Result<()> {
+    anyhow::bail!(
+        "retarget-train needs libtorch: this rhpipe was built without the `torch` feature (retarget itself works)"
+    )
+}
