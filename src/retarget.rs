@@ -132,7 +132,7 @@ pub fn retarget(engine: &Engine, control: &Control, keys: &RetargetKeys) -> anyh
     let latency = started.elapsed().as_secs_f64() / take.frames.len() as f64;
     let sets = identities(engine, control, &performance.targets)?;
     std::fs::create_dir_all(&out).with_context(|| out.display().to_string())?;
-    write_atomically(&out.join("weights.parquet"), |p| write_weights_parquet(&performance, p))?;
+    write_weights_parquet(&performance, &out.join("weights.parquet"))?;
     write_atomically(&out.join("weights.csv"), |p| write_weights_csv(&performance, p))?;
     let mut pivots = BTreeMap::new();
     for set in &sets {
@@ -149,9 +149,8 @@ pub fn retarget(engine: &Engine, control: &Control, keys: &RetargetKeys) -> anyh
         println!("{}  {} frames, {} targets", path.display(), performance.times.len(), performance.targets.len());
         pivots.insert(set.identity.clone(), pivot);
     }
-    let frames: usize = keys.number("frames")?.unwrap_or(8);
     let size: u32 = keys.number("size")?.unwrap_or(192);
-    let shown = strip_frames(performance.times.len(), frames);
+    let shown = strip_frames(performance.times.len(), keys.text("frames").unwrap_or("8"))?;
     let strip = out.join("strip.png");
     write_atomically(&strip, |p| render_strip(&sets, &performance, &shown, size, p))?;
     let summary = serde_json::json!({
@@ -212,13 +211,25 @@ fn identities(engine: &Engine, control: &Control, targets: &[String]) -> anyhow:
     }
 }
 
-/// `count` frame indices spread over `frames` (first and last included).
-fn strip_frames(frames: usize, count: usize) -> Vec<usize> {
+/// The strip's frames: `frames=N`, N indices spread over the take (first and last
+/// included), or `frames=I,J,...`, those frames.
+fn strip_frames(frames: usize, spec: &str) -> anyhow::Result<Vec<usize>> {
+    if spec.contains(',') {
+        let chosen: Vec<usize> = spec
+            .split(',')
+            .map(|f| f.trim().parse().map_err(|_| anyhow::anyhow!("frames={spec}: `{f}` is not a frame index")))
+            .collect::<anyhow::Result<_>>()?;
+        if let Some(f) = chosen.iter().find(|&&f| f >= frames) {
+            anyhow::bail!("frames={spec}: frame {f} is past the take's last frame ({})", frames - 1);
+        }
+        return Ok(chosen);
+    }
+    let count: usize = spec.parse().map_err(|_| anyhow::anyhow!("frames={spec}: a count or a list of frames"))?;
     let count = count.clamp(1, frames);
     if count == 1 {
-        return vec![0];
+        return Ok(vec![0]);
     }
-    (0..count).map(|k| (k * (frames - 1) + (count - 1) / 2) / (count - 1)).collect()
+    Ok((0..count).map(|k| (k * (frames - 1) + (count - 1) / 2) / (count - 1)).collect())
 }
 
 /// The set at frame `frame` of the performance: blended, then turned about the pivot.
@@ -276,26 +287,36 @@ fn weight_columns(performance: &Performance) -> Vec<String> {
 }
 
 fn write_weights_parquet(performance: &Performance, path: &Path) -> anyhow::Result<()> {
-    use polars::prelude::*;
+    use rhpipe_engine::arrow::array::{ArrayRef, Float32Array, UInt32Array};
+    use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema};
+    use std::sync::Arc;
     let names = weight_columns(performance);
     let n = performance.times.len();
-    let mut columns: Vec<Column> = vec![
-        Column::new(names[0].as_str().into(), (0..n as u32).collect::<Vec<u32>>()),
-        Column::new(names[1].as_str().into(), performance.times.clone()),
+    let mut columns: Vec<ArrayRef> = vec![
+        Arc::new(UInt32Array::from_iter_values(0..n as u32)),
+        Arc::new(Float32Array::from(performance.times.clone())),
     ];
-    for (t, name) in performance.targets.iter().enumerate() {
-        columns.push(Column::new(name.as_str().into(), performance.weights.iter().map(|w| w[t]).collect::<Vec<f32>>()));
+    for t in 0..performance.targets.len() {
+        columns.push(Arc::new(Float32Array::from_iter_values(performance.weights.iter().map(|w| w[t]))));
     }
-    for (k, name) in names[names.len() - 4..].iter().enumerate() {
+    for k in 0..4 {
         let values: Vec<Option<f32>> = match &performance.rotations {
             Some(r) => r.iter().map(|q| Some(q[k])).collect(),
             None => vec![None; n],
         };
-        columns.push(Column::new(name.as_str().into(), values));
+        columns.push(Arc::new(Float32Array::from(values)));
     }
-    let mut frame = DataFrame::new(n, columns)?;
-    let file = std::fs::File::create(path).with_context(|| path.display().to_string())?;
-    ParquetWriter::new(file).finish(&mut frame)?;
+    let fields: Vec<Field> = names
+        .iter()
+        .enumerate()
+        .map(|(i, name)| match i {
+            0 => Field::new(name, DataType::UInt32, false),
+            i if i >= names.len() - 4 => Field::new(name, DataType::Float32, true),
+            _ => Field::new(name, DataType::Float32, false),
+        })
+        .collect();
+    let table = rhpipe_engine::arrow::record_batch::RecordBatch::try_new(Arc::new(Schema::new(fields)), columns)?;
+    rhpipe_engine::store::write_parquet_atomic(path, &table)?;
     Ok(())
 }
 
