@@ -7,8 +7,9 @@ use anyhow::Context;
 use rhpipe_engine::Engine;
 use rhpipe_geometry::gltf_io::{write_animated_glb, WeightsAnimation};
 use rhpipe_geometry::{Camera, Mesh, Vec3};
+use rhpipe_retarget::blend::Blender;
 use rhpipe_retarget::mlp::{bundled_model_path, Mlp};
-use rhpipe_retarget::pose::{self, Quat};
+use rhpipe_retarget::pose;
 use rhpipe_retarget::{mapping, perform, read_take, synthetic, Options, Performance, Weighting};
 use rhpipe_stages::register::BlendshapeSet;
 use std::collections::BTreeMap;
@@ -232,18 +233,39 @@ fn strip_frames(frames: usize, spec: &str) -> anyhow::Result<Vec<usize>> {
     Ok((0..count).map(|k| (k * (frames - 1) + (count - 1) / 2) / (count - 1)).collect())
 }
 
-/// The set at frame `frame` of the performance: blended, then turned about the pivot.
-pub fn posed_mesh(set: &BlendshapeSet, performance: &Performance, frame: usize, pivot: Vec3) -> anyhow::Result<Mesh> {
-    let weights: Vec<(String, f32)> =
-        performance.targets.iter().cloned().zip(performance.weights[frame].iter().copied()).collect();
-    let mesh = set.blend(&weights).map_err(anyhow::Error::msg)?;
-    let Some(rotation) = performance.rotations.as_ref().map(|r| r[frame]) else { return Ok(mesh) };
-    let turned = |q: Quat, p: Vec3| {
-        let r = pose::rotate(q, [p[0] - pivot[0], p[1] - pivot[1], p[2] - pivot[2]]);
-        [r[0] + pivot[0], r[1] + pivot[1], r[2] + pivot[2]]
-    };
-    let positions = mesh.positions.iter().map(|&p| turned(rotation, p)).collect();
-    Ok(mesh.with_positions(positions))
+/// A character posed frame by frame: its live blend and a working copy of its mesh (colours,
+/// texture) whose vertices and normals each frame overwrites.
+pub struct Poser {
+    blender: Blender,
+    pub mesh: Mesh,
+    pivot: Vec3,
+}
+
+impl Poser {
+    /// `targets` in the performance's order (every one must be in the set).
+    pub fn new(set: &BlendshapeSet, targets: &[String]) -> anyhow::Result<Poser> {
+        let meshes = targets
+            .iter()
+            .map(|t| set.targets.iter().find(|(n, _)| n == t).map(|(_, m)| m))
+            .collect::<Option<Vec<_>>>()
+            .with_context(|| format!("identity {}: not every vocabulary target is corresponded", set.identity))?;
+        let blender = Blender::new(&set.neutral, &meshes).map_err(anyhow::Error::msg)?;
+        Ok(Poser { blender, mesh: set.neutral.clone(), pivot: neck_pivot(&set.neutral) })
+    }
+
+    /// The mesh at frame `frame`: blended, then turned about the pivot.
+    pub fn pose(&mut self, performance: &Performance, frame: usize) -> &Mesh {
+        self.blender.positions_into(&performance.weights[frame], &mut self.mesh.positions);
+        if let Some(rotation) = performance.rotations.as_ref().map(|r| r[frame]) {
+            let c = self.pivot;
+            for p in &mut self.mesh.positions {
+                let r = pose::rotate(rotation, [p[0] - c[0], p[1] - c[1], p[2] - c[2]]);
+                *p = [r[0] + c[0], r[1] + c[1], r[2] + c[2]];
+            }
+        }
+        self.blender.normals_into(&self.mesh.positions, &mut self.mesh.normals);
+        &self.mesh
+    }
 }
 
 /// One row per identity, one column per shown frame: each the posed mesh from the front,
@@ -265,11 +287,11 @@ fn render_strip(
     let mut canvas =
         image::RgbImage::from_pixel(size * shown.len() as u32, size * sets.len() as u32, image::Rgb([255; 3]));
     for (row, set) in sets.iter().enumerate() {
-        let pivot = neck_pivot(&set.neutral);
+        let mut poser = Poser::new(set, &performance.targets)?;
         for (column, &frame) in shown.iter().enumerate() {
-            let mesh = posed_mesh(set, performance, frame, pivot)?;
-            let scene = device.scene(&mesh)?;
-            let rendered = rhpipe_render::render(&scene, &mesh, &camera);
+            let mesh = poser.pose(performance, frame);
+            let scene = device.scene(mesh)?;
+            let rendered = rhpipe_render::render(&scene, mesh, &camera);
             let cell = image::RgbImage::from_raw(size, size, rendered.shaded_rgb8(light)).context("a frame's size")?;
             image::imageops::replace(&mut canvas, &cell, (column as u32 * size) as i64, (row as u32 * size) as i64);
         }

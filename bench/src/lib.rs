@@ -11,6 +11,7 @@ mod ingest;
 mod register;
 mod release;
 mod render;
+mod retarget;
 
 use anyhow::bail;
 use rhpipe_engine::Engine;
@@ -19,7 +20,7 @@ use std::path::PathBuf;
 /// The benchmarks that take the run's config (the DAG's keys) rather than their own arguments.
 pub const ON_DAG: [&str; 2] = ["register", "evaluate"];
 
-/// A standalone benchmark: `ingest`, `render`, `import`, `voxelize`, `fixture`, `release`.
+/// A standalone benchmark: `ingest`, `render`, `import`, `voxelize`, `fixture`, `release`, `retarget`.
 pub fn run(what: &str, args: &[String]) -> anyhow::Result<()> {
     match what {
         "ingest" => ingest::bench_ingest(args),
@@ -28,8 +29,9 @@ pub fn run(what: &str, args: &[String]) -> anyhow::Result<()> {
         "voxelize" => render::bench_voxelize(args),
         "fixture" => fixture::bench_fixture(args),
         "release" => release::bench_release(args),
+        "retarget" => retarget::bench_retarget(args),
         other => bail!(
-            "unknown benchmark `{other}`; benchmarks: ingest, render, import, voxelize, fixture, release, {}",
+            "unknown benchmark `{other}`; benchmarks: ingest, render, import, voxelize, fixture, release, retarget, {}",
             ON_DAG.join(", ")
         ),
     }

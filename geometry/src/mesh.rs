@@ -109,6 +109,24 @@ pub fn normalize(a: Vec3) -> Vec3 {
     }
 }
 
+/// Area-weighted unit vertex normals of `positions` under `triangles` into `normals`
+/// (resized; reused across frames by a live blend).
+pub fn vertex_normals_into(positions: &[Vec3], triangles: &[[u32; 3]], normals: &mut Vec<Vec3>) {
+    normals.clear();
+    normals.resize(positions.len(), [0.0; 3]);
+    for &[a, b, c] in triangles {
+        let (pa, pb, pc) = (positions[a as usize], positions[b as usize], positions[c as usize]);
+        let n = cross(sub(pb, pa), sub(pc, pa));
+        for v in [a, b, c] {
+            let acc = &mut normals[v as usize];
+            for k in 0..3 {
+                acc[k] += n[k];
+            }
+        }
+    }
+    normals.iter_mut().for_each(|n| *n = normalize(*n));
+}
+
 impl Mesh {
     /// Checks and cleans a freshly read mesh: every error names `path`; degenerate
     /// triangles are dropped and counted; normals are computed.
@@ -212,18 +230,9 @@ impl Mesh {
     }
 
     pub fn compute_normals(&mut self) {
-        let mut normals = vec![[0.0f32; 3]; self.positions.len()];
-        for &[a, b, c] in &self.triangles {
-            let (pa, pb, pc) = (self.positions[a as usize], self.positions[b as usize], self.positions[c as usize]);
-            let n = cross(sub(pb, pa), sub(pc, pa));
-            for v in [a, b, c] {
-                let acc = &mut normals[v as usize];
-                for k in 0..3 {
-                    acc[k] += n[k];
-                }
-            }
-        }
-        self.normals = normals.into_iter().map(normalize).collect();
+        let mut normals = Vec::new();
+        vertex_normals_into(&self.positions, &self.triangles, &mut normals);
+        self.normals = normals;
     }
 
     /// Axis-aligned bounds (min, max).

@@ -6,6 +6,7 @@
 //! Everything but training is plain Rust: retargeting runs in the no-`torch` build.
 
 pub mod arkit;
+pub mod blend;
 pub mod mapping;
 pub mod mlp;
 pub mod performance;
