@@ -183,7 +183,8 @@ pub fn retarget(engine: &Engine, control: &Control, keys: &RetargetKeys) -> anyh
     Ok(())
 }
 
-/// The identities to drive (`identity=ID`, or `all`: every identity with every target).
+/// The identities to drive (`identity=ID`, `identity=ID,ID,...`, or `all`: every identity with
+/// every target).
 fn identities(engine: &Engine, control: &Control, targets: &[String]) -> anyhow::Result<Vec<BlendshapeSet>> {
     let all = sets_of(engine, control, "reghead")?;
     let complete = |s: &BlendshapeSet| targets.iter().all(|t| s.targets.iter().any(|(n, _)| n == t));
@@ -200,14 +201,19 @@ fn identities(engine: &Engine, control: &Control, targets: &[String]) -> anyhow:
             // Sorted by identity (blendshape_sets' order), so the strip's rows are stable.
             Ok(keep)
         }
-        id => {
+        list => {
             let names: Vec<String> = all.iter().map(|s| s.identity.clone()).collect();
-            let set = all
-                .into_iter()
-                .find(|s| s.identity == id)
-                .with_context(|| format!("no blendshapes for identity {id} (have: {})", names.join(", ")))?;
-            anyhow::ensure!(complete(&set), "identity {id}: not every vocabulary target is corresponded");
-            Ok(vec![set])
+            let mut by_name: BTreeMap<String, BlendshapeSet> =
+                all.into_iter().map(|s| (s.identity.clone(), s)).collect();
+            let mut chosen = Vec::new();
+            for id in list.split(',') {
+                let set = by_name
+                    .remove(id)
+                    .with_context(|| format!("no blendshapes for identity {id} (have: {})", names.join(", ")))?;
+                anyhow::ensure!(complete(&set), "identity {id}: not every vocabulary target is corresponded");
+                chosen.push(set);
+            }
+            Ok(chosen)
         }
     }
 }
