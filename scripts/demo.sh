@@ -2,7 +2,7 @@
 # The main job end to end: generate the built-in fixture (if missing) and run the whole DAG
 # on it (manifests/fixture.yaml, the default manifest) through the report — it prints where
 # index.html is and Table 1, with `reghead` beside `identity` and `optim` — then the DAG and
-# the cache status. A second run does no work.
+# the cache status, and the viewer's site beside the report. A second run does no work.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -13,3 +13,6 @@ methods='register.methods=[identity,optim,reghead]'
 ./target/debug/rhpipe run "$methods" "$@"
 ./target/debug/rhpipe dag "$methods" "$@"
 ./target/debug/rhpipe status "$methods" "$@"
+# The blendshapes to look at: the viewer's site beside the report (its path and how to
+# serve it: `rhpipe view serve=true` prints the URL to open).
+./target/debug/rhpipe view "$methods" "$@"

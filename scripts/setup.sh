@@ -14,7 +14,8 @@ done
 # Debian's packages only when the commands are missing).
 command -v node >/dev/null 2>&1 || missing+=(nodejs)
 command -v npm >/dev/null 2>&1 || missing+=(npm)
-# Headless Chromium for the report test (index.html loads with no broken image).
+# Headless Chromium for the report and viewer tests (pages load with no broken image or
+# console error; WebGL runs on SwiftShader).
 command -v chromium >/dev/null 2>&1 || missing+=(chromium)
 if [ ${#missing[@]} -gt 0 ]; then
   export DEBIAN_FRONTEND=noninteractive
@@ -32,9 +33,20 @@ if ! .venv/bin/python -c "import pyarrow, polars, duckdb, PIL, skimage, scipy, t
   .venv/bin/pip install -q --disable-pip-version-check -r scripts/requirements.txt -r tests/golden/requirements.txt
 fi
 
-# The Khronos glTF validator (npm `gltf-validator`, pinned) for the blendshape export test.
-if [ ! -f .tools/node_modules/gltf-validator/package.json ]; then
-  npm install --silent --no-audit --no-fund --prefix .tools gltf-validator@2.0.0-dev.3.10 >/dev/null
+# npm tools, pinned, in .tools: the Khronos glTF validator (export and retarget tests),
+# three.js (vendored into `rhpipe view`'s site: the viewer needs no CDN) and puppeteer-core
+# (drives Debian's chromium for the viewer's test and bench; `puppeteer` would download its
+# own browser, which fails offline).
+NPM_PACKAGES=(gltf-validator@2.0.0-dev.3.10 three@0.187.0 puppeteer-core@25.16.0)
+npm_missing=()
+for spec in "${NPM_PACKAGES[@]}"; do
+  name="${spec%@*}"
+  version="${spec##*@}"
+  installed=$(node -p "require('./.tools/node_modules/$name/package.json').version" 2>/dev/null || true)
+  [ "$installed" = "$version" ] || npm_missing+=("$spec")
+done
+if [ ${#npm_missing[@]} -gt 0 ]; then
+  npm install --silent --no-audit --no-fund --prefix .tools "${npm_missing[@]}" >/dev/null
 fi
 
 # Real LPIPS v0.1 AlexNet weights (the manifests' `evaluate.lpips_weights`): PyPI's

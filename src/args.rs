@@ -105,3 +105,50 @@ impl CommandArgs {
         Ok(CommandArgs { control, overrides })
     }
 }
+
+/// A command's own `key=value`s (`retarget`'s `input=`, `view`'s `serve=`, ...), taken out
+/// of the arguments before the rest are parsed as control keys and config overrides.
+#[derive(Default)]
+pub struct CommandKeys(std::collections::BTreeMap<String, String>);
+
+impl CommandKeys {
+    /// Splits `raw` into the keys named in `keys` and the rest.
+    pub fn split(raw: &[String], keys: &[&str]) -> (CommandKeys, Vec<String>) {
+        let mut own = std::collections::BTreeMap::new();
+        let mut rest = Vec::new();
+        for arg in raw {
+            match arg.split_once('=') {
+                Some((k, v)) if keys.contains(&k) => {
+                    own.insert(k.to_string(), v.to_string());
+                }
+                _ => rest.push(arg.clone()),
+            }
+        }
+        (CommandKeys(own), rest)
+    }
+
+    pub fn text(&self, key: &str) -> Option<&str> {
+        self.0.get(key).map(String::as_str)
+    }
+
+    pub fn path(&self, key: &str) -> Option<PathBuf> {
+        self.text(key).map(PathBuf::from)
+    }
+
+    pub fn number<T: std::str::FromStr>(&self, key: &str) -> anyhow::Result<Option<T>> {
+        self.text(key).map(|v| v.parse::<T>().map_err(|_| anyhow::anyhow!("{key}={v}: expected a number"))).transpose()
+    }
+
+    pub fn flag(&self, key: &str) -> anyhow::Result<bool> {
+        match self.text(key) {
+            None | Some("false") => Ok(false),
+            Some("true") | Some("") => Ok(true),
+            Some(other) => anyhow::bail!("{key}={other}: expected true or false"),
+        }
+    }
+
+    /// A comma-separated list.
+    pub fn list(&self, key: &str) -> Option<Vec<String>> {
+        self.text(key).map(|v| v.split(',').filter(|s| !s.is_empty()).map(String::from).collect())
+    }
+}

@@ -4,7 +4,7 @@
 use crate::args::Control;
 use anyhow::Context;
 use rhpipe_engine::Engine;
-use rhpipe_geometry::gltf_io::{write_glb_with_targets, MorphTarget};
+use rhpipe_geometry::gltf_io::write_glb_with_targets;
 use rhpipe_stages::register::{blendshape_sets, BlendshapeSet};
 
 fn sets(engine: &Engine, control: &Control) -> anyhow::Result<Vec<BlendshapeSet>> {
@@ -20,14 +20,6 @@ pub fn sets_of(engine: &Engine, control: &Control, default_method: &str) -> anyh
     blendshape_sets(&output, method, &engine.config().vocabulary).map_err(anyhow::Error::msg)
 }
 
-/// The set's expressions as glTF morph targets (vocabulary order).
-pub fn morph_targets(set: &BlendshapeSet) -> Vec<MorphTarget> {
-    set.targets
-        .iter()
-        .map(|(name, m)| MorphTarget { name: name.clone(), positions: m.positions.clone(), normals: m.normals.clone() })
-        .collect()
-}
-
 /// One `<out>/<identity>.glb` per identity: the neutral as the base mesh (with its
 /// colours/texture), every expression a morph target.
 pub fn export(engine: &Engine, control: &Control) -> anyhow::Result<()> {
@@ -36,7 +28,7 @@ pub fn export(engine: &Engine, control: &Control) -> anyhow::Result<()> {
     let sets = sets(engine, control)?;
     anyhow::ensure!(!sets.is_empty(), "no identity has corresponded blendshapes for this method");
     for set in &sets {
-        let targets = morph_targets(set);
+        let targets = set.morph_targets();
         let path =
             rhpipe_engine::names::join_under(&out, &format!("{}.glb", set.identity)).map_err(anyhow::Error::msg)?;
         write_glb_with_targets(&set.neutral, &targets, &path)?;
@@ -52,7 +44,8 @@ pub fn export(engine: &Engine, control: &Control) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Renders `identity` blended with `weights` from the front (512 x 512) to a PNG.
+/// Renders `identity` blended with `weights` from the front (512 x 512) to a PNG, or with
+/// `out=FILE.glb` writes the blended mesh.
 pub fn blend(engine: &Engine, control: &Control) -> anyhow::Result<()> {
     let identity = control.identity.as_deref().context("blend needs identity=ID")?;
     let weights: Vec<(String, f32)> = control
@@ -74,11 +67,17 @@ pub fn blend(engine: &Engine, control: &Control) -> anyhow::Result<()> {
         )
     })?;
     let mesh = set.blend(&weights).map_err(anyhow::Error::msg)?;
+    let out = control.out.clone().unwrap_or_else(|| format!("{identity}_blend.png").into());
+    // The blended mesh itself, for other tools (and the viewer's test: three.js must agree).
+    if out.extension().is_some_and(|e| e.eq_ignore_ascii_case("glb")) {
+        rhpipe_geometry::gltf_io::write_glb(&mesh, &out)?;
+        println!("{}", out.display());
+        return Ok(());
+    }
     let device = rhpipe_render::Device::new("verbose=0")?;
     let scene = device.scene(&mesh)?;
     let camera = rhpipe_geometry::Camera::front(512);
     let frame = rhpipe_render::render(&scene, &mesh, &camera);
-    let out = control.out.clone().unwrap_or_else(|| format!("{identity}_blend.png").into());
     frame.save_rgb_png(&out).with_context(|| out.display().to_string())?;
     println!("{}", out.display());
     Ok(())

@@ -6,6 +6,7 @@ mod args;
 mod blendshapes;
 mod retarget;
 mod sweep;
+mod view;
 
 use anyhow::Context;
 use args::{Backend, CommandArgs, Control};
@@ -48,7 +49,7 @@ enum Command {
     Clean { args: Vec<String> },
     /// Cancel the jobs of the newest Slurm run
     Cancel { args: Vec<String> },
-    /// Benchmarks that print a table: `rhpipe bench ingest|render|import|voxelize|fixture|release|register|evaluate [...]`
+    /// Benchmarks that print a table: `rhpipe bench ingest|render|import|voxelize|fixture|release|retarget|register|evaluate|view [...]`
     Bench { what: String, args: Vec<String> },
     /// One GLB per identity with every expression as a morph target: `rhpipe export stage=register method=NAME out=DIR`
     Export { args: Vec<String> },
@@ -60,6 +61,8 @@ enum Command {
     RetargetTrain { args: Vec<String> },
     /// Write the built-in synthetic take: `rhpipe retarget-take out=FILE.csv|FILE.jsonl`
     RetargetTake { args: Vec<String> },
+    /// Look at the blendshapes in a browser: `rhpipe view [methods=a,b] [identities=a,b] [animations=DIR] [out=DIR] [serve=true] [port=8731] [three=DIR]`
+    View { args: Vec<String> },
     /// Write the built-in fixture: `rhpipe fixture [out=DIR] [identities=N] [seed=S] [resolution=R] [image_size=P] [texture_size=T] [test_fraction=F]` (the `fixture.*` keys)
     Fixture { args: Vec<String> },
 }
@@ -94,6 +97,7 @@ fn main() -> ExitCode {
         Command::Retarget { args } => ("retarget", args),
         Command::RetargetTrain { args } => ("retarget-train", args),
         Command::RetargetTake { args } => ("retarget-take", args),
+        Command::View { args } => ("view", args),
         // The registration and evaluation benchmarks run the fixture DAG first: they take
         // the run's keys.
         Command::Bench { what, args } if rhpipe_bench::ON_DAG.contains(&what.as_str()) => ("bench", args),
@@ -124,12 +128,13 @@ fn main() -> ExitCode {
     } else {
         raw
     };
-    // The retarget commands' own keys (`input=`, `fps=`, ...) never reach the config.
-    let (retarget_keys, rest) = if name.starts_with("retarget") {
-        retarget::RetargetKeys::split(raw)
-    } else {
-        (retarget::RetargetKeys::default(), raw.to_vec())
+    // A command's own keys (`retarget`'s `input=`, `view`'s `serve=`, ...) never reach the config.
+    let own_keys: &[&str] = match name {
+        "retarget" | "retarget-train" | "retarget-take" => &retarget::KEYS,
+        "view" => &view::KEYS,
+        _ => &[],
     };
+    let (command_keys, rest) = args::CommandKeys::split(raw, own_keys);
     let raw = &rest;
     let parsed = match CommandArgs::parse(raw) {
         Ok(parsed) => parsed,
@@ -154,13 +159,14 @@ fn main() -> ExitCode {
         Command::Export { .. } => blendshapes::export(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
         Command::Blend { .. } => blendshapes::blend(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
         Command::Retarget { .. } => {
-            retarget::retarget(&engine, &parsed.control, &retarget_keys).map(|_| ExitCode::SUCCESS)
+            retarget::retarget(&engine, &parsed.control, &command_keys).map(|_| ExitCode::SUCCESS)
         }
         Command::RetargetTrain { .. } => {
             let command_line = std::env::args().skip(1).collect::<Vec<_>>().join(" ");
-            retarget::train(&engine, &parsed.control, &retarget_keys, &command_line).map(|_| ExitCode::SUCCESS)
+            retarget::train(&engine, &parsed.control, &command_keys, &command_line).map(|_| ExitCode::SUCCESS)
         }
         Command::RetargetTake { .. } => retarget::write_take(&parsed.control).map(|_| ExitCode::SUCCESS),
+        Command::View { .. } => view::view(&engine, &parsed.control, &command_keys).map(|_| ExitCode::SUCCESS),
         Command::Bench { what, .. } => fixture(&engine, false)
             .and_then(|_| {
                 rhpipe_bench::run_on_dag(&what, &engine, parsed.control.lpips.clone(), parsed.control.python.clone())

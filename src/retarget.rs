@@ -1,8 +1,9 @@
 //! `rhpipe retarget`, `rhpipe retarget-train` and `rhpipe retarget-take`: human face tracking
 //! drives the registered blendshapes (paper Sec. 3.5; the library is `retarget/`).
 
+use crate::args::CommandKeys;
 use crate::args::Control;
-use crate::blendshapes::{morph_targets, sets_of};
+use crate::blendshapes::sets_of;
 use anyhow::Context;
 use rhpipe_engine::Engine;
 use rhpipe_geometry::gltf_io::{write_animated_glb, WeightsAnimation};
@@ -14,7 +15,6 @@ use rhpipe_retarget::{mapping, perform, read_take, synthetic, Options, Performan
 use rhpipe_stages::register::BlendshapeSet;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::str::FromStr;
 
 /// The keys only the retarget commands take (the rest are the usual control keys and
 /// config overrides).
@@ -34,39 +34,6 @@ pub const KEYS: [&str; 14] = [
     "hidden",
     "rig",
 ];
-
-/// A retarget command's own `key=value`s.
-#[derive(Default)]
-pub struct RetargetKeys(BTreeMap<String, String>);
-
-impl RetargetKeys {
-    /// Splits `raw` into the retarget keys and the rest.
-    pub fn split(raw: &[String]) -> (RetargetKeys, Vec<String>) {
-        let mut keys = BTreeMap::new();
-        let mut rest = Vec::new();
-        for arg in raw {
-            match arg.split_once('=') {
-                Some((k, v)) if KEYS.contains(&k) => {
-                    keys.insert(k.to_string(), v.to_string());
-                }
-                _ => rest.push(arg.clone()),
-            }
-        }
-        (RetargetKeys(keys), rest)
-    }
-
-    fn text(&self, key: &str) -> Option<&str> {
-        self.0.get(key).map(String::as_str)
-    }
-
-    fn path(&self, key: &str) -> Option<PathBuf> {
-        self.text(key).map(PathBuf::from)
-    }
-
-    fn number<T: FromStr>(&self, key: &str) -> anyhow::Result<Option<T>> {
-        self.text(key).map(|v| v.parse::<T>().map_err(|_| anyhow::anyhow!("{key}={v}: expected a number"))).transpose()
-    }
-}
 
 /// Where a file was written, atomically (a temporary file beside it, then renamed).
 fn write_atomically(path: &Path, write: impl FnOnce(&Path) -> anyhow::Result<()>) -> anyhow::Result<()> {
@@ -95,7 +62,7 @@ pub fn write_take(control: &Control) -> anyhow::Result<()> {
 
 /// What turns the take's coefficients into weights: `model=none` the mapping alone, else g_ψ
 /// (the committed one unless `model=FILE`).
-fn weighting(engine: &Engine, keys: &RetargetKeys) -> anyhow::Result<(Weighting, String)> {
+fn weighting(engine: &Engine, keys: &CommandKeys) -> anyhow::Result<(Weighting, String)> {
     let vocabulary = &engine.config().vocabulary;
     let mapping_file = keys.path("mapping");
     let mapping = mapping::load(mapping_file.as_ref(), &vocabulary.expressions, &vocabulary.neutral)?;
@@ -117,7 +84,7 @@ fn neck_pivot(mesh: &Mesh) -> Vec3 {
 }
 
 /// `rhpipe retarget input=TAKE identity=ID|all [method=reghead] ... out=DIR`.
-pub fn retarget(engine: &Engine, control: &Control, keys: &RetargetKeys) -> anyhow::Result<()> {
+pub fn retarget(engine: &Engine, control: &Control, keys: &CommandKeys) -> anyhow::Result<()> {
     let input =
         keys.path("input").context("retarget needs input=TAKE.csv (Live Link Face) or input=TAKE.jsonl (MediaPipe)")?;
     let out = control.out.clone().context("retarget needs out=DIR")?;
@@ -146,7 +113,7 @@ pub fn retarget(engine: &Engine, control: &Control, keys: &RetargetKeys) -> anyh
         };
         let path =
             rhpipe_engine::names::join_under(&out, &format!("{}.glb", set.identity)).map_err(anyhow::Error::msg)?;
-        write_atomically(&path, |p| Ok(write_animated_glb(&set.neutral, &morph_targets(set), &animation, p)?))?;
+        write_atomically(&path, |p| Ok(write_animated_glb(&set.neutral, &set.morph_targets(), &animation, p)?))?;
         println!("{}  {} frames, {} targets", path.display(), performance.times.len(), performance.targets.len());
         pivots.insert(set.identity.clone(), pivot);
     }
@@ -368,7 +335,7 @@ fn write_weights_csv(performance: &Performance, path: &Path) -> anyhow::Result<(
 
 /// `rhpipe retarget-train [out=FILE] [takes=A.csv,B.jsonl] [seed=7] [steps=4000] ...`.
 #[cfg(feature = "torch")]
-pub fn train(engine: &Engine, control: &Control, keys: &RetargetKeys, command_line: &str) -> anyhow::Result<()> {
+pub fn train(engine: &Engine, control: &Control, keys: &CommandKeys, command_line: &str) -> anyhow::Result<()> {
     use rhpipe_retarget::rig::{bundled_rig_path, HumanRig};
     use rhpipe_retarget::samples::{samples, HELD_OUT_STREAM};
     use rhpipe_retarget::train::{train, TrainConfig};
@@ -414,7 +381,7 @@ pub fn train(engine: &Engine, control: &Control, keys: &RetargetKeys, command_li
 }
 
 #[cfg(not(feature = "torch"))]
-pub fn train(_: &Engine, _: &Control, _: &RetargetKeys, _: &str) -> anyhow::Result<()> {
+pub fn train(_: &Engine, _: &Control, _: &CommandKeys, _: &str) -> anyhow::Result<()> {
     anyhow::bail!(
         "retarget-train needs libtorch: this rhpipe was built without the `torch` feature (retarget itself works)"
     )

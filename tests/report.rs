@@ -116,12 +116,17 @@ fn the_report_is_complete_reproducible_and_linked() {
             && String::from_utf8_lossy(&first["table1.tex"]).contains("\\textbf{")
     );
 
-    // Every link and image of index.html resolves (what a browser would fetch).
+    // Every link and image of index.html resolves (what a browser would fetch), but the
+    // viewer's, which `rhpipe view` writes beside the report.
     let html = String::from_utf8(first["index.html"].clone()).unwrap();
+    assert!(html.contains("<a href=\"viewer/index.html\">"), "the report links the viewer");
     let mut links = 0;
     for attr in ["href=\"", "src=\""] {
         for part in html.split(attr).skip(1) {
             let target = part.split('"').next().unwrap();
+            if target == "viewer/index.html" {
+                continue;
+            }
             assert!(first.contains_key(target), "index.html links {target}, which is not in the report");
             links += 1;
         }

@@ -39,33 +39,16 @@ fn floats(batch: &rhpipe_engine::arrow::record_batch::RecordBatch, name: &str) -
     (0..a.len()).map(|i| a.is_valid(i).then(|| a.value(i))).collect()
 }
 
-/// Per identity, the neutral reconstruction and per expression a copy whose lower half is
-/// moved by an expression's own amount: a corresponded blendshape set with visible motion.
-fn write_moved_blendshapes(meshes: &Path, out: &Path) {
-    let vocabulary = rhpipe_engine::Vocabulary::default();
-    for entry in std::fs::read_dir(meshes).unwrap().flatten() {
-        let identity = entry.file_name().to_string_lossy().to_string();
-        let Some(neutral) = std::fs::read_dir(entry.path())
-            .unwrap()
-            .flatten()
-            .map(|e| e.path())
-            .find(|p| p.file_stem().is_some_and(|s| s == vocabulary.neutral.as_str()))
-        else {
-            continue;
-        };
-        let Ok((mesh, _)) = rhpipe_geometry::read_mesh(&neutral) else { continue };
-        std::fs::create_dir_all(out.join(&identity)).unwrap();
-        let (lo, hi) = mesh.bounds();
-        let middle = 0.5 * (lo[1] + hi[1]);
-        for (k, expression) in vocabulary.expressions.iter().enumerate() {
-            let shift = 0.03 * (hi[1] - lo[1]) * k as f32 / vocabulary.expressions.len() as f32;
-            let positions =
-                mesh.positions.iter().map(|p| if p[1] < middle { [p[0], p[1] - shift, p[2]] } else { *p }).collect();
-            let moved = mesh.with_positions(positions);
-            rhpipe_geometry::gltf_io::write_glb(&moved, &out.join(&identity).join(format!("{expression}.glb")))
-                .unwrap();
-        }
-    }
+/// Per expression a copy of the neutral whose lower half is moved down by the expression's
+/// own amount: a corresponded blendshape set with visible motion.
+fn lower_half_moved(k: usize, _: &str, mesh: &rhpipe_geometry::Mesh) -> rhpipe_geometry::Mesh {
+    let (lo, hi) = mesh.bounds();
+    let middle = 0.5 * (lo[1] + hi[1]);
+    let expressions = rhpipe_engine::Vocabulary::default().expressions.len();
+    let shift = 0.03 * (hi[1] - lo[1]) * k as f32 / expressions as f32;
+    mesh.with_positions(
+        mesh.positions.iter().map(|p| if p[1] < middle { [p[0], p[1] - shift, p[2]] } else { *p }).collect(),
+    )
 }
 
 #[test]
@@ -78,7 +61,7 @@ fn a_take_drives_every_identity_into_animated_glbs_a_table_and_a_strip() {
         rhpipe_ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
     };
     stage("import");
-    write_moved_blendshapes(&w.join("fx/meshes"), &w.join("moved"));
+    write_blendshape_method(&w.join("fx/meshes"), &w.join("moved"), lower_half_moved);
     stage("register");
     let take = w.join("take.csv");
     rhpipe_ok(&["retarget-take", &format!("out={}", take.display())]);

@@ -2,7 +2,7 @@
 //! Python tool people use instead (the references are the `*.py` files beside this crate,
 //! `bench/`). Timings belong here and in BENCHMARKS.md, never in tests.
 //!
-//! Standalone benchmarks build their own inputs ([`run`]); `register` and `evaluate` run
+//! Standalone benchmarks build their own inputs ([`run`]); `register`, `evaluate` and `view` run
 //! the configured DAG first and take the run's keys ([`run_on_dag`]).
 
 mod evaluate;
@@ -12,13 +12,14 @@ mod register;
 mod release;
 mod render;
 mod retarget;
+mod view;
 
 use anyhow::bail;
 use rhpipe_engine::Engine;
 use std::path::PathBuf;
 
 /// The benchmarks that take the run's config (the DAG's keys) rather than their own arguments.
-pub const ON_DAG: [&str; 2] = ["register", "evaluate"];
+pub const ON_DAG: [&str; 3] = ["register", "evaluate", "view"];
 
 /// A standalone benchmark: `ingest`, `render`, `import`, `voxelize`, `fixture`, `release`, `retarget`.
 pub fn run(what: &str, args: &[String]) -> anyhow::Result<()> {
@@ -43,6 +44,7 @@ pub fn run_on_dag(what: &str, engine: &Engine, lpips: Option<PathBuf>, python: O
     match what {
         "register" => register::bench_register(engine),
         "evaluate" => evaluate::bench_evaluate(engine, lpips, python),
+        "view" => view::bench_view(engine),
         other => bail!("`{other}` is not a benchmark on the DAG ({})", ON_DAG.join(", ")),
     }
 }

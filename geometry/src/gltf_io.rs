@@ -552,6 +552,11 @@ fn write_glb_document(
         root["materials"] =
             serde_json::json!([{"pbrMetallicRoughness": {"baseColorTexture": {"index": 0}, "metallicFactor": 0.0}}]);
         primitive["material"] = 0.into();
+    } else {
+        // Without a material glTF's default is metallic (metallicFactor 1), which three.js and
+        // Blender draw nearly black without an environment map: a head is not metal.
+        root["materials"] = serde_json::json!([{"pbrMetallicRoughness": {"metallicFactor": 0.0}}]);
+        primitive["material"] = 0.into();
     }
     if let Some(animation) = animation {
         let p = animation.pivot;

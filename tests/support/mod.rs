@@ -241,3 +241,32 @@ pub fn rhpipe_with_peak_rss(args: &[&str]) -> (Output, u64) {
     };
     (output, usage.ru_maxrss as u64)
 }
+
+/// An imported method's blendshapes made from the fixture's reconstructions (corresponded,
+/// cheap): per identity under `meshes`, `<out>/<identity>/<expression>.glb` for each
+/// vocabulary expression, `edit(k, expression, neutral)` (k: the expression's index).
+pub fn write_blendshape_method(
+    meshes: &Path,
+    out: &Path,
+    edit: impl Fn(usize, &str, &rhpipe_geometry::Mesh) -> rhpipe_geometry::Mesh,
+) {
+    let vocabulary = rhpipe_engine::Vocabulary::default();
+    for entry in std::fs::read_dir(meshes).unwrap().flatten() {
+        let identity = entry.file_name().to_string_lossy().to_string();
+        let Some(neutral) = std::fs::read_dir(entry.path())
+            .unwrap()
+            .flatten()
+            .map(|e| e.path())
+            .find(|p| p.file_stem().is_some_and(|s| s == vocabulary.neutral.as_str()))
+        else {
+            continue;
+        };
+        let Ok((mesh, _)) = rhpipe_geometry::read_mesh(&neutral) else { continue };
+        std::fs::create_dir_all(out.join(&identity)).unwrap();
+        for (k, expression) in vocabulary.expressions.iter().enumerate() {
+            let moved = edit(k, expression, &mesh);
+            rhpipe_geometry::gltf_io::write_glb(&moved, &out.join(&identity).join(format!("{expression}.glb")))
+                .unwrap();
+        }
+    }
+}

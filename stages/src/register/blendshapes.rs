@@ -11,6 +11,18 @@ pub struct BlendshapeSet {
 }
 
 impl BlendshapeSet {
+    /// The expressions as glTF morph targets (vocabulary order), for the GLB writers.
+    pub fn morph_targets(&self) -> Vec<rhpipe_geometry::gltf_io::MorphTarget> {
+        self.targets
+            .iter()
+            .map(|(name, m)| rhpipe_geometry::gltf_io::MorphTarget {
+                name: name.clone(),
+                positions: m.positions.clone(),
+                normals: m.normals.clone(),
+            })
+            .collect()
+    }
+
     /// `v(w) = v0 + sum_t w_t (v_t - v0)`, normals recomputed. Unknown names are an error.
     pub fn blend(&self, weights: &[(String, f32)]) -> Result<Mesh, String> {
         let mut positions = self.neutral.positions.clone();

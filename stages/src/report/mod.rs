@@ -156,6 +156,9 @@ pub fn build(
         html.push_str(&t.html());
         html.push_str(&format!("<p>Files: <a href=\"{name}.md\">Markdown</a> · <a href=\"{name}.csv\">CSV</a> · <a href=\"{name}.tex\">LaTeX</a></p>\n"));
     }
+    // The viewer is written by `rhpipe view` (default: `<report.out>/viewer/`) and needs a
+    // server (browsers do not fetch GLBs over file://): the link works once it is served.
+    html.push_str("<h2>Viewer</h2>\n<p>The blendshapes with sliders, methods side by side, a grid of identities and playback: <a href=\"viewer/index.html\">viewer/index.html</a>, written and served (on loopback) by <code>rhpipe view serve=true</code>.</p>\n");
     html.push_str(&format!("<h2>Contact sheets</h2>\n<p>Per expression (rows): the target, then for each method ({}) its prediction and the per-pixel error.</p>\n", methods.join(", ")));
     if by_identity.len() > config.sheets {
         html.push_str(&format!(
