@@ -17,12 +17,18 @@ fn args(work: &Path, cache: &str, out: &str, extra: &[&str]) -> Vec<String> {
         "run".to_string(),
         format!("cache={}", work.join(cache).display()),
         format!("fixture.out={}", fixture.display()),
+        // A small fixture (the default's 8 heads at 128³ are the demo's): the report's files,
+        // not registration quality, are under test.
+        "fixture.identities=5".into(),
+        "fixture.resolution=48".into(),
+        "fixture.image_size=64".into(),
+        "segment.image_size=160".into(),
         format!("ingest.root={}", fixture.join("release").display()),
         format!("import.root={}", fixture.join("meshes").display()),
         format!("filter.annotations=[{}]", fixture.join("annotations.csv").display()),
         format!("register.ground_truth={}", fixture.join("ground_truth").display()),
         format!("report.out={}", work.join(out).display()),
-        // Small optim settings: the report's files, not registration quality, are under test.
+        // Small optim settings, for the same reason.
         "register.anchors=500".into(),
         "register.queries=5000".into(),
         "evaluate.image_size=128".into(),
