@@ -4,15 +4,16 @@
 
 mod args;
 mod blendshapes;
+mod inspect;
 mod retarget;
+mod slurm;
 mod sweep;
 mod view;
 
-use anyhow::Context;
 use args::{Backend, CommandArgs, Control};
 use clap::{Parser, Subcommand};
-use rhpipe_engine::{ConfigError, ConfigTree, Engine, EngineError, Freshness, RunOptions, StageOutcome};
-use rhpipe_slurm::{ShardState, SlurmProfile};
+use rhpipe_engine::{ConfigError, ConfigTree, Engine, EngineError, RunOptions, StageOutcome};
+use rhpipe_slurm::SlurmProfile;
 use std::io::IsTerminal;
 use std::process::ExitCode;
 
@@ -148,14 +149,16 @@ fn main() -> ExitCode {
         }
     };
     let result = match cli.command {
-        Command::Run { .. } if parsed.control.backend == Backend::Slurm => run_slurm(&engine, &parsed.control, raw),
+        Command::Run { .. } if parsed.control.backend == Backend::Slurm => {
+            slurm::run_slurm(&engine, &parsed.control, raw)
+        }
         Command::Run { .. } => run(&engine, &parsed.control, name, raw),
-        Command::Dag { .. } => dag(&engine).map(|_| ExitCode::SUCCESS),
-        Command::Status { .. } => status(&engine).map(|_| ExitCode::SUCCESS),
-        Command::Cancel { .. } => cancel(&engine).map(|_| ExitCode::SUCCESS),
+        Command::Dag { .. } => inspect::dag(&engine).map(|_| ExitCode::SUCCESS),
+        Command::Status { .. } => inspect::status(&engine).map(|_| ExitCode::SUCCESS),
+        Command::Cancel { .. } => slurm::cancel(&engine).map(|_| ExitCode::SUCCESS),
         Command::Fixture { .. } => fixture(&engine, true).map(|_| ExitCode::SUCCESS),
-        Command::Show { .. } => show(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
-        Command::Clean { .. } => clean(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
+        Command::Show { .. } => inspect::show(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
+        Command::Clean { .. } => inspect::clean(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
         Command::Export { .. } => blendshapes::export(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
         Command::Blend { .. } => blendshapes::blend(&engine, &parsed.control).map(|_| ExitCode::SUCCESS),
         Command::Retarget { .. } => {
@@ -345,180 +348,4 @@ pub(crate) fn run(engine: &Engine, control: &Control, command: &str, raw: &[Stri
         return Ok(ExitCode::from(EXIT_REJECTED_STRICT));
     }
     Ok(ExitCode::SUCCESS)
-}
-
-fn dag(engine: &Engine) -> anyhow::Result<()> {
-    let plans = engine.plan()?;
-    println!("{:<10} {:<24} {:<34} status", "stage", "upstream", "key");
-    for plan in &plans {
-        let upstream = if plan.upstream.is_empty() { "-".to_string() } else { plan.upstream.join(",") };
-        println!("{:<10} {:<24} {:<34} {}", plan.name, upstream, plan.key, plan.shown_freshness());
-    }
-    let edges: Vec<String> =
-        plans.iter().flat_map(|p| p.upstream.iter().map(move |u| format!("{u} -> {}", p.name))).collect();
-    if !edges.is_empty() {
-        println!("edges: {}", edges.join(", "));
-    }
-    Ok(())
-}
-
-fn status(engine: &Engine) -> anyhow::Result<()> {
-    let plans = engine.plan()?;
-    let store = engine.store();
-    println!("cache: {}", store.root().display());
-    for plan in &plans {
-        let layouts = store.completed_layouts(plan.name, &plan.key);
-        let (mut rows, mut rejected) = (0, 0);
-        let done = layouts.iter().max_by_key(|(_, s)| s.len());
-        let shards = match done {
-            Some((count, shards)) => {
-                for shard in shards {
-                    if let Some(record) = store.read_record(plan.name, &plan.key, *shard) {
-                        rows += record.rows;
-                        rejected += record.rejected;
-                    }
-                }
-                format!("{}/{count} shards", shards.len())
-            }
-            None => "0 shards".to_string(),
-        };
-        let state = match &plan.freshness {
-            Freshness::Fresh => "done".to_string(),
-            _ => plan.shown_freshness(),
-        };
-        println!("{:<10} {:<12} {:>7} rows {:>5} rejected  {state}", plan.name, shards, rows, rejected);
-    }
-    let profile = slurm_profile(engine)?;
-    if let Some((record, stages)) = rhpipe_slurm::latest_status(&profile.run_dir)? {
-        println!("slurm run {} ({}):", record.run_id, record.folder.display());
-        print_slurm_states(&stages);
-    }
-    Ok(())
-}
-
-fn slurm_profile(engine: &Engine) -> anyhow::Result<SlurmProfile> {
-    Ok(engine.tree().section::<Option<SlurmProfile>>("slurm")?.unwrap_or_default())
-}
-
-/// Per stage: done / queued / running / failed shards, then each failure with its log.
-fn print_slurm_states(stages: &[rhpipe_slurm::StageState]) -> usize {
-    let mut failed = 0;
-    for stage in stages {
-        println!(
-            "  {:<10} job {:<8} {} done, {} queued, {} running, {} failed",
-            stage.stage,
-            stage.job_id,
-            stage.count(|s| *s == ShardState::Done),
-            stage.count(|s| matches!(s, ShardState::Queued(_))),
-            stage.count(|s| *s == ShardState::Running),
-            stage.count(|s| matches!(s, ShardState::Failed { .. })),
-        );
-        for (shard, state) in &stage.shards {
-            if let ShardState::Failed { state, reason, log } = state {
-                failed += 1;
-                println!("    shard {shard} {state} ({reason}); log: {}", log.display());
-            }
-        }
-    }
-    failed
-}
-
-fn run_slurm(engine: &Engine, control: &Control, raw: &[String]) -> anyhow::Result<ExitCode> {
-    fixture(engine, false)?;
-    if !rhpipe_slurm::commands::available() {
-        anyhow::bail!("backend=slurm: `sbatch` is not on PATH (is this a Slurm login node?)");
-    }
-    let profile = slurm_profile(engine)?;
-    let options = RunOptions {
-        target: control.stage.clone(),
-        only: control.only,
-        shard: None,
-        force: control.force,
-        dry_run: false,
-    };
-    let Some(record) = rhpipe_slurm::submit(engine, &options, &profile)? else {
-        println!("every selected stage is fresh: nothing submitted");
-        return Ok(ExitCode::SUCCESS);
-    };
-    for stage in &record.stages {
-        let after =
-            if stage.depends_on.is_empty() { String::new() } else { format!(" after {}", stage.depends_on.join(",")) };
-        println!("submitted {:<10} job {} ({} shard(s){after})", stage.stage, stage.job_id, stage.shards.len());
-    }
-    println!("run folder: {}", record.folder.display());
-    if !control.wait.unwrap_or_else(|| std::io::stdout().is_terminal()) {
-        println!("not waiting; follow with `rhpipe status`, stop with `rhpipe cancel`");
-        return Ok(ExitCode::SUCCESS);
-    }
-    let stages = rhpipe_slurm::wait_for(&record, &profile)?;
-    let failed = print_slurm_states(&stages);
-    if failed > 0 {
-        eprintln!("error: {failed} shard(s) did not complete");
-        eprintln!("hint: fix the cause, then resubmit the missing shards: rhpipe run {}", raw.join(" "));
-        return Ok(ExitCode::from(EXIT_FAILURE));
-    }
-    Ok(ExitCode::SUCCESS)
-}
-
-fn cancel(engine: &Engine) -> anyhow::Result<()> {
-    let profile = slurm_profile(engine)?;
-    let ids = rhpipe_slurm::cancel_latest(&profile.run_dir)?;
-    if ids.is_empty() {
-        println!("no Slurm run to cancel");
-    } else {
-        println!("cancelled jobs {}", ids.join(" "));
-    }
-    Ok(())
-}
-
-fn show(engine: &Engine, control: &Control) -> anyhow::Result<()> {
-    use polars::prelude::*;
-    let stage = control.stage.as_deref().context("show needs stage=NAME")?;
-    engine.check_stage(stage)?;
-    let rejections = match control.table.as_deref() {
-        None | Some("output") => false,
-        Some("rejections") => true,
-        Some(other) => anyhow::bail!("table={other}: expected `output` or `rejections`"),
-    };
-    let parts = engine.output_parts(stage, rejections)?;
-    let mut frame: Option<DataFrame> = None;
-    for part in &parts {
-        let file = std::fs::File::open(part).with_context(|| part.display().to_string())?;
-        let df = ParquetReader::new(file).finish().map_err(|e| anyhow::anyhow!("{}: {e}", part.display()))?;
-        frame = Some(match frame {
-            None => df,
-            Some(mut acc) => {
-                acc.vstack_mut(&df)?;
-                acc
-            }
-        });
-    }
-    let frame = frame.unwrap_or_default();
-    let limit = control.limit.unwrap_or(20);
-    // SAFETY of the environment: only affects polars' table formatting in this process.
-    unsafe {
-        std::env::set_var("POLARS_FMT_MAX_ROWS", limit.to_string());
-        std::env::set_var("POLARS_FMT_STR_LEN", "60");
-        std::env::set_var("POLARS_FMT_MAX_COLS", "64");
-        std::env::set_var("POLARS_TABLE_WIDTH", "400");
-    }
-    println!("{}", frame.head(Some(limit)));
-    println!(
-        "{} rows in {} part file(s) under {}",
-        frame.height(),
-        parts.len(),
-        parts.first().and_then(|p| p.parent()).map(|p| p.display().to_string()).unwrap_or_default()
-    );
-    Ok(())
-}
-
-fn clean(engine: &Engine, control: &Control) -> anyhow::Result<()> {
-    let removed = engine.clean(control.stage.as_deref())?;
-    if removed.is_empty() {
-        println!("nothing to clean");
-    }
-    for dir in removed {
-        println!("removed {}", dir.display());
-    }
-    Ok(())
 }
