@@ -53,7 +53,7 @@ fn sections() -> Vec<Section> {
         Section {
             key: "filter",
             root: "FilterConfig",
-            sources: &["stages/src/filter.rs"],
+            sources: &["stages/src/filter/mod.rs"],
             default: yaml(filter::FilterConfig::default()),
         },
         Section {
@@ -71,7 +71,7 @@ fn sections() -> Vec<Section> {
         Section {
             key: "voxelize",
             root: "VoxelizeConfig",
-            sources: &["stages/src/voxelize.rs"],
+            sources: &["stages/src/voxelize/mod.rs"],
             default: yaml(voxelize::VoxelizeConfig::default()),
         },
         Section {

@@ -5,10 +5,10 @@
 //! | `ingest` | `ingest.rs` | the release (tar/folder) | one row per identity x expression |
 //! | `catalog` (global) | `catalog.rs` | every `ingest` shard | one row per identity |
 //! | `import` | `import.rs` | `ingest` items + mesh files | one row per identity x expression, with the mesh |
-//! | `filter` | `filter.rs` | `import` items + annotation files | the items annotators accept |
+//! | `filter` | `filter/` (`annotations.rs`: the annotation files) | `import` items + annotation files | the items annotators accept |
 //! | `align`  | `align.rs`  | `filter` items, `import` meshes | canonical-frame meshes and their transforms |
 //! | `segment` | `segment.rs` | `align` meshes | eye/mouth masks from the 15 near-frontal views |
-//! | `voxelize` | `voxelize.rs` | `segment` masks, `align` meshes | 64^3 voxel tokens: features + unprojected segmentation |
+//! | `voxelize` | `voxelize/` (`latent.rs`: the `.npy` / `.npz` latents) | `segment` masks, `align` meshes | 64^3 voxel tokens: features + unprojected segmentation |
 //! | `register` | `register.rs` | `voxelize` tokens, `align` meshes | per method, every expression as the neutral deformed (blendshapes) |
 //! | `evaluate` | `evaluate.rs` | `register` predictions, `align` targets, `voxelize` regions | the metrics per view and their means |
 //! | `report` (global) | `report.rs` | every `evaluate` and `register` shard | the metric tables (Markdown, CSV, LaTeX), contact sheets, `index.html` |
