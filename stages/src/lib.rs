@@ -13,7 +13,7 @@
 //! | `evaluate` | `evaluate.rs` | `register` predictions, `align` targets, `voxelize` regions | the metrics per view and their means |
 //! | `report` (global) | `report.rs` | every `evaluate` and `register` shard | the metric tables (Markdown, CSV, LaTeX), contact sheets, `index.html` |
 //!
-//! `release.rs` knows the release's on-disk layouts (WebDataset shards, folders);
+//! `release/` knows the release's on-disk layouts (folders; `webdataset.rs`: tar shards);
 //! `table.rs` has the column helpers the stages share; `mesh_rows.rs` finds an upstream
 //! row's mesh, held or streamed from the cache.
 

@@ -99,7 +99,8 @@ mod tests {
 
     const SOURCES: &[&str] = &[
         include_str!("ingest.rs"),
-        include_str!("release.rs"),
+        include_str!("release/mod.rs"),
+        include_str!("release/webdataset.rs"),
         include_str!("import.rs"),
         include_str!("filter/mod.rs"),
         include_str!("filter/annotations.rs"),
