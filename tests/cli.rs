@@ -269,28 +269,50 @@ const MAX_FUNCTION_LINES: usize = 150;
 /// [`MAX_FUNCTION_LINES`]: a stage's logic stays readable one piece at a time.
 #[test]
 fn no_function_is_longer_than_the_limit() {
-    let root = repo_root();
     let mut long = Vec::new();
-    for entry in walkdir::WalkDir::new(&root).sort_by_file_name().into_iter().filter_entry(|e| {
-        let name = e.file_name().to_string_lossy();
-        !(e.depth() > 0 && (name.starts_with('.') || name == "target" || name == "tests"))
-    }) {
-        let entry = entry.unwrap();
-        if entry.path().extension().is_none_or(|e| e != "rs") {
-            continue;
-        }
-        let text = std::fs::read_to_string(entry.path()).unwrap();
+    for (path, text) in crate_sources() {
         let source = text.split("#[cfg(test)]").next().unwrap_or_default();
         for (name, start, lines) in function_lengths(source) {
             if lines > MAX_FUNCTION_LINES {
-                long.push(format!(
-                    "{}:{start} fn {name}: {lines} lines",
-                    entry.path().strip_prefix(&root).unwrap().display()
-                ));
+                long.push(format!("{path}:{start} fn {name}: {lines} lines"));
             }
         }
     }
     assert!(long.is_empty(), "functions over {MAX_FUNCTION_LINES} lines:\n{}", long.join("\n"));
+}
+
+/// The most lines a source file of the crates may have: past it, a file holds more than one
+/// job and becomes a folder of one job per file (as `stages/src/register/` did).
+const MAX_FILE_LINES: usize = 500;
+
+#[test]
+fn no_source_file_is_longer_than_the_limit() {
+    let long: Vec<String> = crate_sources()
+        .into_iter()
+        .map(|(path, text)| (path, text.lines().count()))
+        .filter(|(_, lines)| *lines > MAX_FILE_LINES)
+        .map(|(path, lines)| format!("{path}: {lines} lines"))
+        .collect();
+    assert!(long.is_empty(), "source files over {MAX_FILE_LINES} lines:\n{}", long.join("\n"));
+}
+
+/// Every `.rs` file of the crates outside `tests/` folders: (path from the root, text).
+fn crate_sources() -> Vec<(String, String)> {
+    let root = repo_root();
+    walkdir::WalkDir::new(&root)
+        .sort_by_file_name()
+        .into_iter()
+        .filter_entry(|e| {
+            let name = e.file_name().to_string_lossy();
+            !(e.depth() > 0 && (name.starts_with('.') || name == "target" || name == "tests"))
+        })
+        .map(|entry| entry.unwrap())
+        .filter(|entry| entry.path().extension().is_some_and(|e| e == "rs"))
+        .map(|entry| {
+            let text = std::fs::read_to_string(entry.path()).unwrap();
+            (entry.path().strip_prefix(&root).unwrap().display().to_string(), text)
+        })
+        .collect()
 }
 
 /// (name, first line, line count) of every `fn` with a body, by brace matching on the code
