@@ -47,23 +47,31 @@ pub fn bench_view(engine: &Engine) -> anyhow::Result<()> {
     );
     println!("page ready (navigation to every GLB of the first view drawn): {:.0} ms", number(&seen["pageReadyMs"]));
     println!("first frame (GLBs fetched and parsed, scenes built, drawn):   {:.0} ms", number(&seen["firstFrameMs"]));
-    // Per kind of file (the methods' blendshapes, the targets), its mean load time and size.
-    let sizes: BTreeMap<&str, u64> = site.glbs.iter().map(|(path, bytes)| (path.as_str(), *bytes)).collect();
-    let mut kinds: BTreeMap<String, (usize, f64, u64)> = BTreeMap::new();
+    // Per kind of file (a method's blendshapes: one GLB per identity; the targets: one per
+    // identity and expression), the files written and their mean size, the files the page
+    // loaded and their mean load time.
+    let kind = |path: &str| match path.split('/').collect::<Vec<_>>()[..] {
+        ["glb", method, _] => format!("blendshapes: {method}"),
+        [first, ..] => first.to_string(),
+        [] => String::new(),
+    };
+    let mut kinds: BTreeMap<String, (usize, u64, usize, f64)> = BTreeMap::new();
+    for (path, bytes) in &site.glbs {
+        let entry = kinds.entry(kind(path)).or_default();
+        entry.0 += 1;
+        entry.1 += bytes;
+    }
     for load in seen["loads"].as_array().into_iter().flatten() {
-        let url = load["url"].as_str().unwrap_or("");
-        let kind = match url.split('/').collect::<Vec<_>>()[..] {
-            ["glb", method, _] => format!("blendshapes: {method}"),
-            [first, ..] => first.to_string(),
-            [] => continue,
-        };
-        let entry = kinds.entry(kind).or_default();
-        *entry = (entry.0 + 1, entry.1 + number(&load["ms"]), entry.2 + sizes.get(url).copied().unwrap_or(0));
+        let entry = kinds.entry(kind(load["url"].as_str().unwrap_or(""))).or_default();
+        entry.2 += 1;
+        entry.3 += number(&load["ms"]);
     }
-    println!("{:<28} {:>6} {:>14} {:>12}", "GLB", "files", "load ms/file", "MB/file");
-    for (kind, (files, ms, bytes)) in &kinds {
-        println!("{kind:<28} {files:>6} {:>14.1} {:>12.2}", ms / *files as f64, *bytes as f64 / 1e6 / *files as f64);
+    println!("{:<28} {:>8} {:>10} {:>8} {:>14}", "GLB", "written", "MB/file", "loaded", "load ms/file");
+    for (kind, (written, bytes, loaded, ms)) in &kinds {
+        let mb = *bytes as f64 / 1e6 / (*written).max(1) as f64;
+        println!("{kind:<28} {written:>8} {mb:>10.2} {loaded:>8} {:>14.1}", ms / (*loaded).max(1) as f64);
     }
+    println!("grid of `{}`, the canvas 1400 x 800 less the panel:", seen["gridMethod"].as_str().unwrap_or("?"));
     println!("{:<28} {:>14} {:>12}", "grid cells", "ms/frame", "frames/s");
     for cells in ["1", "4", "9", "16"] {
         let ms = number(&seen["frames"][cells]);

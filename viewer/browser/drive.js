@@ -188,8 +188,10 @@ async function bench(url) {
   const { browser, page } = await open(url, problems);
   const pageReadyMs = Date.now() - started;
   const frames = {};
+  // The grid of the last registration method (dense morph targets, unlike `identity`'s).
+  const method = await page.evaluate(() => window.rhpipe.manifest.methods.filter((m) => m !== 'ground_truth').pop());
   for (const cells of [1, 4, 9, 16]) {
-    await page.evaluate((n) => window.rhpipe.show({ mode: 'grid', cellCount: n }), cells);
+    await page.evaluate((n, m) => window.rhpipe.show({ mode: 'grid', cellCount: n, method: m }), cells, method);
     await page.evaluate(() => window.rhpipe.setWeights({ close_m_smile: 0.5, raise_eyebrows: 0.5 }));
     await page.evaluate(() => window.rhpipe.frameTime(3)); // warm-up: shader compilation
     frames[cells] = await page.evaluate(() => window.rhpipe.frameTime(20));
@@ -202,7 +204,7 @@ async function bench(url) {
   });
   await browser.close();
   if (problems.length) throw new Error(problems.join('\n'));
-  process.stdout.write(JSON.stringify({ pageReadyMs, firstFrameMs: timings.firstFrameMs, loads: timings.loads, frames, renderer }));
+  process.stdout.write(JSON.stringify({ pageReadyMs, firstFrameMs: timings.firstFrameMs, loads: timings.loads, gridMethod: method, frames, renderer }));
 }
 
 const [command, url, arg] = process.argv.slice(2);
