@@ -180,7 +180,7 @@ fn import_and_align_stages_undo_the_drift_of_every_expression() {
     }
     assert_eq!(row, 20);
     // The aligned neutral fits [-0.5, 0.5]^3 with a largest extent of 1.
-    let meshes = rhpipe_stages::align::read(&aligned).unwrap();
+    let meshes = rhpipe_stages::align::AlignedMesh::read(&aligned).unwrap();
     let row = meshes.iter().find(|r| r.identity == "id001" && r.expression == "open_m_open_e").unwrap();
     let mesh = rhpipe_geometry::encode::decode(row.mesh).unwrap();
     let (lo, hi) = mesh.bounds();

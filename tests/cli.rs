@@ -296,6 +296,26 @@ fn no_source_file_is_longer_than_the_limit() {
     assert!(long.is_empty(), "source files over {MAX_FILE_LINES} lines:\n{}", long.join("\n"));
 }
 
+/// Each stage's table is declared once, as its row type (`table_row!` in `stages/src/table/`:
+/// schema, reader and writer from one list of fields): no stage builds a schema by hand or
+/// reads a column by a string.
+#[test]
+fn stage_tables_are_declared_once() {
+    let mut found = Vec::new();
+    for (path, text) in crate_sources() {
+        if !path.starts_with("stages/src/") || path.starts_with("stages/src/table/") || path.ends_with("/tests.rs") {
+            continue;
+        }
+        let production = text.split("#[cfg(test)]").next().unwrap_or("");
+        for (n, line) in production.lines().enumerate() {
+            if ["column::<", "Field::new(", "Schema::new("].iter().any(|s| line.contains(s)) {
+                found.push(format!("{path}:{}: {}", n + 1, line.trim()));
+            }
+        }
+    }
+    assert!(found.is_empty(), "columns named outside a table_row! declaration:\n{}", found.join("\n"));
+}
+
 /// Every `.rs` file of the crates outside `tests/` folders: (path from the root, text).
 fn crate_sources() -> Vec<(String, String)> {
     let root = repo_root();

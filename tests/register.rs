@@ -117,7 +117,7 @@ fn register_scores_methods_exports_and_blends() {
     let cache = work.path().join("cache");
     let rows = read_output(&cache, "register", false);
     let align = read_output(&cache, "align", false);
-    let neutral: BTreeMap<String, rhpipe_geometry::Mesh> = rhpipe_stages::align::read(&align)
+    let neutral: BTreeMap<String, rhpipe_geometry::Mesh> = rhpipe_stages::align::AlignedMesh::read(&align)
         .unwrap()
         .iter()
         .filter(|r| r.expression == "open_m_open_e")

@@ -89,7 +89,7 @@ fn regions_moved(expression: &str, neutral: &Mesh) -> Mesh {
 fn write_moved_method(cache: &Path, out: &Path) {
     let vocabulary = rhpipe_engine::Vocabulary::default();
     let batches = read_output(cache, "align", false);
-    for row in rhpipe_stages::align::read(&batches).unwrap() {
+    for row in rhpipe_stages::align::AlignedMesh::read(&batches).unwrap() {
         if row.expression != vocabulary.neutral {
             continue;
         }

@@ -50,7 +50,7 @@ fn unprojected_eye_voxels_match_the_eye_labelled_triangles() {
     let cache = work.path().join("cache");
     let voxels = read_output(&cache, "voxelize", false);
     let aligned = read_output(&cache, "align", false);
-    let meshes = rhpipe_stages::align::read(&aligned).unwrap();
+    let meshes = rhpipe_stages::align::AlignedMesh::read(&aligned).unwrap();
     let (mut tp, mut fp, mut fn_) = (0usize, 0usize, 0usize);
     let mut checked = 0;
     let mut unobservable = 0usize;

@@ -27,11 +27,7 @@
 use crate::rejection_codes::RejectionCode as Code;
 use crate::table;
 use rayon::prelude::*;
-use rhpipe_engine::arrow::array::{
-    ArrayRef, BinaryArray, Float32Array, Float64Array, Float64Builder, ListArray, ListBuilder, StringArray, UInt32Array,
-};
-use rhpipe_engine::arrow::datatypes::Float64Type;
-use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rhpipe_engine::arrow::datatypes::SchemaRef;
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::{Item, Rejection, ShardContext, ShardOutput, Stage, StageError};
 use rhpipe_geometry::mesh::norm;
@@ -39,7 +35,6 @@ use rhpipe_geometry::{encode, Mesh, Similarity, Vec3};
 use rhpipe_render::{Device, Scene};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
-use std::sync::Arc;
 
 /// `align:` config section.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -86,50 +81,32 @@ pub enum AlignError {
 
 pub struct Align;
 
-pub fn output_schema() -> SchemaRef {
-    Arc::new(Schema::new(vec![
-        Field::new("identity", DataType::Utf8, false),
-        Field::new("expression", DataType::Utf8, false),
-        Field::new("scale", DataType::Float64, false),
-        Field::new("transform", DataType::List(Arc::new(Field::new("item", DataType::Float64, true))), false),
-        Field::new("drift_rotation_deg", DataType::Float64, false),
-        Field::new("drift_translation", DataType::Float64, false),
-        Field::new("residual_rms", DataType::Float32, false),
-        Field::new("kept_pairs", DataType::UInt32, false),
-        Field::new("iterations", DataType::UInt32, false),
-        Field::new("mesh", DataType::Binary, false),
-    ]))
-}
-
-/// A row of `align`'s table as its consumers read it, borrowed from the batch.
-pub struct AlignedMesh<'a> {
-    pub identity: &'a str,
-    pub expression: &'a str,
-    /// Row-major 4x4 taking the imported mesh into the canonical frame.
-    pub transform: &'a [f64],
-    /// `RHM1` encoding, in the canonical frame.
-    pub mesh: &'a [u8],
-}
-
-/// The one reader of `align`'s table.
-pub fn read(batches: &[RecordBatch]) -> Result<Vec<AlignedMesh<'_>>, table::TableError> {
-    let mut rows = Vec::new();
-    for b in batches {
-        let (ids, exprs) =
-            (table::column::<StringArray>(b, "identity")?, table::column::<StringArray>(b, "expression")?);
-        let (transforms, meshes) =
-            (table::column::<ListArray>(b, "transform")?, table::column::<BinaryArray>(b, "mesh")?);
-        for i in 0..b.num_rows() {
-            let transform = table::list_values::<Float64Type>(transforms, "transform", i)?;
-            rows.push(AlignedMesh {
-                identity: ids.value(i),
-                expression: exprs.value(i),
-                transform,
-                mesh: meshes.value(i),
-            });
-        }
+crate::table_row! {
+    /// A row of `align`'s table (the module's schema), borrowed from the batch.
+    pub struct AlignedMesh<'a> {
+        pub identity: &'a str,
+        pub expression: &'a str,
+        pub scale: f64,
+        /// Column-major 4x4 (glTF's layout) taking the imported mesh into the canonical frame.
+        pub transform: &'a [f64],
+        pub drift_rotation_deg: f64,
+        pub drift_translation: f64,
+        pub residual_rms: f32,
+        pub kept_pairs: u32,
+        pub iterations: u32,
+        /// `RHM1` encoding, in the canonical frame.
+        pub mesh: &'a [u8],
     }
-    Ok(rows)
+}
+
+crate::table_row! {
+    /// `align`'s rows without their mesh, for a consumer that streams the meshes from the
+    /// cache (`Stage::UPSTREAM_STREAMED`).
+    pub struct AlignedTransform<'a> projects AlignedMesh<'a> {
+        pub identity: &'a str,
+        pub expression: &'a str,
+        pub transform: &'a [f64],
+    }
 }
 
 /// Scale-and-centre of the neutral: largest bbox extent -> 1, bbox centre -> origin.
@@ -277,7 +254,7 @@ struct Row {
 /// `source`): the user fixes files, not (identity, expression) pairs.
 fn name_the_mesh_files(rejections: &mut [Rejection], import: &[RecordBatch]) -> Result<(), table::TableError> {
     let mut sources: BTreeMap<(String, String), String> = BTreeMap::new();
-    for row in crate::import::read(import)? {
+    for row in crate::import::ImportedMesh::read(import)? {
         sources.insert((row.identity.to_string(), row.expression.to_string()), row.source.to_string());
     }
     for r in rejections.iter_mut().filter(|r| r.source.is_none()) {
@@ -383,13 +360,13 @@ impl Stage for Align {
     const GLOBAL_PARAMS: &'static [&'static str] = &["vocabulary.neutral"];
 
     fn output_schema(&self) -> SchemaRef {
-        output_schema()
+        AlignedMesh::schema()
     }
 
     fn run_shard(&self, ctx: &ShardContext, config: &AlignConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
         let device = Device::new("verbose=0").map_err(AlignError::from)?;
         let mut by_identity: BTreeMap<&str, BTreeMap<&str, &[u8]>> = BTreeMap::new();
-        for row in crate::import::read(ctx.upstream("import")?)? {
+        for row in crate::import::ImportedMesh::read(ctx.upstream("import")?)? {
             by_identity.entry(row.identity).or_default().insert(row.expression, row.mesh);
         }
         let neutral = &ctx.run.vocabulary.neutral;
@@ -405,23 +382,21 @@ impl Stage for Align {
             .collect();
         let (rows, mut rejections) = table::split_outcomes(results);
         name_the_mesh_files(&mut rejections, ctx.upstream("import")?)?;
-        let mut transform = ListBuilder::new(Float64Builder::new());
-        for r in &rows {
-            transform.values().append_slice(&r.transform);
-            transform.append(true);
-        }
-        let columns: Vec<ArrayRef> = vec![
-            table::strings(rows.iter().map(|r| Some(r.identity.as_str()))),
-            table::strings(rows.iter().map(|r| Some(r.expression.as_str()))),
-            Arc::new(rows.iter().map(|r| r.scale).collect::<Float64Array>()),
-            Arc::new(transform.finish()),
-            Arc::new(rows.iter().map(|r| r.rotation_deg).collect::<Float64Array>()),
-            Arc::new(rows.iter().map(|r| r.translation).collect::<Float64Array>()),
-            Arc::new(rows.iter().map(|r| r.residual).collect::<Float32Array>()),
-            Arc::new(rows.iter().map(|r| r.kept).collect::<UInt32Array>()),
-            Arc::new(rows.iter().map(|r| r.iterations).collect::<UInt32Array>()),
-            table::binaries(rows.iter().map(|r| Some(r.mesh.as_slice())))?,
-        ];
-        Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections })
+        let table_rows: Vec<AlignedMesh> = rows
+            .iter()
+            .map(|r| AlignedMesh {
+                identity: &r.identity,
+                expression: &r.expression,
+                scale: r.scale,
+                transform: &r.transform,
+                drift_rotation_deg: r.rotation_deg,
+                drift_translation: r.translation,
+                residual_rms: r.residual,
+                kept_pairs: r.kept,
+                iterations: r.iterations,
+                mesh: &r.mesh,
+            })
+            .collect();
+        Ok(ShardOutput { table: AlignedMesh::write(&table_rows)?, rejections })
     }
 }

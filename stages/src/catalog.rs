@@ -11,13 +11,10 @@
 //! | formats     | utf8         | image formats, sorted, comma-separated                |
 //! | sources     | uint32       | distinct source files (tars or image files)           |
 
-use crate::table;
-use rhpipe_engine::arrow::array::{ArrayRef, StringArray, UInt32Array, UInt64Array};
-use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rhpipe_engine::arrow::datatypes::SchemaRef;
 use rhpipe_engine::{Item, ShardContext, ShardOutput, Stage, StageError, StageKind};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet};
-use std::sync::Arc;
 
 /// `catalog:` has no keys yet.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -26,16 +23,20 @@ pub struct CatalogConfig {}
 
 pub struct Catalog;
 
-pub fn output_schema() -> SchemaRef {
-    Arc::new(Schema::new(vec![
-        Field::new("identity", DataType::Utf8, false),
-        Field::new("expressions", DataType::UInt32, false),
-        Field::new("bytes", DataType::UInt64, false),
-        Field::new("width", DataType::UInt32, true),
-        Field::new("height", DataType::UInt32, true),
-        Field::new("formats", DataType::Utf8, false),
-        Field::new("sources", DataType::UInt32, false),
-    ]))
+crate::table_row! {
+    /// A row of `catalog`'s table (the module's schema): one identity.
+    pub struct CatalogRow<'a> {
+        pub identity: &'a str,
+        pub expressions: u32,
+        pub bytes: u64,
+        /// The images' common width and height (null when they differ or were not decoded).
+        pub width: Option<u32>,
+        pub height: Option<u32>,
+        /// The image formats, comma-separated.
+        pub formats: &'a str,
+        /// How many tars or folders the images came from.
+        pub sources: u32,
+    }
 }
 
 #[derive(Default)]
@@ -56,7 +57,7 @@ impl Stage for Catalog {
     const KIND: StageKind = StageKind::Global;
 
     fn output_schema(&self) -> SchemaRef {
-        output_schema()
+        CatalogRow::schema()
     }
 
     fn run_shard(
@@ -67,7 +68,7 @@ impl Stage for Catalog {
     ) -> Result<ShardOutput, StageError> {
         let mut summaries: BTreeMap<String, Summary> =
             items.iter().map(|i| (i.identity.clone(), Summary::default())).collect();
-        for image in crate::ingest::read(ctx.upstream("ingest")?)? {
+        for image in crate::ingest::IngestedImage::read(ctx.upstream("ingest")?)? {
             let summary = summaries.entry(image.identity.to_string()).or_default();
             summary.expressions += 1;
             summary.bytes += image.length;
@@ -79,20 +80,21 @@ impl Stage for Catalog {
         ctx.tick(summaries.len() as u64);
         let common =
             |set: &BTreeSet<Option<u32>>| if set.len() == 1 { set.iter().next().copied().flatten() } else { None };
-        let rows: Vec<(&String, &Summary)> = summaries.iter().collect();
-        let columns: Vec<ArrayRef> = vec![
-            Arc::new(rows.iter().map(|(id, _)| Some(id.as_str())).collect::<StringArray>()),
-            Arc::new(rows.iter().map(|(_, s)| s.expressions).collect::<UInt32Array>()),
-            Arc::new(rows.iter().map(|(_, s)| s.bytes).collect::<UInt64Array>()),
-            Arc::new(rows.iter().map(|(_, s)| common(&s.widths)).collect::<UInt32Array>()),
-            Arc::new(rows.iter().map(|(_, s)| common(&s.heights)).collect::<UInt32Array>()),
-            Arc::new(
-                rows.iter()
-                    .map(|(_, s)| Some(s.formats.iter().cloned().collect::<Vec<_>>().join(",")))
-                    .collect::<StringArray>(),
-            ),
-            Arc::new(rows.iter().map(|(_, s)| s.sources.len() as u32).collect::<UInt32Array>()),
-        ];
-        Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections: Vec::new() })
+        let formats: Vec<String> =
+            summaries.values().map(|s| s.formats.iter().cloned().collect::<Vec<_>>().join(",")).collect();
+        let rows: Vec<CatalogRow> = summaries
+            .iter()
+            .zip(&formats)
+            .map(|((identity, s), formats)| CatalogRow {
+                identity,
+                expressions: s.expressions,
+                bytes: s.bytes,
+                width: common(&s.widths),
+                height: common(&s.heights),
+                formats,
+                sources: s.sources.len() as u32,
+            })
+            .collect();
+        Ok(ShardOutput { table: CatalogRow::write(&rows)?, rejections: Vec::new() })
     }
 }

@@ -22,18 +22,15 @@
 //! | mesh | binary | the mesh, `RHM1` encoding |
 
 use crate::rejection_codes::RejectionCode as Code;
-use crate::table::{self, column};
+use crate::table;
 use rayon::prelude::*;
-use rhpipe_engine::arrow::array::{ArrayRef, BinaryArray, BooleanArray, Float32Array, StringArray, UInt32Array};
-use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
-use rhpipe_engine::arrow::record_batch::RecordBatch;
+use rhpipe_engine::arrow::datatypes::SchemaRef;
 use rhpipe_engine::names::join_under;
 use rhpipe_engine::{Item, Rejection, RunContext, ShardContext, ShardOutput, Stage, StageError};
 use rhpipe_geometry::{encode, read_mesh, Mesh};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::path::PathBuf;
-use std::sync::Arc;
 
 /// `import:` config section.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -90,54 +87,45 @@ impl SourceAdapter {
 
 pub struct Import;
 
-pub fn output_schema() -> SchemaRef {
-    let mut fields = vec![
-        Field::new("identity", DataType::Utf8, false),
-        Field::new("expression", DataType::Utf8, false),
-        Field::new("source", DataType::Utf8, false),
-        Field::new("sha256", DataType::Utf8, false),
-        Field::new("adapter", DataType::Utf8, false),
-    ];
-    for name in
-        ["vertices", "triangles", "degenerate_dropped", "non_manifold_edges", "boundary_edges", "holes", "components"]
-    {
-        fields.push(Field::new(name, DataType::UInt32, false));
+crate::table_row! {
+    /// A row of `import`'s table (the module's schema), borrowed from the batch.
+    pub struct ImportedMesh<'a> {
+        pub identity: &'a str,
+        pub expression: &'a str,
+        /// The mesh file read.
+        pub source: &'a str,
+        pub sha256: &'a str,
+        pub adapter: &'a str,
+        pub vertices: u32,
+        pub triangles: u32,
+        pub degenerate_dropped: u32,
+        pub non_manifold_edges: u32,
+        pub boundary_edges: u32,
+        pub holes: u32,
+        pub components: u32,
+        pub bbox_min_x: f32,
+        pub bbox_min_y: f32,
+        pub bbox_min_z: f32,
+        pub bbox_max_x: f32,
+        pub bbox_max_y: f32,
+        pub bbox_max_z: f32,
+        pub has_uv: bool,
+        pub has_colour: bool,
+        pub has_texture: bool,
+        pub has_labels: bool,
+        pub warnings: &'a str,
+        /// `RHM1` encoding.
+        pub mesh: &'a [u8],
     }
-    for name in ["bbox_min_x", "bbox_min_y", "bbox_min_z", "bbox_max_x", "bbox_max_y", "bbox_max_z"] {
-        fields.push(Field::new(name, DataType::Float32, false));
-    }
-    for name in ["has_uv", "has_colour", "has_texture", "has_labels"] {
-        fields.push(Field::new(name, DataType::Boolean, false));
-    }
-    fields.push(Field::new("warnings", DataType::Utf8, false));
-    fields.push(Field::new("mesh", DataType::Binary, false));
-    Arc::new(Schema::new(fields))
 }
 
-/// A row of `import`'s table as its consumers read it, borrowed from the batch.
-pub struct ImportedMesh<'a> {
-    pub identity: &'a str,
-    pub expression: &'a str,
-    /// The mesh file read.
-    pub source: &'a str,
-    /// `RHM1` encoding.
-    pub mesh: &'a [u8],
-}
-
-/// The one reader of `import`'s table.
-pub fn read(batches: &[RecordBatch]) -> Result<Vec<ImportedMesh<'_>>, table::TableError> {
-    let mut rows = Vec::new();
-    for b in batches {
-        let (ids, exprs) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?);
-        let (sources, meshes) = (column::<StringArray>(b, "source")?, column::<BinaryArray>(b, "mesh")?);
-        rows.extend((0..b.num_rows()).map(|i| ImportedMesh {
-            identity: ids.value(i),
-            expression: exprs.value(i),
-            source: sources.value(i),
-            mesh: meshes.value(i),
-        }));
+crate::table_row! {
+    /// `import`'s rows without their mesh: which file each reconstruction was read from.
+    pub struct ImportedDigest<'a> projects ImportedMesh<'a> {
+        pub identity: &'a str,
+        pub expression: &'a str,
+        pub sha256: &'a str,
     }
-    Ok(rows)
 }
 
 struct Row {
@@ -250,7 +238,7 @@ impl Stage for Import {
     const UPSTREAM: &'static [&'static str] = &["ingest"];
 
     fn output_schema(&self) -> SchemaRef {
-        output_schema()
+        ImportedMesh::schema()
     }
 
     fn input_files(&self, _ctx: &RunContext, config: &ImportConfig) -> Result<Vec<PathBuf>, StageError> {
@@ -274,24 +262,35 @@ impl Stage for Import {
             })
             .collect();
         let (rows, rejections) = table::split_outcomes(results.into_iter().flatten().map(|r| r.map(std::iter::once)));
-        let mut columns: Vec<ArrayRef> = vec![
-            table::strings(rows.iter().map(|r| Some(r.identity.as_str()))),
-            table::strings(rows.iter().map(|r| Some(r.expression.as_str()))),
-            table::strings(rows.iter().map(|r| Some(r.source.as_str()))),
-            table::strings(rows.iter().map(|r| Some(r.sha256.as_str()))),
-            table::strings(rows.iter().map(|r| Some(r.adapter))),
-        ];
-        for k in 0..7 {
-            columns.push(Arc::new(rows.iter().map(|r| r.counts[k]).collect::<UInt32Array>()));
-        }
-        for k in 0..6 {
-            columns.push(Arc::new(rows.iter().map(|r| r.bounds[k]).collect::<Float32Array>()));
-        }
-        for k in 0..4 {
-            columns.push(Arc::new(rows.iter().map(|r| Some(r.flags[k])).collect::<BooleanArray>()));
-        }
-        columns.push(table::strings(rows.iter().map(|r| Some(r.warnings.as_str()))));
-        columns.push(table::binaries(rows.iter().map(|r| Some(r.mesh.as_slice())))?);
-        Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections })
+        let table_rows: Vec<ImportedMesh> = rows
+            .iter()
+            .map(|r| ImportedMesh {
+                identity: &r.identity,
+                expression: &r.expression,
+                source: &r.source,
+                sha256: &r.sha256,
+                adapter: r.adapter,
+                vertices: r.counts[0],
+                triangles: r.counts[1],
+                degenerate_dropped: r.counts[2],
+                non_manifold_edges: r.counts[3],
+                boundary_edges: r.counts[4],
+                holes: r.counts[5],
+                components: r.counts[6],
+                bbox_min_x: r.bounds[0],
+                bbox_min_y: r.bounds[1],
+                bbox_min_z: r.bounds[2],
+                bbox_max_x: r.bounds[3],
+                bbox_max_y: r.bounds[4],
+                bbox_max_z: r.bounds[5],
+                has_uv: r.flags[0],
+                has_colour: r.flags[1],
+                has_texture: r.flags[2],
+                has_labels: r.flags[3],
+                warnings: &r.warnings,
+                mesh: &r.mesh,
+            })
+            .collect();
+        Ok(ShardOutput { table: ImportedMesh::write(&table_rows)?, rejections })
     }
 }

@@ -24,13 +24,12 @@
 use crate::rejection_codes::RejectionCode as Code;
 use crate::release::{self, ImageRef, ReleaseError, ReleaseIndex};
 use rayon::prelude::*;
-use rhpipe_engine::arrow::array::{ArrayRef, StringArray, UInt32Array, UInt64Array, UInt8Array};
-use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rhpipe_engine::arrow::datatypes::SchemaRef;
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::{Discovery, Item, Rejection, RunContext, ShardContext, ShardOutput, Stage, StageError};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
 /// `ingest:` config section.
@@ -118,54 +117,25 @@ fn resolve_layout(config: &IngestConfig) -> Layout {
     }
 }
 
-pub fn output_schema() -> SchemaRef {
-    Arc::new(Schema::new(vec![
-        Field::new("identity", DataType::Utf8, false),
-        Field::new("expression", DataType::Utf8, false),
-        Field::new("source", DataType::Utf8, false),
-        Field::new("member", DataType::Utf8, true),
-        Field::new("offset", DataType::UInt64, false),
-        Field::new("length", DataType::UInt64, false),
-        Field::new("sha256", DataType::Utf8, false),
-        Field::new("format", DataType::Utf8, false),
-        Field::new("width", DataType::UInt32, true),
-        Field::new("height", DataType::UInt32, true),
-        Field::new("channels", DataType::UInt8, true),
-    ]))
-}
-
-/// A row of `ingest`'s table as its consumers read it (the columns they use), borrowed.
-pub struct IngestedImage<'a> {
-    pub identity: &'a str,
-    /// Bytes of the image.
-    pub length: u64,
-    /// Null when decoding is off (`ingest.decode=false`).
-    pub width: Option<u32>,
-    pub height: Option<u32>,
-    pub format: &'a str,
-    /// The tar or folder the image came from.
-    pub source: &'a str,
-}
-
-/// The one reader of `ingest`'s table.
-pub fn read(batches: &[RecordBatch]) -> Result<Vec<IngestedImage<'_>>, crate::table::TableError> {
-    use crate::table::column;
-    use rhpipe_engine::arrow::array::Array;
-    let mut rows = Vec::new();
-    for b in batches {
-        let (ids, lengths) = (column::<StringArray>(b, "identity")?, column::<UInt64Array>(b, "length")?);
-        let (widths, heights) = (column::<UInt32Array>(b, "width")?, column::<UInt32Array>(b, "height")?);
-        let (formats, sources) = (column::<StringArray>(b, "format")?, column::<StringArray>(b, "source")?);
-        rows.extend((0..b.num_rows()).map(|i| IngestedImage {
-            identity: ids.value(i),
-            length: lengths.value(i),
-            width: widths.is_valid(i).then(|| widths.value(i)),
-            height: heights.is_valid(i).then(|| heights.value(i)),
-            format: formats.value(i),
-            source: sources.value(i),
-        }));
+crate::table_row! {
+    /// A row of `ingest`'s table (the module's schema), borrowed from the batch.
+    pub struct IngestedImage<'a> {
+        pub identity: &'a str,
+        pub expression: &'a str,
+        /// The tar or folder the image came from.
+        pub source: &'a str,
+        /// The tar member (null for a folder's file).
+        pub member: Option<&'a str>,
+        pub offset: u64,
+        /// Bytes of the image.
+        pub length: u64,
+        pub sha256: &'a str,
+        pub format: &'a str,
+        /// Null when decoding is off (`ingest.decode=false`).
+        pub width: Option<u32>,
+        pub height: Option<u32>,
+        pub channels: Option<u8>,
     }
-    Ok(rows)
 }
 
 impl Stage for Ingest {
@@ -176,7 +146,7 @@ impl Stage for Ingest {
     const GLOBAL_PARAMS: &'static [&'static str] = &["vocabulary"];
 
     fn output_schema(&self) -> SchemaRef {
-        output_schema()
+        IngestedImage::schema()
     }
 
     fn input_files(&self, _ctx: &RunContext, config: &IngestConfig) -> Result<Vec<PathBuf>, StageError> {
@@ -320,21 +290,23 @@ fn read_image_bytes(image: &ImageRef) -> std::io::Result<Vec<u8>> {
 }
 
 fn rows_table(rows: &[Row]) -> Result<RecordBatch, IngestError> {
-    let text =
-        |f: &dyn Fn(&Row) -> Option<String>| -> ArrayRef { Arc::new(rows.iter().map(f).collect::<StringArray>()) };
-    let source = |p: &Path| p.display().to_string();
-    let columns: Vec<ArrayRef> = vec![
-        text(&|r| Some(r.identity.clone())),
-        text(&|r| Some(r.image.expression.clone())),
-        text(&|r| Some(source(&r.image.source))),
-        text(&|r| r.image.member.clone()),
-        Arc::new(rows.iter().map(|r| r.image.offset).collect::<UInt64Array>()),
-        Arc::new(rows.iter().map(|r| r.image.length).collect::<UInt64Array>()),
-        text(&|r| Some(r.sha256.clone())),
-        text(&|r| Some(r.format.to_string())),
-        Arc::new(rows.iter().map(|r| r.size.map(|s| s.0)).collect::<UInt32Array>()),
-        Arc::new(rows.iter().map(|r| r.size.map(|s| s.1)).collect::<UInt32Array>()),
-        Arc::new(rows.iter().map(|r| r.size.map(|s| s.2)).collect::<UInt8Array>()),
-    ];
-    RecordBatch::try_new(output_schema(), columns).map_err(|e| IngestError::Table(e.to_string()))
+    let sources: Vec<String> = rows.iter().map(|r| r.image.source.display().to_string()).collect();
+    let table_rows: Vec<IngestedImage> = rows
+        .iter()
+        .zip(&sources)
+        .map(|(r, source)| IngestedImage {
+            identity: &r.identity,
+            expression: &r.image.expression,
+            source,
+            member: r.image.member.as_deref(),
+            offset: r.image.offset,
+            length: r.image.length,
+            sha256: &r.sha256,
+            format: r.format,
+            width: r.size.map(|s| s.0),
+            height: r.size.map(|s| s.1),
+            channels: r.size.map(|s| s.2),
+        })
+        .collect();
+    IngestedImage::write(&table_rows).map_err(|e| IngestError::Table(e.to_string()))
 }

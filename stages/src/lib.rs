@@ -14,7 +14,7 @@
 //! | `report` (global) | `report.rs` | every `evaluate` and `register` shard | the metric tables (Markdown, CSV, LaTeX), contact sheets, `index.html` |
 //!
 //! `release/` knows the release's on-disk layouts (folders; `webdataset.rs`: tar shards);
-//! `table.rs` has the column helpers the stages share; `mesh_rows.rs` finds an upstream
+//! `table/` declares a stage's table in one row type (`table_row!`: schema, reader, writer); `mesh_rows.rs` finds an upstream
 //! row's mesh, held or streamed from the cache.
 
 pub mod align;

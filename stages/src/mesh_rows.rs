@@ -3,12 +3,18 @@
 //! that declares `("<upstream>", "mesh")` in `Stage::UPSTREAM_STREAMED` holds the meshes it
 //! is working on, not every mesh of its shard's identities (and methods).
 
-use crate::table::{self, column};
-use rhpipe_engine::arrow::array::{Array, BinaryArray, StringArray};
+use crate::table;
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::streamed::StreamedColumn;
 use rhpipe_geometry::{encode, Mesh};
 use std::collections::BTreeMap;
+
+crate::table_row! {
+    /// The `mesh` column of a table that has one (`align`'s, `register`'s), held in the batch.
+    struct HeldMesh<'a> {
+        mesh: Option<&'a [u8]>,
+    }
+}
 
 /// Where an upstream row's mesh is: in the batches at hand, or in the cache (the batch and
 /// row of the stage's upstream batches whose `mesh` the engine reads when asked).
@@ -30,12 +36,9 @@ impl<'a> MeshAt<'a> {
         for (b, batch) in batches.iter().enumerate() {
             match streamed {
                 Some(column) => out.extend((0..batch.num_rows()).map(|row| Some(MeshAt::Streamed(column, b, row)))),
-                None => {
-                    let meshes = column::<BinaryArray>(batch, "mesh")?;
-                    out.extend(
-                        (0..batch.num_rows()).map(|i| meshes.is_valid(i).then(|| MeshAt::Held(meshes.value(i)))),
-                    );
-                }
+                None => out.extend(
+                    HeldMesh::read(std::slice::from_ref(batch))?.into_iter().map(|row| row.mesh.map(MeshAt::Held)),
+                ),
             }
         }
         Ok(out)
@@ -65,14 +68,11 @@ pub fn by_item<'a>(
     batches: &'a [RecordBatch],
     streamed: Option<&'a StreamedColumn>,
 ) -> Result<BTreeMap<(&'a str, &'a str), MeshAt<'a>>, table::TableError> {
-    let mut meshes = MeshAt::of_rows(batches, streamed)?.into_iter();
+    let rows = crate::align::AlignedTransform::read(batches)?;
     let mut out = BTreeMap::new();
-    for b in batches {
-        let (ids, exprs) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?);
-        for (i, mesh) in (0..b.num_rows()).zip(meshes.by_ref()) {
-            if let Some(mesh) = mesh {
-                out.insert((ids.value(i), exprs.value(i)), mesh);
-            }
+    for (row, mesh) in rows.into_iter().zip(MeshAt::of_rows(batches, streamed)?) {
+        if let Some(mesh) = mesh {
+            out.insert((row.identity, row.expression), mesh);
         }
     }
     Ok(out)

@@ -24,15 +24,12 @@
 use crate::rejection_codes::RejectionCode as Code;
 use crate::table;
 use rayon::prelude::*;
-use rhpipe_engine::arrow::array::{ArrayRef, BinaryArray, Float32Array, StringArray, UInt32Array};
-use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
-use rhpipe_engine::arrow::record_batch::RecordBatch;
+use rhpipe_engine::arrow::datatypes::SchemaRef;
 use rhpipe_engine::{Item, Rejection, ShardContext, ShardOutput, Stage, StageError};
 use rhpipe_geometry::{encode, Camera, ViewSet};
 use rhpipe_render::Device;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// The regions and the mesh label each stands for (the fixture's convention).
@@ -86,59 +83,22 @@ pub enum SegmentError {
 
 pub struct Segment;
 
-pub fn output_schema() -> SchemaRef {
-    Arc::new(Schema::new(vec![
-        Field::new("identity", DataType::Utf8, false),
-        Field::new("expression", DataType::Utf8, false),
-        Field::new("view", DataType::Utf8, false),
-        Field::new("region", DataType::Utf8, false),
-        Field::new("yaw_deg", DataType::Float32, false),
-        Field::new("pitch_deg", DataType::Float32, false),
-        Field::new("width", DataType::UInt32, false),
-        Field::new("height", DataType::UInt32, false),
-        Field::new("mask", DataType::Binary, false),
-        Field::new("pixels", DataType::UInt32, false),
-    ]))
-}
-
-/// A row of `segment`'s table as its consumers read it, borrowed from the batch.
-pub struct RegionMask<'a> {
-    pub identity: &'a str,
-    pub expression: &'a str,
-    pub view: &'a str,
-    /// One of [`REGIONS`].
-    pub region: &'a str,
-    pub yaw_deg: f32,
-    pub pitch_deg: f32,
-    pub width: u32,
-    pub height: u32,
-    /// Bit-packed, row-major ([`unpack_bits`]).
-    pub mask: &'a [u8],
-}
-
-/// The one reader of `segment`'s table.
-pub fn read(batches: &[RecordBatch]) -> Result<Vec<RegionMask<'_>>, table::TableError> {
-    use table::column;
-    let mut rows = Vec::new();
-    for b in batches {
-        let (ids, exprs) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?);
-        let (views, regions) = (column::<StringArray>(b, "view")?, column::<StringArray>(b, "region")?);
-        let (yaws, pitches) = (column::<Float32Array>(b, "yaw_deg")?, column::<Float32Array>(b, "pitch_deg")?);
-        let (widths, heights) = (column::<UInt32Array>(b, "width")?, column::<UInt32Array>(b, "height")?);
-        let masks = column::<BinaryArray>(b, "mask")?;
-        rows.extend((0..b.num_rows()).map(|i| RegionMask {
-            identity: ids.value(i),
-            expression: exprs.value(i),
-            view: views.value(i),
-            region: regions.value(i),
-            yaw_deg: yaws.value(i),
-            pitch_deg: pitches.value(i),
-            width: widths.value(i),
-            height: heights.value(i),
-            mask: masks.value(i),
-        }));
+crate::table_row! {
+    /// A row of `segment`'s table (the module's schema), borrowed from the batch.
+    pub struct RegionMask<'a> {
+        pub identity: &'a str,
+        pub expression: &'a str,
+        pub view: &'a str,
+        /// One of [`REGIONS`].
+        pub region: &'a str,
+        pub yaw_deg: f32,
+        pub pitch_deg: f32,
+        pub width: u32,
+        pub height: u32,
+        /// Bit-packed, row-major ([`unpack_bits`]).
+        pub mask: &'a [u8],
+        pub pixels: u32,
     }
-    Ok(rows)
 }
 
 pub fn pack_bits(mask: &[bool]) -> Vec<u8> {
@@ -308,7 +268,7 @@ impl Stage for Segment {
     const UPSTREAM_STREAMED: &'static [(&'static str, &'static str)] = &[("align", "mesh")];
 
     fn output_schema(&self) -> SchemaRef {
-        output_schema()
+        RegionMask::schema()
     }
 
     fn input_files(
@@ -368,18 +328,21 @@ impl Stage for Segment {
             })
             .collect();
         let (rows, rejections) = table::split_outcomes(results.into_iter().flatten());
-        let columns: Vec<ArrayRef> = vec![
-            table::strings(rows.iter().map(|r| Some(r.identity.as_str()))),
-            table::strings(rows.iter().map(|r| Some(r.expression.as_str()))),
-            table::strings(rows.iter().map(|r| Some(r.camera.0.as_str()))),
-            table::strings(rows.iter().map(|r| Some(r.region))),
-            Arc::new(rows.iter().map(|r| r.camera.1).collect::<Float32Array>()),
-            Arc::new(rows.iter().map(|r| r.camera.2).collect::<Float32Array>()),
-            Arc::new(rows.iter().map(|r| r.size).collect::<UInt32Array>()),
-            Arc::new(rows.iter().map(|r| r.size).collect::<UInt32Array>()),
-            table::binaries(rows.iter().map(|r| Some(r.mask.as_slice())))?,
-            Arc::new(rows.iter().map(|r| r.pixels).collect::<UInt32Array>()),
-        ];
-        Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections })
+        let table_rows: Vec<RegionMask> = rows
+            .iter()
+            .map(|r| RegionMask {
+                identity: &r.identity,
+                expression: &r.expression,
+                view: &r.camera.0,
+                region: r.region,
+                yaw_deg: r.camera.1,
+                pitch_deg: r.camera.2,
+                width: r.size,
+                height: r.size,
+                mask: &r.mask,
+                pixels: r.pixels,
+            })
+            .collect();
+        Ok(ShardOutput { table: RegionMask::write(&table_rows)?, rejections })
     }
 }

@@ -23,15 +23,13 @@
 //! | weights | binary (null but on the last row) | the trained network: a safetensors file (parameters + `__meta__`), what `register.reghead.weights` reads |
 
 use crate::register::{decoded_inputs, Inputs};
-use crate::table::{self, column};
-use rhpipe_engine::arrow::array::{Array, ArrayRef, BinaryArray, Float64Array, UInt32Array};
-use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef, ToByteSlice};
+use crate::table;
+use rhpipe_engine::arrow::datatypes::{SchemaRef, ToByteSlice};
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::{Item, RunContext, ShardContext, ShardOutput, Stage, StageError, StageKind};
 use rhpipe_reghead::TrainConfig;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
-use std::sync::Arc;
 
 pub struct Train;
 
@@ -49,18 +47,22 @@ pub enum TrainError {
     Table(#[from] table::TableError),
 }
 
-pub fn output_schema() -> SchemaRef {
-    Arc::new(Schema::new(vec![
-        Field::new("identity", DataType::Utf8, false),
-        Field::new("step", DataType::UInt32, false),
-        Field::new("loss", DataType::Float64, false),
-        Field::new("rgb", DataType::Float64, false),
-        Field::new("seg", DataType::Float64, false),
-        Field::new("coarse", DataType::Float64, false),
-        Field::new("lpips", DataType::Float64, true),
-        Field::new("seconds", DataType::Float64, false),
-        Field::new("weights", DataType::Binary, true),
-    ]))
+crate::table_row! {
+    /// A row of `train`'s table (the module's schema): one training step.
+    pub struct TrainStep<'a> {
+        /// `train`.
+        pub identity: &'a str,
+        pub step: u32,
+        pub loss: f64,
+        pub rgb: f64,
+        pub seg: f64,
+        pub coarse: f64,
+        /// Null when the LPIPS term is off.
+        pub lpips: Option<f64>,
+        pub seconds: f64,
+        /// The published weights (safetensors), on the last step's row.
+        pub weights: Option<&'a [u8]>,
+    }
 }
 
 /// The split of each identity named in a JSON-lines file (`identity`, `split` per line).
@@ -119,7 +121,7 @@ impl Stage for Train {
     const GLOBAL_PARAMS: &'static [&'static str] = &["vocabulary.neutral"];
 
     fn output_schema(&self) -> SchemaRef {
-        output_schema()
+        TrainStep::schema()
     }
 
     fn input_files(&self, _ctx: &RunContext, config: &TrainConfig) -> Result<Vec<PathBuf>, StageError> {
@@ -141,27 +143,18 @@ impl Stage for Train {
         let inputs = decoded_inputs(align, voxelize, neutral)?;
         let steps = run(config, identities, digest, inputs, neutral)?;
         ctx.tick(items.len() as u64);
-        Ok(ShardOutput { table: table::batch(output_schema(), steps)?, rejections: Vec::new() })
+        Ok(ShardOutput { table: steps, rejections: Vec::new() })
     }
 
     fn summary(&self, config: &TrainConfig, output: &[RecordBatch]) -> Option<String> {
         let mut last = None;
         let mut curve = Vec::new();
-        for b in output {
-            let (Ok(steps), Ok(loss), Ok(secs), Ok(weights)) = (
-                column::<UInt32Array>(b, "step"),
-                column::<Float64Array>(b, "loss"),
-                column::<Float64Array>(b, "seconds"),
-                column::<BinaryArray>(b, "weights"),
-            ) else {
-                continue;
-            };
-            let total: f64 = secs.values().iter().sum();
-            curve.extend((0..b.num_rows()).map(|i| (steps.value(i), loss.value(i))));
-            for i in 0..b.num_rows() {
-                if weights.is_valid(i) {
-                    last = Some((steps.value(i), loss.value(i), total, weights.value(i).to_vec()));
-                }
+        let steps = TrainStep::read(output).ok()?;
+        let total: f64 = steps.iter().map(|r| r.seconds).sum();
+        for row in &steps {
+            curve.push((row.step, row.loss));
+            if let Some(weights) = row.weights {
+                last = Some((row.step, row.loss, total, weights.to_vec()));
             }
         }
         let (step, loss, seconds, weights) = last?;
@@ -235,12 +228,12 @@ fn data_digest(
     wanted: &BTreeSet<&str>,
 ) -> Result<String, table::TableError> {
     let mut hasher = blake3::Hasher::new();
-    for row in crate::align::read(align)?.iter().filter(|r| wanted.contains(r.identity)) {
+    for row in crate::align::AlignedMesh::read(align)?.iter().filter(|r| wanted.contains(r.identity)) {
         hasher.update(row.mesh);
     }
     // Per batch, the voxels of its rows, then their features, then their regions.
     for batch in voxelize {
-        let rows = crate::voxelize::read(std::slice::from_ref(batch))?;
+        let rows = crate::voxelize::VoxelRow::read(std::slice::from_ref(batch))?;
         let rows: Vec<_> = rows.iter().filter(|r| wanted.contains(r.identity)).collect();
         // The values' bytes as Arrow stores them (no copy).
         rows.iter().for_each(|r| {
@@ -263,7 +256,7 @@ fn run(
     digest: String,
     mut inputs: BTreeMap<String, Inputs>,
     neutral: &str,
-) -> Result<Vec<ArrayRef>, TrainError> {
+) -> Result<RecordBatch, TrainError> {
     use rhpipe_reghead::neighbourhood::TokenField;
     use rhpipe_reghead::training::{checkpoint_path, IdentityData, Trainer};
     let device = rhpipe_reghead::training::device(&config.device)?;
@@ -349,20 +342,22 @@ fn run(
     })?;
     let curve = &trainer.curve;
     let last = curve.len().saturating_sub(1);
-    let f = |pick: fn(&rhpipe_reghead::training::StepLoss) -> f64| -> ArrayRef {
-        Arc::new(curve.iter().map(pick).collect::<Float64Array>())
-    };
-    Ok(vec![
-        table::strings(curve.iter().map(|_| Some("train"))),
-        Arc::new(curve.iter().map(|r| r.step as u32).collect::<UInt32Array>()),
-        f(|r| r.loss),
-        f(|r| r.rgb),
-        f(|r| r.seg),
-        f(|r| r.coarse),
-        Arc::new(curve.iter().map(|r| r.lpips).collect::<Float64Array>()),
-        f(|r| r.seconds),
-        table::binaries(curve.iter().enumerate().map(|(i, _)| (i == last).then_some(weights.as_slice())))?,
-    ])
+    let rows: Vec<TrainStep> = curve
+        .iter()
+        .enumerate()
+        .map(|(i, r)| TrainStep {
+            identity: "train",
+            step: r.step as u32,
+            loss: r.loss,
+            rgb: r.rgb,
+            seg: r.seg,
+            coarse: r.coarse,
+            lpips: r.lpips,
+            seconds: r.seconds,
+            weights: (i == last).then_some(weights.as_slice()),
+        })
+        .collect();
+    Ok(TrainStep::write(&rows)?)
 }
 
 #[cfg(not(feature = "torch"))]
@@ -372,6 +367,6 @@ fn run(
     _: String,
     _: BTreeMap<String, Inputs>,
     _: &str,
-) -> Result<Vec<ArrayRef>, TrainError> {
+) -> Result<RecordBatch, TrainError> {
     Err(rhpipe_reghead::RegHeadError::Unavailable(rhpipe_reghead::UNAVAILABLE).into())
 }

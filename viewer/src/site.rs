@@ -142,7 +142,7 @@ pub fn write_site(engine: &Engine, options: &ViewOptions) -> Result<Site, ViewEr
         return Err(ViewError::Data("no identity has corresponded blendshapes to show".to_string()));
     }
     let align = engine.read_output("align")?;
-    let aligned = rhpipe_stages::align::read(&align).map_err(|e| ViewError::Data(e.to_string()))?;
+    let aligned = rhpipe_stages::align::AlignedMesh::read(&align).map_err(|e| ViewError::Data(e.to_string()))?;
     if let Some(root) = &config.ground_truth {
         let truths: BTreeMap<String, BlendshapeSet> = aligned
             .iter()

@@ -32,7 +32,7 @@ pub(super) fn gather<'a>(upstream: &Upstream<'a>) -> Result<BTreeMap<String, Inp
     {
         out.entry(identity.to_string()).or_default().targets.insert(expression.to_string(), mesh);
     }
-    for row in crate::voxelize::read_regions(upstream.voxelize)? {
+    for row in crate::voxelize::RegionRow::read(upstream.voxelize)? {
         out.entry(row.identity.to_string())
             .or_default()
             .seg
@@ -40,22 +40,10 @@ pub(super) fn gather<'a>(upstream: &Upstream<'a>) -> Result<BTreeMap<String, Inp
     }
     let mut predictions =
         MeshAt::of_rows(upstream.register, upstream.streamed.map(|[register, _]| register))?.into_iter();
-    for b in upstream.register {
-        // A row has a mesh unless it has a `problem` (register's schema).
-        let (corresponded, problem) =
-            (column::<BooleanArray>(b, "corresponded")?, column::<StringArray>(b, "problem")?);
-        for ((i, score), mesh) in
-            crate::register::read_scores(std::slice::from_ref(b))?.into_iter().enumerate().zip(predictions.by_ref())
-        {
-            if let Some(mesh) = mesh.filter(|_| problem.is_null(i)) {
-                let by_method = out
-                    .entry(score.identity.to_string())
-                    .or_default()
-                    .predictions
-                    .entry(score.method.to_string())
-                    .or_default();
-                by_method.insert(score.expression.to_string(), (mesh, corresponded.value(i), score.identity_seconds));
-            }
+    for (row, mesh) in crate::register::Outcome::read(upstream.register)?.into_iter().zip(predictions.by_ref()) {
+        if let Some(mesh) = mesh.filter(|_| row.problem.is_none()) {
+            let by_method = out.entry(row.identity.to_string()).or_default().predictions.entry(row.method.to_string());
+            by_method.or_default().insert(row.expression.to_string(), (mesh, row.corresponded, row.identity_seconds));
         }
     }
     Ok(out)

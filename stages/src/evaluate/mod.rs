@@ -71,16 +71,15 @@ use views::*;
 use config::lpips_status;
 pub use config::{load_lpips, protocol, EvaluateConfig, EvaluateError, LpipsDevice};
 pub use renders::{points, render_all, render_all_into};
-pub use schema::{output_schema, read, Amplitude, EvaluatedRow, Row, AMPLITUDE_COLUMNS, METRIC_COLUMNS};
+pub use schema::{read, Amplitude, Evaluated, EvaluatedRow, Row, AMPLITUDE_COLUMNS, METRIC_COLUMNS};
 pub use views::view_metrics;
 
 use crate::mesh_rows::{self, MeshAt};
 use crate::register::Method;
 use crate::rejection_codes::RejectionCode as Code;
-use crate::table::{self, column};
+use crate::table;
 use rayon::prelude::*;
-use rhpipe_engine::arrow::array::{Array, ArrayRef, BinaryArray, BooleanArray, Float64Array, StringArray};
-use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rhpipe_engine::arrow::datatypes::SchemaRef;
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::streamed::StreamedColumn;
 use rhpipe_engine::{Item, Rejection, ShardContext, ShardOutput, Stage, StageError};
@@ -92,7 +91,6 @@ use rhpipe_render::{Device, Frame};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::sync::Arc;
 
 pub struct Evaluate;
 
@@ -287,7 +285,7 @@ impl Stage for Evaluate {
         &[("voxelize", crate::voxelize::REGION_COLUMNS)];
 
     fn output_schema(&self) -> SchemaRef {
-        output_schema()
+        Evaluated::schema()
     }
 
     fn input_files(
@@ -332,23 +330,7 @@ impl Stage for Evaluate {
         let (rows, rejections) = table::split_outcomes(outcomes);
         let status = lpips_status(config);
         let protocol = protocol(config, &status);
-        let mut columns: Vec<ArrayRef> = vec![
-            table::strings(rows.iter().map(|r| Some(r.identity.as_str()))),
-            table::strings(rows.iter().map(|r| Some(r.expression.as_str()))),
-            table::strings(rows.iter().map(|r| Some(r.method.as_str()))),
-            table::strings(rows.iter().map(|r| Some(r.view.as_str()))),
-        ];
-        for k in 0..METRIC_COLUMNS.len() {
-            columns.push(Arc::new(rows.iter().map(|r| r.metrics[k]).collect::<Float64Array>()));
-        }
-        for k in 0..AMPLITUDE_COLUMNS.len() {
-            columns.push(Arc::new(rows.iter().map(|r| r.amplitudes[k]).collect::<Float64Array>()));
-        }
-        columns.push(Arc::new(rows.iter().map(|r| r.seconds).collect::<Float64Array>()));
-        columns.push(table::strings(rows.iter().map(|_| Some(status.as_str()))));
-        columns.push(table::strings(rows.iter().map(|_| Some(protocol.as_str()))));
-        columns.push(table::binaries(rows.iter().map(|r| r.thumbnails.as_ref().map(|t| t.0.as_slice())))?);
-        columns.push(table::binaries(rows.iter().map(|r| r.thumbnails.as_ref().map(|t| t.1.as_slice())))?);
-        Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections })
+        let stored: Vec<Evaluated> = rows.iter().map(|row| Evaluated::of(row, &status, &protocol)).collect();
+        Ok(ShardOutput { table: Evaluated::write(&stored)?, rejections })
     }
 }

@@ -36,26 +36,104 @@ impl Amplitude {
 pub const METRIC_COLUMNS: [&str; 7] =
     ["psnr", "ssim", "lpips", "chamfer", "depth_error", "normal_consistency", "silhouette_iou"];
 
-pub fn output_schema() -> SchemaRef {
-    let mut fields = vec![
-        Field::new("identity", DataType::Utf8, false),
-        Field::new("expression", DataType::Utf8, false),
-        Field::new("method", DataType::Utf8, false),
-        Field::new("view", DataType::Utf8, false),
-    ];
-    fields.extend(METRIC_COLUMNS.iter().map(|c| Field::new(*c, DataType::Float64, true)));
-    fields.extend(AMPLITUDE_COLUMNS.iter().map(|c| Field::new(*c, DataType::Float64, true)));
-    fields.extend([
-        Field::new("method_seconds", DataType::Float64, false),
-        Field::new("lpips_status", DataType::Utf8, false),
-        Field::new("protocol", DataType::Utf8, false),
-        Field::new("thumbnail_target", DataType::Binary, true),
-        Field::new("thumbnail_pred", DataType::Binary, true),
-    ]);
-    Arc::new(Schema::new(fields))
+crate::table_row! {
+    /// A row of `evaluate`'s table as stored (the module's schema), borrowed from the batch.
+    pub struct Evaluated<'a> {
+        pub identity: &'a str,
+        pub expression: &'a str,
+        pub method: &'a str,
+        pub view: &'a str,
+        pub psnr: Option<f64>,
+        pub ssim: Option<f64>,
+        pub lpips: Option<f64>,
+        pub chamfer: Option<f64>,
+        pub depth_error: Option<f64>,
+        pub normal_consistency: Option<f64>,
+        pub silhouette_iou: Option<f64>,
+        pub eye_target_depth: Option<f64>,
+        pub eye_pred_depth: Option<f64>,
+        pub eye_target_rgb: Option<f64>,
+        pub eye_pred_rgb: Option<f64>,
+        pub mouth_target_depth: Option<f64>,
+        pub mouth_pred_depth: Option<f64>,
+        pub mouth_target_rgb: Option<f64>,
+        pub mouth_pred_rgb: Option<f64>,
+        pub method_seconds: f64,
+        pub lpips_status: &'a str,
+        pub protocol: &'a str,
+        pub thumbnail_target: Option<&'a [u8]>,
+        pub thumbnail_pred: Option<&'a [u8]>,
+    }
 }
 
-/// A row of `evaluate`'s table: the stage writes them, [`read`] gives them back.
+impl<'a> Evaluated<'a> {
+    /// The stored row of `row`, with its shard's LPIPS status and protocol.
+    pub fn of(row: &'a Row, lpips_status: &'a str, protocol: &'a str) -> Self {
+        let [psnr, ssim, lpips, chamfer, depth_error, normal_consistency, silhouette_iou] = row.metrics;
+        let [eye_target_depth, eye_pred_depth, eye_target_rgb, eye_pred_rgb, mouth_target_depth, mouth_pred_depth, mouth_target_rgb, mouth_pred_rgb] =
+            row.amplitudes;
+        Evaluated {
+            identity: &row.identity,
+            expression: &row.expression,
+            method: &row.method,
+            view: &row.view,
+            psnr,
+            ssim,
+            lpips,
+            chamfer,
+            depth_error,
+            normal_consistency,
+            silhouette_iou,
+            eye_target_depth,
+            eye_pred_depth,
+            eye_target_rgb,
+            eye_pred_rgb,
+            mouth_target_depth,
+            mouth_pred_depth,
+            mouth_target_rgb,
+            mouth_pred_rgb,
+            method_seconds: row.seconds,
+            lpips_status,
+            protocol,
+            thumbnail_target: row.thumbnails.as_ref().map(|t| t.0.as_slice()),
+            thumbnail_pred: row.thumbnails.as_ref().map(|t| t.1.as_slice()),
+        }
+    }
+
+    /// The row as the stage and `report` work with it (metrics and amplitudes in
+    /// [`METRIC_COLUMNS`] and [`AMPLITUDE_COLUMNS`] order).
+    pub fn row(&self) -> Row {
+        Row {
+            identity: self.identity.to_string(),
+            expression: self.expression.to_string(),
+            method: self.method.to_string(),
+            view: self.view.to_string(),
+            metrics: [
+                self.psnr,
+                self.ssim,
+                self.lpips,
+                self.chamfer,
+                self.depth_error,
+                self.normal_consistency,
+                self.silhouette_iou,
+            ],
+            amplitudes: [
+                self.eye_target_depth,
+                self.eye_pred_depth,
+                self.eye_target_rgb,
+                self.eye_pred_rgb,
+                self.mouth_target_depth,
+                self.mouth_pred_depth,
+                self.mouth_target_rgb,
+                self.mouth_pred_rgb,
+            ],
+            seconds: self.method_seconds,
+            thumbnails: self.thumbnail_target.zip(self.thumbnail_pred).map(|(t, p)| (t.to_vec(), p.to_vec())),
+        }
+    }
+}
+
+/// A row of `evaluate`'s table as the stage and `report` work with it ([`Evaluated`]: as stored).
 #[derive(Clone, Default)]
 pub struct Row {
     pub identity: String,
@@ -91,32 +169,31 @@ pub struct EvaluatedRow<'a> {
 
 /// The one reader of `evaluate`'s table.
 pub fn read(batches: &[RecordBatch]) -> Result<Vec<EvaluatedRow<'_>>, table::TableError> {
-    let f64_at = |col: &Float64Array, i: usize| col.is_valid(i).then(|| col.value(i));
-    let mut rows = Vec::new();
-    for b in batches {
-        let (ids, exprs) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?);
-        let (methods, views) = (column::<StringArray>(b, "method")?, column::<StringArray>(b, "view")?);
-        let metrics: Vec<&Float64Array> =
-            METRIC_COLUMNS.iter().map(|c| column::<Float64Array>(b, c)).collect::<Result<_, _>>()?;
-        let amplitudes: Vec<&Float64Array> =
-            AMPLITUDE_COLUMNS.iter().map(|c| column::<Float64Array>(b, c)).collect::<Result<_, _>>()?;
-        let seconds = column::<Float64Array>(b, "method_seconds")?;
-        let (protocols, status) = (column::<StringArray>(b, "protocol")?, column::<StringArray>(b, "lpips_status")?);
-        let thumbs = (column::<BinaryArray>(b, "thumbnail_target")?, column::<BinaryArray>(b, "thumbnail_pred")?);
-        for i in 0..b.num_rows() {
-            let row = Row {
-                identity: ids.value(i).to_string(),
-                expression: exprs.value(i).to_string(),
-                method: methods.value(i).to_string(),
-                view: views.value(i).to_string(),
-                metrics: std::array::from_fn(|k| f64_at(metrics[k], i)),
-                amplitudes: std::array::from_fn(|k| f64_at(amplitudes[k], i)),
-                seconds: seconds.value(i),
-                thumbnails: (thumbs.0.is_valid(i) && thumbs.1.is_valid(i))
-                    .then(|| (thumbs.0.value(i).to_vec(), thumbs.1.value(i).to_vec())),
-            };
-            rows.push(EvaluatedRow { row, protocol: protocols.value(i), lpips_status: status.value(i) });
-        }
+    Ok(Evaluated::read(batches)?
+        .into_iter()
+        .map(|stored| EvaluatedRow { row: stored.row(), protocol: stored.protocol, lpips_status: stored.lpips_status })
+        .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The metric and amplitude names the report prints are the stored columns, in order.
+    #[test]
+    fn the_named_columns_are_the_stored_ones() {
+        assert_eq!(Evaluated::COLUMNS[4..11], METRIC_COLUMNS);
+        assert_eq!(Evaluated::COLUMNS[11..19], AMPLITUDE_COLUMNS);
+        let row = Row {
+            identity: "a".into(),
+            metrics: std::array::from_fn(|k| Some(k as f64)),
+            amplitudes: std::array::from_fn(|k| (k % 2 == 0).then_some(10.0 + k as f64)),
+            thumbnails: Some((vec![1], vec![2])),
+            ..Row::default()
+        };
+        let batch = Evaluated::write(&[Evaluated::of(&row, "ok", "{}")]).unwrap();
+        let back = read(std::slice::from_ref(&batch)).unwrap();
+        assert_eq!((back[0].row.metrics, back[0].row.amplitudes), (row.metrics, row.amplitudes));
+        assert_eq!((back[0].row.thumbnails.clone(), back[0].lpips_status), (row.thumbnails, "ok"));
     }
-    Ok(rows)
 }

@@ -22,14 +22,11 @@
 //! | conflicts | utf8 | repeat votes resolved by time (`ann_b: reject -> accept`), `; `-separated |
 
 use crate::rejection_codes::RejectionCode as Code;
-use crate::table;
-use rhpipe_engine::arrow::array::{ArrayRef, UInt32Array};
-use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rhpipe_engine::arrow::datatypes::SchemaRef;
 use rhpipe_engine::{Item, Rejection, RunContext, ShardContext, ShardOutput, Stage, StageError};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
-use std::sync::Arc;
 
 mod annotations;
 pub use annotations::{read_annotations, Annotations, BadRow, Vote};
@@ -207,19 +204,25 @@ fn bad_row_rejections(bad_rows: &[BadRow], shard_ids: &BTreeSet<&str>) -> Vec<Re
         .collect()
 }
 
-pub fn output_schema() -> SchemaRef {
-    let mut fields = vec![
-        Field::new("identity", DataType::Utf8, false),
-        Field::new("expression", DataType::Utf8, false),
-        Field::new("decision", DataType::Utf8, false),
-        Field::new("rule", DataType::Utf8, false),
-    ];
-    for name in ["image_accept", "image_reject", "image_unsure", "mesh_accept", "mesh_reject", "mesh_unsure"] {
-        fields.push(Field::new(name, DataType::UInt32, false));
+crate::table_row! {
+    /// A row of `filter`'s table (the module's schema): an accepted item and why.
+    pub struct Accepted<'a> {
+        pub identity: &'a str,
+        pub expression: &'a str,
+        /// `accept` (rejected items are the stage's rejections).
+        pub decision: &'a str,
+        pub rule: &'a str,
+        pub image_accept: u32,
+        pub image_reject: u32,
+        pub image_unsure: u32,
+        pub mesh_accept: u32,
+        pub mesh_reject: u32,
+        pub mesh_unsure: u32,
+        /// The annotators who voted, comma-separated.
+        pub annotators: &'a str,
+        /// Their disagreements, `; `-separated.
+        pub conflicts: &'a str,
     }
-    fields.push(Field::new("annotators", DataType::Utf8, false));
-    fields.push(Field::new("conflicts", DataType::Utf8, false));
-    Arc::new(Schema::new(fields))
 }
 
 impl Stage for Filter {
@@ -234,7 +237,7 @@ impl Stage for Filter {
     const GLOBAL_PARAMS: &'static [&'static str] = &["vocabulary"];
 
     fn output_schema(&self) -> SchemaRef {
-        output_schema()
+        Accepted::schema()
     }
 
     fn input_files(&self, _ctx: &RunContext, config: &FilterConfig) -> Result<Vec<PathBuf>, StageError> {
@@ -317,26 +320,27 @@ impl Stage for Filter {
             }
             ctx.tick(1);
         }
-        let count = |f: &dyn Fn(&ItemDecision) -> u32| -> ArrayRef {
-            Arc::new(rows.iter().map(|(_, _, d)| f(d)).collect::<UInt32Array>())
-        };
         let annotators: Vec<String> = rows.iter().map(|(_, _, d)| d.annotators.join(",")).collect();
         let conflicts: Vec<String> = rows.iter().map(|(_, _, d)| d.conflicts.join("; ")).collect();
-        let columns: Vec<ArrayRef> = vec![
-            table::strings(rows.iter().map(|r| Some(r.0.as_str()))),
-            table::strings(rows.iter().map(|r| Some(r.1.as_str()))),
-            table::strings(rows.iter().map(|_| Some("accept"))),
-            table::strings(rows.iter().map(|r| Some(r.2.rule.as_str()))),
-            count(&|d| d.image.accept),
-            count(&|d| d.image.reject),
-            count(&|d| d.image.unsure),
-            count(&|d| d.mesh.accept),
-            count(&|d| d.mesh.reject),
-            count(&|d| d.mesh.unsure),
-            table::strings(annotators.iter().map(|s| Some(s.as_str()))),
-            table::strings(conflicts.iter().map(|s| Some(s.as_str()))),
-        ];
-        Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections })
+        let table_rows: Vec<Accepted> = rows
+            .iter()
+            .zip(annotators.iter().zip(&conflicts))
+            .map(|((identity, expression, d), (annotators, conflicts))| Accepted {
+                identity,
+                expression,
+                decision: "accept",
+                rule: &d.rule,
+                image_accept: d.image.accept,
+                image_reject: d.image.reject,
+                image_unsure: d.image.unsure,
+                mesh_accept: d.mesh.accept,
+                mesh_reject: d.mesh.reject,
+                mesh_unsure: d.mesh.unsure,
+                annotators,
+                conflicts,
+            })
+            .collect();
+        Ok(ShardOutput { table: Accepted::write(&table_rows)?, rejections })
     }
 }
 
@@ -345,6 +349,7 @@ mod tests {
     use super::*;
     use rhpipe_engine::arrow::array::StringArray;
     use std::path::Path;
+    use std::sync::Arc;
 
     fn vote(annotator: &str, verdict: &str, time: i64) -> Vote {
         Vote {

@@ -53,8 +53,8 @@ pub fn blendshape_sets(
 ) -> Result<Vec<BlendshapeSet>, String> {
     let mut by_identity: BTreeMap<String, BTreeMap<String, Mesh>> = BTreeMap::new();
     let mut methods = std::collections::BTreeSet::new();
-    for row in read(output).map_err(|e| e.to_string())? {
-        let Score { identity, expression, method: row_method, .. } = row.score;
+    for row in Registered::read(output).map_err(|e| e.to_string())? {
+        let Registered { identity, expression, method: row_method, .. } = row;
         methods.insert(row_method.to_string());
         let Some(bytes) = row.mesh.filter(|_| row_method == method && row.corresponded) else { continue };
         let mesh = encode::decode(bytes).map_err(|e| format!("identity {identity}, expression {expression}: {e}"))?;

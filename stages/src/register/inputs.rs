@@ -22,17 +22,8 @@ pub(super) fn reconstruction_digests(
     import: &[RecordBatch],
 ) -> Result<BTreeMap<String, BTreeMap<String, String>>, table::TableError> {
     let mut out: BTreeMap<String, BTreeMap<String, String>> = BTreeMap::new();
-    for b in import {
-        let (ids, exprs, digests) = (
-            column::<StringArray>(b, "identity")?,
-            column::<StringArray>(b, "expression")?,
-            column::<StringArray>(b, "sha256")?,
-        );
-        for i in 0..b.num_rows() {
-            out.entry(ids.value(i).to_string())
-                .or_default()
-                .insert(exprs.value(i).to_string(), digests.value(i).to_string());
-        }
+    for row in crate::import::ImportedDigest::read(import)? {
+        out.entry(row.identity.to_string()).or_default().insert(row.expression.to_string(), row.sha256.to_string());
     }
     Ok(out)
 }
@@ -88,25 +79,16 @@ pub(crate) fn gather_inputs<'a>(
     neutral: &str,
 ) -> Result<BTreeMap<&'a str, Pending<'a>>, table::TableError> {
     let mut by_identity: BTreeMap<&str, Pending> = BTreeMap::new();
-    let mut meshes = MeshAt::of_rows(align, streamed)?.into_iter();
-    for b in align {
-        let (ids, exprs, transforms) = (
-            column::<StringArray>(b, "identity")?,
-            column::<StringArray>(b, "expression")?,
-            column::<ListArray>(b, "transform")?,
-        );
-        for (i, mesh) in (0..b.num_rows()).zip(meshes.by_ref()) {
-            let pending = by_identity
-                .entry(ids.value(i))
-                .or_insert_with(|| Pending { identity: ids.value(i), ..Pending::default() });
-            pending.meshes.extend(mesh.map(|m| (exprs.value(i), m)));
-            if exprs.value(i) == neutral {
-                pending.neutral_transform =
-                    <[f64; 16]>::try_from(table::list_values::<Float64Type>(transforms, "transform", i)?).ok();
-            }
+    let rows = crate::align::AlignedTransform::read(align)?;
+    for (row, mesh) in rows.into_iter().zip(MeshAt::of_rows(align, streamed)?) {
+        let pending =
+            by_identity.entry(row.identity).or_insert_with(|| Pending { identity: row.identity, ..Pending::default() });
+        pending.meshes.extend(mesh.map(|m| (row.expression, m)));
+        if row.expression == neutral {
+            pending.neutral_transform = <[f64; 16]>::try_from(row.transform).ok();
         }
     }
-    for row in crate::voxelize::read(voxelize)? {
+    for row in crate::voxelize::VoxelRow::read(voxelize)? {
         let Some(pending) = by_identity.get_mut(row.identity) else { continue };
         if row.expression == neutral {
             pending.feature_source = row.feature_source;

@@ -50,24 +50,20 @@ mod tests;
 use anchors::*;
 use imported::*;
 use inputs::reconstruction_digests;
-use schema::{f32_lists, Row};
+use schema::Row;
 
 pub use blendshapes::{blendshape_sets, BlendshapeSet};
 pub use config::{Method, RegheadMethodConfig, RegisterConfig, RegisterError};
 pub(crate) use inputs::{decoded_inputs, gather_inputs, Inputs, Pending};
-pub use schema::{output_schema, read, read_scores, Prediction, Score, SCORE_COLUMNS};
+pub use schema::{Outcome, Registered, Score, SCORE_COLUMNS};
 
 mod truth;
 
 use crate::mesh_rows::MeshAt;
 use crate::rejection_codes::RejectionCode as Code;
-use crate::table::{self, column};
+use crate::table;
 use rayon::prelude::*;
-use rhpipe_engine::arrow::array::{
-    Array, ArrayRef, BinaryArray, BooleanArray, Float32Array, Float32Builder, Float64Array, ListArray, ListBuilder,
-    StringArray, UInt32Array,
-};
-use rhpipe_engine::arrow::datatypes::{DataType, Field, Float64Type, Schema, SchemaRef};
+use rhpipe_engine::arrow::datatypes::SchemaRef;
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::streamed::StreamedColumn;
 use rhpipe_engine::{Item, Rejection, RunContext, ShardContext, ShardOutput, Stage, StageError};
@@ -81,7 +77,6 @@ use rhpipe_reghead::neighbourhood::TokenField;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 use std::time::Instant;
 use truth::{Location, Truth};
 
@@ -288,13 +283,13 @@ impl Stage for Register {
     /// reconstructions' digests from `import` (what a ground truth must belong to).
     const UPSTREAM: &'static [&'static str] = &["voxelize", "align", "import"];
     const UPSTREAM_COLUMNS: &'static [(&'static str, &'static [&'static str])] =
-        &[("import", &[rhpipe_engine::IDENTITY_COLUMN, rhpipe_engine::EXPRESSION_COLUMN, "sha256"])];
+        &[("import", crate::import::ImportedDigest::COLUMNS)];
     /// The aligned meshes are read per identity, when it is registered (`crate::mesh_rows`).
     const UPSTREAM_STREAMED: &'static [(&'static str, &'static str)] = &[("align", "mesh")];
     const GLOBAL_PARAMS: &'static [&'static str] = &["vocabulary.neutral"];
 
     fn output_schema(&self) -> SchemaRef {
-        output_schema()
+        Registered::schema()
     }
 
     fn input_files(&self, _ctx: &RunContext, config: &RegisterConfig) -> Result<Vec<PathBuf>, StageError> {
@@ -357,41 +352,40 @@ impl Stage for Register {
             })
             .collect();
         let (rows, rejections) = table::split_outcomes(outcomes);
-        let gt = |k: usize| -> ArrayRef {
-            Arc::new(rows.iter().map(|(_, r)| r.gt.and_then(|g| g[k])).collect::<Float32Array>())
-        };
-        let columns: Vec<ArrayRef> = vec![
-            table::strings(rows.iter().map(|(id, _)| Some(id.as_str()))),
-            table::strings(rows.iter().map(|(_, r)| Some(r.expression.as_str()))),
-            table::strings(rows.iter().map(|(_, r)| Some(r.method.as_str()))),
-            Arc::new(rows.iter().map(|(_, r)| Some(r.corresponded)).collect::<BooleanArray>()),
-            Arc::new(
-                rows.iter()
-                    .map(|(_, r)| r.encoded.as_ref().map_or(0, |(_, vertices)| *vertices))
-                    .collect::<UInt32Array>(),
-            ),
-            table::binaries(rows.iter().map(|(_, r)| r.encoded.as_ref().map(|(bytes, _)| bytes.as_slice())))?,
-            f32_lists(&rows, |r| r.anchors.as_ref()),
-            f32_lists(&rows, |r| r.transforms.as_ref()),
-            Arc::new(rows.iter().map(|(_, r)| r.seconds).collect::<Float64Array>()),
-            Arc::new(rows.iter().map(|(_, r)| r.identity_seconds).collect::<Float64Array>()),
-            gt(0),
-            gt(1),
-            gt(2),
-            Arc::new(rows.iter().map(|(_, r)| r.trained_on).collect::<BooleanArray>()),
-            table::strings(rows.iter().map(|(_, r)| r.problem.as_deref())),
-        ];
-        Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections })
+        let table_rows: Vec<Registered> = rows
+            .iter()
+            .map(|(identity, r)| {
+                let gt = r.gt.unwrap_or_default();
+                Registered {
+                    identity,
+                    expression: &r.expression,
+                    method: &r.method,
+                    corresponded: r.corresponded,
+                    vertices: r.encoded.as_ref().map_or(0, |(_, vertices)| *vertices),
+                    mesh: r.encoded.as_ref().map(|(bytes, _)| bytes.as_slice()),
+                    anchors: r.anchors.as_deref(),
+                    transforms: r.transforms.as_deref(),
+                    seconds: r.seconds,
+                    identity_seconds: r.identity_seconds,
+                    gt_error: gt[0],
+                    gt_error_eye: gt[1],
+                    gt_error_mouth: gt[2],
+                    trained_on: r.trained_on,
+                    problem: r.problem.as_deref(),
+                }
+            })
+            .collect();
+        Ok(ShardOutput { table: Registered::write(&table_rows)?, rejections })
     }
 
     /// The ground-truth correspondence error per method (when the truth is configured), and
     /// the mean time per identity.
     fn summary(&self, config: &RegisterConfig, output: &[RecordBatch]) -> Option<String> {
         let mut by_method: BTreeMap<String, ([f64; 3], [usize; 3], BTreeMap<String, f64>)> = BTreeMap::new();
-        for row in read_scores(output).ok()? {
+        for row in Score::read(output).ok()? {
             let entry = by_method.entry(row.method.to_string()).or_default();
             entry.2.insert(row.identity.to_string(), row.identity_seconds);
-            for (k, error) in row.gt_error.iter().enumerate() {
+            for (k, error) in row.gt_errors().iter().enumerate() {
                 if let Some(e) = error {
                     entry.0[k] += f64::from(*e);
                     entry.1[k] += 1;

@@ -40,20 +40,23 @@ pub use publish::publish;
 pub use tables::ablation;
 
 use crate::evaluate::{Amplitude, Row as EvalRow};
-use crate::table::{self, column};
-use rhpipe_engine::arrow::array::{ArrayRef, BinaryArray, StringArray};
-use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use crate::table;
+use rhpipe_engine::arrow::datatypes::SchemaRef;
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::{Item, ShardContext, ShardOutput, Stage, StageError, StageKind};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
 pub struct Report;
 
-pub fn output_schema() -> SchemaRef {
-    Arc::new(Schema::new(vec![Field::new("path", DataType::Utf8, false), Field::new("bytes", DataType::Binary, false)]))
+crate::table_row! {
+    /// A row of `report`'s table: one file of the report.
+    pub struct ReportFile<'a> {
+        /// Relative to `report.out`.
+        pub path: &'a str,
+        pub bytes: &'a [u8],
+    }
 }
 
 /// `evaluate`'s `mean` rows (sorted by identity, expression, method), their protocol and
@@ -89,7 +92,7 @@ fn read_rows(evaluate: &[RecordBatch]) -> Result<(Vec<EvalRow>, String, String),
 /// Identities a learned method was trained on (`register`'s `trained_on`): no table may
 /// score a model on its own training heads, so they are left out of every table.
 fn training_identities(register: &[RecordBatch]) -> BTreeSet<String> {
-    let rows = crate::register::read_scores(register).unwrap_or_default();
+    let rows = crate::register::Score::read(register).unwrap_or_default();
     rows.iter().filter(|r| r.trained_on == Some(true)).map(|r| r.identity.to_string()).collect()
 }
 
@@ -100,9 +103,8 @@ fn without(batches: &[RecordBatch], identities: &BTreeSet<String>) -> Result<Vec
     }
     let mut out = Vec::new();
     for b in batches {
-        let ids = column::<StringArray>(b, rhpipe_engine::IDENTITY_COLUMN)?;
-        let keep: arrow::array::BooleanArray =
-            (0..b.num_rows()).map(|i| Some(!identities.contains(ids.value(i)))).collect();
+        let rows = table::IdentityOf::read(std::slice::from_ref(b))?;
+        let keep: arrow::array::BooleanArray = rows.iter().map(|r| Some(!identities.contains(r.identity))).collect();
         out.push(arrow::compute::filter_record_batch(b, &keep)?);
     }
     Ok(out)
@@ -193,16 +195,13 @@ impl Stage for Report {
     const KIND: StageKind = StageKind::Global;
 
     fn output_schema(&self) -> SchemaRef {
-        output_schema()
+        ReportFile::schema()
     }
 
     fn run_shard(&self, ctx: &ShardContext, config: &ReportConfig, _items: &[Item]) -> Result<ShardOutput, StageError> {
         let files = build(ctx.upstream("evaluate")?, ctx.upstream("register")?, config)?;
-        let columns: Vec<ArrayRef> = vec![
-            table::strings(files.iter().map(|(p, _)| Some(p.as_str()))),
-            table::binaries(files.iter().map(|(_, b)| Some(b.as_slice())))?,
-        ];
-        Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections: Vec::new() })
+        let rows: Vec<ReportFile> = files.iter().map(|(path, bytes)| ReportFile { path, bytes }).collect();
+        Ok(ShardOutput { table: ReportFile::write(&rows)?, rejections: Vec::new() })
     }
 
     /// Writes the files under `report.out` and shows where, with Table 1.

@@ -185,10 +185,10 @@ pub(super) fn amplitude_table(rows: &[EvalRow], config: &ReportConfig) -> Table 
 
 pub(super) fn ground_truth_table(register: &[RecordBatch]) -> Option<Table> {
     let mut acc: BTreeMap<String, [(f64, usize); 3]> = BTreeMap::new();
-    let mut rows = crate::register::read_scores(register).ok()?;
+    let mut rows = crate::register::Score::read(register).ok()?;
     rows.sort_by(|a, b| (a.identity, a.expression, a.method).cmp(&(b.identity, b.expression, b.method)));
     for row in &rows {
-        for (k, v) in row.gt_error.iter().enumerate() {
+        for (k, v) in row.gt_errors().iter().enumerate() {
             if let Some(v) = v {
                 let e = &mut acc.entry(row.method.to_string()).or_default()[k];
                 e.0 += f64::from(*v);

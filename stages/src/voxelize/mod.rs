@@ -44,13 +44,9 @@
 
 use crate::rejection_codes::RejectionCode as Code;
 use crate::segment::unpack_bits;
-use crate::table::{self, column};
+use crate::table;
 use rayon::prelude::*;
-use rhpipe_engine::arrow::array::{
-    ArrayRef, Float32Builder, ListArray, ListBuilder, StringArray, UInt32Array, UInt32Builder,
-};
-use rhpipe_engine::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
-use rhpipe_engine::arrow::datatypes::{Float32Type, UInt32Type};
+use rhpipe_engine::arrow::datatypes::SchemaRef;
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::{Item, Rejection, ShardContext, ShardOutput, Stage, StageError};
 use rhpipe_geometry::mesh::{cross, dot, normalize, sub};
@@ -60,7 +56,6 @@ use rhpipe_render::Device;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::sync::Arc;
 
 mod latent;
 use latent::latent_features;
@@ -107,85 +102,39 @@ pub enum VoxelizeError {
 
 pub struct Voxelize;
 
-pub fn output_schema() -> SchemaRef {
-    Arc::new(Schema::new(vec![
-        Field::new("identity", DataType::Utf8, false),
-        Field::new("expression", DataType::Utf8, false),
-        Field::new("feature_source", DataType::Utf8, false),
-        Field::new("channels", DataType::Utf8, false),
-        Field::new("count", DataType::UInt32, false),
-        Field::new("voxels", table::list_of(DataType::UInt32), false),
-        Field::new("features", table::list_of(DataType::Float32), false),
-        Field::new("seg", table::list_of(DataType::Float32), false),
-    ]))
-}
-
-/// A row of `voxelize`'s table as its consumers read it, borrowed from the batch.
-pub struct VoxelRow<'a> {
-    pub identity: &'a str,
-    pub expression: &'a str,
-    /// `geometry` or the name of the latent the features came from.
-    pub feature_source: &'a str,
-    /// Occupied voxel indices `i + 64 j + 4096 k`, ascending.
-    pub voxels: &'a [u32],
-    /// 8 features per voxel.
-    pub features: &'a [f32],
-    /// 2 region probabilities per voxel (`segment::REGIONS` order).
-    pub seg: &'a [f32],
-}
-
-/// The one reader of `voxelize`'s table.
-pub fn read(batches: &[RecordBatch]) -> Result<Vec<VoxelRow<'_>>, table::TableError> {
-    let mut rows = Vec::new();
-    for b in batches {
-        let (ids, exprs, sources) = (
-            column::<StringArray>(b, "identity")?,
-            column::<StringArray>(b, "expression")?,
-            column::<StringArray>(b, "feature_source")?,
-        );
-        let (voxels, features, seg) =
-            (column::<ListArray>(b, "voxels")?, column::<ListArray>(b, "features")?, column::<ListArray>(b, "seg")?);
-        for i in 0..b.num_rows() {
-            rows.push(VoxelRow {
-                identity: ids.value(i),
-                expression: exprs.value(i),
-                feature_source: sources.value(i),
-                voxels: table::list_values::<UInt32Type>(voxels, "voxels", i)?,
-                features: table::list_values::<Float32Type>(features, "features", i)?,
-                seg: table::list_values::<Float32Type>(seg, "seg", i)?,
-            });
-        }
+crate::table_row! {
+    /// A row of `voxelize`'s table (the module's schema), borrowed from the batch.
+    pub struct VoxelRow<'a> {
+        pub identity: &'a str,
+        pub expression: &'a str,
+        /// `geometry` or `latent`.
+        pub feature_source: &'a str,
+        /// The feature channel names, comma-separated.
+        pub channels: &'a str,
+        /// Occupied voxels N.
+        pub count: u32,
+        /// Occupied voxel indices `i + 64 j + 4096 k`, ascending.
+        pub voxels: &'a [u32],
+        /// 8 features per voxel.
+        pub features: &'a [f32],
+        /// 2 region probabilities per voxel (`segment::REGIONS` order).
+        pub seg: &'a [f32],
     }
-    Ok(rows)
 }
 
-/// The columns [`read_regions`] needs (not the features).
-pub const REGION_COLUMNS: &[&str] = &["identity", "expression", "voxels", "seg"];
-
-/// An expression's occupied voxels and their segmentation (eye, mouth), as read back.
-pub struct RegionRow<'a> {
-    pub identity: &'a str,
-    pub expression: &'a str,
-    pub voxels: &'a [u32],
-    pub seg: &'a [f32],
-}
-
-/// The reader of `voxelize`'s segmentation alone ([`REGION_COLUMNS`] suffice).
-pub fn read_regions(batches: &[RecordBatch]) -> Result<Vec<RegionRow<'_>>, table::TableError> {
-    let mut rows = Vec::new();
-    for b in batches {
-        let (ids, exprs) = (column::<StringArray>(b, "identity")?, column::<StringArray>(b, "expression")?);
-        let (voxels, seg) = (column::<ListArray>(b, "voxels")?, column::<ListArray>(b, "seg")?);
-        for i in 0..b.num_rows() {
-            let (voxels, seg) = (
-                table::list_values::<UInt32Type>(voxels, "voxels", i)?,
-                table::list_values::<Float32Type>(seg, "seg", i)?,
-            );
-            rows.push(RegionRow { identity: ids.value(i), expression: exprs.value(i), voxels, seg });
-        }
+crate::table_row! {
+    /// An expression's occupied voxels and their segmentation (eye, mouth), without the
+    /// features: a consumer loads [`REGION_COLUMNS`] only.
+    pub struct RegionRow<'a> projects VoxelRow<'a> {
+        pub identity: &'a str,
+        pub expression: &'a str,
+        pub voxels: &'a [u32],
+        pub seg: &'a [f32],
     }
-    Ok(rows)
 }
+
+/// The columns [`RegionRow`] reads.
+pub const REGION_COLUMNS: &[&str] = RegionRow::COLUMNS;
 
 /// Occupied voxels and their 8 geometry features.
 pub fn geometry_features(mesh: &Mesh) -> (Vec<u32>, Vec<f32>) {
@@ -310,7 +259,7 @@ struct Row {
 fn views_of(batches: &[RecordBatch]) -> Result<BTreeMap<(&str, &str), Vec<View>>, table::TableError> {
     // (identity, expression) -> view name -> (camera, region masks in REGIONS order).
     let mut by_item: BTreeMap<(&str, &str), BTreeMap<&str, (Camera, [Option<Vec<bool>>; 2])>> = BTreeMap::new();
-    for row in crate::segment::read(batches)? {
+    for row in crate::segment::RegionMask::read(batches)? {
         let (w, h) = (row.width, row.height);
         let entry = by_item.entry((row.identity, row.expression)).or_default();
         let (_, slots) =
@@ -348,7 +297,7 @@ impl Stage for Voxelize {
     const UPSTREAM_STREAMED: &'static [(&'static str, &'static str)] = &[("align", "mesh")];
 
     fn output_schema(&self) -> SchemaRef {
-        output_schema()
+        VoxelRow::schema()
     }
 
     fn input_files(
@@ -435,31 +384,23 @@ impl Stage for Voxelize {
             })
             .collect();
         let (rows, rejections) = table::split_outcomes(results.into_iter().flatten().map(|r| r.map(std::iter::once)));
-        let mut voxels = ListBuilder::new(UInt32Builder::new());
-        let mut features = ListBuilder::new(Float32Builder::new());
-        let mut seg = ListBuilder::new(Float32Builder::new());
-        for r in &rows {
-            voxels.values().append_slice(&r.voxels);
-            voxels.append(true);
-            features.values().append_slice(&r.features);
-            features.append(true);
-            seg.values().append_slice(&r.seg);
-            seg.append(true);
-        }
         let (source, channels) = match config.features {
             Features::Geometry => ("geometry", GEOMETRY_CHANNELS.join(",")),
             Features::Latent => ("latent", (0..8).map(|c| format!("latent_{c}")).collect::<Vec<_>>().join(",")),
         };
-        let columns: Vec<ArrayRef> = vec![
-            table::strings(rows.iter().map(|r| Some(r.identity.as_str()))),
-            table::strings(rows.iter().map(|r| Some(r.expression.as_str()))),
-            table::strings(rows.iter().map(|_| Some(source))),
-            table::strings(rows.iter().map(|_| Some(channels.as_str()))),
-            Arc::new(rows.iter().map(|r| r.voxels.len() as u32).collect::<UInt32Array>()),
-            Arc::new(voxels.finish()),
-            Arc::new(features.finish()),
-            Arc::new(seg.finish()),
-        ];
-        Ok(ShardOutput { table: table::batch(output_schema(), columns)?, rejections })
+        let table_rows: Vec<VoxelRow> = rows
+            .iter()
+            .map(|r| VoxelRow {
+                identity: &r.identity,
+                expression: &r.expression,
+                feature_source: source,
+                channels: &channels,
+                count: r.voxels.len() as u32,
+                voxels: &r.voxels,
+                features: &r.features,
+                seg: &r.seg,
+            })
+            .collect();
+        Ok(ShardOutput { table: VoxelRow::write(&table_rows)?, rejections })
     }
 }
