@@ -297,8 +297,9 @@ fn no_source_file_is_longer_than_the_limit() {
 }
 
 /// Each stage's table is declared once, as its row type (`table_row!` in `stages/src/table/`:
-/// schema, reader and writer from one list of fields): no stage builds a schema by hand or
-/// reads a column by a string.
+/// schema, reader and writer from one list of fields), and each stage's name once (its
+/// `Stage::NAME`): no stage builds a schema by hand, reads a column by a string or names an
+/// upstream by one (`ctx.upstream(Align::NAME)`, `UPSTREAM: &[Align::NAME]`).
 #[test]
 fn stage_tables_are_declared_once() {
     let mut found = Vec::new();
@@ -308,12 +309,15 @@ fn stage_tables_are_declared_once() {
         }
         let production = text.split("#[cfg(test)]").next().unwrap_or("");
         for (n, line) in production.lines().enumerate() {
-            if ["column::<", "Field::new(", "Schema::new("].iter().any(|s| line.contains(s)) {
+            let names_upstream_by_string = ["upstream(\"", "streamed(\""].iter().any(|s| line.contains(s))
+                || line.contains("const UPSTREAM") && line.contains('"');
+            if names_upstream_by_string || ["column::<", "Field::new(", "Schema::new("].iter().any(|s| line.contains(s))
+            {
                 found.push(format!("{path}:{}: {}", n + 1, line.trim()));
             }
         }
     }
-    assert!(found.is_empty(), "columns named outside a table_row! declaration:\n{}", found.join("\n"));
+    assert!(found.is_empty(), "columns or upstreams named by a string:\n{}", found.join("\n"));
 }
 
 /// Every `.rs` file of the crates outside `tests/` folders: (path from the root, text).

@@ -24,6 +24,8 @@
 //! | iterations | uint32 | ICP iterations run |
 //! | mesh | binary | the aligned mesh, `RHM1` encoding |
 
+use crate::filter::Filter;
+use crate::import::Import;
 use crate::rejection_codes::RejectionCode as Code;
 use crate::table;
 use rayon::prelude::*;
@@ -356,7 +358,7 @@ impl Stage for Align {
     const NAME: &'static str = "align";
     const CODE_VERSION: u32 = 1;
     /// Items from `filter` (what annotators accepted), meshes from `import`.
-    const UPSTREAM: &'static [&'static str] = &["filter", "import"];
+    const UPSTREAM: &'static [&'static str] = &[Filter::NAME, Import::NAME];
     const GLOBAL_PARAMS: &'static [&'static str] = &["vocabulary.neutral"];
 
     fn output_schema(&self) -> SchemaRef {
@@ -366,7 +368,7 @@ impl Stage for Align {
     fn run_shard(&self, ctx: &ShardContext, config: &AlignConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
         let device = Device::new("verbose=0").map_err(AlignError::from)?;
         let mut by_identity: BTreeMap<&str, BTreeMap<&str, &[u8]>> = BTreeMap::new();
-        for row in crate::import::ImportedMesh::read(ctx.upstream("import")?)? {
+        for row in crate::import::ImportedMesh::read(ctx.upstream(Import::NAME)?)? {
             by_identity.entry(row.identity).or_default().insert(row.expression, row.mesh);
         }
         let neutral = &ctx.run.vocabulary.neutral;
@@ -381,7 +383,7 @@ impl Stage for Align {
             })
             .collect();
         let (rows, mut rejections) = table::split_outcomes(results);
-        name_the_mesh_files(&mut rejections, ctx.upstream("import")?)?;
+        name_the_mesh_files(&mut rejections, ctx.upstream(Import::NAME)?)?;
         let table_rows: Vec<AlignedMesh> = rows
             .iter()
             .map(|r| AlignedMesh {

@@ -11,6 +11,7 @@
 //! | formats     | utf8         | image formats, sorted, comma-separated                |
 //! | sources     | uint32       | distinct source files (tars or image files)           |
 
+use crate::ingest::Ingest;
 use rhpipe_engine::arrow::datatypes::SchemaRef;
 use rhpipe_engine::{Item, ShardContext, ShardOutput, Stage, StageError, StageKind};
 use serde::{Deserialize, Serialize};
@@ -53,7 +54,7 @@ impl Stage for Catalog {
     type Config = CatalogConfig;
     const NAME: &'static str = "catalog";
     const CODE_VERSION: u32 = 1;
-    const UPSTREAM: &'static [&'static str] = &["ingest"];
+    const UPSTREAM: &'static [&'static str] = &[Ingest::NAME];
     const KIND: StageKind = StageKind::Global;
 
     fn output_schema(&self) -> SchemaRef {
@@ -68,7 +69,7 @@ impl Stage for Catalog {
     ) -> Result<ShardOutput, StageError> {
         let mut summaries: BTreeMap<String, Summary> =
             items.iter().map(|i| (i.identity.clone(), Summary::default())).collect();
-        for image in crate::ingest::IngestedImage::read(ctx.upstream("ingest")?)? {
+        for image in crate::ingest::IngestedImage::read(ctx.upstream(Ingest::NAME)?)? {
             let summary = summaries.entry(image.identity.to_string()).or_default();
             summary.expressions += 1;
             summary.bytes += image.length;

@@ -21,6 +21,7 @@
 //! | warnings | utf8 | what was fixed or ignored, `; `-separated (empty if none) |
 //! | mesh | binary | the mesh, `RHM1` encoding |
 
+use crate::ingest::Ingest;
 use crate::rejection_codes::RejectionCode as Code;
 use crate::table;
 use rayon::prelude::*;
@@ -235,7 +236,7 @@ impl Stage for Import {
     type Config = ImportConfig;
     const NAME: &'static str = "import";
     const CODE_VERSION: u32 = 2;
-    const UPSTREAM: &'static [&'static str] = &["ingest"];
+    const UPSTREAM: &'static [&'static str] = &[Ingest::NAME];
 
     fn output_schema(&self) -> SchemaRef {
         ImportedMesh::schema()

@@ -9,6 +9,10 @@ use rhpipe_engine::streamed::StreamedColumn;
 use rhpipe_geometry::{encode, Mesh};
 use std::collections::BTreeMap;
 
+/// The column of an upstream table that holds its rows' meshes (`RHM1`), the one a stage
+/// streams from the cache (`Stage::UPSTREAM_STREAMED`).
+pub const MESH: &str = "mesh";
+
 crate::table_row! {
     /// The `mesh` column of a table that has one (`align`'s, `register`'s), held in the batch.
     struct HeldMesh<'a> {
@@ -76,4 +80,14 @@ pub fn by_item<'a>(
         }
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_held_mesh_is_the_streamed_column() {
+        assert_eq!(super::HeldMesh::COLUMNS, [super::MESH]);
+        assert!(crate::align::AlignedMesh::COLUMNS.contains(&super::MESH));
+        assert!(crate::register::Registered::COLUMNS.contains(&super::MESH));
+    }
 }

@@ -21,6 +21,8 @@
 //! | mask | binary | bit-packed, row-major from the top-left pixel, least significant bit first, `ceil(w*h/8)` bytes |
 //! | pixels | uint32 | pixels inside the mask |
 
+use crate::align::Align;
+use crate::mesh_rows::MESH;
 use crate::rejection_codes::RejectionCode as Code;
 use crate::table;
 use rayon::prelude::*;
@@ -263,9 +265,9 @@ impl Stage for Segment {
     type Config = SegmentConfig;
     const NAME: &'static str = "segment";
     const CODE_VERSION: u32 = 1;
-    const UPSTREAM: &'static [&'static str] = &["align"];
+    const UPSTREAM: &'static [&'static str] = &[Align::NAME];
     /// The meshes are read one at a time, when worked on (`crate::mesh_rows`).
-    const UPSTREAM_STREAMED: &'static [(&'static str, &'static str)] = &[("align", "mesh")];
+    const UPSTREAM_STREAMED: &'static [(&'static str, &'static str)] = &[(Align::NAME, MESH)];
 
     fn output_schema(&self) -> SchemaRef {
         RegionMask::schema()
@@ -296,7 +298,7 @@ impl Stage for Segment {
             .zip(ViewSet::Segmentation.cameras(config.image_size, config.image_size))
             .map(|((yaw, pitch), camera)| (camera, yaw, pitch))
             .collect();
-        let meshes = crate::mesh_rows::by_item(ctx.upstream("align")?, Some(ctx.streamed("align", "mesh")?))?;
+        let meshes = crate::mesh_rows::by_item(ctx.upstream(Align::NAME)?, Some(ctx.streamed(Align::NAME, MESH)?))?;
         let results: Vec<Vec<Result<Vec<Row>, Rejection>>> = items
             .par_iter()
             .map(|item| {

@@ -22,8 +22,10 @@
 //! | seconds | float64 | wall time of the step (measured) |
 //! | weights | binary (null but on the last row) | the trained network: a safetensors file (parameters + `__meta__`), what `register.reghead.weights` reads |
 
+use crate::align::Align;
 use crate::register::{decoded_inputs, Inputs};
 use crate::table;
+use crate::voxelize::Voxelize;
 use rhpipe_engine::arrow::datatypes::{SchemaRef, ToByteSlice};
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::{Item, RunContext, ShardContext, ShardOutput, Stage, StageError, StageKind};
@@ -113,7 +115,7 @@ impl Stage for Train {
     type Config = TrainConfig;
     const NAME: &'static str = "train";
     const CODE_VERSION: u32 = 1;
-    const UPSTREAM: &'static [&'static str] = &["voxelize", "align"];
+    const UPSTREAM: &'static [&'static str] = &[Voxelize::NAME, Align::NAME];
     const KIND: StageKind = StageKind::Global;
     /// Hours of work that only `stage=train` asks for; `register` reads weights files.
     const RUNS_BY_DEFAULT: bool = false;
@@ -138,7 +140,7 @@ impl Stage for Train {
             return Err(TrainError::NoIdentities { available: items.len() }.into());
         }
         let wanted: BTreeSet<&str> = identities.iter().map(String::as_str).collect();
-        let (align, voxelize) = (ctx.upstream("align")?, ctx.upstream("voxelize")?);
+        let (align, voxelize) = (ctx.upstream(Align::NAME)?, ctx.upstream(Voxelize::NAME)?);
         let digest = data_digest(align, voxelize, &wanted)?;
         let inputs = decoded_inputs(align, voxelize, neutral)?;
         let steps = run(config, identities, digest, inputs, neutral)?;

@@ -61,6 +61,10 @@ mod schema;
 mod tests;
 mod views;
 
+use crate::align::Align;
+use crate::mesh_rows::MESH;
+use crate::register::Register;
+use crate::voxelize::Voxelize;
 use alignment::*;
 use amplitude::*;
 use inputs::*;
@@ -275,14 +279,14 @@ impl Stage for Evaluate {
     const NAME: &'static str = "evaluate";
     const CODE_VERSION: u32 = 3;
     /// Items and predictions from `register`, targets from `align`, regions from `voxelize`.
-    const UPSTREAM: &'static [&'static str] = &["register", "align", "voxelize"];
+    const UPSTREAM: &'static [&'static str] = &[Register::NAME, Align::NAME, Voxelize::NAME];
     const GLOBAL_PARAMS: &'static [&'static str] = &["vocabulary.neutral"];
     /// Meshes are read one at a time, when rendered: a shard holds one identity's renders,
     /// not every mesh of its identities and methods.
-    const UPSTREAM_STREAMED: &'static [(&'static str, &'static str)] = &[("register", "mesh"), ("align", "mesh")];
+    const UPSTREAM_STREAMED: &'static [(&'static str, &'static str)] = &[(Register::NAME, MESH), (Align::NAME, MESH)];
     /// Of `voxelize`, the segmentation (not the features).
     const UPSTREAM_COLUMNS: &'static [(&'static str, &'static [&'static str])] =
-        &[("voxelize", crate::voxelize::REGION_COLUMNS)];
+        &[(Voxelize::NAME, crate::voxelize::REGION_COLUMNS)];
 
     fn output_schema(&self) -> SchemaRef {
         Evaluated::schema()
@@ -304,11 +308,11 @@ impl Stage for Evaluate {
     ) -> Result<ShardOutput, StageError> {
         let device = Device::new("verbose=0").map_err(EvaluateError::from)?;
         let lpips = load_lpips(config)?;
-        let streamed = [ctx.streamed("register", "mesh")?, ctx.streamed("align", "mesh")?];
+        let streamed = [ctx.streamed(Register::NAME, MESH)?, ctx.streamed(Align::NAME, MESH)?];
         let inputs = gather(&Upstream {
-            register: ctx.upstream("register")?,
-            align: ctx.upstream("align")?,
-            voxelize: ctx.upstream("voxelize")?,
+            register: ctx.upstream(Register::NAME)?,
+            align: ctx.upstream(Align::NAME)?,
+            voxelize: ctx.upstream(Voxelize::NAME)?,
             streamed: Some(streamed),
         })?;
         let empty = Inputs::default();

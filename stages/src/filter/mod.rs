@@ -21,6 +21,7 @@
 //! | annotators | utf8 | who voted, sorted, comma-separated |
 //! | conflicts | utf8 | repeat votes resolved by time (`ann_b: reject -> accept`), `; `-separated |
 
+use crate::import::Import;
 use crate::rejection_codes::RejectionCode as Code;
 use rhpipe_engine::arrow::datatypes::SchemaRef;
 use rhpipe_engine::{Item, Rejection, RunContext, ShardContext, ShardOutput, Stage, StageError};
@@ -229,11 +230,11 @@ impl Stage for Filter {
     type Config = FilterConfig;
     const NAME: &'static str = "filter";
     const CODE_VERSION: u32 = 1;
-    const UPSTREAM: &'static [&'static str] = &["import"];
+    const UPSTREAM: &'static [&'static str] = &[Import::NAME];
     /// Only the items (identity, expression): the decisions come from the annotations, and
     /// `import`'s meshes are ~1 MB a row.
     const UPSTREAM_COLUMNS: &'static [(&'static str, &'static [&'static str])] =
-        &[("import", &[rhpipe_engine::IDENTITY_COLUMN, rhpipe_engine::EXPRESSION_COLUMN])];
+        &[(Import::NAME, &[rhpipe_engine::IDENTITY_COLUMN, rhpipe_engine::EXPRESSION_COLUMN])];
     const GLOBAL_PARAMS: &'static [&'static str] = &["vocabulary"];
 
     fn output_schema(&self) -> SchemaRef {

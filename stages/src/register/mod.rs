@@ -47,6 +47,10 @@ mod schema;
 #[cfg(test)]
 mod tests;
 
+use crate::align::Align;
+use crate::import::Import;
+use crate::mesh_rows::MESH;
+use crate::voxelize::Voxelize;
 use anchors::*;
 use imported::*;
 use inputs::reconstruction_digests;
@@ -281,11 +285,11 @@ impl Stage for Register {
     const SUMMARY_COLUMNS: &'static [&'static str] = SCORE_COLUMNS;
     /// Items and voxel tokens from `voxelize`, meshes and transforms from `align`, the
     /// reconstructions' digests from `import` (what a ground truth must belong to).
-    const UPSTREAM: &'static [&'static str] = &["voxelize", "align", "import"];
+    const UPSTREAM: &'static [&'static str] = &[Voxelize::NAME, Align::NAME, Import::NAME];
     const UPSTREAM_COLUMNS: &'static [(&'static str, &'static [&'static str])] =
-        &[("import", crate::import::ImportedDigest::COLUMNS)];
+        &[(Import::NAME, crate::import::ImportedDigest::COLUMNS)];
     /// The aligned meshes are read per identity, when it is registered (`crate::mesh_rows`).
-    const UPSTREAM_STREAMED: &'static [(&'static str, &'static str)] = &[("align", "mesh")];
+    const UPSTREAM_STREAMED: &'static [(&'static str, &'static str)] = &[(Align::NAME, MESH)];
     const GLOBAL_PARAMS: &'static [&'static str] = &["vocabulary.neutral"];
 
     fn output_schema(&self) -> SchemaRef {
@@ -334,12 +338,12 @@ impl Stage for Register {
         let reghead = load_reghead(config)?;
         let device = rhpipe_render::Device::new("verbose=0").map_err(RegisterError::from)?;
         let pending = gather_inputs(
-            ctx.upstream("align")?,
-            Some(ctx.streamed("align", "mesh")?),
-            ctx.upstream("voxelize")?,
+            ctx.upstream(Align::NAME)?,
+            Some(ctx.streamed(Align::NAME, MESH)?),
+            ctx.upstream(Voxelize::NAME)?,
             &ctx.run.vocabulary.neutral,
         )?;
-        let digests = reconstruction_digests(ctx.upstream("import")?)?;
+        let digests = reconstruction_digests(ctx.upstream(Import::NAME)?)?;
         let empty = Pending::default();
         let outcomes: Vec<Result<Vec<(String, Row)>, Rejection>> = items
             .par_iter()

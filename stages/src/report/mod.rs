@@ -30,6 +30,8 @@ mod publish;
 mod sheets;
 mod tables;
 
+use crate::evaluate::Evaluate;
+use crate::register::Register;
 use markup::*;
 use sheets::*;
 use tables::*;
@@ -188,10 +190,10 @@ impl Stage for Report {
     const NAME: &'static str = "report";
     const CODE_VERSION: u32 = 2;
     const HAS_SUMMARY: bool = true;
-    const UPSTREAM: &'static [&'static str] = &["evaluate", "register"];
+    const UPSTREAM: &'static [&'static str] = &[Evaluate::NAME, Register::NAME];
     /// `register`'s scores only: its meshes would be 360 MB per 64 identities.
     const UPSTREAM_COLUMNS: &'static [(&'static str, &'static [&'static str])] =
-        &[("register", crate::register::SCORE_COLUMNS)];
+        &[(Register::NAME, crate::register::SCORE_COLUMNS)];
     const KIND: StageKind = StageKind::Global;
 
     fn output_schema(&self) -> SchemaRef {
@@ -199,7 +201,7 @@ impl Stage for Report {
     }
 
     fn run_shard(&self, ctx: &ShardContext, config: &ReportConfig, _items: &[Item]) -> Result<ShardOutput, StageError> {
-        let files = build(ctx.upstream("evaluate")?, ctx.upstream("register")?, config)?;
+        let files = build(ctx.upstream(Evaluate::NAME)?, ctx.upstream(Register::NAME)?, config)?;
         let rows: Vec<ReportFile> = files.iter().map(|(path, bytes)| ReportFile { path, bytes }).collect();
         Ok(ShardOutput { table: ReportFile::write(&rows)?, rejections: Vec::new() })
     }

@@ -42,8 +42,11 @@
 //!
 //! `rhpipe_geometry::voxel::VoxelField` samples `features` (or `seg`) trilinearly anywhere.
 
+use crate::align::Align;
+use crate::mesh_rows::MESH;
 use crate::rejection_codes::RejectionCode as Code;
 use crate::segment::unpack_bits;
+use crate::segment::Segment;
 use crate::table;
 use rayon::prelude::*;
 use rhpipe_engine::arrow::datatypes::SchemaRef;
@@ -292,9 +295,9 @@ impl Stage for Voxelize {
     const NAME: &'static str = "voxelize";
     const CODE_VERSION: u32 = 1;
     /// Items and masks from `segment`, meshes from `align`.
-    const UPSTREAM: &'static [&'static str] = &["segment", "align"];
+    const UPSTREAM: &'static [&'static str] = &[Segment::NAME, Align::NAME];
     /// The meshes are read one at a time, when worked on (`crate::mesh_rows`).
-    const UPSTREAM_STREAMED: &'static [(&'static str, &'static str)] = &[("align", "mesh")];
+    const UPSTREAM_STREAMED: &'static [(&'static str, &'static str)] = &[(Align::NAME, MESH)];
 
     fn output_schema(&self) -> SchemaRef {
         VoxelRow::schema()
@@ -324,8 +327,8 @@ impl Stage for Voxelize {
         items: &[Item],
     ) -> Result<ShardOutput, StageError> {
         let device = Device::new("verbose=0").map_err(VoxelizeError::from)?;
-        let meshes = crate::mesh_rows::by_item(ctx.upstream("align")?, Some(ctx.streamed("align", "mesh")?))?;
-        let views = views_of(ctx.upstream("segment")?)?;
+        let meshes = crate::mesh_rows::by_item(ctx.upstream(Align::NAME)?, Some(ctx.streamed(Align::NAME, MESH)?))?;
+        let views = views_of(ctx.upstream(Segment::NAME)?)?;
         let results: Vec<Vec<Result<Row, Rejection>>> = items
             .par_iter()
             .map(|item| {
