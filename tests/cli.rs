@@ -311,8 +311,10 @@ fn stage_tables_are_declared_once() {
         for (n, line) in production.lines().enumerate() {
             let names_upstream_by_string = ["upstream(\"", "streamed(\""].iter().any(|s| line.contains(s))
                 || line.contains("const UPSTREAM") && line.contains('"');
-            if names_upstream_by_string || ["column::<", "Field::new(", "Schema::new("].iter().any(|s| line.contains(s))
-            {
+            let builds_columns = ["column::<", "Field::new(", "Schema::new("].iter().any(|s| {
+                line.match_indices(s).any(|(at, _)| at == 0 || !line.as_bytes()[at - 1].is_ascii_alphanumeric())
+            });
+            if names_upstream_by_string || builds_columns {
                 found.push(format!("{path}:{}: {}", n + 1, line.trim()));
             }
         }
