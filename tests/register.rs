@@ -347,8 +347,11 @@ fn reghead_committed_trained_and_held_out(work: &Path, neutral: &BTreeMap<String
         .collect::<Vec<_>>();
     assert_eq!(per_identity, vec!["id000.png".to_string()], "only the held-out identity is shown");
 
-    // register.held_out_only: every method registers id000 alone.
-    run(&[args(work, &scored), vec!["register.held_out_only=true".into()]].concat());
+    // register.held_out_only: every method registers id000 alone; `reghead_fit` refines the
+    // (4-step, worse than no motion) network's prediction towards the surface: closer to the
+    // truth than either.
+    let with_fit = ["register.methods=[identity,reghead,reghead_fit]".into(), "register.held_out_only=true".into()];
+    run(&[args(work, &scored), with_fit.to_vec()].concat());
     let registered: Vec<(String, String)> = read_output(&cache, "register", false)
         .iter()
         .flat_map(|b| {
@@ -358,7 +361,13 @@ fn reghead_committed_trained_and_held_out(work: &Path, neutral: &BTreeMap<String
         })
         .collect();
     assert!(!registered.is_empty() && registered.iter().all(|(id, _)| id == "id000"), "{registered:?}");
-    assert!(["identity", "reghead"].iter().all(|m| registered.iter().any(|(_, method)| method == m)), "{registered:?}");
+    assert!(
+        ["identity", "reghead", "reghead_fit"].iter().all(|m| registered.iter().any(|(_, method)| method == m)),
+        "{registered:?}"
+    );
+    let errors = mean_gt(&read_output(&cache, "register", false), "gt_error");
+    // (Measured: identity 0.0144, reghead 0.0151, reghead_fit 0.0136.)
+    assert!(errors["reghead_fit"] < errors["reghead"].min(errors["identity"]), "{errors:?}");
 }
 
 #[test]

@@ -262,14 +262,44 @@ fn fit_pairs(
 
 /// Registers the source to the target; deterministic for given inputs.
 pub fn register(source: &Source, target: &Target, config: &OptimConfig) -> Registration {
-    let features = if target.points.is_empty() { 0 } else { target.features.len() / target.points.len() };
-    let matcher = Matcher { tree: KdTree::new(target.points), target, features, config: *config };
-    let anchors = source.anchors;
-    let row = |j: u32| &source.query_features[j as usize * features..(j as usize + 1) * features];
-    let graph = anchor_graph(anchors, config.graph_neighbours);
-    let mut transforms = vec![PivotedSimilarity::IDENTITY; anchors.len()];
+    let matcher = Matcher::new(target, config);
+    let graph = anchor_graph(source.anchors, config.graph_neighbours);
+    let coarse = global_stage(source, &matcher, &graph, config);
+    let transforms = local_stage(source, &matcher, &graph, config, &coarse);
+    Registration { transforms, coarse }
+}
 
-    // Global stage: large support around each anchor, from the neutral queries directly.
+/// The local stage alone, started from `start` (one transform per anchor, e.g. a network's
+/// prediction) in place of the global stage's: refines a registration towards the target
+/// surface. Deterministic for given inputs.
+pub fn refine(source: &Source, target: &Target, config: &OptimConfig, start: &[PivotedSimilarity]) -> Registration {
+    let matcher = Matcher::new(target, config);
+    let graph = anchor_graph(source.anchors, config.graph_neighbours);
+    let transforms = local_stage(source, &matcher, &graph, config, start);
+    Registration { transforms, coarse: start.to_vec() }
+}
+
+impl<'a> Matcher<'a> {
+    fn new(target: &'a Target<'a>, config: &OptimConfig) -> Self {
+        let features = if target.points.is_empty() { 0 } else { target.features.len() / target.points.len() };
+        Matcher { tree: KdTree::new(target.points), target, features, config: *config }
+    }
+}
+
+/// A query's feature row.
+fn feature_row<'s>(source: &Source<'s>, features: usize, j: u32) -> &'s [f32] {
+    &source.query_features[j as usize * features..(j as usize + 1) * features]
+}
+
+/// Global stage: large support around each anchor, from the neutral queries directly.
+fn global_stage(
+    source: &Source,
+    matcher: &Matcher,
+    graph: &[Vec<u32>],
+    config: &OptimConfig,
+) -> Vec<PivotedSimilarity> {
+    let anchors = source.anchors;
+    let mut transforms = vec![PivotedSimilarity::IDENTITY; anchors.len()];
     let coarse: Vec<u32> = (0..source.queries.len() as u32).step_by(config.coarse_stride.max(1)).collect();
     let coarse_points: Vec<Vec3> = coarse.iter().map(|&j| source.queries[j as usize]).collect();
     let coarse_tree = KdTree::new(&coarse_points);
@@ -287,7 +317,7 @@ pub fn register(source: &Source, target: &Target, config: &OptimConfig) -> Regis
                 .collect()
         })
         .collect();
-    let coarse_rows: Vec<&[f32]> = coarse.iter().map(|&j| row(j)).collect();
+    let coarse_rows: Vec<&[f32]> = coarse.iter().map(|&j| feature_row(source, matcher.features, j)).collect();
     for _ in 0..config.coarse_iterations {
         let deformed = deform_subset(source, &coarse, &transforms);
         let matches = matcher.correspond(&deformed, &coarse_rows, config.coarse_search_radius, false);
@@ -298,15 +328,25 @@ pub fn register(source: &Source, target: &Target, config: &OptimConfig) -> Regis
                 fit_pivoted(&src, &dst, &w, anchors[k], false).unwrap_or(transforms[k])
             })
             .collect();
-        smooth(&mut transforms, anchors, &graph, config);
+        smooth(&mut transforms, anchors, graph, config);
     }
-    let coarse_transforms = transforms.clone();
+    transforms
+}
 
-    // Local stage: residuals about the coarsely moved anchors, from the coarse positions.
+/// Local stage: residuals about the coarsely moved anchors, from the coarse positions.
+fn local_stage(
+    source: &Source,
+    matcher: &Matcher,
+    graph: &[Vec<u32>],
+    config: &OptimConfig,
+    coarse_transforms: &[PivotedSimilarity],
+) -> Vec<PivotedSimilarity> {
+    let anchors = source.anchors;
+    let mut transforms = coarse_transforms.to_vec();
     let all: Vec<u32> = (0..source.queries.len() as u32).collect();
-    let base = deform_subset(source, &all, &coarse_transforms);
+    let base = deform_subset(source, &all, coarse_transforms);
     let driven = source.skinning.driven_by_anchor(anchors.len());
-    let rows: Vec<&[f32]> = all.iter().map(|&j| row(j)).collect();
+    let rows: Vec<&[f32]> = all.iter().map(|&j| feature_row(source, matcher.features, j)).collect();
     for _ in 0..config.fine_iterations {
         let deformed = deform_subset(source, &all, &transforms);
         let matches = matcher.correspond(&deformed, &rows, config.fine_search_radius, config.fine_to_plane);
@@ -321,9 +361,9 @@ pub fn register(source: &Source, target: &Target, config: &OptimConfig) -> Regis
                     .unwrap_or(transforms[k])
             })
             .collect();
-        smooth(&mut transforms, anchors, &graph, config);
+        smooth(&mut transforms, anchors, graph, config);
     }
-    Registration { transforms, coarse: coarse_transforms }
+    transforms
 }
 
 #[cfg(test)]
@@ -387,5 +427,13 @@ mod tests {
         assert!(after < 0.4 * before, "mean error {before} -> {after}");
         // Deterministic.
         assert_eq!(register(&source, &target_side, &OptimConfig::default()).transforms, result.transforms);
+        // `refine` is the local stage: from the global stage's transforms it gives
+        // `register`'s, bit for bit; from no motion at all it still moves towards the target.
+        let refined = refine(&source, &target_side, &OptimConfig::default(), &result.coarse);
+        assert_eq!((refined.transforms, refined.coarse), (result.transforms.clone(), result.coarse.clone()));
+        let still = vec![PivotedSimilarity::IDENTITY; positions.len()];
+        let from_still = refine(&source, &target_side, &OptimConfig::default(), &still);
+        let moved = deform(&neutral.positions, &vertex_skin, &positions, &from_still.transforms);
+        assert!(error(&moved) < 0.8 * before, "local stage alone: mean error {before} -> {}", error(&moved));
     }
 }

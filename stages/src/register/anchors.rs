@@ -1,4 +1,4 @@
-//! The anchor methods, `optim` and `reghead`: the rig of an identity and the registration of each target.
+//! The anchor methods, `optim`, `reghead` and `reghead_fit`: the rig of an identity and the registration of each target.
 
 use super::*;
 
@@ -59,9 +59,14 @@ pub(super) fn rig_of(
     Rig::new(neutral, &rig, &mut Rng::new(config.anchor_seed, stream_of(identity)), stream_of(identity))
 }
 
-/// Per target expression, the anchor transforms of `optim` or `reghead` for one identity
-/// (the rig and the per-identity set-up shared by its targets).
+/// Per target expression, the anchor transforms of `optim`, `reghead` or `reghead_fit` for
+/// one identity (the rig and the per-identity set-up shared by its targets).
 pub(super) type AnchorRegistration<'a> = Box<dyn Fn(&str) -> Result<Vec<PivotedSimilarity>, Rejection> + Sync + 'a>;
+
+/// `optim`'s fit of one target: from scratch (`None`: both stages) or refining a start (the
+/// local stage alone).
+type SurfaceFit<'a> =
+    Box<dyn Fn(&str, Option<&[PivotedSimilarity]>) -> Result<Vec<PivotedSimilarity>, Rejection> + Sync + 'a>;
 
 pub(super) fn anchor_method<'a>(
     method: &Method,
@@ -72,49 +77,82 @@ pub(super) fn anchor_method<'a>(
     rig: &'a Rig,
     reghead: Option<&'a rhpipe_reghead::Registrar>,
 ) -> Result<AnchorRegistration<'a>, Rejection> {
-    let reject = |code: Code, message: String| {
-        Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity))
-    };
-    let target_mesh = move |e: &str| {
-        inputs.meshes.get(e).ok_or_else(|| {
-            Rejection::identity(
-                &item.identity,
-                Code::MissingMesh,
-                format!("identity {}: no aligned `{e}` mesh", item.identity),
-            )
-        })
-    };
-    let stream = move |e: &str| Rng::new(config.anchor_seed, stream_of(&format!("{}/{e}", item.identity)));
-    if *method == Method::Reghead {
-        let Some(model) = reghead else { return Err(reject(Code::BadConfig, "reghead: no weights loaded".into())) };
-        let tokens = |e: &str| inputs.fields.get(e).map(|(f, s)| TokenField::from_fields(f, s, model.segmentation()));
-        let neutral_field = tokens(neutral_name)
-            .ok_or_else(|| reject(Code::MissingVoxels, format!("no voxel tokens of `{neutral_name}`")))?;
-        let graph = model.graph(&rig.anchors);
-        return Ok(Box::new(move |e: &str| {
-            target_mesh(e)?;
-            let target = tokens(e).ok_or_else(|| {
-                Rejection::identity(
-                    &item.identity,
-                    Code::MissingVoxels,
-                    format!("identity {}: no voxel tokens of `{e}`", item.identity),
-                )
-            })?;
-            // A network per target: libtorch tensors are not shared between threads (and
-            // building one from the loaded weights costs microseconds).
-            Ok(model.session().register(&rig.anchors, &graph, &neutral_field, &target, &mut stream(e)))
-        }));
+    match method {
+        Method::Reghead => network(config, neutral_name, item, inputs, rig, reghead),
+        Method::RegheadFit => {
+            let (predict, fit) = (
+                network(config, neutral_name, item, inputs, rig, reghead)?,
+                surface_fit(config, neutral_name, item, inputs, rig)?,
+            );
+            Ok(Box::new(move |e: &str| fit(e, Some(&predict(e)?))))
+        }
+        _ => {
+            let fit = surface_fit(config, neutral_name, item, inputs, rig)?;
+            Ok(Box::new(move |e: &str| fit(e, None)))
+        }
     }
-    let channels = feature_channels_of(config, &inputs.feature_source).map_err(|m| reject(Code::BadConfig, m))?;
+}
+
+fn reject_identity(item: &Item, code: Code, message: String) -> Rejection {
+    Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity))
+}
+
+/// The target's aligned mesh, or the identity's rejection.
+fn target_mesh<'a>(item: &Item, inputs: &'a Inputs, e: &str) -> Result<&'a Mesh, Rejection> {
+    inputs.meshes.get(e).ok_or_else(|| reject_identity(item, Code::MissingMesh, format!("no aligned `{e}` mesh")))
+}
+
+/// A target's own random stream (its anchors' draws do not depend on the other targets).
+fn target_stream(config: &RegisterConfig, item: &Item, e: &str) -> Rng {
+    Rng::new(config.anchor_seed, stream_of(&format!("{}/{e}", item.identity)))
+}
+
+/// The network's prediction of each target, from the voxel tokens.
+fn network<'a>(
+    config: &'a RegisterConfig,
+    neutral_name: &str,
+    item: &'a Item,
+    inputs: &'a Inputs,
+    rig: &'a Rig,
+    reghead: Option<&'a rhpipe_reghead::Registrar>,
+) -> Result<AnchorRegistration<'a>, Rejection> {
+    let Some(model) = reghead else {
+        return Err(reject_identity(item, Code::BadConfig, "reghead: no weights loaded".into()));
+    };
+    let tokens = |e: &str| inputs.fields.get(e).map(|(f, s)| TokenField::from_fields(f, s, model.segmentation()));
+    let neutral_field = tokens(neutral_name)
+        .ok_or_else(|| reject_identity(item, Code::MissingVoxels, format!("no voxel tokens of `{neutral_name}`")))?;
+    let graph = model.graph(&rig.anchors);
+    Ok(Box::new(move |e: &str| {
+        target_mesh(item, inputs, e)?;
+        let target =
+            tokens(e).ok_or_else(|| reject_identity(item, Code::MissingVoxels, format!("no voxel tokens of `{e}`")))?;
+        // A network per target: libtorch tensors are not shared between threads (and
+        // building one from the loaded weights costs microseconds).
+        Ok(model.session().register(&rig.anchors, &graph, &neutral_field, &target, &mut target_stream(config, item, e)))
+    }))
+}
+
+/// `optim` against each target's dense surface samples and voxel features.
+fn surface_fit<'a>(
+    config: &'a RegisterConfig,
+    neutral_name: &str,
+    item: &'a Item,
+    inputs: &'a Inputs,
+    rig: &'a Rig,
+) -> Result<SurfaceFit<'a>, Rejection> {
+    let channels =
+        feature_channels_of(config, &inputs.feature_source).map_err(|m| reject_identity(item, Code::BadConfig, m))?;
     if inputs.feature_source == "latent" && config.feature_channels.is_none() {
         tracing::warn!("identity {}: the voxel features are a TRELLIS latent: optim matches on segmentation only (name latent channels in register.feature_channels to use them)", item.identity);
     }
     let query_features = features_at(inputs.fields.get(neutral_name), &rig.queries, &channels);
-    Ok(Box::new(move |e: &str| {
-        let target = target_mesh(e)?;
+    Ok(Box::new(move |e: &str, start: Option<&[PivotedSimilarity]>| {
+        let target = target_mesh(item, inputs, e)?;
         // Dense samples, not the vertices: a match's position is not quantised to the
-        // reconstruction's vertex spacing.
-        let samples = SurfaceSampler::new(target).sample(config.target_samples, &mut stream(e));
+        // reconstruction's vertex spacing. (A fresh stream: `reghead_fit` matches against
+        // the samples `optim` does, and the network's draws are unchanged.)
+        let samples = SurfaceSampler::new(target).sample(config.target_samples, &mut target_stream(config, item, e));
         let points: Vec<Vec3> = samples.iter().map(|p| p.position).collect();
         let normals: Vec<Vec3> = samples.iter().map(|p| p.normal).collect();
         let target_features = features_at(inputs.fields.get(e), &points, &channels);
@@ -125,6 +163,9 @@ pub(super) fn anchor_method<'a>(
             skinning: &rig.query_skinning,
         };
         let target_side = optim::Target { points: &points, normals: &normals, features: &target_features };
-        Ok(optim::register(&source, &target_side, &config.optim).transforms)
+        Ok(match start {
+            None => optim::register(&source, &target_side, &config.optim).transforms,
+            Some(start) => optim::refine(&source, &target_side, &config.optim, start).transforms,
+        })
     }))
 }

@@ -7,7 +7,7 @@ use super::*;
 #[serde(deny_unknown_fields, default)]
 pub struct RegisterConfig {
     /// Methods to run, each giving its own rows (`method` column): `identity`, `optim`,
-    /// `reghead`, or a name of `imported` ([`Method`]).
+    /// `reghead`, `reghead_fit`, or a name of `imported` ([`Method`]).
     pub methods: Vec<String>,
     /// K: anchors on the neutral.
     pub anchors: usize,
@@ -95,6 +95,11 @@ pub enum Method {
     Optim,
     /// The learned feed-forward network (`rhpipe_reghead`).
     Reghead,
+    /// `reghead`'s prediction refined towards the target surface by `optim`'s local stage
+    /// (started from the network's transforms instead of the global stage's): rhpipe's, not
+    /// the paper's — it trades a little time for surface adherence; `reghead` stays the
+    /// paper's row.
+    RegheadFit,
     /// Predictions read from files (`register.imported`).
     Imported(String),
 }
@@ -106,6 +111,7 @@ impl Method {
             "identity" => Method::Identity,
             "optim" => Method::Optim,
             "reghead" => Method::Reghead,
+            "reghead_fit" => Method::RegheadFit,
             other => Method::Imported(other.to_string()),
         }
     }
@@ -115,13 +121,19 @@ impl Method {
             Method::Identity => "identity",
             Method::Optim => "optim",
             Method::Reghead => "reghead",
+            Method::RegheadFit => "reghead_fit",
             Method::Imported(name) => name,
         }
     }
 
     /// Whether it moves anchors (and so has a rig, anchors and transforms in its rows).
     pub fn is_anchor_method(&self) -> bool {
-        matches!(self, Method::Optim | Method::Reghead)
+        matches!(self, Method::Optim | Method::Reghead | Method::RegheadFit)
+    }
+
+    /// Whether it runs the network (and so needs `register.reghead.weights`).
+    pub fn uses_network(&self) -> bool {
+        matches!(self, Method::Reghead | Method::RegheadFit)
     }
 }
 
@@ -135,17 +147,20 @@ impl RegisterConfig {
         self.methods.iter().map(parse).collect()
     }
 
-    pub(super) fn runs(&self, method: &Method) -> bool {
-        self.methods.iter().any(|m| Method::named(m) == *method)
+    /// Whether a method of `methods` runs the network.
+    pub(super) fn runs_network(&self) -> bool {
+        self.methods.iter().any(|m| Method::named(m).uses_network())
     }
 }
 
 #[derive(Debug, thiserror::Error)]
 pub enum RegisterError {
-    #[error("register.methods names `{0}`: not `identity`, `optim`, `reghead` or a key of register.imported")]
+    #[error(
+        "register.methods names `{0}`: not `identity`, `optim`, `reghead`, `reghead_fit` or a key of register.imported"
+    )]
     UnknownMethod(String),
     #[error(
-        "register.held_out_only needs `reghead` in register.methods (its weights say which identities were trained on)"
+        "register.held_out_only needs `reghead` or `reghead_fit` in register.methods (the weights say which identities were trained on)"
     )]
     HeldOutWithoutReghead,
     #[error("register.reghead.weights: {0}")]

@@ -8,6 +8,9 @@
 //!   matching positions and voxel tokens (segmentation eye/mouth + albedo from `voxelize`).
 //! - `reghead`: the paper's feed-forward network (`rhpipe_reghead`), weights from
 //!   `register.reghead.weights` (the `train` stage writes them); the same rig as `optim`.
+//! - `reghead_fit` (rhpipe's, not the paper's): `reghead`'s transforms refined by `optim`'s
+//!   local stage towards the target surface (`rhpipe_motion::optim::refine`), for a user who
+//!   trades a little time for surface adherence.
 //! - any name in `register.imported` (ActionMesh, V2M4, T2Bs, a RegHead run, ...): one
 //!   prediction mesh per item read from the configured pattern, any topology; a mesh with
 //!   the neutral's vertex count and triangles (in any order, each keeping its winding) is a
@@ -30,12 +33,12 @@
 //! | corresponded | bool | the mesh has the neutral's topology (a blendshape) |
 //! | vertices | uint32 | vertex count of `mesh` |
 //! | mesh | binary (null if `problem`) | the prediction, `RHM1` (positions, recomputed normals, the neutral's colours/uvs/texture/labels) |
-//! | anchors | list<float32> (null unless `optim` / `reghead`) | K x 3 anchor positions on the neutral |
-//! | transforms | list<float32> (null unless `optim` / `reghead`) | K x 13 per anchor: scale, rotation (row-major 9), translation — `phi(q) = s R (q - a) + a + t` |
+//! | anchors | list<float32> (null unless `optim` / `reghead` / `reghead_fit`) | K x 3 anchor positions on the neutral |
+//! | transforms | list<float32> (null unless `optim` / `reghead` / `reghead_fit`) | K x 13 per anchor: scale, rotation (row-major 9), translation — `phi(q) = s R (q - a) + a + t` |
 //! | seconds | float64 | wall time of this expression (measured: the one column that differs between runs) |
 //! | identity_seconds | float64 | wall time of the identity's whole set for this method, anchor set-up included (the paper's "Time") |
 //! | gt_error, gt_error_eye, gt_error_mouth | float32 (null without truth) | mean per-vertex distance to the ground truth |
-//! | trained_on | bool (null unless `reghead`) | the network's weights were trained on this identity (its checkpoint says): `report` then leaves the identity out |
+//! | trained_on | bool (null unless `reghead` / `reghead_fit`) | the network's weights were trained on this identity (its checkpoint says): `report` then leaves the identity out |
 //! | problem | utf8 (null if fine) | why an imported prediction is missing or unreadable |
 
 mod anchors;
@@ -164,9 +167,9 @@ fn identity_rows(
                     });
                 }
             }
-            Method::Optim | Method::Reghead => {
+            Method::Optim | Method::Reghead | Method::RegheadFit => {
                 // The network is run on the anchor distribution it was trained on.
-                let reghead = reghead.filter(|_| method == Method::Reghead);
+                let reghead = reghead.filter(|_| method.uses_network());
                 let (anchors, fixed_anchors) = match reghead {
                     Some(model) => (
                         config.reghead.anchors.or(model.training_anchors()).unwrap_or(config.anchors),
@@ -176,8 +179,8 @@ fn identity_rows(
                 };
                 // The network predicts the anchors' transforms from voxel tokens alone: the
                 // dense queries (and their skinning) are `optim`'s, so `reghead` draws none
-                // (they are drawn after the anchors: the anchors stay the same).
-                let queries = if reghead.is_some() { 0 } else { config.queries };
+                // (they are drawn after the anchors: `reghead_fit` refines the same anchors).
+                let queries = if method == Method::Reghead { 0 } else { config.queries };
                 let rig = rig_of(neutral, &item.identity, config, anchors, queries, fixed_anchors);
                 let anchors_flat: Vec<f32> = rig.anchors.iter().flatten().copied().collect();
                 let register_to = anchor_method(&method, config, neutral_name, item, inputs, &rig, reghead)?;
@@ -229,9 +232,9 @@ fn identity_rows(
     Ok(rows)
 }
 
-/// The network's weights when `reghead` is one of `register.methods`.
+/// The network's weights when `reghead` or `reghead_fit` is one of `register.methods`.
 fn load_reghead(config: &RegisterConfig) -> Result<Option<rhpipe_reghead::Registrar>, RegisterError> {
-    match config.runs(&Method::Reghead) {
+    match config.runs_network() {
         true => Ok(Some(rhpipe_reghead::Registrar::load(&config.reghead.weights, &config.reghead.device)?)),
         false => Ok(None),
     }
@@ -307,7 +310,7 @@ impl Stage for Register {
                 .collect()
         };
         let mut files: Vec<PathBuf> = config.ground_truth.as_deref().map(walk).unwrap_or_default();
-        if config.runs(&Method::Reghead) {
+        if config.runs_network() {
             files.push(config.reghead.weights.clone());
         }
         for pattern in config.imported.values() {
@@ -330,7 +333,7 @@ impl Stage for Register {
         items: &[Item],
     ) -> Result<ShardOutput, StageError> {
         config.parsed_methods()?;
-        if config.held_out_only && !config.runs(&Method::Reghead) {
+        if config.held_out_only && !config.runs_network() {
             return Err(RegisterError::HeldOutWithoutReghead.into());
         }
         // The network is loaded once per shard; a missing or foreign checkpoint fails the
@@ -412,7 +415,7 @@ impl Stage for Register {
             ));
         }
         text.push_str("(gt_error: mean per-vertex distance to the ground-truth blendshape, head size = 1, every expression incl. the neutral)");
-        if config.runs(&Method::Reghead) {
+        if config.runs_network() {
             // `dag` and `status` list `train` as missing when it never ran: say where the
             // network came from instead.
             text.push_str(&format!(
