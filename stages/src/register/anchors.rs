@@ -86,6 +86,7 @@ pub(super) fn anchor_method<'a>(
             );
             Ok(Box::new(move |e: &str| fit(e, Some(&predict(e)?))))
         }
+        // `optim` (the other anchor method: `identity` and imported ones have no anchors).
         _ => {
             let fit = surface_fit(config, neutral_name, item, inputs, rig)?;
             Ok(Box::new(move |e: &str| fit(e, None)))

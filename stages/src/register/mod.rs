@@ -170,16 +170,21 @@ fn identity_rows(
             Method::Optim | Method::Reghead | Method::RegheadFit => {
                 // The network is run on the anchor distribution it was trained on.
                 let reghead = reghead.filter(|_| method.uses_network());
+                // `reghead_fit` refines at `optim`'s K (the budget it is compared at: the
+                // network runs at any K, and the surface fit needs the anchors).
                 let (anchors, fixed_anchors) = match reghead {
                     Some(model) => (
-                        config.reghead.anchors.or(model.training_anchors()).unwrap_or(config.anchors),
+                        match method {
+                            Method::RegheadFit => config.reghead.anchors.unwrap_or(config.anchors),
+                            _ => config.reghead.anchors.or(model.training_anchors()).unwrap_or(config.anchors),
+                        },
                         config.fixed_anchors || model.training_fixed_anchors(),
                     ),
                     None => (config.anchors, config.fixed_anchors),
                 };
                 // The network predicts the anchors' transforms from voxel tokens alone: the
                 // dense queries (and their skinning) are `optim`'s, so `reghead` draws none
-                // (they are drawn after the anchors: `reghead_fit` refines the same anchors).
+                // (they are drawn after the anchors, which they leave unchanged).
                 let queries = if method == Method::Reghead { 0 } else { config.queries };
                 let rig = rig_of(neutral, &item.identity, config, anchors, queries, fixed_anchors);
                 let anchors_flat: Vec<f32> = rig.anchors.iter().flatten().copied().collect();
