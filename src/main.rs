@@ -3,16 +3,12 @@
 //! `limit`, `table`), every other one overrides the config.
 
 mod args;
-mod blendshapes;
-mod inspect;
-mod retarget;
-mod slurm;
-mod sweep;
-mod view;
+mod commands;
 
-use args::{Backend, CommandArgs, Control};
+use args::{Backend, CommandArgs};
 use clap::{Parser, Subcommand};
-use rhpipe_engine::{ConfigError, ConfigTree, Engine, EngineError, RunOptions, StageOutcome};
+use commands::{blendshapes, fixture, inspect, retarget, run, slurm, sweep, view};
+use rhpipe_engine::{ConfigError, ConfigTree, Engine, EngineError};
 use rhpipe_slurm::SlurmProfile;
 use std::io::IsTerminal;
 use std::process::ExitCode;
@@ -21,10 +17,10 @@ use std::process::ExitCode;
 const DEFAULT_MANIFEST: &str = "manifests/fixture.yaml";
 
 /// Exit codes (documented in the README, "Command line").
-const EXIT_FAILURE: u8 = 1;
+pub(crate) const EXIT_FAILURE: u8 = 1;
 const EXIT_USAGE: u8 = 2;
-const EXIT_REJECTED_STRICT: u8 = 3;
-const EXIT_INTERRUPTED: u8 = 130;
+pub(crate) const EXIT_REJECTED_STRICT: u8 = 3;
+pub(crate) const EXIT_INTERRUPTED: u8 = 130;
 
 #[derive(Parser)]
 #[command(name = "rhpipe", version, about = "RegHead blendshape dataset pipeline", disable_help_subcommand = true)]
@@ -260,92 +256,4 @@ fn report_config_error(command: &str, raw: &[String], error: &EngineError) {
             eprintln!("hint: rhpipe {command} {}", fixed.join(" "));
         }
     }
-}
-
-/// Writes the fixture of the config's `fixture:` section (always with `rhpipe fixture`; for a
-/// run only when `fixture.generate=true` and it is missing or was made differently).
-pub(crate) fn fixture(engine: &Engine, always: bool) -> anyhow::Result<()> {
-    let config: rhpipe_fixture::FixtureConfig = engine.tree().section("fixture")?;
-    if !always && !config.generate {
-        return Ok(());
-    }
-    let vocabulary = &engine.config().vocabulary;
-    let started = std::time::Instant::now();
-    let generated = if always {
-        rhpipe_fixture::generate(&config, &vocabulary.expressions, &vocabulary.neutral)?;
-        true
-    } else {
-        rhpipe_fixture::ensure(&config, &vocabulary.expressions, &vocabulary.neutral)?
-    };
-    if generated {
-        tracing::info!(out = %config.out.display(), identities = config.identities, seconds = format!("{:.1}", started.elapsed().as_secs_f64()), "fixture written");
-    }
-    Ok(())
-}
-
-pub(crate) fn run(engine: &Engine, control: &Control, command: &str, raw: &[String]) -> anyhow::Result<ExitCode> {
-    fixture(engine, false)?;
-    let cancel = engine.cancel_flag();
-    let _ = ctrlc::set_handler(move || {
-        if cancel.swap(true, std::sync::atomic::Ordering::SeqCst) {
-            std::process::exit(i32::from(EXIT_INTERRUPTED));
-        }
-        eprintln!("interrupt: finishing the shards in flight (Ctrl-C again to abort now)");
-    });
-    let options = RunOptions {
-        target: control.stage.clone(),
-        only: control.only,
-        shard: control.shard,
-        force: control.force,
-        dry_run: control.dry_run,
-    };
-    let reports = engine.run(&options).inspect_err(|e| {
-        if e.is_transient() {
-            eprintln!("hint: to resume, run the same command again: rhpipe {command} {}", raw.join(" "));
-        }
-    })?;
-    let mut total_rejected = 0;
-    if !options.dry_run {
-        println!("outputs: {} (rhpipe show stage=NAME)", engine.store().layout().outputs_pattern());
-    }
-    for report in &reports {
-        let rejected: usize = report.rejected_by_code.values().sum();
-        total_rejected += rejected;
-        let what = match &report.outcome {
-            StageOutcome::Fresh => "fresh: nothing to do".to_string(),
-            StageOutcome::WouldRun(why) => format!("would run ({why})"),
-            StageOutcome::Ran { shards_run, shards_cached } => {
-                format!("ran {shards_run} shard(s), {shards_cached} cached")
-            }
-        };
-        println!(
-            "{:<10} {:<40} {:>7} rows {:>5} rejected  key {}",
-            report.name, what, report.rows, rejected, report.key
-        );
-    }
-    if total_rejected > 0 {
-        println!("rejections by reason:");
-        for report in &reports {
-            for (code, n) in &report.rejected_by_code {
-                println!("  {:<10} {:<22} {n}", report.name, code);
-            }
-        }
-        let stage = reports.iter().rev().find(|r| !r.rejected_by_code.is_empty()).map(|r| r.name).unwrap_or("ingest");
-        println!("details: rhpipe show stage={stage} table=rejections{}", control.manifest_arg());
-    }
-    if !options.dry_run {
-        for report in &reports {
-            // A stage with shards still missing (a `shard=I/N` task) has nothing to sum up yet.
-            match engine.summary(report.name) {
-                Ok(Some(summary)) => println!("\n{}:\n{summary}", report.name),
-                Ok(None) | Err(EngineError::NotCached { .. }) => {}
-                Err(e) => tracing::warn!("no summary for {}: {e}", report.name),
-            }
-        }
-    }
-    if total_rejected > 0 && control.strict {
-        eprintln!("error: {total_rejected} item(s) rejected and strict=true");
-        return Ok(ExitCode::from(EXIT_REJECTED_STRICT));
-    }
-    Ok(ExitCode::SUCCESS)
 }

@@ -1,9 +1,9 @@
 //! `rhpipe retarget`, `rhpipe retarget-train` and `rhpipe retarget-take`: human face tracking
 //! drives the registered blendshapes (paper Sec. 3.5; the library is `retarget/`).
 
+use super::blendshapes::sets_of;
 use crate::args::CommandKeys;
 use crate::args::Control;
-use crate::blendshapes::sets_of;
 use anyhow::Context;
 use rhpipe_engine::Engine;
 use rhpipe_geometry::gltf_io::{write_animated_glb, WeightsAnimation};

@@ -149,7 +149,7 @@ pub fn sweep(raw: &[String]) -> anyhow::Result<ExitCode> {
             stage_args.extend(stage.as_ref().map(|s| format!("stage={s}")));
             let parsed = CommandArgs::parse(&stage_args)?;
             let built = crate::build_engine(&parsed).map_err(|e| anyhow::anyhow!("variant {label}: {e}"))?;
-            let code = crate::run(&built, &parsed.control, "run", &stage_args)?;
+            let code = super::run(&built, &parsed.control, "run", &stage_args)?;
             if code != ExitCode::SUCCESS {
                 return Ok(code);
             }

@@ -34,7 +34,7 @@ pub fn print_slurm_states(stages: &[rhpipe_slurm::StageState]) -> usize {
 }
 
 pub fn run_slurm(engine: &Engine, control: &Control, raw: &[String]) -> anyhow::Result<ExitCode> {
-    crate::fixture(engine, false)?;
+    super::fixture(engine, false)?;
     if !rhpipe_slurm::commands::available() {
         anyhow::bail!("backend=slurm: `sbatch` is not on PATH (is this a Slurm login node?)");
     }
