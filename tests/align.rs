@@ -89,7 +89,7 @@ fn write_dataset(root: &Path) -> Vec<String> {
         .map(|e| e.path().file_stem().unwrap().to_string_lossy().into_owned())
         .collect();
     // The release vocabulary, in its order.
-    let order = rhpipe_engine::Vocabulary::default().expressions;
+    let order = rhpipe_stages::release::vocabulary().expressions;
     assert_eq!(vocabulary.len(), order.len());
     for (identity, size, glb) in [("id000", 0.8f32, true), ("id001", 1.7f32, false)] {
         std::fs::create_dir_all(root.join("images").join(identity)).unwrap();

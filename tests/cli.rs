@@ -322,6 +322,26 @@ fn stage_tables_are_declared_once() {
     assert!(found.is_empty(), "columns or upstreams named by a string:\n{}", found.join("\n"));
 }
 
+/// The engine is generic: it names no expression of the RegHead vocabulary (the stages'
+/// registry gives the default `vocabulary:`).
+#[test]
+fn the_engine_knows_no_dataset_vocabulary() {
+    let expressions = rhpipe_stages::release::vocabulary().expressions;
+    let found: Vec<String> = crate_sources()
+        .into_iter()
+        .filter(|(path, _)| path.starts_with("pipeline/engine/"))
+        .flat_map(|(path, text)| {
+            let named: Vec<String> = expressions
+                .iter()
+                .filter(|e| text.contains(&format!("\"{e}\"")))
+                .map(|e| format!("{path}: {e}"))
+                .collect();
+            named
+        })
+        .collect();
+    assert!(found.is_empty(), "the engine names the dataset's expressions:\n{}", found.join("\n"));
+}
+
 /// Every `.rs` file of the crates outside `tests/` folders: (path from the root, text).
 fn crate_sources() -> Vec<(String, String)> {
     let root = repo_root();

@@ -30,7 +30,10 @@ fn sections() -> Vec<Section> {
             key: "",
             root: "EngineConfig",
             sources: &["pipeline/engine/src/registry.rs", "pipeline/engine/src/context.rs"],
-            default: yaml(rhpipe_engine::EngineConfig::default()),
+            default: yaml(rhpipe_engine::EngineConfig {
+                vocabulary: release::vocabulary(),
+                ..rhpipe_engine::EngineConfig::default()
+            }),
         },
         Section {
             key: "fixture",

@@ -226,7 +226,7 @@ fn write_meshes(meshes: &Path, identity: &str, bad: Option<&BadMesh>) {
     std::fs::create_dir_all(&dir).unwrap();
     let size = 0.6 + (identity.len() % 5) as f32 * 0.2;
     let neutral = head(size);
-    for (k, expression) in rhpipe_engine::Vocabulary::default().expressions.iter().enumerate() {
+    for (k, expression) in rhpipe_stages::release::vocabulary().expressions.iter().enumerate() {
         let mut mesh = neutral.clone();
         for p in &mut mesh.positions {
             if p[1] < -0.2 * size && p[2] > 0.1 * size {

@@ -173,7 +173,7 @@ fn register_scores_methods_exports_and_blends() {
     for (identity, mesh) in &neutral {
         std::fs::create_dir_all(obj_predictions.join(identity)).unwrap();
         let regrouped: Vec<[u32; 3]> = mesh.triangles.iter().rev().map(|&[a, b, c]| [b, c, a]).collect();
-        for e in &rhpipe_engine::Vocabulary::default().expressions {
+        for e in &rhpipe_stages::release::vocabulary().expressions {
             let plain = rhpipe_geometry::Mesh {
                 positions: mesh.positions.clone(),
                 triangles: regrouped.clone(),

@@ -44,7 +44,7 @@ fn floats(batch: &rhpipe_engine::arrow::record_batch::RecordBatch, name: &str) -
 fn lower_half_moved(k: usize, _: &str, mesh: &rhpipe_geometry::Mesh) -> rhpipe_geometry::Mesh {
     let (lo, hi) = mesh.bounds();
     let middle = 0.5 * (lo[1] + hi[1]);
-    let expressions = rhpipe_engine::Vocabulary::default().expressions.len();
+    let expressions = rhpipe_stages::release::vocabulary().expressions.len();
     let shift = 0.03 * (hi[1] - lo[1]) * k as f32 / expressions as f32;
     mesh.with_positions(
         mesh.positions.iter().map(|p| if p[1] < middle { [p[0], p[1] - shift, p[2]] } else { *p }).collect(),
@@ -92,7 +92,7 @@ fn a_take_drives_every_identity_into_animated_glbs_a_table_and_a_strip() {
     assert_eq!(batch.num_rows(), 360);
     let frames = batch.column_by_name("frame").unwrap().as_any().downcast_ref::<UInt32Array>().unwrap().clone();
     assert_eq!(frames.value(359), 359);
-    let targets: Vec<String> = rhpipe_engine::Vocabulary::default().expressions[1..].to_vec();
+    let targets: Vec<String> = rhpipe_stages::release::vocabulary().expressions[1..].to_vec();
     let csv = std::fs::read_to_string(out.join("weights.csv")).unwrap();
     let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
     assert_eq!(header[2..header.len() - 4], targets.iter().map(String::as_str).collect::<Vec<_>>()[..]);

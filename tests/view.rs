@@ -87,7 +87,7 @@ fn regions_moved(expression: &str, neutral: &Mesh) -> Mesh {
 /// The aligned neutrals (canonical frame, where the viewer's camera looks) edited into an
 /// imported method.
 fn write_moved_method(cache: &Path, out: &Path) {
-    let vocabulary = rhpipe_engine::Vocabulary::default();
+    let vocabulary = rhpipe_stages::release::vocabulary();
     let batches = read_output(cache, "align", false);
     for row in rhpipe_stages::align::AlignedMesh::read(&batches).unwrap() {
         if row.expression != vocabulary.neutral {
@@ -158,7 +158,7 @@ fn the_viewer_shows_what_rhpipe_computes_in_a_real_browser() {
     rhpipe_in("run", w, &["stage=align".into()]);
     write_moved_method(&w.join("cache"), &w.join("moved"));
     rhpipe_in("run", w, &["stage=register".into()]);
-    let vocabulary = rhpipe_engine::Vocabulary::default();
+    let vocabulary = rhpipe_stages::release::vocabulary();
     let targets: Vec<String> = vocabulary.expressions.iter().filter(|e| **e != vocabulary.neutral).cloned().collect();
 
     // An animation to play: the synthetic take on one identity.

@@ -28,7 +28,7 @@ pub fn bench_fixture(args: &[String]) -> anyhow::Result<()> {
         Some(dir) => dir,
         None => {
             config.out = out.unwrap_or_else(|| work.path().join("fixture"));
-            let vocabulary = rhpipe_engine::Vocabulary::default();
+            let vocabulary = rhpipe_stages::release::vocabulary();
             let start = Instant::now();
             rhpipe_fixture::generate(&config, &vocabulary.expressions, &vocabulary.neutral)?;
             println!(

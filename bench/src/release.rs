@@ -25,7 +25,7 @@ pub fn bench_release(args: &[String]) -> anyhow::Result<()> {
     }
     let work = tempfile::tempdir()?;
     let root = out.unwrap_or_else(|| work.path().to_path_buf());
-    let vocabulary = rhpipe_engine::Vocabulary::default();
+    let vocabulary = rhpipe_stages::release::vocabulary();
     let images = tiny_images(&vocabulary.expressions)?;
     println!(
         "release benchmark: tiny {}-byte JPEGs, {per_tar} identities per tar, {} threads",

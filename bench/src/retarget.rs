@@ -50,7 +50,7 @@ pub fn bench_retarget(args: &[String]) -> anyhow::Result<()> {
             _ => anyhow::bail!("unknown argument `{arg}`; expected python=true|false"),
         }
     }
-    let vocabulary = rhpipe_engine::Vocabulary::default();
+    let vocabulary = rhpipe_stages::release::vocabulary();
     let mapping = Mapping::default_for(&vocabulary.expressions, &vocabulary.neutral)?;
     let mlp = Mlp::load(&bundled_model_path(), &mapping.targets)?;
     let vectors = samples(1, 9, 200_000);

@@ -35,10 +35,11 @@ pub mod voxelize;
 
 use rhpipe_engine::Registry;
 
-/// Every stage, in dependency order.
+/// Every stage, in dependency order, and the release's vocabulary as the default.
 pub fn registry() -> Registry {
     let mut registry = Registry::new();
     registry
+        .with_vocabulary(release::vocabulary())
         .register(ingest::Ingest::default())
         .register(catalog::Catalog)
         .register(import::Import)

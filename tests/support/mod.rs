@@ -250,7 +250,7 @@ pub fn write_blendshape_method(
     out: &Path,
     edit: impl Fn(usize, &str, &rhpipe_geometry::Mesh) -> rhpipe_geometry::Mesh,
 ) {
-    let vocabulary = rhpipe_engine::Vocabulary::default();
+    let vocabulary = rhpipe_stages::release::vocabulary();
     for entry in std::fs::read_dir(meshes).unwrap().flatten() {
         let identity = entry.file_name().to_string_lossy().to_string();
         let Some(neutral) = std::fs::read_dir(entry.path())

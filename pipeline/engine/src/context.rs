@@ -20,25 +20,10 @@ pub struct Vocabulary {
 }
 
 impl Default for Vocabulary {
-    /// The 10-expression vocabulary of the RegHead release, whose neutral reference is
-    /// `open_m_open_e`.
+    /// None: the engine knows no dataset. A binary's registry gives its dataset's
+    /// (`Registry::with_vocabulary`); an empty one fails validation.
     fn default() -> Self {
-        let expressions = [
-            "open_m_open_e",
-            "halfo_m_o_e",
-            "close_m_o_e",
-            "close_m_halfo_e",
-            "close_m_0_25o_e",
-            "close_m_0_75o_e",
-            "close_m_close_e",
-            "close_m_smile",
-            "raise_eyebrows",
-            "frown",
-        ];
-        Vocabulary {
-            expressions: expressions.iter().map(|s| s.to_string()).collect(),
-            neutral: "open_m_open_e".to_string(),
-        }
+        Vocabulary { expressions: Vec::new(), neutral: String::new() }
     }
 }
 

@@ -121,6 +121,8 @@ impl<S: Stage> DynStage for S {
 #[derive(Default)]
 pub struct Registry {
     pub(crate) stages: Vec<Box<dyn DynStage>>,
+    /// The default `vocabulary:` of the configs (the dataset's: the engine knows none).
+    vocabulary: Vocabulary,
 }
 
 impl Registry {
@@ -143,13 +145,20 @@ impl Registry {
         self
     }
 
+    /// The dataset's expressions and neutral: the default of `vocabulary:`.
+    pub fn with_vocabulary(&mut self, vocabulary: Vocabulary) -> &mut Self {
+        self.vocabulary = vocabulary;
+        self
+    }
+
     pub fn names(&self) -> Vec<&'static str> {
         self.stages.iter().map(|s| s.name()).collect()
     }
 
     /// The built-in defaults: the engine's top-level keys and every stage's section.
     pub fn default_config(&self) -> Value {
-        let mut root = match serde_yaml::to_value(EngineConfig::default()) {
+        let engine = EngineConfig { vocabulary: self.vocabulary.clone(), ..EngineConfig::default() };
+        let mut root = match serde_yaml::to_value(engine) {
             Ok(Value::Mapping(map)) => map,
             _ => Mapping::new(),
         };

@@ -12,6 +12,13 @@ use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
+/// A registry for the toy stages, with a toy vocabulary (the engine knows no dataset's).
+fn toy_registry() -> Registry {
+    let mut registry = Registry::new();
+    registry.with_vocabulary(Vocabulary { expressions: vec!["a".into(), "b".into(), "c".into()], neutral: "a".into() });
+    registry
+}
+
 fn schema() -> SchemaRef {
     Arc::new(Schema::new(vec![
         Field::new("identity", DataType::Utf8, false),
@@ -78,7 +85,7 @@ impl Stage for Sink {
 }
 
 fn engine(cache: &std::path::Path) -> Engine {
-    let mut registry = Registry::new();
+    let mut registry = toy_registry();
     registry.register(Source).register(Sink);
     let mut tree = ConfigTree::new(registry.default_config());
     let base: serde_yaml::Value =

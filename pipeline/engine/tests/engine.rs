@@ -17,6 +17,13 @@ fn schema() -> SchemaRef {
     ]))
 }
 
+/// A registry for the toy stages, with a toy vocabulary (the engine knows no dataset's).
+fn toy_registry() -> Registry {
+    let mut registry = Registry::new();
+    registry.with_vocabulary(Vocabulary { expressions: vec!["a".into(), "b".into(), "c".into()], neutral: "a".into() });
+    registry
+}
+
 fn table(rows: &[(String, String, u64)]) -> RecordBatch {
     let ids: ArrayRef = Arc::new(rows.iter().map(|r| Some(r.0.as_str())).collect::<StringArray>());
     let exprs: ArrayRef = Arc::new(rows.iter().map(|r| Some(r.1.as_str())).collect::<StringArray>());
@@ -142,7 +149,7 @@ impl Stage for Total {
 }
 
 fn engine(cache: &std::path::Path, overrides: &[&str]) -> Engine {
-    let mut registry = Registry::new();
+    let mut registry = toy_registry();
     registry.register(Source).register(Double).register(Total);
     let mut tree = ConfigTree::new(registry.default_config());
     let base: serde_yaml::Value = serde_yaml::from_str(&format!(
@@ -267,7 +274,7 @@ fn the_global_output_is_bit_identical_for_any_shard_count_and_thread_count() {
 #[test]
 fn unknown_config_in_a_typed_section_is_rejected() {
     let dir = tempfile::tempdir().unwrap();
-    let mut registry = Registry::new();
+    let mut registry = toy_registry();
     registry.register(Source);
     let mut tree = ConfigTree::new(registry.default_config());
     tree.apply(&overrides::parse_override(&format!("cache={}", dir.path().display())).unwrap()).unwrap();
@@ -319,7 +326,7 @@ impl Stage for Reader {
 #[test]
 fn a_missing_input_of_one_stage_does_not_stop_planning_or_other_stages() {
     let dir = tempfile::tempdir().unwrap();
-    let mut registry = Registry::new();
+    let mut registry = toy_registry();
     registry.register(Source).register(Reader);
     let mut tree = ConfigTree::new(registry.default_config());
     let file = dir.path().join("later.csv");
@@ -444,7 +451,7 @@ impl<const READ_TYPO: bool> Stage for Careless<READ_TYPO> {
 }
 
 fn careless_engine<const READ_TYPO: bool>(cache: &std::path::Path) -> Result<Engine, EngineError> {
-    let mut registry = Registry::new();
+    let mut registry = toy_registry();
     registry.register(Source).register(Careless::<READ_TYPO>);
     let mut tree = ConfigTree::new(registry.default_config());
     let base: serde_yaml::Value =
@@ -514,7 +521,7 @@ impl Stage for Narrow {
 #[test]
 fn a_stage_gets_only_the_upstream_columns_it_declares() {
     let dir = tempfile::tempdir().unwrap();
-    let mut registry = Registry::new();
+    let mut registry = toy_registry();
     registry.register(Source).register(Double).register(Narrow);
     let mut tree = ConfigTree::new(registry.default_config());
     let base: serde_yaml::Value = serde_yaml::from_str(&format!(
@@ -608,7 +615,7 @@ impl Stage for Streaming {
 fn a_streamed_column_is_read_value_by_value_at_the_same_and_another_shard_count() {
     let dir = tempfile::tempdir().unwrap();
     let engine = |shards: u32| {
-        let mut registry = Registry::new();
+        let mut registry = toy_registry();
         registry.register(Source).register(Blob).register(Streaming);
         let mut tree = ConfigTree::new(registry.default_config());
         let base: serde_yaml::Value = serde_yaml::from_str(&format!("{{cache: '{}', shards: {shards}, vocabulary: {{expressions: [a, b, c], neutral: a}}, source: {{identities: 7}}}}", dir.path().display())).unwrap();

@@ -16,6 +16,27 @@ use std::path::{Path, PathBuf};
 mod webdataset;
 pub use webdataset::scan_release;
 
+/// The 10-expression vocabulary of the RegHead release, whose neutral reference is
+/// `open_m_open_e`: the default `vocabulary:` (`crate::registry`).
+pub fn vocabulary() -> Vocabulary {
+    let expressions = [
+        "open_m_open_e",
+        "halfo_m_o_e",
+        "close_m_o_e",
+        "close_m_halfo_e",
+        "close_m_0_25o_e",
+        "close_m_0_75o_e",
+        "close_m_close_e",
+        "close_m_smile",
+        "raise_eyebrows",
+        "frown",
+    ];
+    Vocabulary {
+        expressions: expressions.iter().map(|s| s.to_string()).collect(),
+        neutral: "open_m_open_e".to_string(),
+    }
+}
+
 #[derive(Debug, Default)]
 pub struct ReleaseIndex {
     /// Accepted identities, each with one image per vocabulary expression, in vocabulary order.
