@@ -350,7 +350,12 @@ fn reghead_committed_trained_and_held_out(work: &Path, neutral: &BTreeMap<String
     // register.held_out_only: every method registers id000 alone; `reghead_fit` refines the
     // (4-step, worse than no motion) network's prediction towards the surface: closer to the
     // truth than either.
-    let with_fit = ["register.methods=[identity,reghead,reghead_fit]".into(), "register.held_out_only=true".into()];
+    // (At the tiny network's K = 200: `reghead_fit` would refine at `optim`'s 3000.)
+    let with_fit = [
+        "register.methods=[identity,reghead,reghead_fit]".into(),
+        "register.held_out_only=true".into(),
+        "register.reghead.anchors=200".into(),
+    ];
     run(&[args(work, &scored), with_fit.to_vec()].concat());
     let registered: Vec<(String, String)> = read_output(&cache, "register", false)
         .iter()

@@ -17,7 +17,7 @@ pub fn sets_of(engine: &Engine, control: &Control, default_method: &str) -> anyh
     anyhow::ensure!(stage == "register", "stage={stage}: blendshapes come from stage=register");
     let method = control.method.as_deref().unwrap_or(default_method);
     let output = engine.read_output(stage)?;
-    blendshape_sets(&output, method, &engine.config().vocabulary).map_err(anyhow::Error::msg)
+    Ok(blendshape_sets(&output, method, &engine.config().vocabulary)?)
 }
 
 /// One `<out>/<identity>.glb` per identity: the neutral as the base mesh (with its
@@ -66,7 +66,7 @@ pub fn blend(engine: &Engine, control: &Control) -> anyhow::Result<()> {
             sets.iter().map(|s| s.identity.as_str()).collect::<Vec<_>>().join(", ")
         )
     })?;
-    let mesh = set.blend(&weights).map_err(anyhow::Error::msg)?;
+    let mesh = set.blend(&weights)?;
     let out = control.out.clone().unwrap_or_else(|| format!("{identity}_blend.png").into());
     // The blended mesh itself, for other tools (and the viewer's test: three.js must agree).
     if out.extension().is_some_and(|e| e.eq_ignore_ascii_case("glb")) {

@@ -32,6 +32,8 @@ pub enum ViewError {
     Mesh(#[from] rhpipe_geometry::MeshError),
     #[error("{0}")]
     Data(String),
+    #[error(transparent)]
+    Blendshapes(#[from] rhpipe_stages::register::BlendshapeError),
     #[error(
         "three.js is not at {}: `bash scripts/setup.sh` installs it (npm `three`), or name another with three=DIR",
         .0.display()

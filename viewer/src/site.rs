@@ -122,7 +122,7 @@ pub fn write_site(engine: &Engine, options: &ViewOptions) -> Result<Site, ViewEr
     let mut methods = Vec::new();
     let mut sets: BTreeMap<String, BTreeMap<String, BlendshapeSet>> = BTreeMap::new();
     for method in options.methods.clone().unwrap_or_else(|| config.methods.clone()) {
-        let found = blendshape_sets(&register, &method, vocabulary).map_err(ViewError::Data)?;
+        let found = blendshape_sets(&register, &method, vocabulary)?;
         let found: BTreeMap<String, BlendshapeSet> =
             found.into_iter().filter(|s| wanted(&s.identity)).map(|s| (s.identity.clone(), s)).collect();
         if found.is_empty() {

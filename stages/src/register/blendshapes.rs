@@ -2,6 +2,19 @@
 
 use super::*;
 
+/// Why blendshapes could not be read or blended.
+#[derive(Debug, thiserror::Error)]
+pub enum BlendshapeError {
+    #[error("identity {identity} has no blendshape `{name}` (it has: {available})")]
+    UnknownTarget { identity: String, name: String, available: String },
+    #[error("register has no rows for method `{method}` (it has: {available})")]
+    UnknownMethod { method: String, available: String },
+    #[error("identity {identity}, expression {expression}: {source}")]
+    CorruptMesh { identity: String, expression: String, source: encode::DecodeError },
+    #[error(transparent)]
+    Table(#[from] table::TableError),
+}
+
 /// One identity's corresponded blendshapes for a method: the neutral and, in vocabulary
 /// order, every other expression in the neutral's topology.
 pub struct BlendshapeSet {
@@ -24,16 +37,15 @@ impl BlendshapeSet {
     }
 
     /// `v(w) = v0 + sum_t w_t (v_t - v0)`, normals recomputed. Unknown names are an error.
-    pub fn blend(&self, weights: &[(String, f32)]) -> Result<Mesh, String> {
+    pub fn blend(&self, weights: &[(String, f32)]) -> Result<Mesh, BlendshapeError> {
         let mut positions = self.neutral.positions.clone();
         for (name, w) in weights {
-            let (_, target) = self.targets.iter().find(|(t, _)| t == name).ok_or_else(|| {
-                format!(
-                    "identity {} has no blendshape `{name}` (it has: {})",
-                    self.identity,
-                    self.targets.iter().map(|(t, _)| t.as_str()).collect::<Vec<_>>().join(", ")
-                )
-            })?;
+            let (_, target) =
+                self.targets.iter().find(|(t, _)| t == name).ok_or_else(|| BlendshapeError::UnknownTarget {
+                    identity: self.identity.clone(),
+                    name: name.clone(),
+                    available: self.targets.iter().map(|(t, _)| t.as_str()).collect::<Vec<_>>().join(", "),
+                })?;
             for (p, (t, v0)) in positions.iter_mut().zip(target.positions.iter().zip(&self.neutral.positions)) {
                 for k in 0..3 {
                     p[k] += w * (t[k] - v0[k]);
@@ -50,21 +62,23 @@ pub fn blendshape_sets(
     output: &[RecordBatch],
     method: &str,
     vocabulary: &rhpipe_engine::Vocabulary,
-) -> Result<Vec<BlendshapeSet>, String> {
+) -> Result<Vec<BlendshapeSet>, BlendshapeError> {
     let mut by_identity: BTreeMap<String, BTreeMap<String, Mesh>> = BTreeMap::new();
     let mut methods = std::collections::BTreeSet::new();
-    for row in Registered::read(output).map_err(|e| e.to_string())? {
+    for row in Registered::read(output)? {
         let Registered { identity, expression, method: row_method, .. } = row;
         methods.insert(row_method.to_string());
         let Some(bytes) = row.mesh.filter(|_| row_method == method && row.corresponded) else { continue };
-        let mesh = encode::decode(bytes).map_err(|e| format!("identity {identity}, expression {expression}: {e}"))?;
+        let mesh = encode::decode(bytes).map_err(|source| BlendshapeError::CorruptMesh {
+            identity: identity.to_string(),
+            expression: expression.to_string(),
+            source,
+        })?;
         by_identity.entry(identity.to_string()).or_default().insert(expression.to_string(), mesh);
     }
     if !methods.contains(method) {
-        return Err(format!(
-            "register has no rows for method `{method}` (it has: {})",
-            methods.into_iter().collect::<Vec<_>>().join(", ")
-        ));
+        let available = methods.into_iter().collect::<Vec<_>>().join(", ");
+        return Err(BlendshapeError::UnknownMethod { method: method.to_string(), available });
     }
     let mut sets = Vec::new();
     for (identity, mut meshes) in by_identity {

@@ -59,7 +59,7 @@ use imported::*;
 use inputs::reconstruction_digests;
 use schema::Row;
 
-pub use blendshapes::{blendshape_sets, BlendshapeSet};
+pub use blendshapes::{blendshape_sets, BlendshapeError, BlendshapeSet};
 pub use config::{Method, RegheadMethodConfig, RegisterConfig, RegisterError};
 pub(crate) use inputs::{decoded_inputs, gather_inputs, Inputs, Pending};
 pub use schema::{Outcome, Registered, Score, SCORE_COLUMNS};

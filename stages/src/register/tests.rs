@@ -24,5 +24,5 @@ fn blending_is_linear_in_the_weights() {
     assert_eq!(set.blend(&[("up".into(), 1.0)]).unwrap().positions, up.positions);
     let half = set.blend(&[("up".into(), 0.5)]).unwrap();
     assert!((half.positions[0][1] - (neutral.positions[0][1] + 0.05)).abs() < 1e-6);
-    assert!(set.blend(&[("down".into(), 1.0)]).unwrap_err().contains("no blendshape `down`"));
+    assert!(set.blend(&[("down".into(), 1.0)]).unwrap_err().to_string().contains("no blendshape `down`"));
 }
