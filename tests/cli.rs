@@ -331,12 +331,11 @@ fn the_engine_knows_no_dataset_vocabulary() {
         .into_iter()
         .filter(|(path, _)| path.starts_with("pipeline/engine/"))
         .flat_map(|(path, text)| {
-            let named: Vec<String> = expressions
+            expressions
                 .iter()
                 .filter(|e| text.contains(&format!("\"{e}\"")))
                 .map(|e| format!("{path}: {e}"))
-                .collect();
-            named
+                .collect::<Vec<_>>()
         })
         .collect();
     assert!(found.is_empty(), "the engine names the dataset's expressions:\n{}", found.join("\n"));

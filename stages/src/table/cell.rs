@@ -29,7 +29,7 @@ pub trait Cell<'a>: Sized {
     /// The column of this cell's type; `None` when the array has another type.
     fn column(array: &'a ArrayRef) -> Option<Self::Column>;
     fn is_valid(column: Self::Column, i: usize) -> bool;
-    /// Row `i`'s value (a null reads as `Option`'s `None`, the default for others).
+    /// Row `i`'s value (a null reads as `Option`'s `None`; other cells read non-null columns).
     fn get(column: Self::Column, i: usize) -> Self;
     /// The column of these values (`None`: null).
     fn build<'r>(values: impl Iterator<Item = Option<&'r Self>> + Clone) -> Result<ArrayRef, TableError>
@@ -61,80 +61,12 @@ impl<'a, T: Cell<'a>> Cell<'a> for Option<T> {
     }
 }
 
-impl<'a> Cell<'a> for &'a str {
-    type Column = &'a StringArray;
-
-    fn data_type() -> DataType {
-        DataType::Utf8
-    }
-    fn column(array: &'a ArrayRef) -> Option<Self::Column> {
-        array.as_any().downcast_ref()
-    }
-    fn is_valid(column: Self::Column, i: usize) -> bool {
-        column.is_valid(i)
-    }
-    fn get(column: Self::Column, i: usize) -> Self {
-        column.value(i)
-    }
-    fn build<'r>(values: impl Iterator<Item = Option<&'r Self>> + Clone) -> Result<ArrayRef, TableError>
-    where
-        Self: 'r,
-    {
-        Ok(Arc::new(values.map(|v| v.copied()).collect::<StringArray>()))
-    }
-}
-
-impl<'a> Cell<'a> for &'a [u8] {
-    type Column = &'a BinaryArray;
-
-    fn data_type() -> DataType {
-        DataType::Binary
-    }
-    fn column(array: &'a ArrayRef) -> Option<Self::Column> {
-        array.as_any().downcast_ref()
-    }
-    fn is_valid(column: Self::Column, i: usize) -> bool {
-        column.is_valid(i)
-    }
-    fn get(column: Self::Column, i: usize) -> Self {
-        column.value(i)
-    }
-    fn build<'r>(values: impl Iterator<Item = Option<&'r Self>> + Clone) -> Result<ArrayRef, TableError>
-    where
-        Self: 'r,
-    {
-        super::binaries(values.map(|v| v.copied()))
-    }
-}
-
-impl<'a> Cell<'a> for bool {
-    type Column = &'a BooleanArray;
-
-    fn data_type() -> DataType {
-        DataType::Boolean
-    }
-    fn column(array: &'a ArrayRef) -> Option<Self::Column> {
-        array.as_any().downcast_ref()
-    }
-    fn is_valid(column: Self::Column, i: usize) -> bool {
-        column.is_valid(i)
-    }
-    fn get(column: Self::Column, i: usize) -> Self {
-        column.is_valid(i) && column.value(i)
-    }
-    fn build<'r>(values: impl Iterator<Item = Option<&'r Self>> + Clone) -> Result<ArrayRef, TableError>
-    where
-        Self: 'r,
-    {
-        Ok(Arc::new(values.map(|v| v.copied()).collect::<BooleanArray>()))
-    }
-}
-
-/// Numbers, one impl each.
-macro_rules! number_cells {
-    ($($native:ty => $arrow:ty, $data_type:expr;)*) => {$(
-        impl<'a> Cell<'a> for $native {
-            type Column = &'a PrimitiveArray<$arrow>;
+/// The cells stored in one array each (strings, bytes, booleans, numbers): the same impl
+/// but for the array type, and the builder (`collect`, or `binaries` with its 2 GiB check).
+macro_rules! array_cells {
+    ($($cell:ty => $array:ty, $data_type:expr, $build:ident;)*) => {$(
+        impl<'a> Cell<'a> for $cell {
+            type Column = &'a $array;
 
             fn data_type() -> DataType {
                 $data_type
@@ -152,18 +84,27 @@ macro_rules! number_cells {
             where
                 Self: 'r,
             {
-                Ok(Arc::new(values.map(|v| v.copied()).collect::<PrimitiveArray<$arrow>>()))
+                array_cells!(@$build $array, values.map(|v| v.copied()))
             }
         }
     )*};
+    (@collect $array:ty, $values:expr) => {
+        Ok(Arc::new($values.collect::<$array>()))
+    };
+    (@binaries $array:ty, $values:expr) => {
+        super::binaries($values)
+    };
 }
 
-number_cells! {
-    u8 => UInt8Type, DataType::UInt8;
-    u32 => UInt32Type, DataType::UInt32;
-    u64 => UInt64Type, DataType::UInt64;
-    f32 => Float32Type, DataType::Float32;
-    f64 => Float64Type, DataType::Float64;
+array_cells! {
+    &'a str => StringArray, DataType::Utf8, collect;
+    &'a [u8] => BinaryArray, DataType::Binary, binaries;
+    bool => BooleanArray, DataType::Boolean, collect;
+    u8 => PrimitiveArray<UInt8Type>, DataType::UInt8, collect;
+    u32 => PrimitiveArray<UInt32Type>, DataType::UInt32, collect;
+    u64 => PrimitiveArray<UInt64Type>, DataType::UInt64, collect;
+    f32 => PrimitiveArray<Float32Type>, DataType::Float32, collect;
+    f64 => PrimitiveArray<Float64Type>, DataType::Float64, collect;
 }
 
 /// Lists of numbers, one impl each (`&[u8]` is binary).
