@@ -245,9 +245,10 @@ fn load_reghead(config: &RegisterConfig) -> Result<Option<rhpipe_reghead::Regist
     }
 }
 
-/// The benchmark: each anchor method of `register.methods` (`optim`, `reghead`) alone on
-/// every identity, one identity at a time; (identity, method, targets, seconds) — the
-/// identity's whole registration (rig, every target, the LBS of the neutral's vertices).
+/// The benchmark: each anchor method of `register.methods` (`optim`, `reghead`,
+/// `reghead_fit`) alone on every identity, one identity at a time; (identity, method,
+/// targets, seconds) — the identity's whole registration (rig, every target, the LBS of the
+/// neutral's vertices).
 pub fn bench_methods(
     align: &[RecordBatch],
     voxelize: &[RecordBatch],
@@ -259,7 +260,9 @@ pub fn bench_methods(
     let methods: Vec<Method> =
         config.parsed_methods().map_err(|e| e.to_string())?.into_iter().filter(Method::is_anchor_method).collect();
     if methods.is_empty() {
-        return Err("register.methods names neither `optim` nor `reghead`: nothing to time".into());
+        return Err(
+            "register.methods names no anchor method (`optim`, `reghead`, `reghead_fit`): nothing to time".into()
+        );
     }
     let reghead = load_reghead(config).map_err(|e| e.to_string())?;
     let mut out = Vec::new();
