@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Every test, on a fresh machine: installs what is needed, starts a single-node Slurm for
-# the cluster tests (and stops it afterwards), then `cargo test --workspace` (one profile:
+# the cluster tests (and stops it afterwards), then every test of the workspace (one profile:
 # the dev profile, with dependencies optimised; see Cargo.toml).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -11,18 +11,24 @@ cargo clippy --locked --workspace --all-targets -- -D warnings
 export RHPIPE_PYTHON="$PWD/.venv/bin/python"
 eval "$(bash scripts/slurm.sh start)"
 trap 'bash scripts/slurm.sh stop' EXIT
-cargo test --locked --workspace "$@"
+# Every test binary of the workspace, two at a time (scripts/run_tests.py: `cargo test`'s
+# binaries one by one leave a core idle); arguments go to each binary (a name filter, ...).
+python3 scripts/run_tests.py "$@"
 # The orchestrator without libtorch (cargo feature `torch` off): it must build, link no
-# libtorch, and run the fixture DAG through evaluate and the report (`identity` at 128 px:
-# ~1 min), whose LPIPS column says the build has none; then the default binary is restored
-# (cached: a relink).
+# libtorch, and run a small fixture's DAG through evaluate and the report (`identity` at
+# 64 px: ~8 s; in its own folder, so the demo's fixture and report stay), whose LPIPS
+# column says the build has none; then the default binary is restored (cached: a copy).
 cargo build --locked --no-default-features --bin rhpipe
 if ldd target/debug/rhpipe | grep -q libtorch; then echo "test.sh: the no-torch build links libtorch" >&2; exit 1; fi
-notorch_cache="$(mktemp -d)"
-notorch_out="$(./target/debug/rhpipe run stage=report cache="$notorch_cache" 'register.methods=[identity]' evaluate.image_size=128 2>&1)" \
+notorch="$(mktemp -d)"
+fx="$notorch/fx"
+notorch_out="$(./target/debug/rhpipe run stage=report cache="$notorch/cache" report.out="$notorch/report" \
+  fixture.out="$fx" fixture.identities=4 fixture.resolution=40 fixture.image_size=64 ingest.root="$fx/release" \
+  import.root="$fx/meshes" "filter.annotations=[$fx/annotations.csv]" register.ground_truth="$fx/ground_truth" \
+  'register.methods=[identity]' evaluate.image_size=64 2>&1)" \
   || { echo "$notorch_out" >&2; echo "test.sh: the no-torch build failed on the fixture DAG" >&2; exit 1; }
 if ! grep -q 'LPIPS missing: this rhpipe was built without the `torch` feature' <<<"$notorch_out"; then
   echo "$notorch_out" >&2; echo "test.sh: the no-torch build does not report LPIPS as unavailable" >&2; exit 1
 fi
-rm -rf "$notorch_cache"
+rm -rf "$notorch"
 cargo build --locked --bin rhpipe

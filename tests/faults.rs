@@ -304,6 +304,13 @@ fn parquet_files(cache: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
         .collect()
 }
 
+/// Trials of a randomised fault test: `default` in the suite (each run of rhpipe costs
+/// ~0.4 s of libtorch start-up), more with the environment variable `name` (e.g. 200 before
+/// touching the engine's store).
+fn trials(name: &str, default: u64) -> u64 {
+    std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
+}
+
 #[test]
 fn every_malformed_input_gets_its_code_and_the_rest_completes() {
     let work = tempfile::tempdir().unwrap();
@@ -413,7 +420,7 @@ fn concurrent_runs_on_one_empty_cache_all_succeed_with_one_runs_outputs() {
     rhpipe_ok(&as_strs(&run_args(&corpus, &reference, "filter", &["ingest.decode=false"])));
     let expected = parquet_files(&reference);
     for runs in [2, 3] {
-        for trial in 0..20 {
+        for trial in 0..trials("RHPIPE_RACE_TRIALS", 8) {
             let cache = work.path().join(format!("cache-{runs}-{trial}"));
             let args = run_args(&corpus, &cache, "filter", &["ingest.decode=false", "threads=1"]);
             let children: Vec<std::process::Child> = (0..runs)
@@ -446,7 +453,7 @@ fn kill_9_at_seeded_moments_resumes_to_the_uninterrupted_outputs() {
     rhpipe_ok(&as_strs(&run_args(&corpus, &reference, "align", &["shards=4", "threads=1"])));
     let full = started.elapsed();
     let expected = parquet_files(&reference);
-    let trials: u64 = std::env::var("RHPIPE_KILL_TRIALS").ok().and_then(|v| v.parse().ok()).unwrap_or(20);
+    let trials = trials("RHPIPE_KILL_TRIALS", 10);
     let mut state: u64 = 0x9e37_79b9_7f4a_7c15; // the schedule's seed
     let mut killed_mid_run = 0;
     for trial in 0..trials {

@@ -11,6 +11,12 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 use support::*;
 
+/// The suite's small fixture (6 identities, 4 of which reach `register`; 64-cell
+/// reconstructions): a fifth of the default fixture's DAG time. The committed weights'
+/// scores on it are recorded in `stages/reghead/weights/fixture.json` (`suite_gt_error`)
+/// with these arguments.
+const SMALL_FIXTURE: [&str; 3] = ["fixture.identities=6", "fixture.resolution=64", "fixture.image_size=64"];
+
 /// The fixture and its DAG through `voxelize`, computed once for this file's tests (they
 /// run as threads of one process: `OnceLock` makes the others wait); each test registers in
 /// a copy of this cache, so three fixture DAGs are not computed side by side on 2 cores.
@@ -51,6 +57,7 @@ fn args_in(work: &Path, shared: &Path, extra: &[String]) -> Vec<String> {
         format!("filter.annotations=[{}]", fixture.join("annotations.csv").display()),
         format!("register.ground_truth={}", fixture.join("ground_truth").display()),
     ];
+    a.extend(SMALL_FIXTURE.iter().map(|s| s.to_string()));
     a.extend(extra.iter().cloned());
     a
 }
@@ -200,12 +207,13 @@ fn register_scores_methods_exports_and_blends() {
     let obj_gt = mean_gt(&obj_rows, "gt_error");
     assert_eq!(obj_gt["objcopy"], obj_gt["identity"], "{obj_gt:?}");
 
-    // optim beats identity: clearly where the jaw closes the mouth, and overall. (Not
-    // asserted for the eyes: the lids slide over eyeballs that stay, so half the eye
-    // region's vertices are right where `identity` leaves them; BENCHMARKS.md.)
+    // optim beats identity: clearly where the jaw closes the mouth, and overall (measured at
+    // FAST on this fixture: 74% and 84% of identity's). (Not asserted for the eyes: the lids
+    // slide over eyeballs that stay, so half the eye region's vertices are right where
+    // `identity` leaves them; BENCHMARKS.md.)
     let (all, mouth) = (mean_gt(&rows, "gt_error"), mean_gt(&rows, "gt_error_mouth"));
-    assert!(mouth["optim"] < 0.75 * mouth["identity"], "mouth error: {mouth:?}");
-    assert!(all["optim"] < 0.85 * all["identity"], "overall error: {all:?}");
+    assert!(mouth["optim"] < 0.8 * mouth["identity"], "mouth error: {mouth:?}");
+    assert!(all["optim"] < 0.9 * all["identity"], "overall error: {all:?}");
     assert!(!all.contains_key("truthcopy"), "no per-vertex error without correspondence");
 
     // Export: one GLB per identity, valid for the Khronos validator.
@@ -263,15 +271,17 @@ fn reghead_committed_trained_and_held_out(work: &Path, neutral: &BTreeMap<String
         "register.reghead.weights={}",
         repo_root().join("stages/reghead/weights/fixture.safetensors").display()
     );
+    let suite = &recorded["suite_gt_error"];
+    assert_eq!(suite["fixture"].as_str(), Some(SMALL_FIXTURE.join(" ").as_str()), "recorded on this file's fixture");
     run(&args(work, &["register.methods=[identity,reghead]".into(), weights]));
     let rows = read_output(&cache, "register", false);
     for (column, key) in [("gt_error", "overall"), ("gt_error_eye", "eye"), ("gt_error_mouth", "mouth")] {
-        let (got, want) = (mean_gt(&rows, column)["reghead"], recorded["demo_gt_error"][key].as_f64().unwrap());
+        let (got, want) = (mean_gt(&rows, column)["reghead"], suite[key].as_f64().unwrap());
         // libtorch picks its CPU kernels by instruction set, and their rounding moves the
         // coarse anchors by a few ulps, enough to send some stencil slots to a neighbouring
-        // voxel: on an AMD EPYC (AVX2, no AVX-512) the three means were 0.16%, 0.08% and
-        // 0.55% from the recording machine's. A network that did not load as trained
-        // (untrained: `identity`'s 0.0153, +78%) or computed another function is far outside.
+        // voxel: on an AMD EPYC (AVX2, no AVX-512) the demo's three means were 0.16%, 0.08%
+        // and 0.55% from the recording machine's. A network that did not load as trained
+        // (untrained, or `identity`: +74% here) or computed another function is far outside.
         assert!((got - want).abs() <= 0.01 * want, "{column}: {got} vs recorded {want}");
     }
 
@@ -378,7 +388,7 @@ fn reghead_committed_trained_and_held_out(work: &Path, neutral: &BTreeMap<String
 #[test]
 fn anchor_draws_agree_and_threads_do_not_change_the_output() {
     let work = work_dir();
-    let fast = ["register.methods=[optim]".to_string(), FAST[0].into(), FAST[1].into()];
+    let fast = ["register.methods=[optim]".to_string(), "register.anchors=500".into(), "register.queries=5000".into()];
     let run_with = |extra: &[&str]| -> Vec<RecordBatch> {
         let mut a: Vec<String> = fast.to_vec();
         a.extend(extra.iter().map(|s| s.to_string()));

@@ -231,18 +231,19 @@ fn the_report_is_complete_reproducible_and_linked() {
         "{table1}"
     );
 
-    // A sweep: two variants, side by side; variants under different protocols are refused.
-    let mut sweep = args(work.path(), "cache1", "sweep", &["shards=1", "register.optim.fine_iterations=1,2"]);
+    // A sweep: two variants, side by side (the default's 3 fine iterations: cached);
+    // variants under different protocols are refused.
+    let mut sweep = args(work.path(), "cache1", "sweep", &["shards=1", "register.optim.fine_iterations=2,3"]);
     sweep.insert(1, "-m".into());
     let printed = run(sweep);
     let ablation = std::fs::read_to_string(work.path().join("sweep/ablation.md")).unwrap();
     assert!(
         printed.contains("ablation.md")
-            && ablation.contains("| register.optim.fine_iterations=1 | optim |")
-            && ablation.contains("| register.optim.fine_iterations=2 | optim |"),
+            && ablation.contains("| register.optim.fine_iterations=2 | optim |")
+            && ablation.contains("| register.optim.fine_iterations=3 | optim |"),
         "{ablation}"
     );
-    assert!(work.path().join("sweep/variants/register.optim.fine_iterations=2/index.html").is_file());
+    assert!(work.path().join("sweep/variants/register.optim.fine_iterations=3/index.html").is_file());
     let mut mixed = args(work.path(), "cache1", "mixed", &["shards=1", "evaluate.image_size=64,128"]);
     mixed.insert(1, "-m".into());
     let refused = rhpipe(&mixed.iter().map(String::as_str).collect::<Vec<_>>());
