@@ -137,6 +137,7 @@ fn default_fixture_dag_end_to_end_rejects_the_planted_mesh_and_reruns_nothing() 
             "fixture.image_size=64".into(),
             "register.anchors=500".into(),
             "register.queries=5000".into(),
+            "register.target_samples=15000".into(),
             "evaluate.image_size=64".into(),
         ];
         a.extend(extra.iter().map(|s| s.to_string()));

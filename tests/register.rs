@@ -17,27 +17,19 @@ use support::*;
 /// with these arguments.
 const SMALL_FIXTURE: [&str; 3] = ["fixture.identities=6", "fixture.resolution=64", "fixture.image_size=64"];
 
-/// The fixture and its DAG through `voxelize`, computed once for this file's tests (they
-/// run as threads of one process: `OnceLock` makes the others wait); each test registers in
-/// a copy of this cache, so three fixture DAGs are not computed side by side on 2 cores.
+/// The fixture and its DAG through `voxelize`, computed once for this file's tests.
 fn prepared() -> &'static Path {
     static SHARED: OnceLock<PathBuf> = OnceLock::new();
-    SHARED.get_or_init(|| {
-        // One fixed folder (not a leaked temp dir per run), emptied by each run of this file.
-        let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("register-fixture");
-        let _ = std::fs::remove_dir_all(&dir);
-        let mut a = args_in(&dir, &dir, &[]);
+    support::prepared(&SHARED, "register-fixture", |dir| {
+        let mut a = args_in(dir, dir, &[]);
         a[1] = "stage=voxelize".into();
         run(&a);
-        dir
     })
 }
 
 /// A fresh work folder holding a copy of the prepared cache.
 fn work_dir() -> tempfile::TempDir {
-    let work = tempfile::tempdir().unwrap();
-    copy_tree(&prepared().join("cache"), &work.path().join("cache"));
-    work
+    copy_of_cache(prepared())
 }
 
 fn args(work: &Path, extra: &[String]) -> Vec<String> {
@@ -62,9 +54,18 @@ fn args_in(work: &Path, shared: &Path, extra: &[String]) -> Vec<String> {
     a
 }
 
-/// Fewer anchors and queries than the defaults (3000 / 30000) for the optim runs: a third
-/// of the time, and optim still beats identity by the margins asserted below.
-const FAST: [&str; 2] = ["register.anchors=1000", "register.queries=10000"];
+/// Fewer anchors, queries and target samples than the defaults (3000 / 30000 / 60000) for the
+/// scored optim runs: a fifth of the time, and optim still beats identity by the margins
+/// asserted below.
+const FAST: [&str; 3] = ["register.anchors=1000", "register.queries=10000", "register.target_samples=20000"];
+
+/// Fewer still where only determinism, not quality, is checked.
+const FASTER: [&str; 3] = ["register.anchors=500", "register.queries=5000", "register.target_samples=15000"];
+
+/// `register.methods=[<methods>]` and the given budget.
+fn methods_at(methods: &str, budget: &[&str]) -> Vec<String> {
+    std::iter::once(format!("register.methods=[{methods}]")).chain(budget.iter().map(|s| s.to_string())).collect()
+}
 
 fn run(args: &[String]) -> String {
     rhpipe_ok(&args.iter().map(String::as_str).collect::<Vec<_>>())
@@ -113,10 +114,8 @@ fn register_scores_methods_exports_and_blends() {
     copy_tree(&truth, &predictions);
     std::fs::remove_file(predictions.join("id000/frown.glb")).unwrap();
     let imported = format!("+register.imported.truthcopy='{}/{{identity}}/{{expression}}.glb'", predictions.display());
-    let out = run(&args(
-        work.path(),
-        &[imported.clone(), "register.methods=[identity,optim,truthcopy]".into(), FAST[0].into(), FAST[1].into()],
-    ));
+    let out =
+        run(&args(work.path(), &[&[imported.clone()][..], &methods_at("identity,optim,truthcopy", &FAST)].concat()));
     assert!(
         out.contains("gt_error") && out.contains("optim"),
         "the stage summary prints the ground-truth table:\n{out}"
@@ -208,7 +207,7 @@ fn register_scores_methods_exports_and_blends() {
     assert_eq!(obj_gt["objcopy"], obj_gt["identity"], "{obj_gt:?}");
 
     // optim beats identity: clearly where the jaw closes the mouth, and overall (measured at
-    // FAST on this fixture: 74% and 84% of identity's). (Not asserted for the eyes: the lids
+    // FAST on this fixture: 74% and 85% of identity's). (Not asserted for the eyes: the lids
     // slide over eyeballs that stay, so half the eye region's vertices are right where
     // `identity` leaves them; BENCHMARKS.md.)
     let (all, mouth) = (mean_gt(&rows, "gt_error"), mean_gt(&rows, "gt_error_mouth"));
@@ -218,10 +217,8 @@ fn register_scores_methods_exports_and_blends() {
 
     // Export: one GLB per identity, valid for the Khronos validator.
     let export_dir = work.path().join("export");
-    let mut export = args(
-        work.path(),
-        &[imported.clone(), "register.methods=[identity,optim,truthcopy]".into(), FAST[0].into(), FAST[1].into()],
-    );
+    let mut export =
+        args(work.path(), &[&[imported.clone()][..], &methods_at("identity,optim,truthcopy", &FAST)].concat());
     export[0] = "export".into();
     export.extend(["method=optim".to_string(), format!("out={}", export_dir.display())]);
     let listing = run(&export);
@@ -388,7 +385,7 @@ fn reghead_committed_trained_and_held_out(work: &Path, neutral: &BTreeMap<String
 #[test]
 fn anchor_draws_agree_and_threads_do_not_change_the_output() {
     let work = work_dir();
-    let fast = ["register.methods=[optim]".to_string(), "register.anchors=500".into(), "register.queries=5000".into()];
+    let fast = methods_at("optim", &FASTER);
     let run_with = |extra: &[&str]| -> Vec<RecordBatch> {
         let mut a: Vec<String> = fast.to_vec();
         a.extend(extra.iter().map(|s| s.to_string()));
@@ -415,7 +412,7 @@ fn anchor_draws_agree_and_threads_do_not_change_the_output() {
 #[test]
 fn blend_renders_the_blended_mesh() {
     let work = work_dir();
-    let fast = ["register.methods=[optim]".to_string(), "register.anchors=500".into(), "register.queries=5000".into()];
+    let fast = methods_at("optim", &FASTER);
     run(&args(work.path(), &fast));
     let rows = read_output(&work.path().join("cache"), "register", false);
     let identity = strings(&rows[0], "identity").value(0).to_string();

@@ -31,6 +31,7 @@ fn args(work: &Path, cache: &str, out: &str, extra: &[&str]) -> Vec<String> {
         // Small optim settings, for the same reason.
         "register.anchors=500".into(),
         "register.queries=5000".into(),
+        "register.target_samples=15000".into(),
         "evaluate.image_size=128".into(),
         "report.runtime=false".into(),
     ];

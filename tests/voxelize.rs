@@ -7,11 +7,27 @@ mod support;
 use rhpipe_engine::arrow::array::{Array, Float32Array, ListArray, StringArray, UInt32Array};
 use rhpipe_geometry::voxel::voxelize;
 use std::collections::BTreeSet;
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
 use support::*;
 
+/// The fixture and its DAG through `voxelize` (the default segmentation), computed once for
+/// this file's tests; each works in a copy of its cache.
+fn prepared() -> &'static Path {
+    static SHARED: OnceLock<PathBuf> = OnceLock::new();
+    support::prepared(&SHARED, "voxelize-fixture", |dir| {
+        let out = run(&args_in(dir, dir, "voxelize", &[]));
+        assert!(out.lines().any(|l| l.starts_with("voxelize") && l.contains("ran")), "{out}");
+    })
+}
+
+/// `rhpipe run stage=<stage>` with the cache under `work` and the prepared fixture.
 fn base_args(work: &Path, stage: &str, extra: &[&str]) -> Vec<String> {
-    let fixture = work.join("fx");
+    args_in(work, prepared(), stage, extra)
+}
+
+fn args_in(work: &Path, shared: &Path, stage: &str, extra: &[&str]) -> Vec<String> {
+    let fixture = shared.join("fx");
     let mut a = vec![
         "run".to_string(),
         format!("stage={stage}"),
@@ -44,9 +60,8 @@ fn list_f32(a: &ListArray, i: usize) -> Vec<f32> {
 fn unprojected_eye_voxels_match_the_eye_labelled_triangles() {
     // Truth: voxels where most of the surface is on eye-labelled triangles, among those at
     // least one of the 15 views sees (unprojection cannot know the others).
-    let work = tempfile::tempdir().unwrap();
-    let out = run(&base_args(work.path(), "voxelize", &[]));
-    assert!(out.lines().any(|l| l.starts_with("voxelize") && l.contains("ran")), "{out}");
+    let work = copy_of_cache(prepared());
+    run(&base_args(work.path(), "voxelize", &[]));
     let cache = work.path().join("cache");
     let voxels = read_output(&cache, "voxelize", false);
     let aligned = read_output(&cache, "align", false);
@@ -154,7 +169,7 @@ fn write_npy(path: &Path, shape: &[usize], values: &[f32], descr: &str) {
 
 #[test]
 fn trellis_latents_are_imported_and_checked() {
-    let work = tempfile::tempdir().unwrap();
+    let work = copy_of_cache(prepared());
     run(&base_args(work.path(), "segment", &[]));
     let cache = work.path().join("cache");
     let items: Vec<(String, String)> = {
@@ -220,7 +235,7 @@ fn trellis_latents_are_imported_and_checked() {
 /// their voxels; bad dtypes, shapes and coordinates are rejections naming the file.
 #[test]
 fn trellis_slat_npz_latents_are_read_at_their_coordinates() {
-    let work = tempfile::tempdir().unwrap();
+    let work = copy_of_cache(prepared());
     run(&base_args(work.path(), "voxelize", &[]));
     let cache = work.path().join("cache");
     let batches = read_output(&cache, "voxelize", false);
@@ -274,8 +289,7 @@ fn trellis_slat_npz_latents_are_read_at_their_coordinates() {
         jobs_path.display()
     );
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let python =
-        std::env::var("RHPIPE_PYTHON").map(std::path::PathBuf::from).unwrap_or_else(|_| root.join(".venv/bin/python"));
+    let python = std::env::var("RHPIPE_PYTHON").map(PathBuf::from).unwrap_or_else(|_| root.join(".venv/bin/python"));
     assert!(python.exists(), "{} not found: run `bash scripts/setup.sh`, or set RHPIPE_PYTHON", python.display());
     let done = std::process::Command::new(&python).arg("-c").arg(script).output().unwrap();
     assert!(done.status.success(), "{}", String::from_utf8_lossy(&done.stderr));
@@ -352,7 +366,7 @@ fn trellis_slat_npz_latents_are_read_at_their_coordinates() {
 
 #[test]
 fn mask_providers_report_their_failures() {
-    let work = tempfile::tempdir().unwrap();
+    let work = copy_of_cache(prepared());
     run(&base_args(work.path(), "align", &[]));
     let cache = work.path().join("cache");
     let codes = |extra: &[&str]| -> Vec<String> {

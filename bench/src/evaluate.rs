@@ -29,8 +29,8 @@ pub fn bench_evaluate(
     let (register, align, voxelize) =
         (engine.read_output("register")?, engine.read_output("align")?, engine.read_output("voxelize")?);
     let neutral = &engine.config().vocabulary.neutral;
-    let methods: Vec<String> = engine.tree().section::<rhpipe_stages::register::RegisterConfig>("register")?.methods;
-    let methods: Vec<&str> = methods.iter().map(String::as_str).collect();
+    let register_config: rhpipe_stages::register::RegisterConfig = engine.tree().section("register")?;
+    let methods: Vec<&str> = register_config.methods.iter().map(|m| m.name()).collect();
     let without = bench_identity(
         &register,
         &align,

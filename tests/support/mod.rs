@@ -7,6 +7,7 @@ use rhpipe_engine::arrow::record_batch::RecordBatch;
 use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
 use std::process::Output;
+use std::sync::OnceLock;
 
 pub mod png;
 
@@ -54,6 +55,27 @@ pub fn copy_tree(from: &Path, to: &Path) {
             std::fs::copy(entry.path(), &target).unwrap();
         }
     }
+}
+
+/// A fixture DAG computed once for a test binary's tests (they run as threads of one
+/// process: `shared` makes the others wait) in `<target tmp>/<name>` (one fixed folder, not
+/// a leaked temp dir per run, emptied first): `compute(dir)` writes it. Each test then works
+/// in a copy of its cache ([`copy_of_cache`]), so the DAG is not computed once per test side
+/// by side on 2 cores, and no test sees another's outputs.
+pub fn prepared(shared: &'static OnceLock<PathBuf>, name: &str, compute: impl FnOnce(&Path)) -> &'static Path {
+    shared.get_or_init(|| {
+        let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
+        let _ = std::fs::remove_dir_all(&dir);
+        compute(&dir);
+        dir
+    })
+}
+
+/// A fresh work folder holding a copy of `<prepared>/cache` as its `cache`.
+pub fn copy_of_cache(prepared: &Path) -> tempfile::TempDir {
+    let work = tempfile::tempdir().unwrap();
+    copy_tree(&prepared.join("cache"), &work.path().join("cache"));
+    work
 }
 
 /// One WebDataset sample of the committed release: its key and members in tar order.

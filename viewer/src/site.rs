@@ -5,7 +5,7 @@ use rhpipe_engine::names::join_under;
 use rhpipe_engine::Engine;
 use rhpipe_geometry::gltf_io::{write_glb, write_glb_with_targets};
 use rhpipe_geometry::Mesh;
-use rhpipe_stages::register::{blendshape_sets, BlendshapeSet, RegisterConfig};
+use rhpipe_stages::register::{blendshape_sets, BlendshapeSet, Method, RegisterConfig};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -121,7 +121,8 @@ pub fn write_site(engine: &Engine, options: &ViewOptions) -> Result<Site, ViewEr
     let wanted = |id: &str| options.identities.as_ref().is_none_or(|ids| ids.iter().any(|i| i == id));
     let mut methods = Vec::new();
     let mut sets: BTreeMap<String, BTreeMap<String, BlendshapeSet>> = BTreeMap::new();
-    for method in options.methods.clone().unwrap_or_else(|| config.methods.clone()) {
+    let named = || config.methods.iter().map(Method::to_string).collect();
+    for method in options.methods.clone().unwrap_or_else(named) {
         let found = blendshape_sets(&register, &method, vocabulary)?;
         let found: BTreeMap<String, BlendshapeSet> =
             found.into_iter().filter(|s| wanted(&s.identity)).map(|s| (s.identity.clone(), s)).collect();

@@ -13,7 +13,7 @@ pub(super) fn neutral_alignment(
     // `identity` and `optim` are the aligned target neutral or deformations of it. (So are
     // `reghead`'s meshes; they go through the fit below, which finds the identity up to
     // rounding: kept so that its recorded numbers stay as they are.)
-    if matches!(Method::named(method), Method::Identity | Method::Optim) {
+    if matches!(Method::named(method), Method::NoMotion | Method::Optim) {
         return Ok(Similarity::IDENTITY);
     }
     if corresponded && predicted.positions.len() == target.positions.len() {

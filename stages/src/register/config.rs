@@ -8,7 +8,7 @@ use super::*;
 pub struct RegisterConfig {
     /// Methods to run, each giving its own rows (`method` column): `identity`, `optim`,
     /// `reghead`, `reghead_fit`, or a name of `imported` ([`Method`]).
-    pub methods: Vec<String>,
+    pub methods: Vec<Method>,
     /// K: anchors on the neutral.
     pub anchors: usize,
     /// N: dense query points on the neutral (the neutral's vertices are queries too).
@@ -44,7 +44,7 @@ pub struct RegisterConfig {
 impl Default for RegisterConfig {
     fn default() -> Self {
         RegisterConfig {
-            methods: vec!["identity".into(), "optim".into()],
+            methods: vec![Method::NoMotion, Method::Optim],
             anchors: 3000,
             queries: 30000,
             anchor_seed: 4,
@@ -86,11 +86,15 @@ impl Default for RegheadMethodConfig {
     }
 }
 
-/// A registration method, as `register.methods` and the `method` column name it.
-#[derive(Clone, Debug, PartialEq, Eq)]
+/// A registration method, as `register.methods` and the `method` column name it (parsed
+/// once, when the config is read; a name that is none of the built-in methods is an
+/// imported one, checked against `register.imported` when the stage validates its config).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(from = "String", into = "String")]
 pub enum Method {
-    /// The neutral itself for every expression: the do-nothing baseline.
-    Identity,
+    /// The neutral itself for every expression: the do-nothing baseline, named `identity`
+    /// (the identity transform; not a head's identity).
+    NoMotion,
     /// Anchors fitted to the target by optimisation (`rhpipe_motion::optim`).
     Optim,
     /// The learned feed-forward network (`rhpipe_reghead`).
@@ -108,7 +112,7 @@ impl Method {
     /// The method a `method` column value names (any other name is an imported one).
     pub fn named(name: &str) -> Method {
         match name {
-            "identity" => Method::Identity,
+            "identity" => Method::NoMotion,
             "optim" => Method::Optim,
             "reghead" => Method::Reghead,
             "reghead_fit" => Method::RegheadFit,
@@ -118,7 +122,7 @@ impl Method {
 
     pub fn name(&self) -> &str {
         match self {
-            Method::Identity => "identity",
+            Method::NoMotion => "identity",
             Method::Optim => "optim",
             Method::Reghead => "reghead",
             Method::RegheadFit => "reghead_fit",
@@ -137,19 +141,36 @@ impl Method {
     }
 }
 
+impl From<String> for Method {
+    fn from(name: String) -> Method {
+        Method::named(&name)
+    }
+}
+
+impl From<Method> for String {
+    fn from(method: Method) -> String {
+        method.name().to_string()
+    }
+}
+
+impl std::fmt::Display for Method {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 impl RegisterConfig {
-    /// `methods` parsed; an imported method must have its pattern in `imported`.
-    pub fn parsed_methods(&self) -> Result<Vec<Method>, RegisterError> {
-        let parse = |name: &String| match Method::named(name) {
-            Method::Imported(name) if !self.imported.contains_key(&name) => Err(RegisterError::UnknownMethod(name)),
-            method => Ok(method),
-        };
-        self.methods.iter().map(parse).collect()
+    /// Every imported method of `methods` has its pattern in `imported`.
+    pub fn check_methods(&self) -> Result<(), RegisterError> {
+        match self.methods.iter().find(|m| matches!(m, Method::Imported(name) if !self.imported.contains_key(name))) {
+            Some(unknown) => Err(RegisterError::UnknownMethod(unknown.name().to_string())),
+            None => Ok(()),
+        }
     }
 
     /// Whether a method of `methods` runs the network.
     pub(super) fn runs_network(&self) -> bool {
-        self.methods.iter().any(|m| Method::named(m).uses_network())
+        self.methods.iter().any(Method::uses_network)
     }
 }
 

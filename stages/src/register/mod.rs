@@ -150,10 +150,10 @@ fn identity_rows(
         truth.as_ref().map(|(t, located)| t.errors(expression, located, positions, labels))
     };
     let mut rows = Vec::new();
-    for method in config.parsed_methods().map_err(|e| reject(Code::UnknownMethod, e.to_string()))? {
+    for method in &config.methods {
         let started = Instant::now();
-        match &method {
-            Method::Identity => {
+        match method {
+            Method::NoMotion => {
                 for e in &item.expressions {
                     let t = Instant::now();
                     rows.push(Row {
@@ -185,10 +185,10 @@ fn identity_rows(
                 // The network predicts the anchors' transforms from voxel tokens alone: the
                 // dense queries (and their skinning) are `optim`'s, so `reghead` draws none
                 // (they are drawn after the anchors, which they leave unchanged).
-                let queries = if method == Method::Reghead { 0 } else { config.queries };
+                let queries = if *method == Method::Reghead { 0 } else { config.queries };
                 let rig = rig_of(neutral, &item.identity, config, anchors, queries, fixed_anchors);
                 let anchors_flat: Vec<f32> = rig.anchors.iter().flatten().copied().collect();
-                let register_to = anchor_method(&method, config, neutral_name, item, inputs, &rig, reghead)?;
+                let register_to = anchor_method(method, config, neutral_name, item, inputs, &rig, reghead)?;
                 // The targets are independent (each draws from its own stream): registered in
                 // parallel, collected in order — one identity alone (`bench register`, a
                 // shard's last identity) keeps every core busy.
@@ -257,8 +257,8 @@ pub fn bench_methods(
 ) -> Result<Vec<(String, String, usize, f64)>, String> {
     let device = rhpipe_render::Device::new("verbose=0").map_err(|e| e.to_string())?;
     let inputs = decoded_inputs(align, voxelize, neutral).map_err(|e| e.to_string())?;
-    let methods: Vec<Method> =
-        config.parsed_methods().map_err(|e| e.to_string())?.into_iter().filter(Method::is_anchor_method).collect();
+    config.check_methods().map_err(|e| e.to_string())?;
+    let methods: Vec<&Method> = config.methods.iter().filter(|m| m.is_anchor_method()).collect();
     if methods.is_empty() {
         return Err(
             "register.methods names no anchor method (`optim`, `reghead`, `reghead_fit`): nothing to time".into()
@@ -270,7 +270,7 @@ pub fn bench_methods(
         let item = Item { identity: identity.clone(), expressions: inputs.fields.keys().cloned().collect() };
         for method in &methods {
             let config = RegisterConfig {
-                methods: vec![method.name().to_string()],
+                methods: vec![(*method).clone()],
                 ground_truth: None,
                 held_out_only: false,
                 ..config.clone()
@@ -340,7 +340,7 @@ impl Stage for Register {
         config: &RegisterConfig,
         items: &[Item],
     ) -> Result<ShardOutput, StageError> {
-        config.parsed_methods()?;
+        config.check_methods()?;
         if config.held_out_only && !config.runs_network() {
             return Err(RegisterError::HeldOutWithoutReghead.into());
         }
