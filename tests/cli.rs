@@ -281,13 +281,13 @@ fn no_function_is_longer_than_the_limit() {
     assert!(long.is_empty(), "functions over {MAX_FUNCTION_LINES} lines:\n{}", long.join("\n"));
 }
 
-/// The most lines a source file of the crates may have: past it, a file holds more than one
+/// The most lines a Rust file may have (tests included): past it, a file holds more than one
 /// job and becomes a folder of one job per file (as `stages/src/register/` did).
 const MAX_FILE_LINES: usize = 500;
 
 #[test]
 fn no_source_file_is_longer_than_the_limit() {
-    let long: Vec<String> = crate_sources()
+    let long: Vec<String> = rust_sources(true)
         .into_iter()
         .map(|(path, text)| (path, text.lines().count()))
         .filter(|(_, lines)| *lines > MAX_FILE_LINES)
@@ -343,13 +343,18 @@ fn the_engine_knows_no_dataset_vocabulary() {
 
 /// Every `.rs` file of the crates outside `tests/` folders: (path from the root, text).
 fn crate_sources() -> Vec<(String, String)> {
+    rust_sources(false)
+}
+
+/// (path, text) of every Rust file of the repository, the tests' too when `with_tests`.
+fn rust_sources(with_tests: bool) -> Vec<(String, String)> {
     let root = repo_root();
     walkdir::WalkDir::new(&root)
         .sort_by_file_name()
         .into_iter()
         .filter_entry(|e| {
             let name = e.file_name().to_string_lossy();
-            !(e.depth() > 0 && (name.starts_with('.') || name == "target" || name == "tests"))
+            !(e.depth() > 0 && (name.starts_with('.') || name == "target" || (name == "tests" && !with_tests)))
         })
         .map(|entry| entry.unwrap())
         .filter(|entry| entry.path().extension().is_some_and(|e| e == "rs"))
