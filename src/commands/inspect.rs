@@ -21,22 +21,12 @@ pub fn dag(engine: &Engine) -> anyhow::Result<()> {
 
 pub fn status(engine: &Engine) -> anyhow::Result<()> {
     let plans = engine.plan()?;
-    let store = engine.store();
-    println!("cache: {}", store.root().display());
+    println!("cache: {}", engine.store().root().display());
     for plan in &plans {
-        let layouts = store.completed_layouts(plan.name, &plan.key);
-        let (mut rows, mut rejected) = (0, 0);
-        let done = layouts.iter().max_by_key(|(_, s)| s.len());
-        let shards = match done {
-            Some((count, shards)) => {
-                for shard in shards {
-                    if let Some(record) = store.read_record(plan.name, &plan.key, *shard) {
-                        rows += record.rows;
-                        rejected += record.rejected;
-                    }
-                }
-                format!("{}/{count} shards", shards.len())
-            }
+        let totals = engine.totals(plan);
+        let (rows, rejected) = (totals.rows, totals.rejected());
+        let shards = match totals.shards {
+            Some((done, count)) => format!("{done}/{count} shards"),
             None => "0 shards".to_string(),
         };
         let state = match &plan.freshness {

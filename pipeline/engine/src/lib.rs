@@ -39,7 +39,7 @@ pub mod verification;
 pub use cache_key::{cache_digest, CacheKey, KeyHasher};
 pub use config::ConfigTree;
 pub use context::{RunContext, ShardContext, UndeclaredStreamed, UndeclaredUpstream, Vocabulary};
-pub use engine::{Engine, PendingStage, RunOptions, StageOutcome, StagePlan, StageReport};
+pub use engine::{Engine, PendingStage, RunOptions, StageOutcome, StagePlan, StageReport, Totals};
 pub use error::{ConfigError, EngineError, StageError, StagePhase};
 pub use plan::{Freshness, StaleCause};
 pub use registry::{EngineConfig, Registry};

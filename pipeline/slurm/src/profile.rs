@@ -69,6 +69,10 @@ impl Resources {
     }
 }
 
+/// The profile. Its first seven keys are [`Resources`]' spelt out, not a
+/// `#[serde(flatten)]` of it: serde cannot combine `flatten` with `deny_unknown_fields`, and
+/// a misspelt `slurm.` key must fail at start-up, not be ignored on the cluster;
+/// [`SlurmProfile::resources`] is the one place that maps them.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SlurmProfile {

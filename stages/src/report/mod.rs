@@ -71,16 +71,7 @@ fn read_rows(evaluate: &[RecordBatch]) -> Result<(Vec<EvalRow>, String, String),
         let p: serde_json::Value = serde_json::from_str(read.protocol).unwrap_or_default();
         match &protocol {
             None => protocol = Some(p),
-            Some(first) if *first != p => {
-                let (a, c) =
-                    (first.as_object().cloned().unwrap_or_default(), p.as_object().cloned().unwrap_or_default());
-                let field = a.keys().chain(c.keys()).find(|k| a.get(*k) != c.get(*k)).cloned().unwrap_or_default();
-                let show = |m: &serde_json::Map<String, serde_json::Value>| {
-                    m.get(&field).map(|v| v.to_string()).unwrap_or_else(|| "absent".into())
-                };
-                return Err(ReportError::MixedProtocols { field: field.clone(), a: show(&a), b: show(&c) }.into());
-            }
-            _ => {}
+            Some(first) => check_same_protocol((first, ""), (&p, ""))?,
         }
         lpips_status = read.lpips_status.to_string();
         if read.row.view == "mean" {
@@ -89,6 +80,28 @@ fn read_rows(evaluate: &[RecordBatch]) -> Result<(Vec<EvalRow>, String, String),
     }
     rows.sort_by(|a, b| (&a.identity, &a.expression, &a.method).cmp(&(&b.identity, &b.expression, &b.method)));
     Ok((rows, protocol.map(|p| p.to_string()).unwrap_or_default(), lpips_status))
+}
+
+/// An error naming the first field where two protocols differ, with each side's value and
+/// its label (a sweep variant's, or none); `Ok` when they are equal.
+fn check_same_protocol(
+    (a, a_label): (&serde_json::Value, &str),
+    (b, b_label): (&serde_json::Value, &str),
+) -> Result<(), ReportError> {
+    if a == b {
+        return Ok(());
+    }
+    let (a, b) = (a.as_object().cloned().unwrap_or_default(), b.as_object().cloned().unwrap_or_default());
+    let field = a.keys().chain(b.keys()).find(|k| a.get(*k) != b.get(*k)).cloned().unwrap_or_default();
+    let show = |m: &serde_json::Map<String, serde_json::Value>, label: &str| {
+        let value = m.get(&field).map(|v| v.to_string()).unwrap_or_else(|| "absent".into());
+        if label.is_empty() {
+            value
+        } else {
+            format!("{value} ({label})")
+        }
+    };
+    Err(ReportError::MixedProtocols { a: show(&a, a_label), b: show(&b, b_label), field })
 }
 
 /// Identities a learned method was trained on (`register`'s `trained_on`): no table may

@@ -226,31 +226,15 @@ pub fn ablation(
 ) -> Result<Vec<(String, Vec<u8>)>, StageError> {
     let mut header = Vec::new();
     let mut body = Vec::new();
-    let mut first_protocol: Option<(String, String)> = None;
+    let mut first_protocol: Option<(String, serde_json::Value)> = None;
     let mut notes = Vec::new();
     for (label, evaluate) in variants {
         let (rows, protocol, lpips_status) = read_rows(evaluate)?;
         let rows: Vec<EvalRow> = rows.into_iter().filter(EvalRow::is_scored).collect();
+        let protocol: serde_json::Value = serde_json::from_str(&protocol).unwrap_or_default();
         match &first_protocol {
-            None => first_protocol = Some((label.clone(), protocol.clone())),
-            Some((first, p)) if *p != protocol => {
-                let (a, b): (serde_json::Value, serde_json::Value) =
-                    (serde_json::from_str(p).unwrap_or_default(), serde_json::from_str(&protocol).unwrap_or_default());
-                let field = a
-                    .as_object()
-                    .into_iter()
-                    .flatten()
-                    .find(|(k, v)| b.get(*k) != Some(*v))
-                    .map(|(k, _)| k.clone())
-                    .unwrap_or_default();
-                return Err(ReportError::MixedProtocols {
-                    field: field.clone(),
-                    a: format!("{} ({first})", a.get(&field).map(|v| v.to_string()).unwrap_or_default()),
-                    b: format!("{} ({label})", b.get(&field).map(|v| v.to_string()).unwrap_or_default()),
-                }
-                .into());
-            }
-            _ => {}
+            None => first_protocol = Some((label.clone(), protocol)),
+            Some((first, p)) => check_same_protocol((p, first), (&protocol, label))?,
         }
         let keys: Vec<(Option<String>, String)> = methods_of(&rows).into_iter().map(|m| (None, m)).collect();
         let table = metric_table("", &rows, &keys, config, &lpips_status);

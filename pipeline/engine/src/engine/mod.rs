@@ -65,6 +65,23 @@ pub struct RunOptions {
     pub dry_run: bool,
 }
 
+/// What the complete shards of a stage's current key hold ([`Engine::totals`]).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Totals {
+    pub rows: usize,
+    /// Rejected items per rejection code.
+    pub rejected_by_code: BTreeMap<String, usize>,
+    /// (complete shards, shard count) of the layout with the most; `None`: none complete.
+    pub shards: Option<(usize, u32)>,
+}
+
+impl Totals {
+    /// Rejected items, every code.
+    pub fn rejected(&self) -> usize {
+        self.rejected_by_code.values().sum()
+    }
+}
+
 /// One selected stage and the shards it lacks (empty: nothing to do).
 #[derive(Debug, Clone)]
 pub struct PendingStage {
@@ -328,7 +345,7 @@ impl Engine {
                 pool.install(|| self.execute(stage, plan, &plans, pending, stage_work.forced))?;
                 StageOutcome::Ran { shards_run: pending.len(), shards_cached: stage_work.cached }
             };
-            let (rows, rejected_by_code) = self.totals(plan);
+            let Totals { rows, rejected_by_code, .. } = self.totals(plan);
             reports.push(StageReport { name: plan.name, key: plan.key.clone(), outcome, rows, rejected_by_code });
         }
         Ok(reports)
@@ -354,21 +371,22 @@ impl Engine {
         }
     }
 
-    /// Rows and rejections over every complete shard of the plan's key.
-    pub fn totals(&self, plan: &StagePlan) -> (usize, BTreeMap<String, usize>) {
-        let mut rows = 0;
-        let mut by_code = BTreeMap::new();
+    /// Rows and rejections over the complete shards of the plan's key (of the shard layout
+    /// with the most complete shards): what `run`'s summary and `status` print.
+    pub fn totals(&self, plan: &StagePlan) -> Totals {
+        let mut totals = Totals::default();
         let layouts = self.store.completed_layouts(plan.name, &plan.key);
-        let Some(shards) = layouts.values().max_by_key(|s| s.len()) else { return (0, by_code) };
+        let Some((&count, shards)) = layouts.iter().max_by_key(|(_, s)| s.len()) else { return totals };
+        totals.shards = Some((shards.len(), count));
         for shard in shards {
             if let Some(record) = self.store.read_record(plan.name, &plan.key, *shard) {
-                rows += record.rows;
+                totals.rows += record.rows;
                 for (code, n) in record.rejected_by_code {
-                    *by_code.entry(code).or_insert(0) += n;
+                    *totals.rejected_by_code.entry(code).or_insert(0) += n;
                 }
             }
         }
-        (rows, by_code)
+        totals
     }
 
     /// Paths of a stage's complete output (or rejection) tables for the current config.
