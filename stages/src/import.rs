@@ -26,7 +26,7 @@ use crate::rejection_codes::RejectionCode as Code;
 use crate::table;
 use rayon::prelude::*;
 use rhpipe_engine::arrow::datatypes::SchemaRef;
-use rhpipe_engine::names::join_under;
+use rhpipe_engine::names::{join_under, NameError};
 use rhpipe_engine::{Item, Rejection, RunContext, ShardContext, ShardOutput, Stage, StageError};
 use rhpipe_geometry::{encode, read_mesh, Mesh};
 use serde::{Deserialize, Serialize};
@@ -145,7 +145,7 @@ struct Row {
 impl ImportConfig {
     /// The files tried for one item, in order; `Err` when the identity or expression would
     /// make the path leave `root` (names from downloaded data are never trusted as paths).
-    fn candidates(&self, identity: &str, expression: &str) -> Result<Vec<PathBuf>, String> {
+    fn candidates(&self, identity: &str, expression: &str) -> Result<Vec<PathBuf>, NameError> {
         let stem = self.pattern.replace("{identity}", identity).replace("{expression}", expression);
         self.extensions.iter().map(|ext| join_under(&self.root, &format!("{stem}.{ext}"))).collect()
     }

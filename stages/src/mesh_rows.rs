@@ -20,6 +20,17 @@ crate::table_row! {
     }
 }
 
+/// Why an upstream row's mesh could not be had.
+#[derive(Debug, thiserror::Error)]
+pub enum MeshReadError {
+    #[error("no `{0}` in the cache's row")]
+    Null(String),
+    #[error("reading the cache: {0}")]
+    Cache(rhpipe_engine::EngineError),
+    #[error(transparent)]
+    Decode(#[from] encode::DecodeError),
+}
+
 /// Where an upstream row's mesh is: in the batches at hand, or in the cache (the batch and
 /// row of the stage's upstream batches whose `mesh` the engine reads when asked).
 #[derive(Clone, Copy)]
@@ -49,20 +60,20 @@ impl<'a> MeshAt<'a> {
     }
 
     /// The encoded mesh; an error if the cache cannot be read.
-    pub fn bytes(self) -> Result<std::borrow::Cow<'a, [u8]>, String> {
+    pub fn bytes(self) -> Result<std::borrow::Cow<'a, [u8]>, MeshReadError> {
         match self {
             MeshAt::Held(bytes) => Ok(bytes.into()),
             MeshAt::Streamed(column, batch, row) => match column.value(batch, row) {
                 Ok(Some(bytes)) => Ok(bytes.into()),
-                Ok(None) => Err(format!("no `{}` in the cache's row", column.name())),
-                Err(e) => Err(format!("reading the cache: {e}")),
+                Ok(None) => Err(MeshReadError::Null(column.name().to_string())),
+                Err(e) => Err(MeshReadError::Cache(e)),
             },
         }
     }
 
     /// The mesh, read and decoded.
-    pub fn decode(self) -> Result<Mesh, String> {
-        self.bytes().and_then(|bytes| encode::decode(&bytes).map_err(|err| err.to_string()))
+    pub fn decode(self) -> Result<Mesh, MeshReadError> {
+        Ok(encode::decode(&self.bytes()?)?)
     }
 }
 

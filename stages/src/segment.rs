@@ -138,14 +138,29 @@ fn read_mask(path: &Path, size: u32) -> Result<Vec<bool>, String> {
     Ok(img.pixels().map(|p| p.0[0] > 0).collect())
 }
 
+/// Why the external segmenter gave no masks.
+#[derive(Debug, thiserror::Error)]
+enum SegmenterError {
+    #[error("segment.provider=command but segment.command is empty")]
+    NoCommand,
+    #[error("cannot start `{line}`: {source}")]
+    Start { line: String, source: std::io::Error },
+    #[error("`{line}` failed ({status}): {stderr_tail}")]
+    Failed { line: String, status: std::process::ExitStatus, stderr_tail: String },
+    #[error("`{line}` did not finish within segment.timeout_s={timeout_s}s; killed")]
+    TimedOut { line: String, timeout_s: f64 },
+    #[error("waiting for `{line}`: {source}")]
+    Wait { line: String, source: std::io::Error },
+}
+
 /// Runs the external segmenter with a timeout.
-fn run_command(config: &SegmentConfig, input: &Path, output: &Path) -> Result<(), String> {
+fn run_command(config: &SegmentConfig, input: &Path, output: &Path) -> Result<(), SegmenterError> {
     let line = config
         .command
         .replace("{input}", &input.display().to_string())
         .replace("{output}", &output.display().to_string());
     if line.trim().is_empty() {
-        return Err("segment.provider=command but segment.command is empty".into());
+        return Err(SegmenterError::NoCommand);
     }
     let mut child = std::process::Command::new("sh")
         .arg("-c")
@@ -153,7 +168,7 @@ fn run_command(config: &SegmentConfig, input: &Path, output: &Path) -> Result<()
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::piped())
         .spawn()
-        .map_err(|e| format!("cannot start `{line}`: {e}"))?;
+        .map_err(|source| SegmenterError::Start { line: line.clone(), source })?;
     let deadline = Instant::now() + Duration::from_secs_f64(config.timeout_s.max(0.01));
     loop {
         match child.try_wait() {
@@ -163,17 +178,17 @@ fn run_command(config: &SegmentConfig, input: &Path, output: &Path) -> Result<()
                 if let Some(mut pipe) = child.stderr.take() {
                     let _ = std::io::Read::read_to_string(&mut pipe, &mut stderr);
                 }
-                let tail: String =
+                let stderr_tail: String =
                     stderr.lines().rev().take(5).collect::<Vec<_>>().into_iter().rev().collect::<Vec<_>>().join(" | ");
-                return Err(format!("`{line}` failed ({status}): {tail}"));
+                return Err(SegmenterError::Failed { line, status, stderr_tail });
             }
             Ok(None) if Instant::now() > deadline => {
                 let _ = child.kill();
                 let _ = child.wait();
-                return Err(format!("`{line}` did not finish within segment.timeout_s={}s; killed", config.timeout_s));
+                return Err(SegmenterError::TimedOut { line, timeout_s: config.timeout_s });
             }
             Ok(None) => std::thread::sleep(Duration::from_millis(20)),
-            Err(e) => return Err(format!("waiting for `{line}`: {e}")),
+            Err(source) => return Err(SegmenterError::Wait { line, source }),
         }
     }
 }
@@ -236,7 +251,7 @@ fn segment_expression(
                     image::save_buffer(&path, &rgb, frame.width, frame.height, image::ColorType::Rgb8)
                         .map_err(|e| reject(Code::SegmenterFailed, format!("{}: {e}", path.display())))?;
                 }
-                run_command(config, &input, &output).map_err(|e| reject(Code::SegmenterFailed, e))?;
+                run_command(config, &input, &output).map_err(|e| reject(Code::SegmenterFailed, e.to_string()))?;
                 output
             };
             for camera in cameras {

@@ -66,7 +66,7 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> ViewError + '_ {
 fn under(root: &Path, relative: &str) -> Result<PathBuf, ViewError> {
     let mut path = root.to_path_buf();
     for part in relative.split('/') {
-        path = join_under(&path, part).map_err(ViewError::Data)?;
+        path = join_under(&path, part).map_err(|e| ViewError::Data(e.to_string()))?;
     }
     if let Some(parent) = path.parent() {
         std::fs::create_dir_all(parent).map_err(io(parent))?;

@@ -14,30 +14,44 @@ use std::path::{Component, Path, PathBuf};
 
 pub const MAX_NAME_BYTES: usize = 128;
 
+/// Why a name is not safe, or a relative path would leave its root.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum NameError {
+    #[error("the name is empty")]
+    Empty,
+    #[error("{name:?} is {} bytes long (at most {MAX_NAME_BYTES})", name.len())]
+    TooLong { name: String },
+    #[error("{name:?} must start with an ASCII letter or digit")]
+    BadStart { name: String },
+    #[error("{name:?} contains {bad:?}; allowed are ASCII letters, digits, '_', '-' and '.'")]
+    BadCharacter { name: String, bad: char },
+    #[error("{relative:?} would leave {} (only plain names are allowed below it)", root.display())]
+    LeavesRoot { root: PathBuf, relative: String },
+}
+
 /// `Ok` for a safe name; otherwise why not, quoting the name.
-pub fn check_name(name: &str) -> Result<(), String> {
-    let quoted = format!("{name:?}");
+pub fn check_name(name: &str) -> Result<(), NameError> {
     if name.is_empty() {
-        return Err("the name is empty".to_string());
+        return Err(NameError::Empty);
     }
     if name.len() > MAX_NAME_BYTES {
-        return Err(format!("{quoted} is {} bytes long (at most {MAX_NAME_BYTES})", name.len()));
+        return Err(NameError::TooLong { name: name.to_string() });
     }
     if !name.starts_with(|c: char| c.is_ascii_alphanumeric()) {
-        return Err(format!("{quoted} must start with an ASCII letter or digit"));
+        return Err(NameError::BadStart { name: name.to_string() });
     }
     if let Some(bad) = name.chars().find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.'))) {
-        return Err(format!("{quoted} contains {bad:?}; allowed are ASCII letters, digits, '_', '-' and '.'"));
+        return Err(NameError::BadCharacter { name: name.to_string(), bad });
     }
     Ok(())
 }
 
 /// `root/relative`, refused unless `relative` is made only of plain names (no `..`, no
 /// absolute part, no prefix), so the result stays under `root` lexically.
-pub fn join_under(root: &Path, relative: &str) -> Result<PathBuf, String> {
+pub fn join_under(root: &Path, relative: &str) -> Result<PathBuf, NameError> {
     let path = Path::new(relative);
     if relative.is_empty() || !path.components().all(|c| matches!(c, Component::Normal(_))) {
-        return Err(format!("{relative:?} would leave {} (only plain names are allowed below it)", root.display()));
+        return Err(NameError::LeavesRoot { root: root.to_path_buf(), relative: relative.to_string() });
     }
     Ok(root.join(path))
 }

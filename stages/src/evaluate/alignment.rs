@@ -2,6 +2,15 @@
 
 use super::*;
 
+/// Why a method's neutral could not be brought onto the target's.
+#[derive(Debug, thiserror::Error)]
+pub(super) enum NeutralAlignmentError {
+    #[error("degenerate neutral")]
+    Degenerate,
+    #[error(transparent)]
+    Embree(#[from] rhpipe_render::EmbreeError),
+}
+
 /// The similarity taking a method's neutral onto the target neutral (see the module docs).
 pub(super) fn neutral_alignment(
     device: &Device,
@@ -9,7 +18,7 @@ pub(super) fn neutral_alignment(
     predicted: &Mesh,
     corresponded: bool,
     target: &Mesh,
-) -> Result<Similarity, String> {
+) -> Result<Similarity, NeutralAlignmentError> {
     // `identity` and `optim` are the aligned target neutral or deformations of it. (So are
     // `reghead`'s meshes; they go through the fit below, which finds the identity up to
     // rounding: kept so that its recorded numbers stay as they are.)
@@ -18,7 +27,7 @@ pub(super) fn neutral_alignment(
     }
     if corresponded && predicted.positions.len() == target.positions.len() {
         return Similarity::fit(&predicted.positions, &target.positions, None, true)
-            .ok_or_else(|| "degenerate neutral".to_string());
+            .ok_or(NeutralAlignmentError::Degenerate);
     }
     // Similarity ICP: start from matching bounding boxes, then closest points.
     let ((lo_p, hi_p), (lo_t, hi_t)) = (predicted.bounds(), target.bounds());
@@ -31,7 +40,7 @@ pub(super) fn neutral_alignment(
         rotation: Similarity::IDENTITY.rotation,
         translation: std::array::from_fn(|k| ct[k] - scale * cp[k]),
     };
-    let scene = device.scene(target).map_err(|e| e.to_string())?;
+    let scene = device.scene(target)?;
     let stride = (predicted.positions.len() / 4000).max(1);
     let samples: Vec<Vec3> = predicted.positions.iter().step_by(stride).copied().collect();
     for _ in 0..30 {
@@ -63,12 +72,13 @@ pub(super) fn method_alignments<'i, 'a>(
         })
         .filter_map(|(method, predictions, at, corresponded)| {
             // A method without a readable neutral is not scored (as one without a neutral).
-            let neutral = at.bytes().map_err(|m| (method.clone(), m)).map(|bytes| encode::decode(&bytes).ok());
+            let neutral =
+                at.bytes().map_err(|m| (method.clone(), m.to_string())).map(|bytes| encode::decode(&bytes).ok());
             neutral.transpose().map(|neutral| {
                 neutral.and_then(|neutral| {
                     neutral_alignment(device, method, &neutral, corresponded, target_neutral)
                         .map(|a| (method, predictions, a))
-                        .map_err(|m| (method.clone(), m))
+                        .map_err(|m| (method.clone(), m.to_string()))
                 })
             })
         })

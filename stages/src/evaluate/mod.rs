@@ -157,7 +157,7 @@ fn identity_rows(
     for at in order {
         let e = rendered_targets[at];
         let target = target_of(e)?;
-        let target_slot = renders.target(&target).map_err(|m| reject(Code::RenderError, m))?;
+        let target_slot = renders.target(&target).map_err(|m| reject(Code::RenderError, m.to_string()))?;
         let regions = if e == reference {
             Default::default()
         } else {
@@ -183,7 +183,7 @@ fn identity_rows(
             drop(bytes);
             let pred_slot = renders
                 .prediction(&mesh.transformed(alignment), &target, target_slot)
-                .map_err(|m| reject(Code::RenderError, m))?;
+                .map_err(|m| reject(Code::RenderError, m.to_string()))?;
             let (target_views, pred_views) = (renders.views(target_slot), renders.views(pred_slot));
             let amplitudes = match &kept {
                 Some(kept) if e != reference => {
@@ -258,7 +258,7 @@ pub fn bench_identity(
         let predictions = inputs.predictions.get(*method).ok_or_else(|| format!("no `{method}` predictions"))?;
         for (e, (at, _, _)) in predictions.iter().filter(|(e, _)| *e != neutral) {
             let target = inputs.targets.get(e).ok_or_else(|| format!("no aligned `{e}`"))?;
-            pairs.push((target.decode()?, at.decode()?));
+            pairs.push((target.decode().map_err(|e| e.to_string())?, at.decode().map_err(|e| e.to_string())?));
         }
     }
     let expressions: Vec<String> = inputs

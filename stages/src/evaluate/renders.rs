@@ -1,6 +1,7 @@
 //! Rendering the evaluation views, once per mesh per identity, into reused frames.
 
 use super::*;
+use rhpipe_render::EmbreeError;
 
 pub(super) fn maps(f: &Frame) -> Maps<'_> {
     Maps { hit: &f.hit, depth: &f.depth, rgb: &f.rgb }
@@ -26,7 +27,7 @@ pub(super) fn png(frame: &Frame) -> Option<Vec<u8>> {
 }
 
 /// Renders `mesh` from every camera.
-pub fn render_all(device: &Device, mesh: &Mesh, cameras: &[Camera]) -> Result<Vec<Frame>, String> {
+pub fn render_all(device: &Device, mesh: &Mesh, cameras: &[Camera]) -> Result<Vec<Frame>, EmbreeError> {
     let mut frames = Vec::new();
     render_all_into(device, mesh, cameras, &mut frames)?;
     Ok(frames)
@@ -40,8 +41,8 @@ pub fn render_all_into(
     mesh: &Mesh,
     cameras: &[Camera],
     frames: &mut Vec<Frame>,
-) -> Result<(), String> {
-    let scene = device.scene(mesh).map_err(|e| e.to_string())?;
+) -> Result<(), EmbreeError> {
+    let scene = device.scene(mesh)?;
     frames.truncate(cameras.len());
     frames.resize_with(cameras.len(), || Frame::empty(0, 0));
     for (camera, frame) in cameras.iter().zip(frames.iter_mut()) {
@@ -81,7 +82,7 @@ impl<'a> Renders<'a> {
     }
 
     /// Renders a target expression's mesh; returns where its renders are.
-    pub(super) fn target(&mut self, mesh: &Mesh) -> Result<Slot, String> {
+    pub(super) fn target(&mut self, mesh: &Mesh) -> Result<Slot, EmbreeError> {
         if *mesh == *self.neutral {
             return self.neutral().map(|()| Slot::Neutral);
         }
@@ -89,7 +90,7 @@ impl<'a> Renders<'a> {
     }
 
     /// Renders a prediction of the target `target` whose renders are in `target_slot`.
-    pub(super) fn prediction(&mut self, mesh: &Mesh, target: &Mesh, target_slot: Slot) -> Result<Slot, String> {
+    pub(super) fn prediction(&mut self, mesh: &Mesh, target: &Mesh, target_slot: Slot) -> Result<Slot, EmbreeError> {
         if *mesh == *target {
             return Ok(target_slot);
         }
@@ -99,7 +100,7 @@ impl<'a> Renders<'a> {
         self.render(Slot::Prediction, mesh).map(|()| Slot::Prediction)
     }
 
-    pub(super) fn neutral(&mut self) -> Result<(), String> {
+    pub(super) fn neutral(&mut self) -> Result<(), EmbreeError> {
         // Its frames are there once it has been rendered (a render fills one per pass).
         match self.frames[Slot::Neutral as usize].is_empty() {
             true => self.render(Slot::Neutral, self.neutral),
@@ -107,7 +108,7 @@ impl<'a> Renders<'a> {
         }
     }
 
-    pub(super) fn render(&mut self, slot: Slot, mesh: &Mesh) -> Result<(), String> {
+    pub(super) fn render(&mut self, slot: Slot, mesh: &Mesh) -> Result<(), EmbreeError> {
         let frames = &mut self.frames[slot as usize];
         render_all_into(self.device, mesh, &self.passes, frames)?;
         self.thumbnails[slot as usize] = frames.last().and_then(png);

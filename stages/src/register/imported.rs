@@ -2,15 +2,27 @@
 
 use super::*;
 
+/// Why an imported prediction could not be read (the row's `problem`).
+#[derive(Debug, thiserror::Error)]
+pub(super) enum ImportedError {
+    #[error("identity {identity}, expression {expression}: no prediction at {}", path.display())]
+    Missing { identity: String, expression: String, path: PathBuf },
+    #[error("identity {identity}, expression {expression}: {source}")]
+    Unreadable { identity: String, expression: String, source: rhpipe_geometry::MeshError },
+}
+
 /// Reads an imported prediction; `Err` is the row's `problem`.
-pub(super) fn read_imported(pattern: &str, identity: &str, expression: &str) -> Result<Mesh, String> {
+pub(super) fn read_imported(pattern: &str, identity: &str, expression: &str) -> Result<Mesh, ImportedError> {
     let path = PathBuf::from(pattern.replace("{identity}", identity).replace("{expression}", expression));
+    let (identity, expression) = (identity.to_string(), expression.to_string());
     if !path.is_file() {
-        return Err(format!("identity {identity}, expression {expression}: no prediction at {}", path.display()));
+        return Err(ImportedError::Missing { identity, expression, path });
     }
-    rhpipe_geometry::read_mesh(&path)
-        .map(|(m, _)| m)
-        .map_err(|e| format!("identity {identity}, expression {expression}: {e}"))
+    rhpipe_geometry::read_mesh(&path).map(|(m, _)| m).map_err(|source| ImportedError::Unreadable {
+        identity,
+        expression,
+        source,
+    })
 }
 
 /// An imported method's rows: each expression's file read (a problem recorded in its row,
@@ -38,7 +50,7 @@ pub(super) fn imported_rows(
                 }
                 Err(problem) => {
                     tracing::warn!("{problem}");
-                    Row { problem: Some(problem), ..Row::default() }
+                    Row { problem: Some(problem.to_string()), ..Row::default() }
                 }
             };
             Row { expression: e.clone(), method: name.to_string(), seconds: t.elapsed().as_secs_f64(), ..row }

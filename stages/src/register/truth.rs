@@ -25,7 +25,7 @@ use rhpipe_geometry::mesh::{dot, norm, sub};
 use rhpipe_geometry::{Mesh, Vec3};
 use serde::Deserialize;
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// The file in each identity's truth folder that names the reconstructions it was made for.
 pub const PROVENANCE_FILE: &str = "provenance.json";
@@ -49,6 +49,29 @@ pub(super) struct Truth {
     expressions: BTreeMap<String, Mesh>,
 }
 
+/// Why an identity's (or an expression's) truth is not used.
+#[derive(Debug, thiserror::Error)]
+pub(super) enum TruthError {
+    #[error("{}: {source} (the truth must name the reconstructions it was made for)", path.display())]
+    NoProvenance { path: PathBuf, source: std::io::Error },
+    #[error("{}: {source}", path.display())]
+    BadProvenance { path: PathBuf, source: serde_json::Error },
+    #[error("the truth was made for another `{expression}` reconstruction (sha256 {made_for}…, imported {imported}…)")]
+    MadeForAnother { expression: String, made_for: String, imported: String },
+    #[error("{} names no `{expression}` reconstruction", path.display())]
+    NotNamed { path: PathBuf, expression: String },
+    #[error("no imported `{0}` reconstruction to compare with")]
+    NoReconstruction(String),
+    #[error(transparent)]
+    Read(#[from] rhpipe_geometry::MeshError),
+    #[error("{}: {vertices} vertices, the provenance says {said}", path.display())]
+    VertexCount { path: PathBuf, vertices: usize, said: usize },
+    #[error("{}: other triangles than the truth's `{neutral}`", path.display())]
+    OtherTriangles { path: PathBuf, neutral: String },
+    #[error(transparent)]
+    Embree(#[from] rhpipe_render::EmbreeError),
+}
+
 impl Truth {
     /// Reads and checks an identity's truth; `Err` says why the identity has no score.
     /// `reconstructions`: per expression, the imported file's SHA-256.
@@ -60,37 +83,35 @@ impl Truth {
         neutral_name: &str,
         transform: &[f64; 16],
         reconstructions: &BTreeMap<String, String>,
-    ) -> Result<Truth, String> {
+    ) -> Result<Truth, TruthError> {
         let provenance_path = folder.join(PROVENANCE_FILE);
         let provenance: Provenance = std::fs::read(&provenance_path)
-            .map_err(|e| {
-                format!("{}: {e} (the truth must name the reconstructions it was made for)", provenance_path.display())
-            })
+            .map_err(|source| TruthError::NoProvenance { path: provenance_path.clone(), source })
             .and_then(|bytes| {
-                serde_json::from_slice(&bytes).map_err(|e| format!("{}: {e}", provenance_path.display()))
+                serde_json::from_slice(&bytes)
+                    .map_err(|source| TruthError::BadProvenance { path: provenance_path.clone(), source })
             })?;
-        let belongs = |e: &str| -> Result<(), String> {
+        let belongs = |e: &str| -> Result<(), TruthError> {
             match (provenance.reconstructions.get(e), reconstructions.get(e)) {
                 (Some(made_for), Some(imported)) if made_for == imported => Ok(()),
-                (Some(made_for), Some(imported)) => Err(format!(
-                    "the truth was made for another `{e}` reconstruction (sha256 {}…, imported {}…)",
-                    short(made_for),
-                    short(imported)
-                )),
-                (None, _) => Err(format!("{} names no `{e}` reconstruction", provenance_path.display())),
-                (_, None) => Err(format!("no imported `{e}` reconstruction to compare with")),
+                (Some(made_for), Some(imported)) => Err(TruthError::MadeForAnother {
+                    expression: e.to_string(),
+                    made_for: short(made_for).to_string(),
+                    imported: short(imported).to_string(),
+                }),
+                (None, _) => Err(TruthError::NotNamed { path: provenance_path.clone(), expression: e.to_string() }),
+                (_, None) => Err(TruthError::NoReconstruction(e.to_string())),
             }
         };
-        let read = |e: &str| -> Result<Mesh, String> {
+        let read = |e: &str| -> Result<Mesh, TruthError> {
             let path = folder.join(format!("{e}.glb"));
-            let (mut mesh, _) = rhpipe_geometry::read_mesh(&path).map_err(|err| err.to_string())?;
+            let (mut mesh, _) = rhpipe_geometry::read_mesh(&path)?;
             if mesh.positions.len() != provenance.vertices {
-                return Err(format!(
-                    "{}: {} vertices, the provenance says {}",
-                    path.display(),
-                    mesh.positions.len(),
-                    provenance.vertices
-                ));
+                return Err(TruthError::VertexCount {
+                    path,
+                    vertices: mesh.positions.len(),
+                    said: provenance.vertices,
+                });
             }
             mesh.positions = mesh.positions.iter().map(|p| apply_matrix(transform, *p)).collect();
             Ok(mesh)
@@ -101,17 +122,17 @@ impl Truth {
         for e in expressions {
             let mesh = belongs(e).and_then(|()| read(e)).and_then(|m| match m.triangles == neutral.triangles {
                 true => Ok(m),
-                false => Err(format!(
-                    "{}: other triangles than the truth's `{neutral_name}`",
-                    folder.join(format!("{e}.glb")).display()
-                )),
+                false => Err(TruthError::OtherTriangles {
+                    path: folder.join(format!("{e}.glb")),
+                    neutral: neutral_name.to_string(),
+                }),
             });
             match mesh {
                 Ok(mesh) => _ = meshes.insert(e.clone(), mesh),
                 Err(m) => tracing::warn!("identity {identity}, expression {e}: no ground-truth score: {m}"),
             }
         }
-        let scene = device.scene(&neutral).map_err(|e| e.to_string())?;
+        let scene = device.scene(&neutral)?;
         Ok(Truth { scene, neutral, expressions: meshes })
     }
 

@@ -350,7 +350,7 @@ impl Stage for Voxelize {
                             .get(&key)
                             .ok_or_else(|| reject(Code::MissingMesh, "no aligned mesh".into()))?
                             .decode()
-                            .map_err(|err| reject(Code::CorruptMeshRow, err))?;
+                            .map_err(|err| reject(Code::CorruptMeshRow, err.to_string()))?;
                         let (voxels, geometry) = geometry_features(&mesh);
                         if voxels.is_empty() {
                             return Err(reject(
