@@ -7,7 +7,15 @@ cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 # Formatting (rustfmt.toml) and lints ([workspace.lints] in Cargo.toml): a warning fails.
 cargo fmt --all --check
-cargo clippy --locked --workspace --all-targets -- -D warnings
+# Clippy is the compiler of the workspace's own crates for every build below (what `cargo
+# clippy` sets up, in build mode): the lints come with the test build, of every target and
+# of the no-torch build too, instead of a `cargo clippy` that type-checks every dependency a
+# second time (~7 min of CI on 2 cores). A plain `cargo build` afterwards rebuilds only the
+# workspace's crates.
+RUSTC_WORKSPACE_WRAPPER="$(command -v clippy-driver)" \
+  || { echo "test.sh: clippy-driver not found (rustup component add clippy)" >&2; exit 1; }
+export RUSTC_WORKSPACE_WRAPPER
+export CLIPPY_ARGS="-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__"
 export RHPIPE_PYTHON="$PWD/.venv/bin/python"
 eval "$(bash scripts/slurm.sh start)"
 trap 'bash scripts/slurm.sh stop' EXIT
