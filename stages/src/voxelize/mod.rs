@@ -373,7 +373,7 @@ impl Stage for Voxelize {
                                         ),
                                     ));
                                 };
-                                latent_features(&path, &voxels).map_err(|m| reject(Code::BadLatent, m))?
+                                latent_features(&path, &voxels).map_err(|m| reject(Code::BadLatent, m.to_string()))?
                             }
                         };
                         let item_views = views.get(&key).map(Vec::as_slice).unwrap_or(&[]);
