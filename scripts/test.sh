@@ -25,10 +25,13 @@ python3 scripts/run_tests.py "$@"
 # The orchestrator without libtorch (cargo feature `torch` off): it must build, link no
 # libtorch, and run a small fixture's DAG through evaluate and the report (`identity` at
 # 64 px: ~8 s; in its own folder, so the demo's fixture and report stay), whose LPIPS
-# column says the build has none; then the default binary is restored (cached: a copy).
+# column says the build has none; then the default binary the tests ran is put back (a copy:
+# rebuilding it in the dev profile costs a fresh clone a minute, the test build's is another
+# profile's).
+notorch="$(mktemp -d)"
+cp target/debug/rhpipe "$notorch/rhpipe-torch"
 cargo build --locked --no-default-features --bin rhpipe
 if ldd target/debug/rhpipe | grep -q libtorch; then echo "test.sh: the no-torch build links libtorch" >&2; exit 1; fi
-notorch="$(mktemp -d)"
 fx="$notorch/fx"
 notorch_out="$(./target/debug/rhpipe run stage=report cache="$notorch/cache" report.out="$notorch/report" \
   fixture.out="$fx" fixture.identities=4 fixture.resolution=40 fixture.image_size=64 ingest.root="$fx/release" \
@@ -38,5 +41,6 @@ notorch_out="$(./target/debug/rhpipe run stage=report cache="$notorch/cache" rep
 if ! grep -q 'LPIPS missing: this rhpipe was built without the `torch` feature' <<<"$notorch_out"; then
   echo "$notorch_out" >&2; echo "test.sh: the no-torch build does not report LPIPS as unavailable" >&2; exit 1
 fi
+# (Removed first: the file is a hard link to cargo's own copy of the no-torch build.)
+rm -f target/debug/rhpipe && mv "$notorch/rhpipe-torch" target/debug/rhpipe
 rm -rf "$notorch"
-cargo build --locked --bin rhpipe

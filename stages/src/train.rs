@@ -23,7 +23,7 @@
 //! | weights | binary (null but on the last row) | the trained network: a safetensors file (parameters + `__meta__`), what `register.reghead.weights` reads |
 
 use crate::align::Align;
-use crate::register::{decoded_inputs, Inputs};
+use crate::register::{decoded_inputs, RegistrationInputs};
 use crate::table;
 use crate::voxelize::Voxelize;
 use rhpipe_engine::arrow::datatypes::{SchemaRef, ToByteSlice};
@@ -256,7 +256,7 @@ fn run(
     config: &TrainConfig,
     identities: Vec<String>,
     digest: String,
-    mut inputs: BTreeMap<String, Inputs>,
+    mut inputs: BTreeMap<String, RegistrationInputs>,
     neutral: &str,
 ) -> Result<RecordBatch, TrainError> {
     use rhpipe_reghead::neighbourhood::TokenField;
@@ -367,7 +367,7 @@ fn run(
     _: &TrainConfig,
     _: Vec<String>,
     _: String,
-    _: BTreeMap<String, Inputs>,
+    _: BTreeMap<String, RegistrationInputs>,
     _: &str,
 ) -> Result<RecordBatch, TrainError> {
     Err(rhpipe_reghead::RegHeadError::Unavailable(rhpipe_reghead::UNAVAILABLE).into())

@@ -22,7 +22,7 @@ const REACH: i64 = 2;
 const TAU: f64 = 0.01;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Camera {
+pub struct SplatCamera {
     /// Rows: right, up, forward (camera axes in the canonical frame).
     pub axes: [Vec3; 3],
     pub centre: Vec3,
@@ -31,21 +31,21 @@ pub struct Camera {
     pub size: usize,
 }
 
-impl Camera {
+impl SplatCamera {
     /// The protocol camera at yaw / pitch (degrees), `size`² pixels.
-    pub fn orbit(yaw: f32, pitch: f32, size: usize) -> Camera {
+    pub fn orbit(yaw: f32, pitch: f32, size: usize) -> SplatCamera {
         let (a, b) = (yaw.to_radians(), pitch.to_radians());
         let centre = [2.0 * a.sin() * b.cos(), 2.0 * b.sin(), 2.0 * a.cos() * b.cos()];
         let forward = rhpipe_geometry::mesh::normalize(centre.map(|c| -c));
         let right = rhpipe_geometry::mesh::normalize(rhpipe_geometry::mesh::cross(forward, [0.0, 1.0, 0.0]));
         let up = rhpipe_geometry::mesh::cross(right, forward);
-        Camera { axes: [right, up, forward], centre, focal: size as f32 / 2.0 / 20f32.to_radians().tan(), size }
+        SplatCamera { axes: [right, up, forward], centre, focal: size as f32 / 2.0 / 20f32.to_radians().tan(), size }
     }
 }
 
 /// Renders `points` (P, 3) with `colours` (P, C) and world-space splat scales `sigma` (P)
 /// into a (size², C) image, row-major from the top-left.
-pub fn render(points: &Tensor, colours: &Tensor, sigma: &Tensor, camera: &Camera) -> Tensor {
+pub fn render(points: &Tensor, colours: &Tensor, sigma: &Tensor, camera: &SplatCamera) -> Tensor {
     let device = points.device();
     let s = camera.size as i64;
     let axes =
@@ -117,7 +117,7 @@ mod tests {
 
     #[test]
     fn a_point_lands_where_the_camera_sees_it_and_moves_its_image() {
-        let camera = Camera::orbit(0.0, 0.0, 32);
+        let camera = SplatCamera::orbit(0.0, 0.0, 32);
         let colours = Tensor::from_slice(&[1.0f32, 0.5]).view([1, 2]);
         let sigma = Tensor::from_slice(&[0.02f32]);
         let points = Tensor::from_slice(&[0.0f32, 0.0, 0.0]).view([1, 3]).set_requires_grad(true);
@@ -136,7 +136,7 @@ mod tests {
 
     #[test]
     fn the_nearer_surface_wins() {
-        let camera = Camera::orbit(0.0, 0.0, 16);
+        let camera = SplatCamera::orbit(0.0, 0.0, 16);
         // Two points on the same ray, the nearer one (larger z: towards the camera) red.
         let points = Tensor::from_slice(&[0.0f32, 0.0, 0.2, 0.0, 0.0, -0.2]).view([2, 3]);
         let colours = Tensor::from_slice(&[1.0f32, 0.0, 0.0, 1.0]).view([2, 2]);

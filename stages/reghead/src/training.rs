@@ -11,7 +11,7 @@ use crate::config::{ALBEDO, SEGMENTATION};
 use crate::neighbourhood::TokenField;
 use crate::network::{anchor_graph, tensor, NeutralSide, RegHead};
 use crate::params::{self, AdamW, CheckpointMeta};
-use crate::splat::{self, Camera};
+use crate::splat::{self, SplatCamera};
 use crate::{RegHeadError, TrainConfig};
 use rayon::prelude::*;
 use rhpipe_geometry::rng::Rng;
@@ -85,7 +85,7 @@ struct Splats<'a> {
 }
 
 impl Splats<'_> {
-    fn render(&self, camera: &Camera) -> Tensor {
+    fn render(&self, camera: &SplatCamera) -> Tensor {
         splat::render(self.points, self.colours, self.sigma, camera)
     }
 }
@@ -158,7 +158,7 @@ impl<'a> Trainer<'a> {
         let zero = || Tensor::zeros([], (Kind::Float, self.device));
         let (mut rgb, mut seg, mut lpips) = (zero(), zero(), self.lpips.as_ref().map(|_| zero()));
         for _ in 0..self.config.views {
-            let camera = Camera::orbit(rng.range(-60.0, 60.0), rng.range(-25.0, 25.0), self.config.image_size);
+            let camera = SplatCamera::orbit(rng.range(-60.0, 60.0), rng.range(-25.0, 25.0), self.config.image_size);
             let (predicted, wanted) = (predicted.render(&camera), wanted.render(&camera));
             if let (Some(network), Some(sum)) = (&self.lpips, lpips.as_mut()) {
                 // (size², 5) -> the RGB channels as a (1, 3, size, size) image.

@@ -62,7 +62,7 @@ pub(super) fn method_alignments<'i, 'a>(
     device: &Device,
     neutral_name: &str,
     target_neutral: &Mesh,
-    inputs: &'i Inputs<'a>,
+    inputs: &'i EvaluationInputs<'a>,
 ) -> Result<Vec<MethodInputs<'i, 'a>>, (String, String)> {
     inputs
         .predictions

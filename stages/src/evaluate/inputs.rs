@@ -6,7 +6,7 @@ use super::*;
 /// each is read and decoded when it is rendered, so an identity's meshes do not pile up
 /// with its methods, nor a shard's with its identities.
 #[derive(Default)]
-pub(super) struct Inputs<'a> {
+pub(super) struct EvaluationInputs<'a> {
     pub(super) targets: BTreeMap<String, MeshAt<'a>>,
     pub(super) seg: BTreeMap<String, VoxelField>,
     /// method -> its predictions
@@ -26,8 +26,8 @@ pub(super) struct Upstream<'a> {
     pub(super) streamed: Option<[&'a StreamedColumn; 2]>,
 }
 
-pub(super) fn gather<'a>(upstream: &Upstream<'a>) -> Result<BTreeMap<String, Inputs<'a>>, table::TableError> {
-    let mut out: BTreeMap<String, Inputs> = BTreeMap::new();
+pub(super) fn gather<'a>(upstream: &Upstream<'a>) -> Result<BTreeMap<String, EvaluationInputs<'a>>, table::TableError> {
+    let mut out: BTreeMap<String, EvaluationInputs> = BTreeMap::new();
     for ((identity, expression), mesh) in mesh_rows::by_item(upstream.align, upstream.streamed.map(|[_, align]| align))?
     {
         out.entry(identity.to_string()).or_default().targets.insert(expression.to_string(), mesh);

@@ -104,7 +104,7 @@ fn identity_rows(
     config: &EvaluateConfig,
     neutral_name: &str,
     item: &Item,
-    inputs: &Inputs,
+    inputs: &EvaluationInputs,
 ) -> Result<Vec<Row>, Rejection> {
     let reject = |code: Code, message: String| {
         Rejection::identity(&item.identity, code, format!("identity {}: {message}", item.identity))
@@ -315,7 +315,7 @@ impl Stage for Evaluate {
             voxelize: ctx.upstream(Voxelize::NAME)?,
             streamed: Some(streamed),
         })?;
-        let empty = Inputs::default();
+        let empty = EvaluationInputs::default();
         let outcomes: Vec<Result<Vec<Row>, Rejection>> = items
             .iter()
             .map(|item| {

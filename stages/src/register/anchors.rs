@@ -73,7 +73,7 @@ pub(super) fn anchor_method<'a>(
     config: &'a RegisterConfig,
     neutral_name: &str,
     item: &'a Item,
-    inputs: &'a Inputs,
+    inputs: &'a RegistrationInputs,
     rig: &'a Rig,
     reghead: Option<&'a rhpipe_reghead::Registrar>,
 ) -> Result<AnchorRegistration<'a>, Rejection> {
@@ -99,7 +99,7 @@ fn reject_identity(item: &Item, code: Code, message: String) -> Rejection {
 }
 
 /// The target's aligned mesh, or the identity's rejection.
-fn target_mesh<'a>(item: &Item, inputs: &'a Inputs, e: &str) -> Result<&'a Mesh, Rejection> {
+fn target_mesh<'a>(item: &Item, inputs: &'a RegistrationInputs, e: &str) -> Result<&'a Mesh, Rejection> {
     inputs.meshes.get(e).ok_or_else(|| reject_identity(item, Code::MissingMesh, format!("no aligned `{e}` mesh")))
 }
 
@@ -113,7 +113,7 @@ fn network<'a>(
     config: &'a RegisterConfig,
     neutral_name: &str,
     item: &'a Item,
-    inputs: &'a Inputs,
+    inputs: &'a RegistrationInputs,
     rig: &'a Rig,
     reghead: Option<&'a rhpipe_reghead::Registrar>,
 ) -> Result<AnchorRegistration<'a>, Rejection> {
@@ -139,7 +139,7 @@ fn surface_fit<'a>(
     config: &'a RegisterConfig,
     neutral_name: &str,
     item: &'a Item,
-    inputs: &'a Inputs,
+    inputs: &'a RegistrationInputs,
     rig: &'a Rig,
 ) -> Result<SurfaceFit<'a>, Rejection> {
     let channels =

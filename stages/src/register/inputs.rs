@@ -4,7 +4,7 @@ use super::*;
 
 /// One identity's aligned inputs.
 #[derive(Default)]
-pub(crate) struct Inputs {
+pub(crate) struct RegistrationInputs {
     pub(crate) meshes: BTreeMap<String, Mesh>,
     /// The neutral's input -> canonical transform (column-major 4x4).
     pub(crate) neutral_transform: Option<[f64; 16]>,
@@ -28,7 +28,7 @@ pub(super) fn reconstruction_digests(
     Ok(out)
 }
 
-/// One identity's upstream rows, not yet decoded: [`Pending::decode`] makes its [`Inputs`]
+/// One identity's upstream rows, not yet decoded: [`Pending::decode`] makes its [`RegistrationInputs`]
 /// when the identity is worked on, so a shard holds the decoded meshes and voxel fields of
 /// the identities being registered, not all of its identities'.
 #[derive(Default)]
@@ -42,11 +42,11 @@ pub(crate) struct Pending<'a> {
 }
 
 impl Pending<'_> {
-    pub(crate) fn decode(&self) -> Inputs {
-        let mut inputs = Inputs {
+    pub(crate) fn decode(&self) -> RegistrationInputs {
+        let mut inputs = RegistrationInputs {
             neutral_transform: self.neutral_transform,
             feature_source: self.feature_source.to_string(),
-            ..Inputs::default()
+            ..RegistrationInputs::default()
         };
         for (expression, mesh) in &self.meshes {
             // An unreadable mesh is missing (the identity's rejection says so).
@@ -98,12 +98,12 @@ pub(crate) fn gather_inputs<'a>(
     Ok(by_identity)
 }
 
-/// Every identity's [`Inputs`], decoded (training and the benchmark use them all).
+/// Every identity's [`RegistrationInputs`], decoded (training and the benchmark use them all).
 pub(crate) fn decoded_inputs(
     align: &[RecordBatch],
     voxelize: &[RecordBatch],
     neutral: &str,
-) -> Result<BTreeMap<String, Inputs>, table::TableError> {
+) -> Result<BTreeMap<String, RegistrationInputs>, table::TableError> {
     Ok(gather_inputs(align, None, voxelize, neutral)?
         .into_iter()
         .map(|(identity, pending)| (identity.to_string(), pending.decode()))

@@ -61,7 +61,7 @@ use schema::Row;
 
 pub use blendshapes::{blendshape_sets, BlendshapeError, BlendshapeSet};
 pub use config::{Method, RegheadMethodConfig, RegisterConfig, RegisterError};
-pub(crate) use inputs::{decoded_inputs, gather_inputs, Inputs, Pending};
+pub(crate) use inputs::{decoded_inputs, gather_inputs, Pending, RegistrationInputs};
 pub use schema::{Outcome, Registered, Score, SCORE_COLUMNS};
 
 mod truth;
@@ -95,7 +95,7 @@ fn truth_of(
     config: &RegisterConfig,
     device: &rhpipe_render::Device,
     item: &Item,
-    inputs: &Inputs,
+    inputs: &RegistrationInputs,
     neutral_name: &str,
     neutral: &Mesh,
 ) -> Option<(Truth, Vec<Location>)> {
@@ -126,7 +126,7 @@ fn identity_rows(
     neutral_name: &str,
     device: &rhpipe_render::Device,
     item: &Item,
-    inputs: &Inputs,
+    inputs: &RegistrationInputs,
     reghead: Option<&rhpipe_reghead::Registrar>,
 ) -> Result<Vec<Row>, Rejection> {
     let reject = |code: Code, message: String| {
