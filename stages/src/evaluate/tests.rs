@@ -156,4 +156,11 @@ fn imported_predictions_are_brought_onto_the_target_neutral() {
     let fit = neutral_alignment(&device, "imported", &moved, false, &target).unwrap();
     assert!((fit.scale - 1.0 / 1.5).abs() < 0.01, "{}", fit.scale);
     assert_eq!(neutral_alignment(&device, "optim", &predicted, true, &target).unwrap(), Similarity::IDENTITY);
+    // `reghead` keeps the aligned target neutral as its neutral and goes through the
+    // Procrustes fit (docs/stages.md): the fit is the identity to rounding.
+    let fit = neutral_alignment(&device, "reghead", &target, true, &target).unwrap();
+    let identity = Similarity::IDENTITY;
+    assert!((fit.scale - 1.0).abs() < 1e-9, "{fit:?}");
+    assert!((0..3).all(|i| fit.translation[i].abs() < 1e-9), "{fit:?}");
+    assert!((0..3).all(|i| (0..3).all(|j| (fit.rotation[i][j] - identity.rotation[i][j]).abs() < 1e-9)), "{fit:?}");
 }
