@@ -240,20 +240,10 @@ pub fn load(file: Option<&PathBuf>, expressions: &[String], neutral: &str) -> Re
 mod tests {
     use super::*;
 
+    /// The RegHead release's expressions and neutral (`rhpipe_stages::release::vocabulary`).
     fn vocabulary() -> (Vec<String>, String) {
-        let names = [
-            "open_m_open_e",
-            "halfo_m_o_e",
-            "close_m_o_e",
-            "close_m_halfo_e",
-            "close_m_0_25o_e",
-            "close_m_0_75o_e",
-            "close_m_close_e",
-            "close_m_smile",
-            "raise_eyebrows",
-            "frown",
-        ];
-        (names.iter().map(|s| s.to_string()).collect(), "open_m_open_e".to_string())
+        let v = rhpipe_stages::release::vocabulary();
+        (v.expressions, v.neutral)
     }
 
     fn weights_of(pairs: &[(&str, f32)]) -> BTreeMap<String, f32> {

@@ -155,20 +155,10 @@ mod tests {
     use super::*;
     use crate::mlp::Mlp;
 
+    /// The RegHead release's expressions and neutral (`rhpipe_stages::release::vocabulary`).
     fn vocabulary() -> (Vec<String>, String) {
-        let names = [
-            "open_m_open_e",
-            "halfo_m_o_e",
-            "close_m_o_e",
-            "close_m_halfo_e",
-            "close_m_0_25o_e",
-            "close_m_0_75o_e",
-            "close_m_close_e",
-            "close_m_smile",
-            "raise_eyebrows",
-            "frown",
-        ];
-        (names.iter().map(|s| s.to_string()).collect(), names[0].to_string())
+        let v = rhpipe_stages::release::vocabulary();
+        (v.expressions, v.neutral)
     }
 
     /// A rig-free Gram (identity: every coefficient moves its own vertex by 1): enough to

@@ -6,20 +6,10 @@ use rhpipe_retarget::rig::{bundled_rig_path, HumanRig};
 use rhpipe_retarget::samples::{samples, HELD_OUT_STREAM};
 use rhpipe_retarget::{mlp, score, Mapping, Mlp, Weighting};
 
+/// The RegHead release's expressions and neutral (`rhpipe_stages::release::vocabulary`).
 fn vocabulary() -> (Vec<String>, String) {
-    let names = [
-        "open_m_open_e",
-        "halfo_m_o_e",
-        "close_m_o_e",
-        "close_m_halfo_e",
-        "close_m_0_25o_e",
-        "close_m_0_75o_e",
-        "close_m_close_e",
-        "close_m_smile",
-        "raise_eyebrows",
-        "frown",
-    ];
-    (names.iter().map(|s| s.to_string()).collect(), names[0].to_string())
+    let v = rhpipe_stages::release::vocabulary();
+    (v.expressions, v.neutral)
 }
 
 #[test]
