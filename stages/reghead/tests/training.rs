@@ -189,3 +189,38 @@ fn lpips_joins_the_training_loss_when_weights_are_set() {
         .to_string();
     assert!(error.contains("train.lpips_weights") && error.contains("missing.safetensors"), "{error}");
 }
+
+/// The step at the committed training configuration's shapes (K = 1000, N = 6000, 6000
+/// target points, 3 targets, 2 views of 64², `TrainConfig::default()`) gives the losses it
+/// gave before the training step was made faster (recorded at commit 35e6d88, one libtorch
+/// thread): the speed work changes how the loss is computed, never what it is. Three steps,
+/// so the second and third also check the gradients and the optimiser's update.
+#[test]
+fn the_committed_configurations_step_is_unchanged() {
+    tch::set_num_threads(1);
+    let mut data = identity("a", [0.05, 0.02, 0.0]);
+    for (name, shift) in [("up", [0.0, 0.04, 0.0]), ("left", [-0.03, 0.0, 0.02])] {
+        let moved = identity(name, shift).targets.remove(0);
+        data.targets.push((name.into(), moved.1, moved.2));
+    }
+    let set = vec![data];
+    let config = TrainConfig::default();
+    let dir = tempfile::tempdir().unwrap();
+    let mut trainer =
+        Trainer::new(&config, vec!["a".into()], "fp".into(), &dir.path().join("none"), Device::Cpu).unwrap();
+    for (n, want) in RECORDED_STEPS.iter().enumerate() {
+        let got = trainer.step(&set).unwrap();
+        let got = [got.loss, got.rgb, got.seg, got.coarse];
+        println!("step {}: {got:?}", n + 1);
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() <= 1e-6, "step {}: {got:?}, recorded {want:?}", n + 1);
+        }
+    }
+}
+
+/// `[loss, rgb, seg, coarse]` of the first three steps, recorded at commit 35e6d88.
+const RECORDED_STEPS: [[f64; 4]; 3] = [
+    [0.02910522185266018, 0.006286579184234142, 0.0023054264408225813, 0.0020513215955967703],
+    [0.028404245153069496, 0.005764769157394767, 0.002335870017608007, 0.0020303605124354362],
+    [0.02754519321024418, 0.005503637095292409, 0.0017049667371793475, 0.0020336590241640806],
+];
