@@ -38,6 +38,8 @@ pub struct Control {
     /// `bench evaluate`: LPIPS weights to time with, and the Python of the reference.
     pub lpips: Option<PathBuf>,
     pub python: Option<PathBuf>,
+    /// `bench train`: another rhpipe binary (e.g. an older build) timed beside this one.
+    pub baseline: Option<PathBuf>,
 }
 
 impl Control {
@@ -93,6 +95,7 @@ impl CommandArgs {
                 "weights" => control.weights = Some(value.to_string()),
                 "lpips" => control.lpips = Some(PathBuf::from(value)),
                 "python" => control.python = Some(PathBuf::from(value)),
+                "baseline" => control.baseline = Some(PathBuf::from(value)),
                 _ => overrides.push(parse_override(arg)?),
             }
         }

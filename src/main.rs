@@ -46,7 +46,7 @@ enum Command {
     Clean { args: Vec<String> },
     /// Cancel the jobs of the newest Slurm run
     Cancel { args: Vec<String> },
-    /// Benchmarks that print a table: `rhpipe bench ingest|render|import|voxelize|fixture|release|retarget|register|evaluate|view [...]`
+    /// Benchmarks that print a table: `rhpipe bench ingest|render|import|voxelize|fixture|release|retarget|register|evaluate|view|train [...]`
     Bench { what: String, args: Vec<String> },
     /// One GLB per identity with every expression as a morph target: `rhpipe export stage=register method=NAME out=DIR`
     Export { args: Vec<String> },
@@ -168,7 +168,13 @@ fn main() -> ExitCode {
         Command::View { .. } => view::view(&engine, &parsed.control, &command_keys).map(|_| ExitCode::SUCCESS),
         Command::Bench { what, .. } => fixture(&engine, false)
             .and_then(|_| {
-                rhpipe_bench::run_on_dag(&what, &engine, parsed.control.lpips.clone(), parsed.control.python.clone())
+                let options = rhpipe_bench::DagBenchOptions {
+                    lpips: parsed.control.lpips.clone(),
+                    python: parsed.control.python.clone(),
+                    baseline: parsed.control.baseline.clone(),
+                    args: raw.clone(),
+                };
+                rhpipe_bench::run_on_dag(&what, &engine, &options)
             })
             .map(|_| ExitCode::SUCCESS),
     };

@@ -5,6 +5,7 @@
 //! Standalone benchmarks build their own inputs ([`run`]); `register`, `evaluate` and `view` run
 //! the configured DAG first and take the run's keys ([`run_on_dag`]).
 
+mod child;
 mod evaluate;
 mod fixture;
 mod ingest;
@@ -12,6 +13,7 @@ mod register;
 mod release;
 mod render;
 mod retarget;
+mod train;
 mod view;
 
 use anyhow::bail;
@@ -19,7 +21,7 @@ use rhpipe_engine::Engine;
 use std::path::PathBuf;
 
 /// The benchmarks that take the run's config (the DAG's keys) rather than their own arguments.
-pub const ON_DAG: [&str; 3] = ["register", "evaluate", "view"];
+pub const ON_DAG: [&str; 4] = ["register", "evaluate", "view", "train"];
 
 /// A standalone benchmark: `ingest`, `render`, `import`, `voxelize`, `fixture`, `release`, `retarget`.
 pub fn run(what: &str, args: &[String]) -> anyhow::Result<()> {
@@ -38,12 +40,25 @@ pub fn run(what: &str, args: &[String]) -> anyhow::Result<()> {
     }
 }
 
-/// A benchmark of [`ON_DAG`] on the engine's DAG (whose fixture the caller has prepared):
-/// `lpips` and `python` are `evaluate`'s LPIPS weights and Python reference interpreter.
-pub fn run_on_dag(what: &str, engine: &Engine, lpips: Option<PathBuf>, python: Option<PathBuf>) -> anyhow::Result<()> {
+/// What the benchmarks on the DAG take besides the engine.
+#[derive(Debug, Clone, Default)]
+pub struct DagBenchOptions {
+    /// `evaluate`'s LPIPS weights and Python reference interpreter.
+    pub lpips: Option<PathBuf>,
+    pub python: Option<PathBuf>,
+    /// `train`: another rhpipe binary run beside this one.
+    pub baseline: Option<PathBuf>,
+    /// The command line's arguments after the benchmark's name (`train` passes them on to
+    /// the runs it measures).
+    pub args: Vec<String>,
+}
+
+/// A benchmark of [`ON_DAG`] on the engine's DAG (whose fixture the caller has prepared).
+pub fn run_on_dag(what: &str, engine: &Engine, options: &DagBenchOptions) -> anyhow::Result<()> {
     match what {
         "register" => register::bench_register(engine),
-        "evaluate" => evaluate::bench_evaluate(engine, lpips, python),
+        "evaluate" => evaluate::bench_evaluate(engine, options.lpips.clone(), options.python.clone()),
+        "train" => train::bench_train(engine, options),
         "view" => view::bench_view(engine),
         other => bail!("`{other}` is not a benchmark on the DAG ({})", ON_DAG.join(", ")),
     }

@@ -7,7 +7,6 @@
 
 use anyhow::{bail, Context};
 use rhpipe_fixture::{write_webdataset, ReleaseSample, ReleaseShards};
-use std::io::Read;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -56,7 +55,7 @@ pub fn bench_release(args: &[String]) -> anyhow::Result<()> {
             if command == "run" {
                 words.push("stage=catalog");
             }
-            let (seconds, rss_kib) = measured(&words)?;
+            let (seconds, rss_kib, _) = crate::child::measured(&std::env::current_exe()?, &words)?;
             let rate = if label.contains("cold") { format!("{:.0}", count / seconds) } else { String::new() };
             println!("{identities:>10} {label:<40} {seconds:>9.2} {rate:>12} {:>10.0}", rss_kib as f64 / 1024.0);
         }
@@ -75,36 +74,4 @@ fn tiny_images(expressions: &[String]) -> anyhow::Result<Vec<(String, Vec<u8>)>>
         out.push((expression.clone(), jpeg));
     }
     Ok(out)
-}
-
-/// Runs this rhpipe binary with `words` (output discarded); its wall time and peak RSS (KiB).
-fn measured(words: &[&str]) -> anyhow::Result<(f64, i64)> {
-    let exe = std::env::current_exe()?;
-    let started = Instant::now();
-    // Warnings and errors only on stderr (inherited), so nothing can fill a pipe.
-    let mut child = std::process::Command::new(&exe)
-        .args(words)
-        .env("RHPIPE_LOG", "warn")
-        .stdout(std::process::Stdio::piped())
-        .spawn()?;
-    let mut stdout = String::new();
-    child.stdout.take().map(|mut s| s.read_to_string(&mut stdout));
-    let (status, rss) = wait_with_rusage(child.id())?;
-    let seconds = started.elapsed().as_secs_f64();
-    if status != 0 {
-        bail!("rhpipe {} failed:\n{stdout}", words.join(" "));
-    }
-    Ok((seconds, rss))
-}
-
-/// `wait4`: the child's exit status and its own peak RSS (not the largest of all children).
-fn wait_with_rusage(pid: u32) -> anyhow::Result<(i32, i64)> {
-    let mut status = 0;
-    // SAFETY: rusage is plain old data; wait4 fills it for the child we spawned and reap here.
-    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
-    let reaped = unsafe { libc::wait4(pid as libc::pid_t, &mut status, 0, &mut usage) };
-    if reaped < 0 {
-        bail!("wait4: {}", std::io::Error::last_os_error());
-    }
-    Ok((libc::WEXITSTATUS(status), usage.ru_maxrss))
 }

@@ -20,6 +20,7 @@
 //! | loss, rgb, seg, coarse | float64 | the step's total loss and its terms (means over its targets) |
 //! | lpips | float64, null | the LPIPS term (null unless `train.lpips_weights` is set) |
 //! | seconds | float64 | wall time of the step (measured) |
+//! | prepare_seconds, forward_seconds, splat_seconds, backward_seconds, optimiser_seconds | float64 | where it went (measured): the rig and target samples, the network and skinning, the splats and losses, backpropagation, AdamW |
 //! | weights | binary (null but on the last row) | the trained network: a safetensors file (parameters + `__meta__`), what `register.reghead.weights` reads |
 
 use crate::align::Align;
@@ -62,6 +63,12 @@ crate::table_row! {
         /// Null when the LPIPS term is off.
         pub lpips: Option<f64>,
         pub seconds: f64,
+        /// Where the step's time went (measured, `rhpipe_reghead::training::StepPhases`).
+        pub prepare_seconds: f64,
+        pub forward_seconds: f64,
+        pub splat_seconds: f64,
+        pub backward_seconds: f64,
+        pub optimiser_seconds: f64,
         /// The published weights (safetensors), on the last step's row.
         pub weights: Option<&'a [u8]>,
     }
@@ -114,7 +121,8 @@ pub fn training_identities(
 impl Stage for Train {
     type Config = TrainConfig;
     const NAME: &'static str = "train";
-    const CODE_VERSION: u32 = 1;
+    /// 2: the phase columns.
+    const CODE_VERSION: u32 = 2;
     const UPSTREAM: &'static [&'static str] = &[Voxelize::NAME, Align::NAME];
     const KIND: StageKind = StageKind::Global;
     /// Hours of work that only `stage=train` asks for; `register` reads weights files.
@@ -356,6 +364,11 @@ fn run(
             coarse: r.coarse,
             lpips: r.lpips,
             seconds: r.seconds,
+            prepare_seconds: r.phases.prepare,
+            forward_seconds: r.phases.forward,
+            splat_seconds: r.phases.splats,
+            backward_seconds: r.phases.backward,
+            optimiser_seconds: r.phases.optimiser,
             weights: (i == last).then_some(weights.as_slice()),
         })
         .collect();

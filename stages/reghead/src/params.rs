@@ -102,26 +102,23 @@ impl AdamW {
         AdamW { lr, betas: (0.9, 0.999), weight_decay, eps: 1e-8, step: 0, m: zeros(), v: zeros() }
     }
 
-    /// One update from the parameters' gradients, which it then zeroes.
-    pub fn step(&mut self, params: &mut Params) {
+    /// One update from `gradients` (by parameter name; a parameter without one is left as
+    /// it is, as torch.optim does for a parameter whose `.grad` is None).
+    pub fn step(&mut self, params: &mut Params, gradients: &BTreeMap<String, Tensor>) {
         self.step += 1;
         let (b1, b2) = self.betas;
         let (c1, c2) = (1.0 - b1.powi(self.step as i32), 1.0 - b2.powi(self.step as i32));
         tch::no_grad(|| {
             for (name, p) in params.tensors.iter_mut() {
-                let mut g = p.grad();
-                if !g.defined() {
-                    continue;
-                }
+                let Some(g) = gradients.get(name) else { continue };
                 let (Some(m), Some(v)) = (self.m.get_mut(name), self.v.get_mut(name)) else { continue };
                 let _ = p.g_mul_scalar_(1.0 - self.lr * self.weight_decay);
                 let _ = m.g_mul_scalar_(b1);
-                let _ = m.g_add_(&(&g * (1.0 - b1)));
+                let _ = m.g_add_(&(g * (1.0 - b1)));
                 let _ = v.g_mul_scalar_(b2);
-                let _ = v.g_add_(&(&g * &g * (1.0 - b2)));
+                let _ = v.g_add_(&(g * g * (1.0 - b2)));
                 let update = (&*m / c1) / ((&*v / c2).sqrt() + self.eps) * self.lr;
                 let _ = p.g_sub_(&update);
-                let _ = g.zero_();
             }
         });
     }

@@ -42,6 +42,42 @@ pub struct StepLoss {
     pub lpips: Option<f64>,
     /// Wall time of the step (measured).
     pub seconds: f64,
+    /// Where that time went (older curves lack it).
+    #[serde(default)]
+    pub phases: StepPhases,
+}
+
+/// Where a step's time went, seconds (measured; libtorch on the CPU runs each operation when
+/// it is called, so a clock around a phase times it). The targets' phases are summed over
+/// the targets, which run in parallel: the phases can add up to more than the step.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct StepPhases {
+    /// The rig (anchors, queries, skinning), the target samples, their colours and splat
+    /// scales: CPU work outside autograd.
+    pub prepare: f64,
+    /// The network's forward pass and the skinning of the queries.
+    pub forward: f64,
+    /// The splats of prediction and target under the random cameras, L_rend and L_coarse.
+    pub splats: f64,
+    pub backward: f64,
+    pub optimiser: f64,
+}
+
+impl StepPhases {
+    fn add(&mut self, other: &StepPhases) {
+        self.prepare += other.prepare;
+        self.forward += other.forward;
+        self.splats += other.splats;
+        self.backward += other.backward;
+        self.optimiser += other.optimiser;
+    }
+}
+
+/// Adds the time since `*mark` to `phase` and moves the mark to now.
+fn lap(phase: &mut f64, mark: &mut std::time::Instant) {
+    let now = std::time::Instant::now();
+    *phase += (now - *mark).as_secs_f64();
+    *mark = now;
 }
 
 /// The colours the splats carry: RGB (albedo) then segmentation, from a token field.
@@ -100,6 +136,10 @@ impl<'a> Trainer<'a> {
         resume: &Path,
         device: Device,
     ) -> Result<Trainer<'a>, RegHeadError> {
+        // One libtorch thread: a step runs its targets in parallel itself, and libtorch's idle
+        // OpenMP workers spin-wait on the cores that work needs (with the default threads a
+        // step took 2.5-3.5x as long on 2 cores).
+        tch::set_num_threads(1);
         let lpips = config.lpips_weights.as_deref().map(|path| rhpipe_lpips::Lpips::load(path, device)).transpose()?;
         if resume.is_file() {
             let loaded = params::load(resume, device)?;
@@ -147,36 +187,12 @@ impl<'a> Trainer<'a> {
         params::save(path, &self.model.params, Some(&self.optimiser), &self.meta())
     }
 
-    /// L_rend's terms, each the mean over `views` random cameras: RGB L2, segmentation L2,
-    /// and LPIPS (only when its network is configured).
-    fn rendering_terms(
-        &self,
-        predicted: &Splats,
-        wanted: &Splats,
-        rng: &mut Rng,
-    ) -> Result<(Tensor, Tensor, Option<Tensor>), RegHeadError> {
-        let zero = || Tensor::zeros([], (Kind::Float, self.device));
-        let (mut rgb, mut seg, mut lpips) = (zero(), zero(), self.lpips.as_ref().map(|_| zero()));
-        for _ in 0..self.config.views {
-            let camera = SplatCamera::orbit(rng.range(-60.0, 60.0), rng.range(-25.0, 25.0), self.config.image_size);
-            let (predicted, wanted) = (predicted.render(&camera), wanted.render(&camera));
-            if let (Some(network), Some(sum)) = (&self.lpips, lpips.as_mut()) {
-                // (size², 5) -> the RGB channels as a (1, 3, size, size) image.
-                let s = self.config.image_size as i64;
-                let image = |x: &Tensor| x.narrow(1, 0, 3).reshape([s, s, 3]).permute([2, 0, 1]).unsqueeze(0);
-                *sum = &*sum + network.f_distances(&image(&predicted), &image(&wanted), false)?.sum(Kind::Float);
-            }
-            let diff = (predicted - wanted).square();
-            rgb = rgb + diff.narrow(1, 0, 3).mean(Kind::Float);
-            seg = seg + diff.narrow(1, 3, 2).mean(Kind::Float);
-        }
-        let views = self.config.views.max(1) as f64;
-        Ok((rgb / views, seg / views, lpips.map(|l| l / views)))
-    }
-
-    /// One optimiser step on `set`; the step's draws come from `(seed, step)`.
+    /// One optimiser step on `set`; the step's draws come from `(seed, step)`. The targets
+    /// run in parallel (rayon, one libtorch thread each), each to its own gradients, which
+    /// are summed in the targets' order: the same step whatever the number of threads.
     pub fn step(&mut self, set: &[IdentityData]) -> Result<StepLoss, RegHeadError> {
         let started = std::time::Instant::now();
+        let mut phases = StepPhases::default();
         let step = self.optimiser.step;
         let mut rng = Rng::new(self.config.seed, 1 + step as u64);
         let data = &set[rng.below(set.len())];
@@ -195,16 +211,23 @@ impl<'a> Trainer<'a> {
         let graph = anchor_graph(&rig.anchors, self.config.model.graph_neighbours);
         let d = self.device;
         let (k, n) = (rig.anchors.len() as i64, rig.queries.len() as i64);
-        let anchors = tensor(&rig.anchors.iter().flatten().copied().collect::<Vec<_>>(), &[k, 3], d);
-        let queries = tensor(&rig.queries.iter().flatten().copied().collect::<Vec<_>>(), &[n, 3], d);
         let kk = rig.query_skinning.neighbours_per_query as i64;
-        let index = Tensor::from_slice(&rig.query_skinning.anchors.iter().map(|a| i64::from(*a)).collect::<Vec<_>>())
-            .view([n, kk])
-            .to_device(d);
-        let weights = tensor(&rig.query_skinning.weights, &[n, kk], d);
-        let query_colours = tensor(&splat_colours(&data.neutral_field, &rig.queries), &[n, 5], d);
-        let query_sigma = splat::spacing(&rig.queries, d);
-        let neutral = NeutralSide { anchors: &rig.anchors, field: &data.neutral_field };
+        let shared = SharedStep {
+            config: self.config,
+            model: &self.model,
+            lpips: self.lpips.as_ref(),
+            neutral: NeutralSide { anchors: &rig.anchors, field: &data.neutral_field },
+            graph: &graph,
+            anchors: tensor(&rig.anchors.iter().flatten().copied().collect::<Vec<_>>(), &[k, 3], d),
+            queries: tensor(&rig.queries.iter().flatten().copied().collect::<Vec<_>>(), &[n, 3], d),
+            index: Tensor::from_slice(&rig.query_skinning.anchors.iter().map(|a| i64::from(*a)).collect::<Vec<_>>())
+                .view([n, kk])
+                .to_device(d),
+            weights: tensor(&rig.query_skinning.weights, &[n, kk], d),
+            query_colours: tensor(&splat_colours(&data.neutral_field, &rig.queries), &[n, 5], d),
+            query_sigma: splat::spacing(&rig.queries, d),
+            device: d,
+        };
         // Three distinct targets (fewer when the identity has fewer).
         let mut order: Vec<usize> = (0..data.targets.len()).collect();
         let take = self.config.targets_per_step.min(order.len());
@@ -212,49 +235,61 @@ impl<'a> Trainer<'a> {
             let j = i + rng.below(order.len() - i);
             order.swap(i, j);
         }
-        let (mut total, mut sums) = (Tensor::zeros([], (Kind::Float, d)), [0.0f64; 4]);
-        for &t in &order[..take] {
-            let (_, mesh, field) = &data.targets[t];
-            let global = field.draw_global(self.config.model.global_tokens, &mut rng);
-            let prediction = self.model.forward(&neutral, field, &global, &graph);
-            let deformed = prediction.transforms.deform(&anchors, &queries, &index, &weights);
-            let samples: Vec<Vec3> = SurfaceSampler::new(mesh)
-                .sample(self.config.target_points, &mut rng)
-                .iter()
-                .map(|s| s.position)
-                .collect();
-            let p = samples.len() as i64;
-            let target_points = tensor(&samples.iter().flatten().copied().collect::<Vec<_>>(), &[p, 3], d);
-            let target_colours = tensor(&splat_colours(field, &samples), &[p, 5], d);
-            let target_sigma = splat::spacing(&samples, d);
-            let predicted = Splats { points: &deformed, colours: &query_colours, sigma: &query_sigma };
-            let wanted = Splats { points: &target_points, colours: &target_colours, sigma: &target_sigma };
-            let (rgb, seg, lpips) = self.rendering_terms(&predicted, &wanted, &mut rng)?;
-            // L_coarse: the coarse anchors against as many target points, drawn uniformly.
-            let picks: Vec<i64> = (0..k).map(|_| rng.below(samples.len()) as i64).collect();
-            let subsample = target_points.index_select(0, &Tensor::from_slice(&picks).to_device(d));
-            let coarse = if self.config.model.global_matcher {
-                chamfer(&prediction.coarse_anchors, &subsample)
-            } else {
-                Tensor::zeros([], (Kind::Float, d))
-            };
-            sums[0] += rgb.double_value(&[]);
-            sums[1] += seg.double_value(&[]);
-            sums[2] += coarse.double_value(&[]);
-            total = total + rgb + seg * self.config.lambda_seg + coarse * self.config.lambda_coarse;
-            if let Some(lpips) = lpips {
-                sums[3] += lpips.double_value(&[]);
-                total = total + lpips * self.config.lambda_lpips;
-            }
-        }
+        // Every target's draws first, from the one stream in a fixed order (global tokens,
+        // surface samples, cameras, L_coarse's picks), so that running the targets in
+        // parallel draws what running them one by one did.
+        let draws: Vec<TargetDraws> = order[..take]
+            .iter()
+            .map(|&t| {
+                let (_, mesh, field) = &data.targets[t];
+                let global = field.draw_global(self.config.model.global_tokens, &mut rng);
+                let samples: Vec<Vec3> = SurfaceSampler::new(mesh)
+                    .sample(self.config.target_points, &mut rng)
+                    .iter()
+                    .map(|s| s.position)
+                    .collect();
+                let cameras = (0..self.config.views)
+                    .map(|_| SplatCamera::orbit(rng.range(-60.0, 60.0), rng.range(-25.0, 25.0), self.config.image_size))
+                    .collect();
+                let picks = (0..k).map(|_| rng.below(samples.len()) as i64).collect();
+                TargetDraws { field, global, samples, cameras, picks }
+            })
+            .collect();
+        phases.prepare += started.elapsed().as_secs_f64();
         let scale = take.max(1) as f64;
-        let total = total / scale;
-        let loss = total.double_value(&[]);
+        let outcomes: Vec<TargetOutcome> =
+            draws.par_iter().map(|draws| shared.target(draws, scale)).collect::<Result<_, _>>()?;
+        let mut sums = [0.0f64; 4];
+        let mut loss = 0.0;
+        for outcome in &outcomes {
+            loss += outcome.loss;
+            sums.iter_mut().zip(outcome.terms).for_each(|(sum, term)| *sum += term);
+            phases.add(&outcome.phases);
+        }
         if !loss.is_finite() {
             return Err(RegHeadError::Diverged { step, loss });
         }
-        total.backward();
-        self.optimiser.step(&mut self.model.params);
+        let mark = std::time::Instant::now();
+        // Each parameter's gradient: the targets' in their order.
+        let names: Vec<&String> = self.model.params.tensors.keys().collect();
+        let mut gradients = std::collections::BTreeMap::new();
+        for (i, name) in names.iter().enumerate() {
+            let mut sum: Option<Tensor> = None;
+            for outcome in &outcomes {
+                let g = &outcome.gradients[i];
+                if g.defined() {
+                    sum = Some(match sum {
+                        Some(s) => s + g,
+                        None => g.shallow_clone(),
+                    });
+                }
+            }
+            if let Some(sum) = sum {
+                gradients.insert((*name).clone(), sum);
+            }
+        }
+        self.optimiser.step(&mut self.model.params, &gradients);
+        phases.optimiser += mark.elapsed().as_secs_f64();
         let record = StepLoss {
             step: step + 1,
             loss,
@@ -263,9 +298,119 @@ impl<'a> Trainer<'a> {
             coarse: sums[2] / scale,
             lpips: self.lpips.as_ref().map(|_| sums[3] / scale),
             seconds: started.elapsed().as_secs_f64(),
+            phases,
         };
         self.curve.push(record);
         Ok(record)
+    }
+}
+
+/// One target's draws of a step.
+struct TargetDraws<'a> {
+    field: &'a TokenField,
+    global: Vec<u32>,
+    samples: Vec<Vec3>,
+    cameras: Vec<SplatCamera>,
+    picks: Vec<i64>,
+}
+
+/// What a step's targets share: the network, the rig's tensors, the neutral side.
+struct SharedStep<'a> {
+    config: &'a TrainConfig,
+    model: &'a RegHead,
+    lpips: Option<&'a rhpipe_lpips::Lpips>,
+    neutral: NeutralSide<'a>,
+    graph: &'a [u32],
+    anchors: Tensor,
+    queries: Tensor,
+    index: Tensor,
+    weights: Tensor,
+    query_colours: Tensor,
+    query_sigma: Tensor,
+    device: Device,
+}
+
+// SAFETY: the targets of a step read these tensors (the parameters, the rig's inputs) and
+// build their own autograd graphs from them; nothing writes to them until every target has
+// returned (the optimiser runs after the parallel section). libtorch supports concurrent
+// reads of a tensor and concurrent graphs over shared leaves (its autograd is thread-safe;
+// each target's gradients come from its own backward pass, not accumulated into `.grad`).
+// tch leaves `Tensor` `!Sync` only because it cannot know how a tensor is shared.
+unsafe impl Sync for SharedStep<'_> {}
+
+/// One target's losses, their gradients and its phases.
+struct TargetOutcome {
+    /// The target's share of the step's loss (its total / the step's targets).
+    loss: f64,
+    /// RGB L2, segmentation L2, L_coarse, LPIPS (0 when off), unweighted.
+    terms: [f64; 4],
+    /// Per parameter in name order: d loss / d parameter (undefined where unused).
+    gradients: Vec<Tensor>,
+    phases: StepPhases,
+}
+
+impl SharedStep<'_> {
+    /// The network on one target, its losses and their gradients (the loss divided by
+    /// `scale`, the step's number of targets).
+    fn target(&self, draws: &TargetDraws, scale: f64) -> Result<TargetOutcome, RegHeadError> {
+        let (mut phases, mut mark) = (StepPhases::default(), std::time::Instant::now());
+        let d = self.device;
+        let prediction = self.model.forward(&self.neutral, draws.field, &draws.global, self.graph);
+        let deformed = prediction.transforms.deform(&self.anchors, &self.queries, &self.index, &self.weights);
+        lap(&mut phases.forward, &mut mark);
+        let p = draws.samples.len() as i64;
+        let target_points = tensor(&draws.samples.iter().flatten().copied().collect::<Vec<_>>(), &[p, 3], d);
+        let target_colours = tensor(&splat_colours(draws.field, &draws.samples), &[p, 5], d);
+        let target_sigma = splat::spacing(&draws.samples, d);
+        lap(&mut phases.prepare, &mut mark);
+        let predicted = Splats { points: &deformed, colours: &self.query_colours, sigma: &self.query_sigma };
+        let wanted = Splats { points: &target_points, colours: &target_colours, sigma: &target_sigma };
+        let (rgb, seg, lpips) = self.rendering_terms(&predicted, &wanted, &draws.cameras)?;
+        // L_coarse: the coarse anchors against as many target points, drawn uniformly.
+        let subsample = target_points.index_select(0, &Tensor::from_slice(&draws.picks).to_device(d));
+        let coarse = if self.config.model.global_matcher {
+            chamfer(&prediction.coarse_anchors, &subsample)
+        } else {
+            Tensor::zeros([], (Kind::Float, d))
+        };
+        let mut terms = [rgb.double_value(&[]), seg.double_value(&[]), coarse.double_value(&[]), 0.0];
+        let mut total = rgb + seg * self.config.lambda_seg + coarse * self.config.lambda_coarse;
+        if let Some(lpips) = lpips {
+            terms[3] = lpips.double_value(&[]);
+            total = total + lpips * self.config.lambda_lpips;
+        }
+        let total = total / scale;
+        lap(&mut phases.splats, &mut mark);
+        let parameters: Vec<&Tensor> = self.model.params.tensors.values().collect();
+        let gradients = Tensor::f_run_backward(&[&total], &parameters, false, false)?;
+        lap(&mut phases.backward, &mut mark);
+        Ok(TargetOutcome { loss: total.double_value(&[]), terms, gradients, phases })
+    }
+
+    /// L_rend's terms, each the mean over the target's cameras: RGB L2, segmentation L2,
+    /// and LPIPS (only when its network is configured).
+    fn rendering_terms(
+        &self,
+        predicted: &Splats,
+        wanted: &Splats,
+        cameras: &[SplatCamera],
+    ) -> Result<(Tensor, Tensor, Option<Tensor>), RegHeadError> {
+        let zero = || Tensor::zeros([], (Kind::Float, self.device));
+        let (mut rgb, mut seg, mut lpips) = (zero(), zero(), self.lpips.map(|_| zero()));
+        for camera in cameras {
+            let (predicted, wanted) = (predicted.render(camera), wanted.render(camera));
+            if let (Some(network), Some(sum)) = (self.lpips, lpips.as_mut()) {
+                // (size², 5) -> the RGB channels as a (1, 3, size, size) image.
+                let s = self.config.image_size as i64;
+                let image = |x: &Tensor| x.narrow(1, 0, 3).reshape([s, s, 3]).permute([2, 0, 1]).unsqueeze(0);
+                *sum = &*sum + network.f_distances(&image(&predicted), &image(&wanted), false)?.sum(Kind::Float);
+            }
+            let diff = (predicted - wanted).square();
+            rgb = rgb + diff.narrow(1, 0, 3).mean(Kind::Float);
+            seg = seg + diff.narrow(1, 3, 2).mean(Kind::Float);
+        }
+        let views = cameras.len().max(1) as f64;
+        Ok((rgb / views, seg / views, lpips.map(|l| l / views)))
     }
 }
 
