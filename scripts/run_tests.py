@@ -9,7 +9,8 @@ the arguments given to this script (libtest's: a name filter, `--nocapture`, ...
 output is printed when it ends (in full when it fails); every binary runs even after a
 failure, and the exit status says whether all passed.
 
-Durations of the last run are kept in target/test-durations.json to start the longest first.
+Durations of the last run are kept in target/test-durations.json to start the longest first
+(a fresh clone starts from scripts/test-durations.json, a run's file committed).
 RHPIPE_TEST_JOBS sets how many run at once (default 2).
 """
 
@@ -24,6 +25,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 DURATIONS = ROOT / "target" / "test-durations.json"
+COMMITTED_DURATIONS = ROOT / "scripts" / "test-durations.json"
 
 
 def test_binaries():
@@ -50,10 +52,13 @@ def main():
     args = sys.argv[1:]
     jobs = int(os.environ.get("RHPIPE_TEST_JOBS", "2"))
     binaries = test_binaries()
-    try:
-        previous = json.loads(DURATIONS.read_text())
-    except (OSError, ValueError):
-        previous = {}
+    previous = {}
+    for path in (DURATIONS, COMMITTED_DURATIONS):
+        try:
+            previous = json.loads(path.read_text())
+            break
+        except (OSError, ValueError):
+            continue
     binaries.sort(key=lambda b: -previous.get(b[0], 0.0))
     durations, failed, lock = {}, [], threading.Lock()
 

@@ -4,6 +4,7 @@
 #   scripts/slurm.sh start   install if needed, configure, start munged + slurmctld + slurmd,
 #                            wait until the node takes jobs; prints `export SLURM_CONF=...`
 #   scripts/slurm.sh stop    stop the daemons this script started (from their pid files)
+#   scripts/slurm.sh install only install the packages (test.sh: while the tests compile)
 # Every daemon it starts writes a pid file under $RHPIPE_SLURM_DIR; `stop` only touches those.
 set -euo pipefail
 
@@ -42,6 +43,7 @@ if ! command -v slurmctld >/dev/null || ! command -v slurmd >/dev/null || ! comm
   apt-get -o DPkg::Lock::Timeout=300 update -qq
   apt-get -o DPkg::Lock::Timeout=300 install -y -qq --no-install-recommends slurm-wlm slurmctld slurmd slurm-client munge >/dev/null
 fi
+[ "${1:-start}" = install ] && exit 0
 
 # munge: the key, its folders, and a daemon with a pid file of ours.
 mkdir -p "$DIR/etc" "$DIR/run" "$DIR/log" "$DIR/state/ctld" "$DIR/state/d" "$DIR/munge"

@@ -4,7 +4,13 @@
 # the dev profile, with dependencies optimised; see Cargo.toml).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
+# What compiling needs first; the rest (Chromium, Node.js and Python tools, the LPIPS
+# weights, Slurm: ~2 min of downloads on a fresh machine) installs while the test binaries
+# compile, and is waited for before they run.
+bash scripts/setup.sh build
+mkdir -p target
+(bash scripts/setup.sh tools && bash scripts/slurm.sh install) >target/setup-tools.log 2>&1 &
+tools=$!
 # Formatting (rustfmt.toml) and lints ([workspace.lints] in Cargo.toml): a warning fails.
 cargo fmt --all --check
 # Clippy is the compiler of the workspace's own crates for every build below (what `cargo
@@ -17,6 +23,8 @@ RUSTC_WORKSPACE_WRAPPER="$(command -v clippy-driver)" \
 export RUSTC_WORKSPACE_WRAPPER
 export CLIPPY_ARGS="-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__"
 export RHPIPE_PYTHON="$PWD/.venv/bin/python"
+cargo test --locked --workspace --no-run
+wait "$tools" || { cat target/setup-tools.log >&2; echo "test.sh: installing the test tools failed" >&2; exit 1; }
 eval "$(bash scripts/slurm.sh start)"
 trap 'bash scripts/slurm.sh stop' EXIT
 # Every test binary of the workspace, two at a time (scripts/run_tests.py: `cargo test`'s
