@@ -34,6 +34,10 @@ train:
   steps: 600
   seed: 1
   publish: stages/reghead/weights/fixture.safetensors
+  # The learning curve: the first 8 held-out heads (the default fixture's) every 100 steps.
+  validation:
+    identities: 8
+    ground_truth: .rhpipe/fixture256/ground_truth
 
 # Scoring on the held-out heads (`rhpipe run manifest=manifests/train-fixture.yaml
 # stage=report`): the 8 default-fixture identities and the split's test identities, every

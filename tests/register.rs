@@ -4,7 +4,7 @@
 
 mod support;
 
-use rhpipe_engine::arrow::array::{Array, BinaryArray, BooleanArray, Float32Array, StringArray};
+use rhpipe_engine::arrow::array::{Array, BinaryArray, BooleanArray, Float32Array, Float64Array, StringArray};
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -255,6 +255,17 @@ fn register_scores_methods_exports_and_blends() {
     reghead_committed_trained_and_held_out(work.path(), &neutral);
 }
 
+/// The tiny `train` run's four losses below, recorded at 83b2589 (every identity held in
+/// memory), on this file's fixture.
+const RECORDED_TINY_LOSSES: [f64; 4] =
+    [0.0834000464528799, 0.11750456318259239, 0.09952080994844437, 0.12396762520074844];
+
+/// A float64 column's values.
+fn floats(b: &RecordBatch, name: &str) -> Vec<Option<f64>> {
+    let column = b.column_by_name(name).unwrap().as_any().downcast_ref::<Float64Array>().unwrap();
+    column.iter().collect()
+}
+
 /// The learned method on the same fixture DAG: the committed weights load into the current
 /// architecture and give the scores recorded beside them; a tiny `train` run writes
 /// weights that `reghead` uses; the report leaves the identities they were trained on out.
@@ -299,14 +310,39 @@ fn reghead_committed_trained_and_held_out(work: &Path, neutral: &BTreeMap<String
     ];
     let mut train_args = args(
         work,
-        &[format!("train.work_dir={}", train_dir.display()), format!("train.publish={}", published.display())],
+        &[
+            format!("train.work_dir={}", train_dir.display()),
+            format!("train.publish={}", published.display()),
+            // The learning curve on id000, the one held out, at steps 2 and 4.
+            "train.validation.every=2".into(),
+            format!("train.validation.ground_truth={}", prepared().join("fx/ground_truth").display()),
+        ],
     );
     train_args.retain(|a| a != "stage=register");
     train_args.push("stage=train".into());
     train_args.extend(tiny.iter().map(|s| s.to_string()));
     let out = run(&train_args);
     assert!(out.contains("4 steps, final loss") && out.contains("use register.reghead.weights="), "{out}");
-    assert_eq!(read_output(&cache, "train", false).iter().map(|b| b.num_rows()).sum::<usize>(), 4);
+    let steps = read_output(&cache, "train", false);
+    assert_eq!(steps.iter().map(|b| b.num_rows()).sum::<usize>(), 4);
+    // The steps' losses are those of the trainer that held every identity in memory
+    // (recorded at 83b2589): reading each step's identity from the cache changes nothing.
+    let losses: Vec<f64> = steps.iter().flat_map(|b| floats(b, "loss")).map(Option::unwrap).collect();
+    for (got, want) in losses.iter().zip(RECORDED_TINY_LOSSES) {
+        assert!((got - want).abs() <= 1e-6 * want, "{losses:?} vs {RECORDED_TINY_LOSSES:?}");
+    }
+    // The learning curve: scored at steps 2 and 4 only, every score there.
+    let psnr: Vec<Option<f64>> = steps.iter().flat_map(|b| floats(b, "validation_psnr")).collect();
+    let gt: Vec<Option<f64>> = steps.iter().flat_map(|b| floats(b, "validation_gt_error")).collect();
+    assert!(psnr[0].is_none() && psnr[2].is_none() && gt[1].is_some() && gt[3].is_some(), "{psnr:?} {gt:?}");
+    assert!(
+        psnr[3].is_some_and(|p| p > 10.0 && p < 60.0) && gt[3].is_some_and(|g| g > 0.0 && g < 0.1),
+        "{psnr:?} {gt:?}"
+    );
+    assert!(out.contains("held-out at step 4: GT error"), "{out}");
+    assert_eq!(std::fs::read_to_string(published.with_extension("validation.csv")).unwrap().lines().count(), 3);
+    let curve = image::open(published.with_extension("validation.png")).unwrap();
+    assert_eq!((curve.width(), curve.height()), (640, 600));
     let plot = image::open(published.with_extension("loss.png")).unwrap();
     assert_eq!((plot.width(), plot.height()), (640, 360));
     assert_eq!(std::fs::read_to_string(published.with_extension("loss.csv")).unwrap().lines().count(), 5);

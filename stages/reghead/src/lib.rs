@@ -58,6 +58,9 @@ pub enum RegHeadError {
     Torch(#[from] tch::TchError),
     #[error("train.lpips_weights: {0}")]
     Lpips(#[from] rhpipe_lpips::LpipsError),
+    /// A training identity's data could not be read (the set's own error says which).
+    #[error("training data: {0}")]
+    Data(Box<dyn std::error::Error + Send + Sync>),
 }
 
 /// `train:` config section — the paper's recipe (Sec. 4.1) at a size these 2 CPU cores
@@ -124,6 +127,49 @@ pub struct TrainConfig {
     pub held_out: Vec<String>,
     /// Train on at most this many of the training identities (the first by name).
     pub max_identities: Option<usize>,
+    /// The learning curve: held-out identities scored as training goes.
+    pub validation: ValidationConfig,
+}
+
+/// `train.validation:` the learning curve. Every `every` steps (and at the last) the
+/// network so far registers `identities` held-out identities exactly as `register`'s
+/// `reghead` method would (its rig, K and draws) and the results are scored: the
+/// ground-truth error (with `ground_truth`) and PSNR, visible Chamfer and depth error of
+/// renders in the protocol's first `views` evaluation views. It changes nothing of the
+/// training (a run resumes whatever these are).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ValidationConfig {
+    /// Steps between scorings (0: none).
+    pub every: usize,
+    /// How many held-out identities: the first by name of those reaching `voxelize` that
+    /// the run does not train on.
+    pub identities: usize,
+    /// The fixture's ground truth (what `register.ground_truth` names): the curve's GT
+    /// error. Without it the curve has the rendered metrics only.
+    pub ground_truth: Option<PathBuf>,
+    /// Of the protocol's 8 evaluation views, the first `views` (yaw -45 and -15 at pitch
+    /// -10 first).
+    pub views: usize,
+    /// Their side, pixels.
+    pub image_size: u32,
+}
+
+impl Default for ValidationConfig {
+    fn default() -> Self {
+        ValidationConfig { every: 100, identities: 4, ground_truth: None, views: 2, image_size: 128 }
+    }
+}
+
+/// One scoring of the learning curve (means over the validation identities' targets).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ValidationScores {
+    /// Mean vertex error against the ground truth (None without `validation.ground_truth`).
+    pub gt_error: Option<f64>,
+    pub psnr: Option<f64>,
+    /// Visible Chamfer distance and depth error (None where no view had both surfaces).
+    pub chamfer: Option<f64>,
+    pub depth_error: Option<f64>,
 }
 
 impl Default for TrainConfig {
@@ -153,6 +199,7 @@ impl Default for TrainConfig {
             test_fraction: 0.125,
             held_out: Vec::new(),
             max_identities: None,
+            validation: ValidationConfig::default(),
         }
     }
 }

@@ -40,6 +40,7 @@ pub fn stencil_offsets() -> Vec<[i32; 3]> {
 
 /// One expression's voxel tokens: 8 feature channels then the 2 segmentation channels,
 /// per occupied voxel of the 64^3 grid.
+#[derive(Clone)]
 pub struct TokenField {
     pub field: VoxelField,
 }

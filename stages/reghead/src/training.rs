@@ -18,6 +18,7 @@ use rhpipe_geometry::rng::Rng;
 use rhpipe_geometry::{Mesh, Vec3};
 use rhpipe_motion::skinning::SkinningConfig;
 use rhpipe_motion::{Rig, RigConfig, SurfaceSampler};
+use std::borrow::Cow;
 use std::path::{Path, PathBuf};
 use tch::{Device, Kind, Tensor};
 
@@ -27,6 +28,51 @@ pub struct IdentityData {
     pub neutral: Mesh,
     pub neutral_field: TokenField,
     pub targets: Vec<(String, Mesh, TokenField)>,
+}
+
+/// An aligned mesh and its voxel tokens, as a step reads them from a [`TrainingSet`].
+pub struct Shape<'a> {
+    pub mesh: Cow<'a, Mesh>,
+    pub field: Cow<'a, TokenField>,
+}
+
+/// The identities a run trains on. A step reads the one it picks (its neutral and the
+/// targets it draws), so a set may keep its data elsewhere (`train` reads it from the cache
+/// when a step needs it: training holds one identity's meshes at a time, not the dataset's).
+pub trait TrainingSet: Sync {
+    /// How many identities.
+    fn len(&self) -> usize;
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// Identity `i`'s name.
+    fn name(&self, i: usize) -> &str;
+    /// How many targets identity `i` has.
+    fn targets(&self, i: usize) -> usize;
+    /// Identity `i`'s neutral.
+    fn neutral(&self, i: usize) -> Result<Shape<'_>, RegHeadError>;
+    /// Identity `i`'s `t`-th target.
+    fn target(&self, i: usize, t: usize) -> Result<Shape<'_>, RegHeadError>;
+}
+
+/// A set held in memory.
+impl TrainingSet for [IdentityData] {
+    fn len(&self) -> usize {
+        <[IdentityData]>::len(self)
+    }
+    fn name(&self, i: usize) -> &str {
+        &self[i].identity
+    }
+    fn targets(&self, i: usize) -> usize {
+        self[i].targets.len()
+    }
+    fn neutral(&self, i: usize) -> Result<Shape<'_>, RegHeadError> {
+        Ok(Shape { mesh: Cow::Borrowed(&self[i].neutral), field: Cow::Borrowed(&self[i].neutral_field) })
+    }
+    fn target(&self, i: usize, t: usize) -> Result<Shape<'_>, RegHeadError> {
+        let (_, mesh, field) = &self[i].targets[t];
+        Ok(Shape { mesh: Cow::Borrowed(mesh), field: Cow::Borrowed(field) })
+    }
 }
 
 /// One step's losses (means over its targets).
@@ -45,6 +91,11 @@ pub struct StepLoss {
     /// Where that time went (older curves lack it).
     #[serde(default)]
     pub phases: StepPhases,
+    /// The learning curve's scores after this step, where it was scored (`train.validation`;
+    /// the `train` stage scores, the trainer keeps them with the curve so a resumed run has
+    /// them too).
+    #[serde(default)]
+    pub validation: Option<crate::ValidationScores>,
 }
 
 /// Where a step's time went, seconds (measured; libtorch on the CPU runs each operation when
@@ -190,12 +241,13 @@ impl<'a> Trainer<'a> {
     /// One optimiser step on `set`; the step's draws come from `(seed, step)`. The targets
     /// run in parallel (rayon, one libtorch thread each), each to its own gradients, which
     /// are summed in the targets' order: the same step whatever the number of threads.
-    pub fn step(&mut self, set: &[IdentityData]) -> Result<StepLoss, RegHeadError> {
+    pub fn step(&mut self, set: &(impl TrainingSet + ?Sized)) -> Result<StepLoss, RegHeadError> {
         let started = std::time::Instant::now();
         let mut phases = StepPhases::default();
         let step = self.optimiser.step;
         let mut rng = Rng::new(self.config.seed, 1 + step as u64);
-        let data = &set[rng.below(set.len())];
+        let picked = rng.below(set.len());
+        let neutral = set.neutral(picked)?;
         let rig_config = RigConfig {
             anchors: self.config.anchors,
             queries: self.config.queries,
@@ -203,11 +255,11 @@ impl<'a> Trainer<'a> {
             skinning: SkinningConfig::default(),
         };
         // The fixed-anchors ablation's layout depends on the identity only.
-        let fixed_stream = data
-            .identity
+        let fixed_stream = set
+            .name(picked)
             .bytes()
             .fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3));
-        let rig = Rig::new(&data.neutral, &rig_config, &mut rng, fixed_stream);
+        let rig = Rig::new(&neutral.mesh, &rig_config, &mut rng, fixed_stream);
         let graph = anchor_graph(&rig.anchors, self.config.model.graph_neighbours);
         let d = self.device;
         let (k, n) = (rig.anchors.len() as i64, rig.queries.len() as i64);
@@ -216,7 +268,7 @@ impl<'a> Trainer<'a> {
             config: self.config,
             model: &self.model,
             lpips: self.lpips.as_ref(),
-            neutral: NeutralSide { anchors: &rig.anchors, field: &data.neutral_field },
+            neutral: NeutralSide { anchors: &rig.anchors, field: &neutral.field },
             graph: &graph,
             anchors: tensor(&rig.anchors.iter().flatten().copied().collect::<Vec<_>>(), &[k, 3], d),
             queries: tensor(&rig.queries.iter().flatten().copied().collect::<Vec<_>>(), &[n, 3], d),
@@ -224,26 +276,26 @@ impl<'a> Trainer<'a> {
                 .view([n, kk])
                 .to_device(d),
             weights: tensor(&rig.query_skinning.weights, &[n, kk], d),
-            query_colours: tensor(&splat_colours(&data.neutral_field, &rig.queries), &[n, 5], d),
+            query_colours: tensor(&splat_colours(&neutral.field, &rig.queries), &[n, 5], d),
             query_sigma: splat::spacing(&rig.queries, d),
             device: d,
         };
         // Three distinct targets (fewer when the identity has fewer).
-        let mut order: Vec<usize> = (0..data.targets.len()).collect();
+        let mut order: Vec<usize> = (0..set.targets(picked)).collect();
         let take = self.config.targets_per_step.min(order.len());
         for i in 0..take {
             let j = i + rng.below(order.len() - i);
             order.swap(i, j);
         }
+        let targets: Vec<Shape> = order[..take].par_iter().map(|&t| set.target(picked, t)).collect::<Result<_, _>>()?;
         // Every target's draws first, from the one stream in a fixed order (global tokens,
         // surface samples, cameras, L_coarse's picks), so that running the targets in
         // parallel draws what running them one by one did.
-        let draws: Vec<TargetDraws> = order[..take]
+        let draws: Vec<TargetDraws> = targets
             .iter()
-            .map(|&t| {
-                let (_, mesh, field) = &data.targets[t];
+            .map(|Shape { mesh, field }| {
                 let global = field.draw_global(self.config.model.global_tokens, &mut rng);
-                let samples: Vec<Vec3> = SurfaceSampler::new(mesh)
+                let samples: Vec<Vec3> = SurfaceSampler::new(mesh.as_ref())
                     .sample(self.config.target_points, &mut rng)
                     .iter()
                     .map(|s| s.position)
@@ -252,7 +304,7 @@ impl<'a> Trainer<'a> {
                     .map(|_| SplatCamera::orbit(rng.range(-60.0, 60.0), rng.range(-25.0, 25.0), self.config.image_size))
                     .collect();
                 let picks = (0..k).map(|_| rng.below(samples.len()) as i64).collect();
-                TargetDraws { field, global, samples, cameras, picks }
+                TargetDraws { field: field.as_ref(), global, samples, cameras, picks }
             })
             .collect();
         phases.prepare += started.elapsed().as_secs_f64();
@@ -299,6 +351,7 @@ impl<'a> Trainer<'a> {
             lpips: self.lpips.as_ref().map(|_| sums[3] / scale),
             seconds: started.elapsed().as_secs_f64(),
             phases,
+            validation: None,
         };
         self.curve.push(record);
         Ok(record)

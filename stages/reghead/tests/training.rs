@@ -61,15 +61,15 @@ fn small() -> TrainConfig {
 #[test]
 fn a_few_steps_lower_the_loss() {
     tch::set_num_threads(2);
-    let set = vec![identity("a", [0.05, 0.02, 0.0])];
+    let set = [identity("a", [0.05, 0.02, 0.0])];
     let config = small();
     let dir = tempfile::tempdir().unwrap();
     let mut trainer =
         Trainer::new(&config, vec!["a".into()], "test".into(), &dir.path().join("none"), Device::Cpu).unwrap();
-    let first = trainer.step(&set).unwrap();
+    let first = trainer.step(&set[..]).unwrap();
     let mut last = Vec::new();
     for _ in 1..config.steps {
-        last.push(trainer.step(&set).unwrap().loss);
+        last.push(trainer.step(&set[..]).unwrap().loss);
     }
     let tail = last[last.len() - 3..].iter().sum::<f64>() / 3.0;
     assert!(tail < 0.9 * first.loss, "loss {} -> {tail} ({last:?})", first.loss);
@@ -78,20 +78,20 @@ fn a_few_steps_lower_the_loss() {
 #[test]
 fn a_resumed_run_takes_the_same_next_step() {
     tch::set_num_threads(1);
-    let set = vec![identity("a", [0.04, 0.0, 0.0]), identity("b", [0.0, 0.03, 0.0])];
+    let set = [identity("a", [0.04, 0.0, 0.0]), identity("b", [0.0, 0.03, 0.0])];
     let config = small();
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("run").join("checkpoint.safetensors");
     let mut straight = Trainer::new(&config, vec!["a".into(), "b".into()], "fp".into(), &path, Device::Cpu).unwrap();
     for _ in 0..3 {
-        straight.step(&set).unwrap();
+        straight.step(&set[..]).unwrap();
     }
     straight.checkpoint(&path).unwrap();
-    let expected = straight.step(&set).unwrap();
+    let expected = straight.step(&set[..]).unwrap();
     // "Killed" after the checkpoint: a new process picks it up.
     let mut resumed = Trainer::new(&config, vec!["a".into(), "b".into()], "fp".into(), &path, Device::Cpu).unwrap();
     assert_eq!(resumed.step_count(), 3);
-    let again = resumed.step(&set).unwrap();
+    let again = resumed.step(&set[..]).unwrap();
     assert_eq!(
         (again.step, again.loss, again.rgb, again.coarse),
         (expected.step, expected.loss, expected.rgb, expected.coarse)
@@ -163,7 +163,7 @@ fn inference_is_deterministic_and_the_switches_do_what_they_say() {
 #[test]
 fn lpips_joins_the_training_loss_when_weights_are_set() {
     tch::set_num_threads(1);
-    let set = vec![identity("a", [0.05, 0.02, 0.0])];
+    let set = [identity("a", [0.05, 0.02, 0.0])];
     let weights =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/golden/lpips_alex_rand_seed0.safetensors");
     let (plain, with) = (small(), TrainConfig { lpips_weights: Some(weights), lambda_lpips: 0.5, ..small() });
@@ -171,7 +171,7 @@ fn lpips_joins_the_training_loss_when_weights_are_set() {
     let none = dir.path().join("none");
     let mut a = Trainer::new(&plain, vec!["a".into()], "a".into(), &none, Device::Cpu).unwrap();
     let mut b = Trainer::new(&with, vec!["a".into()], "b".into(), &none, Device::Cpu).unwrap();
-    let (first_a, first_b) = (a.step(&set).unwrap(), b.step(&set).unwrap());
+    let (first_a, first_b) = (a.step(&set[..]).unwrap(), b.step(&set[..]).unwrap());
     let lpips = first_b.lpips.expect("the term is recorded");
     assert!(first_a.lpips.is_none() && lpips > 0.0 && lpips.is_finite(), "{first_b:?}");
     assert_eq!(
@@ -180,7 +180,7 @@ fn lpips_joins_the_training_loss_when_weights_are_set() {
         "same draws, same network"
     );
     assert!((first_b.loss - (first_a.loss + 0.5 * lpips)).abs() < 1e-6, "{first_a:?} {first_b:?}");
-    let (second_a, second_b) = (a.step(&set).unwrap(), b.step(&set).unwrap());
+    let (second_a, second_b) = (a.step(&set[..]).unwrap(), b.step(&set[..]).unwrap());
     assert_ne!(second_a.rgb, second_b.rgb, "the LPIPS gradient changed the update");
     let broken = TrainConfig { lpips_weights: Some(dir.path().join("missing.safetensors")), ..small() };
     let error = Trainer::new(&broken, vec!["a".into()], "c".into(), &none, Device::Cpu)
@@ -203,13 +203,13 @@ fn the_committed_configurations_step_is_unchanged() {
         let moved = identity(name, shift).targets.remove(0);
         data.targets.push((name.into(), moved.1, moved.2));
     }
-    let set = vec![data];
+    let set = [data];
     let config = TrainConfig::default();
     let dir = tempfile::tempdir().unwrap();
     let mut trainer =
         Trainer::new(&config, vec!["a".into()], "fp".into(), &dir.path().join("none"), Device::Cpu).unwrap();
     for (n, want) in RECORDED_STEPS.iter().enumerate() {
-        let got = trainer.step(&set).unwrap();
+        let got = trainer.step(&set[..]).unwrap();
         let got = [got.loss, got.rgb, got.seg, got.coarse];
         println!("step {}: {got:?}", n + 1);
         for (g, w) in got.iter().zip(want) {

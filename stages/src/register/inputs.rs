@@ -18,7 +18,7 @@ pub(crate) struct RegistrationInputs {
 }
 
 /// Per identity, per expression: the SHA-256 of the reconstruction `import` read.
-pub(super) fn reconstruction_digests(
+pub(crate) fn reconstruction_digests(
     import: &[RecordBatch],
 ) -> Result<BTreeMap<String, BTreeMap<String, String>>, table::TableError> {
     let mut out: BTreeMap<String, BTreeMap<String, String>> = BTreeMap::new();
@@ -33,12 +33,12 @@ pub(super) fn reconstruction_digests(
 /// the identities being registered, not all of its identities'.
 #[derive(Default)]
 pub(crate) struct Pending<'a> {
-    pub(super) identity: &'a str,
+    pub(crate) identity: &'a str,
     /// (expression, its aligned mesh)
-    pub(super) meshes: Vec<(&'a str, MeshAt<'a>)>,
+    pub(crate) meshes: Vec<(&'a str, MeshAt<'a>)>,
     pub(super) neutral_transform: Option<[f64; 16]>,
-    pub(super) fields: Vec<crate::voxelize::VoxelRow<'a>>,
-    pub(super) feature_source: &'a str,
+    pub(crate) fields: Vec<crate::voxelize::VoxelRow<'a>>,
+    pub(crate) feature_source: &'a str,
 }
 
 impl Pending<'_> {

@@ -56,12 +56,11 @@ use crate::mesh_rows::MESH;
 use crate::voxelize::Voxelize;
 use anchors::*;
 use imported::*;
-use inputs::reconstruction_digests;
 use schema::Row;
 
 pub use blendshapes::{blendshape_sets, BlendshapeError, BlendshapeSet};
 pub use config::{Method, RegheadMethodConfig, RegisterConfig, RegisterError};
-pub(crate) use inputs::{decoded_inputs, gather_inputs, Pending, RegistrationInputs};
+pub(crate) use inputs::{decoded_inputs, gather_inputs, reconstruction_digests, Pending, RegistrationInputs};
 pub use schema::{Outcome, Registered, Score, SCORE_COLUMNS};
 
 mod truth;
@@ -235,6 +234,24 @@ fn identity_rows(
         rows[first..].iter_mut().for_each(|r| r.identity_seconds = total);
     }
     Ok(rows)
+}
+
+/// `reghead`'s registration of one identity by `registrar`, as `register` makes it (what
+/// `train`'s learning curve scores): per expression of `item`, in its order, the mesh and
+/// its overall ground-truth error (None without `config.ground_truth`).
+pub(crate) fn reghead_meshes(
+    config: &RegisterConfig,
+    neutral_name: &str,
+    device: &rhpipe_render::Device,
+    item: &Item,
+    inputs: &RegistrationInputs,
+    registrar: &rhpipe_reghead::Registrar,
+) -> Result<Vec<(String, Mesh, Option<f32>)>, Rejection> {
+    let config = RegisterConfig { methods: vec![Method::Reghead], held_out_only: false, ..config.clone() };
+    Ok(identity_rows(&config, neutral_name, device, item, inputs, Some(registrar))?
+        .into_iter()
+        .filter_map(|row| Some((row.expression, row.mesh?, row.gt.and_then(|gt| gt[0]))))
+        .collect())
 }
 
 /// The network's weights when `reghead` or `reghead_fit` is one of `register.methods`.

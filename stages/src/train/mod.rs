@@ -21,18 +21,28 @@
 //! | lpips | float64, null | the LPIPS term (null unless `train.lpips_weights` is set) |
 //! | seconds | float64 | wall time of the step (measured) |
 //! | prepare_seconds, forward_seconds, splat_seconds, backward_seconds, optimiser_seconds | float64 | where it went (measured): the rig and target samples, the network and skinning, the splats and losses, backpropagation, AdamW |
+//! | validation_gt_error, validation_psnr, validation_chamfer, validation_depth_error | float64, null | the learning curve (`train.validation`, null on the steps it does not score): the held-out identities registered as `reghead` would, their mean GT error (null without `train.validation.ground_truth`), PSNR, visible Chamfer and depth error in a few evaluation views |
 //! | weights | binary (null but on the last row) | the trained network: a safetensors file (parameters + `__meta__`), what `register.reghead.weights` reads |
 
+mod curve;
+mod data;
+mod validation;
+
 use crate::align::Align;
-use crate::register::{decoded_inputs, RegistrationInputs};
+use crate::import::Import;
+use crate::mesh_rows::{MeshReadError, MESH};
+use crate::register::{gather_inputs, reconstruction_digests};
 use crate::table;
 use crate::voxelize::Voxelize;
-use rhpipe_engine::arrow::datatypes::{SchemaRef, ToByteSlice};
+use data::{data_digest, CachedSet};
+use rhpipe_engine::arrow::datatypes::SchemaRef;
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::{Item, RunContext, ShardContext, ShardOutput, Stage, StageError, StageKind};
+use rhpipe_reghead::training::TrainingSet;
 use rhpipe_reghead::TrainConfig;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
+use validation::Validation;
 
 pub struct Train;
 
@@ -48,6 +58,25 @@ pub enum TrainError {
     Model(#[from] rhpipe_reghead::RegHeadError),
     #[error(transparent)]
     Table(#[from] table::TableError),
+    #[error(transparent)]
+    Streamed(#[from] rhpipe_engine::UndeclaredStreamed),
+    #[error(transparent)]
+    Mesh(#[from] UnreadableMesh),
+    #[error("train.validation: {0}")]
+    Validation(String),
+    #[error("train.validation: Embree: {0}")]
+    Render(#[from] rhpipe_render::EmbreeError),
+    #[error("train.validation: {0}")]
+    Lpips(#[from] rhpipe_lpips::LpipsError),
+}
+
+/// An aligned mesh `train` could not read from the cache.
+#[derive(Debug, thiserror::Error)]
+#[error("identity {identity}, expression {expression}: aligned mesh: {source}")]
+pub struct UnreadableMesh {
+    pub identity: String,
+    pub expression: String,
+    pub source: MeshReadError,
 }
 
 crate::table_row! {
@@ -69,8 +98,27 @@ crate::table_row! {
         pub splat_seconds: f64,
         pub backward_seconds: f64,
         pub optimiser_seconds: f64,
+        /// The learning curve's scores after the step, on the steps `train.validation`
+        /// scores (`rhpipe_reghead::ValidationScores`).
+        pub validation_gt_error: Option<f64>,
+        pub validation_psnr: Option<f64>,
+        pub validation_chamfer: Option<f64>,
+        pub validation_depth_error: Option<f64>,
         /// The published weights (safetensors), on the last step's row.
         pub weights: Option<&'a [u8]>,
+    }
+}
+
+impl TrainStep<'_> {
+    /// The step's learning-curve scores, where it was scored.
+    fn validation(&self) -> Option<rhpipe_reghead::ValidationScores> {
+        let s = [self.validation_gt_error, self.validation_psnr, self.validation_chamfer, self.validation_depth_error];
+        s.iter().any(Option::is_some).then_some(rhpipe_reghead::ValidationScores {
+            gt_error: s[0],
+            psnr: s[1],
+            chamfer: s[2],
+            depth_error: s[3],
+        })
     }
 }
 
@@ -121,9 +169,14 @@ pub fn training_identities(
 impl Stage for Train {
     type Config = TrainConfig;
     const NAME: &'static str = "train";
-    /// 2: the phase columns.
-    const CODE_VERSION: u32 = 2;
-    const UPSTREAM: &'static [&'static str] = &[Voxelize::NAME, Align::NAME];
+    /// 2: the phase columns; 3: the learning curve's.
+    const CODE_VERSION: u32 = 3;
+    /// `import` for the reconstructions' digests, which the learning curve's ground truth
+    /// must have been made for.
+    const UPSTREAM: &'static [&'static str] = &[Voxelize::NAME, Align::NAME, Import::NAME];
+    /// The aligned meshes are read when a step picks their identity (9.3 GB held for 203
+    /// identities otherwise).
+    const UPSTREAM_STREAMED: &'static [(&'static str, &'static str)] = &[(Align::NAME, MESH)];
     const KIND: StageKind = StageKind::Global;
     /// Hours of work that only `stage=train` asks for; `register` reads weights files.
     const RUNS_BY_DEFAULT: bool = false;
@@ -149,153 +202,79 @@ impl Stage for Train {
         }
         let wanted: BTreeSet<&str> = identities.iter().map(String::as_str).collect();
         let (align, voxelize) = (ctx.upstream(Align::NAME)?, ctx.upstream(Voxelize::NAME)?);
-        let digest = data_digest(align, voxelize, &wanted)?;
-        let inputs = decoded_inputs(align, voxelize, neutral)?;
-        let steps = run(config, identities, digest, inputs, neutral)?;
+        let meshes = ctx.streamed(Align::NAME, MESH).map_err(TrainError::from)?;
+        let (digest, unreadable) = data_digest(align, meshes, voxelize, &wanted)?;
+        let pending = gather_inputs(align, Some(meshes), voxelize, neutral)?;
+        let digests = reconstruction_digests(ctx.upstream(Import::NAME)?)?;
+        let validation = Validation::new(&config.validation, items, &identities, &pending, &digests, neutral)?;
+        let set = CachedSet::new(&identities, pending, &unreadable, neutral, config.model.segmentation)?;
+        if set.is_empty() {
+            return Err(TrainError::NoIdentities { available: identities.len() }.into());
+        }
+        let steps = run(config, &set, digest, validation.as_ref())?;
         ctx.tick(items.len() as u64);
         Ok(ShardOutput { table: steps, rejections: Vec::new() })
     }
 
     fn summary(&self, config: &TrainConfig, output: &[RecordBatch]) -> Option<String> {
         let mut last = None;
-        let mut curve = Vec::new();
+        let (mut curve, mut validation) = (Vec::new(), Vec::new());
         let steps = TrainStep::read(output).ok()?;
         let total: f64 = steps.iter().map(|r| r.seconds).sum();
         for row in &steps {
             curve.push((row.step, row.loss));
+            if let Some(scores) = row.validation() {
+                validation.push((row.step, scores));
+            }
             if let Some(weights) = row.weights {
                 last = Some((row.step, row.loss, total, weights.to_vec()));
             }
         }
         let (step, loss, seconds, weights) = last?;
         let published = match &config.publish {
-            Some(path) => match publish(path, &weights, &curve) {
+            Some(path) => match curve::publish(path, &weights, &curve, &validation) {
                 Ok(()) => format!(
-                    "weights: {} (use register.reghead.weights={}); loss curve: {}",
+                    "weights: {} (use register.reghead.weights={}); loss curve: {}{}",
                     path.display(),
                     path.display(),
-                    path.with_extension("loss.png").display()
+                    path.with_extension("loss.png").display(),
+                    match validation.is_empty() {
+                        true => String::new(),
+                        false => format!("; learning curve: {}", path.with_extension("validation.png").display()),
+                    }
                 ),
                 Err(e) => format!("could not write the weights to {}: {e}", path.display()),
             },
             None => "weights: in the cache (set train.publish=FILE to write them out)".to_string(),
         };
+        let scored = validation.last().map(|(at, s)| {
+            let show = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.5}"));
+            format!(
+                "\nheld-out at step {at}: GT error {}, PSNR {}, CD {}, D-Err {}",
+                show(s.gt_error),
+                show(s.psnr),
+                show(s.chamfer),
+                show(s.depth_error)
+            )
+        });
         Some(format!(
-            "{step} steps, final loss {loss:.5}, {:.2} steps/s\n{published}",
-            f64::from(step) / seconds.max(1e-9)
+            "{step} steps, final loss {loss:.5}, {:.2} steps/s{}\n{published}",
+            f64::from(step) / seconds.max(1e-9),
+            scored.unwrap_or_default()
         ))
     }
-}
-
-/// The weights, and beside them the loss curve as `<name>.loss.csv` and a plot
-/// `<name>.loss.png` (each loss, and its 25-step running mean in black).
-fn publish(path: &std::path::Path, weights: &[u8], curve: &[(u32, f64)]) -> Result<(), rhpipe_engine::EngineError> {
-    rhpipe_engine::store::write_atomic(path, weights)?;
-    let csv: String =
-        std::iter::once("step,loss\n".to_string()).chain(curve.iter().map(|(s, l)| format!("{s},{l}\n"))).collect();
-    rhpipe_engine::store::write_atomic(&path.with_extension("loss.csv"), csv.as_bytes())?;
-    let (w, h, margin) = (640u32, 360u32, 30u32);
-    let mut image = image::RgbImage::from_pixel(w, h, image::Rgb([255, 255, 255]));
-    let top = curve.iter().map(|c| c.1).fold(0.0f64, f64::max).max(1e-12);
-    let last = curve.last().map_or(1, |c| c.0).max(1);
-    let at = |step: u32, loss: f64| -> (u32, u32) {
-        let x = margin + ((w - 2 * margin) as f64 * f64::from(step) / f64::from(last)) as u32;
-        let y = h - margin - ((h - 2 * margin) as f64 * (loss / top).clamp(0.0, 1.0)) as u32;
-        (x.min(w - 1), y.min(h - 1))
-    };
-    for x in margin..w - margin {
-        image.put_pixel(x, h - margin, image::Rgb([0, 0, 0]));
-    }
-    for y in margin..h - margin {
-        image.put_pixel(margin, y, image::Rgb([0, 0, 0]));
-    }
-    for (step, loss) in curve {
-        let (x, y) = at(*step, *loss);
-        image.put_pixel(x, y, image::Rgb([120, 160, 230]));
-    }
-    for i in 0..curve.len() {
-        let window = &curve[i.saturating_sub(24)..=i];
-        let (x, y) = at(curve[i].0, window.iter().map(|c| c.1).sum::<f64>() / window.len() as f64);
-        for dy in 0..2 {
-            image.put_pixel(x, (y + dy).min(h - 1), image::Rgb([0, 0, 0]));
-        }
-    }
-    let mut png = Vec::new();
-    image::DynamicImage::ImageRgb8(image)
-        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
-        .map_err(|e| rhpipe_engine::EngineError::Io {
-            path: path.with_extension("loss.png"),
-            source: std::io::Error::other(e.to_string()),
-        })?;
-    rhpipe_engine::store::write_atomic(&path.with_extension("loss.png"), &png)
-}
-
-/// BLAKE3 of the training identities' meshes and voxel tokens: a resumed run must train on
-/// the same data as the one it continues.
-fn data_digest(
-    align: &[RecordBatch],
-    voxelize: &[RecordBatch],
-    wanted: &BTreeSet<&str>,
-) -> Result<String, table::TableError> {
-    let mut hasher = blake3::Hasher::new();
-    for row in crate::align::AlignedMesh::read(align)?.iter().filter(|r| wanted.contains(r.identity)) {
-        hasher.update(row.mesh);
-    }
-    // Per batch, the voxels of its rows, then their features, then their regions.
-    for batch in voxelize {
-        let rows = crate::voxelize::VoxelRow::read(std::slice::from_ref(batch))?;
-        let rows: Vec<_> = rows.iter().filter(|r| wanted.contains(r.identity)).collect();
-        // The values' bytes as Arrow stores them (no copy).
-        rows.iter().for_each(|r| {
-            hasher.update(r.voxels.to_byte_slice());
-        });
-        rows.iter().for_each(|r| {
-            hasher.update(r.features.to_byte_slice());
-        });
-        rows.iter().for_each(|r| {
-            hasher.update(r.seg.to_byte_slice());
-        });
-    }
-    Ok(hasher.finalize().to_hex()[..16].to_string())
 }
 
 #[cfg(feature = "torch")]
 fn run(
     config: &TrainConfig,
-    identities: Vec<String>,
+    set: &CachedSet,
     digest: String,
-    mut inputs: BTreeMap<String, RegistrationInputs>,
-    neutral: &str,
+    validation: Option<&Validation>,
 ) -> Result<RecordBatch, TrainError> {
-    use rhpipe_reghead::neighbourhood::TokenField;
-    use rhpipe_reghead::training::{checkpoint_path, IdentityData, Trainer};
+    use rhpipe_reghead::training::{checkpoint_path, Trainer};
     let device = rhpipe_reghead::training::device(&config.device)?;
-    let mut set = Vec::new();
-    for id in &identities {
-        let Some(mut data) = inputs.remove(id) else { continue };
-        if data.feature_source != "geometry" {
-            return Err(TrainError::NotGeometry { identity: id.clone(), features: data.feature_source });
-        }
-        let tokens = |fields: &(rhpipe_geometry::voxel::VoxelField, rhpipe_geometry::voxel::VoxelField)| {
-            TokenField::from_fields(&fields.0, &fields.1, config.model.segmentation)
-        };
-        let (Some(neutral_mesh), Some(neutral_fields)) = (data.meshes.remove(neutral), data.fields.get(neutral)) else {
-            continue;
-        };
-        let neutral_field = tokens(neutral_fields);
-        let targets = data
-            .meshes
-            .into_iter()
-            .filter_map(|(e, mesh)| data.fields.get(&e).map(|f| (e, mesh, tokens(f))))
-            .collect::<Vec<_>>();
-        if !targets.is_empty() {
-            set.push(IdentityData { identity: id.clone(), neutral: neutral_mesh, neutral_field, targets });
-        }
-    }
-    if set.is_empty() {
-        return Err(TrainError::NoIdentities { available: identities.len() });
-    }
-    let names: Vec<String> = set.iter().map(|d| d.identity.clone()).collect();
+    let names: Vec<String> = (0..set.len()).map(|i| set.name(i).to_string()).collect();
     // What shapes the result: the config but where it is kept, how often, and how long (a
     // step's draws depend on its number only, so a longer run continues a shorter one).
     let shaping = TrainConfig {
@@ -304,6 +283,7 @@ fn run(
         work_dir: PathBuf::new(),
         publish: None,
         steps: 0,
+        validation: rhpipe_reghead::ValidationConfig::default(),
         ..config.clone()
     };
     let fingerprint = blake3::hash(
@@ -327,7 +307,7 @@ fn run(
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     while trainer.step_count() < config.steps {
-        let record = trainer.step(&set)?;
+        let record = trainer.step(set)?;
         bar.set_position(record.step as u64);
         let lpips = record.lpips.map(|l| format!(" lpips {l:.5}")).unwrap_or_default();
         bar.set_message(format!(
@@ -338,6 +318,18 @@ fn run(
             record.coarse,
             1.0 / record.seconds.max(1e-9)
         ));
+        if let Some(validation) = validation {
+            if record.step % config.validation.every.max(1) == 0 || record.step == config.steps {
+                // The network so far, as `register` would load it.
+                let weights = path.with_file_name("validation.safetensors");
+                rhpipe_reghead::params::save(&weights, &trainer.model.params, None, &trainer.meta())?;
+                let scores = validation.score(&weights)?;
+                tracing::info!("train: step {}: held-out {scores:?}", record.step);
+                if let Some(last) = trainer.curve.last_mut() {
+                    last.validation = Some(scores);
+                }
+            }
+        }
         if record.step % config.checkpoint_every.max(1) == 0 || record.step == config.steps {
             trainer.checkpoint(&path)?;
         }
@@ -369,6 +361,10 @@ fn run(
             splat_seconds: r.phases.splats,
             backward_seconds: r.phases.backward,
             optimiser_seconds: r.phases.optimiser,
+            validation_gt_error: r.validation.and_then(|v| v.gt_error),
+            validation_psnr: r.validation.and_then(|v| v.psnr),
+            validation_chamfer: r.validation.and_then(|v| v.chamfer),
+            validation_depth_error: r.validation.and_then(|v| v.depth_error),
             weights: (i == last).then_some(weights.as_slice()),
         })
         .collect();
@@ -376,12 +372,6 @@ fn run(
 }
 
 #[cfg(not(feature = "torch"))]
-fn run(
-    _: &TrainConfig,
-    _: Vec<String>,
-    _: String,
-    _: BTreeMap<String, RegistrationInputs>,
-    _: &str,
-) -> Result<RecordBatch, TrainError> {
+fn run(_: &TrainConfig, _: &CachedSet, _: String, _: Option<&Validation>) -> Result<RecordBatch, TrainError> {
     Err(rhpipe_reghead::RegHeadError::Unavailable(rhpipe_reghead::UNAVAILABLE).into())
 }
