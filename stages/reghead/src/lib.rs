@@ -28,6 +28,7 @@ pub mod registrar;
 pub mod splat;
 #[cfg(feature = "torch")]
 pub mod training;
+pub mod training_set;
 
 pub use checkpoint::{read_meta, CheckpointMeta};
 pub use config::{ModelConfig, Neighbourhood};

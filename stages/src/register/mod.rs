@@ -239,6 +239,7 @@ fn identity_rows(
 /// `reghead`'s registration of one identity by `registrar`, as `register` makes it (what
 /// `train`'s learning curve scores): per expression of `item`, in its order, the mesh and
 /// its overall ground-truth error (None without `config.ground_truth`).
+#[cfg_attr(not(feature = "torch"), allow(dead_code))]
 pub(crate) fn reghead_meshes(
     config: &RegisterConfig,
     neutral_name: &str,

@@ -9,7 +9,7 @@ use rhpipe_engine::arrow::datatypes::ToByteSlice;
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::streamed::StreamedColumn;
 use rhpipe_reghead::neighbourhood::TokenField;
-use rhpipe_reghead::training::{Shape, TrainingSet};
+use rhpipe_reghead::training_set::{Shape, TrainingSet};
 use rhpipe_reghead::RegHeadError;
 use std::borrow::Cow;
 use std::collections::{BTreeMap, BTreeSet};

@@ -26,6 +26,8 @@
 
 mod curve;
 mod data;
+// Scored only by the network's training loop (a build without `torch` stops before).
+#[cfg_attr(not(feature = "torch"), allow(dead_code))]
 mod validation;
 
 use crate::align::Align;
@@ -38,7 +40,7 @@ use data::{data_digest, CachedSet};
 use rhpipe_engine::arrow::datatypes::SchemaRef;
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::{Item, RunContext, ShardContext, ShardOutput, Stage, StageError, StageKind};
-use rhpipe_reghead::training::TrainingSet;
+use rhpipe_reghead::training_set::TrainingSet;
 use rhpipe_reghead::TrainConfig;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
