@@ -1,6 +1,7 @@
 //! Stage `train` (global): trains the RegHead network (`rhpipe_reghead`) on the training
 //! identities' aligned meshes and voxel tokens, without their correspondence (paper Sec.
-//! 3.4): the fixture's ground truth is never read. Cached like every stage — its key covers
+//! 3.4): the fixture's ground truth is never trained on (the learning curve,
+//! `validation.rs`, scores held-out identities against it). Cached like every stage — its key covers
 //! `train:` and the upstream tables — and resumable: every `train.checkpoint_every` steps
 //! the weights and the optimiser's moments go atomically to
 //! `<train.work_dir>/<fingerprint>/checkpoint.safetensors` (the fingerprint: the config
@@ -176,6 +177,12 @@ impl Stage for Train {
     /// `import` for the reconstructions' digests, which the learning curve's ground truth
     /// must have been made for.
     const UPSTREAM: &'static [&'static str] = &[Voxelize::NAME, Align::NAME, Import::NAME];
+    /// Of `import` its digests only (its meshes are the largest table upstream), of `align`
+    /// the transforms beside the streamed meshes.
+    const UPSTREAM_COLUMNS: &'static [(&'static str, &'static [&'static str])] = &[
+        (Import::NAME, crate::import::ImportedDigest::COLUMNS),
+        (Align::NAME, crate::align::AlignedTransform::COLUMNS),
+    ];
     /// The aligned meshes are read when a step picks their identity (9.3 GB held for 203
     /// identities otherwise).
     const UPSTREAM_STREAMED: &'static [(&'static str, &'static str)] = &[(Align::NAME, MESH)];
