@@ -38,8 +38,7 @@ pub fn bench_evaluate(
         &EvaluateConfig { lpips_weights: None, ..config.clone() },
         neutral,
         &methods,
-    )
-    .map_err(anyhow::Error::msg)?;
+    )?;
     let size = config.image_size;
     println!(
         "evaluate benchmark: identity {}, {} targets x 8 views x {size}^2, methods {}, {} threads",
@@ -58,8 +57,7 @@ pub fn bench_evaluate(
             &EvaluateConfig { lpips_weights: Some(weights.clone()), ..config.clone() },
             neutral,
             &methods,
-        )
-        .map_err(anyhow::Error::msg)?;
+        )?;
         println!("{:<64} {:>9.2}", "rhpipe evaluate, with LPIPS (tch, CPU)", with.2);
     }
     // The renders, once more, for the metrics-only comparison.

@@ -9,8 +9,8 @@ pub fn bench_register(engine: &Engine) -> anyhow::Result<()> {
     engine.run(&rhpipe_engine::RunOptions { target: Some("voxelize".into()), ..Default::default() })?;
     let config: rhpipe_stages::register::RegisterConfig = engine.tree().section("register")?;
     let (align, voxelize) = (engine.read_output("align")?, engine.read_output("voxelize")?);
-    let times = rhpipe_stages::register::bench_methods(&align, &voxelize, &config, &engine.config().vocabulary.neutral)
-        .map_err(anyhow::Error::msg)?;
+    let times =
+        rhpipe_stages::register::bench_methods(&align, &voxelize, &config, &engine.config().vocabulary.neutral)?;
     println!("register benchmark: K = {} anchors (reghead: as trained unless register.reghead.anchors), N = {} queries, {} target samples, {} threads, one identity at a time", config.anchors, config.queries, config.target_samples, rayon::current_num_threads());
     println!("{:<12} {:<10} {:>8} {:>10}", "identity", "method", "targets", "seconds");
     for (identity, method, targets, seconds) in &times {

@@ -130,10 +130,21 @@ struct Row {
     pixels: u32,
 }
 
-fn read_mask(path: &Path, size: u32) -> Result<Vec<bool>, String> {
-    let img = rhpipe_geometry::images::open(path)?.to_luma8();
+/// Why a mask file was refused.
+#[derive(Debug, thiserror::Error)]
+enum MaskError {
+    /// Unreadable or undecodable (the message names the file).
+    #[error("{0}")]
+    Unreadable(String),
+    #[error("{path}: {width}x{height} but the views are {size}x{size}")]
+    Size { path: String, width: u32, height: u32, size: u32 },
+}
+
+fn read_mask(path: &Path, size: u32) -> Result<Vec<bool>, MaskError> {
+    let img = rhpipe_geometry::images::open(path).map_err(MaskError::Unreadable)?.to_luma8();
     if img.dimensions() != (size, size) {
-        return Err(format!("{}: {}x{} but the views are {size}x{size}", path.display(), img.width(), img.height()));
+        let (width, height) = img.dimensions();
+        return Err(MaskError::Size { path: path.display().to_string(), width, height, size });
     }
     Ok(img.pixels().map(|p| p.0[0] > 0).collect())
 }
@@ -267,7 +278,7 @@ fn segment_expression(
                             .with_source(path.display().to_string()));
                     }
                     let mask = read_mask(&path, config.image_size)
-                        .map_err(|e| reject(Code::BadMask, e).with_source(path.display().to_string()))?;
+                        .map_err(|e| reject(Code::BadMask, e.to_string()).with_source(path.display().to_string()))?;
                     push(camera, region, mask);
                 }
             }

@@ -237,6 +237,26 @@ fn identity_rows(
     Ok(rows)
 }
 
+/// Why [`bench_identity`] timed nothing.
+#[derive(Debug, thiserror::Error)]
+pub enum BenchIdentityError {
+    #[error(transparent)]
+    Evaluate(#[from] EvaluateError),
+    #[error(transparent)]
+    Table(#[from] table::TableError),
+    #[error(transparent)]
+    Mesh(#[from] mesh_rows::MeshReadError),
+    #[error("no identity to evaluate")]
+    NoIdentity,
+    #[error("no `{0}` predictions")]
+    NoPredictions(String),
+    #[error("no aligned `{0}`")]
+    NoTarget(String),
+    /// The identity's rejection (its message names it).
+    #[error("{0}")]
+    Rejected(String),
+}
+
 /// The benchmark: `evaluate`'s whole work for one identity and `methods` (renders,
 /// metrics, amplitudes, thumbnails); returns the (target, prediction) meshes of its scored
 /// expressions too, per method, so that a reference can be timed on the same renders.
@@ -247,18 +267,19 @@ pub fn bench_identity(
     config: &EvaluateConfig,
     neutral: &str,
     methods: &[&str],
-) -> Result<(String, usize, f64, Vec<(Mesh, Mesh)>), String> {
-    let device = Device::new("verbose=0").map_err(|e| e.to_string())?;
-    let lpips = load_lpips(config).map_err(|e| e.to_string())?;
-    let mut all = gather(&Upstream { register, align, voxelize, streamed: None }).map_err(|e| e.to_string())?;
-    let (identity, mut inputs) = all.pop_first().ok_or("no identity to evaluate")?;
+) -> Result<(String, usize, f64, Vec<(Mesh, Mesh)>), BenchIdentityError> {
+    let device = Device::new("verbose=0").map_err(EvaluateError::from)?;
+    let lpips = load_lpips(config)?;
+    let mut all = gather(&Upstream { register, align, voxelize, streamed: None })?;
+    let (identity, mut inputs) = all.pop_first().ok_or(BenchIdentityError::NoIdentity)?;
     inputs.predictions.retain(|m, _| methods.contains(&m.as_str()));
     let mut pairs = Vec::new();
     for method in methods {
-        let predictions = inputs.predictions.get(*method).ok_or_else(|| format!("no `{method}` predictions"))?;
+        let predictions =
+            inputs.predictions.get(*method).ok_or_else(|| BenchIdentityError::NoPredictions(method.to_string()))?;
         for (e, (at, _, _)) in predictions.iter().filter(|(e, _)| *e != neutral) {
-            let target = inputs.targets.get(e).ok_or_else(|| format!("no aligned `{e}`"))?;
-            pairs.push((target.decode().map_err(|e| e.to_string())?, at.decode().map_err(|e| e.to_string())?));
+            let target = inputs.targets.get(e).ok_or_else(|| BenchIdentityError::NoTarget(e.clone()))?;
+            pairs.push((target.decode()?, at.decode()?));
         }
     }
     let expressions: Vec<String> = inputs
@@ -270,7 +291,8 @@ pub fn bench_identity(
         .collect();
     let item = Item { identity: identity.clone(), expressions };
     let started = std::time::Instant::now();
-    identity_rows(&device, lpips.as_ref(), config, neutral, &item, &inputs).map_err(|r| r.message)?;
+    identity_rows(&device, lpips.as_ref(), config, neutral, &item, &inputs)
+        .map_err(|r| BenchIdentityError::Rejected(r.message))?;
     Ok((identity, pairs.len() / methods.len().max(1), started.elapsed().as_secs_f64(), pairs))
 }
 

@@ -19,11 +19,16 @@ pub(super) fn features_at(fields: Option<&(VoxelField, VoxelField)>, points: &[V
     out
 }
 
+/// A `register.feature_channels` entry past the voxel features' 8 channels.
+#[derive(Debug, PartialEq, thiserror::Error)]
+#[error("register.feature_channels names channel {0}; the voxel features have 8 (0-7)")]
+pub(super) struct NoSuchChannel(usize);
+
 /// The feature channels the matcher uses for an identity (see `RegisterConfig::feature_channels`).
-pub(super) fn feature_channels_of(config: &RegisterConfig, feature_source: &str) -> Result<Vec<usize>, String> {
+pub(super) fn feature_channels_of(config: &RegisterConfig, feature_source: &str) -> Result<Vec<usize>, NoSuchChannel> {
     match &config.feature_channels {
         Some(channels) => match channels.iter().find(|c| **c >= 8) {
-            Some(c) => Err(format!("register.feature_channels names channel {c}; the voxel features have 8 (0-7)")),
+            Some(c) => Err(NoSuchChannel(*c)),
             None => Ok(channels.clone()),
         },
         None if feature_source == "latent" => Ok(Vec::new()),
@@ -142,8 +147,8 @@ fn surface_fit<'a>(
     inputs: &'a RegistrationInputs,
     rig: &'a Rig,
 ) -> Result<SurfaceFit<'a>, Rejection> {
-    let channels =
-        feature_channels_of(config, &inputs.feature_source).map_err(|m| reject_identity(item, Code::BadConfig, m))?;
+    let channels = feature_channels_of(config, &inputs.feature_source)
+        .map_err(|e| reject_identity(item, Code::BadConfig, e.to_string()))?;
     if inputs.feature_source == "latent" && config.feature_channels.is_none() {
         tracing::warn!("identity {}: the voxel features are a TRELLIS latent: optim matches on segmentation only (name latent channels in register.feature_channels to use them)", item.identity);
     }

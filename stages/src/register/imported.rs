@@ -34,9 +34,8 @@ pub(super) fn imported_rows(
     item: &Item,
     neutral: &Mesh,
     gt: &dyn Fn(&str, &[Vec3]) -> Option<[Option<f32>; 3]>,
-) -> Result<Vec<Row>, String> {
-    let pattern =
-        config.imported.get(name).ok_or_else(|| RegisterError::UnknownMethod(name.to_string()).to_string())?;
+) -> Result<Vec<Row>, RegisterError> {
+    let pattern = config.imported.get(name).ok_or_else(|| RegisterError::UnknownMethod(name.to_string()))?;
     Ok(item
         .expressions
         .iter()

@@ -226,7 +226,7 @@ fn identity_rows(
             }
             Method::Imported(name) => rows.extend(
                 imported_rows(config, name, item, neutral, &gt)
-                    .map_err(|message| reject(Code::UnknownMethod, message))?,
+                    .map_err(|e| reject(Code::UnknownMethod, e.to_string()))?,
             ),
         }
         let total = started.elapsed().as_secs_f64();
@@ -263,6 +263,20 @@ fn load_reghead(config: &RegisterConfig) -> Result<Option<rhpipe_reghead::Regist
     }
 }
 
+/// Why [`bench_methods`] timed nothing.
+#[derive(Debug, thiserror::Error)]
+pub enum BenchMethodsError {
+    #[error(transparent)]
+    Register(#[from] RegisterError),
+    #[error(transparent)]
+    Table(#[from] table::TableError),
+    #[error("register.methods names no anchor method (`optim`, `reghead`, `reghead_fit`): nothing to time")]
+    NoAnchorMethod,
+    /// An identity's rejection (its message names it).
+    #[error("{0}")]
+    Rejected(String),
+}
+
 /// The benchmark: each anchor method of `register.methods` (`optim`, `reghead`,
 /// `reghead_fit`) alone on every identity, one identity at a time; (identity, method,
 /// targets, seconds) — the identity's whole registration (rig, every target, the LBS of the
@@ -272,17 +286,15 @@ pub fn bench_methods(
     voxelize: &[RecordBatch],
     config: &RegisterConfig,
     neutral: &str,
-) -> Result<Vec<(String, String, usize, f64)>, String> {
-    let device = rhpipe_render::Device::new("verbose=0").map_err(|e| e.to_string())?;
-    let inputs = decoded_inputs(align, voxelize, neutral).map_err(|e| e.to_string())?;
-    config.check_methods().map_err(|e| e.to_string())?;
+) -> Result<Vec<(String, String, usize, f64)>, BenchMethodsError> {
+    let device = rhpipe_render::Device::new("verbose=0").map_err(RegisterError::from)?;
+    let inputs = decoded_inputs(align, voxelize, neutral)?;
+    config.check_methods()?;
     let methods: Vec<&Method> = config.methods.iter().filter(|m| m.is_anchor_method()).collect();
     if methods.is_empty() {
-        return Err(
-            "register.methods names no anchor method (`optim`, `reghead`, `reghead_fit`): nothing to time".into()
-        );
+        return Err(BenchMethodsError::NoAnchorMethod);
     }
-    let reghead = load_reghead(config).map_err(|e| e.to_string())?;
+    let reghead = load_reghead(config)?;
     let mut out = Vec::new();
     for (identity, inputs) in &inputs {
         let item = Item { identity: identity.clone(), expressions: inputs.fields.keys().cloned().collect() };
@@ -293,8 +305,8 @@ pub fn bench_methods(
                 held_out_only: false,
                 ..config.clone()
             };
-            let rows =
-                identity_rows(&config, neutral, &device, &item, inputs, reghead.as_ref()).map_err(|r| r.message)?;
+            let rows = identity_rows(&config, neutral, &device, &item, inputs, reghead.as_ref())
+                .map_err(|r| BenchMethodsError::Rejected(r.message))?;
             out.push((
                 identity.clone(),
                 method.name().to_string(),

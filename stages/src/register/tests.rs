@@ -9,7 +9,7 @@ fn the_matcher_reads_albedo_from_geometry_and_nothing_from_a_latent_by_default()
     config.feature_channels = Some(vec![0, 7]);
     assert_eq!(feature_channels_of(&config, "latent"), Ok(vec![0, 7]));
     config.feature_channels = Some(vec![8]);
-    assert!(feature_channels_of(&config, "geometry").unwrap_err().contains("channel 8"));
+    assert!(feature_channels_of(&config, "geometry").unwrap_err().to_string().contains("channel 8"));
 }
 use super::*;
 
