@@ -31,11 +31,16 @@ filter:
 train:
   splits: .rhpipe/fixture256/release/metadata/webdataset_samples.jsonl
   held_out: [id000, id001, id002, id003, id004, id005, id006, id007]
-  steps: 600
+  steps: 5000
   seed: 1
+  # rhpipe's cosine decay of the learning rate to 5% at the last step (train.decay).
+  decay:
+    steps: 5000
+    floor: 0.05
   publish: stages/reghead/weights/fixture.safetensors
-  # The learning curve: the first 8 held-out heads (the default fixture's) every 100 steps.
+  # The learning curve: the first 8 held-out heads (the default fixture's) every 250 steps.
   validation:
+    every: 250
     identities: 8
     ground_truth: .rhpipe/fixture256/ground_truth
 

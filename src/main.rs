@@ -46,7 +46,7 @@ enum Command {
     Clean { args: Vec<String> },
     /// Cancel the jobs of the newest Slurm run
     Cancel { args: Vec<String> },
-    /// Benchmarks that print a table: `rhpipe bench ingest|render|import|voxelize|fixture|release|retarget|register|evaluate|view|train [...]`
+    /// Benchmarks that print a table: `rhpipe bench ingest|render|import|voxelize|fixture|release|retarget|register|evaluate|view|train|loss [...]`
     Bench { what: String, args: Vec<String> },
     /// One GLB per identity with every expression as a morph target: `rhpipe export stage=register method=NAME out=DIR`
     Export { args: Vec<String> },

@@ -2,13 +2,15 @@
 //! Python tool people use instead (the references are the `*.py` files beside this crate,
 //! `bench/`). Timings belong here and in BENCHMARKS.md, never in tests.
 //!
-//! Standalone benchmarks build their own inputs ([`run`]); `register`, `evaluate` and `view` run
-//! the configured DAG first and take the run's keys ([`run_on_dag`]).
+//! Standalone benchmarks build their own inputs ([`run`]); `register`, `evaluate`, `view`,
+//! `train` and `loss` (the training loss of each method's registrations: a measure, not a
+//! timing) run the configured DAG first and take the run's keys ([`run_on_dag`]).
 
 mod child;
 mod evaluate;
 mod fixture;
 mod ingest;
+mod loss;
 mod register;
 mod release;
 mod render;
@@ -21,7 +23,7 @@ use rhpipe_engine::Engine;
 use std::path::PathBuf;
 
 /// The benchmarks that take the run's config (the DAG's keys) rather than their own arguments.
-pub const ON_DAG: [&str; 4] = ["register", "evaluate", "view", "train"];
+pub const ON_DAG: [&str; 5] = ["register", "evaluate", "view", "train", "loss"];
 
 /// A standalone benchmark: `ingest`, `render`, `import`, `voxelize`, `fixture`, `release`, `retarget`.
 pub fn run(what: &str, args: &[String]) -> anyhow::Result<()> {
@@ -60,6 +62,7 @@ pub fn run_on_dag(what: &str, engine: &Engine, options: &DagBenchOptions) -> any
         "evaluate" => evaluate::bench_evaluate(engine, options.lpips.clone(), options.python.clone()),
         "train" => train::bench_train(engine, options),
         "view" => view::bench_view(engine),
+        "loss" => loss::bench_loss(engine),
         other => bail!("`{other}` is not a benchmark on the DAG ({})", ON_DAG.join(", ")),
     }
 }

@@ -18,6 +18,8 @@
 
 pub mod checkpoint;
 pub mod config;
+#[cfg(feature = "torch")]
+pub mod loss;
 pub mod neighbourhood;
 #[cfg(feature = "torch")]
 pub mod network;
@@ -76,6 +78,10 @@ pub struct TrainConfig {
     /// GPUs; the committed CPU run used 1e-3 so that 600 steps move at all (no learning-rate
     /// sweep is recorded).
     pub learning_rate: f64,
+    /// How the learning rate falls over the run: null (constant, as for the 600-step
+    /// weights) or `{steps, floor}`, a cosine from `learning_rate` down to
+    /// `learning_rate * floor` at step `steps`, flat afterwards ([`DecayConfig`]).
+    pub decay: Option<DecayConfig>,
     /// AdamW's decoupled weight decay.
     pub weight_decay: f64,
     /// Targets per step ("randomly selecting three target expressions").
@@ -132,6 +138,41 @@ pub struct TrainConfig {
     pub validation: ValidationConfig,
 }
 
+/// `train.decay:` a cosine from `learning_rate` down to `learning_rate * floor` at step
+/// `steps`, flat afterwards (rhpipe's: the paper gives no schedule; at a constant 1e-3 the
+/// held-out PSNR of a 3200-step run swung by 0.5 dB between scorings, BENCHMARKS.md). Its
+/// horizon is its own key, not `train.steps`: the run's fingerprint leaves `train.steps`
+/// out so that a longer run continues a shorter one, and a decay over `train.steps` would
+/// make them different runs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DecayConfig {
+    /// The step at which the rate reaches its floor.
+    pub steps: usize,
+    /// The floor, as a fraction of `learning_rate`.
+    pub floor: f64,
+}
+
+impl Default for DecayConfig {
+    fn default() -> Self {
+        DecayConfig { steps: 2000, floor: 0.05 }
+    }
+}
+
+impl TrainConfig {
+    /// The learning rate of optimiser step `step` (from 0).
+    pub fn learning_rate_at(&self, step: usize) -> f64 {
+        match &self.decay {
+            None => self.learning_rate,
+            Some(decay) => {
+                let progress = (step as f64 / decay.steps.max(1) as f64).min(1.0);
+                let cosine = 0.5 * (1.0 + (std::f64::consts::PI * progress).cos());
+                self.learning_rate * (decay.floor + (1.0 - decay.floor) * cosine)
+            }
+        }
+    }
+}
+
 /// `train.validation:` the learning curve. Every `every` steps (and at the last) the
 /// network so far registers `identities` held-out identities exactly as `register`'s
 /// `reghead` method would (its rig, K and draws) and the results are scored: the
@@ -179,6 +220,7 @@ impl Default for TrainConfig {
             model: ModelConfig::default(),
             steps: 2000,
             learning_rate: 1e-3,
+            decay: None,
             weight_decay: 1e-4,
             targets_per_step: 3,
             anchors: 1000,
@@ -202,5 +244,23 @@ impl Default for TrainConfig {
             max_identities: None,
             validation: ValidationConfig::default(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_cosine_decay_falls_from_the_rate_to_its_floor_and_stays_there() {
+        let constant = TrainConfig::default();
+        assert_eq!(constant.learning_rate_at(0), constant.learning_rate_at(10_000));
+        let decayed = TrainConfig { decay: Some(DecayConfig { steps: 100, floor: 0.1 }), ..TrainConfig::default() };
+        let lr = decayed.learning_rate;
+        assert_eq!(decayed.learning_rate_at(0), lr);
+        assert!((decayed.learning_rate_at(50) - lr * 0.55).abs() < 1e-15);
+        assert!((decayed.learning_rate_at(100) - lr * 0.1).abs() < 1e-15);
+        assert_eq!(decayed.learning_rate_at(100), decayed.learning_rate_at(5000));
+        assert!(decayed.learning_rate_at(30) > decayed.learning_rate_at(31));
     }
 }

@@ -7,7 +7,7 @@
 //! comes from the stream `(seed, s)`, so a run resumed from a checkpoint takes exactly the
 //! steps the uninterrupted run would have.
 
-use crate::config::{ALBEDO, SEGMENTATION};
+use crate::loss::{rendering_terms, splat_colours, Splats};
 use crate::neighbourhood::TokenField;
 use crate::network::{anchor_graph, tensor, NeutralSide, RegHead};
 use crate::params::{self, AdamW, CheckpointMeta};
@@ -78,19 +78,6 @@ fn lap(phase: &mut f64, mark: &mut std::time::Instant) {
     *mark = now;
 }
 
-/// The colours the splats carry: RGB (albedo) then segmentation, from a token field.
-fn splat_colours(field: &TokenField, points: &[Vec3]) -> Vec<f32> {
-    points
-        .par_iter()
-        .flat_map_iter(|p| {
-            let t = field.query(*p);
-            let mut c = t[ALBEDO].to_vec();
-            c.extend_from_slice(&t[SEGMENTATION]);
-            c
-        })
-        .collect()
-}
-
 /// `CD(a, b)`: mean squared distance to the nearest point, both ways (PyTorch3D's
 /// `chamfer_distance` with its default mean reductions).
 pub fn chamfer(a: &Tensor, b: &Tensor) -> Tensor {
@@ -108,20 +95,6 @@ pub struct Trainer<'a> {
     /// The frozen LPIPS network of the optional feature loss.
     lpips: Option<rhpipe_lpips::Lpips>,
     device: Device,
-}
-
-/// Isotropic Gaussians of the point-splat renderer: centres (P, 3), colours (P, 5: RGB and
-/// the two region probabilities) and widths.
-struct Splats<'a> {
-    points: &'a Tensor,
-    colours: &'a Tensor,
-    sigma: &'a Tensor,
-}
-
-impl Splats<'_> {
-    fn render(&self, camera: &SplatCamera) -> Tensor {
-        splat::render(self.points, self.colours, self.sigma, camera)
-    }
 }
 
 impl<'a> Trainer<'a> {
@@ -287,6 +260,7 @@ impl<'a> Trainer<'a> {
                 gradients.insert((*name).clone(), sum);
             }
         }
+        self.optimiser.lr = self.config.learning_rate_at(step);
         self.optimiser.step(&mut self.model.params, &gradients);
         phases.optimiser += mark.elapsed().as_secs_f64();
         let record = StepLoss {
@@ -365,7 +339,7 @@ impl SharedStep<'_> {
         lap(&mut phases.prepare, &mut mark);
         let predicted = Splats { points: &deformed, colours: &self.query_colours, sigma: &self.query_sigma };
         let wanted = Splats { points: &target_points, colours: &target_colours, sigma: &target_sigma };
-        let (rgb, seg, lpips) = self.rendering_terms(&predicted, &wanted, &draws.cameras)?;
+        let (rgb, seg, lpips) = rendering_terms(self.config, self.lpips, &predicted, &wanted, &draws.cameras)?;
         // L_coarse: the coarse anchors against as many target points, drawn uniformly.
         let subsample = target_points.index_select(0, &Tensor::from_slice(&draws.picks).to_device(d));
         let coarse = if self.config.model.global_matcher {
@@ -385,32 +359,6 @@ impl SharedStep<'_> {
         let gradients = Tensor::f_run_backward(&[&total], &parameters, false, false)?;
         lap(&mut phases.backward, &mut mark);
         Ok(TargetOutcome { loss: total.double_value(&[]), terms, gradients, phases })
-    }
-
-    /// L_rend's terms, each the mean over the target's cameras: RGB L2, segmentation L2,
-    /// and LPIPS (only when its network is configured).
-    fn rendering_terms(
-        &self,
-        predicted: &Splats,
-        wanted: &Splats,
-        cameras: &[SplatCamera],
-    ) -> Result<(Tensor, Tensor, Option<Tensor>), RegHeadError> {
-        let zero = || Tensor::zeros([], (Kind::Float, self.device));
-        let (mut rgb, mut seg, mut lpips) = (zero(), zero(), self.lpips.map(|_| zero()));
-        for camera in cameras {
-            let (predicted, wanted) = (predicted.render(camera), wanted.render(camera));
-            if let (Some(network), Some(sum)) = (self.lpips, lpips.as_mut()) {
-                // (size², 5) -> the RGB channels as a (1, 3, size, size) image.
-                let s = self.config.image_size as i64;
-                let image = |x: &Tensor| x.narrow(1, 0, 3).reshape([s, s, 3]).permute([2, 0, 1]).unsqueeze(0);
-                *sum = &*sum + network.f_distances(&image(&predicted), &image(&wanted), false)?.sum(Kind::Float);
-            }
-            let diff = (predicted - wanted).square();
-            rgb = rgb + diff.narrow(1, 0, 3).mean(Kind::Float);
-            seg = seg + diff.narrow(1, 3, 2).mean(Kind::Float);
-        }
-        let views = cameras.len().max(1) as f64;
-        Ok((rgb / views, seg / views, lpips.map(|l| l / views)))
     }
 }
 

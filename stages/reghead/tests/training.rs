@@ -224,3 +224,42 @@ const RECORDED_STEPS: [[f64; 4]; 3] = [
     [0.028404245153069496, 0.005764769157394767, 0.002335870017608007, 0.0020303605124354362],
     [0.02754519321024418, 0.005503637095292409, 0.0017049667371793475, 0.0020336590241640806],
 ];
+
+#[test]
+fn the_forward_only_rendering_loss_ranks_registrations_by_how_far_they_got() {
+    use rhpipe_geometry::rng::Rng;
+    use rhpipe_reghead::loss::{rendering_loss, Registration};
+    let shift = [0.08, 0.03, 0.0];
+    let data = identity("a", shift);
+    let (_, target, target_field) = &data.targets[0];
+    let config = small();
+    let moved_by = |f: f32| {
+        let mut m = data.neutral.clone();
+        m.positions.iter_mut().for_each(|p| *p = [p[0] + f * shift[0], p[1] + f * shift[1], p[2]]);
+        m
+    };
+    let loss = |prediction: &Mesh| {
+        let registration = Registration {
+            neutral: &data.neutral,
+            neutral_field: &data.neutral_field,
+            prediction,
+            target,
+            target_field,
+        };
+        rendering_loss(&config, None, &registration, 4, &mut Rng::new(3, 9)).unwrap()
+    };
+    let [none, half, all] = [0.0, 0.5, 1.0].map(|f| loss(&moved_by(f)).total(&config));
+    assert!(all < half && half < none, "{none} {half} {all}");
+    // The same stream, the same draws: the same number.
+    assert_eq!(loss(&moved_by(0.5)).total(&config), half);
+    // A prediction that is not the neutral's topology is refused.
+    let other = shapes::icosphere([0.0; 3], 0.3, 2);
+    let registration = Registration {
+        neutral: &data.neutral,
+        neutral_field: &data.neutral_field,
+        prediction: &other,
+        target,
+        target_field,
+    };
+    assert!(rendering_loss(&config, None, &registration, 1, &mut Rng::new(3, 9)).is_err());
+}

@@ -27,6 +27,7 @@
 
 mod curve;
 mod data;
+mod registration_loss;
 // Scored only by the network's training loop (a build without `torch` stops before).
 #[cfg_attr(not(feature = "torch"), allow(dead_code))]
 mod validation;
@@ -38,6 +39,7 @@ use crate::register::{gather_inputs, reconstruction_digests};
 use crate::table;
 use crate::voxelize::Voxelize;
 use data::{data_digest, CachedSet};
+pub use registration_loss::{registration_losses, RegistrationLoss};
 use rhpipe_engine::arrow::datatypes::SchemaRef;
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_engine::{Item, RunContext, ShardContext, ShardOutput, Stage, StageError, StageKind};
