@@ -113,6 +113,11 @@ pub struct TrainConfig {
     /// λ_lpips. The paper gives no value; 0.1 keeps the term below the RGB L2's scale at
     /// the start of training (LPIPS of two 64² splats of one head is ~0.1-0.3).
     pub lambda_lpips: f64,
+    /// λ_surface (rhpipe's, not the paper's): the weight of L_surface, the Chamfer distance
+    /// of the deformed queries to the target's surface samples (`loss.rs`), a term that sees
+    /// the surface where 64² splats do not. 0 (the default): off, as for the committed
+    /// weights.
+    pub lambda_surface: f64,
     /// Seed of the initialisation and of every step's draws.
     pub seed: u64,
     /// `cpu` or `cuda` (the first GPU).
@@ -233,6 +238,7 @@ impl Default for TrainConfig {
             lambda_coarse: 10.0,
             lpips_weights: None,
             lambda_lpips: 0.1,
+            lambda_surface: 0.0,
             seed: 1,
             device: "cpu".into(),
             checkpoint_every: 50,

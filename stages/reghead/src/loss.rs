@@ -68,6 +68,27 @@ pub(crate) fn rendering_terms(
     Ok((rgb / views, seg / views, lpips_sum.map(|l| l / views)))
 }
 
+/// L_surface (rhpipe's, `train.lambda_surface`): the Chamfer distance of the deformed
+/// points to the target's surface samples, both ways (PyTorch3D's `chamfer_distance`, mean
+/// reductions) — what visible Chamfer, depth error and normal consistency reward, and what
+/// splats of 64² barely see. The nearest neighbours are found on the values (k-d trees,
+/// outside autograd): Chamfer's gradient does not flow through its argmin, so the term and
+/// its gradient are the dense form's, without its N × P distance matrix.
+pub(crate) fn surface_chamfer(deformed: &Tensor, target: &Tensor, target_samples: &[Vec3]) -> Tensor {
+    let values = crate::network::to_vec(&deformed.detach());
+    let points: Vec<Vec3> = values.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+    let nearest = |tree: &rhpipe_geometry::kdtree::KdTree, of: &[Vec3]| {
+        let index: Vec<i64> = of.par_iter().map(|p| tree.nearest(*p).map_or(0, |(i, _)| i64::from(i))).collect();
+        Tensor::from_slice(&index).to_device(deformed.device())
+    };
+    let to_target = nearest(&rhpipe_geometry::kdtree::KdTree::new(target_samples), &points);
+    let to_deformed = nearest(&rhpipe_geometry::kdtree::KdTree::new(&points), target_samples);
+    let one_way = |from: &Tensor, to: &Tensor, index: &Tensor| {
+        (from - to.index_select(0, index)).square().sum_dim_intlist(1, false, Kind::Float).mean(Kind::Float)
+    };
+    one_way(deformed, target, &to_target) + one_way(target, deformed, &to_deformed)
+}
+
 /// One method's registration of one target, as [`rendering_loss`] measures it.
 pub struct Registration<'a> {
     /// The registration's neutral (aligned) and its voxel tokens: the splats' colours.
@@ -80,19 +101,24 @@ pub struct Registration<'a> {
     pub target_field: &'a TokenField,
 }
 
-/// L_rend's terms of one registration (unweighted).
+/// The loss terms of one registration (unweighted).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RenderingLoss {
     pub rgb: f64,
     pub seg: f64,
     /// None without an LPIPS network.
     pub lpips: Option<f64>,
+    /// L_surface of the carried points (measured whatever `train.lambda_surface` is).
+    pub surface: f64,
 }
 
 impl RenderingLoss {
-    /// L_rend as training weighs it.
+    /// L_rend (+ λ_surface L_surface) as training weighs it.
     pub fn total(&self, config: &TrainConfig) -> f64 {
-        self.rgb + config.lambda_seg * self.seg + self.lpips.map_or(0.0, |l| config.lambda_lpips * l)
+        self.rgb
+            + config.lambda_seg * self.seg
+            + self.lpips.map_or(0.0, |l| config.lambda_lpips * l)
+            + config.lambda_surface * self.surface
     }
 }
 
@@ -102,7 +128,8 @@ pub fn one_libtorch_thread() {
     tch::set_num_threads(1);
 }
 
-/// L_rend of `registration`, forward only, as a training step computes it for a target:
+/// L_rend and L_surface of `registration`, forward only, as a training step computes them
+/// for a target:
 /// `config.queries` points drawn on the neutral and carried to the prediction (same
 /// triangle, same barycentric coordinates; in training the network's skinning moves them),
 /// their colours and splat scales from the neutral; `config.target_points` samples of the
@@ -155,9 +182,36 @@ pub fn rendering_loss(
     let predicted = Splats { points: &points, colours: &colours, sigma: &sigma };
     let wanted = Splats { points: &wanted_points, colours: &wanted_colours, sigma: &wanted_sigma };
     let (rgb, seg, lpips) = tch::no_grad(|| rendering_terms(config, lpips, &predicted, &wanted, &cameras))?;
+    let surface = tch::no_grad(|| surface_chamfer(&points, &wanted_points, &samples));
     Ok(RenderingLoss {
         rgb: rgb.double_value(&[]),
         seg: seg.double_value(&[]),
         lpips: lpips.map(|l| l.double_value(&[])),
+        surface: surface.double_value(&[]),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_surface_term_is_the_dense_chamfer_distance_and_its_gradient() {
+        let mut rng = Rng::new(5, 1);
+        let mut cloud = |n: usize| -> Vec<Vec3> {
+            (0..n).map(|_| [rng.range(-1.0, 1.0), rng.range(-1.0, 1.0), rng.range(-1.0, 1.0)]).collect()
+        };
+        let (a, b) = (cloud(300), cloud(200));
+        let flat =
+            |p: &[Vec3]| tensor(&p.iter().flatten().copied().collect::<Vec<_>>(), &[p.len() as i64, 3], Device::Cpu);
+        let (sparse_a, dense_a) = (flat(&a).set_requires_grad(true), flat(&a).set_requires_grad(true));
+        let target = flat(&b);
+        let sparse = surface_chamfer(&sparse_a, &target, &b);
+        let dense = crate::training::chamfer(&dense_a, &target);
+        assert!((sparse.double_value(&[]) - dense.double_value(&[])).abs() < 1e-6);
+        sparse.backward();
+        dense.backward();
+        let gap = (sparse_a.grad() - dense_a.grad()).abs().max().double_value(&[]);
+        assert!(gap < 1e-6, "{gap}");
+    }
 }

@@ -7,7 +7,7 @@
 //! comes from the stream `(seed, s)`, so a run resumed from a checkpoint takes exactly the
 //! steps the uninterrupted run would have.
 
-use crate::loss::{rendering_terms, splat_colours, Splats};
+use crate::loss::{rendering_terms, splat_colours, surface_chamfer, Splats};
 use crate::neighbourhood::TokenField;
 use crate::network::{anchor_graph, tensor, NeutralSide, RegHead};
 use crate::params::{self, AdamW, CheckpointMeta};
@@ -33,6 +33,9 @@ pub struct StepLoss {
     /// The LPIPS term (None when `train.lpips_weights` is not set; older curves lack it).
     #[serde(default)]
     pub lpips: Option<f64>,
+    /// L_surface (None when `train.lambda_surface` is 0; older curves lack it).
+    #[serde(default)]
+    pub surface: Option<f64>,
     /// Wall time of the step (measured).
     pub seconds: f64,
     /// Where that time went (older curves lack it).
@@ -231,7 +234,7 @@ impl<'a> Trainer<'a> {
         let scale = take.max(1) as f64;
         let outcomes: Vec<TargetOutcome> =
             draws.par_iter().map(|draws| shared.target(draws, scale)).collect::<Result<_, _>>()?;
-        let mut sums = [0.0f64; 4];
+        let mut sums = [0.0f64; 5];
         let mut loss = 0.0;
         for outcome in &outcomes {
             loss += outcome.loss;
@@ -270,6 +273,7 @@ impl<'a> Trainer<'a> {
             seg: sums[1] / scale,
             coarse: sums[2] / scale,
             lpips: self.lpips.as_ref().map(|_| sums[3] / scale),
+            surface: (self.config.lambda_surface > 0.0).then(|| sums[4] / scale),
             seconds: started.elapsed().as_secs_f64(),
             phases,
             validation: None,
@@ -316,8 +320,8 @@ unsafe impl Sync for SharedStep<'_> {}
 struct TargetOutcome {
     /// The target's share of the step's loss (its total / the step's targets).
     loss: f64,
-    /// RGB L2, segmentation L2, L_coarse, LPIPS (0 when off), unweighted.
-    terms: [f64; 4],
+    /// RGB L2, segmentation L2, L_coarse, LPIPS, L_surface (0 when off), unweighted.
+    terms: [f64; 5],
     /// Per parameter in name order: d loss / d parameter (undefined where unused).
     gradients: Vec<Tensor>,
     phases: StepPhases,
@@ -347,11 +351,16 @@ impl SharedStep<'_> {
         } else {
             Tensor::zeros([], (Kind::Float, d))
         };
-        let mut terms = [rgb.double_value(&[]), seg.double_value(&[]), coarse.double_value(&[]), 0.0];
+        let mut terms = [rgb.double_value(&[]), seg.double_value(&[]), coarse.double_value(&[]), 0.0, 0.0];
         let mut total = rgb + seg * self.config.lambda_seg + coarse * self.config.lambda_coarse;
         if let Some(lpips) = lpips {
             terms[3] = lpips.double_value(&[]);
             total = total + lpips * self.config.lambda_lpips;
+        }
+        if self.config.lambda_surface > 0.0 {
+            let surface = surface_chamfer(&deformed, &target_points, &draws.samples);
+            terms[4] = surface.double_value(&[]);
+            total = total + surface * self.config.lambda_surface;
         }
         let total = total / scale;
         lap(&mut phases.splats, &mut mark);

@@ -76,6 +76,25 @@ fn a_few_steps_lower_the_loss() {
 }
 
 #[test]
+fn the_surface_term_joins_the_training_loss_when_weighted() {
+    tch::set_num_threads(1);
+    let set = [identity("a", [0.05, 0.02, 0.0])];
+    let dir = tempfile::tempdir().unwrap();
+    let step = |config: &TrainConfig| {
+        let mut trainer =
+            Trainer::new(config, vec!["a".into()], "test".into(), &dir.path().join("none"), Device::Cpu).unwrap();
+        trainer.step(&set[..]).unwrap()
+    };
+    let off = step(&small());
+    let on = step(&TrainConfig { lambda_surface: 10.0, ..small() });
+    assert_eq!(off.surface, None);
+    let surface = on.surface.expect("the term is recorded");
+    // The same draws: the same other terms, the total raised by the weighted term.
+    assert_eq!((on.rgb, on.seg, on.coarse), (off.rgb, off.seg, off.coarse));
+    assert!((on.loss - off.loss - 10.0 * surface).abs() < 1e-6, "{} {} {surface}", on.loss, off.loss);
+}
+
+#[test]
 fn a_resumed_run_takes_the_same_next_step() {
     tch::set_num_threads(1);
     let set = [identity("a", [0.04, 0.0, 0.0]), identity("b", [0.0, 0.03, 0.0])];
@@ -250,6 +269,12 @@ fn the_forward_only_rendering_loss_ranks_registrations_by_how_far_they_got() {
     };
     let [none, half, all] = [0.0, 0.5, 1.0].map(|f| loss(&moved_by(f)).total(&config));
     assert!(all < half && half < none, "{none} {half} {all}");
+    // L_surface too, and it joins the total with its weight.
+    let [none_surface, all_surface] = [0.0, 1.0].map(|f| loss(&moved_by(f)).surface);
+    assert!(all_surface < 0.5 * none_surface, "{none_surface} {all_surface}");
+    let weighted = TrainConfig { lambda_surface: 2.0, ..config.clone() };
+    let moved = loss(&moved_by(0.5));
+    assert!((moved.total(&weighted) - moved.total(&config) - 2.0 * moved.surface).abs() < 1e-12);
     // The same stream, the same draws: the same number.
     assert_eq!(loss(&moved_by(0.5)).total(&config), half);
     // A prediction that is not the neutral's topology is refused.

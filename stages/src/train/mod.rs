@@ -20,6 +20,7 @@
 //! | step | uint32 | optimiser step (from 1) |
 //! | loss, rgb, seg, coarse | float64 | the step's total loss and its terms (means over its targets) |
 //! | lpips | float64, null | the LPIPS term (null unless `train.lpips_weights` is set) |
+//! | surface | float64, null | L_surface (null unless `train.lambda_surface` > 0) |
 //! | seconds | float64 | wall time of the step (measured) |
 //! | prepare_seconds, forward_seconds, splat_seconds, backward_seconds, optimiser_seconds | float64 | where it went (measured): the rig and target samples, the network and skinning, the splats and losses, backpropagation, AdamW |
 //! | validation_gt_error, validation_psnr, validation_chamfer, validation_depth_error | float64, null | the learning curve (`train.validation`, null on the steps it does not score): the held-out identities registered as `reghead` would, their mean GT error (null without `train.validation.ground_truth`), PSNR, visible Chamfer and depth error in a few evaluation views |
@@ -96,6 +97,8 @@ crate::table_row! {
         pub coarse: f64,
         /// Null when the LPIPS term is off.
         pub lpips: Option<f64>,
+        /// Null when L_surface is off.
+        pub surface: Option<f64>,
         pub seconds: f64,
         /// Where the step's time went (measured, `rhpipe_reghead::training::StepPhases`).
         pub prepare_seconds: f64,
@@ -175,7 +178,7 @@ impl Stage for Train {
     type Config = TrainConfig;
     const NAME: &'static str = "train";
     /// 2: the phase columns; 3: the learning curve's.
-    const CODE_VERSION: u32 = 3;
+    const CODE_VERSION: u32 = 4;
     /// `import` for the reconstructions' digests, which the learning curve's ground truth
     /// must have been made for.
     const UPSTREAM: &'static [&'static str] = &[Voxelize::NAME, Align::NAME, Import::NAME];
@@ -320,7 +323,10 @@ fn run(
     while trainer.step_count() < config.steps {
         let record = trainer.step(set)?;
         bar.set_position(record.step as u64);
-        let lpips = record.lpips.map(|l| format!(" lpips {l:.5}")).unwrap_or_default();
+        let lpips = [("lpips", record.lpips), ("surface", record.surface)]
+            .iter()
+            .filter_map(|(name, term)| term.map(|t| format!(" {name} {t:.6}")))
+            .collect::<String>();
         bar.set_message(format!(
             "loss {:.5} (rgb {:.5} seg {:.5} coarse {:.6}{lpips})  {:.2} steps/s",
             record.loss,
@@ -366,6 +372,7 @@ fn run(
             seg: r.seg,
             coarse: r.coarse,
             lpips: r.lpips,
+            surface: r.surface,
             seconds: r.seconds,
             prepare_seconds: r.phases.prepare,
             forward_seconds: r.phases.forward,

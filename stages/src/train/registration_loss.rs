@@ -1,6 +1,6 @@
 //! The training loss of every registered method's predictions (`rhpipe bench loss`):
-//! L_rend of each `register` row against its aligned target, forward only, as a training
-//! step would compute it ([`rhpipe_reghead::loss::rendering_loss`]). Every method's
+//! L_rend (and L_surface) of each `register` row against its aligned target, forward only,
+//! as a training step would compute it ([`rhpipe_reghead::loss::rendering_loss`]). Every method's
 //! prediction of a target is splatted under the same cameras against the same target
 //! samples, so the methods' losses compare target by target: if the loss prefers `optim`'s
 //! registrations where the rendered metrics do, `reghead`'s gap is one of optimisation;
@@ -22,7 +22,10 @@ pub struct RegistrationLoss {
     pub seg: f64,
     /// None without `train.lpips_weights`.
     pub lpips: Option<f64>,
-    /// L_rend as training weighs it (`rgb + lambda_seg seg (+ lambda_lpips lpips)`).
+    /// L_surface (measured whatever `train.lambda_surface` is).
+    pub surface: f64,
+    /// The loss as training weighs it (`rgb + lambda_seg seg (+ lambda_lpips lpips)
+    /// + lambda_surface surface`).
     pub total: f64,
 }
 
@@ -94,6 +97,7 @@ pub fn registration_losses(
                 rgb: loss.rgb,
                 seg: loss.seg,
                 lpips: loss.lpips,
+                surface: loss.surface,
                 total: loss.total(config),
             })
         };
