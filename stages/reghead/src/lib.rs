@@ -75,11 +75,10 @@ pub struct TrainConfig {
     /// Optimiser steps (one identity each).
     pub steps: usize,
     /// AdamW learning rate. The paper's 1e-4 is for 2000 epochs of 10k identities on 32
-    /// GPUs; the committed CPU run used 1e-3 so that 600 steps move at all (no learning-rate
-    /// sweep is recorded).
+    /// GPUs; the committed CPU run uses 1e-3, decayed (`decay`), so that 5000 steps move at
+    /// all (no learning-rate sweep is recorded).
     pub learning_rate: f64,
-    /// How the learning rate falls over the run: null (constant, as for the 600-step
-    /// weights) or `{steps, floor}`, a cosine from `learning_rate` down to
+    /// How the learning rate falls over the run: null (constant) or `{steps, floor}`, a cosine from `learning_rate` down to
     /// `learning_rate * floor` at step `steps`, flat afterwards ([`DecayConfig`]).
     pub decay: Option<DecayConfig>,
     /// AdamW's decoupled weight decay.
