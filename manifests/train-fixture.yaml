@@ -37,6 +37,9 @@ train:
   decay:
     steps: 5000
     floor: 0.05
+  # rhpipe's L_surface (train.lambda_surface), weighted like L_coarse: BENCHMARKS.md has the
+  # ablation (the same run without it).
+  lambda_surface: 10
   publish: stages/reghead/weights/fixture.safetensors
   # The learning curve: the first 8 held-out heads (the default fixture's) every 250 steps.
   validation:

@@ -114,8 +114,8 @@ pub struct TrainConfig {
     pub lambda_lpips: f64,
     /// λ_surface (rhpipe's, not the paper's): the weight of L_surface, the Chamfer distance
     /// of the deformed queries to the target's surface samples (`loss.rs`), a term that sees
-    /// the surface where 64² splats do not. 0 (the default): off, as for the committed
-    /// weights.
+    /// the surface where 64² splats do not. 0 (the default): off, the paper's loss; the
+    /// committed weights used 10 (`manifests/train-fixture.yaml`).
     pub lambda_surface: f64,
     /// Seed of the initialisation and of every step's draws.
     pub seed: u64,
