@@ -7,8 +7,6 @@
 //! if it cannot tell them apart, the loss is blind to what the tables measure.
 
 use super::TrainError;
-use crate::mesh_rows::MeshAt;
-use crate::register::{gather_inputs, Outcome};
 use rhpipe_engine::arrow::record_batch::RecordBatch;
 use rhpipe_reghead::TrainConfig;
 
@@ -41,6 +39,8 @@ pub fn registration_losses(
     seed: u64,
     neutral: &str,
 ) -> Result<Vec<RegistrationLoss>, TrainError> {
+    use crate::mesh_rows::MeshAt;
+    use crate::register::{gather_inputs, Outcome};
     use rayon::prelude::*;
     use rhpipe_reghead::loss::{one_libtorch_thread, rendering_loss, Registration};
     use rhpipe_reghead::neighbourhood::TokenField;
