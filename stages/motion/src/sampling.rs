@@ -54,12 +54,18 @@ impl<'a> SurfaceSampler<'a> {
             .collect()
     }
 
-    pub fn point(&self, triangle: u32, [b1, b2]: [f32; 2]) -> SurfacePoint {
+    pub fn point(&self, triangle: u32, barycentric: [f32; 2]) -> SurfacePoint {
         let [a, b, c] = self.mesh.triangles[triangle as usize].map(|v| self.mesh.positions[v as usize]);
-        let b0 = 1.0 - b1 - b2;
-        let position = std::array::from_fn(|k| b0 * a[k] + b1 * b[k] + b2 * c[k]);
-        SurfacePoint { position, normal: normalize(cross(sub(b, a), sub(c, a))), triangle, barycentric: [b1, b2] }
+        let position = interpolate([a, b, c], barycentric);
+        SurfacePoint { position, normal: normalize(cross(sub(b, a), sub(c, a))), triangle, barycentric }
     }
+}
+
+/// The point at `barycentric` (the weights of the second and third corner) of a triangle's
+/// `corners`: where a [`SurfacePoint`] lands on the same triangle of moved vertices.
+pub fn interpolate([a, b, c]: [Vec3; 3], [b1, b2]: [f32; 2]) -> Vec3 {
+    let b0 = 1.0 - b1 - b2;
+    std::array::from_fn(|k| b0 * a[k] + b1 * b[k] + b2 * c[k])
 }
 
 /// Greedy farthest-point selection of `count` of the `points` (starting from the first):

@@ -160,9 +160,8 @@ pub fn rendering_loss(
     let moved: Vec<Vec3> = on_neutral
         .iter()
         .map(|s| {
-            let [a, b, c] = neutral.triangles[s.triangle as usize].map(|v| prediction.positions[v as usize]);
-            let [b1, b2] = s.barycentric;
-            std::array::from_fn(|k| (1.0 - b1 - b2) * a[k] + b1 * b[k] + b2 * c[k])
+            let corners = neutral.triangles[s.triangle as usize].map(|v| prediction.positions[v as usize]);
+            rhpipe_motion::sampling::interpolate(corners, s.barycentric)
         })
         .collect();
     let neutral_points: Vec<Vec3> = on_neutral.iter().map(|s| s.position).collect();

@@ -178,10 +178,7 @@ impl<'a> Trainer<'a> {
             skinning: SkinningConfig::default(),
         };
         // The fixed-anchors ablation's layout depends on the identity only.
-        let fixed_stream = set
-            .name(picked)
-            .bytes()
-            .fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3));
+        let fixed_stream = rhpipe_geometry::rng::stream_of(set.name(picked));
         let rig = Rig::new(&neutral.mesh, &rig_config, &mut rng, fixed_stream);
         let graph = anchor_graph(&rig.anchors, self.config.model.graph_neighbours);
         let d = self.device;

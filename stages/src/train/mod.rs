@@ -70,6 +70,9 @@ pub enum TrainError {
     Mesh(#[from] UnreadableMesh),
     #[error("train.validation: {0}")]
     Validation(String),
+    /// What `rhpipe bench loss` needs of an identity and did not find.
+    #[error("bench loss: identity {identity}: {what}")]
+    LossInput { identity: String, what: String },
     #[error("train.validation: Embree: {0}")]
     Render(#[from] rhpipe_render::EmbreeError),
     #[error("train.validation: {0}")]

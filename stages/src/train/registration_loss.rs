@@ -54,18 +54,18 @@ pub fn registration_losses(
         rows.iter().filter(|(r, _)| r.expression != neutral).map(|(r, _)| r.identity).collect();
     let mut out = Vec::new();
     for identity in identities {
-        let missing = |what: String| TrainError::Validation(format!("bench loss: identity {identity}: {what}"));
+        let missing = |what: String| TrainError::LossInput { identity: identity.to_string(), what };
         let inputs = pending.get(identity).ok_or_else(|| missing("not in `align`'s table".into()))?.decode();
         if inputs.feature_source != "geometry" {
             return Err(TrainError::NotGeometry { identity: identity.into(), features: inputs.feature_source });
         }
-        let field = |e: &str| {
-            inputs
-                .fields
-                .get(e)
-                .map(|(f, s)| TokenField::from_fields(f, s, config.model.segmentation))
-                .ok_or_else(|| missing(format!("expression {e}: no voxel row")))
-        };
+        // Each expression's tokens once, for every method registered to it.
+        let fields: std::collections::BTreeMap<&str, TokenField> = inputs
+            .fields
+            .iter()
+            .map(|(e, (f, s))| (e.as_str(), TokenField::from_fields(f, s, config.model.segmentation)))
+            .collect();
+        let field = |e: &str| fields.get(e).ok_or_else(|| missing(format!("expression {e}: no voxel row")));
         let mesh = |e: &str| inputs.meshes.get(e).ok_or_else(|| missing(format!("expression {e}: no aligned mesh")));
         let (neutral_mesh, neutral_field) = (mesh(neutral)?, field(neutral)?);
         let mine: Vec<&(Outcome, Option<MeshAt>)> = rows
@@ -80,14 +80,12 @@ pub fn registration_losses(
                 .map_err(|err| missing(format!("expression {e}, method {method}: unreadable prediction: {err}")))?;
             let registration = Registration {
                 neutral: neutral_mesh,
-                neutral_field: &neutral_field,
+                neutral_field,
                 prediction: &prediction,
                 target: mesh(e)?,
-                target_field: &field(e)?,
+                target_field: field(e)?,
             };
-            let stream = format!("{identity}/{e}")
-                .bytes()
-                .fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3));
+            let stream = rhpipe_geometry::rng::stream_of(&format!("{identity}/{e}"));
             let mut rng = rhpipe_geometry::rng::Rng::new(seed, stream);
             let loss = rendering_loss(config, lpips, &registration, views, &mut rng)?;
             Ok(RegistrationLoss {
