@@ -38,6 +38,32 @@ fn second_run_does_no_work_and_a_param_change_reruns_with_a_cause() {
 }
 
 #[test]
+fn dag_and_status_say_where_regheads_weights_come_from_when_train_never_ran() {
+    let work = tempfile::tempdir().unwrap();
+    let cache = cache_arg(work.path());
+    let train_line = |out: &str| out.lines().find(|l| l.starts_with("train")).unwrap_or_default().to_string();
+    let committed = rhpipe_ok(&["dag", MANIFEST, &cache, "register.methods=[identity,reghead]"]);
+    let line = train_line(&committed);
+    assert!(
+        line.contains("missing (on demand")
+            && line.contains("reghead's weights: stages/reghead/weights/fixture.safetensors")
+            && line.contains("committed with rhpipe"),
+        "{committed}"
+    );
+    let status = rhpipe_ok(&[
+        "status",
+        MANIFEST,
+        &cache,
+        "register.methods=[reghead_fit]",
+        "register.reghead.weights=w.safetensors",
+    ]);
+    let line = train_line(&status);
+    assert!(line.contains("reghead's weights: w.safetensors (no such file) (register.reghead.weights)"), "{status}");
+    let without = rhpipe_ok(&["dag", MANIFEST, &cache, "register.methods=[identity,optim]"]);
+    assert!(train_line(&without).ends_with("register.methods runs no network"), "{without}");
+}
+
+#[test]
 fn input_change_is_reported_as_the_cause() {
     let work = tempfile::tempdir().unwrap();
     let root = work.path().join("release");

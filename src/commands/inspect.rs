@@ -2,14 +2,15 @@
 
 use crate::args::Control;
 use anyhow::Context;
-use rhpipe_engine::{Engine, Freshness};
+use rhpipe_engine::{Engine, Freshness, StagePlan};
+use rhpipe_stages::register::{RegheadMethodConfig, RegisterConfig};
 
 pub fn dag(engine: &Engine) -> anyhow::Result<()> {
     let plans = engine.plan()?;
     println!("{:<10} {:<24} {:<34} status", "stage", "upstream", "key");
     for plan in &plans {
         let upstream = if plan.upstream.is_empty() { "-".to_string() } else { plan.upstream.join(",") };
-        println!("{:<10} {:<24} {:<34} {}", plan.name, upstream, plan.key, plan.shown_freshness());
+        println!("{:<10} {:<24} {:<34} {}", plan.name, upstream, plan.key, shown_state(engine, plan));
     }
     let edges: Vec<String> =
         plans.iter().flat_map(|p| p.upstream.iter().map(move |u| format!("{u} -> {}", p.name))).collect();
@@ -31,7 +32,7 @@ pub fn status(engine: &Engine) -> anyhow::Result<()> {
         };
         let state = match &plan.freshness {
             Freshness::Fresh => "done".to_string(),
-            _ => plan.shown_freshness(),
+            _ => shown_state(engine, plan),
         };
         println!("{:<10} {:<12} {:>7} rows {:>5} rejected  {state}", plan.name, shards, rows, rejected);
     }
@@ -41,6 +42,24 @@ pub fn status(engine: &Engine) -> anyhow::Result<()> {
         crate::slurm::print_slurm_states(&stages);
     }
     Ok(())
+}
+
+/// A stage's state as `dag` and `status` show it. A `train` that never ran is not work left
+/// undone when `register` runs the network on other weights (the committed ones by
+/// default): the line says which.
+fn shown_state(engine: &Engine, plan: &StagePlan) -> String {
+    let shown = plan.shown_freshness();
+    if plan.name != "train" || plan.freshness != Freshness::Missing {
+        return shown;
+    }
+    let Ok(register) = engine.tree().section::<RegisterConfig>("register") else { return shown };
+    if !register.methods.iter().any(|m| m.uses_network()) {
+        return format!("{shown}; register.methods runs no network");
+    }
+    let weights = &register.reghead.weights;
+    let origin = if *weights == RegheadMethodConfig::default().weights { ", committed with rhpipe" } else { "" };
+    let presence = if weights.is_file() { "" } else { " (no such file)" };
+    format!("{shown}; reghead's weights: {}{presence} (register.reghead.weights{origin})", weights.display())
 }
 
 pub fn show(engine: &Engine, control: &Control) -> anyhow::Result<()> {
