@@ -414,7 +414,7 @@ fn reghead_committed_trained_and_held_out(work: &Path, neutral: &BTreeMap<String
         "{registered:?}"
     );
     let errors = mean_gt(&read_output(&cache, "register", false), "gt_error");
-    // (Measured: identity 0.0144, reghead 0.0151, reghead_fit 0.0136.)
+    // (Measured: identity 0.0147, reghead 0.0150, reghead_fit 0.0142.)
     assert!(errors["reghead_fit"] < errors["reghead"].min(errors["identity"]), "{errors:?}");
 }
 

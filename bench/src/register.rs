@@ -11,7 +11,7 @@ pub fn bench_register(engine: &Engine) -> anyhow::Result<()> {
     let (align, voxelize) = (engine.read_output("align")?, engine.read_output("voxelize")?);
     let times =
         rhpipe_stages::register::bench_methods(&align, &voxelize, &config, &engine.config().vocabulary.neutral)?;
-    println!("register benchmark: K = {} anchors (reghead: as trained unless register.reghead.anchors), N = {} queries, {} target samples, {} threads, one identity at a time", config.anchors, config.queries, config.target_samples, rayon::current_num_threads());
+    println!("register benchmark: K = {} anchors (reghead: as trained unless register.reghead.anchors), N = {} queries, {} target samples (reghead_fit: {}, {} local iteration(s)), {} threads, one identity at a time", config.anchors, config.queries, config.target_samples, config.reghead_fit.target_samples, config.reghead_fit.fine_iterations, rayon::current_num_threads());
     println!("{:<12} {:<10} {:>8} {:>10}", "identity", "method", "targets", "seconds");
     for (identity, method, targets, seconds) in &times {
         println!("{identity:<12} {method:<10} {targets:>8} {seconds:>10.3}");

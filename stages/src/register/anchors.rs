@@ -156,9 +156,10 @@ fn surface_fit<'a>(
     Ok(Box::new(move |e: &str, start: Option<&[PivotedSimilarity]>| {
         let target = target_mesh(item, inputs, e)?;
         // Dense samples, not the vertices: a match's position is not quantised to the
-        // reconstruction's vertex spacing. (A fresh stream: `reghead_fit` matches against
-        // the samples `optim` does, and the network's draws are unchanged.)
-        let samples = SurfaceSampler::new(target).sample(config.target_samples, &mut target_stream(config, item, e));
+        // reconstruction's vertex spacing. (A fresh stream: the network's draws are
+        // unchanged; `reghead_fit`'s samples are the first of those `optim` draws.)
+        let count = if start.is_some() { config.reghead_fit.target_samples } else { config.target_samples };
+        let samples = SurfaceSampler::new(target).sample(count, &mut target_stream(config, item, e));
         let points: Vec<Vec3> = samples.iter().map(|p| p.position).collect();
         let normals: Vec<Vec3> = samples.iter().map(|p| p.normal).collect();
         let target_features = features_at(inputs.fields.get(e), &points, &channels);
@@ -171,7 +172,10 @@ fn surface_fit<'a>(
         let target_side = optim::Target { points: &points, normals: &normals, features: &target_features };
         Ok(match start {
             None => optim::register(&source, &target_side, &config.optim).transforms,
-            Some(start) => optim::refine(&source, &target_side, &config.optim, start).transforms,
+            Some(start) => {
+                let refinement = OptimConfig { fine_iterations: config.reghead_fit.fine_iterations, ..config.optim };
+                optim::refine(&source, &target_side, &refinement, start).transforms
+            }
         })
     }))
 }

@@ -25,6 +25,7 @@ pub struct RegisterConfig {
     pub normal_ratio: f32,
     pub optim: OptimConfig,
     pub reghead: RegheadMethodConfig,
+    pub reghead_fit: RegheadFitConfig,
     /// Imported methods: name -> path pattern with `{identity}` and `{expression}`
     /// (`.obj`, `.gltf`, `.glb`), e.g. `predictions/actionmesh/{identity}/{expression}.glb`.
     pub imported: BTreeMap<String, String>,
@@ -54,6 +55,7 @@ impl Default for RegisterConfig {
             normal_ratio: 0.5,
             optim: OptimConfig::default(),
             reghead: RegheadMethodConfig::default(),
+            reghead_fit: RegheadFitConfig::default(),
             imported: BTreeMap::new(),
             feature_channels: None,
             ground_truth: None,
@@ -83,6 +85,28 @@ impl Default for RegheadMethodConfig {
             device: "cpu".into(),
             anchors: None,
         }
+    }
+}
+
+/// `register.reghead_fit:` — the refinement's own budget (`optim`'s local stage, started
+/// from the network's transforms; its other settings are `register.optim`'s).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RegheadFitConfig {
+    /// Iterations of the local stage. One: from the network's prediction the first
+    /// iteration reaches the surface, and more only slide along it (the default fixture:
+    /// GT error 0.00627 at 1, 0.00694 at `optim`'s 3, the rendered columns equal;
+    /// BENCHMARKS.md).
+    pub fine_iterations: usize,
+    /// Points sampled on each target for the matches (`register.target_samples` is
+    /// `optim`'s): half of `optim`'s 60,000 changes no column by more than 0.06 dB or 1%
+    /// and halves the time.
+    pub target_samples: usize,
+}
+
+impl Default for RegheadFitConfig {
+    fn default() -> Self {
+        RegheadFitConfig { fine_iterations: 1, target_samples: 30000 }
     }
 }
 

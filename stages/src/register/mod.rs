@@ -59,7 +59,7 @@ use imported::*;
 use schema::Row;
 
 pub use blendshapes::{blendshape_sets, BlendshapeError, BlendshapeSet};
-pub use config::{Method, RegheadMethodConfig, RegisterConfig, RegisterError};
+pub use config::{Method, RegheadFitConfig, RegheadMethodConfig, RegisterConfig, RegisterError};
 pub(crate) use inputs::{decoded_inputs, gather_inputs, reconstruction_digests, Pending, RegistrationInputs};
 pub use schema::{Outcome, Registered, Score, SCORE_COLUMNS};
 
