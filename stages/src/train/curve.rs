@@ -6,7 +6,13 @@ use rhpipe_engine::EngineError;
 use rhpipe_reghead::ValidationScores;
 use std::path::Path;
 
+use super::glyphs;
+
 type Rgb = image::Rgb<u8>;
+/// Side of the plots and the room left of their y axes for the values.
+const WIDTH: u32 = 720;
+const LEFT: u32 = 80;
+const WHITE: Rgb = image::Rgb([255, 255, 255]);
 const BLACK: Rgb = image::Rgb([0, 0, 0]);
 const LIGHT_BLUE: Rgb = image::Rgb([120, 160, 230]);
 const BLUE: Rgb = image::Rgb([30, 80, 200]);
@@ -25,10 +31,15 @@ pub(super) fn publish(
         std::iter::once("step,loss\n".to_string()).chain(curve.iter().map(|(s, l)| format!("{s},{l}\n"))).collect();
     write_atomic(&path.with_extension("loss.csv"), csv.as_bytes())?;
     let last = curve.last().map_or(1, |c| c.0).max(1);
-    let mut image = image::RgbImage::from_pixel(640, 360, image::Rgb([255, 255, 255]));
-    let panel = Panel { left: 30, top: 30, width: 580, height: 300 };
-    panel.axes(&mut image);
+    let mut image = image::RgbImage::from_pixel(WIDTH, 400, WHITE);
+    glyphs::draw(&mut image, 8, 8, "loss per step (blue) and its 25-step mean (black)", BLACK);
+    let panel = Panel { left: LEFT, top: 34, width: WIDTH - LEFT - 20, height: 320 };
     let top = curve.iter().map(|c| c.1).fold(0.0f64, f64::max).max(1e-12);
+    panel.axes(&mut image, (top, 0.0));
+    for step in [0, last / 2, last] {
+        panel.x_tick(&mut image, f64::from(step) / f64::from(last), &step.to_string());
+    }
+    panel.x_title(&mut image, "step");
     let at = |step: u32, loss: f64| panel.at(f64::from(step) / f64::from(last), loss / top);
     for (step, loss) in curve {
         let (x, y) = at(*step, *loss);
@@ -59,19 +70,38 @@ fn publish_validation(path: &Path, validation: &[(u32, ValidationScores)]) -> Re
         csv.push_str(&format!("{step},{row}\n"));
     }
     write_atomic(&path.with_extension("validation.csv"), csv.as_bytes())?;
-    let scores: [fn(&ValidationScores) -> Option<f64>; 4] =
-        [|s| s.gt_error, |s| s.psnr, |s| s.chamfer, |s| s.depth_error];
+    let scores: [(&str, fn(&ValidationScores) -> Option<f64>); 4] = [
+        ("GT error (lower is better)", |s| s.gt_error),
+        ("PSNR, dB (higher is better)", |s| s.psnr),
+        ("visible Chamfer (lower is better)", |s| s.chamfer),
+        ("depth error (lower is better)", |s| s.depth_error),
+    ];
     let (first, last) = (validation[0].0.max(1), validation[validation.len() - 1].0.max(1));
     let span = (f64::from(last) / f64::from(first)).log2().max(1e-9);
-    let mut image = image::RgbImage::from_pixel(640, 4 * 150, image::Rgb([255, 255, 255]));
-    for (p, score) in scores.iter().enumerate() {
-        let panel = Panel { left: 30, top: p as u32 * 150 + 15, width: 580, height: 120 };
-        panel.axes(&mut image);
-        let points: Vec<(f64, f64)> = validation
-            .iter()
-            .filter_map(|(step, s)| score(s).map(|v| ((f64::from((*step).max(1)) / f64::from(first)).log2() / span, v)))
-            .collect();
+    let x_of = |step: u32| (f64::from(step.max(1)) / f64::from(first)).log2() / span;
+    const PANEL: u32 = 170;
+    let mut image = image::RgbImage::from_pixel(WIDTH, 4 * PANEL, WHITE);
+    for (p, (title, score)) in scores.iter().enumerate() {
+        let top = p as u32 * PANEL;
+        glyphs::draw(&mut image, 8, top + 6, &format!("{title} against the step, log2 axis"), BLACK);
+        let panel = Panel { left: LEFT, top: top + 26, width: WIDTH - LEFT - 20, height: 110 };
+        let points: Vec<(f64, f64)> =
+            validation.iter().filter_map(|(step, s)| score(s).map(|v| (x_of(*step), v))).collect();
         let (low, high) = points.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), p| (l.min(p.1), h.max(p.1)));
+        if points.is_empty() {
+            glyphs::draw(&mut image, panel.left + 10, panel.top + 40, "not scored", BLACK);
+            continue;
+        }
+        panel.axes(&mut image, (high, low));
+        // The steps at each doubling from the first scoring, and the last.
+        let mut step = first;
+        while step < last {
+            if f64::from(last) / f64::from(step) > 1.3 {
+                panel.x_tick(&mut image, x_of(step), &step.to_string());
+            }
+            step = step.saturating_mul(2);
+        }
+        panel.x_tick(&mut image, 1.0, &last.to_string());
         let range = (high - low).max(1e-12);
         let at = |(x, y): (f64, f64)| (x, (y - low) / range);
         // A line through the scores, and a 5x5 dot on each.
@@ -88,7 +118,7 @@ fn publish_validation(path: &Path, validation: &[(u32, ValidationScores)]) -> Re
             for dx in 0..5 {
                 for dy in 0..5 {
                     let (x, y) = ((px + dx).saturating_sub(2), (py + dy).saturating_sub(2));
-                    image.put_pixel(x.min(639), y.min(image.height() - 1), BLUE);
+                    image.put_pixel(x.min(WIDTH - 1), y.min(image.height() - 1), BLUE);
                 }
             }
         }
@@ -111,14 +141,52 @@ impl Panel {
         (px, py)
     }
 
-    /// The x axis along the bottom, the y axis along the left.
-    fn axes(&self, image: &mut image::RgbImage) {
+    /// The x axis along the bottom, the y axis along the left, with the values at its top
+    /// and bottom (`range`: top, bottom) written beside it.
+    fn axes(&self, image: &mut image::RgbImage, range: (f64, f64)) {
         for x in self.left..self.left + self.width {
             image.put_pixel(x, self.top + self.height, BLACK);
         }
         for y in self.top..self.top + self.height {
             image.put_pixel(self.left, y, BLACK);
         }
+        for (value, y) in [(range.0, self.top), (range.1, self.top + self.height)] {
+            for x in self.left - 4..self.left {
+                image.put_pixel(x, y, BLACK);
+            }
+            glyphs::draw_right(image, self.left - 7, y.saturating_sub(glyphs::HEIGHT / 2), &tick_value(value), BLACK);
+        }
+    }
+
+    /// A tick under the x axis at `x` in [0, 1], labelled.
+    fn x_tick(&self, image: &mut image::RgbImage, x: f64, label: &str) {
+        let (px, bottom) = self.at(x, 0.0);
+        for y in bottom..bottom + 4 {
+            image.put_pixel(px.min(image.width() - 1), y, BLACK);
+        }
+        let left = px.saturating_sub(glyphs::width(label) / 2).min(image.width().saturating_sub(glyphs::width(label)));
+        glyphs::draw(image, left, bottom + 6, label, BLACK);
+    }
+
+    /// The x axis's name at the right end, under the tick labels.
+    fn x_title(&self, image: &mut image::RgbImage, title: &str) {
+        glyphs::draw_right(
+            image,
+            self.left + self.width,
+            self.top + self.height + 8 + glyphs::HEIGHT + 4,
+            title,
+            BLACK,
+        );
+    }
+}
+
+/// A value as the axes show it: three significant digits or more.
+fn tick_value(value: f64) -> String {
+    match value.abs() {
+        0.0 => "0".to_string(),
+        v if v >= 100.0 => format!("{value:.0}"),
+        v if v >= 1.0 => format!("{value:.2}"),
+        v => format!("{value:.*}", (2 - v.log10().floor() as i32).max(3) as usize),
     }
 }
 

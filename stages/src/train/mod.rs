@@ -28,6 +28,7 @@
 
 mod curve;
 mod data;
+mod glyphs;
 mod registration_loss;
 // Scored only by the network's training loop (a build without `torch` stops before).
 #[cfg_attr(not(feature = "torch"), allow(dead_code))]
