@@ -9,8 +9,8 @@
 //! - `reghead`: the paper's feed-forward network (`rhpipe_reghead`), weights from
 //!   `register.reghead.weights` (the `train` stage writes them); the same rig as `optim`.
 //! - `reghead_fit` (rhpipe's, not the paper's): `reghead`'s transforms refined by `optim`'s
-//!   local stage towards the target surface (`rhpipe_motion::optim::refine`), for a user who
-//!   trades a little time for surface adherence.
+//!   local stage towards the target surface (`rhpipe_motion::optim::refine`, on the budget
+//!   of `register.reghead_fit`), for a user who trades a little time for surface adherence.
 //! - any name in `register.imported` (ActionMesh, V2M4, T2Bs, a RegHead run, ...): one
 //!   prediction mesh per item read from the configured pattern, any topology; a mesh with
 //!   the neutral's vertex count and triangles (in any order, each keeping its winding) is a
