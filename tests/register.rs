@@ -342,9 +342,15 @@ fn reghead_committed_trained_and_held_out(work: &Path, neutral: &BTreeMap<String
     assert!(out.contains("held-out at step 4: GT error"), "{out}");
     assert_eq!(std::fs::read_to_string(published.with_extension("validation.csv")).unwrap().lines().count(), 3);
     let curve = image::open(published.with_extension("validation.png")).unwrap();
-    assert_eq!((curve.width(), curve.height()), (640, 600));
+    assert_eq!((curve.width(), curve.height()), (720, 680));
     let plot = image::open(published.with_extension("loss.png")).unwrap();
-    assert_eq!((plot.width(), plot.height()), (640, 360));
+    assert_eq!((plot.width(), plot.height()), (720, 400));
+    // Each plot is titled: black text in the band above its first panel.
+    for image in [&curve, &plot] {
+        let title = image.to_rgb8();
+        let inked = (0..image.width()).flat_map(|x| (0..20).map(move |y| (x, y)));
+        assert!(inked.filter(|&(x, y)| title.get_pixel(x, y).0 == [0, 0, 0]).count() > 100);
+    }
     assert_eq!(std::fs::read_to_string(published.with_extension("loss.csv")).unwrap().lines().count(), 5);
     let meta = rhpipe_reghead::read_meta(&published).unwrap();
     assert_eq!(meta.step, 4);
