@@ -449,9 +449,14 @@ fn kill_9_at_seeded_moments_resumes_to_the_uninterrupted_outputs() {
     let work = tempfile::tempdir().unwrap();
     let corpus = write_corpus(work.path(), false);
     let reference = work.path().join("reference");
-    let started = std::time::Instant::now();
-    rhpipe_ok(&as_strs(&run_args(&corpus, &reference, "align", &["shards=4", "threads=1"])));
-    let full = started.elapsed();
+    // The kill moments are fractions of an uninterrupted run's time: the shorter of two
+    // (a load spike beside the first would put most kills after the end).
+    let timed = |cache: &Path| {
+        let started = std::time::Instant::now();
+        rhpipe_ok(&as_strs(&run_args(&corpus, cache, "align", &["shards=4", "threads=1"])));
+        started.elapsed()
+    };
+    let full = timed(&reference).min(timed(&work.path().join("reference-again")));
     let expected = parquet_files(&reference);
     let trials = trials("RHPIPE_KILL_TRIALS", 10);
     let mut state: u64 = 0x9e37_79b9_7f4a_7c15; // the schedule's seed
