@@ -75,9 +75,8 @@ impl Default for OptimConfig {
             // Re-tuned on heads no table scores (manifests/optim-tuning.yaml, fixture seed
             // 11): GT error 0.01065 at 2 global iterations, 0.01022 at 3, 0.00997 at 4,
             // 0.00967 at 6, every rendered column better too; each iteration adds 15-20% of
-            // the time at 2.
-            // The gain had not levelled off at 6; the default stops there (1.8x the time of
-            // 2). BENCHMARKS.md, "Registration".
+            // the time at 2. The gain had not levelled off at 6; the default stops there
+            // (1.8x the time of 2). BENCHMARKS.md, "Registration".
             coarse_iterations: 6,
             fine_iterations: 3,
             // Tuned on fixture v3, whose lids and jaw travel 0.1-0.2 head sizes: the matches

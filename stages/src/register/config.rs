@@ -94,9 +94,8 @@ impl Default for RegheadMethodConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct RegheadFitConfig {
     /// Iterations of the local stage. One: from the network's prediction the first
-    /// iteration reaches the surface, and more only slide along it (the default fixture:
-    /// GT error 0.00627 at 1, 0.00694 at `optim`'s 3, the rendered columns equal;
-    /// BENCHMARKS.md).
+    /// iteration reaches the surface, and more only slide along it (the default fixture at
+    /// 256²: GT error 0.00627 at 1, 0.00694 at `optim`'s 3, PSNR 26.09 / 26.08).
     pub fine_iterations: usize,
     /// Points sampled on each target for the matches (`register.target_samples` is
     /// `optim`'s): half of `optim`'s 60,000 changes no column by more than 0.06 dB or 1%
