@@ -78,8 +78,9 @@ pub struct TrainConfig {
     /// GPUs; the committed CPU run uses 1e-3, decayed (`decay`), so that 5000 steps move at
     /// all (no learning-rate sweep is recorded).
     pub learning_rate: f64,
-    /// How the learning rate falls over the run: null (constant) or `{steps, floor}`, a cosine from `learning_rate` down to
-    /// `learning_rate * floor` at step `steps`, flat afterwards ([`DecayConfig`]).
+    /// How the learning rate falls over the run: null (constant) or `{steps, floor}`, a
+    /// cosine from `learning_rate` down to `learning_rate * floor` at step `steps`, flat
+    /// afterwards ([`DecayConfig`]).
     pub decay: Option<DecayConfig>,
     /// AdamW's decoupled weight decay.
     pub weight_decay: f64,

@@ -33,7 +33,7 @@ pub(super) fn publish(
     let last = curve.last().map_or(1, |c| c.0).max(1);
     let mut image = image::RgbImage::from_pixel(WIDTH, 400, WHITE);
     glyphs::draw(&mut image, 8, 8, "loss per step (blue) and its 25-step mean (black)", BLACK);
-    let panel = Panel { left: LEFT, top: 34, width: WIDTH - LEFT - 20, height: 320 };
+    let panel = Panel::beside_values(34, 320);
     let top = curve.iter().map(|c| c.1).fold(0.0f64, f64::max).max(1e-12);
     panel.axes(&mut image, (top, 0.0));
     for step in [0, last / 2, last] {
@@ -84,14 +84,14 @@ fn publish_validation(path: &Path, validation: &[(u32, ValidationScores)]) -> Re
     for (p, (title, score)) in scores.iter().enumerate() {
         let top = p as u32 * PANEL;
         glyphs::draw(&mut image, 8, top + 6, &format!("{title} against the step, log2 axis"), BLACK);
-        let panel = Panel { left: LEFT, top: top + 26, width: WIDTH - LEFT - 20, height: 110 };
+        let panel = Panel::beside_values(top + 26, 110);
         let points: Vec<(f64, f64)> =
             validation.iter().filter_map(|(step, s)| score(s).map(|v| (x_of(*step), v))).collect();
-        let (low, high) = points.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), p| (l.min(p.1), h.max(p.1)));
         if points.is_empty() {
             glyphs::draw(&mut image, panel.left + 10, panel.top + 40, "not scored", BLACK);
             continue;
         }
+        let (low, high) = points.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), p| (l.min(p.1), h.max(p.1)));
         panel.axes(&mut image, (high, low));
         // The steps at each doubling from the first scoring, and the last.
         let mut step = first;
@@ -135,6 +135,11 @@ struct Panel {
 }
 
 impl Panel {
+    /// The full width of a plot but the room its y axis's values take on the left.
+    fn beside_values(top: u32, height: u32) -> Panel {
+        Panel { left: LEFT, top, width: WIDTH - LEFT - 20, height }
+    }
+
     fn at(&self, x: f64, y: f64) -> (u32, u32) {
         let px = self.left + (f64::from(self.width) * x.clamp(0.0, 1.0)) as u32;
         let py = self.top + self.height - (f64::from(self.height) * y.clamp(0.0, 1.0)) as u32;
