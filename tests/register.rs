@@ -474,3 +474,25 @@ fn blend_renders_the_blended_mesh() {
     let out = rhpipe(&a.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(!out.status.success() && stderr(&out).contains("no blendshape `no_such_shape`"), "{}", stderr(&out));
 }
+
+#[test]
+fn bench_register_runs_the_stage_per_anchor_method() {
+    let work = work_dir();
+    let bench_args = |methods: &str| {
+        let mut a = args(work.path(), &methods_at(methods, &FASTER));
+        a[0] = "bench".into();
+        a[1] = "register".into();
+        a
+    };
+    let printed = run(&bench_args("identity,optim"));
+    let rows: Vec<&str> = printed.lines().filter(|l| l.split_whitespace().nth(1) == Some("optim")).collect();
+    // 4 of the fixture's identities reach `register`, each with 9 targets; then the summary row.
+    assert_eq!(rows.len(), 4, "{printed}");
+    assert!(rows.iter().all(|l| l.split_whitespace().nth(2) == Some("9")), "{printed}");
+    let summary = printed.lines().find(|l| l.starts_with("optim ")).unwrap_or_else(|| panic!("{printed}"));
+    assert_eq!(summary.split_whitespace().nth(1), Some("4"), "{printed}");
+    let second_words: Vec<&str> = printed.lines().filter_map(|l| l.split_whitespace().nth(1)).collect();
+    assert!(!second_words.contains(&"identity"), "`identity` is not an anchor method: {printed}");
+    let out = rhpipe(&bench_args("identity").iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(!out.status.success() && stderr(&out).contains("names no anchor method"), "{}", stderr(&out));
+}

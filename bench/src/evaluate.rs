@@ -1,13 +1,19 @@
-//! `rhpipe bench evaluate [lpips=PATH] [python=PATH] [key=value ...]`: `evaluate`'s time for
-//! one identity (9 targets x 8 views x `evaluate.image_size`, the methods of
-//! `register.methods`: `identity` and `optim` on the fixture), with and without LPIPS,
+//! `rhpipe bench evaluate [lpips=PATH] [python=PATH] [key=value ...]`: the `evaluate` stage's
+//! time through the engine on every identity (each: 9 targets x 8 views x
+//! `evaluate.image_size`, the methods of `register.methods`), with and without LPIPS; then,
+//! on the first identity's renders, the floor of pure ray casting and the metrics alone,
 //! beside the same metrics computed on the same renders by scikit-image + `lpips` + scipy +
 //! numpy (`bench/evaluate_reference.py`) in one Python run.
 
 use anyhow::Context;
 use rhpipe_engine::Engine;
+use rhpipe_engine::RunOptions;
 use rhpipe_geometry::ViewSet;
-use rhpipe_stages::evaluate::{bench_identity, points, render_all, EvaluateConfig};
+use rhpipe_geometry::{encode::decode, Mesh};
+use rhpipe_stages::align::AlignedMesh;
+use rhpipe_stages::evaluate::{points, render_all, EvaluateConfig};
+use rhpipe_stages::register::Registered;
+use std::collections::{BTreeMap, BTreeSet};
 use std::io::Write;
 use std::time::Instant;
 
@@ -19,52 +25,91 @@ fn write_f32(path: &std::path::Path, values: impl Iterator<Item = f32>) -> anyho
     Ok(())
 }
 
+/// `evaluate` through the engine on every identity (`only`, `force`: the stage alone,
+/// recomputed), with `keys` on top of the run's config: (wall seconds, identities).
+fn timed_stage(engine: &Engine, keys: &[String]) -> anyhow::Result<(f64, usize)> {
+    let engine = crate::engine_with(engine, keys)?;
+    let started = Instant::now();
+    let reports =
+        engine.run(&RunOptions { target: Some("evaluate".into()), only: true, force: true, ..Default::default() })?;
+    let seconds = started.elapsed().as_secs_f64();
+    let rejected: usize = reports.iter().flat_map(|r| r.rejected_by_code.values()).sum();
+    anyhow::ensure!(rejected == 0, "evaluate rejected {rejected} identities: the benchmark times complete work only");
+    let identities: BTreeSet<String> = rhpipe_stages::evaluate::read(&engine.read_output("evaluate")?)?
+        .into_iter()
+        .map(|evaluated| evaluated.row.identity)
+        .collect();
+    Ok((seconds, identities.len()))
+}
+
+/// The first identity's (target, prediction) meshes, method after method in `methods`' order,
+/// each method's over its scored (non-neutral) expressions in name order: what `evaluate`
+/// rendered for it, read from `register`'s and `align`'s tables.
+fn first_identity_pairs(
+    engine: &Engine,
+    neutral: &str,
+    methods: &[&str],
+) -> anyhow::Result<(String, Vec<(Mesh, Mesh)>)> {
+    let (register, align) = (engine.read_output("register")?, engine.read_output("align")?);
+    let registered = Registered::read(&register)?;
+    let identity = registered.iter().map(|r| r.identity).min().context("register's table is empty")?.to_string();
+    let targets: BTreeMap<&str, &[u8]> = AlignedMesh::read(&align)?
+        .into_iter()
+        .filter(|r| r.identity == identity)
+        .map(|r| (r.expression, r.mesh))
+        .collect();
+    let mut pairs = Vec::new();
+    for method in methods {
+        let mut predictions: Vec<(&str, &[u8])> = registered
+            .iter()
+            .filter(|r| r.identity == identity && r.method == *method && r.expression != neutral)
+            .filter_map(|r| Some((r.expression, r.mesh?)))
+            .collect();
+        predictions.sort();
+        anyhow::ensure!(!predictions.is_empty(), "identity {identity}: no `{method}` predictions");
+        for (expression, prediction) in predictions {
+            let target =
+                targets.get(expression).with_context(|| format!("identity {identity}: no aligned `{expression}`"))?;
+            pairs.push((decode(target)?, decode(prediction)?));
+        }
+    }
+    Ok((identity, pairs))
+}
+
 pub fn bench_evaluate(
     engine: &Engine,
     lpips: Option<std::path::PathBuf>,
     python: Option<std::path::PathBuf>,
 ) -> anyhow::Result<()> {
-    engine.run(&rhpipe_engine::RunOptions { target: Some("register".into()), ..Default::default() })?;
+    engine.run(&RunOptions { target: Some("register".into()), ..Default::default() })?;
     let config: EvaluateConfig = engine.tree().section("evaluate")?;
-    let (register, align, voxelize) =
-        (engine.read_output("register")?, engine.read_output("align")?, engine.read_output("voxelize")?);
     let neutral = &engine.config().vocabulary.neutral;
     let register_config: rhpipe_stages::register::RegisterConfig = engine.tree().section("register")?;
     let methods: Vec<&str> = register_config.methods.iter().map(|m| m.name()).collect();
-    let without = bench_identity(
-        &register,
-        &align,
-        &voxelize,
-        &EvaluateConfig { lpips_weights: None, ..config.clone() },
-        neutral,
-        &methods,
-    )?;
+    let (without, identities) = timed_stage(engine, &["evaluate.lpips_weights=null".to_string()])?;
+    let (identity, pairs) = first_identity_pairs(engine, neutral, &methods)?;
+    let targets = pairs.len() / methods.len().max(1);
     let size = config.image_size;
     println!(
-        "evaluate benchmark: identity {}, {} targets x 8 views x {size}^2, methods {}, {} threads",
-        without.0,
-        without.1,
+        "evaluate benchmark: {identities} identities, {targets} targets x 8 views x {size}^2 each, methods {}, {} shards, {} threads",
         methods.join(" + "),
+        engine.config().shards,
         rayon::current_num_threads()
     );
     println!("{:<64} {:>9}", "what", "seconds");
-    println!("{:<64} {:>9.2}", "rhpipe evaluate (renders + all metrics + amplitude), no LPIPS", without.2);
+    println!("{:<64} {:>9.2}", "rhpipe evaluate, whole stage (renders, metrics, amplitude), no LPIPS", without);
+    println!("{:<64} {:>9.2}", "  per identity", without / identities.max(1) as f64);
     if let Some(weights) = &lpips {
-        let with = bench_identity(
-            &register,
-            &align,
-            &voxelize,
-            &EvaluateConfig { lpips_weights: Some(weights.clone()), ..config.clone() },
-            neutral,
-            &methods,
-        )?;
-        println!("{:<64} {:>9.2}", "rhpipe evaluate, with LPIPS (tch, CPU)", with.2);
+        let (with, _) = timed_stage(engine, &[format!("evaluate.lpips_weights={}", weights.display())])?;
+        println!("{:<64} {:>9.2}", "rhpipe evaluate, whole stage, with LPIPS (tch, CPU)", with);
+        println!("{:<64} {:>9.2}", "  per identity", with / identities.max(1) as f64);
     }
+    println!("identity {identity}, one at a time:");
     // The renders, once more, for the metrics-only comparison.
     let device = rhpipe_render::Device::new("verbose=0")?;
     let cameras = ViewSet::Evaluation.cameras(size, size);
     let mut frames = Vec::new();
-    for (target, pred) in &without.3 {
+    for (target, pred) in &pairs {
         let (t, p) = (
             render_all(&device, target, &cameras).map_err(anyhow::Error::msg)?,
             render_all(&device, pred, &cameras).map_err(anyhow::Error::msg)?,
@@ -76,15 +121,18 @@ pub fn bench_evaluate(
     // shading, no buffers); the scenes and rays are built before the clock starts. The
     // pairs are method after method over the same targets: the first method's hold each
     // target once.
-    let targets = without.3.iter().take(without.1).map(|(t, _)| t);
-    let meshes: Vec<&rhpipe_geometry::Mesh> = targets.chain(without.3.iter().map(|(_, p)| p)).collect();
+    let meshes: Vec<&Mesh> = pairs.iter().take(targets).map(|(t, _)| t).chain(pairs.iter().map(|(_, p)| p)).collect();
     let casting = ray_casting_seconds(&device, meshes.iter().copied(), &cameras)?;
     println!(
         "{:<64} {:>9.2}",
         format!("pure ray casting, the same {} views (rtcIntersect16)", meshes.len() * cameras.len()),
         casting
     );
-    println!("{:<64} {:>9.2}", "  whole stage / ray casting", without.2 / casting.max(1e-9));
+    println!(
+        "{:<64} {:>9.2}",
+        "  stage per identity / ray casting",
+        without / identities.max(1) as f64 / casting.max(1e-9)
+    );
     let metrics_config = EvaluateConfig { lpips_weights: lpips.clone(), ..config.clone() };
     let model = rhpipe_stages::evaluate::load_lpips(&metrics_config)?;
     let started = Instant::now();
@@ -153,7 +201,7 @@ pub fn bench_evaluate(
 /// The seconds `rtcIntersect16` takes for the primary rays of `cameras` on each mesh.
 fn ray_casting_seconds<'a>(
     device: &rhpipe_render::Device,
-    meshes: impl Iterator<Item = &'a rhpipe_geometry::Mesh>,
+    meshes: impl Iterator<Item = &'a Mesh>,
     cameras: &[rhpipe_geometry::Camera],
 ) -> anyhow::Result<f64> {
     let rays: Vec<Vec<rhpipe_render::Ray>> = cameras.iter().map(|c| rhpipe_render::camera_rays(c).0).collect();

@@ -67,6 +67,17 @@ pub fn run_on_dag(what: &str, engine: &Engine, options: &DagBenchOptions) -> any
     }
 }
 
+/// The engine's config with `keys` (`key=value`, the override grammar) applied on top: a
+/// benchmark runs a stage through the engine under the settings it measures, in the same
+/// cache (other keys, other cache entries: the user's outputs stay).
+fn engine_with(engine: &Engine, keys: &[String]) -> anyhow::Result<Engine> {
+    let mut tree = engine.tree().clone();
+    for key in keys {
+        tree.apply(&rhpipe_engine::overrides::parse_override(key)?)?;
+    }
+    Ok(Engine::new(rhpipe_stages::registry(), tree, keys.to_vec())?)
+}
+
 fn rayon_threads() -> usize {
     std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
 }

@@ -52,11 +52,8 @@ pub fn bench_train(engine: &Engine, options: &crate::DagBenchOptions) -> anyhow:
         )?);
     }
     // This build's table, read with the keys its run had.
-    let mut tree = engine.tree().clone();
-    for key in [format!("train.work_dir={}", work.path().join("this").display()), "train.publish=null".into()] {
-        tree.apply(&rhpipe_engine::overrides::parse_override(&key)?)?;
-    }
-    let table = Engine::new(rhpipe_stages::registry(), tree, Vec::new())?.read_output("train")?;
+    let keys = [format!("train.work_dir={}", work.path().join("this").display()), "train.publish=null".into()];
+    let table = crate::engine_with(engine, &keys)?.read_output("train")?;
     let steps = TrainStep::read(&table)?;
     println!(
         "train benchmark: {} steps, K = {}, N = {}, {} targets x {} views of {}², {} target points, {} rayon threads",

@@ -1,5 +1,4 @@
-//! `rhpipe export` and `rhpipe blend`: the registered blendshapes as files people open;
-//! `rhpipe bench register`: the registration's time per identity.
+//! `rhpipe export` and `rhpipe blend`: the registered blendshapes as files people open.
 
 use crate::args::Control;
 use anyhow::Context;

@@ -1,7 +1,8 @@
-//! Where a stage finds an upstream row's mesh (`RHM1`): in the batches at hand (a bench
-//! that read a whole table), or in the cache, read when the stage works on it — a stage
-//! that declares `("<upstream>", "mesh")` in `Stage::UPSTREAM_STREAMED` holds the meshes it
-//! is working on, not every mesh of its shard's identities (and methods).
+//! Where a stage finds an upstream row's mesh (`RHM1`): in the cache, read when the stage
+//! works on it — a stage that declares `("<upstream>", "mesh")` in `Stage::UPSTREAM_STREAMED`
+//! holds the meshes it is working on, not every mesh of its shard's identities (and
+//! methods) — or in the batches at hand, for an analysis over whole tables read from the
+//! cache (`train::registration_losses`).
 
 use crate::table;
 use rhpipe_engine::arrow::record_batch::RecordBatch;

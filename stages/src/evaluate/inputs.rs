@@ -16,20 +16,18 @@ pub(super) struct EvaluationInputs<'a> {
 /// A method's predictions: expression -> (prediction, corresponded, identity_seconds).
 pub(super) type Predictions<'a> = BTreeMap<String, (MeshAt<'a>, bool, f64)>;
 
-/// `evaluate`'s upstream tables, with `align`'s and `register`'s meshes streamed (the
-/// stage) or in the tables (`None`: the bench).
+/// `evaluate`'s upstream tables, with `align`'s and `register`'s meshes streamed.
 pub(super) struct Upstream<'a> {
     pub(super) register: &'a [RecordBatch],
     pub(super) align: &'a [RecordBatch],
     pub(super) voxelize: &'a [RecordBatch],
     /// `register`'s and `align`'s `mesh`.
-    pub(super) streamed: Option<[&'a StreamedColumn; 2]>,
+    pub(super) streamed: [&'a StreamedColumn; 2],
 }
 
 pub(super) fn gather<'a>(upstream: &Upstream<'a>) -> Result<BTreeMap<String, EvaluationInputs<'a>>, table::TableError> {
     let mut out: BTreeMap<String, EvaluationInputs> = BTreeMap::new();
-    for ((identity, expression), mesh) in mesh_rows::by_item(upstream.align, upstream.streamed.map(|[_, align]| align))?
-    {
+    for ((identity, expression), mesh) in mesh_rows::by_item(upstream.align, Some(upstream.streamed[1]))? {
         out.entry(identity.to_string()).or_default().targets.insert(expression.to_string(), mesh);
     }
     for row in crate::voxelize::RegionRow::read(upstream.voxelize)? {
@@ -38,8 +36,7 @@ pub(super) fn gather<'a>(upstream: &Upstream<'a>) -> Result<BTreeMap<String, Eva
             .seg
             .insert(row.expression.to_string(), VoxelField::new(row.voxels, row.seg.to_vec(), 2));
     }
-    let mut predictions =
-        MeshAt::of_rows(upstream.register, upstream.streamed.map(|[register, _]| register))?.into_iter();
+    let mut predictions = MeshAt::of_rows(upstream.register, Some(upstream.streamed[0]))?.into_iter();
     for (row, mesh) in crate::register::Outcome::read(upstream.register)?.into_iter().zip(predictions.by_ref()) {
         if let Some(mesh) = mesh.filter(|_| row.problem.is_none()) {
             let by_method = out.entry(row.identity.to_string()).or_default().predictions.entry(row.method.to_string());

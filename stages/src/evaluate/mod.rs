@@ -237,65 +237,6 @@ fn identity_rows(
     Ok(rows)
 }
 
-/// Why [`bench_identity`] timed nothing.
-#[derive(Debug, thiserror::Error)]
-pub enum BenchIdentityError {
-    #[error(transparent)]
-    Evaluate(#[from] EvaluateError),
-    #[error(transparent)]
-    Table(#[from] table::TableError),
-    #[error(transparent)]
-    Mesh(#[from] mesh_rows::MeshReadError),
-    #[error("no identity to evaluate")]
-    NoIdentity,
-    #[error("no `{0}` predictions")]
-    NoPredictions(String),
-    #[error("no aligned `{0}`")]
-    NoTarget(String),
-    /// The identity's rejection (its message names it).
-    #[error("{0}")]
-    Rejected(String),
-}
-
-/// The benchmark: `evaluate`'s whole work for one identity and `methods` (renders,
-/// metrics, amplitudes, thumbnails); returns the (target, prediction) meshes of its scored
-/// expressions too, per method, so that a reference can be timed on the same renders.
-pub fn bench_identity(
-    register: &[RecordBatch],
-    align: &[RecordBatch],
-    voxelize: &[RecordBatch],
-    config: &EvaluateConfig,
-    neutral: &str,
-    methods: &[&str],
-) -> Result<(String, usize, f64, Vec<(Mesh, Mesh)>), BenchIdentityError> {
-    let device = Device::new("verbose=0").map_err(EvaluateError::from)?;
-    let lpips = load_lpips(config)?;
-    let mut all = gather(&Upstream { register, align, voxelize, streamed: None })?;
-    let (identity, mut inputs) = all.pop_first().ok_or(BenchIdentityError::NoIdentity)?;
-    inputs.predictions.retain(|m, _| methods.contains(&m.as_str()));
-    let mut pairs = Vec::new();
-    for method in methods {
-        let predictions =
-            inputs.predictions.get(*method).ok_or_else(|| BenchIdentityError::NoPredictions(method.to_string()))?;
-        for (e, (at, _, _)) in predictions.iter().filter(|(e, _)| *e != neutral) {
-            let target = inputs.targets.get(e).ok_or_else(|| BenchIdentityError::NoTarget(e.clone()))?;
-            pairs.push((target.decode()?, at.decode()?));
-        }
-    }
-    let expressions: Vec<String> = inputs
-        .predictions
-        .values()
-        .flat_map(|p| p.keys().cloned())
-        .collect::<std::collections::BTreeSet<_>>()
-        .into_iter()
-        .collect();
-    let item = Item { identity: identity.clone(), expressions };
-    let started = std::time::Instant::now();
-    identity_rows(&device, lpips.as_ref(), config, neutral, &item, &inputs)
-        .map_err(|r| BenchIdentityError::Rejected(r.message))?;
-    Ok((identity, pairs.len() / methods.len().max(1), started.elapsed().as_secs_f64(), pairs))
-}
-
 impl Stage for Evaluate {
     type Config = EvaluateConfig;
     const NAME: &'static str = "evaluate";
@@ -335,7 +276,7 @@ impl Stage for Evaluate {
             register: ctx.upstream(Register::NAME)?,
             align: ctx.upstream(Align::NAME)?,
             voxelize: ctx.upstream(Voxelize::NAME)?,
-            streamed: Some(streamed),
+            streamed,
         })?;
         let empty = EvaluationInputs::default();
         let outcomes: Vec<Result<Vec<Row>, Rejection>> = items

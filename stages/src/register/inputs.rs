@@ -97,15 +97,3 @@ pub(crate) fn gather_inputs<'a>(
     }
     Ok(by_identity)
 }
-
-/// Every identity's [`RegistrationInputs`], decoded (training and the benchmark use them all).
-pub(crate) fn decoded_inputs(
-    align: &[RecordBatch],
-    voxelize: &[RecordBatch],
-    neutral: &str,
-) -> Result<BTreeMap<String, RegistrationInputs>, table::TableError> {
-    Ok(gather_inputs(align, None, voxelize, neutral)?
-        .into_iter()
-        .map(|(identity, pending)| (identity.to_string(), pending.decode()))
-        .collect())
-}

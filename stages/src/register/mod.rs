@@ -60,7 +60,7 @@ use schema::Row;
 
 pub use blendshapes::{blendshape_sets, BlendshapeError, BlendshapeSet};
 pub use config::{Method, RegheadFitConfig, RegheadMethodConfig, RegisterConfig, RegisterError};
-pub(crate) use inputs::{decoded_inputs, gather_inputs, reconstruction_digests, Pending, RegistrationInputs};
+pub(crate) use inputs::{gather_inputs, reconstruction_digests, Pending, RegistrationInputs};
 pub use schema::{Outcome, Registered, Score, SCORE_COLUMNS};
 
 mod truth;
@@ -189,8 +189,8 @@ fn identity_rows(
                 let anchors_flat: Vec<f32> = rig.anchors.iter().flatten().copied().collect();
                 let register_to = anchor_method(method, config, neutral_name, item, inputs, &rig, reghead)?;
                 // The targets are independent (each draws from its own stream): registered in
-                // parallel, collected in order — one identity alone (`bench register`, a
-                // shard's last identity) keeps every core busy.
+                // parallel, collected in order — a shard's last identity alone keeps every core
+                // busy.
                 let registered = item
                     .expressions
                     .par_iter()
@@ -261,61 +261,6 @@ fn load_reghead(config: &RegisterConfig) -> Result<Option<rhpipe_reghead::Regist
         true => Ok(Some(rhpipe_reghead::Registrar::load(&config.reghead.weights, &config.reghead.device)?)),
         false => Ok(None),
     }
-}
-
-/// Why [`bench_methods`] timed nothing.
-#[derive(Debug, thiserror::Error)]
-pub enum BenchMethodsError {
-    #[error(transparent)]
-    Register(#[from] RegisterError),
-    #[error(transparent)]
-    Table(#[from] table::TableError),
-    #[error("register.methods names no anchor method (`optim`, `reghead`, `reghead_fit`): nothing to time")]
-    NoAnchorMethod,
-    /// An identity's rejection (its message names it).
-    #[error("{0}")]
-    Rejected(String),
-}
-
-/// The benchmark: each anchor method of `register.methods` (`optim`, `reghead`,
-/// `reghead_fit`) alone on every identity, one identity at a time; (identity, method,
-/// targets, seconds) — the identity's whole registration (rig, every target, the LBS of the
-/// neutral's vertices).
-pub fn bench_methods(
-    align: &[RecordBatch],
-    voxelize: &[RecordBatch],
-    config: &RegisterConfig,
-    neutral: &str,
-) -> Result<Vec<(String, String, usize, f64)>, BenchMethodsError> {
-    let device = rhpipe_render::Device::new("verbose=0").map_err(RegisterError::from)?;
-    let inputs = decoded_inputs(align, voxelize, neutral)?;
-    config.check_methods()?;
-    let methods: Vec<&Method> = config.methods.iter().filter(|m| m.is_anchor_method()).collect();
-    if methods.is_empty() {
-        return Err(BenchMethodsError::NoAnchorMethod);
-    }
-    let reghead = load_reghead(config)?;
-    let mut out = Vec::new();
-    for (identity, inputs) in &inputs {
-        let item = Item { identity: identity.clone(), expressions: inputs.fields.keys().cloned().collect() };
-        for method in &methods {
-            let config = RegisterConfig {
-                methods: vec![(*method).clone()],
-                ground_truth: None,
-                held_out_only: false,
-                ..config.clone()
-            };
-            let rows = identity_rows(&config, neutral, &device, &item, inputs, reghead.as_ref())
-                .map_err(|r| BenchMethodsError::Rejected(r.message))?;
-            out.push((
-                identity.clone(),
-                method.name().to_string(),
-                item.expressions.len().saturating_sub(1),
-                rows.first().map_or(0.0, |r| r.identity_seconds),
-            ));
-        }
-    }
-    Ok(out)
 }
 
 impl Stage for Register {
