@@ -1,9 +1,11 @@
 #!/usr/bin/env python3
-"""Builds the workspace's test binaries and runs them two at a time, longest first.
+"""Builds the workspace's test binaries and runs them three at a time, longest first.
 
 `cargo test` runs its test binaries one after another, and most of rhpipe's end-to-end
 binaries keep only ~1.5 of the machine's 2 cores busy (process start-up, files, a browser
-waiting for frames): running two at once fills the gaps. Each binary runs as `cargo test`
+waiting for frames, the kill test's sleeps): running several at once fills the gaps. Two at
+once still left 12% of the 2 cores idle; three took the warm suite from 4 min 7 s to
+3 min 53 s here. Each binary runs as `cargo test`
 would run it (its package's folder as the working directory, CARGO_MANIFEST_DIR set), with
 the arguments given to this script (libtest's: a name filter, `--nocapture`, ...). A binary's
 output is printed when it ends (in full when it fails); every binary runs even after a
@@ -11,7 +13,7 @@ failure, and the exit status says whether all passed.
 
 Durations of the last run are kept in target/test-durations.json to start the longest first
 (a fresh clone starts from scripts/test-durations.json, a run's file committed).
-RHPIPE_TEST_JOBS sets how many run at once (default 2).
+RHPIPE_TEST_JOBS sets how many run at once (default 3).
 """
 
 import json
@@ -50,7 +52,7 @@ def test_binaries():
 
 def main():
     args = sys.argv[1:]
-    jobs = int(os.environ.get("RHPIPE_TEST_JOBS", "2"))
+    jobs = int(os.environ.get("RHPIPE_TEST_JOBS", "3"))
     binaries = test_binaries()
     previous = {}
     for path in (DURATIONS, COMMITTED_DURATIONS):

@@ -27,7 +27,7 @@ cargo test --locked --workspace --no-run
 wait "$tools" || { cat target/setup-tools.log >&2; echo "test.sh: installing the test tools failed" >&2; exit 1; }
 eval "$(bash scripts/slurm.sh start)"
 trap 'bash scripts/slurm.sh stop' EXIT
-# Every test binary of the workspace, two at a time (scripts/run_tests.py: `cargo test`'s
+# Every test binary of the workspace, three at a time (scripts/run_tests.py: `cargo test`'s
 # binaries one by one leave a core idle); arguments go to each binary (a name filter, ...).
 python3 scripts/run_tests.py "$@"
 # The orchestrator without libtorch (cargo feature `torch` off): it must build, link no
