@@ -26,8 +26,9 @@ fn write_f32(path: &std::path::Path, values: impl Iterator<Item = f32>) -> anyho
 }
 
 /// `evaluate` through the engine on every identity (`only`, `force`: the stage alone,
-/// recomputed), with `keys` on top of the run's config: (wall seconds, identities).
-fn timed_stage(engine: &Engine, keys: &[String]) -> anyhow::Result<(f64, usize)> {
+/// recomputed), with `keys` on top of the run's config: its wall seconds. It must reject
+/// nothing, so that it evaluated every identity of `register`'s table.
+fn timed_stage(engine: &Engine, keys: &[String]) -> anyhow::Result<f64> {
     let engine = crate::engine_with(engine, keys)?;
     let started = Instant::now();
     let reports =
@@ -35,24 +36,22 @@ fn timed_stage(engine: &Engine, keys: &[String]) -> anyhow::Result<(f64, usize)>
     let seconds = started.elapsed().as_secs_f64();
     let rejected: usize = reports.iter().flat_map(|r| r.rejected_by_code.values()).sum();
     anyhow::ensure!(rejected == 0, "evaluate rejected {rejected} identities: the benchmark times complete work only");
-    let identities: BTreeSet<String> = rhpipe_stages::evaluate::read(&engine.read_output("evaluate")?)?
-        .into_iter()
-        .map(|evaluated| evaluated.row.identity)
-        .collect();
-    Ok((seconds, identities.len()))
+    Ok(seconds)
 }
 
 /// The first identity's (target, prediction) meshes, method after method in `methods`' order,
 /// each method's over its scored (non-neutral) expressions in name order: what `evaluate`
-/// rendered for it, read from `register`'s and `align`'s tables.
+/// rendered for it, read from `register`'s and `align`'s tables; and how many identities
+/// `register`'s table holds.
 fn first_identity_pairs(
     engine: &Engine,
     neutral: &str,
     methods: &[&str],
-) -> anyhow::Result<(String, Vec<(Mesh, Mesh)>)> {
+) -> anyhow::Result<(String, Vec<(Mesh, Mesh)>, usize)> {
     let (register, align) = (engine.read_output("register")?, engine.read_output("align")?);
     let registered = Registered::read(&register)?;
-    let identity = registered.iter().map(|r| r.identity).min().context("register's table is empty")?.to_string();
+    let identities: BTreeSet<&str> = registered.iter().map(|r| r.identity).collect();
+    let identity = identities.first().context("register's table is empty")?.to_string();
     let targets: BTreeMap<&str, &[u8]> = AlignedMesh::read(&align)?
         .into_iter()
         .filter(|r| r.identity == identity)
@@ -73,7 +72,7 @@ fn first_identity_pairs(
             pairs.push((decode(target)?, decode(prediction)?));
         }
     }
-    Ok((identity, pairs))
+    Ok((identity, pairs, identities.len()))
 }
 
 pub fn bench_evaluate(
@@ -86,8 +85,8 @@ pub fn bench_evaluate(
     let neutral = &engine.config().vocabulary.neutral;
     let register_config: rhpipe_stages::register::RegisterConfig = engine.tree().section("register")?;
     let methods: Vec<&str> = register_config.methods.iter().map(|m| m.name()).collect();
-    let (without, identities) = timed_stage(engine, &["evaluate.lpips_weights=null".to_string()])?;
-    let (identity, pairs) = first_identity_pairs(engine, neutral, &methods)?;
+    let without = timed_stage(engine, &["evaluate.lpips_weights=null".to_string()])?;
+    let (identity, pairs, identities) = first_identity_pairs(engine, neutral, &methods)?;
     let targets = pairs.len() / methods.len().max(1);
     let size = config.image_size;
     println!(
@@ -100,7 +99,7 @@ pub fn bench_evaluate(
     println!("{:<64} {:>9.2}", "rhpipe evaluate, whole stage (renders, metrics, amplitude), no LPIPS", without);
     println!("{:<64} {:>9.2}", "  per identity", without / identities.max(1) as f64);
     if let Some(weights) = &lpips {
-        let (with, _) = timed_stage(engine, &[format!("evaluate.lpips_weights={}", weights.display())])?;
+        let with = timed_stage(engine, &[format!("evaluate.lpips_weights={}", weights.display())])?;
         println!("{:<64} {:>9.2}", "rhpipe evaluate, whole stage, with LPIPS (tch, CPU)", with);
         println!("{:<64} {:>9.2}", "  per identity", with / identities.max(1) as f64);
     }

@@ -32,6 +32,7 @@ pub fn bench_register(engine: &Engine) -> anyhow::Result<()> {
         crate::rayon_threads()
     );
     println!("{:<12} {:<12} {:>8} {:>10}", "identity", "method", "targets", "seconds");
+    let neutral = &engine.config().vocabulary.neutral;
     let mut totals = Vec::new();
     for method in methods {
         let keys = [
@@ -46,7 +47,6 @@ pub fn bench_register(engine: &Engine) -> anyhow::Result<()> {
         let table = alone.read_output_columns("register", SCORE_COLUMNS)?;
         // identity -> (targets, the identity's time); every row of an identity holds its time.
         let mut identities: BTreeMap<&str, (usize, f64)> = BTreeMap::new();
-        let neutral = &engine.config().vocabulary.neutral;
         for row in Score::read(&table)? {
             let entry = identities.entry(row.identity).or_insert((0, row.identity_seconds));
             entry.0 += usize::from(row.expression != neutral);
