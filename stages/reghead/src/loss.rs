@@ -5,7 +5,7 @@
 
 use crate::config::{ALBEDO, SEGMENTATION};
 use crate::neighbourhood::TokenField;
-use crate::network::tensor;
+use crate::network::{tensor, to_vec};
 use crate::splat::{self, SplatCamera};
 use crate::{RegHeadError, TrainConfig};
 use rayon::prelude::*;
@@ -27,66 +27,115 @@ pub(crate) fn splat_colours(field: &TokenField, points: &[Vec3]) -> Vec<f32> {
         .collect()
 }
 
-/// Isotropic Gaussians of the point-splat renderer: centres (P, 3), colours (P, 5: RGB and
-/// the two region probabilities) and widths.
+/// Isotropic Gaussians of the point-splat renderer: centres (P, 3; the predicted ones carry
+/// the network's gradient), colours (P × 5, flat: RGB and the two region probabilities) and
+/// widths (P).
 pub(crate) struct Splats<'a> {
     pub(crate) points: &'a Tensor,
-    pub(crate) colours: &'a Tensor,
-    pub(crate) sigma: &'a Tensor,
+    pub(crate) colours: &'a [f32],
+    pub(crate) sigma: &'a [f32],
 }
 
 impl Splats<'_> {
-    fn render(&self, camera: &SplatCamera) -> Tensor {
-        splat::render(self.points, self.colours, self.sigma, camera)
+    fn render(&self, camera: &SplatCamera) -> splat::Splatted {
+        splat::render(&to_vec(&self.points.detach()), self.colours, self.sigma, camera)
     }
 }
 
-/// L_rend's terms, each the mean over `cameras`: RGB L2, segmentation L2, and LPIPS (only
-/// with its network).
-pub(crate) fn rendering_terms(
-    config: &TrainConfig,
+/// L_rend's terms, each the mean over the cameras: RGB L2, segmentation L2, and LPIPS (only
+/// with its network), computed on the predicted splats' images. Their gradient reaches the
+/// predicted points through [`RenderingTerms::weighted`].
+pub(crate) struct RenderingTerms<'a> {
+    pub(crate) rgb: Tensor,
+    pub(crate) seg: Tensor,
+    pub(crate) lpips: Option<Tensor>,
+    predicted: &'a Splats<'a>,
+    /// Per camera: the predicted image (a leaf of the terms' graphs when the points need a
+    /// gradient) and its render, for the splats' backward pass.
+    views: Vec<(Tensor, splat::Splatted)>,
+}
+
+pub(crate) fn rendering_terms<'a>(
     lpips: Option<&rhpipe_lpips::Lpips>,
-    predicted: &Splats,
+    predicted: &'a Splats<'a>,
     wanted: &Splats,
     cameras: &[SplatCamera],
-) -> Result<(Tensor, Tensor, Option<Tensor>), RegHeadError> {
-    let zero = || Tensor::zeros([], (Kind::Float, predicted.points.device()));
+) -> Result<RenderingTerms<'a>, RegHeadError> {
+    let device = predicted.points.device();
+    let zero = || Tensor::zeros([], (Kind::Float, device));
     let (mut rgb, mut seg, mut lpips_sum) = (zero(), zero(), lpips.map(|_| zero()));
+    let mut views = Vec::with_capacity(cameras.len());
+    let channels = (predicted.colours.len() / predicted.sigma.len().max(1)) as i64;
     for camera in cameras {
-        let (predicted, wanted) = (predicted.render(camera), wanted.render(camera));
+        let image = |rendered: &splat::Splatted| {
+            tensor(&rendered.image, &[(camera.size * camera.size) as i64, channels], device)
+        };
+        let rendered = predicted.render(camera);
+        let predicted_image = image(&rendered).set_requires_grad(predicted.points.requires_grad());
+        let wanted_image = image(&wanted.render(camera));
         if let (Some(network), Some(sum)) = (lpips, lpips_sum.as_mut()) {
             // (size², 5) -> the RGB channels as a (1, 3, size, size) image.
-            let s = config.image_size as i64;
-            let image = |x: &Tensor| x.narrow(1, 0, 3).reshape([s, s, 3]).permute([2, 0, 1]).unsqueeze(0);
-            *sum = &*sum + network.f_distances(&image(&predicted), &image(&wanted), false)?.sum(Kind::Float);
+            let s = camera.size as i64;
+            let rgb = |x: &Tensor| x.narrow(1, 0, 3).reshape([s, s, 3]).permute([2, 0, 1]).unsqueeze(0);
+            *sum = &*sum + network.f_distances(&rgb(&predicted_image), &rgb(&wanted_image), false)?.sum(Kind::Float);
         }
-        let diff = (predicted - wanted).square();
+        let diff = (&predicted_image - wanted_image).square();
         rgb = rgb + diff.narrow(1, 0, 3).mean(Kind::Float);
         seg = seg + diff.narrow(1, 3, 2).mean(Kind::Float);
+        views.push((predicted_image, rendered));
     }
-    let views = cameras.len().max(1) as f64;
-    Ok((rgb / views, seg / views, lpips_sum.map(|l| l / views)))
+    let count = cameras.len().max(1) as f64;
+    Ok(RenderingTerms { rgb: rgb / count, seg: seg / count, lpips: lpips_sum.map(|l| l / count), predicted, views })
 }
 
-/// L_surface (rhpipe's, `train.lambda_surface`): the Chamfer distance of the deformed
-/// points to the target's surface samples, both ways (PyTorch3D's `chamfer_distance`, mean
-/// reductions) — what visible Chamfer, depth error and normal consistency reward, and what
-/// splats of 64² barely see. The nearest neighbours are found on the values (k-d trees,
-/// outside autograd): Chamfer's gradient does not flow through its argmin, so the term and
-/// its gradient are the dense form's, without its N × P distance matrix.
-pub(crate) fn surface_chamfer(deformed: &Tensor, target: &Tensor, target_samples: &[Vec3]) -> Tensor {
-    let values = crate::network::to_vec(&deformed.detach());
+impl RenderingTerms<'_> {
+    /// L_rend as training weighs it, `rgb + lambda_seg seg (+ lambda_lpips lpips)`, with
+    /// its gradient w.r.t. the predicted points: libtorch's gradient of the images (through
+    /// the L2 terms and LPIPS), carried to the points by the splats' own backward pass and
+    /// attached as `points . g - (points . g)` (zero, whose gradient is `g`).
+    pub(crate) fn weighted(&self, config: &TrainConfig) -> Result<Tensor, RegHeadError> {
+        let mut total = &self.rgb + &self.seg * config.lambda_seg;
+        if let Some(lpips) = &self.lpips {
+            total = total + lpips * config.lambda_lpips;
+        }
+        let points = self.predicted.points;
+        if !points.requires_grad() {
+            return Ok(total);
+        }
+        let images: Vec<&Tensor> = self.views.iter().map(|(image, _)| image).collect();
+        let image_grads = Tensor::f_run_backward(&[&total], &images, false, false)?;
+        let mut grad = vec![0.0f32; 3 * self.predicted.sigma.len()];
+        for ((_, rendered), image_grad) in self.views.iter().zip(&image_grads) {
+            let carried = rendered.backward(self.predicted.colours, &to_vec(image_grad));
+            grad.iter_mut().zip(carried).for_each(|(sum, g)| *sum += g);
+        }
+        let attached = (points * tensor(&grad, &[-1, 3], points.device())).sum(Kind::Float);
+        Ok(total.detach() + (&attached - attached.detach()))
+    }
+}
+
+/// `CD(a, b)`, the mean squared distance to the nearest point both ways (PyTorch3D's
+/// `chamfer_distance` with its mean reductions), of `a` (carrying a gradient) and the
+/// constant `b`, whose values are `b_points`: L_coarse (the coarse anchors against target
+/// samples) and L_surface (rhpipe's, `train.lambda_surface`: the deformed points against
+/// the target's surface samples — what visible Chamfer, depth error and normal consistency
+/// reward, and what splats of 64² barely see). The nearest neighbours are found on the
+/// values (k-d trees, outside autograd): Chamfer's gradient does not flow through its
+/// argmin, so the term and its gradient are the dense form's, without its |a| × |b|
+/// distance matrix and that matrix's backward pass.
+pub(crate) fn chamfer(a: &Tensor, b: &Tensor, b_points: &[Vec3]) -> Tensor {
+    let values = to_vec(&a.detach());
     let points: Vec<Vec3> = values.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
     let nearest = |tree: &rhpipe_geometry::kdtree::KdTree, of: &[Vec3]| {
         let index: Vec<i64> = of.par_iter().map(|p| tree.nearest(*p).map_or(0, |(i, _)| i64::from(i))).collect();
-        Tensor::from_slice(&index).to_device(deformed.device())
+        Tensor::from_slice(&index).to_device(a.device())
     };
-    let to_target = nearest(&rhpipe_geometry::kdtree::KdTree::new(target_samples), &points);
-    let to_deformed = nearest(&rhpipe_geometry::kdtree::KdTree::new(&points), target_samples);
+    let to_target = nearest(&rhpipe_geometry::kdtree::KdTree::new(b_points), &points);
+    let to_deformed = nearest(&rhpipe_geometry::kdtree::KdTree::new(&points), b_points);
     let one_way = |from: &Tensor, to: &Tensor, index: &Tensor| {
         (from - to.index_select(0, index)).square().sum_dim_intlist(1, false, Kind::Float).mean(Kind::Float)
     };
-    one_way(deformed, target, &to_target) + one_way(target, deformed, &to_deformed)
+    one_way(a, b, &to_target) + one_way(b, a, &to_deformed)
 }
 
 /// One method's registration of one target, as [`rendering_loss`] measures it.
@@ -173,15 +222,15 @@ pub fn rendering_loss(
     let d = Device::Cpu;
     let flat =
         |points: &[Vec3]| tensor(&points.iter().flatten().copied().collect::<Vec<_>>(), &[points.len() as i64, 3], d);
-    let (n, p) = (moved.len() as i64, samples.len() as i64);
     let (points, wanted_points) = (flat(&moved), flat(&samples));
-    let colours = tensor(&splat_colours(neutral_field, &neutral_points), &[n, 5], d);
-    let wanted_colours = tensor(&splat_colours(target_field, &samples), &[p, 5], d);
-    let (sigma, wanted_sigma) = (splat::spacing(&neutral_points, d), splat::spacing(&samples, d));
+    let (colours, wanted_colours) =
+        (splat_colours(neutral_field, &neutral_points), splat_colours(target_field, &samples));
+    let (sigma, wanted_sigma) = (splat::spacing(&neutral_points), splat::spacing(&samples));
     let predicted = Splats { points: &points, colours: &colours, sigma: &sigma };
     let wanted = Splats { points: &wanted_points, colours: &wanted_colours, sigma: &wanted_sigma };
-    let (rgb, seg, lpips) = tch::no_grad(|| rendering_terms(config, lpips, &predicted, &wanted, &cameras))?;
-    let surface = tch::no_grad(|| surface_chamfer(&points, &wanted_points, &samples));
+    let terms = tch::no_grad(|| rendering_terms(lpips, &predicted, &wanted, &cameras))?;
+    let (rgb, seg, lpips) = (terms.rgb, terms.seg, terms.lpips);
+    let surface = tch::no_grad(|| chamfer(&points, &wanted_points, &samples));
     Ok(RenderingLoss {
         rgb: rgb.double_value(&[]),
         seg: seg.double_value(&[]),
@@ -194,8 +243,14 @@ pub fn rendering_loss(
 mod tests {
     use super::*;
 
+    /// PyTorch3D's `chamfer_distance` as it computes it: the whole distance matrix.
+    fn dense_chamfer(a: &Tensor, b: &Tensor) -> Tensor {
+        let d = (a.unsqueeze(1) - b.unsqueeze(0)).square().sum_dim_intlist(2, false, Kind::Float);
+        d.amin(1, false).mean(Kind::Float) + d.amin(0, false).mean(Kind::Float)
+    }
+
     #[test]
-    fn the_surface_term_is_the_dense_chamfer_distance_and_its_gradient() {
+    fn chamfer_by_nearest_neighbours_is_the_dense_chamfer_distance_and_its_gradient() {
         let mut rng = Rng::new(5, 1);
         let mut cloud = |n: usize| -> Vec<Vec3> {
             (0..n).map(|_| [rng.range(-1.0, 1.0), rng.range(-1.0, 1.0), rng.range(-1.0, 1.0)]).collect()
@@ -205,8 +260,8 @@ mod tests {
             |p: &[Vec3]| tensor(&p.iter().flatten().copied().collect::<Vec<_>>(), &[p.len() as i64, 3], Device::Cpu);
         let (sparse_a, dense_a) = (flat(&a).set_requires_grad(true), flat(&a).set_requires_grad(true));
         let target = flat(&b);
-        let sparse = surface_chamfer(&sparse_a, &target, &b);
-        let dense = crate::training::chamfer(&dense_a, &target);
+        let sparse = chamfer(&sparse_a, &target, &b);
+        let dense = dense_chamfer(&dense_a, &target);
         assert!((sparse.double_value(&[]) - dense.double_value(&[])).abs() < 1e-6);
         sparse.backward();
         dense.backward();

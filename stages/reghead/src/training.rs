@@ -7,7 +7,7 @@
 //! comes from the stream `(seed, s)`, so a run resumed from a checkpoint takes exactly the
 //! steps the uninterrupted run would have.
 
-use crate::loss::{rendering_terms, splat_colours, surface_chamfer, Splats};
+use crate::loss::{chamfer, rendering_terms, splat_colours, Splats};
 use crate::neighbourhood::TokenField;
 use crate::network::{anchor_graph, tensor, NeutralSide, RegHead};
 use crate::params::{self, AdamW, CheckpointMeta};
@@ -58,8 +58,10 @@ pub struct StepPhases {
     pub prepare: f64,
     /// The network's forward pass and the skinning of the queries.
     pub forward: f64,
-    /// The splats of prediction and target under the random cameras, L_rend and L_coarse.
+    /// The splats of prediction and target under the random cameras, L_rend (with its
+    /// gradient carried back to the predicted points: `splat.rs`) and L_coarse.
     pub splats: f64,
+    /// Backpropagation from the loss through the skinning and the network.
     pub backward: f64,
     pub optimiser: f64,
 }
@@ -79,13 +81,6 @@ fn lap(phase: &mut f64, mark: &mut std::time::Instant) {
     let now = std::time::Instant::now();
     *phase += (now - *mark).as_secs_f64();
     *mark = now;
-}
-
-/// `CD(a, b)`: mean squared distance to the nearest point, both ways (PyTorch3D's
-/// `chamfer_distance` with its default mean reductions).
-pub fn chamfer(a: &Tensor, b: &Tensor) -> Tensor {
-    let d = (a.unsqueeze(1) - b.unsqueeze(0)).square().sum_dim_intlist(2, false, Kind::Float);
-    d.amin(1, false).mean(Kind::Float) + d.amin(0, false).mean(Kind::Float)
 }
 
 pub struct Trainer<'a> {
@@ -196,8 +191,8 @@ impl<'a> Trainer<'a> {
                 .view([n, kk])
                 .to_device(d),
             weights: tensor(&rig.query_skinning.weights, &[n, kk], d),
-            query_colours: tensor(&splat_colours(&neutral.field, &rig.queries), &[n, 5], d),
-            query_sigma: splat::spacing(&rig.queries, d),
+            query_colours: splat_colours(&neutral.field, &rig.queries),
+            query_sigma: splat::spacing(&rig.queries),
             device: d,
         };
         // Three distinct targets (fewer when the identity has fewer).
@@ -223,7 +218,7 @@ impl<'a> Trainer<'a> {
                 let cameras = (0..self.config.views)
                     .map(|_| SplatCamera::orbit(rng.range(-60.0, 60.0), rng.range(-25.0, 25.0), self.config.image_size))
                     .collect();
-                let picks = (0..k).map(|_| rng.below(samples.len()) as i64).collect();
+                let picks = (0..k).map(|_| samples[rng.below(samples.len())]).collect();
                 TargetDraws { field: field.as_ref(), global, samples, cameras, picks }
             })
             .collect();
@@ -286,7 +281,8 @@ struct TargetDraws<'a> {
     global: Vec<u32>,
     samples: Vec<Vec3>,
     cameras: Vec<SplatCamera>,
-    picks: Vec<i64>,
+    /// L_coarse's target points: as many samples as anchors, drawn uniformly.
+    picks: Vec<Vec3>,
 }
 
 /// What a step's targets share: the network, the rig's tensors, the neutral side.
@@ -300,8 +296,8 @@ struct SharedStep<'a> {
     queries: Tensor,
     index: Tensor,
     weights: Tensor,
-    query_colours: Tensor,
-    query_sigma: Tensor,
+    query_colours: Vec<f32>,
+    query_sigma: Vec<f32>,
     device: Device,
 }
 
@@ -335,27 +331,25 @@ impl SharedStep<'_> {
         lap(&mut phases.forward, &mut mark);
         let p = draws.samples.len() as i64;
         let target_points = tensor(&draws.samples.iter().flatten().copied().collect::<Vec<_>>(), &[p, 3], d);
-        let target_colours = tensor(&splat_colours(draws.field, &draws.samples), &[p, 5], d);
-        let target_sigma = splat::spacing(&draws.samples, d);
+        let target_colours = splat_colours(draws.field, &draws.samples);
+        let target_sigma = splat::spacing(&draws.samples);
         lap(&mut phases.prepare, &mut mark);
         let predicted = Splats { points: &deformed, colours: &self.query_colours, sigma: &self.query_sigma };
         let wanted = Splats { points: &target_points, colours: &target_colours, sigma: &target_sigma };
-        let (rgb, seg, lpips) = rendering_terms(self.config, self.lpips, &predicted, &wanted, &draws.cameras)?;
-        // L_coarse: the coarse anchors against as many target points, drawn uniformly.
-        let subsample = target_points.index_select(0, &Tensor::from_slice(&draws.picks).to_device(d));
+        let rendering = rendering_terms(self.lpips, &predicted, &wanted, &draws.cameras)?;
         let coarse = if self.config.model.global_matcher {
-            chamfer(&prediction.coarse_anchors, &subsample)
+            let k = draws.picks.len() as i64;
+            let picks = tensor(&draws.picks.iter().flatten().copied().collect::<Vec<_>>(), &[k, 3], d);
+            chamfer(&prediction.coarse_anchors, &picks, &draws.picks)
         } else {
             Tensor::zeros([], (Kind::Float, d))
         };
-        let mut terms = [rgb.double_value(&[]), seg.double_value(&[]), coarse.double_value(&[]), 0.0, 0.0];
-        let mut total = rgb + seg * self.config.lambda_seg + coarse * self.config.lambda_coarse;
-        if let Some(lpips) = lpips {
-            terms[3] = lpips.double_value(&[]);
-            total = total + lpips * self.config.lambda_lpips;
-        }
+        let value = |t: &Tensor| t.double_value(&[]);
+        let lpips = rendering.lpips.as_ref().map_or(0.0, value);
+        let mut terms = [value(&rendering.rgb), value(&rendering.seg), value(&coarse), lpips, 0.0];
+        let mut total = rendering.weighted(self.config)? + coarse * self.config.lambda_coarse;
         if self.config.lambda_surface > 0.0 {
-            let surface = surface_chamfer(&deformed, &target_points, &draws.samples);
+            let surface = chamfer(&deformed, &target_points, &draws.samples);
             terms[4] = surface.double_value(&[]);
             total = total + surface * self.config.lambda_surface;
         }
