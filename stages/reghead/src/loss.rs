@@ -130,12 +130,12 @@ pub(crate) fn chamfer(a: &Tensor, b: &Tensor, b_points: &[Vec3]) -> Tensor {
         let index: Vec<i64> = of.par_iter().map(|p| tree.nearest(*p).map_or(0, |(i, _)| i64::from(i))).collect();
         Tensor::from_slice(&index).to_device(a.device())
     };
-    let to_target = nearest(&rhpipe_geometry::kdtree::KdTree::new(b_points), &points);
-    let to_deformed = nearest(&rhpipe_geometry::kdtree::KdTree::new(&points), b_points);
+    let nearest_in_b = nearest(&rhpipe_geometry::kdtree::KdTree::new(b_points), &points);
+    let nearest_in_a = nearest(&rhpipe_geometry::kdtree::KdTree::new(&points), b_points);
     let one_way = |from: &Tensor, to: &Tensor, index: &Tensor| {
         (from - to.index_select(0, index)).square().sum_dim_intlist(1, false, Kind::Float).mean(Kind::Float)
     };
-    one_way(a, b, &to_target) + one_way(b, a, &to_deformed)
+    one_way(a, b, &nearest_in_b) + one_way(b, a, &nearest_in_a)
 }
 
 /// One method's registration of one target, as [`rendering_loss`] measures it.
