@@ -83,6 +83,10 @@ fn lap(phase: &mut f64, mark: &mut std::time::Instant) {
     *mark = now;
 }
 
+/// The published weights keep the loss of every this many steps (see
+/// [`Trainer::published_meta`]).
+pub const PUBLISHED_CURVE_EVERY: usize = 10;
+
 pub struct Trainer<'a> {
     pub config: &'a TrainConfig,
     pub model: RegHead,
@@ -136,10 +140,30 @@ impl<'a> Trainer<'a> {
         self.optimiser.step
     }
 
+    /// The checkpoint's meta: the model, the training config and the whole loss curve (a
+    /// resumed run continues it).
     pub fn meta(&self) -> CheckpointMeta {
+        self.meta_with_curve(&self.curve.iter().collect::<Vec<_>>())
+    }
+
+    /// The published weights' meta: the loss curve every `PUBLISHED_CURVE_EVERY` steps, at
+    /// every scored step and at the last. The whole curve is the `train` table's rows (and
+    /// `<publish>.loss.csv`); in the weights it would be most of the file (6.5 MB of JSON
+    /// for 20,000 steps).
+    pub fn published_meta(&self) -> CheckpointMeta {
+        let last = self.curve.last().map(|r| r.step);
+        let kept: Vec<&StepLoss> = self
+            .curve
+            .iter()
+            .filter(|r| r.step % PUBLISHED_CURVE_EVERY == 0 || r.validation.is_some() || Some(r.step) == last)
+            .collect();
+        self.meta_with_curve(&kept)
+    }
+
+    fn meta_with_curve(&self, curve: &[&StepLoss]) -> CheckpointMeta {
         let mut training = serde_json::to_value(self.config).unwrap_or_default();
         if let Some(map) = training.as_object_mut() {
-            map.insert("curve".into(), serde_json::to_value(&self.curve).unwrap_or_default());
+            map.insert("curve".into(), serde_json::to_value(curve).unwrap_or_default());
         }
         CheckpointMeta {
             format: params::FORMAT.into(),

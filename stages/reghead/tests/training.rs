@@ -121,6 +121,30 @@ fn a_resumed_run_takes_the_same_next_step() {
     assert_eq!(other.step_count(), 0);
 }
 
+/// The published weights keep the curve every `PUBLISHED_CURVE_EVERY` steps, at the scored
+/// steps and at the last; the checkpoint keeps all of it.
+#[test]
+fn the_published_curve_is_thinned_and_the_checkpoints_is_whole() {
+    use rhpipe_reghead::training::PUBLISHED_CURVE_EVERY;
+    tch::set_num_threads(1);
+    let set = [identity("a", [0.04, 0.0, 0.0])];
+    let config = small();
+    let dir = tempfile::tempdir().unwrap();
+    let mut trainer =
+        Trainer::new(&config, vec!["a".into()], "fp".into(), &dir.path().join("none"), Device::Cpu).unwrap();
+    for _ in 0..PUBLISHED_CURVE_EVERY + 3 {
+        trainer.step(&set[..]).unwrap();
+    }
+    trainer.curve[2].validation =
+        Some(rhpipe_reghead::ValidationScores { gt_error: None, psnr: Some(20.0), chamfer: None, depth_error: None });
+    let steps = |meta: rhpipe_reghead::checkpoint::CheckpointMeta| -> Vec<u64> {
+        meta.training["curve"].as_array().unwrap().iter().map(|r| r["step"].as_u64().unwrap()).collect()
+    };
+    let every = PUBLISHED_CURVE_EVERY as u64;
+    assert_eq!(steps(trainer.published_meta()), vec![3, every, every + 3]);
+    assert_eq!(steps(trainer.meta()), (1..=every + 3).collect::<Vec<_>>());
+}
+
 #[test]
 fn inference_is_deterministic_and_the_switches_do_what_they_say() {
     tch::set_num_threads(2);

@@ -343,7 +343,7 @@ fn run(
             if record.step % config.validation.every.max(1) == 0 || record.step == config.steps {
                 // The network so far, as `register` would load it.
                 let weights = path.with_file_name("validation.safetensors");
-                rhpipe_reghead::params::save(&weights, &trainer.model.params, None, &trainer.meta())?;
+                rhpipe_reghead::params::save(&weights, &trainer.model.params, None, &trainer.published_meta())?;
                 let scores = validation.score(&weights)?;
                 tracing::info!("train: step {}: held-out {scores:?}", record.step);
                 if let Some(last) = trainer.curve.last_mut() {
@@ -358,7 +358,7 @@ fn run(
     bar.finish_and_clear();
     // The published weights: parameters and meta, no optimiser moments.
     let weights_path = path.with_file_name("weights.safetensors");
-    rhpipe_reghead::params::save(&weights_path, &trainer.model.params, None, &trainer.meta())?;
+    rhpipe_reghead::params::save(&weights_path, &trainer.model.params, None, &trainer.published_meta())?;
     let weights = std::fs::read(&weights_path).map_err(|e| rhpipe_reghead::RegHeadError::Checkpoint {
         path: weights_path.display().to_string(),
         message: e.to_string(),
