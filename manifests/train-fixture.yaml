@@ -31,19 +31,20 @@ filter:
 train:
   splits: .rhpipe/fixture256/release/metadata/webdataset_samples.jsonl
   held_out: [id000, id001, id002, id003, id004, id005, id006, id007]
-  steps: 5000
+  steps: 20000
   seed: 1
   # rhpipe's cosine decay of the learning rate to 5% at the last step (train.decay).
   decay:
-    steps: 5000
+    steps: 20000
     floor: 0.05
   # rhpipe's L_surface (train.lambda_surface), weighted like L_coarse: BENCHMARKS.md has the
   # ablation (the same run without it).
   lambda_surface: 10
   publish: stages/reghead/weights/fixture.safetensors
-  # The learning curve: the first 8 held-out heads (the default fixture's) every 250 steps.
+  # The learning curve: the first 8 held-out heads (the default fixture's) every 1250 steps
+  # (the doublings from 1250 on are among them).
   validation:
-    every: 250
+    every: 1250
     identities: 8
     ground_truth: .rhpipe/fixture256/ground_truth
 

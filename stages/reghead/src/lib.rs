@@ -75,8 +75,8 @@ pub struct TrainConfig {
     /// Optimiser steps (one identity each).
     pub steps: usize,
     /// AdamW learning rate. The paper's 1e-4 is for 2000 epochs of 10k identities on 32
-    /// GPUs; the committed CPU run uses 1e-3, decayed (`decay`), so that 5000 steps move at
-    /// all (no learning-rate sweep is recorded).
+    /// GPUs; the committed CPU run uses 1e-3, decayed (`decay`), so that 20,000 steps move
+    /// at all (no learning-rate sweep is recorded).
     pub learning_rate: f64,
     /// How the learning rate falls over the run: null (constant) or `{steps, floor}`, a
     /// cosine from `learning_rate` down to `learning_rate * floor` at step `steps`, flat

@@ -105,6 +105,9 @@ fn a_resumed_run_takes_the_same_next_step() {
     for _ in 0..3 {
         straight.step(&set[..]).unwrap();
     }
+    // A value serde_json's default float parser reads back one ulp off (seen in a resumed
+    // run's learning curve).
+    straight.curve[0].loss = f64::from_bits(0x4039_7b8f_cd4f_1335);
     straight.checkpoint(&path).unwrap();
     let expected = straight.step(&set[..]).unwrap();
     // "Killed" after the checkpoint: a new process picks it up.
@@ -116,6 +119,10 @@ fn a_resumed_run_takes_the_same_next_step() {
         (expected.step, expected.loss, expected.rgb, expected.coarse)
     );
     assert_eq!(resumed.curve.len(), 4);
+    // The curve read back from the checkpoint is the one written, to the last bit (the
+    // `train` table of a resumed run is the uninterrupted run's): serde_json's
+    // `float_roundtrip`.
+    assert_eq!(resumed.curve[..3], straight.curve[..3]);
     // Another run's checkpoint (other fingerprint) is not resumed.
     let other = Trainer::new(&config, vec!["a".into()], "other".into(), &path, Device::Cpu).unwrap();
     assert_eq!(other.step_count(), 0);
