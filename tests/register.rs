@@ -327,10 +327,8 @@ fn reghead_committed_trained_and_held_out(work: &Path, neutral: &BTreeMap<String
     assert_eq!(steps.iter().map(|b| b.num_rows()).sum::<usize>(), 4);
     // The steps' losses are those of the trainer that held every identity in memory
     // (recorded at 83b2589): reading each step's identity from the cache changes nothing.
-    // libtorch picks its CPU kernels by instruction set (as for the GT errors above): on an
-    // AMD EPYC with AVX-512 the four losses were 0.019%, 0.003%, 0.055% and 0.22% from the
-    // recording machine's, and bit for bit those of the build before the fused splats
-    // (21a509d) on that machine.
+    // libtorch's per-instruction-set kernels (as above): an AVX-512 EPYC was 0.019-0.22% off,
+    // bit for bit the build before the fused splats (21a509d) there.
     let losses: Vec<f64> = steps.iter().flat_map(|b| floats(b, "loss")).map(Option::unwrap).collect();
     for (got, want) in losses.iter().zip(RECORDED_TINY_LOSSES) {
         assert!((got - want).abs() <= 5e-3 * want, "{losses:?} vs {RECORDED_TINY_LOSSES:?}");
