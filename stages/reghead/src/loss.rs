@@ -36,12 +36,6 @@ pub(crate) struct Splats<'a> {
     pub(crate) sigma: &'a [f32],
 }
 
-impl Splats<'_> {
-    fn render(&self, camera: &SplatCamera) -> splat::Splatted {
-        splat::render(&to_vec(&self.points.detach()), self.colours, self.sigma, camera)
-    }
-}
-
 /// L_rend's terms, each the mean over the cameras: RGB L2, segmentation L2, and LPIPS (only
 /// with its network), computed on the predicted splats' images. Their gradient reaches the
 /// predicted points through [`RenderingTerms::weighted`].
@@ -66,13 +60,15 @@ pub(crate) fn rendering_terms<'a>(
     let (mut rgb, mut seg, mut lpips_sum) = (zero(), zero(), lpips.map(|_| zero()));
     let mut views = Vec::with_capacity(cameras.len());
     let channels = (predicted.colours.len() / predicted.sigma.len().max(1)) as i64;
+    // The centres' values once for every camera.
+    let (predicted_points, wanted_points) = (to_vec(&predicted.points.detach()), to_vec(wanted.points));
     for camera in cameras {
         let image = |rendered: &splat::Splatted| {
             tensor(&rendered.image, &[(camera.size * camera.size) as i64, channels], device)
         };
-        let rendered = predicted.render(camera);
+        let rendered = splat::render(&predicted_points, predicted.colours, predicted.sigma, camera);
         let predicted_image = image(&rendered).set_requires_grad(predicted.points.requires_grad());
-        let wanted_image = image(&wanted.render(camera));
+        let wanted_image = image(&splat::render(&wanted_points, wanted.colours, wanted.sigma, camera));
         if let (Some(network), Some(sum)) = (lpips, lpips_sum.as_mut()) {
             // (size², 5) -> the RGB channels as a (1, 3, size, size) image.
             let s = camera.size as i64;

@@ -284,6 +284,7 @@ pub fn spacing(points: &[Vec3]) -> Vec<f32> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::network::to_vec;
     use rhpipe_geometry::rng::Rng;
     use tch::{Device, Kind, Tensor};
 
@@ -329,10 +330,6 @@ mod tests {
         numerator / (denominator + 1e-8) * ((-coverage).exp() * -1.0 + 1.0)
     }
 
-    fn floats(t: &Tensor) -> Vec<f32> {
-        Vec::<f32>::try_from(t.contiguous().view([-1])).unwrap()
-    }
-
     #[test]
     fn the_fused_passes_are_autograds_of_the_same_formulas() {
         let mut rng = Rng::new(11, 3);
@@ -354,11 +351,11 @@ mod tests {
                 &Tensor::from_slice(&sigma),
                 &camera,
             );
-            let image_gap = fused.image.iter().zip(floats(&reference)).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+            let image_gap = fused.image.iter().zip(to_vec(&reference)).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
             assert!(image_gap < 1e-6, "{image_gap}");
             let upstream: Vec<f32> = (0..fused.image.len()).map(|_| rng.range(-1.0, 1.0)).collect();
             (&reference * Tensor::from_slice(&upstream).view_as(&reference)).sum(Kind::Float).backward();
-            let want = floats(&leaf.grad());
+            let want = to_vec(&leaf.grad());
             let got = fused.backward(&colours, &upstream);
             let scale = want.iter().map(|g| g.abs()).fold(0.0, f32::max);
             let gap = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
