@@ -118,6 +118,13 @@ pub struct TrainConfig {
     /// the surface where 64² splats do not. 0 (the default): off, the paper's loss; the
     /// committed weights used 10 (`manifests/train-fixture.yaml`).
     pub lambda_surface: f64,
+    /// How L_surface measures a deformed query's distance to the target ([`SurfaceDistance`]):
+    /// `point` (the default, the committed weights' first 20,000 steps) or `plane`.
+    pub surface_distance: SurfaceDistance,
+    /// Start from these weights (a checkpoint or published weights of the same `model`)
+    /// instead of the seed's initialisation: a fine-tune, with a fresh optimiser and its own
+    /// step count and decay. Its content is part of the run's fingerprint.
+    pub init: Option<PathBuf>,
     /// Seed of the initialisation and of every step's draws.
     pub seed: u64,
     /// `cpu` or `cuda` (the first GPU).
@@ -141,6 +148,22 @@ pub struct TrainConfig {
     pub max_identities: Option<usize>,
     /// The learning curve: held-out identities scored as training goes.
     pub validation: ValidationConfig,
+}
+
+/// `train.surface_distance:` what L_surface's query-to-target half measures.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SurfaceDistance {
+    /// The squared distance to the nearest target sample (the Chamfer distance both ways).
+    /// Two independent samples of one surface are a spacing apart even where the surfaces
+    /// agree, so most of the term is that floor, not the gap the tables measure.
+    #[default]
+    Point,
+    /// rhpipe's: the squared distance to the nearest sample's tangent plane (along the
+    /// target's face normal there), which is zero on the surface whatever the spacing: what
+    /// visible Chamfer and depth error measure. The target-to-query half stays to the point,
+    /// so that every part of the target pulls a query to it.
+    Plane,
 }
 
 /// `train.decay:` a cosine from `learning_rate` down to `learning_rate * floor` at step
@@ -239,6 +262,8 @@ impl Default for TrainConfig {
             lpips_weights: None,
             lambda_lpips: 0.1,
             lambda_surface: 0.0,
+            surface_distance: SurfaceDistance::Point,
+            init: None,
             seed: 1,
             device: "cpu".into(),
             checkpoint_every: 50,

@@ -7,7 +7,7 @@ use crate::config::{ALBEDO, SEGMENTATION};
 use crate::neighbourhood::TokenField;
 use crate::network::{tensor, to_vec};
 use crate::splat::{self, SplatCamera};
-use crate::{RegHeadError, TrainConfig};
+use crate::{RegHeadError, SurfaceDistance, TrainConfig};
 use rayon::prelude::*;
 use rhpipe_geometry::rng::Rng;
 use rhpipe_geometry::{Mesh, Vec3};
@@ -113,13 +113,37 @@ impl RenderingTerms<'_> {
 /// `CD(a, b)`, the mean squared distance to the nearest point both ways (PyTorch3D's
 /// `chamfer_distance` with its mean reductions), of `a` (carrying a gradient) and the
 /// constant `b`, whose values are `b_points`: L_coarse (the coarse anchors against target
-/// samples) and L_surface (rhpipe's, `train.lambda_surface`: the deformed points against
-/// the target's surface samples — what visible Chamfer, depth error and normal consistency
-/// reward, and what splats of 64² barely see). The nearest neighbours are found on the
-/// values (k-d trees, outside autograd): Chamfer's gradient does not flow through its
-/// argmin, so the term and its gradient are the dense form's, without its |a| × |b|
-/// distance matrix and that matrix's backward pass.
+/// samples) and, with `train.surface_distance=point`, L_surface ([`surface`]). The nearest
+/// neighbours are found on the values (k-d trees, outside autograd): Chamfer's gradient does
+/// not flow through its argmin, so the term and its gradient are the dense form's, without
+/// its |a| × |b| distance matrix and that matrix's backward pass.
 pub(crate) fn chamfer(a: &Tensor, b: &Tensor, b_points: &[Vec3]) -> Tensor {
+    chamfer_to(a, b, b_points, None)
+}
+
+/// L_surface (rhpipe's, `train.lambda_surface`): the deformed points `a` against the
+/// target's surface samples `b` (values `b_points`, face normals `b_normals`) — what visible
+/// Chamfer, depth error and normal consistency reward, and what splats of 64² barely see.
+/// `train.surface_distance` says how the a-to-b half measures ([`SurfaceDistance`]).
+pub(crate) fn surface(
+    distance: SurfaceDistance,
+    a: &Tensor,
+    b: &Tensor,
+    b_points: &[Vec3],
+    b_normals: &[Vec3],
+) -> Tensor {
+    match distance {
+        SurfaceDistance::Point => chamfer(a, b, b_points),
+        SurfaceDistance::Plane => {
+            let normals = tensor(&b_normals.iter().flatten().copied().collect::<Vec<_>>(), &[-1, 3], a.device());
+            chamfer_to(a, b, b_points, Some(&normals))
+        }
+    }
+}
+
+/// [`chamfer`], its a-to-b half along `b`'s normals (the squared distance to the nearest
+/// point's tangent plane) where they are given.
+fn chamfer_to(a: &Tensor, b: &Tensor, b_points: &[Vec3], b_normals: Option<&Tensor>) -> Tensor {
     let values = to_vec(&a.detach());
     let points: Vec<Vec3> = values.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
     let nearest = |tree: &rhpipe_geometry::kdtree::KdTree, of: &[Vec3]| {
@@ -131,7 +155,14 @@ pub(crate) fn chamfer(a: &Tensor, b: &Tensor, b_points: &[Vec3]) -> Tensor {
     let one_way = |from: &Tensor, to: &Tensor, index: &Tensor| {
         (from - to.index_select(0, index)).square().sum_dim_intlist(1, false, Kind::Float).mean(Kind::Float)
     };
-    one_way(a, b, &nearest_in_b) + one_way(b, a, &nearest_in_a)
+    let a_to_b = match b_normals {
+        None => one_way(a, b, &nearest_in_b),
+        Some(normals) => ((a - b.index_select(0, &nearest_in_b)) * normals.index_select(0, &nearest_in_b))
+            .sum_dim_intlist(1, false, Kind::Float)
+            .square()
+            .mean(Kind::Float),
+    };
+    a_to_b + one_way(b, a, &nearest_in_a)
 }
 
 /// One method's registration of one target, as [`rendering_loss`] measures it.
@@ -210,8 +241,9 @@ pub fn rendering_loss(
         })
         .collect();
     let neutral_points: Vec<Vec3> = on_neutral.iter().map(|s| s.position).collect();
-    let samples: Vec<Vec3> =
-        SurfaceSampler::new(target).sample(config.target_points, rng).iter().map(|s| s.position).collect();
+    let drawn = SurfaceSampler::new(target).sample(config.target_points, rng);
+    let samples: Vec<Vec3> = drawn.iter().map(|s| s.position).collect();
+    let normals: Vec<Vec3> = drawn.iter().map(|s| s.normal).collect();
     let cameras: Vec<SplatCamera> = (0..views)
         .map(|_| SplatCamera::orbit(rng.range(-60.0, 60.0), rng.range(-25.0, 25.0), config.image_size))
         .collect();
@@ -226,7 +258,7 @@ pub fn rendering_loss(
     let wanted = Splats { points: &wanted_points, colours: &wanted_colours, sigma: &wanted_sigma };
     let terms = tch::no_grad(|| rendering_terms(lpips, &predicted, &wanted, &cameras))?;
     let (rgb, seg, lpips) = (terms.rgb, terms.seg, terms.lpips);
-    let surface = tch::no_grad(|| chamfer(&points, &wanted_points, &samples));
+    let surface = tch::no_grad(|| surface(config.surface_distance, &points, &wanted_points, &samples, &normals));
     Ok(RenderingLoss {
         rgb: rgb.double_value(&[]),
         seg: seg.double_value(&[]),
@@ -243,6 +275,38 @@ mod tests {
     fn dense_chamfer(a: &Tensor, b: &Tensor) -> Tensor {
         let d = (a.unsqueeze(1) - b.unsqueeze(0)).square().sum_dim_intlist(2, false, Kind::Float);
         d.amin(1, false).mean(Kind::Float) + d.amin(0, false).mean(Kind::Float)
+    }
+
+    #[test]
+    fn the_plane_distance_sees_the_gap_across_the_surface_and_not_along_it() {
+        // Target samples on the plane z = 0 (normal +z), a grid 0.1 apart.
+        let grid: Vec<Vec3> =
+            (0..21 * 21).map(|i| [(i % 21) as f32 * 0.1 - 1.0, (i / 21) as f32 * 0.1 - 1.0, 0.0]).collect();
+        let normals = vec![[0.0, 0.0, 1.0]; grid.len()];
+        let flat =
+            |p: &[Vec3]| tensor(&p.iter().flatten().copied().collect::<Vec<_>>(), &[p.len() as i64, 3], Device::Cpu);
+        let target = flat(&grid);
+        // The same grid slid along the plane by a third of its spacing, then lifted off it.
+        let slid: Vec<Vec3> = grid.iter().map(|p| [p[0] + 0.03, p[1] - 0.03, 0.0]).collect();
+        let lifted: Vec<Vec3> = slid.iter().map(|p| [p[0], p[1], 0.02]).collect();
+        let distance = |points: &[Vec3], how: SurfaceDistance| {
+            let a = flat(points).set_requires_grad(true);
+            let value = surface(how, &a, &target, &grid, &normals);
+            value.backward();
+            (value.double_value(&[]), to_vec(&a.grad()))
+        };
+        let (point_slid, _) = distance(&slid, SurfaceDistance::Point);
+        let (plane_slid, plane_slid_grad) = distance(&slid, SurfaceDistance::Plane);
+        let (plane_lifted, plane_lifted_grad) = distance(&lifted, SurfaceDistance::Plane);
+        // Both ways the sliding costs 2 * (0.03² + 0.03²) to the point; to the plane only
+        // the target-to-query half's 0.0018 remains, and its gradient has no z part.
+        assert!((point_slid - 0.0036).abs() < 1e-6, "{point_slid}");
+        assert!((plane_slid - 0.0018).abs() < 1e-6, "{plane_slid}");
+        assert!(plane_slid_grad.chunks_exact(3).all(|g| g[2].abs() < 1e-9));
+        // Lifting adds 0.02² in each half; the query-to-target half's gradient is along z.
+        assert!((plane_lifted - (0.0018 + 2.0 * 0.0004)).abs() < 1e-6, "{plane_lifted}");
+        let n = grid.len() as f32;
+        assert!(plane_lifted_grad.chunks_exact(3).all(|g| (g[2] - 2.0 * 2.0 * 0.02 / n).abs() < 1e-6));
     }
 
     #[test]

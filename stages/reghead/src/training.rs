@@ -7,7 +7,7 @@
 //! comes from the stream `(seed, s)`, so a run resumed from a checkpoint takes exactly the
 //! steps the uninterrupted run would have.
 
-use crate::loss::{chamfer, rendering_terms, splat_colours, Splats};
+use crate::loss::{chamfer, rendering_terms, splat_colours, surface, Splats};
 use crate::neighbourhood::TokenField;
 use crate::network::{anchor_graph, tensor, NeutralSide, RegHead};
 use crate::params::{self, AdamW, CheckpointMeta};
@@ -131,7 +131,10 @@ impl<'a> Trainer<'a> {
             }
             tracing::warn!("train: {} is another run's checkpoint: starting afresh", resume.display());
         }
-        let model = RegHead::new(config.model.clone(), config.seed, device);
+        let (model, identities) = match &config.init {
+            None => (RegHead::new(config.model.clone(), config.seed, device), identities),
+            Some(path) => initial(config, path, identities, device)?,
+        };
         let optimiser = AdamW::new(&model.params, config.learning_rate, config.weight_decay);
         Ok(Trainer { config, model, optimiser, curve: Vec::new(), identities, fingerprint, lpips, device })
     }
@@ -234,16 +237,14 @@ impl<'a> Trainer<'a> {
             .iter()
             .map(|Shape { mesh, field }| {
                 let global = field.draw_global(self.config.model.global_tokens, &mut rng);
-                let samples: Vec<Vec3> = SurfaceSampler::new(mesh.as_ref())
-                    .sample(self.config.target_points, &mut rng)
-                    .iter()
-                    .map(|s| s.position)
-                    .collect();
+                let drawn = SurfaceSampler::new(mesh.as_ref()).sample(self.config.target_points, &mut rng);
+                let samples: Vec<Vec3> = drawn.iter().map(|s| s.position).collect();
+                let normals = drawn.iter().map(|s| s.normal).collect();
                 let cameras = (0..self.config.views)
                     .map(|_| SplatCamera::orbit(rng.range(-60.0, 60.0), rng.range(-25.0, 25.0), self.config.image_size))
                     .collect();
                 let picks = (0..k).map(|_| samples[rng.below(samples.len())]).collect();
-                TargetDraws { field: field.as_ref(), global, samples, cameras, picks }
+                TargetDraws { field: field.as_ref(), global, samples, normals, cameras, picks }
             })
             .collect();
         phases.prepare += started.elapsed().as_secs_f64();
@@ -299,11 +300,40 @@ impl<'a> Trainer<'a> {
     }
 }
 
+/// `train.init`'s network, and the identities the result has been trained on: this run's
+/// and the initial weights' (so that `register` knows every head the network saw).
+fn initial(
+    config: &TrainConfig,
+    path: &Path,
+    mut identities: Vec<String>,
+    device: Device,
+) -> Result<(RegHead, Vec<String>), RegHeadError> {
+    let loaded = params::load(path, device)?;
+    if loaded.meta.model != config.model {
+        return Err(RegHeadError::Checkpoint {
+            path: path.display().to_string(),
+            message: format!(
+                "train.init's network is not train.model: it has {:?}, the run {:?}",
+                loaded.meta.model, config.model
+            ),
+        });
+    }
+    for name in loaded.meta.training_identities {
+        if !identities.contains(&name) {
+            identities.push(name);
+        }
+    }
+    tracing::info!("train: starting from {} (trained {} steps)", path.display(), loaded.meta.step);
+    Ok((RegHead::from_params(config.model.clone(), loaded.params), identities))
+}
+
 /// One target's draws of a step.
 struct TargetDraws<'a> {
     field: &'a TokenField,
     global: Vec<u32>,
     samples: Vec<Vec3>,
+    /// The samples' face normals (L_surface's planes).
+    normals: Vec<Vec3>,
     cameras: Vec<SplatCamera>,
     /// L_coarse's target points: as many samples as anchors, drawn uniformly.
     picks: Vec<Vec3>,
@@ -373,7 +403,8 @@ impl SharedStep<'_> {
         let mut terms = [value(&rendering.rgb), value(&rendering.seg), value(&coarse), lpips, 0.0];
         let mut total = rendering.weighted(self.config)? + coarse * self.config.lambda_coarse;
         if self.config.lambda_surface > 0.0 {
-            let surface = chamfer(&deformed, &target_points, &draws.samples);
+            let distance = self.config.surface_distance;
+            let surface = surface(distance, &deformed, &target_points, &draws.samples, &draws.normals);
             terms[4] = surface.double_value(&[]);
             total = total + surface * self.config.lambda_surface;
         }

@@ -6,7 +6,7 @@ use rhpipe_geometry::{shapes, Mesh, Vec3};
 use rhpipe_reghead::neighbourhood::TokenField;
 use rhpipe_reghead::network::{anchor_graph, NeutralSide, RegHead};
 use rhpipe_reghead::training::{infer, IdentityData, Trainer};
-use rhpipe_reghead::{ModelConfig, TrainConfig};
+use rhpipe_reghead::{ModelConfig, SurfaceDistance, TrainConfig};
 use tch::Device;
 
 /// Albedo and an "eye" label painted on the surface, so the features say where it went.
@@ -92,6 +92,36 @@ fn the_surface_term_joins_the_training_loss_when_weighted() {
     // The same draws: the same other terms, the total raised by the weighted term.
     assert_eq!((on.rgb, on.seg, on.coarse), (off.rgb, off.seg, off.coarse));
     assert!((on.loss - off.loss - 10.0 * surface).abs() < 1e-6, "{} {} {surface}", on.loss, off.loss);
+    // To the planes: the same matches, each query's squared distance at most the point's.
+    let planes = step(&TrainConfig { lambda_surface: 10.0, surface_distance: SurfaceDistance::Plane, ..small() });
+    let to_planes = planes.surface.expect("the term is recorded");
+    assert_eq!((planes.rgb, planes.seg, planes.coarse), (off.rgb, off.seg, off.coarse));
+    assert!(to_planes > 0.0 && to_planes < surface, "{to_planes} {surface}");
+}
+
+#[test]
+fn a_fine_tune_starts_from_its_weights_and_remembers_what_they_were_trained_on() {
+    tch::set_num_threads(1);
+    let set = [identity("a", [0.04, 0.0, 0.0])];
+    let dir = tempfile::tempdir().unwrap();
+    let first = small();
+    let init = dir.path().join("first.safetensors");
+    let mut trainer = Trainer::new(&first, vec!["a".into()], "first".into(), &init, Device::Cpu).unwrap();
+    trainer.step(&set[..]).unwrap();
+    trainer.checkpoint(&init).unwrap();
+    let tuned = TrainConfig { init: Some(init.clone()), seed: 9, ..small() };
+    let fine = Trainer::new(&tuned, vec!["b".into()], "fine".into(), &dir.path().join("none"), Device::Cpu).unwrap();
+    // The initial weights, not seed 9's; a fresh optimiser; both runs' identities.
+    assert_eq!(fine.step_count(), 0);
+    for (name, value) in &trainer.model.params.tensors {
+        assert!(fine.model.params.tensors[name].equal(value), "{name}");
+    }
+    assert_eq!(fine.identities, ["b", "a"]);
+    // Weights of another network shape are refused, saying which.
+    let wider = TrainConfig { model: ModelConfig { width: 16, ..tuned.model.clone() }, ..tuned.clone() };
+    let refused = Trainer::new(&wider, vec!["b".into()], "wider".into(), &dir.path().join("none"), Device::Cpu);
+    let message = refused.err().expect("another shape").to_string();
+    assert!(message.contains("first.safetensors") && message.contains("train.init"), "{message}");
 }
 
 #[test]

@@ -71,6 +71,8 @@ pub enum TrainError {
     Mesh(#[from] UnreadableMesh),
     #[error("train.validation: {0}")]
     Validation(String),
+    #[error("train.init {path}: {source}")]
+    Init { path: PathBuf, source: std::io::Error },
     /// What `rhpipe bench loss` needs of an identity and did not find.
     #[error("bench loss: identity {identity}: {what}")]
     LossInput { identity: String, what: String },
@@ -206,7 +208,7 @@ impl Stage for Train {
     }
 
     fn input_files(&self, _ctx: &RunContext, config: &TrainConfig) -> Result<Vec<PathBuf>, StageError> {
-        Ok(config.splits.iter().cloned().collect())
+        Ok(config.splits.iter().chain(&config.init).cloned().collect())
     }
 
     fn run_shard(&self, ctx: &ShardContext, config: &TrainConfig, items: &[Item]) -> Result<ShardOutput, StageError> {
@@ -304,11 +306,17 @@ fn run(
         validation: rhpipe_reghead::ValidationConfig::default(),
         ..config.clone()
     };
-    let fingerprint = blake3::hash(
-        format!("{}|{}|{digest}", serde_json::to_string(&shaping).unwrap_or_default(), names.join(",")).as_bytes(),
-    )
-    .to_hex()[..16]
-        .to_string();
+    // Where the run starts from, by content (`train.init`; nothing for the seed's network).
+    let start = match &config.init {
+        Some(path) => {
+            let bytes = std::fs::read(path).map_err(|source| TrainError::Init { path: path.clone(), source })?;
+            format!("|{}", blake3::hash(&bytes).to_hex())
+        }
+        None => String::new(),
+    };
+    let shaping = serde_json::to_string(&shaping).unwrap_or_default();
+    let fingerprint =
+        blake3::hash(format!("{shaping}|{}|{digest}{start}", names.join(",")).as_bytes()).to_hex()[..16].to_string();
     let path = checkpoint_path(&config.work_dir, &fingerprint);
     let mut trainer = Trainer::new(config, names, fingerprint, &path, device)?;
     tracing::info!(
