@@ -62,13 +62,14 @@ impl KdTree {
         let mid = (lo + hi) / 2;
         let axis = self.axis[mid] as usize;
         let p = self.points[mid];
+        let diff = q[axis] - p[axis];
+        let (near, far) = if diff < 0.0 { ((lo, mid), (mid + 1, hi)) } else { ((mid + 1, hi), (lo, mid)) };
+        // The near side first: the candidates it leaves make the nodes above cheap to refuse.
+        self.visit_nearest(q, near.0, near.1, best);
         let d = dist2(q, p);
         if d < best.1 || (d == best.1 && self.index[mid] < best.0) {
             *best = (self.index[mid], d);
         }
-        let diff = q[axis] - p[axis];
-        let (near, far) = if diff < 0.0 { ((lo, mid), (mid + 1, hi)) } else { ((mid + 1, hi), (lo, mid)) };
-        self.visit_nearest(q, near.0, near.1, best);
         if diff * diff <= best.1 {
             self.visit_nearest(q, far.0, far.1, best);
         }
@@ -107,10 +108,13 @@ impl KdTree {
         let mid = (lo + hi) / 2;
         let axis = self.axis[mid] as usize;
         let p = self.points[mid];
-        self.offer(mid, dist2(q, p), k, out);
         let diff = q[axis] - p[axis];
         let (near, far) = if diff < 0.0 { ((lo, mid), (mid + 1, hi)) } else { ((mid + 1, hi), (lo, mid)) };
+        // The near side first: offered on the way down, the nodes above were mostly far
+        // candidates inserted into `out` only to be pushed out again (the same answers: every
+        // point not pruned is offered, in whatever order, and ties go by index).
         self.visit_k(q, near.0, near.1, k, out);
+        self.offer(mid, dist2(q, p), k, out);
         let worst = if out.len() < k { f32::INFINITY } else { out[k - 1].1 };
         if diff * diff <= worst {
             self.visit_k(q, far.0, far.1, k, out);
@@ -194,6 +198,24 @@ mod tests {
             let mut expected: Vec<u32> = brute.iter().filter(|b| b.1 <= 0.1f32 * 0.1).map(|b| b.0).collect();
             expected.sort_unstable();
             assert_eq!(within, expected);
+        }
+    }
+
+    #[test]
+    fn ties_go_to_the_lower_index_whatever_the_tree() {
+        // A grid with every point twice: each query has many equidistant neighbours.
+        let grid: Vec<Vec3> =
+            (0..2 * 343).map(|i| [(i % 7) as f32, ((i / 7) % 7) as f32, ((i / 49) % 7) as f32]).collect();
+        let tree = KdTree::new(&grid);
+        let mut out = Vec::new();
+        for q in [[3.0, 3.0, 3.0], [0.5, 0.5, 0.5], [6.0, 0.0, 2.5]] {
+            let mut brute: Vec<(u32, f32)> = grid.iter().enumerate().map(|(i, p)| (i as u32, dist2(q, *p))).collect();
+            brute.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+            assert_eq!(tree.nearest(q), Some(brute[0]));
+            for k in [1, 5, 17] {
+                tree.k_nearest(q, k, &mut out);
+                assert_eq!(out, brute[..k].to_vec(), "{q:?} k {k}");
+            }
         }
     }
 
