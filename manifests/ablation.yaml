@@ -7,7 +7,10 @@
 #
 # writes .rhpipe/ablation/ablation.{md,csv,tex} and each variant's report under
 # .rhpipe/ablation/variants/<variant>/. "300 anchors" is against the small training
-# configuration's K = 1000 (the paper: 3000).
+# configuration's K = 1000 (the paper: 3000); each variant registers at the K it trained at.
+# "Without segmentation" zeroes the segmentation channels of every token, and the splats'
+# segmentation colours come from the tokens: its L_seg is zero, so the variant drops the
+# segmentation from the network's input and from the loss alike.
 
 stages: [train, report]
 
@@ -15,11 +18,12 @@ overrides:
   train.publish: .rhpipe/ablation/weights/{variant}.safetensors
   register.reghead.weights: .rhpipe/ablation/weights/{variant}.safetensors
   register.methods: [reghead]
+  register.reghead.anchors: 1000
 
 variants:
   full: {}
   fixed_anchors: {train.fixed_anchors: true}
-  anchors_300: {train.anchors: 300}
+  anchors_300: {train.anchors: 300, register.reghead.anchors: 300}
   without_segmentation: {train.model.segmentation: false}
   without_local_matcher: {train.model.local_matcher: false}
   without_global_matcher: {train.model.global_matcher: false}

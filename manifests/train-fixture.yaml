@@ -1,5 +1,6 @@
-# Trains the RegHead network on a 256-identity fixture (fixture v3, seed 7): the command
-# that produced stages/reghead/weights/fixture.safetensors (see its README.md).
+# Trains the RegHead network on a 256-identity fixture (fixture v3, seed 7): the first of
+# the two commands that produced stages/reghead/weights/fixture.safetensors (its README.md
+# has the second, a fine-tune of these weights with train.init).
 #
 #   rhpipe run manifest=manifests/train-fixture.yaml stage=train
 #
@@ -40,7 +41,7 @@ train:
   # rhpipe's L_surface (train.lambda_surface), weighted like L_coarse: BENCHMARKS.md has the
   # ablation (the same run without it).
   lambda_surface: 10
-  publish: stages/reghead/weights/fixture.safetensors
+  publish: .rhpipe/fixture-20k.safetensors
   # The learning curve: the first 8 held-out heads (the default fixture's) every 1250 steps
   # (the doublings from 1250 on are among them).
   validation:

@@ -21,9 +21,10 @@ pub fn bench_register(engine: &Engine) -> anyhow::Result<()> {
         "register.methods names no anchor method (`optim`, `reghead`, `reghead_fit`): nothing to time"
     );
     println!(
-        "register benchmark: K = {} anchors (reghead: as trained unless register.reghead.anchors), N = {} queries, \
+        "register benchmark: K = {} anchors (reghead, reghead_fit: {}), N = {} queries, \
          {} target samples (reghead_fit: {}, {} local iteration(s)), {} shards, {} threads",
         config.anchors,
+        config.reghead.anchors.unwrap_or(config.anchors),
         config.queries,
         config.target_samples,
         config.reghead_fit.target_samples,

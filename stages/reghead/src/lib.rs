@@ -87,9 +87,9 @@ pub struct TrainConfig {
     /// Targets per step ("randomly selecting three target expressions").
     pub targets_per_step: usize,
     /// K and N of the training rig, re-drawn every step (the paper: 3000, 30000; 1000 and
-    /// 6000 here so that a step takes about a second on 2 CPU cores). `register` draws
-    /// the same K by default (the paper: "at test time we sample anchors from the same
-    /// distribution").
+    /// 6000 here so that a step takes a fifth of a second on 2 CPU cores). `register` draws
+    /// its own K (`register.anchors`, 3000) from the same distribution (the paper: "at test
+    /// time we sample anchors from the same distribution").
     pub anchors: usize,
     pub queries: usize,
     /// The fixed-anchors ablation (the same layout every step).

@@ -50,11 +50,6 @@ impl Registrar {
         Err(RegHeadError::Unavailable(crate::UNAVAILABLE))
     }
 
-    /// The K the network was trained with (what `register` draws unless told otherwise).
-    pub fn training_anchors(&self) -> Option<usize> {
-        self.meta.training.get("anchors").and_then(serde_json::Value::as_u64).map(|k| k as usize)
-    }
-
     /// Whether the network was trained on the fixed anchor layout (the ablation): `register`
     /// then uses that layout too.
     pub fn training_fixed_anchors(&self) -> bool {

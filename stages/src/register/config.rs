@@ -74,7 +74,9 @@ pub struct RegheadMethodConfig {
     pub weights: PathBuf,
     /// `cpu` or `cuda`.
     pub device: String,
-    /// K for this method; unset: the K the network was trained with (its checkpoint says).
+    /// K for `reghead` and `reghead_fit`; unset: `register.anchors`, the K `optim` is
+    /// compared at (the paper's 3000; the committed network, trained at K = 1000, registers
+    /// held-out heads better at 3000: BENCHMARKS.md).
     pub anchors: Option<usize>,
 }
 

@@ -167,16 +167,14 @@ fn identity_rows(
                 }
             }
             Method::Optim | Method::Reghead | Method::RegheadFit => {
-                // The network is run on the anchor distribution it was trained on.
+                // The network runs at `optim`'s K unless told otherwise (the budget every
+                // anchor method is compared at; it runs at any K, the anchors being drawn
+                // from the distribution it was trained on), on the fixed layout if it was
+                // trained on it.
                 let reghead = reghead.filter(|_| method.uses_network());
-                // `reghead_fit` refines at `optim`'s K (the budget it is compared at: the
-                // network runs at any K, and the surface fit needs the anchors).
                 let (anchors, fixed_anchors) = match reghead {
                     Some(model) => (
-                        match method {
-                            Method::RegheadFit => config.reghead.anchors.unwrap_or(config.anchors),
-                            _ => config.reghead.anchors.or(model.training_anchors()).unwrap_or(config.anchors),
-                        },
+                        config.reghead.anchors.unwrap_or(config.anchors),
                         config.fixed_anchors || model.training_fixed_anchors(),
                     ),
                     None => (config.anchors, config.fixed_anchors),
