@@ -119,7 +119,8 @@ pub struct TrainConfig {
     /// committed weights used 10 (`manifests/train-fixture.yaml`).
     pub lambda_surface: f64,
     /// How L_surface measures a deformed query's distance to the target ([`SurfaceDistance`]):
-    /// `point` (the default, the committed weights' first 20,000 steps) or `plane`.
+    /// `point` (the default; the committed weights' first 20,000 steps) or `plane` (their
+    /// 3000-step fine-tune: BENCHMARKS.md).
     pub surface_distance: SurfaceDistance,
     /// Start from these weights (a checkpoint or published weights of the same `model`)
     /// instead of the seed's initialisation: a fine-tune, with a fresh optimiser and its own
