@@ -283,18 +283,15 @@ fn reghead_committed_trained_and_held_out(work: &Path, neutral: &BTreeMap<String
     assert_eq!(suite["fixture"].as_str(), Some(SMALL_FIXTURE.join(" ").as_str()), "recorded on this file's fixture");
     run(&args(work, &["register.methods=[identity,reghead]".into(), weights]));
     let rows = read_output(&cache, "register", false);
-    let keyed = [("gt_error", "overall"), ("gt_error_eye", "eye"), ("gt_error_mouth", "mouth")];
-    let measured: Vec<(f64, f64)> =
-        keyed.iter().map(|(column, key)| (mean_gt(&rows, column)["reghead"], suite[key].as_f64().unwrap())).collect();
-    // libtorch picks its CPU kernels by instruction set, and their rounding moves the coarse
-    // anchors by a few ulps, enough to send some stencil slots to a neighbouring voxel: on an
-    // AMD EPYC (AVX2, no AVX-512) the demo's three means were 0.16%, 0.08% and 0.55% from the
-    // recording machine's. A network that did not load as trained (untrained, or `identity`:
-    // +74% here) or computed another function is far outside.
-    assert!(
-        measured.iter().all(|(got, want)| (got - want).abs() <= 0.01 * want),
-        "reghead's (overall, eye, mouth) GT errors {measured:?}: (measured, recorded)"
-    );
+    let measured: Vec<(f64, f64)> = [("gt_error", "overall"), ("gt_error_eye", "eye"), ("gt_error_mouth", "mouth")]
+        .map(|(column, key)| (mean_gt(&rows, column)["reghead"], suite[key].as_f64().unwrap()))
+        .to_vec();
+    // libtorch's CPU kernels differ by instruction set, and their rounding moves the coarse
+    // anchors by ulps, enough to send some stencil slots to a neighbouring voxel: on an AVX2
+    // EPYC the demo's means were 0.16%, 0.08%, 0.55% from the recording machine's. A network
+    // not loaded as trained (untrained, `identity`: +74%) or another function is far outside.
+    let close = measured.iter().all(|(got, want)| (got - want).abs() <= 0.01 * want);
+    assert!(close, "reghead's (overall, eye, mouth) GT errors (measured, recorded): {measured:?}");
 
     // A few training steps on the fixture, id000 held out.
     let train_dir = work.join("train");
