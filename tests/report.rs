@@ -250,3 +250,37 @@ fn the_report_is_complete_reproducible_and_linked() {
     let refused = rhpipe(&mixed.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(!refused.status.success() && stderr(&refused).contains("`resolution`"), "{}", stderr(&refused));
 }
+
+/// `scripts/ablation_seeds.py` on a seed-replicated sweep's folders (what `rhpipe run -m
+/// sweep=... train.seed=1,2,3` writes): each variant's mean ± sample sd, in the sweep's order.
+#[test]
+fn seed_replicates_collapse_to_their_mean_and_standard_deviation() {
+    let out = tempfile::tempdir().unwrap();
+    let table1 = "Method,PSNR ↑,SSIM ↑,LPIPS ↓,CD ↓,D-Err. ↓,N-Cons. ↑,Sil. IoU ↑,Time ↓\n";
+    for (variant, psnr) in [("knn", [21.0, 22.0, 26.0]), ("full", [24.0, 24.0, 24.0])] {
+        for (seed, p) in (1..).zip(psnr) {
+            let folder = out.path().join("variants").join(format!("{variant}_train.seed={seed}"));
+            std::fs::create_dir_all(&folder).unwrap();
+            let row = format!("reghead,{p},0.95,,0.005,0.004,0.98,0.99,0.2 s\n");
+            std::fs::write(folder.join("table1.csv"), format!("{table1}optim,1,1,,1,1,1,1,1 s\n{row}")).unwrap();
+            let gt = format!("Method,Overall ↓,Eye ↓,Mouth ↓\nreghead,0.00{seed},0.01,0.02\n");
+            std::fs::write(folder.join("ground_truth.csv"), gt).unwrap();
+        }
+    }
+    std::fs::write(
+        out.path().join("ablation.csv"),
+        "Variant,Method\nfull train.seed=1,reghead\nknn train.seed=1,reghead\n",
+    )
+    .unwrap();
+    let script = repo_root().join("scripts/ablation_seeds.py");
+    let status = std::process::Command::new("python3").arg(script).arg(out.path()).output().unwrap();
+    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    let md = std::fs::read_to_string(out.path().join("ablation_seeds.md")).unwrap();
+    let rows: Vec<&str> = md.lines().skip(2).collect();
+    // The sweep's order (full first), not the folders' (knn first); knn's PSNR: mean 23,
+    // sample sd sqrt(((−2)² + (−1)² + 3²) / 2) = 2.65; GT 0.001, 0.002, 0.003: 0.002 ± 0.001.
+    assert!(rows[0].starts_with("| full | 1,2,3 | 0.00200 ± 0.00100 |"), "{md}");
+    assert!(rows[0].contains("| 24.00 ± 0.00 |") && rows[1].contains("| 23.00 ± 2.65 |"), "{md}");
+    // An empty column (no LPIPS) stays empty.
+    assert!(rows[1].contains("| — |"), "{md}");
+}
