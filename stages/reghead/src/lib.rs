@@ -95,6 +95,10 @@ pub struct TrainConfig {
     /// The fixed-anchors ablation (the same layout every step).
     pub fixed_anchors: bool,
     /// Points sampled on each target for the splats (and the coarse Chamfer's subsample).
+    /// Keep it equal to `queries`: a splat's width is its point's spacing, so a denser
+    /// prediction than target covers the image differently and L_rend pulls the surface out
+    /// of shape (a fine-tune at N = 30,000 against 6000 target points fell from 26.1 to
+    /// 20.4 dB held-out PSNR in 1000 steps; `train` warns when they differ).
     pub target_points: usize,
     /// Random cameras per target and their image side, pixels.
     pub views: usize,

@@ -113,6 +113,14 @@ impl<'a> Trainer<'a> {
         // OpenMP workers spin-wait on the cores that work needs (with the default threads a
         // step took 2.5-3.5x as long on 2 cores).
         tch::set_num_threads(1);
+        if config.queries != config.target_points {
+            tracing::warn!(
+                "train: {} queries against {} target points: the splats' widths follow the point spacing, so \
+                 the two sides' images differ where the surfaces agree (set train.target_points = train.queries)",
+                config.queries,
+                config.target_points
+            );
+        }
         let lpips = config.lpips_weights.as_deref().map(|path| rhpipe_lpips::Lpips::load(path, device)).transpose()?;
         if resume.is_file() {
             let loaded = params::load(resume, device)?;
