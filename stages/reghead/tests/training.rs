@@ -6,7 +6,8 @@ use rhpipe_geometry::{shapes, Mesh, Vec3};
 use rhpipe_reghead::neighbourhood::TokenField;
 use rhpipe_reghead::network::{anchor_graph, NeutralSide, RegHead};
 use rhpipe_reghead::training::{infer, IdentityData, Trainer};
-use rhpipe_reghead::{ModelConfig, SurfaceDistance, TrainConfig};
+use rhpipe_reghead::{ModelConfig, RegHeadError, SurfaceDistance, TrainConfig};
+use std::path::Path;
 use tch::Device;
 
 /// Albedo and an "eye" label painted on the surface, so the features say where it went.
@@ -58,14 +59,18 @@ fn small() -> TrainConfig {
     }
 }
 
+/// A run with no checkpoint to resume (none under `dir`), trained on `identity`.
+fn fresh<'a>(config: &'a TrainConfig, identity: &str, dir: &Path) -> Result<Trainer<'a>, RegHeadError> {
+    Trainer::new(config, vec![identity.into()], "fresh".into(), &dir.join("none"), Device::Cpu)
+}
+
 #[test]
 fn a_few_steps_lower_the_loss() {
     tch::set_num_threads(2);
     let set = [identity("a", [0.05, 0.02, 0.0])];
     let config = small();
     let dir = tempfile::tempdir().unwrap();
-    let mut trainer =
-        Trainer::new(&config, vec!["a".into()], "test".into(), &dir.path().join("none"), Device::Cpu).unwrap();
+    let mut trainer = fresh(&config, "a", dir.path()).unwrap();
     let first = trainer.step(&set[..]).unwrap();
     let mut last = Vec::new();
     for _ in 1..config.steps {
@@ -81,8 +86,7 @@ fn the_surface_term_joins_the_training_loss_when_weighted() {
     let set = [identity("a", [0.05, 0.02, 0.0])];
     let dir = tempfile::tempdir().unwrap();
     let step = |config: &TrainConfig| {
-        let mut trainer =
-            Trainer::new(config, vec!["a".into()], "test".into(), &dir.path().join("none"), Device::Cpu).unwrap();
+        let mut trainer = fresh(config, "a", dir.path()).unwrap();
         trainer.step(&set[..]).unwrap()
     };
     let off = step(&small());
@@ -106,11 +110,11 @@ fn a_fine_tune_starts_from_its_weights_and_remembers_what_they_were_trained_on()
     let dir = tempfile::tempdir().unwrap();
     let first = small();
     let init = dir.path().join("first.safetensors");
-    let mut trainer = Trainer::new(&first, vec!["a".into()], "first".into(), &init, Device::Cpu).unwrap();
+    let mut trainer = fresh(&first, "a", dir.path()).unwrap();
     trainer.step(&set[..]).unwrap();
     trainer.checkpoint(&init).unwrap();
     let tuned = TrainConfig { init: Some(init.clone()), seed: 9, ..small() };
-    let fine = Trainer::new(&tuned, vec!["b".into()], "fine".into(), &dir.path().join("none"), Device::Cpu).unwrap();
+    let fine = fresh(&tuned, "b", dir.path()).unwrap();
     // The initial weights, not seed 9's; a fresh optimiser; both runs' identities.
     assert_eq!(fine.step_count(), 0);
     for (name, value) in &trainer.model.params.tensors {
@@ -119,7 +123,7 @@ fn a_fine_tune_starts_from_its_weights_and_remembers_what_they_were_trained_on()
     assert_eq!(fine.identities, ["b", "a"]);
     // Weights of another network shape are refused, saying which.
     let wider = TrainConfig { model: ModelConfig { width: 16, ..tuned.model.clone() }, ..tuned.clone() };
-    let refused = Trainer::new(&wider, vec!["b".into()], "wider".into(), &dir.path().join("none"), Device::Cpu);
+    let refused = fresh(&wider, "b", dir.path());
     let message = refused.err().expect("another shape").to_string();
     assert!(message.contains("first.safetensors") && message.contains("train.init"), "{message}");
 }
@@ -167,8 +171,7 @@ fn the_published_curve_is_thinned_and_the_checkpoints_is_whole() {
     let set = [identity("a", [0.04, 0.0, 0.0])];
     let config = small();
     let dir = tempfile::tempdir().unwrap();
-    let mut trainer =
-        Trainer::new(&config, vec!["a".into()], "fp".into(), &dir.path().join("none"), Device::Cpu).unwrap();
+    let mut trainer = fresh(&config, "a", dir.path()).unwrap();
     for _ in 0..PUBLISHED_CURVE_EVERY + 3 {
         trainer.step(&set[..]).unwrap();
     }
@@ -244,13 +247,11 @@ fn inference_is_deterministic_and_the_switches_do_what_they_say() {
 fn lpips_joins_the_training_loss_when_weights_are_set() {
     tch::set_num_threads(1);
     let set = [identity("a", [0.05, 0.02, 0.0])];
-    let weights =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/golden/lpips_alex_rand_seed0.safetensors");
+    let weights = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/golden/lpips_alex_rand_seed0.safetensors");
     let (plain, with) = (small(), TrainConfig { lpips_weights: Some(weights), lambda_lpips: 0.5, ..small() });
     let dir = tempfile::tempdir().unwrap();
-    let none = dir.path().join("none");
-    let mut a = Trainer::new(&plain, vec!["a".into()], "a".into(), &none, Device::Cpu).unwrap();
-    let mut b = Trainer::new(&with, vec!["a".into()], "b".into(), &none, Device::Cpu).unwrap();
+    let mut a = fresh(&plain, "a", dir.path()).unwrap();
+    let mut b = fresh(&with, "a", dir.path()).unwrap();
     let (first_a, first_b) = (a.step(&set[..]).unwrap(), b.step(&set[..]).unwrap());
     let lpips = first_b.lpips.expect("the term is recorded");
     assert!(first_a.lpips.is_none() && lpips > 0.0 && lpips.is_finite(), "{first_b:?}");
@@ -263,10 +264,7 @@ fn lpips_joins_the_training_loss_when_weights_are_set() {
     let (second_a, second_b) = (a.step(&set[..]).unwrap(), b.step(&set[..]).unwrap());
     assert_ne!(second_a.rgb, second_b.rgb, "the LPIPS gradient changed the update");
     let broken = TrainConfig { lpips_weights: Some(dir.path().join("missing.safetensors")), ..small() };
-    let error = Trainer::new(&broken, vec!["a".into()], "c".into(), &none, Device::Cpu)
-        .err()
-        .expect("a missing file is an error")
-        .to_string();
+    let error = fresh(&broken, "a", dir.path()).err().expect("a missing file is an error").to_string();
     assert!(error.contains("train.lpips_weights") && error.contains("missing.safetensors"), "{error}");
 }
 
@@ -286,8 +284,7 @@ fn the_committed_configurations_step_is_unchanged() {
     let set = [data];
     let config = TrainConfig::default();
     let dir = tempfile::tempdir().unwrap();
-    let mut trainer =
-        Trainer::new(&config, vec!["a".into()], "fp".into(), &dir.path().join("none"), Device::Cpu).unwrap();
+    let mut trainer = fresh(&config, "a", dir.path()).unwrap();
     for (n, want) in RECORDED_STEPS.iter().enumerate() {
         let got = trainer.step(&set[..]).unwrap();
         let got = [got.loss, got.rgb, got.seg, got.coarse];
