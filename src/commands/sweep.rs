@@ -10,14 +10,16 @@
 //!
 //! ```yaml
 //! stages: [train, report]
-//! overrides:              # every variant; {variant} is replaced by the variant's name
+//! overrides:              # every variant; {variant} is replaced by the variant's label
 //!   train.publish: .rhpipe/ablation/{variant}.safetensors
 //! variants:
 //!   full: {}
 //!   without_local_matcher: {train.model.local_matcher: false}
 //! ```
 //!
-//! Axes given on the command line multiply the file's variants.
+//! Axes given on the command line multiply the file's variants. `{variant}` stands for the
+//! whole label, the axes' settings included (`full_train.seed=2`, the variant's report
+//! folder): the seeds of one variant publish to their own weights, not each over the last.
 
 use crate::args::CommandArgs;
 use anyhow::Context;
@@ -40,17 +42,17 @@ struct SweepFile {
     variants: serde_yaml::Mapping,
 }
 
-/// A YAML value as the text of a `key=value` override, `{variant}` replaced.
-fn override_text(value: &serde_yaml::Value, variant: &str) -> anyhow::Result<String> {
+/// A YAML value as the text of a `key=value` override (`{variant}` left for [`sweep`] to
+/// replace, once the axes have made the label).
+fn override_text(value: &serde_yaml::Value) -> anyhow::Result<String> {
     Ok(match value {
-        serde_yaml::Value::String(s) => s.replace("{variant}", variant),
+        serde_yaml::Value::String(s) => s.clone(),
         serde_yaml::Value::Bool(b) => b.to_string(),
         serde_yaml::Value::Number(n) => n.to_string(),
         serde_yaml::Value::Null => "null".into(),
-        serde_yaml::Value::Sequence(items) => format!(
-            "[{}]",
-            items.iter().map(|v| override_text(v, variant)).collect::<anyhow::Result<Vec<_>>>()?.join(",")
-        ),
+        serde_yaml::Value::Sequence(items) => {
+            format!("[{}]", items.iter().map(override_text).collect::<anyhow::Result<Vec<_>>>()?.join(","))
+        }
         other => anyhow::bail!("a sweep override is a scalar or a list, not {other:?}"),
     })
 }
@@ -80,7 +82,7 @@ fn read_sweep_file(path: &Path) -> anyhow::Result<(Vec<(String, Vec<String>)>, V
             .overrides
             .iter()
             .chain(own)
-            .map(|(k, v)| Ok(format!("{}={}", text_of(k)?, override_text(v, &name)?)))
+            .map(|(k, v)| Ok(format!("{}={}", text_of(k)?, override_text(v)?)))
             .collect::<anyhow::Result<Vec<_>>>()
             .with_context(|| format!("sweep file {}, variant {name}", path.display()))?;
         variants.push((name, overrides));
@@ -92,6 +94,42 @@ fn read_sweep_file(path: &Path) -> anyhow::Result<(Vec<(String, Vec<String>)>, V
 fn axis(value: &str) -> Option<Vec<String>> {
     let plain = !value.contains(['[', ']', '{', '}', '\'', '"']);
     (plain && value.contains(',')).then(|| value.split(',').map(str::to_string).collect())
+}
+
+/// One run of a sweep.
+#[derive(Debug, PartialEq)]
+struct Variant {
+    /// The file's variant name and the axes' settings: `full train.seed=2`.
+    label: String,
+    /// The label as a file name (its report folder, and what `{variant}` stands for).
+    name: String,
+    /// Its overrides, `{variant}` replaced.
+    overrides: Vec<String>,
+}
+
+/// The file's variants (`named`) times every axis value, in that order.
+fn multiplied(named: Vec<(String, Vec<String>)>, axes: &[(String, Vec<String>)]) -> Vec<Variant> {
+    let mut variants = named;
+    for (key, values) in axes {
+        variants = variants
+            .into_iter()
+            .flat_map(|(label, overrides)| {
+                values.iter().map(move |value| {
+                    let setting = format!("{key}={value}");
+                    let label = if label.is_empty() { setting.clone() } else { format!("{label} {setting}") };
+                    (label, [overrides.clone(), vec![setting]].concat())
+                })
+            })
+            .collect();
+    }
+    variants
+        .into_iter()
+        .map(|(label, overrides)| {
+            let name = label.replace([' ', '/'], "_");
+            let overrides = overrides.iter().map(|o| o.replace("{variant}", &name)).collect();
+            Variant { label, name, overrides }
+        })
+        .collect()
 }
 
 pub fn sweep(raw: &[String]) -> anyhow::Result<ExitCode> {
@@ -122,23 +160,10 @@ pub fn sweep(raw: &[String]) -> anyhow::Result<ExitCode> {
     }
     let base_engine = crate::build_engine(&CommandArgs::parse(&fixed)?).map_err(|e| anyhow::anyhow!("{e}"))?;
     let report: rhpipe_stages::report::ReportConfig = base_engine.tree().section("report")?;
-    // (label, overrides): the file's variants times every axis value.
-    let mut variants: Vec<(String, Vec<String>)> = named;
-    for (key, values) in &axes {
-        variants = variants
-            .into_iter()
-            .flat_map(|(label, overrides)| {
-                values.iter().map(move |value| {
-                    let setting = format!("{key}={value}");
-                    let label = if label.is_empty() { setting.clone() } else { format!("{label} {setting}") };
-                    (label, [overrides.clone(), vec![setting]].concat())
-                })
-            })
-            .collect();
-    }
+    let variants = multiplied(named, &axes);
     let mut results = Vec::new();
-    for (n, (label, overrides)) in variants.iter().enumerate() {
-        let folder = report.out.join("variants").join(label.replace([' ', '/'], "_"));
+    for (n, Variant { label, name, overrides }) in variants.iter().enumerate() {
+        let folder = report.out.join("variants").join(name);
         println!("== variant {}/{}: {label}", n + 1, variants.len());
         let mut args = fixed.clone();
         args.extend(overrides.iter().cloned());
@@ -189,13 +214,23 @@ mod tests {
         assert_eq!(stages, ["train", "report"]);
         let names: Vec<&str> = variants.iter().map(|(n, _)| n.as_str()).collect();
         assert_eq!(names, ["full", "knn", "b_last"], "the file's order, not sorted");
-        assert_eq!(variants[0].1, ["train.publish=w/full.safetensors", "register.methods=[reghead,optim]"]);
+        assert_eq!(variants[0].1, ["train.publish=w/{variant}.safetensors", "register.methods=[reghead,optim]"]);
         assert_eq!(variants[1].1[2..], ["train.model.neighbourhood=knn".to_string(), "train.anchors=300".into()]);
-        for (_, overrides) in &variants {
-            for o in overrides {
+        for run in multiplied(variants.clone(), &[]) {
+            for o in &run.overrides {
                 rhpipe_engine::overrides::parse_override(o).unwrap();
             }
         }
+        // Seeds multiplying a variant publish to their own weights (they overwrote one file).
+        let seeds = [("train.seed".to_string(), vec!["1".to_string(), "2".into()])];
+        let runs = multiplied(variants[..1].to_vec(), &seeds);
+        assert_eq!(runs[1].label, "full train.seed=2");
+        assert_eq!(runs[1].name, "full_train.seed=2");
+        assert_eq!(runs[0].overrides[0], "train.publish=w/full_train.seed=1.safetensors");
+        assert_eq!(runs[1].overrides[0], "train.publish=w/full_train.seed=2.safetensors");
+        assert_eq!(runs[1].overrides[2], "train.seed=2");
+        let alone = multiplied(variants[..1].to_vec(), &[]);
+        assert_eq!(alone[0].overrides[0], "train.publish=w/full.safetensors");
         std::fs::write(&path, "variants:\n  bad: {train.model: {width: 8}}\n").unwrap();
         let err = read_sweep_file(&path).unwrap_err();
         assert!(format!("{err:#}").contains("variant bad"), "{err:#}");

@@ -151,7 +151,9 @@ pub struct TrainConfig {
     pub held_out: Vec<String>,
     /// Train on at most this many of the training identities (the first by name).
     pub max_identities: Option<usize>,
-    /// The learning curve: held-out identities scored as training goes.
+    /// The learning curve: held-out identities scored as training goes (`null`: none, as
+    /// `every: 0`; a `null` section is otherwise its defaults, which score every 100 steps).
+    #[serde(deserialize_with = "validation_or_none")]
     pub validation: ValidationConfig,
 }
 
@@ -230,6 +232,13 @@ pub struct ValidationConfig {
     pub image_size: u32,
 }
 
+/// `train.validation: null` turns the curve off (users write it so; before, serde read it
+/// as the default section, which scores every 100 steps).
+fn validation_or_none<'de, D: serde::Deserializer<'de>>(deserializer: D) -> Result<ValidationConfig, D::Error> {
+    Ok(Option::<ValidationConfig>::deserialize(deserializer)?
+        .unwrap_or(ValidationConfig { every: 0, ..ValidationConfig::default() }))
+}
+
 impl Default for ValidationConfig {
     fn default() -> Self {
         ValidationConfig { every: 100, identities: 4, ground_truth: None, views: 2, image_size: 128 }
@@ -298,5 +307,14 @@ mod tests {
         assert!((decayed.learning_rate_at(100) - lr * 0.1).abs() < 1e-15);
         assert_eq!(decayed.learning_rate_at(100), decayed.learning_rate_at(5000));
         assert!(decayed.learning_rate_at(30) > decayed.learning_rate_at(31));
+    }
+
+    #[test]
+    fn a_null_validation_section_turns_the_learning_curve_off() {
+        let read = |json: &str| serde_json::from_str::<TrainConfig>(json).unwrap().validation;
+        assert_eq!(read(r#"{"validation": null}"#).every, 0);
+        assert_eq!(read(r#"{"steps": 5}"#), ValidationConfig::default(), "a missing section is the defaults");
+        assert_eq!(read(r#"{"validation": {"identities": 2}}"#).every, ValidationConfig::default().every);
+        assert_eq!(read(r#"{"validation": {"every": 7}}"#).every, 7);
     }
 }
