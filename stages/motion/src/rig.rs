@@ -1,7 +1,8 @@
 //! One identity's anchor set-up on its neutral, shared by every target and every method
 //! that works in the anchor representation (`optim`, the RegHead network, its training):
-//! K anchors, N dense queries, and the skinning of the queries and of the neutral's
-//! vertices.
+//! K anchors, N dense queries and their skinning; the neutral's vertices' skinning on
+//! demand ([`Rig::skin`]: registration deforms the vertices, training only the queries, and
+//! a neutral has ~3x as many vertices as queries).
 
 use crate::skinning::SkinningConfig;
 use crate::{sampling, Skinning, SurfaceSampler};
@@ -24,7 +25,9 @@ pub struct Rig {
     pub anchor_normals: Vec<Vec3>,
     pub queries: Vec<Vec3>,
     pub query_skinning: Skinning,
-    pub vertex_skinning: Skinning,
+    /// The anchors as drawn and the skinning's config, for [`Rig::skin`].
+    drawn: Vec<sampling::SurfacePoint>,
+    skinning: SkinningConfig,
 }
 
 impl Rig {
@@ -41,10 +44,16 @@ impl Rig {
         let queries: Vec<Vec3> = sampler.sample(config.queries, rng).iter().map(|s| s.position).collect();
         Rig {
             query_skinning: Skinning::new(&anchors, &queries, config.skinning),
-            vertex_skinning: Skinning::new(&anchors, &neutral.positions, config.skinning),
             anchor_normals: anchors.iter().map(|a| a.normal).collect(),
             anchors: anchors.iter().map(|a| a.position).collect(),
             queries,
+            drawn: anchors,
+            skinning: config.skinning,
         }
+    }
+
+    /// The skinning of `points` (the neutral's vertices) to the anchors, as the queries'.
+    pub fn skin(&self, points: &[Vec3]) -> Skinning {
+        Skinning::new(&self.drawn, points, self.skinning)
     }
 }

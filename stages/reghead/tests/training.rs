@@ -5,7 +5,7 @@ use rhpipe_geometry::voxel::{self, voxelize};
 use rhpipe_geometry::{shapes, Mesh, Vec3};
 use rhpipe_reghead::neighbourhood::TokenField;
 use rhpipe_reghead::network::{anchor_graph, NeutralSide, RegHead};
-use rhpipe_reghead::training::{infer, IdentityData, Trainer};
+use rhpipe_reghead::training::{infer, IdentityData, Shape, Trainer, TrainingSet};
 use rhpipe_reghead::{ModelConfig, RegHeadError, SurfaceDistance, TrainConfig};
 use std::path::Path;
 use tch::Device;
@@ -126,6 +126,78 @@ fn a_fine_tune_starts_from_its_weights_and_remembers_what_they_were_trained_on()
     let refused = fresh(&wider, "b", dir.path());
     let message = refused.err().expect("another shape").to_string();
     assert!(message.contains("first.safetensors") && message.contains("train.init"), "{message}");
+}
+
+#[test]
+fn training_with_the_next_step_prepared_beside_takes_the_steps_one_by_one_takes() {
+    tch::set_num_threads(1);
+    let set = [identity("a", [0.04, 0.0, 0.0]), identity("b", [0.0, 0.03, 0.0])];
+    let config = small();
+    let dir = tempfile::tempdir().unwrap();
+    let mut one_by_one = fresh(&config, "a", dir.path()).unwrap();
+    for _ in 0..4 {
+        one_by_one.step(&set[..]).unwrap();
+    }
+    let mut prefetching = fresh(&config, "a", dir.path()).unwrap();
+    let mut seen = Vec::new();
+    prefetching
+        .train(&set[..], 4, |trainer, record| -> Result<(), RegHeadError> {
+            seen.push((record.step, trainer.step_count()));
+            Ok(())
+        })
+        .unwrap();
+    assert_eq!(seen, [(1, 1), (2, 2), (3, 3), (4, 4)]);
+    let losses = |t: &Trainer| t.curve.iter().map(|r| (r.loss, r.rgb, r.seg, r.coarse)).collect::<Vec<_>>();
+    assert_eq!(losses(&prefetching), losses(&one_by_one), "bit for bit");
+    for (name, value) in &one_by_one.model.params.tensors {
+        assert!(prefetching.model.params.tensors[name].equal(value), "{name}");
+    }
+    // An error of the caller's stops the run there.
+    let mut stopped = fresh(&config, "a", dir.path()).unwrap();
+    let err = stopped.train(&set[..], 4, |t, _| if t.step_count() == 2 { Err(RegHeadError::NoCuda) } else { Ok(()) });
+    assert!(err.is_err() && stopped.step_count() == 2);
+    // A step whose identity does not read fails as it does one by one, after the caller
+    // has seen every step before it (its inputs were read during the step before).
+    let failing = Unreadable { set: &set[..], bad: 0 };
+    let mut one_by_one = fresh(&config, "a", dir.path()).unwrap();
+    while one_by_one.step(&failing).is_ok() {}
+    let good = one_by_one.step_count();
+    assert!(good > 0 && good < config.steps, "identity a is drawn within the run, after the first step ({good})");
+    let mut prefetching = fresh(&config, "a", dir.path()).unwrap();
+    let mut seen = 0;
+    let err = prefetching.train(&failing, config.steps, |_, _| -> Result<(), RegHeadError> {
+        seen += 1;
+        Ok(())
+    });
+    assert!(err.unwrap_err().to_string().contains("identity a"));
+    assert_eq!((seen, prefetching.step_count()), (good, good));
+}
+
+/// A set whose identity `bad` does not read.
+struct Unreadable<'a> {
+    set: &'a [IdentityData],
+    bad: usize,
+}
+
+impl TrainingSet for Unreadable<'_> {
+    fn len(&self) -> usize {
+        self.set.len()
+    }
+    fn name(&self, i: usize) -> &str {
+        self.set.name(i)
+    }
+    fn targets(&self, i: usize) -> usize {
+        self.set.targets(i)
+    }
+    fn neutral(&self, i: usize) -> Result<Shape<'_>, RegHeadError> {
+        match i == self.bad {
+            true => Err(RegHeadError::Data(format!("identity {} does not read", self.set.name(i)).into())),
+            false => self.set.neutral(i),
+        }
+    }
+    fn target(&self, i: usize, t: usize) -> Result<Shape<'_>, RegHeadError> {
+        self.set.target(i, t)
+    }
 }
 
 #[test]

@@ -202,9 +202,10 @@ fn identity_rows(
                         Ok((transforms, t.elapsed()))
                     })
                     .collect::<Result<Vec<_>, Rejection>>()?;
+                let vertex_skinning = rig.skin(&neutral.positions);
                 for (e, (transforms, registering)) in item.expressions.iter().zip(registered) {
                     let t = Instant::now() - registering;
-                    let positions = deform(&neutral.positions, &rig.vertex_skinning, &rig.anchors, &transforms);
+                    let positions = deform(&neutral.positions, &vertex_skinning, &rig.anchors, &transforms);
                     let flat: Vec<f32> = transforms.iter().flat_map(|t| t.to_row()).collect();
                     let error = gt(e, &positions);
                     let trained_on = reghead.map(|m| m.meta.training_identities.contains(&item.identity));

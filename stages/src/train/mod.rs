@@ -332,8 +332,7 @@ fn run(
         indicatif::ProgressStyle::with_template("train {bar:30} {pos}/{len} steps  {msg}  [{elapsed_precise} < {eta}]")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
-    while trainer.step_count() < config.steps {
-        let record = trainer.step(set)?;
+    trainer.train(set, config.steps, |trainer, record| -> Result<(), TrainError> {
         bar.set_position(record.step as u64);
         let lpips = [("lpips", record.lpips), ("surface", record.surface)]
             .iter()
@@ -362,7 +361,8 @@ fn run(
         if record.step % config.checkpoint_every.max(1) == 0 || record.step == config.steps {
             trainer.checkpoint(&path)?;
         }
-    }
+        Ok(())
+    })?;
     bar.finish_and_clear();
     // The published weights: parameters and meta, no optimiser moments.
     let weights_path = path.with_file_name("weights.safetensors");

@@ -7,19 +7,18 @@
 //! comes from the stream `(seed, s)`, so a run resumed from a checkpoint takes exactly the
 //! steps the uninterrupted run would have.
 
-use crate::loss::{chamfer, rendering_terms, splat_colours, surface, Splats};
+use crate::loss::{chamfer, rendering_terms, surface, Splats};
 use crate::neighbourhood::TokenField;
-use crate::network::{anchor_graph, tensor, NeutralSide, RegHead};
+use crate::network::{tensor, NeutralSide, RegHead};
 use crate::params::{self, AdamW, CheckpointMeta};
-use crate::splat::{self, SplatCamera};
 pub use crate::training_set::{IdentityData, Shape, TrainingSet};
 use crate::{RegHeadError, TrainConfig};
+use inputs::{prepare, Prepared, TargetDraws};
 use rayon::prelude::*;
 use rhpipe_geometry::rng::Rng;
-use rhpipe_geometry::Vec3;
-use rhpipe_motion::skinning::SkinningConfig;
-use rhpipe_motion::{Rig, RigConfig, SurfaceSampler};
 use std::path::{Path, PathBuf};
+
+mod inputs;
 use tch::{Device, Kind, Tensor};
 
 /// One step's losses (means over its targets).
@@ -53,8 +52,9 @@ pub struct StepLoss {
 /// the targets, which run in parallel: the phases can add up to more than the step.
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct StepPhases {
-    /// The rig (anchors, queries, skinning), the target samples, their colours and splat
-    /// scales: CPU work outside autograd.
+    /// Reading the identity, the rig (anchors, queries, skinning), the target samples, their
+    /// colours and splat scales: CPU work outside autograd ([`Trainer::train`] does it
+    /// during the step before, beside that step's targets).
     pub prepare: f64,
     /// The network's forward pass and the skinning of the queries.
     pub forward: f64,
@@ -196,21 +196,53 @@ impl<'a> Trainer<'a> {
     /// are summed in the targets' order: the same step whatever the number of threads.
     pub fn step(&mut self, set: &(impl TrainingSet + ?Sized)) -> Result<StepLoss, RegHeadError> {
         let started = std::time::Instant::now();
-        let mut phases = StepPhases::default();
+        let prepared = prepare(self.config, set, self.optimiser.step)?;
+        Ok(self.step_prepared(started, prepared, || ())?.0)
+    }
+
+    /// Steps until `until`, calling `after` after each (checkpoints, the learning curve).
+    /// Each step's inputs are made while the step before runs its targets — they come from
+    /// the set and the step's stream alone, not from the parameters, so the steps are the
+    /// ones [`Trainer::step`] takes (with 3 targets on 2 cores one core waits for the third,
+    /// and the next step's reading and drawing fill that wait). A bad input of the next
+    /// step fails that step, after `after` has seen this one.
+    pub fn train<S, E>(
+        &mut self,
+        set: &S,
+        until: usize,
+        mut after: impl FnMut(&mut Self, &StepLoss) -> Result<(), E>,
+    ) -> Result<(), E>
+    where
+        S: TrainingSet + ?Sized,
+        E: From<RegHeadError>,
+    {
+        let mut upcoming: Option<Result<Prepared, RegHeadError>> = None;
+        while self.optimiser.step < until {
+            let started = std::time::Instant::now();
+            let prepared = match upcoming.take() {
+                Some(prepared) => prepared?,
+                None => prepare(self.config, set, self.optimiser.step)?,
+            };
+            let (config, next) = (self.config, self.optimiser.step + 1);
+            let (record, prefetched) =
+                self.step_prepared(started, prepared, || (next < until).then(|| prepare(config, set, next)))?;
+            upcoming = prefetched;
+            after(self, &record)?;
+        }
+        Ok(())
+    }
+
+    /// The step of `prepared` (begun at `started`), with `beside` run in parallel with its
+    /// targets.
+    fn step_prepared<T: Send>(
+        &mut self,
+        started: std::time::Instant,
+        prepared: Prepared,
+        beside: impl FnOnce() -> T + Send,
+    ) -> Result<(StepLoss, T), RegHeadError> {
+        let mut phases = StepPhases { prepare: prepared.seconds, ..StepPhases::default() };
         let step = self.optimiser.step;
-        let mut rng = Rng::new(self.config.seed, 1 + step as u64);
-        let picked = rng.below(set.len());
-        let neutral = set.neutral(picked)?;
-        let rig_config = RigConfig {
-            anchors: self.config.anchors,
-            queries: self.config.queries,
-            fixed_anchors: self.config.fixed_anchors,
-            skinning: SkinningConfig::default(),
-        };
-        // The fixed-anchors ablation's layout depends on the identity only.
-        let fixed_stream = rhpipe_geometry::rng::stream_of(set.name(picked));
-        let rig = Rig::new(&neutral.mesh, &rig_config, &mut rng, fixed_stream);
-        let graph = anchor_graph(&rig.anchors, self.config.model.graph_neighbours);
+        let Prepared { rig, graph, neutral_field, query_colours, query_sigma, targets, .. } = &prepared;
         let d = self.device;
         let (k, n) = (rig.anchors.len() as i64, rig.queries.len() as i64);
         let kk = rig.query_skinning.neighbours_per_query as i64;
@@ -218,47 +250,24 @@ impl<'a> Trainer<'a> {
             config: self.config,
             model: &self.model,
             lpips: self.lpips.as_ref(),
-            neutral: NeutralSide { anchors: &rig.anchors, field: &neutral.field },
-            graph: &graph,
+            neutral: NeutralSide { anchors: &rig.anchors, field: neutral_field },
+            graph,
             anchors: tensor(&rig.anchors.iter().flatten().copied().collect::<Vec<_>>(), &[k, 3], d),
             queries: tensor(&rig.queries.iter().flatten().copied().collect::<Vec<_>>(), &[n, 3], d),
             index: Tensor::from_slice(&rig.query_skinning.anchors.iter().map(|a| i64::from(*a)).collect::<Vec<_>>())
                 .view([n, kk])
                 .to_device(d),
             weights: tensor(&rig.query_skinning.weights, &[n, kk], d),
-            query_colours: splat_colours(&neutral.field, &rig.queries),
-            query_sigma: splat::spacing(&rig.queries),
+            query_colours,
+            query_sigma,
             device: d,
         };
-        // Three distinct targets (fewer when the identity has fewer).
-        let mut order: Vec<usize> = (0..set.targets(picked)).collect();
-        let take = self.config.targets_per_step.min(order.len());
-        for i in 0..take {
-            let j = i + rng.below(order.len() - i);
-            order.swap(i, j);
-        }
-        let targets: Vec<Shape> = order[..take].par_iter().map(|&t| set.target(picked, t)).collect::<Result<_, _>>()?;
-        // Every target's draws first, from the one stream in a fixed order (global tokens,
-        // surface samples, cameras, L_coarse's picks), so that running the targets in
-        // parallel draws what running them one by one did.
-        let draws: Vec<TargetDraws> = targets
-            .iter()
-            .map(|Shape { mesh, field }| {
-                let global = field.draw_global(self.config.model.global_tokens, &mut rng);
-                let drawn = SurfaceSampler::new(mesh.as_ref()).sample(self.config.target_points, &mut rng);
-                let samples: Vec<Vec3> = drawn.iter().map(|s| s.position).collect();
-                let normals = drawn.iter().map(|s| s.normal).collect();
-                let cameras = (0..self.config.views)
-                    .map(|_| SplatCamera::orbit(rng.range(-60.0, 60.0), rng.range(-25.0, 25.0), self.config.image_size))
-                    .collect();
-                let picks = (0..k).map(|_| samples[rng.below(samples.len())]).collect();
-                TargetDraws { field: field.as_ref(), global, samples, normals, cameras, picks }
-            })
-            .collect();
-        phases.prepare += started.elapsed().as_secs_f64();
-        let scale = take.max(1) as f64;
-        let outcomes: Vec<TargetOutcome> =
-            draws.par_iter().map(|draws| shared.target(draws, scale)).collect::<Result<_, _>>()?;
+        let scale = targets.len().max(1) as f64;
+        let (outcomes, beside) = rayon::join(
+            || targets.par_iter().map(|draws| shared.target(draws, scale)).collect::<Result<Vec<TargetOutcome>, _>>(),
+            beside,
+        );
+        let outcomes = outcomes?;
         let mut sums = [0.0f64; 5];
         let mut loss = 0.0;
         for outcome in &outcomes {
@@ -304,7 +313,7 @@ impl<'a> Trainer<'a> {
             validation: None,
         };
         self.curve.push(record);
-        Ok(record)
+        Ok((record, beside))
     }
 }
 
@@ -335,18 +344,6 @@ fn initial(
     Ok((RegHead::from_params(config.model.clone(), loaded.params), identities))
 }
 
-/// One target's draws of a step.
-struct TargetDraws<'a> {
-    field: &'a TokenField,
-    global: Vec<u32>,
-    samples: Vec<Vec3>,
-    /// The samples' face normals (L_surface's planes).
-    normals: Vec<Vec3>,
-    cameras: Vec<SplatCamera>,
-    /// L_coarse's target points: as many samples as anchors, drawn uniformly.
-    picks: Vec<Vec3>,
-}
-
 /// What a step's targets share: the network, the rig's tensors, the neutral side.
 struct SharedStep<'a> {
     config: &'a TrainConfig,
@@ -358,8 +355,8 @@ struct SharedStep<'a> {
     queries: Tensor,
     index: Tensor,
     weights: Tensor,
-    query_colours: Vec<f32>,
-    query_sigma: Vec<f32>,
+    query_colours: &'a [f32],
+    query_sigma: &'a [f32],
     device: Device,
 }
 
@@ -388,16 +385,13 @@ impl SharedStep<'_> {
     fn target(&self, draws: &TargetDraws, scale: f64) -> Result<TargetOutcome, RegHeadError> {
         let (mut phases, mut mark) = (StepPhases::default(), std::time::Instant::now());
         let d = self.device;
-        let prediction = self.model.forward(&self.neutral, draws.field, &draws.global, self.graph);
+        let prediction = self.model.forward(&self.neutral, &draws.field, &draws.global, self.graph);
         let deformed = prediction.transforms.deform(&self.anchors, &self.queries, &self.index, &self.weights);
         lap(&mut phases.forward, &mut mark);
         let p = draws.samples.len() as i64;
         let target_points = tensor(&draws.samples.iter().flatten().copied().collect::<Vec<_>>(), &[p, 3], d);
-        let target_colours = splat_colours(draws.field, &draws.samples);
-        let target_sigma = splat::spacing(&draws.samples);
-        lap(&mut phases.prepare, &mut mark);
-        let predicted = Splats { points: &deformed, colours: &self.query_colours, sigma: &self.query_sigma };
-        let wanted = Splats { points: &target_points, colours: &target_colours, sigma: &target_sigma };
+        let predicted = Splats { points: &deformed, colours: self.query_colours, sigma: self.query_sigma };
+        let wanted = Splats { points: &target_points, colours: &draws.colours, sigma: &draws.sigma };
         let rendering = rendering_terms(self.lpips, &predicted, &wanted, &draws.cameras)?;
         let coarse = if self.config.model.global_matcher {
             let k = draws.picks.len() as i64;
