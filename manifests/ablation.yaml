@@ -6,7 +6,9 @@
 #       train.steps=200 report.out=.rhpipe/ablation
 #
 # writes .rhpipe/ablation/ablation.{md,csv,tex} and each variant's report under
-# .rhpipe/ablation/variants/<variant>/. "300 anchors" is against the small training
+# .rhpipe/ablation/variants/<variant>/ ({variant} below: the variant's label, so with
+# train.seed=1,2,3 on the command line each seed's weights are their own file,
+# weights/full_train.seed=2.safetensors). "300 anchors" is against the small training
 # configuration's K = 1000 (the paper: 3000); each variant registers at the K it trained at.
 # "Without segmentation" zeroes the segmentation channels of every token, and the splats'
 # segmentation colours come from the tokens: its L_seg is zero, so the variant drops the
