@@ -1,6 +1,6 @@
 # Trains the RegHead network on a 256-identity fixture (fixture v3, seed 7): the first of
-# the two commands that produced stages/reghead/weights/fixture.safetensors (its README.md
-# has the second, a fine-tune of these weights with train.init).
+# the three commands that produced stages/reghead/weights/fixture.safetensors (its README.md
+# has the other two, fine-tunes of these weights with train.init).
 #
 #   rhpipe run manifest=manifests/train-fixture.yaml stage=train
 #
