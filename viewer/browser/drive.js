@@ -164,7 +164,7 @@ async function shots(url, dir) {
     await page.evaluate((t) => window.rhpipe.preset(t), t);
     await save(t);
   }
-  // The grid of the last registration method (`reghead` in the demo), smiling.
+  // The grid of the last registration method (`reghead_fit` in the demo), smiling.
   await page.evaluate(() => {
     const methods = window.rhpipe.manifest.methods.filter((m) => m !== 'ground_truth');
     return window.rhpipe.show({ mode: 'grid', method: methods[methods.length - 1] });
