@@ -120,7 +120,8 @@ pub struct TrainConfig {
     /// λ_surface (rhpipe's, not the paper's): the weight of L_surface, the Chamfer distance
     /// of the deformed queries to the target's surface samples (`loss.rs`), a term that sees
     /// the surface where 64² splats do not. 0 (the default): off, the paper's loss; the
-    /// committed weights used 10 (`manifests/train-fixture.yaml`).
+    /// committed weights used 10 (`manifests/train-fixture.yaml`), then 100 for their last
+    /// 2000 steps (held-out CD and depth error −12%, −14%: `stages/reghead/weights/`).
     pub lambda_surface: f64,
     /// How L_surface measures a deformed query's distance to the target ([`SurfaceDistance`]):
     /// `point` (the default; the committed weights' first 20,000 steps) or `plane` (their
