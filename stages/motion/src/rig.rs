@@ -25,8 +25,7 @@ pub struct Rig {
     pub anchor_normals: Vec<Vec3>,
     pub queries: Vec<Vec3>,
     pub query_skinning: Skinning,
-    /// The anchors as drawn and the skinning's config, for [`Rig::skin`].
-    drawn: Vec<sampling::SurfacePoint>,
+    /// The skinning's config, for [`Rig::skin`].
     skinning: SkinningConfig,
 }
 
@@ -47,13 +46,12 @@ impl Rig {
             anchor_normals: anchors.iter().map(|a| a.normal).collect(),
             anchors: anchors.iter().map(|a| a.position).collect(),
             queries,
-            drawn: anchors,
             skinning: config.skinning,
         }
     }
 
     /// The skinning of `points` (the neutral's vertices) to the anchors, as the queries'.
     pub fn skin(&self, points: &[Vec3]) -> Skinning {
-        Skinning::new(&self.drawn, points, self.skinning)
+        Skinning::of_anchors(&self.anchors, &self.anchor_normals, points, self.skinning)
     }
 }

@@ -44,10 +44,16 @@ pub struct Skinning {
 
 impl Skinning {
     pub fn new(anchors: &[SurfacePoint], queries: &[Vec3], config: SkinningConfig) -> Skinning {
-        use rayon::prelude::*;
         let positions: Vec<Vec3> = anchors.iter().map(|a| a.position).collect();
-        let tree = KdTree::new(&positions);
-        let k = config.neighbours.min(anchors.len());
+        let normals: Vec<Vec3> = anchors.iter().map(|a| a.normal).collect();
+        Skinning::of_anchors(&positions, &normals, queries, config)
+    }
+
+    /// [`Skinning::new`] from the anchors' positions and normals (all it reads of them).
+    pub fn of_anchors(positions: &[Vec3], normals: &[Vec3], queries: &[Vec3], config: SkinningConfig) -> Skinning {
+        use rayon::prelude::*;
+        let tree = KdTree::new(positions);
+        let k = config.neighbours.min(positions.len());
         let spacing: Vec<f32> = positions
             .par_iter()
             .map_init(Vec::new, |out, p| {
@@ -64,11 +70,10 @@ impl Skinning {
                 let inverse: Vec<f64> = out
                     .iter()
                     .map(|&(a, _)| {
-                        let anchor = &anchors[a as usize];
-                        let d: [f64; 3] = std::array::from_fn(|c| f64::from(q[c]) - f64::from(anchor.position[c]));
-                        let along = d[0] * f64::from(anchor.normal[0])
-                            + d[1] * f64::from(anchor.normal[1])
-                            + d[2] * f64::from(anchor.normal[2]);
+                        let (position, normal) = (positions[a as usize], normals[a as usize]);
+                        let d: [f64; 3] = std::array::from_fn(|c| f64::from(q[c]) - f64::from(position[c]));
+                        let along =
+                            d[0] * f64::from(normal[0]) + d[1] * f64::from(normal[1]) + d[2] * f64::from(normal[2]);
                         let h = f64::from(spacing[a as usize]);
                         let tangential = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2] - along * along).max(0.0);
                         let rho = f64::from(config.normal_ratio);
