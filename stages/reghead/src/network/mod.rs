@@ -198,17 +198,11 @@ impl RegHead {
                 )
                 .tr()
         };
-        let mut out = match rest {
-            Some(rest) => {
-                let mut out = rest.reshape([-1, width]);
-                let _ = out.addmm_(&x, &weight.narrow(1, 0, 3).tr());
-                out
-            }
+        let out = match rest {
+            Some(rest) => rest.reshape([-1, width]).addmm(&x, &weight.narrow(1, 0, 3).tr()),
             None => x.linear(&weight.narrow(1, 0, 3), Some(self.p(&format!("{name}.bias")))),
         };
-        let _ = out.addmm_(&scaled.sin(), &columns(0));
-        let _ = out.addmm_(&scaled.cos(), &columns(1));
-        out.view(shape.as_slice())
+        out.addmm(&scaled.sin(), &columns(0)).addmm(&scaled.cos(), &columns(1)).view(shape.as_slice())
     }
 
     /// What the channels after the encoding (`rest`) give layer `name`, its bias included:
