@@ -48,6 +48,8 @@ pub const UNAVAILABLE: &str = "this rhpipe was built without the `torch` feature
 pub enum RegHeadError {
     #[error("RegHead checkpoint {path}: {message}")]
     Checkpoint { path: String, message: String },
+    #[error("train.model: global_matcher and local_matcher are both false, so the network predicts the identity for every target and no loss depends on its parameters: nothing to train (turn one on)")]
+    NothingToTrain,
     #[error("training diverged at step {step}: loss {loss}")]
     Diverged { step: usize, loss: f64 },
     #[error("train.device=cuda, but this libtorch sees no CUDA device (install the CUDA torch wheel on a GPU node, or use train.device=cpu)")]

@@ -81,6 +81,25 @@ fn a_few_steps_lower_the_loss() {
 }
 
 #[test]
+fn a_network_with_both_matchers_off_is_refused_rather_than_trained() {
+    // Its loss has no graph: libtorch's backward of it crashed the process.
+    let off = ModelConfig { global_matcher: false, local_matcher: false, ..small().model };
+    let config = TrainConfig { model: off, ..small() };
+    let dir = tempfile::tempdir().unwrap();
+    let error = fresh(&config, "a", dir.path()).err().expect("refused");
+    assert!(matches!(error, RegHeadError::NothingToTrain), "{error}");
+    assert!(error.to_string().contains("global_matcher and local_matcher"), "{error}");
+    // Either one alone trains.
+    let set = [identity("a", [0.05, 0.02, 0.0])];
+    for (global_matcher, local_matcher) in [(true, false), (false, true)] {
+        let model = ModelConfig { global_matcher, local_matcher, ..small().model };
+        let config = TrainConfig { model, ..small() };
+        let step = fresh(&config, "a", dir.path()).unwrap().step(&set[..]).unwrap();
+        assert!(step.loss.is_finite());
+    }
+}
+
+#[test]
 fn the_surface_term_joins_the_training_loss_when_weighted() {
     tch::set_num_threads(1);
     let set = [identity("a", [0.05, 0.02, 0.0])];

@@ -113,6 +113,9 @@ impl<'a> Trainer<'a> {
         // OpenMP workers spin-wait on the cores that work needs (with the default threads a
         // step took 2.5-3.5x as long on 2 cores).
         tch::set_num_threads(1);
+        if !config.model.global_matcher && !config.model.local_matcher {
+            return Err(RegHeadError::NothingToTrain);
+        }
         if config.queries != config.target_points {
             tracing::warn!(
                 "train: {} queries against {} target points: the splats' widths follow the point spacing, so \
@@ -413,6 +416,10 @@ impl SharedStep<'_> {
         let total = total / scale;
         lap(&mut phases.splats, &mut mark);
         let parameters: Vec<&Tensor> = self.model.params.tensors.values().collect();
+        // libtorch's backward of a loss with no graph crashes the process (not an error).
+        if !total.requires_grad() {
+            return Err(RegHeadError::NothingToTrain);
+        }
         let gradients = Tensor::f_run_backward(&[&total], &parameters, false, false)?;
         lap(&mut phases.backward, &mut mark);
         Ok(TargetOutcome { loss: total.double_value(&[]), terms, gradients, phases })
