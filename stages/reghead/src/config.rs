@@ -38,7 +38,8 @@ pub struct ModelConfig {
     pub snap_radius: usize,
     /// Ablation switches: the global matcher (else the coarse transform is the identity),
     /// the local matcher (else the residual is the identity), the segmentation channels in
-    /// every token (else zeroed).
+    /// every token (else zeroed). `train` refuses both matchers off: the network would
+    /// predict the identity for every target, with nothing to learn.
     pub global_matcher: bool,
     pub local_matcher: bool,
     pub segmentation: bool,
