@@ -9,6 +9,7 @@ use crate::network::{tensor, to_vec};
 use crate::splat::{self, SplatCamera};
 use crate::{RegHeadError, SurfaceDistance, TrainConfig};
 use rayon::prelude::*;
+use rhpipe_geometry::kdtree::KdTree;
 use rhpipe_geometry::rng::Rng;
 use rhpipe_geometry::{Mesh, Vec3};
 use rhpipe_motion::SurfaceSampler;
@@ -117,8 +118,8 @@ impl RenderingTerms<'_> {
 /// neighbours are found on the values (k-d trees, outside autograd): Chamfer's gradient does
 /// not flow through its argmin, so the term and its gradient are the dense form's, without
 /// its |a| × |b| distance matrix and that matrix's backward pass.
-pub(crate) fn chamfer(a: &Tensor, b: &Tensor, b_points: &[Vec3]) -> Tensor {
-    chamfer_to(a, b, b_points, None)
+pub(crate) fn chamfer(a: &Tensor, b: &Tensor, b_points: &[Vec3], b_tree: &KdTree) -> Tensor {
+    chamfer_to(a, b, b_points, b_tree, None)
 }
 
 /// L_surface (rhpipe's, `train.lambda_surface`): the deformed points `a` against the
@@ -129,29 +130,30 @@ pub(crate) fn surface(
     distance: SurfaceDistance,
     a: &Tensor,
     b: &Tensor,
-    b_points: &[Vec3],
+    (b_points, b_tree): (&[Vec3], &KdTree),
     b_normals: &[Vec3],
 ) -> Tensor {
     match distance {
-        SurfaceDistance::Point => chamfer(a, b, b_points),
+        SurfaceDistance::Point => chamfer(a, b, b_points, b_tree),
         SurfaceDistance::Plane => {
             let normals = tensor(&b_normals.iter().flatten().copied().collect::<Vec<_>>(), &[-1, 3], a.device());
-            chamfer_to(a, b, b_points, Some(&normals))
+            chamfer_to(a, b, b_points, b_tree, Some(&normals))
         }
     }
 }
 
 /// [`chamfer`], its a-to-b half along `b`'s normals (the squared distance to the nearest
-/// point's tangent plane) where they are given.
-fn chamfer_to(a: &Tensor, b: &Tensor, b_points: &[Vec3], b_normals: Option<&Tensor>) -> Tensor {
+/// point's tangent plane) where they are given. `b_tree` is a k-d tree over `b_points`, the
+/// caller's: a step's target samples are searched by the splats' widths too.
+fn chamfer_to(a: &Tensor, b: &Tensor, b_points: &[Vec3], b_tree: &KdTree, b_normals: Option<&Tensor>) -> Tensor {
     let values = to_vec(&a.detach());
     let points: Vec<Vec3> = values.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
-    let nearest = |tree: &rhpipe_geometry::kdtree::KdTree, of: &[Vec3]| {
+    let nearest = |tree: &KdTree, of: &[Vec3]| {
         let index: Vec<i64> = of.par_iter().map(|p| tree.nearest(*p).map_or(0, |(i, _)| i64::from(i))).collect();
         Tensor::from_slice(&index).to_device(a.device())
     };
-    let nearest_in_b = nearest(&rhpipe_geometry::kdtree::KdTree::new(b_points), &points);
-    let nearest_in_a = nearest(&rhpipe_geometry::kdtree::KdTree::new(&points), b_points);
+    let nearest_in_b = nearest(b_tree, &points);
+    let nearest_in_a = nearest(&KdTree::new(&points), b_points);
     let one_way = |from: &Tensor, to: &Tensor, index: &Tensor| {
         (from - to.index_select(0, index)).square().sum_dim_intlist(1, false, Kind::Float).mean(Kind::Float)
     };
@@ -253,12 +255,15 @@ pub fn rendering_loss(
     let (points, wanted_points) = (flat(&moved), flat(&samples));
     let (colours, wanted_colours) =
         (splat_colours(neutral_field, &neutral_points), splat_colours(target_field, &samples));
-    let (sigma, wanted_sigma) = (splat::spacing(&neutral_points), splat::spacing(&samples));
+    let samples_tree = KdTree::new(&samples);
+    let (sigma, wanted_sigma) =
+        (splat::spacing(&neutral_points, &KdTree::new(&neutral_points)), splat::spacing(&samples, &samples_tree));
     let predicted = Splats { points: &points, colours: &colours, sigma: &sigma };
     let wanted = Splats { points: &wanted_points, colours: &wanted_colours, sigma: &wanted_sigma };
     let terms = tch::no_grad(|| rendering_terms(lpips, &predicted, &wanted, &cameras))?;
     let (rgb, seg, lpips) = (terms.rgb, terms.seg, terms.lpips);
-    let surface = tch::no_grad(|| surface(config.surface_distance, &points, &wanted_points, &samples, &normals));
+    let surface =
+        tch::no_grad(|| surface(config.surface_distance, &points, &wanted_points, (&samples, &samples_tree), &normals));
     Ok(RenderingLoss {
         rgb: rgb.double_value(&[]),
         seg: seg.double_value(&[]),
@@ -291,7 +296,7 @@ mod tests {
         let lifted: Vec<Vec3> = slid.iter().map(|p| [p[0], p[1], 0.02]).collect();
         let distance = |points: &[Vec3], how: SurfaceDistance| {
             let a = flat(points).set_requires_grad(true);
-            let value = surface(how, &a, &target, &grid, &normals);
+            let value = surface(how, &a, &target, (&grid, &KdTree::new(&grid)), &normals);
             value.backward();
             (value.double_value(&[]), to_vec(&a.grad()))
         };
@@ -320,7 +325,7 @@ mod tests {
             |p: &[Vec3]| tensor(&p.iter().flatten().copied().collect::<Vec<_>>(), &[p.len() as i64, 3], Device::Cpu);
         let (sparse_a, dense_a) = (flat(&a).set_requires_grad(true), flat(&a).set_requires_grad(true));
         let target = flat(&b);
-        let sparse = chamfer(&sparse_a, &target, &b);
+        let sparse = chamfer(&sparse_a, &target, &b, &KdTree::new(&b));
         let dense = dense_chamfer(&dense_a, &target);
         assert!((sparse.double_value(&[]) - dense.double_value(&[])).abs() < 1e-6);
         sparse.backward();

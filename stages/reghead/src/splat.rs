@@ -267,10 +267,10 @@ impl Splatted {
     }
 }
 
-/// Each point's splat scale: the mean distance to its 4 nearest other points.
-pub fn spacing(points: &[Vec3]) -> Vec<f32> {
+/// Each point's splat scale: the mean distance to its 4 nearest other points (`tree`: a k-d
+/// tree over `points`, which the caller may search for other terms too).
+pub fn spacing(points: &[Vec3], tree: &rhpipe_geometry::kdtree::KdTree) -> Vec<f32> {
     use rayon::prelude::*;
-    let tree = rhpipe_geometry::kdtree::KdTree::new(points);
     points
         .par_iter()
         .map_init(Vec::new, |out, p| {

@@ -9,6 +9,7 @@ use crate::splat::{self, SplatCamera};
 use crate::training_set::{Shape, TrainingSet};
 use crate::{RegHeadError, TrainConfig};
 use rayon::prelude::*;
+use rhpipe_geometry::kdtree::KdTree;
 use rhpipe_geometry::rng::Rng;
 use rhpipe_geometry::Vec3;
 use rhpipe_motion::skinning::SkinningConfig;
@@ -56,11 +57,13 @@ pub(super) fn prepare(
             .map(|_| SplatCamera::orbit(rng.range(-60.0, 60.0), rng.range(-25.0, 25.0), config.image_size))
             .collect();
         let picks = (0..k).map(|_| samples[rng.below(samples.len())]).collect();
-        let (colours, sigma) = (splat_colours(&field, &samples), splat::spacing(&samples));
+        let tree = KdTree::new(&samples);
+        let (colours, sigma) = (splat_colours(&field, &samples), splat::spacing(&samples, &tree));
         targets.push(TargetDraws {
             field: field.into_owned(),
             global,
             samples,
+            tree,
             normals,
             cameras,
             picks,
@@ -70,7 +73,7 @@ pub(super) fn prepare(
     }
     Ok(Prepared {
         query_colours: splat_colours(&neutral.field, &rig.queries),
-        query_sigma: splat::spacing(&rig.queries),
+        query_sigma: splat::spacing(&rig.queries, &KdTree::new(&rig.queries)),
         neutral_field: neutral.field.into_owned(),
         rig,
         graph,
@@ -96,6 +99,8 @@ pub(super) struct TargetDraws {
     pub(super) field: TokenField,
     pub(super) global: Vec<u32>,
     pub(super) samples: Vec<Vec3>,
+    /// A k-d tree over `samples`: the splats' widths and L_surface's search.
+    pub(super) tree: KdTree,
     /// The samples' face normals (L_surface's planes).
     pub(super) normals: Vec<Vec3>,
     pub(super) cameras: Vec<SplatCamera>,

@@ -15,6 +15,7 @@ pub use crate::training_set::{IdentityData, Shape, TrainingSet};
 use crate::{RegHeadError, TrainConfig};
 use inputs::{prepare, Prepared, TargetDraws};
 use rayon::prelude::*;
+use rhpipe_geometry::kdtree::KdTree;
 use rhpipe_geometry::rng::Rng;
 use std::path::{Path, PathBuf};
 
@@ -399,7 +400,7 @@ impl SharedStep<'_> {
         let coarse = if self.config.model.global_matcher {
             let k = draws.picks.len() as i64;
             let picks = tensor(&draws.picks.iter().flatten().copied().collect::<Vec<_>>(), &[k, 3], d);
-            chamfer(&prediction.coarse_anchors, &picks, &draws.picks)
+            chamfer(&prediction.coarse_anchors, &picks, &draws.picks, &KdTree::new(&draws.picks))
         } else {
             Tensor::zeros([], (Kind::Float, d))
         };
@@ -409,7 +410,8 @@ impl SharedStep<'_> {
         let mut total = rendering.weighted(self.config)? + coarse * self.config.lambda_coarse;
         if self.config.lambda_surface > 0.0 {
             let distance = self.config.surface_distance;
-            let surface = surface(distance, &deformed, &target_points, &draws.samples, &draws.normals);
+            let samples = (draws.samples.as_slice(), &draws.tree);
+            let surface = surface(distance, &deformed, &target_points, samples, &draws.normals);
             terms[4] = surface.double_value(&[]);
             total = total + surface * self.config.lambda_surface;
         }
