@@ -130,7 +130,8 @@ pub(crate) fn surface(
     distance: SurfaceDistance,
     a: &Tensor,
     b: &Tensor,
-    (b_points, b_tree): (&[Vec3], &KdTree),
+    b_points: &[Vec3],
+    b_tree: &KdTree,
     b_normals: &[Vec3],
 ) -> Tensor {
     match distance {
@@ -263,7 +264,7 @@ pub fn rendering_loss(
     let terms = tch::no_grad(|| rendering_terms(lpips, &predicted, &wanted, &cameras))?;
     let (rgb, seg, lpips) = (terms.rgb, terms.seg, terms.lpips);
     let surface =
-        tch::no_grad(|| surface(config.surface_distance, &points, &wanted_points, (&samples, &samples_tree), &normals));
+        tch::no_grad(|| surface(config.surface_distance, &points, &wanted_points, &samples, &samples_tree, &normals));
     Ok(RenderingLoss {
         rgb: rgb.double_value(&[]),
         seg: seg.double_value(&[]),
@@ -296,7 +297,7 @@ mod tests {
         let lifted: Vec<Vec3> = slid.iter().map(|p| [p[0], p[1], 0.02]).collect();
         let distance = |points: &[Vec3], how: SurfaceDistance| {
             let a = flat(points).set_requires_grad(true);
-            let value = surface(how, &a, &target, (&grid, &KdTree::new(&grid)), &normals);
+            let value = surface(how, &a, &target, &grid, &KdTree::new(&grid), &normals);
             value.backward();
             (value.double_value(&[]), to_vec(&a.grad()))
         };

@@ -410,8 +410,7 @@ impl SharedStep<'_> {
         let mut total = rendering.weighted(self.config)? + coarse * self.config.lambda_coarse;
         if self.config.lambda_surface > 0.0 {
             let distance = self.config.surface_distance;
-            let samples = (draws.samples.as_slice(), &draws.tree);
-            let surface = surface(distance, &deformed, &target_points, samples, &draws.normals);
+            let surface = surface(distance, &deformed, &target_points, &draws.samples, &draws.tree, &draws.normals);
             terms[4] = surface.double_value(&[]);
             total = total + surface * self.config.lambda_surface;
         }
